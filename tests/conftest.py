@@ -1,0 +1,25 @@
+"""Shared fixtures: paper parameters at small N, a quiet Warp on the CPU."""
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def quiet_warp():
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    yield
+
+
+@pytest.fixture
+def paper_params():
+    from warp_softarm.params import make_params
+
+    return make_params(50)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)

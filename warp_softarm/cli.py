@@ -1,0 +1,141 @@
+"""The ``softarm`` command line (CONVENTIONS section 4).
+
+Each subcommand lives in ``warp_softarm/commands/<name>.py`` and exposes
+``add_arguments(parser)`` and ``run(args, timer) -> (result: dict, arrays: dict)``; this module
+adds the shared flags (--out, --json, --device), times the command, writes the result files and
+maps errors to exit codes: 0 done, 2 bad input, 1 failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from .errors import InputError, SoftArmError
+
+COMMANDS = {
+    "reach": "static optimal reachability (paper Tests 1-4)",
+    "grasp": "static optimal grasping (paper Tests 5-8)",
+    "simulate": "simulate the dynamics from a TOML config",
+    "control": "dynamic optimal control with adjoint gradients (paper Sec. 3.2)",
+    "study": "batched parameter studies (reachability maps, sweeps)",
+    "paper": "reproduce everything the paper shows, plus a reachability map",
+    "view": "open a Rerun recording in the viewer",
+}
+NO_OUT = {"view"}
+
+
+class Timer:
+    """Accumulates compute time (kernels and solvers, compilation excluded) for result.json."""
+
+    def __init__(self):
+        self.compute_seconds = 0.0
+        self._start = None
+
+    def __enter__(self):
+        self._start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.compute_seconds += time.perf_counter() - self._start
+        return False
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # exit code 2 with the argparse message, no traceback
+        self.print_usage(sys.stderr)
+        sys.stderr.write(f"softarm: error: {message}\n")
+        sys.exit(2)
+
+
+def shared_parser() -> argparse.ArgumentParser:
+    """The flags every command takes."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--out", type=Path, default=None, help="output folder (result.json, arrays.npz, figures)")
+    p.add_argument("--json", action="store_true", help="also print result.json to stdout")
+    p.add_argument("--device", default="cpu", help="Warp device: cpu (default) or cuda[:i]")
+    p.add_argument("--no-figures", action="store_true", help="skip the matplotlib figures")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="softarm", description=__doc__.splitlines()[0],
+                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"warp_softarm {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    shared = shared_parser()
+    for name, help_text in COMMANDS.items():
+        try:
+            module = importlib.import_module(f".commands.{name}", __package__)
+        except ModuleNotFoundError as exc:
+            if exc.name and exc.name.endswith(f"commands.{name}"):
+                continue  # command not built yet
+            raise
+        p = sub.add_parser(name, help=help_text, description=help_text, parents=[shared],
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        module.add_arguments(p)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    wall_start = time.perf_counter()
+    try:
+        if args.command not in NO_OUT and args.out is None:
+            raise InputError("--out", None, "an output folder is required")
+        if args.device != "cpu":
+            _check_device(args.device)
+        timer = Timer()
+        outcome = args._module.run(args, timer)
+        if outcome is None:
+            return 0
+        result, arrays = outcome
+        result = dict(result)
+        result["wall_seconds"] = time.perf_counter() - wall_start
+        result.setdefault("compute_seconds", timer.compute_seconds)
+        from .results import write_results
+
+        write_results(args.out, result, arrays)
+        if args.json:
+            print((args.out / "result.json").read_text(), end="")
+        failed = result.get("failure")
+        if failed:
+            print(f"softarm {args.command}: {failed}", file=sys.stderr)
+            return 1
+        return 0
+    except KeyboardInterrupt:
+        print("softarm: interrupted; finished results are kept", file=sys.stderr)
+        return 130
+    except SoftArmError as exc:
+        print(f"softarm {args.command}: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except Exception:  # a bug: keep the traceback, exit 1
+        traceback.print_exc()
+        return 1
+
+
+def _check_device(device: str) -> None:
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    try:
+        wp.get_device(device)
+    except Exception:
+        raise InputError("--device", device, f"not available (devices: {[str(d) for d in wp.get_devices()]})") from None
+
+
+if __name__ == "__main__":
+    sys.exit(main())

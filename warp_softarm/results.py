@@ -1,0 +1,97 @@
+"""Result files (CONVENTIONS section 4): DIR/result.json and DIR/arrays.npz, written atomically.
+
+Every write goes to a temporary file in the same folder followed by os.replace, so an
+interrupted command never leaves a half-written result behind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+
+
+def _jsonable(value: Any):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (np.bool_,)):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, (np.floating, float)):
+        v = float(value)
+        return v if math.isfinite(v) else None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temp file + os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: Path, payload: dict) -> None:
+    """Atomically write a JSON file (NaN/inf become null)."""
+    text = json.dumps(_jsonable(payload), indent=2, sort_keys=False, allow_nan=False)
+    atomic_write_bytes(Path(path), (text + "\n").encode())
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Atomically write a compressed npz archive."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_results(out_dir: Path, result: dict, arrays: dict[str, np.ndarray] | None = None) -> Path:
+    """Write DIR/result.json (with the package version) and DIR/arrays.npz."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if arrays is not None:
+        write_npz(out_dir / "arrays.npz", arrays)
+    payload = {"package": "warp_softarm", "version": __version__, **result}
+    write_json(out_dir / "result.json", payload)
+    return out_dir / "result.json"
+
+
+def read_results(out_dir: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """Load result.json and arrays.npz of a finished command."""
+    out_dir = Path(out_dir)
+    result = json.loads((out_dir / "result.json").read_text())
+    arrays = {}
+    if (out_dir / "arrays.npz").exists():
+        with np.load(out_dir / "arrays.npz") as z:
+            arrays = {k: z[k] for k in z.files}
+    return result, arrays
