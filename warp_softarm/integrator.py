@@ -1,0 +1,240 @@
+"""Batched time integration of the discrete arm: velocity Verlet with exact inextensibility.
+
+Scheme (RATTLE, second order, symplectic without friction). With M the lumped masses
+(model.py), F the conservative force -dV/dq (kernels/physics.py), F_f the friction force
+(environmental -beta w qdot and the internal Rayleigh term, explicit), G the Jacobian of the
+link constraints |d_k|^2 = l^2, one step of size h reads
+
+    v+   = v_n + h/2 M^-1 (F(q_n) + F_f(v_n) - G(q_n)^T lambda)
+    q_n+1 = q_n + h v+                      with lambda such that |d_k(q_n+1)| = l exactly
+    v_n+1 = v+ + h/2 M^-1 (F(q_n+1) + F_f(v+) - G(q_n+1)^T mu)   with G(q_n+1) v_n+1 = 0.
+
+lambda solves a nonlinear system by Newton's method, each iteration one tridiagonal (Thomas)
+solve along the chain; mu is one tridiagonal solve. sigma_k = -2 l mu_k / h is the tension
+multiplier reported at t_n+1. With beta = gamma = 0 the energy error is O(h^2).
+
+Step size: the user gives the output interval dt (the paper's 1e-3). The internal step
+h = dt / substeps is the largest that is at most STEP_SAFETY times the explicit stability limit
+2/omega_max of the stiffness estimate in :func:`warp_softarm.model.estimate_stable_step`
+(bending, control and curvature-constraint stiffness 16 k_eff / (l^3 m) near the base, damped
+by the explicit friction); the chosen step and its reason are returned in
+``Trajectory.stable_step``. Divergence (NaN, or a constraint residual the Newton projection
+cannot remove, the symptom of an exploding step) raises :class:`SimulationDiverged` naming the
+arm and the time.
+
+Plain rollouts run the fused kernel of :mod:`warp_softarm.kernels.rollout`: one thread per arm,
+every substep of ``record_every`` output intervals in one launch. Public API::
+
+    simulate(params, control, *, T, dt, targets=None, initial_kappa=None, precision="float64",
+             device="cpu", substeps=None, record_every=1, progress=False) -> Trajectory
+
+``params``: ArmParams or a list (P = 1 or B instances, same N). ``control``: number, (N+1,),
+(B, N+1) time-constant, or :class:`TabulatedControl`. ``targets``: (2,) or (B, 2) (default the
+paper's q*). ``initial_kappa``: curvature of the initial rest shape, (N+1,) or (B, N+1).
+The batch size B is the largest leading dimension among params, control, targets, initial_kappa
+(each 1 or B). Ctrl-C returns the frames finished so far with ``interrupted=True``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import warp as wp
+
+from .errors import InputError, SimulationDiverged
+from .kernels.energy import energy as energy_kernels
+from .kernels.rollout import rollout as rollout_kernels
+from .model import Model, build_model, choose_substeps, estimate_stable_step
+from .params import ArmParams
+from .precision import as_precision, types_of
+from .presets import PAPER_TARGET
+from .state import TabulatedControl, as_tabulated, initial_positions, make_state
+from .trajectory import Trajectory
+
+__all__ = ["simulate", "TabulatedControl", "Rollout"]
+
+MAX_NEWTON = 8
+#: A link-length error above this at a frame means the run has left the constraint manifold.
+LINK_ERROR_DIVERGED = 1e-3
+
+
+def _batch_size(*dims: int, fields: Sequence[str]) -> int:
+    b = max(dims)
+    for d, f in zip(dims, fields):
+        if d not in (1, b):
+            raise InputError(f, d, f"leading (batch) dimension must be 1 or B = {b}")
+    return b
+
+
+class Rollout:
+    """A plain batched rollout on the device (the engine behind :func:`simulate`).
+
+    Holds the model, the state (advanced in place), the control and scratch rows; ``advance``
+    runs one fused launch of ``intervals * substeps`` steps; ``measure`` evaluates the
+    observables. Useful directly for benchmarks and for callers that manage frames themselves.
+    """
+
+    def __init__(self, model: Model, control: TabulatedControl, q0: np.ndarray, *, targets: np.ndarray,
+                 dt: float, substeps: int, max_newton: int = MAX_NEWTON):
+        self.model = model
+        self.types = types_of(model.precision)
+        self.kernels = rollout_kernels(model.precision)
+        self.energy = energy_kernels(model.precision)
+        T, dev = self.types, model.device
+        self.batch = B = q0.shape[0]
+        n1 = model.nodes + 1
+        self.dt = float(dt)
+        self.substeps = int(substeps)
+        self.step = self.dt / self.substeps
+        self.max_newton = int(max_newton)
+        self.state = make_state(q0, None, precision=model.precision, device=dev)
+        self.u_values = wp.array(np.ascontiguousarray(control.values, dtype=T.np_dtype), dtype=T.real, device=dev)
+        self.u_times = wp.array(np.ascontiguousarray(control.times, dtype=T.np_dtype), dtype=T.real, device=dev)
+        self.targets = wp.array(np.ascontiguousarray(targets, dtype=T.np_dtype), dtype=T.vec2, device=dev)
+
+        def rows(dtype):
+            return wp.zeros((B, n1), dtype=dtype, device=dev)
+
+        self.force, self.fric, self.link = rows(T.vec2), rows(T.vec2), rows(T.vec2)
+        self.target, self.cp, self.dp, self.sigma = rows(T.real), rows(T.real), rows(T.real), rows(T.real)
+        self.status = wp.zeros(B, dtype=int, device=dev)
+        self.constraint_error = wp.zeros(B, dtype=T.real, device=dev)
+        self.obs = {name: wp.zeros(B, dtype=T.real, device=dev) for name in ("J_q", "J_u", "J_v", "E", "link")}
+        self.tip = wp.zeros(B, dtype=T.vec2, device=dev)
+        self.steps_done = 0
+        self.time = 0.0
+        wp.launch(self.kernels.initialize_forces, dim=B,
+                  inputs=[model.joint, T.real(model.link_length), model.nodes, self.u_values, self.u_times,
+                          T.real(0.0), self.state.q],
+                  outputs=[self.target, self.force], device=dev)
+
+    def advance(self, intervals: int = 1) -> None:
+        """Advance every arm by ``intervals`` output intervals (one launch)."""
+        T, m = self.types, self.model
+        steps = int(intervals) * self.substeps
+        wp.launch(self.kernels.advance_arms, dim=self.batch,
+                  inputs=[m.joint, T.real(m.link_length), m.nodes, self.u_values, self.u_times,
+                          T.real(self.time), T.real(self.step), steps, self.steps_done,
+                          T.real(self.types.constraint_tol), self.max_newton,
+                          self.state.q, self.state.qd, self.force, self.target,
+                          self.fric, self.link, self.cp, self.dp],
+                  outputs=[self.sigma, self.status, self.constraint_error], device=m.device)
+        self.steps_done += steps
+        self.time = self.steps_done * self.step
+
+    def check(self) -> None:
+        """Raise SimulationDiverged if any arm was flagged by the kernel."""
+        status = self.status.numpy()
+        bad = np.flatnonzero(status)
+        if bad.size:
+            arm = int(bad[0])
+            t_fail = float(status[arm]) * self.step
+            err = float(self.constraint_error.numpy()[arm])
+            raise SimulationDiverged(
+                f"arm {arm} diverged at t = {t_fail:.6g} (internal step {self.step:.3g}): constraint residual "
+                f"{err:.3g} after projection (NaN or a step beyond stability; try smaller --substeps/dt)")
+
+    def measure(self) -> dict[str, np.ndarray]:
+        """Observables of the current state as host float64 arrays (B,) / (B, 2)."""
+        T, m = self.types, self.model
+        o = self.obs
+        wp.launch(self.energy.measure_arms, dim=self.batch,
+                  inputs=[m.joint, T.real(m.link_length), m.nodes, self.u_values, self.u_times, T.real(self.time),
+                          self.targets, self.state.q, self.state.qd],
+                  outputs=[self.tip, o["J_q"], o["J_u"], o["J_v"], o["E"], o["link"]], device=m.device)
+        out = {name: np.asarray(a.numpy(), dtype=np.float64) for name, a in o.items()}
+        out["tip"] = np.asarray(self.tip.numpy(), dtype=np.float64)
+        return out
+
+
+def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: float, targets=None,
+             initial_kappa=None, precision="float64", device: str = "cpu", substeps: int | None = None,
+             record_every: int = 1, progress: bool = False, max_newton: int = MAX_NEWTON) -> Trajectory:
+    """Simulate a batch of arms from rest; see the module docstring for arguments and scheme."""
+    prec = as_precision(precision)
+    plist = [params] if isinstance(params, ArmParams) else list(params)
+    if not plist:
+        raise InputError("params", params, "need at least one ArmParams")
+    nodes = plist[0].nodes
+    for name, v in (("T", T), ("dt", dt)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not math.isfinite(v) or v <= 0:
+            raise InputError(name, v, "must be a positive number")
+    n_intervals = int(round(T / dt))
+    if n_intervals < 1 or abs(n_intervals * dt - T) > 1e-6 * dt:
+        raise InputError("dt", dt, f"T = {T} must be a whole number of output intervals dt")
+    if isinstance(record_every, bool) or not isinstance(record_every, (int, np.integer)) or record_every < 1:
+        raise InputError("record_every", record_every, "must be a positive integer")
+    tab = as_tabulated(control, nodes)
+    tgt = np.asarray(PAPER_TARGET if targets is None else targets, dtype=np.float64)
+    if tgt.ndim == 1:
+        tgt = tgt[None]
+    if tgt.ndim != 2 or tgt.shape[1] != 2 or not np.all(np.isfinite(tgt)):
+        raise InputError("target", tgt.tolist(), "expected [x, y] or a list of [x, y]")
+    kdim = 1 if initial_kappa is None or np.ndim(initial_kappa) < 2 else np.shape(initial_kappa)[0]
+    B = _batch_size(len(plist), tab.values.shape[0], tgt.shape[0], kdim,
+                    fields=("params", "control", "target", "initial.kappa"))
+    estimate = estimate_stable_step(plist)
+    if substeps is None:
+        substeps = choose_substeps(dt, estimate)
+    elif isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+        raise InputError("substeps", substeps, "must be a positive integer")
+    model = build_model(plist, precision=prec, device=device)
+    q0 = initial_positions(plist[0], B, initial_kappa)
+    ro = Rollout(model, tab, q0, targets=tgt, dt=dt, substeps=int(substeps), max_newton=max_newton)
+
+    frame_intervals = list(range(0, n_intervals, record_every)) + [n_intervals]
+    F = len(frame_intervals)
+    n1 = nodes + 1
+    traj = Trajectory(
+        t=np.array(frame_intervals, dtype=np.float64) * dt,
+        q=np.zeros((F, B, n1, 2)), qdot=np.zeros((F, B, n1, 2)), tip=np.zeros((F, B, 2)),
+        sigma=np.zeros((F, B, nodes)), J_q=np.zeros((F, B)), J_u=np.zeros((F, B)), J_v=np.zeros((F, B)),
+        total_energy=np.zeros((F, B)), link_error=np.zeros((F, B)),
+        dt=float(dt), substeps=int(substeps), internal_dt=float(dt) / int(substeps), record_every=int(record_every),
+        precision=prec.value, nodes=nodes,
+        stable_step={**estimate.as_dict(), "reason": (
+            f"velocity Verlet limit 2/omega_max = {estimate.stable_step:.3g} (omega_max = {estimate.omega_max:.4g} "
+            f"at joint {estimate.limiting_joint}, damping ratio {estimate.damping_ratio:.2g}); "
+            f"h = dt/substeps = {float(dt) / int(substeps):.3g} <= {estimate.step:.3g} (safety factor)")},
+    )
+
+    def record(f: int) -> None:
+        obs = ro.measure()
+        q, qd = ro.state.numpy()
+        traj.q[f], traj.qdot[f] = q, qd
+        traj.sigma[f] = np.asarray(ro.sigma.numpy(), dtype=np.float64)[:, 1:]
+        traj.tip[f] = obs["tip"]
+        traj.J_q[f], traj.J_u[f], traj.J_v[f] = obs["J_q"], obs["J_u"], obs["J_v"]
+        traj.total_energy[f], traj.link_error[f] = obs["E"], obs["link"]
+        bad = ~np.isfinite(obs["E"]) | (obs["link"] > LINK_ERROR_DIVERGED)
+        if np.any(bad):
+            arm = int(np.flatnonzero(bad)[0])
+            raise SimulationDiverged(f"arm {arm} diverged by t = {traj.t[f]:.6g}: energy {obs['E'][arm]:.3g}, "
+                                     f"link-length error {obs['link'][arm]:.3g}")
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_intervals, unit="dt", desc="simulate", leave=False)
+    done = 0
+    try:
+        record(0)
+        for f in range(1, F):
+            chunk = frame_intervals[f] - frame_intervals[f - 1]
+            ro.advance(chunk)
+            ro.check()
+            record(f)
+            done = f
+            if bar is not None:
+                bar.update(chunk)
+    except KeyboardInterrupt:
+        traj = traj.truncated(done + 1)
+        traj.interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+    traj.max_constraint_error = float(np.max(ro.constraint_error.numpy()))
+    return traj

@@ -1,0 +1,311 @@
+"""The fused plain rollout: one thread per arm advances many RATTLE substeps per launch.
+
+Warp's CPU backend runs a launch on one thread with scalar code, so the cost of a step is the
+arithmetic plus ~10 us per launch. A plain (non-taped) rollout therefore advances a whole
+output interval (all its substeps) in one launch, one thread per arm, looping over the joints
+of its own chain: the per-arm working set (a few rows of N+1 values) stays in L1, and the
+chain's recursions (streamed force stencils, Thomas solves) are plain loops. Each pass below is
+an ``@wp.func`` over one arm named after the physics it evaluates; the step reads like the force
+balance (see :mod:`warp_softarm.integrator` for the scheme):
+
+    v      += h/2 M^-1 (F(q) + F_fric(v))           kick
+    q      += h v                                    drift
+    q, v   <- project_link_lengths (Newton, tridiagonal Thomas per iteration)
+    F      <- eval_conservative_forces(q, u(t+h))
+    v      += h/2 M^-1 (F + F_fric(v))               kick
+    v, sigma <- project_link_velocities (one tridiagonal solve)
+
+The in-place updates make these kernels unsuitable for a tape; the taped path uses
+:mod:`.step`, built from the same physics functions.
+"""
+
+
+import functools
+import types as _pytypes
+
+import warp as wp
+
+from .physics import physics
+
+#: status codes beyond the failing step index are not needed: status[arm] = global step + 1.
+DIVERGENCE_CONSTRAINT = wp.constant(1.0e-4)  # relative |d|^2/l^2 - 1 after projection that counts as blow-up
+
+
+@functools.cache
+def rollout(precision) -> _pytypes.SimpleNamespace:
+    """Build (once per precision) the per-arm passes and the fused kernels."""
+    P = physics(precision)
+    R, V, JointParams = P.real, P.vec2, P.JointParams
+    joint_gradients = P.joint_gradients
+    control_target = P.control_target
+    internal_friction_rate = P.internal_friction_rate
+    environmental_friction = P.environmental_friction
+    Vec2Rows = wp.array2d(dtype=V)
+    RealRows = wp.array2d(dtype=R)
+    JointRows = wp.array2d(dtype=JointParams)
+
+    @wp.func
+    def control_segment(u_times: wp.array(dtype=R), t: R):
+        """Index lo and weight w with u(t) = (1-w) u[lo] + w u[lo+1] (linear in t, held outside)."""
+        m = u_times.shape[0]
+        lo = int(0)
+        w = R(0.0)
+        if m > 1:
+            if t >= u_times[m - 1]:
+                lo = m - 2
+                w = R(1.0)
+            elif t > u_times[0]:
+                hi = m - 1
+                while hi - lo > 1:
+                    mid = (lo + hi) // 2
+                    if u_times[mid] <= t:
+                        lo = mid
+                    else:
+                        hi = mid
+                w = (t - u_times[lo]) / (u_times[lo + 1] - u_times[lo])
+        return lo, w
+
+    @wp.func
+    def control_at(u: wp.array3d(dtype=R), ua: int, lo: int, w: R, k: int) -> R:
+        """u(s_k, t) from its segment (lo, w); a single sample is time-constant."""
+        if u.shape[1] == 1:
+            return u[ua, 0, k]
+        return (R(1.0) - w) * u[ua, lo, k] + w * u[ua, lo + 1, k]
+
+    @wp.func
+    def eval_control_targets(joint: JointRows, pa: int, u: wp.array3d(dtype=R), u_times: wp.array(dtype=R),
+                             ua: int, t: R, arm: int, n: int, target_out: RealRows):
+        """target_k = sin(alpha_k clip(u(s_k, t))) for k = 0..N-1 (CONVENTIONS sections 1, 4)."""
+        lo, w = control_segment(u_times, t)
+        for k in range(n):
+            jp = joint[pa, k]
+            target_out[arm, k] = control_target(control_at(u, ua, lo, w, k), jp.alpha, jp.u_bound)
+
+    @wp.func
+    def eval_conservative_forces(joint: JointRows, pa: int, q: Vec2Rows, target: RealRows, arm: int, n: int,
+                                 link_length: R, force_out: Vec2Rows):
+        """F_j = -dV/dq_j = g_{j+1} - g_j, g_i = dV/dd_i = dV_{i-1}/dd_i + dV_i/dd_i (streamed)."""
+        a = V(R(0.0), -link_length)  # d_0, the clamp ghost
+        carry = V(R(0.0), R(0.0))  # dV_{k-1}/dd_k
+        pending = V(R(0.0), R(0.0))  # -g_{k-1}, waiting for +g_k
+        for k in range(n):
+            b = q[arm, k + 1] - q[arm, k]
+            ga, gb = joint_gradients(a, b, joint[pa, k], target[arm, k], link_length)
+            if k >= 1:
+                g = carry + ga
+                if k >= 2:
+                    force_out[arm, k - 1] = pending + g
+                pending = -g
+            carry = gb
+            a = b
+        if n >= 2:
+            force_out[arm, n - 1] = pending + carry
+        force_out[arm, n] = -carry
+        force_out[arm, 0] = V(R(0.0), R(0.0))
+
+    @wp.func
+    def eval_friction_forces(joint: JointRows, pa: int, qd: Vec2Rows, arm: int, n: int, link_length: R,
+                             fric_out: Vec2Rows):
+        """F_j = -beta_j w_j v_j - r_{j-1} + 2 r_j - r_{j+1}, r_k = dR/de_k (r_N = r_{N+1} = 0)."""
+        dv_prev = V(R(0.0), R(0.0))  # d'_0 = 0: the base tangent is clamped
+        r_km2 = V(R(0.0), R(0.0))
+        r_km1 = V(R(0.0), R(0.0))
+        for k in range(n + 2):
+            # r_k for k = 0..N-1 (e_k = d'_{k+1} - d'_k), zero beyond
+            r_k = V(R(0.0), R(0.0))
+            if k < n:
+                dv = qd[arm, k + 1] - qd[arm, k]
+                if k == 0:
+                    dv = qd[arm, 1]
+                r_k = internal_friction_rate(dv - dv_prev, joint[pa, k].gamma, link_length)
+                dv_prev = dv
+            if k >= 2:
+                j = k - 1
+                fric_out[arm, j] = (environmental_friction(qd[arm, j], joint[pa, j].beta_w)
+                                    - r_km2 + R(2.0) * r_km1 - r_k)
+            r_km2 = r_km1
+            r_km1 = r_k
+        # j = N: -r_{N-1} + 2 r_N - r_{N+1} with r_N = r_{N+1} = 0, handled at k = N+1 above.
+        fric_out[arm, 0] = V(R(0.0), R(0.0))
+
+    @wp.func
+    def kick(joint: JointRows, pa: int, force: Vec2Rows, fric: Vec2Rows, arm: int, n: int, half_step: R,
+             qd: Vec2Rows):
+        """v_j += h/2 (F_j + F_fric_j) / m_j (velocity Verlet half kick)."""
+        for j in range(1, n + 1):
+            qd[arm, j] = qd[arm, j] + (half_step * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
+
+    @wp.func
+    def drift(q: Vec2Rows, qd: Vec2Rows, arm: int, n: int, step: R, link_length: R, link_out: Vec2Rows):
+        """q_j += h v_j; keeps the links r_k = d_k(q_n) that the position projection moves along."""
+        q_prev = q[arm, 0]
+        for k in range(1, n + 1):
+            qk = q[arm, k]
+            link_out[arm, k] = qk - q_prev
+            q_prev = qk
+            q[arm, k] = qk + step * qd[arm, k]
+        link_out[arm, 0] = V(R(0.0), -link_length)
+
+    @wp.func
+    def project_link_lengths(joint: JointRows, pa: int, link: Vec2Rows, arm: int, n: int, step: R,
+                             link_length: R, tol: R, max_newton: int, q: Vec2Rows, qd: Vec2Rows,
+                             cp: RealRows, dp: RealRows) -> R:
+        """RATTLE position projection: |d_k| = l via Newton in the multipliers lambda_k.
+
+        q_j <- q_j + w_j (lambda_j r_j - lambda_{j+1} r_{j+1}) (r: links at the start of the step),
+        v_j <- v_j + (same)/h; each Newton step solves the tridiagonal Jacobian of
+        C_k = |d_k|^2 - l^2 by the Thomas algorithm (forward sweep fused with the residual).
+        Returns max_k |C_k| / l^2 after the last iteration.
+        """
+        l2 = link_length * link_length
+        inv_step = R(1.0) / step
+        worst = R(0.0)
+        for it in range(max_newton + 1):
+            worst = R(0.0)
+            cprev = R(0.0)
+            dprev = R(0.0)
+            w_prev = R(0.0)  # inverse mass of the clamp
+            for k in range(1, n + 1):
+                w_k = joint[pa, k].inv_mass
+                d = q[arm, k] - q[arm, k - 1]
+                res = wp.dot(d, d) - l2
+                worst = wp.max(worst, wp.abs(res))
+                lower = R(0.0)
+                if k >= 2:
+                    lower = R(-2.0) * w_prev * wp.dot(d, link[arm, k - 1])
+                upper = R(0.0)
+                if k < n:
+                    upper = R(-2.0) * w_k * wp.dot(d, link[arm, k + 1])
+                diag = R(2.0) * (w_k + w_prev) * wp.dot(d, link[arm, k])
+                denom = diag - lower * cprev
+                cprev = upper / denom
+                dprev = (-res - lower * dprev) / denom
+                cp[arm, k] = cprev
+                dp[arm, k] = dprev
+                w_prev = w_k
+            worst = worst / l2
+            if worst <= tol or it == max_newton or not wp.isfinite(worst):
+                break
+            lam_next = R(0.0)
+            r_next = V(R(0.0), R(0.0))
+            for kk in range(n):
+                kb = n - kk
+                lam = dp[arm, kb] - cp[arm, kb] * lam_next
+                r_k = link[arm, kb]
+                dq = joint[pa, kb].inv_mass * (lam * r_k - lam_next * r_next)
+                q[arm, kb] = q[arm, kb] + dq
+                qd[arm, kb] = qd[arm, kb] + inv_step * dq
+                lam_next = lam
+                r_next = r_k
+        return worst
+
+    @wp.func
+    def project_link_velocities(joint: JointRows, pa: int, q: Vec2Rows, arm: int, n: int, step: R,
+                                link_length: R, qd: Vec2Rows, cp: RealRows, dp: RealRows, sigma_out: RealRows):
+        """RATTLE velocity projection d_k . (v_k - v_{k-1}) = 0 (one tridiagonal solve).
+
+        v_j <- v_j + w_j (mu_j d_j - mu_{j+1} d_{j+1}); the tension is sigma_k = -2 l mu_k / h, the
+        multiplier of the second half kick (force -sigma_k d_k/l on q_k, paper's sigma).
+        """
+        cprev = R(0.0)
+        dprev = R(0.0)
+        w_prev = R(0.0)
+        d_prev = V(R(0.0), R(0.0))
+        d = q[arm, 1] - q[arm, 0]
+        for k in range(1, n + 1):
+            w_k = joint[pa, k].inv_mass
+            d_next = V(R(0.0), R(0.0))
+            if k < n:
+                d_next = q[arm, k + 1] - q[arm, k]
+            lower = -w_prev * wp.dot(d, d_prev)
+            upper = -w_k * wp.dot(d, d_next)
+            diag = (w_k + w_prev) * wp.dot(d, d)
+            rhs = -wp.dot(d, qd[arm, k] - qd[arm, k - 1])
+            denom = diag - lower * cprev
+            cprev = upper / denom
+            dprev = (rhs - lower * dprev) / denom
+            cp[arm, k] = cprev
+            dp[arm, k] = dprev
+            w_prev = w_k
+            d_prev = d
+            d = d_next
+        mu_next = R(0.0)
+        d_next = V(R(0.0), R(0.0))
+        scale = R(-2.0) * link_length / step
+        for kk in range(n):
+            kb = n - kk
+            mu_k = dp[arm, kb] - cp[arm, kb] * mu_next
+            d_k = q[arm, kb] - q[arm, kb - 1]
+            qd[arm, kb] = qd[arm, kb] + joint[pa, kb].inv_mass * (mu_k * d_k - mu_next * d_next)
+            sigma_out[arm, kb] = scale * mu_k
+            mu_next = mu_k
+            d_next = d_k
+        sigma_out[arm, 0] = R(0.0)
+
+    @wp.kernel(module="unique")
+    def initialize_forces(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # control
+        u: wp.array3d(dtype=R), u_times: wp.array(dtype=R), t_start: R,
+        # state in
+        q: Vec2Rows,
+        # out
+        target_out: RealRows, force_out: Vec2Rows,
+    ):
+        """Conservative forces F(q, u(t_start)) that the first half kick needs."""
+        arm = wp.tid()
+        pa = arm % joint.shape[0]
+        ua = arm % u.shape[0]
+        eval_control_targets(joint, pa, u, u_times, ua, t_start, arm, nodes, target_out)
+        eval_conservative_forces(joint, pa, q, target_out, arm, nodes, link_length, force_out)
+
+    @wp.kernel(module="unique")
+    def advance_arms(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # control
+        u: wp.array3d(dtype=R), u_times: wp.array(dtype=R),
+        # integration
+        t_start: R, step: R, substeps: int, step_offset: int, tol: R, max_newton: int,
+        # state, advanced in place (plain rollouts only)
+        q: Vec2Rows, qd: Vec2Rows, force: Vec2Rows, target: RealRows,
+        # scratch rows
+        fric: Vec2Rows, link: Vec2Rows, cp: RealRows, dp: RealRows,
+        # out
+        sigma_out: RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+    ):
+        """Advance every arm by ``substeps`` RATTLE steps of size h (one thread per arm)."""
+        arm = wp.tid()
+        if status_out[arm] != 0:
+            return
+        pa = arm % joint.shape[0]
+        ua = arm % u.shape[0]
+        n = nodes
+        half = R(0.5) * step
+        worst = constraint_error_out[arm]
+        for i in range(substeps):
+            eval_friction_forces(joint, pa, qd, arm, n, link_length, fric)
+            kick(joint, pa, force, fric, arm, n, half, qd)
+            drift(q, qd, arm, n, step, link_length, link)
+            err = project_link_lengths(joint, pa, link, arm, n, step, link_length, tol, max_newton, q, qd, cp, dp)
+            if not (err <= R(DIVERGENCE_CONSTRAINT)):
+                status_out[arm] = step_offset + i + 1
+                constraint_error_out[arm] = err
+                return
+            worst = wp.max(worst, err)
+            if u.shape[1] > 1:
+                eval_control_targets(joint, pa, u, u_times, ua, t_start + R(i + 1) * step, arm, n, target)
+            eval_conservative_forces(joint, pa, q, target, arm, n, link_length, force)
+            eval_friction_forces(joint, pa, qd, arm, n, link_length, fric)
+            kick(joint, pa, force, fric, arm, n, half, qd)
+            project_link_velocities(joint, pa, q, arm, n, step, link_length, qd, cp, dp, sigma_out)
+        constraint_error_out[arm] = worst
+
+    return _pytypes.SimpleNamespace(
+        physics=P, control_segment=control_segment, control_at=control_at,
+        eval_control_targets=eval_control_targets, eval_conservative_forces=eval_conservative_forces,
+        eval_friction_forces=eval_friction_forces, kick=kick, drift=drift,
+        project_link_lengths=project_link_lengths, project_link_velocities=project_link_velocities,
+        initialize_forces=initialize_forces, advance_arms=advance_arms,
+    )
