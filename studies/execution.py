@@ -1,0 +1,258 @@
+"""Running a study's shards: in this process, on a pool of worker processes, or on Dask.
+
+Warp's CPU backend runs a kernel launch on one thread, so the shards of a study are spread
+over worker processes (one per core by default). Workers are started with the ``spawn``
+context, never ``fork``: Warp holds native state that does not survive a fork. With
+``scheduler=ADDRESS`` the same shard function runs on a Dask distributed cluster. In every
+mode the workers only compute: the driver writes each finished shard atomically as it
+arrives, so the folder always holds complete shards, a failing shard is recorded without
+losing the others, and an interrupt (Ctrl-C, a kill) loses nothing already written.
+
+Fault injection for tests (environment variable ``SOFTARM_STUDY_FAULT``, comma-separated):
+    ``fail=3`` makes shard 3 raise, ``sleep=0.2`` makes every shard sleep 0.2 s first.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import signal
+import time
+from typing import Callable
+
+import numpy as np
+
+from .core import Shard, Study
+from .store import ShardStore
+
+FAULT_ENV = "SOFTARM_STUDY_FAULT"
+_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@dataclasses.dataclass(frozen=True)
+class ShardTask:
+    """Everything a worker needs to solve one shard (picklable, no open handles)."""
+
+    solver: str
+    index: int
+    rows: tuple
+    seed: int
+    device: str
+    fault: str = ""
+
+
+def _parse_fault(text: str) -> dict:
+    out = {"fail": set(), "sleep": 0.0}
+    for part in filter(None, (p.strip() for p in (text or "").split(","))):
+        key, _, value = part.partition("=")
+        if key == "fail":
+            out["fail"].update(int(x) for x in value.split("+"))
+        elif key == "sleep":
+            out["sleep"] = float(value)
+    return out
+
+
+def run_shard(task: ShardTask) -> tuple[dict[str, np.ndarray], float]:
+    """Solve one shard; returns its output arrays and the seconds spent in the solver."""
+    from .solvers import get_solver
+
+    fault = _parse_fault(task.fault)
+    if fault["sleep"]:
+        time.sleep(fault["sleep"])
+    if task.index in fault["fail"]:
+        raise RuntimeError(f"injected failure in shard {task.index} ({FAULT_ENV})")
+    _quiet_warp()
+    start = time.perf_counter()
+    arrays = get_solver(task.solver).solve(list(task.rows), seed=task.seed, device=task.device)
+    return {k: np.asarray(v) for k, v in arrays.items()}, time.perf_counter() - start
+
+
+def _worker_init() -> None:
+    """Pool workers leave Ctrl-C to the driver (which stops the pool) and keep Warp quiet."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _quiet_warp()
+
+
+def _quiet_warp() -> None:
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+
+
+@contextlib.contextmanager
+def _single_threaded_children():
+    """Spawned workers inherit one BLAS/OpenMP thread each: the processes are the parallelism."""
+    saved = {k: os.environ.get(k) for k in _THREAD_ENV}
+    for k in _THREAD_ENV:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def default_workers() -> int:
+    """All cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+@dataclasses.dataclass
+class RunReport:
+    """What one run of a study did.
+
+    Attributes:
+        n_shards: shards in the study.
+        resumed: shards found finished in the folder and not recomputed.
+        computed: shards computed and written by this run.
+        failed: shard index -> error message.
+        shard_seconds: total seconds the workers spent in the solver (sum over shards).
+        executor: ``serial``, ``processes`` or ``dask``; workers: how many.
+    """
+
+    n_shards: int
+    resumed: list = dataclasses.field(default_factory=list)
+    computed: list = dataclasses.field(default_factory=list)
+    failed: dict = dataclasses.field(default_factory=dict)
+    shard_seconds: float = 0.0
+    executor: str = "serial"
+    workers: int = 1
+
+    def as_dict(self) -> dict:
+        return {"n_shards": self.n_shards, "shards_resumed": len(self.resumed), "shards_computed": len(self.computed),
+                "failed_shards": sorted(self.failed), "failures": {str(k): v for k, v in sorted(self.failed.items())},
+                "shard_seconds": self.shard_seconds, "executor": self.executor, "workers": self.workers}
+
+
+def run_study(study: Study, store: ShardStore, *, workers: int | None = None, scheduler: str | None = None,
+              device: str = "cpu", progress: bool = True) -> tuple[RunReport, list[Shard]]:
+    """Compute every unfinished shard of ``study`` into ``store``.
+
+    Args:
+        workers: worker processes (None: all cores; 1: this process). Ignored with a scheduler.
+        scheduler: address of a Dask distributed scheduler (``tcp://host:8786``).
+        device: Warp device passed to the solver (``cpu``, ``cuda:0``).
+        progress: show a tqdm progress bar (stderr).
+
+    Returns:
+        The run report and the study's shards.
+    """
+    from tqdm import tqdm
+
+    store.prepare()
+    shards = study.shards()
+    rows = study.instances()
+    report = RunReport(n_shards=len(shards))
+    todo = []
+    for shard in shards:
+        (report.resumed if store.is_finished(shard) else todo).append(shard)
+    report.resumed = [s.index for s in report.resumed]
+    fault = os.environ.get(FAULT_ENV, "")
+    tasks = [ShardTask(study.solver, s.index, tuple(rows[i] for i in s.instances), study.seed, device, fault)
+             for s in todo]
+    by_index = {s.index: s for s in shards}
+    bar = tqdm(total=len(shards), initial=len(report.resumed), unit="shard", desc=study.name,
+               disable=not progress, dynamic_ncols=True)
+
+    def done(index: int, outcome=None, error: BaseException | None = None) -> None:
+        if error is not None:
+            report.failed[index] = f"{type(error).__name__}: {error}"
+        else:
+            arrays, seconds = outcome
+            store.write(by_index[index], arrays)
+            report.computed.append(index)
+            report.shard_seconds += seconds
+        bar.update(1)
+
+    try:
+        if not tasks:
+            pass
+        elif scheduler:
+            report.executor, report.workers = "dask", 0
+            report.workers = _run_dask(tasks, scheduler, done)
+        else:
+            n = default_workers() if workers is None else int(workers)
+            n = max(1, min(n, len(tasks)))
+            report.workers = n
+            if n == 1:
+                report.executor = "serial"
+                for task in tasks:
+                    try:
+                        outcome = run_shard(task)
+                    except Exception as exc:  # reported, the other shards go on
+                        done(task.index, error=exc)
+                    else:
+                        done(task.index, outcome)
+            else:
+                report.executor = "processes"
+                _run_processes(tasks, n, done)
+    finally:
+        bar.close()
+    report.computed.sort()
+    return report, shards
+
+
+def _run_processes(tasks: list[ShardTask], n: int, done: Callable) -> None:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    with _single_threaded_children():
+        pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_worker_init)
+    try:
+        futures = {pool.submit(run_shard, t): t.index for t in tasks}
+        for fut in as_completed(futures):
+            try:
+                outcome = fut.result()
+            except BrokenProcessPool as exc:
+                done(futures[fut], error=RuntimeError(f"worker process died: {exc}"))
+            except Exception as exc:
+                done(futures[fut], error=exc)
+            else:
+                done(futures[fut], outcome)
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _run_dask(tasks: list[ShardTask], address: str, done: Callable) -> int:
+    try:
+        from distributed import Client, as_completed
+    except ImportError:  # pragma: no cover - a dependency
+        from warp_softarm.errors import InputError
+
+        raise InputError("--scheduler", address, "dask[distributed] is not installed") from None
+    from warp_softarm.errors import InputError
+
+    try:
+        client = Client(address, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise InputError("--scheduler", address, f"cannot connect to the Dask scheduler ({exc})") from None
+    try:
+        n_workers = len(client.scheduler_info().get("workers", {}))
+        futures = {client.submit(run_shard, t, pure=False, key=f"softarm-shard-{t.index:05d}-{time.time_ns()}"):
+                   t.index for t in tasks}
+        try:
+            for fut in as_completed(list(futures)):
+                try:
+                    outcome = fut.result()
+                except Exception as exc:
+                    done(futures[fut], error=exc)
+                else:
+                    done(futures[fut], outcome)
+        except BaseException:
+            client.cancel(list(futures))
+            raise
+    finally:
+        client.close()
+    return n_workers

@@ -1,0 +1,210 @@
+"""A study's output folder: provenance, finished shards, resume, and the tidy dataset.
+
+Layout of ``DIR``:
+    study.json            the study spec, its inputs hash and provenance (written first)
+    instances.csv         the inputs table, one row per instance
+    shards/shard_00012.npz  outputs of one shard (rows ``instance``), written atomically
+    arrays.npz            the tidy dataset: inputs and outputs, one row per instance
+    dataset.csv           the same, scalar columns only (pairs split into _x, _y)
+
+A shard file counts as finished only if it is complete (it is written by rename) and carries
+the study's inputs hash, so rerunning with the same ``--out`` recomputes only what is missing,
+and a different study in the same folder is refused (exit 2) instead of mixing results.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import platform
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from warp_softarm import __version__
+from warp_softarm.errors import InputError
+from warp_softarm.results import atomic_write_bytes, write_json, write_npz
+
+from .core import Shard, Study
+
+HASH_KEY = "_inputs_hash"
+INSTANCE_KEY = "instance"
+
+
+def provenance(study: Study) -> dict:
+    """Versions and environment recorded next to the spec (not part of the hash)."""
+    try:
+        import warp
+
+        warp_version = warp.config.version
+    except Exception:  # pragma: no cover - warp is a dependency
+        warp_version = None
+    return {"package": "warp_softarm", "version": __version__, "warp": warp_version,
+            "numpy": np.__version__, "python": sys.version.split()[0], "platform": platform.platform()}
+
+
+class ShardStore:
+    """Finished shards of one study in one folder.
+
+    Args:
+        out_dir: the study's output folder.
+        study: the study; its inputs hash guards the folder.
+    """
+
+    def __init__(self, out_dir: Path, study: Study):
+        self.out_dir = Path(out_dir)
+        self.study = study
+        self.inputs_hash = study.inputs_hash()
+        self.shard_dir = self.out_dir / "shards"
+
+    def prepare(self) -> None:
+        """Create the folder, or check that it holds this same study (InputError otherwise)."""
+        meta_path = self.out_dir / "study.json"
+        if meta_path.exists():
+            try:
+                meta = json.loads(meta_path.read_text())
+            except (OSError, json.JSONDecodeError):
+                raise InputError("--out", str(self.out_dir), "study.json is unreadable; use another folder") from None
+            if meta.get("inputs_hash") != self.inputs_hash:
+                raise InputError("--out", str(self.out_dir),
+                                 f"holds a different study (inputs hash {meta.get('inputs_hash')}, this study "
+                                 f"{self.inputs_hash}); use another folder or delete it to start over")
+        elif self.shard_dir.exists() and any(self.shard_dir.glob("shard_*.npz")):
+            raise InputError("--out", str(self.out_dir), "holds shards but no study.json; use another folder")
+        self.shard_dir.mkdir(parents=True, exist_ok=True)
+        if not meta_path.exists():
+            write_json(meta_path, {"inputs_hash": self.inputs_hash, "study": self.study.spec(),
+                                   "n_instances": len(self.study), "provenance": provenance(self.study)})
+            atomic_write_bytes(self.out_dir / "instances.csv", _csv_bytes(self.input_columns(), None))
+
+    def path(self, shard: Shard | int) -> Path:
+        index = shard.index if isinstance(shard, Shard) else int(shard)
+        return self.shard_dir / f"shard_{index:05d}.npz"
+
+    def is_finished(self, shard: Shard) -> bool:
+        p = self.path(shard)
+        if not p.exists():
+            return False
+        try:
+            with np.load(p) as z:
+                return str(z[HASH_KEY]) == self.inputs_hash and np.array_equal(z[INSTANCE_KEY], shard.instances)
+        except Exception:  # a foreign or damaged file is recomputed
+            return False
+
+    def write(self, shard: Shard, arrays: dict[str, np.ndarray]) -> None:
+        for k, v in arrays.items():
+            if np.shape(v)[:1] != (len(shard.instances),):
+                raise ValueError(f"solver output {k!r} has shape {np.shape(v)}, expected ({len(shard.instances)}, ...)")
+        write_npz(self.path(shard), {**arrays, INSTANCE_KEY: shard.instances, HASH_KEY: np.array(self.inputs_hash)})
+
+    def read(self, shard: Shard) -> dict[str, np.ndarray]:
+        with np.load(self.path(shard)) as z:
+            return {k: z[k] for k in z.files if k not in (HASH_KEY, INSTANCE_KEY)}
+
+    # -- the dataset ----------------------------------------------------------------------
+    def input_columns(self) -> dict[str, np.ndarray]:
+        """Inputs as columns: numbers -> float/int, booleans, pairs -> (n, 2), others -> text."""
+        rows = self.study.instances()
+        names: list[str] = []
+        for r in rows:
+            for k in r:
+                if k not in names:
+                    names.append(k)
+        cols = {INSTANCE_KEY: np.arange(len(rows), dtype=np.int64)}
+        for name in names:
+            vals = [r.get(name) for r in rows]
+            cols[name] = _column(vals)
+        return cols
+
+    def assemble(self, shards: list[Shard], failed: set[int]) -> dict[str, np.ndarray]:
+        """The tidy dataset: input columns, then outputs; rows of unfinished shards are NaN / -1 / False."""
+        n = len(self.study)
+        data = self.input_columns()
+        outputs: dict[str, np.ndarray] = {}
+        finished = np.zeros(n, dtype=bool)
+        for shard in shards:
+            if shard.index in failed or not self.path(shard).exists():
+                continue
+            arrays = self.read(shard)
+            for k, v in arrays.items():
+                if k not in outputs:
+                    outputs[k] = _empty(v, n)
+                dest = outputs[k]
+                if v.ndim >= 2 and v.shape[1] > dest.shape[1]:  # a wider profile (larger N): widen
+                    wider = _empty(v, n)
+                    wider[:, :dest.shape[1]] = dest
+                    outputs[k] = dest = wider
+                if v.ndim >= 2:
+                    dest[shard.instances, :v.shape[1]] = v
+                else:
+                    dest[shard.instances] = v
+            finished[shard.instances] = True
+        data["finished"] = finished
+        for k, v in outputs.items():
+            data.setdefault(k, v)
+        return data
+
+
+def _column(vals: list) -> np.ndarray:
+    present = [v for v in vals if v is not None]
+    if present and all(isinstance(v, bool) for v in present) and len(present) == len(vals):
+        return np.asarray(vals, dtype=bool)
+    if present and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in present):
+        if len(present) == len(vals) and all(isinstance(v, int) for v in present):
+            return np.asarray(vals, dtype=np.int64)
+        return np.asarray([np.nan if v is None else v for v in vals], dtype=np.float64)
+    if present and len(present) == len(vals) and all(isinstance(v, list) and len(v) == len(present[0])
+                                                      and all(isinstance(x, (int, float)) for x in v)
+                                                      for v in present):
+        return np.asarray(vals, dtype=np.float64)
+    return np.asarray([v if isinstance(v, str) else json.dumps(v) for v in vals], dtype=str)
+
+
+def _empty(v: np.ndarray, n: int) -> np.ndarray:
+    shape = (n,) + v.shape[1:]
+    if v.dtype == bool:
+        return np.zeros(shape, dtype=bool)
+    if np.issubdtype(v.dtype, np.integer):
+        return np.full(shape, -1, dtype=np.int64)
+    if np.issubdtype(v.dtype, np.floating):
+        return np.full(shape, np.nan, dtype=np.float64)
+    return np.full(shape, "", dtype=v.dtype)
+
+
+def scalar_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Columns of a dataset fit for a CSV: 1-D arrays, pairs split into ``_x`` and ``_y``."""
+    out = {}
+    for k, v in data.items():
+        v = np.asarray(v)
+        if v.ndim == 1:
+            out[k] = v
+        elif v.ndim == 2 and v.shape[1] == 2:
+            out[f"{k}_x"], out[f"{k}_y"] = v[:, 0], v[:, 1]
+    return out
+
+
+def _csv_bytes(columns: dict[str, np.ndarray], _unused) -> bytes:
+    table = scalar_table(columns)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    names = list(table)
+    w.writerow(names)
+    n = len(next(iter(table.values()))) if table else 0
+    for i in range(n):
+        w.writerow([_fmt(table[k][i]) for k in names])
+    return buf.getvalue().encode()
+
+
+def _fmt(x) -> str:
+    if isinstance(x, (np.floating, float)):
+        return repr(float(x))
+    if isinstance(x, (np.bool_, bool)):
+        return "true" if x else "false"
+    return str(x)
+
+
+def write_dataset_csv(path: Path, data: dict[str, np.ndarray]) -> None:
+    """Atomically write the scalar columns of a dataset as CSV."""
+    atomic_write_bytes(Path(path), _csv_bytes(data, None))

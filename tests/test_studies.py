@@ -1,0 +1,243 @@
+"""Studies: expansion, sharding, identical datasets across executors, resume after a kill, failures.
+
+Every study here is tiny (N = 10, a 8 x 8 grid, shards of 8 targets) so that the whole file
+runs in well under a minute on two cores; the machinery does not depend on the size.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from studies.core import Factor, Product, Study, Zip
+from studies.reachability import grid_targets, run_reachability_map
+from warp_softarm.cli import main
+from warp_softarm.errors import InputError
+
+#: The small map every executor test runs: 2 sets x 52 disc targets, 14 shards.
+SMALL = dict(grid=8, nodes=10, deactivation_sets="paper-test1;paper-test2", shard_size=8, n_starts=2)
+SMALL_ARGS = ["--grid", "8", "--nodes", "10", "--deactivation-sets", "paper-test1;paper-test2",
+              "--shard-size", "8", "--n-starts", "2", "--no-figures", "--no-recording", "--no-progress"]
+#: Seconds a shard sleeps in the kill / interrupt tests, so the signal lands mid-study.
+SLOW_SHARD = "sleep=0.4"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _small(out, **kw):
+    return run_reachability_map(out, **{**SMALL, "figures": False, "recording": False, "progress": False, **kw})
+
+
+def assert_same_dataset(a: dict, b: dict):
+    assert sorted(a) == sorted(b)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=f"column {k}")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The small map in this process (workers=1): the dataset the other runs must reproduce."""
+    out = tmp_path_factory.mktemp("reference")
+    result, data = _small(out, workers=1)
+    assert result["execution"]["executor"] == "serial"
+    return result, data
+
+
+# -- expansion and sharding -------------------------------------------------------------------
+def test_product_and_zip_expand_in_order():
+    f = Product(Zip(Factor("control", [0.1, 0.2, 0.3]), Factor("target", [[0, -1], [0.1, -0.9], [0.2, -0.8]])),
+                Factor("deactivation", ["paper-test1", "0.35:0.65"]))
+    rows = f.rows()
+    assert len(rows) == len(f) == 6
+    assert rows[0] == {"control": 0.1, "target": [0, -1], "deactivation": "paper-test1"}
+    assert rows[1]["deactivation"] == "0.35:0.65" and rows[2]["control"] == 0.2  # last factor fastest
+    with pytest.raises(InputError, match="study.factors.target"):
+        Zip(Factor("control", [0.1, 0.2]), Factor("target", [[0, -1]]))
+    with pytest.raises(InputError, match="study.factors.control"):
+        Product(Factor("control", [0.1]), Factor("control", [0.2]))
+
+
+def test_shards_group_by_batch_inputs_and_cover_every_instance():
+    targets = grid_targets(6).tolist()
+    study = Study("t", "reach", Product(Factor("tau", [1e-4, 1e-3]), Factor("target", targets)),
+                  fixed={"nodes": 10}, shard_size=7)
+    shards = study.shards()
+    ids = np.concatenate([s.instances for s in shards])
+    assert sorted(ids.tolist()) == list(range(len(study)))
+    rows = study.instances()
+    for s in shards:  # one tau per shard: it is a batch-wide solver argument
+        assert len({rows[i]["tau"] for i in s.instances}) == 1 and len(s.instances) <= 7
+    assert [s.instances.tolist() for s in study.shards()] == [s.instances.tolist() for s in shards]
+
+
+def test_inputs_hash_changes_with_any_input():
+    def make(**kw):
+        return Study("t", "reach", Factor("target", [[0.3, -0.4]]), **kw)
+
+    assert make().inputs_hash() == make().inputs_hash()
+    assert make().inputs_hash() != make(seed=1).inputs_hash()
+    assert make().inputs_hash() != make(fixed={"tau": 1e-3}).inputs_hash()
+    assert make().inputs_hash() != make(shard_size=3).inputs_hash()
+
+
+# -- one dataset whatever runs it ---------------------------------------------------------------
+def test_dataset_rows_inputs_and_outputs(reference):
+    result, data = reference
+    n = result["n_instances"]
+    assert n == 2 * len(grid_targets(8))
+    assert data["target"].shape == (n, 2) and data["u"].shape == (n, 11)
+    for col in ("instance", "deactivation", "cost", "control_cost", "reach_error", "reached", "converged", "tip"):
+        assert data[col].shape[0] == n, col
+    assert data["finished"].all()
+    np.testing.assert_array_equal(data["reached"], data["reach_error"] <= 1e-2)
+    assert set(result["sets"]) == {"test1", "test2"}
+
+
+def test_same_dataset_in_several_processes(reference, tmp_path):
+    result, data = _small(tmp_path, workers=2)
+    assert result["execution"]["executor"] == "processes" and result["execution"]["workers"] == 2
+    assert_same_dataset(reference[1], data)
+
+
+def test_same_dataset_on_a_local_dask_cluster(reference, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        result, data = _small(tmp_path, scheduler=cluster.scheduler_address)
+    assert result["execution"]["executor"] == "dask" and result["execution"]["workers"] == 2
+    assert_same_dataset(reference[1], data)
+
+
+# -- interruption, resume, failures -------------------------------------------------------------
+def _spawn_cli(out: Path, fault: str):
+    env = {**os.environ, "SOFTARM_STUDY_FAULT": fault, "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
+                             "--workers", "1", "--out", str(out)], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+
+
+def _wait_for_shards(out: Path, proc, count: int, timeout: float = 60.0) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if len(list((out / "shards").glob("shard_*.npz"))) >= count:
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"study ended before {count} shards: {proc.communicate()[1].decode()[-2000:]}")
+        time.sleep(0.02)
+    pytest.fail("no shards appeared")
+
+
+def test_killed_study_resumes_recomputing_only_unfinished_shards(reference, tmp_path):
+    proc = _spawn_cli(tmp_path, SLOW_SHARD)
+    _wait_for_shards(tmp_path, proc, 2)
+    os.killpg(proc.pid, signal.SIGKILL)  # no chance to clean up
+    proc.wait()
+    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "shards").glob("shard_*.npz")}
+    assert 2 <= len(before) < reference[0]["execution"]["n_shards"]
+    assert not (tmp_path / "result.json").exists()
+
+    result, data = _small(tmp_path, workers=1)
+    ex = result["execution"]
+    assert ex["shards_resumed"] == len(before)
+    assert ex["shards_computed"] == ex["n_shards"] - len(before)
+    after = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "shards").glob("shard_*.npz")}
+    assert all(after[k] == v for k, v in before.items()), "a finished shard was rewritten"
+    assert_same_dataset(reference[1], data)
+
+
+def test_ctrl_c_keeps_finished_shards_and_exits_130(reference, tmp_path):
+    proc = _spawn_cli(tmp_path, SLOW_SHARD)
+    _wait_for_shards(tmp_path, proc, 1)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err.decode()[-2000:]
+    kept = len(list((tmp_path / "shards").glob("shard_*.npz")))
+    assert kept >= 1
+    result, data = _small(tmp_path, workers=1)
+    assert result["execution"]["shards_resumed"] == kept
+    assert_same_dataset(reference[1], data)
+
+
+def test_failing_shard_is_reported_and_the_others_kept(reference, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SOFTARM_STUDY_FAULT", "fail=1+3")
+    code = main(["study", "reachability-map", *SMALL_ARGS, "--workers", "2", "--out", str(tmp_path)])
+    assert code == 1
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["execution"]["failed_shards"] == [1, 3]
+    assert "injected failure" in result["execution"]["failures"]["1"]
+    n = result["execution"]["n_shards"]
+    assert len(list((tmp_path / "shards").glob("shard_*.npz"))) == n - 2
+    with np.load(tmp_path / "arrays.npz") as z:
+        assert (~z["finished"]).sum() == 16 and np.isnan(z["cost"][~z["finished"]]).all()
+
+    monkeypatch.delenv("SOFTARM_STUDY_FAULT")
+    assert main(["study", "reachability-map", *SMALL_ARGS, "--workers", "1", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["execution"]["shards_computed"] == 2 and result["execution"]["failed_shards"] == []
+    with np.load(tmp_path / "arrays.npz") as z:
+        assert_same_dataset(reference[1], {k: z[k] for k in z.files})
+
+
+# -- bad inputs: exit 2 naming the field ----------------------------------------------------------
+@pytest.mark.parametrize("extra, field", [
+    (["--grid", "1"], "--grid"),
+    (["--deactivation-sets", "paper-test9"], "--deactivation-sets"),
+    (["--deactivation-sets", "0.7:0.2"], "--deactivation-sets"),
+    (["--tolerance", "-1"], "--tolerance"),
+    (["--tau", "0"], "--tau"),
+    (["--workers", "0"], "--workers"),
+    (["--nodes", "2"], "--nodes"),
+    (["--shard-size", "0"], "--shard-size"),
+])
+def test_bad_study_inputs_exit_2_naming_the_field(tmp_path, capsys, extra, field):
+    code = main(["study", "reachability-map", *SMALL_ARGS, *extra, "--out", str(tmp_path)])
+    assert code == 2
+    assert field in capsys.readouterr().err
+
+
+def test_a_different_study_in_the_same_folder_is_refused(tmp_path, capsys):
+    assert main(["study", "reachability-map", *SMALL_ARGS, "--workers", "1", "--out", str(tmp_path)]) == 0
+    code = main(["study", "reachability-map", *SMALL_ARGS, "--tau", "1e-3", "--workers", "1", "--out", str(tmp_path)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "different study" in err
+
+
+def test_sweep_from_a_spec_file(tmp_path, capsys):
+    spec = {"name": "controls", "solver": "equilibrium", "shard_size": 4, "fixed": {"nodes": 12},
+            "factors": {"product": [{"factor": "deactivation", "values": ["paper-test1", "0.35:0.65"]},
+                                    {"zip": [{"factor": "control", "values": [0.0, 0.3, "0.6*s", "1-s", 0.9]},
+                                             {"factor": "target", "values": [[0.3, -0.4]] * 5}]}]}}
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    out = tmp_path / "out"
+    assert main(["study", "sweep", "--spec", str(path), "--workers", "1", "--no-progress", "--out", str(out)]) == 0
+    with np.load(out / "arrays.npz") as z:
+        assert z["tip"].shape == (10, 2) and z["u"].shape == (10, 13)
+        np.testing.assert_allclose(z["tip"][0], [0.0, -1.0], atol=1e-12)  # u = 0: the arm hangs straight
+        assert list(z["deactivation"][:5]) == ["paper-test1"] * 5
+    header = (out / "dataset.csv").read_text().splitlines()[0].split(",")
+    assert {"instance", "control", "target_x", "tip_y", "reach_error"} <= set(header)
+
+    spec["factors"]["product"][0]["factor"] = "bogus"
+    path.write_text(json.dumps(spec))
+    assert main(["study", "sweep", "--spec", str(path), "--out", str(tmp_path / "bad")]) == 2
+    assert "study.factors.bogus" in capsys.readouterr().err
+
+
+def test_reachability_map_figures_and_recording(tmp_path):
+    from warp_softarm.recording import read_recording
+
+    result, data = run_reachability_map(tmp_path, **{**SMALL, "progress": False}, workers=1)
+    for name in result["figures"]:
+        assert (tmp_path / name).stat().st_size > 5000
+    assert "figures/reachability_comparison.png" in result["figures"]
+    entities = read_recording(tmp_path / result["recording"])
+    for label in ("test1", "test2"):
+        assert entities[f"maps/{label}/targets"]["static"]
+        assert entities[f"maps/{label}/targets"]["rows"] == 1
+        assert f"maps/{label}/reached" in entities

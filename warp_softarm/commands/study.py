@@ -1,0 +1,136 @@
+"""``softarm study NAME``: batched parameter studies (CONVENTIONS section 4).
+
+Studies:
+    reachability-map   static optimal reach over a grid of targets x deactivation sets
+    sweep              any study given as a JSON or TOML file (factors, fixed inputs, solver)
+
+Every study shards its instances across worker processes (default: all cores), or a Dask
+cluster (``--scheduler``); rerunning with the same ``--out`` resumes (only unfinished shards
+are computed; a different study in that folder is refused with exit 2); failed shards are
+listed in result.json (exit 1) and the others kept. arrays.npz holds one row per instance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ..errors import InputError
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("execution")
+    g.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores; 1: this process)")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the shards on a Dask distributed scheduler (e.g. tcp://host:8786)")
+    g.add_argument("--shard-size", type=int, default=None, help="instances per solver call (default: the study's)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the solvers' random starts")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--no-recording", action="store_true", help="skip the Rerun recording")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..cli import _Parser, shared_parser
+
+    sub = parser.add_subparsers(dest="study_name", metavar="NAME", parser_class=_Parser)
+    shared = shared_parser()
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    p = sub.add_parser("reachability-map", parents=[shared], formatter_class=fmt,
+                       help="optimal reach over a grid of targets x deactivation sets",
+                       description="Static optimal reach (paper eq. js) for every target of a grid covering the "
+                                   "reachable disc, for each deactivation set: cost, control energy, reach error, "
+                                   "reached within --tolerance; heat maps and a comparison figure.")
+    p.add_argument("--grid", type=int, default=100, help="cells per axis over [-1, 1]")
+    p.add_argument("--nodes", type=int, default=None,
+                   help="N for every set (default: each preset's own: 50, and 48 for paper-test4)")
+    p.add_argument("--deactivation-sets", default="paper",
+                   help="'paper' (Tests 1-4) or ';'-separated preset names / sets like '0.35:0.65,0.8'")
+    p.add_argument("--tau", type=float, default=1e-4, help="target penalty of the reach cost")
+    p.add_argument("--tolerance", type=float, default=1e-2, help="reached when |q(1) - q*| <= this (arm length 1)")
+    p.add_argument("--n-starts", type=int, default=4, help="solver starts per target")
+    p.add_argument("--region", choices=("disc", "square"), default="disc",
+                   help="targets inside the unit disc only, or the whole square")
+    _common(p)
+    p.set_defaults(_study=_reachability_map)
+
+    p = sub.add_parser("sweep", parents=[shared], formatter_class=fmt, help="a study from a JSON/TOML file",
+                       description="Run the study described by --spec: {name, solver, factors, fixed, shard_size, "
+                                   "seed}; factors are {factor, values} or {product|zip: [...]}.")
+    p.add_argument("--spec", type=Path, required=True, help="study file (.json or .toml)")
+    _common(p)
+    p.set_defaults(_study=_sweep)
+
+
+def run(args, timer):
+    study = getattr(args, "_study", None)
+    if study is None:
+        raise InputError("NAME", None, "name a study: reachability-map or sweep")
+    _check_execution(args)
+    return study(args, timer)
+
+
+def _check_execution(args) -> None:
+    if args.workers is not None and args.workers < 1:
+        raise InputError("--workers", args.workers, "expected an integer >= 1")
+    if args.shard_size is not None and args.shard_size < 1:
+        raise InputError("--shard-size", args.shard_size, "expected an integer >= 1")
+    if args.seed < 0:
+        raise InputError("--seed", args.seed, "expected an integer >= 0")
+    if args.scheduler is not None and not args.scheduler.strip():
+        raise InputError("--scheduler", args.scheduler, "expected an address such as tcp://host:8786")
+
+
+def _reachability_map(args, timer):
+    from studies.reachability import DEFAULT_SHARD_SIZE, run_reachability_map
+
+    with timer:
+        result, data = run_reachability_map(
+            args.out, grid=args.grid, nodes=args.nodes, deactivation_sets=args.deactivation_sets, tau=args.tau,
+            tolerance=args.tolerance, n_starts=args.n_starts, seed=args.seed, region=args.region,
+            shard_size=args.shard_size or DEFAULT_SHARD_SIZE, workers=args.workers, scheduler=args.scheduler,
+            device=args.device, progress=not args.no_progress, figures=not args.no_figures,
+            recording=not args.no_recording)
+    return result, data
+
+
+def load_spec(path: Path) -> dict:
+    """A study file: JSON, or TOML (``.toml``)."""
+    if not path.is_file():
+        raise InputError("--spec", str(path), "no such file")
+    text = path.read_text()
+    try:
+        if path.suffix == ".toml":
+            try:
+                import tomllib
+            except ModuleNotFoundError:  # Python 3.10
+                import tomli as tomllib
+            return tomllib.loads(text)
+        return json.loads(text)
+    except ValueError as exc:
+        raise InputError("--spec", str(path), f"cannot parse: {exc}") from None
+
+
+def _sweep(args, timer):
+    from studies.core import Study
+    from studies.execution import run_study
+    from studies.store import ShardStore, write_dataset_csv
+
+    spec = load_spec(args.spec)
+    if args.shard_size is not None:
+        spec["shard_size"] = args.shard_size
+    if args.seed:
+        spec["seed"] = args.seed
+    study = Study.from_spec(spec)
+    store = ShardStore(args.out, study)
+    with timer:
+        report, shards = run_study(study, store, workers=args.workers, scheduler=args.scheduler, device=args.device,
+                                   progress=not args.no_progress)
+    data = store.assemble(shards, set(report.failed))
+    write_dataset_csv(Path(args.out) / "dataset.csv", {k: v for k, v in data.items() if v.ndim <= 2})
+    result = {"study": study.name, "solver": study.solver, "inputs": study.spec(), "inputs_hash": store.inputs_hash,
+              "n_instances": len(study), "execution": report.as_dict(), "compute_seconds": report.shard_seconds}
+    if report.failed:
+        result["failure"] = (f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
+                             "the others are kept, rerun with the same --out to retry")
+    return result, data
