@@ -1,0 +1,78 @@
+"""``softarm simulate --config FILE.toml --out DIR``: simulate the dynamics of a batch.
+
+Writes result.json (T, dt, substeps, internal_dt, stable_step, batch, tip_final, int_Jq, int_Ju,
+Jv_final, total_J, max_constraint_error, max_link_error; per-arm lists when B > 1), arrays.npz
+(s, t, q, qdot, tip, sigma, J_q, J_u, J_v, total_energy) and the figures snapshots.png and
+energies.png (first arm). Ctrl-C keeps the frames finished so far (result.json says
+``interrupted``) and exits 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, required=True, help="simulation config (TOML, CONVENTIONS section 4)")
+    parser.add_argument("--precision", choices=("float32", "float64"), default=None,
+                        help="override the config's precision (default float64)")
+    parser.add_argument("--substeps", type=int, default=None,
+                        help="internal steps per output interval (default: from the stiffness estimate)")
+    parser.add_argument("--record-every", type=int, default=None, help="store every k-th output frame")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _per_arm(x):
+    x = np.asarray(x)
+    return x[0].tolist() if x.shape[0] == 1 else x.tolist()
+
+
+def run(args, timer):
+    import warp as wp
+
+    wp.config.quiet = True
+    from ..config import load_config, setup_from_config
+    from ..errors import InputError
+    from ..integrator import simulate
+
+    setup = setup_from_config(load_config(args.config))
+    precision = args.precision or setup.precision
+    substeps = args.substeps if args.substeps is not None else setup.substeps
+    record_every = args.record_every if args.record_every is not None else setup.record_every
+    for name, v in (("--substeps", substeps), ("--record-every", record_every)):
+        if v is not None and v < 1:
+            raise InputError(name, v, "must be >= 1")
+    kwargs = dict(T=setup.T, dt=setup.dt, targets=setup.targets, initial_kappa=setup.initial_kappa,
+                  precision=precision, device=args.device, substeps=substeps, record_every=record_every)
+    # compile (or load from the kernel cache) outside the timed region
+    simulate(setup.params[0], np.zeros(setup.params[0].nodes + 1), T=setup.dt, dt=setup.dt, substeps=1,
+             precision=precision, device=args.device)
+    with timer:
+        traj = simulate(setup.params, setup.control, progress=not args.no_progress, **kwargs)
+    integ = traj.integrals(setup.tau)
+    result = {
+        "T": setup.T, "dt": setup.dt, "substeps": traj.substeps, "internal_dt": traj.internal_dt,
+        "stable_step": traj.stable_step, "batch": traj.batch, "nodes": traj.nodes, "precision": traj.precision,
+        "record_every": traj.record_every, "tau": setup.tau,
+        "tip_final": _per_arm(traj.tip[-1]),
+        "int_Jq": _per_arm(integ["int_Jq"]), "int_Ju": _per_arm(integ["int_Ju"]),
+        "Jv_final": _per_arm(integ["Jv_final"]), "total_J": _per_arm(integ["total_J"]),
+        "max_constraint_error": traj.max_constraint_error,
+        "max_link_error": float(np.max(traj.link_error)),
+        "interrupted": traj.interrupted, "t_final": float(traj.t[-1]),
+        "config": str(args.config), "inputs": setup.echo,
+    }
+    arrays = {"s": setup.params[0].s, **traj.arrays()}
+    if not args.no_figures and traj.t.size > 1:
+        from ..figures import plot_trajectory
+
+        result["figures"] = [str(p) for p in plot_trajectory(traj, args.out, target=setup.targets[0])]
+    if traj.interrupted:
+        from ..results import write_results
+
+        write_results(args.out, {**result, "compute_seconds": timer.compute_seconds}, arrays)
+        raise KeyboardInterrupt
+    return result, arrays
