@@ -296,3 +296,36 @@ def read_recording(path) -> dict[str, dict]:
         info["times"] = sorted(set(info["times"]))
         info["frames"] = len(info["times"])
     return out
+
+
+def record_trajectory(recorder: Recorder, name: str, trajectory, *, params=None, target=None, outline=None,
+                      stride: int = 1) -> None:
+    """Log a simulated trajectory (anything with t, q, tip, J_q, J_u, J_v arrays, e.g.
+    :class:`warp_softarm.trajectory.Trajectory`): arm, tip, curvature from the joint angles,
+    energies J_q*, J_u, J_v; ``params`` (an ArmParams) gives the controlled joints and s."""
+    if not recorder.enabled:
+        return
+    from .equilibrium import turning_angles_from_positions
+
+    q = np.asarray(trajectory.q, dtype=np.float64)
+    n = q.shape[-2] - 1
+    kappa = turning_angles_from_positions(q, 1.0 / n) * n
+    energies = {key: np.asarray(getattr(trajectory, key)) for key in ("J_q", "J_u", "J_v")
+                if getattr(trajectory, key, None) is not None}
+    recorder.log_trajectory(name, t=trajectory.t, q=q, tip=getattr(trajectory, "tip", None), kappa=kappa,
+                            s=None if params is None else params.s,
+                            controlled=None if params is None else params.controlled, energies=energies,
+                            target=target, outline=outline, stride=stride)
+
+
+def record_solution(recorder: Recorder, name: str, solution, *, index: int = 0, params=None, outline=None) -> None:
+    """Log instance ``index`` of a static solution (anything with q, kappa, u and target arrays
+    with a leading batch axis, e.g. :class:`warp_softarm.statics.ReachSolution`)."""
+    if not recorder.enabled:
+        return
+    pick = lambda key: None if getattr(solution, key, None) is None else np.asarray(getattr(solution, key))[index]  # noqa: E731
+    controlled = pick("controlled")
+    if controlled is None and params is not None:
+        controlled = params.controlled
+    recorder.log_static(name, q=pick("q"), kappa=pick("kappa"), u=pick("u"), controlled=controlled,
+                        s=None if params is None else params.s, target=pick("target"), outline=outline)
