@@ -1,0 +1,110 @@
+"""Static optimal reachability (warp_softarm.statics): gradients, optimality, paper Tests 1-4."""
+
+import numpy as np
+import pytest
+
+from warp_softarm.equilibrium import equilibrium_shape
+from warp_softarm.errors import InputError
+from warp_softarm.params import make_params
+from warp_softarm.presets import PAPER_TARGET, get_preset, params_from_preset
+from warp_softarm.statics import reach_cost_and_gradient, solve_reach
+
+FD_STEP = 1e-6  # central-difference step on u (float64; truncation ~1e-12, round-off ~1e-10 of |g|)
+FD_RTOL = 1e-6  # relative to max |g|
+KKT_TOL = 1e-6  # solve_reach default tol (scaled projected gradient)
+REACHED = 1e-3  # |tip - q*| below 0.1% of the arm length counts as reached (the penalty leaves O(tau))
+
+
+def numpy_reach_cost(params, target, u, tau):
+    """Independent reference of paper eq. js on the discrete equilibrium (equilibrium.py)."""
+    q = equilibrium_shape(params, u)
+    w = params.control_weights.copy()
+    w[-1] = 0.0
+    return 0.5 * np.sum(w * u**2) + 0.5 / tau * np.sum((q[-1] - target) ** 2)
+
+
+@pytest.mark.parametrize("preset", ["paper-test1", "paper-test2", "paper-test4"])
+def test_gradient_matches_central_differences(preset, rng):
+    params = params_from_preset(get_preset(preset), nodes=24 if preset != "paper-test4" else None)
+    n = params.nodes
+    u = rng.uniform(-0.9, 0.9, (3, n + 1))
+    targets = np.array([PAPER_TARGET, [0.1, -0.5], [-0.3, -0.2]])
+    tau = 1e-2
+    cost, grad = reach_cost_and_gradient(params, targets, u, tau)
+    for b in range(3):
+        assert cost[b] == pytest.approx(numpy_reach_cost(params, targets[b], u[b], tau), rel=1e-12)
+        fd = np.zeros(n + 1)
+        for k in range(n + 1):
+            e = np.zeros(n + 1)
+            e[k] = FD_STEP
+            fd[k] = (numpy_reach_cost(params, targets[b], u[b] + e, tau)
+                     - numpy_reach_cost(params, targets[b], u[b] - e, tau)) / (2 * FD_STEP)
+        err = np.max(np.abs(fd - grad[b])) / np.max(np.abs(grad[b]))
+        assert err < FD_RTOL, f"{preset} instance {b}: relative FD error {err:.2e}"
+        assert np.all(grad[b][~params.controlled] == 0)
+
+
+@pytest.fixture(scope="module")
+def batch_solution():
+    params = make_params(50)
+    rng = np.random.default_rng(7)
+    # a ring of reachable targets plus a few out of reach (|q*| > 1)
+    r = rng.uniform(0.2, 0.9, 60)
+    a = rng.uniform(-np.pi, 0.3, 60)
+    targets = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    targets = np.vstack([targets, [[1.2, -0.3], [0.0, -1.3], [-0.9, 0.6]]])
+    return params, targets, solve_reach(params, targets, n_starts=6, seed=3)
+
+
+def test_kkt_and_best_start(batch_solution):
+    params, targets, sol = batch_solution
+    assert sol.converged.all(), f"not converged: {np.flatnonzero(~sol.converged)}, kkt {sol.kkt_residual.max():.2e}"
+    assert np.all(sol.kkt_residual <= KKT_TOL)
+    # the returned cost is the smallest local minimum over the starts
+    assert np.all(sol.cost <= sol.start_costs.min(axis=1) + 1e-15)
+    # and it is the cost of the returned shape
+    for i in range(0, len(sol), 7):
+        assert sol.cost[i] == pytest.approx(numpy_reach_cost(params, targets[i], sol.u[i], 1e-4), rel=1e-10)
+    np.testing.assert_allclose(sol.q, equilibrium_shape(params, sol.u), atol=1e-12)
+    assert np.all(np.abs(sol.u) <= 1.0)
+
+
+def test_deterministic_and_batch_independent(batch_solution):
+    params, targets, sol = batch_solution
+    again = solve_reach(params, targets[5:9], n_starts=6, seed=3)
+    np.testing.assert_array_equal(again.u, sol.u[5:9])
+    np.testing.assert_array_equal(again.cost, sol.cost[5:9])
+
+
+def test_per_instance_params_and_uncontrolled_straight():
+    p1 = make_params(40)
+    p2 = make_params(40, deactivate="0.35:0.65")
+    sol = solve_reach([p1, p2], [PAPER_TARGET, PAPER_TARGET])
+    assert sol.converged.all()
+    off = ~p2.controlled[:-1]
+    assert np.all(sol.u[1][:-1][off] == 0) and np.all(sol.theta[1][:-1][off] == 0)
+    assert sol.cost[1] > sol.cost[0]  # fewer controls: costlier
+
+
+@pytest.mark.parametrize("preset", ["paper-test1", "paper-test2", "paper-test3", "paper-test4"])
+def test_paper_reach_targets_reached(preset):
+    """Paper Sec. 3.1: 'the particular choice of q* guarantees reachability in all these four cases'."""
+    pre = get_preset(preset)
+    sol = solve_reach(params_from_preset(pre), pre["target"], tau=pre["tau"], n_starts=8)
+    assert sol.converged[0] and sol.kkt_residual[0] <= KKT_TOL
+    assert sol.reach_error[0] < REACHED, f"{preset}: |tip - q*| = {sol.reach_error[0]:.3e}"
+    # genuinely reachable, not a closest approach: the miss vanishes with tau (~ tau * multiplier)
+    tight = solve_reach(params_from_preset(pre), pre["target"], tau=1e-6, n_starts=8)
+    assert tight.converged[0] and tight.reach_error[0] < sol.reach_error[0] / 30
+
+
+def test_bad_inputs():
+    p = make_params(20)
+    with pytest.raises(InputError, match="targets"):
+        solve_reach(p, [[0.1, 0.2, 0.3]])
+    with pytest.raises(InputError, match="tau"):
+        solve_reach(p, PAPER_TARGET, tau=-1)
+    with pytest.raises(InputError, match="n_starts"):
+        solve_reach(p, PAPER_TARGET, n_starts=0)
+    with pytest.raises(InputError, match="params.nodes"):
+        solve_reach([make_params(20), make_params(30)], [PAPER_TARGET, PAPER_TARGET])

@@ -1,0 +1,505 @@
+"""Static optimal reachability: one Warp thread solves one (instance, start) problem.
+
+Problem (paper eq. js, CONVENTIONS sections 1 and 3), over the controls u_k of the controlled
+joints (weight w_k > 0, k < N):
+
+    J(u) = 1/2 sum_k w_k u_k^2 + 1/(2 tau) |q_N(u) - q*|^2,    lower <= u_k <= upper,
+
+with the discrete equilibrium sin(theta_k) = g_k sin(alpha_k u_k) (g = mu/(mu+eps)) and
+q_N = sum_j l e(phi_j), phi_j = -pi/2 + sum_{i<j} theta_i.
+
+Derivatives in closed form, O(N):
+    dq_N/dtheta_i = perp(q_N - q_i),   d2 q_N/dtheta_i dtheta_j = -(q_N - q_max(i,j)).
+The Hessian restricted to the free variables F (sorted i_1 < ... < i_n), written in the angle
+increments x_m = theta'(u_{i_m}) du_{i_m}, is
+
+    H = D + M + A A^T,   D diagonal,  M_mp = c_{max(m,p)},  c_m = -(1/tau) r.(q_N - q_{i_m}),
+    A rows (q_N - q_{i_m})/sqrt(tau),  r = q_N - q*.
+
+With the cumulative variables y = U^T x (U the upper-triangular matrix of ones),
+U^{-1} (D + M) U^{-T} is tridiagonal, so a Newton step costs one tridiagonal LDL^T factorization,
+three solves and a 2x2 Woodbury correction. Positive definiteness of H is read off exactly from
+the inertia (Haynsworth): n_neg(H) = n_neg(T) + n_pos(I + A~^T T^{-1} A~) - 2. When the exact
+Hessian is not positive definite the step falls back to Gauss-Newton (M and the theta'' term
+dropped, always positive definite because w_k > 0 on free joints).
+
+The outer method is Bertsekas' projected Newton (SIAM J. Control Optim. 20, 1982): an
+epsilon-active set, Newton on the free variables, a scaled gradient step on the active ones,
+Armijo backtracking along the projection arc. It stops when the scaled projected-gradient
+(KKT) residual max_k |u_k - P(u_k - g_k / w_k)| is below tol (g / w is the L2 gradient, so
+the residual does not scale with N).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+F64 = wp.float64
+
+# Fields of the per-thread scratch array work[thread, field, joint].
+U = wp.constant(0)  # current controls
+UT = wp.constant(1)  # trial controls
+DIR = wp.constant(2)  # search direction
+GRAD = wp.constant(3)  # gradient dJ/du
+QX = wp.constant(4)  # current joint positions, x
+QY = wp.constant(5)
+QTX = wp.constant(6)  # trial joint positions
+QTY = wp.constant(7)
+TP = wp.constant(8)  # dtheta/du
+TPP = wp.constant(9)  # d2theta/du2
+GT = wp.constant(10)  # dJ_distance/dtheta
+DP = wp.constant(11)  # diagonal D in angle increments
+RB = wp.constant(12)  # right-hand side -g/theta'
+TA = wp.constant(13)  # tridiagonal: diagonal
+TB = wp.constant(14)  # tridiagonal: super-diagonal
+PIV = wp.constant(15)  # LDL^T pivots
+LL = wp.constant(16)  # LDL^T multipliers
+Z0 = wp.constant(17)  # T^{-1} b~
+ZX = wp.constant(18)  # T^{-1} A~_x
+ZY = wp.constant(19)  # T^{-1} A~_y
+AX = wp.constant(20)  # A~_x
+AY = wp.constant(21)  # A~_y
+BLK = wp.constant(22)  # free variable held on its bound face this iteration
+N_FIELDS = 23
+
+ARMIJO = wp.constant(wp.float64(1.0e-4))
+MAX_BACKTRACKS = wp.constant(50)
+ACTIVE_ROUNDS = wp.constant(6)  # face refinements of the active set per iteration
+ACTIVE_EPS = wp.constant(wp.float64(0.05))
+TAU_START = wp.constant(wp.float64(1.0e-1))  # first continuation stage
+TAU_FACTOR = wp.constant(wp.float64(0.1))  # tau reduction per stage
+STAGE_TOL = wp.constant(wp.float64(1.0e-3))  # KKT tolerance of the intermediate stages
+ROUNDOFF = wp.constant(wp.float64(1.0e-13))  # relative cost slack of a full step
+STEP_CAP = wp.constant(wp.float64(1.0))  # largest |du| of a full step
+
+# Status codes written to status_out.
+STATUS_MAX_ITERATIONS = 0
+STATUS_CONVERGED = 1
+STATUS_STALLED = 2
+
+
+@wp.func
+def reach_shape(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
+                weight: wp.array2d(dtype=wp.float64), p: int, n: int, link_length: wp.float64,
+                work: wp.array3d(dtype=wp.float64), t: int, fu: int, fqx: int, fqy: int) -> wp.float64:
+    """Equilibrium positions from u (CONVENTIONS section 1) into work[t, fqx/fqy]; returns 1/2 sum w u^2."""
+    ex = F64(0.0)
+    ey = F64(-1.0)
+    qx = F64(0.0)
+    qy = F64(0.0)
+    work[t, fqx, 0] = qx
+    work[t, fqy, 0] = qy
+    control = F64(0.0)
+    for k in range(n):
+        sk = F64(0.0)
+        ck = F64(1.0)
+        w = weight[p, k]
+        if w > F64(0.0):
+            uk = work[t, fu, k]
+            sk = gain[p, k] * wp.sin(alpha[p, k] * uk)
+            ck = wp.sqrt(F64(1.0) - sk * sk)
+            control = control + F64(0.5) * w * uk * uk
+        nx = ck * ex - sk * ey
+        ny = sk * ex + ck * ey
+        ex = nx
+        ey = ny
+        qx = qx + link_length * ex
+        qy = qy + link_length * ey
+        work[t, fqx, k + 1] = qx
+        work[t, fqy, k + 1] = qy
+    return control
+
+
+@wp.func
+def reach_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
+                   weight: wp.array2d(dtype=wp.float64), p: int, n: int,
+                   rx: wp.float64, ry: wp.float64, inv_tau: wp.float64,
+                   work: wp.array3d(dtype=wp.float64), t: int):
+    """theta', theta'' and dJ/du = w u + theta' (1/tau) (q_N - q_k) x r into work[t, TP/TPP/GT/GRAD]."""
+    qnx = work[t, QX, n]
+    qny = work[t, QY, n]
+    for k in range(n + 1):
+        work[t, GRAD, k] = F64(0.0)
+        work[t, TP, k] = F64(0.0)
+        work[t, TPP, k] = F64(0.0)
+        work[t, GT, k] = F64(0.0)
+        if k < n:
+            w = weight[p, k]
+            if w > F64(0.0):
+                g = gain[p, k]
+                a = alpha[p, k]
+                uk = work[t, U, k]
+                sa = wp.sin(a * uk)
+                ca = wp.cos(a * uk)
+                s = g * sa
+                c = wp.sqrt(F64(1.0) - s * s)
+                sp = g * a * ca
+                spp = -g * a * a * sa
+                tp = sp / c
+                tpp = spp / c + s * sp * sp / (c * c * c)
+                vx = qnx - work[t, QX, k]
+                vy = qny - work[t, QY, k]
+                gt = inv_tau * (vx * ry - vy * rx)
+                work[t, TP, k] = tp
+                work[t, TPP, k] = tpp
+                work[t, GT, k] = gt
+                work[t, GRAD, k] = w * uk + tp * gt
+
+
+@wp.func
+def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
+                           rx: wp.float64, ry: wp.float64, inv_tau: wp.float64,
+                           work: wp.array3d(dtype=wp.float64), free_index: wp.array2d(dtype=wp.int32),
+                           t: int, n_free: int, exact: int, shift: wp.float64) -> int:
+    """Newton (exact=1, diagonal shift in angle increments) or Gauss-Newton (exact=0) step into
+    work[t, DIR]; returns 0 if that Hessian is not positive definite on the free set."""
+    if n_free == 0:
+        return 1
+    sqrt_inv_tau = wp.sqrt(inv_tau)
+    qnx = work[t, QX, n]
+    qny = work[t, QY, n]
+    for m in range(n_free):
+        i = free_index[t, m]
+        tp = work[t, TP, i]
+        d = weight[p, i]
+        if exact == 1:
+            d = d + work[t, TPP, i] * work[t, GT, i]
+        work[t, DP, m] = d / (tp * tp) + shift
+        work[t, RB, m] = -work[t, GRAD, i] / tp
+    scale = F64(0.0)
+    for m in range(n_free):
+        i = free_index[t, m]
+        qix = work[t, QX, i]
+        qiy = work[t, QY, i]
+        jx = qnx
+        jy = qny
+        diag = work[t, DP, m]
+        off = F64(0.0)
+        rhs = work[t, RB, m]
+        if m < n_free - 1:
+            j = free_index[t, m + 1]
+            jx = work[t, QX, j]
+            jy = work[t, QY, j]
+            diag = diag + work[t, DP, m + 1]
+            off = -work[t, DP, m + 1]
+            rhs = rhs - work[t, RB, m + 1]
+        if exact == 1:
+            diag = diag - inv_tau * (rx * (jx - qix) + ry * (jy - qiy))
+        work[t, TA, m] = diag
+        work[t, TB, m] = off
+        work[t, Z0, m] = rhs
+        work[t, AX, m] = (jx - qix) * sqrt_inv_tau
+        work[t, AY, m] = (jy - qiy) * sqrt_inv_tau
+        work[t, ZX, m] = work[t, AX, m]
+        work[t, ZY, m] = work[t, AY, m]
+        scale = wp.max(scale, wp.abs(diag))
+    # LDL^T of the tridiagonal T with the forward solve of three right-hand sides.
+    n_neg = int(0)
+    for m in range(n_free):
+        piv = work[t, TA, m]
+        if m > 0:
+            lm = work[t, TB, m - 1] / work[t, PIV, m - 1]
+            piv = piv - lm * work[t, TB, m - 1]
+            work[t, LL, m] = lm
+            work[t, Z0, m] = work[t, Z0, m] - lm * work[t, Z0, m - 1]
+            work[t, ZX, m] = work[t, ZX, m] - lm * work[t, ZX, m - 1]
+            work[t, ZY, m] = work[t, ZY, m] - lm * work[t, ZY, m - 1]
+        if not (wp.abs(piv) > F64(1.0e-13) * scale):
+            return 0
+        if piv < F64(0.0):
+            n_neg = n_neg + 1
+        work[t, PIV, m] = piv
+    if n_neg > 2:
+        return 0
+    for m in range(n_free):
+        piv = work[t, PIV, m]
+        work[t, Z0, m] = work[t, Z0, m] / piv
+        work[t, ZX, m] = work[t, ZX, m] / piv
+        work[t, ZY, m] = work[t, ZY, m] / piv
+    for mm in range(n_free - 1):
+        m = n_free - 2 - mm
+        lm = work[t, LL, m + 1]
+        work[t, Z0, m] = work[t, Z0, m] - lm * work[t, Z0, m + 1]
+        work[t, ZX, m] = work[t, ZX, m] - lm * work[t, ZX, m + 1]
+        work[t, ZY, m] = work[t, ZY, m] - lm * work[t, ZY, m + 1]
+    # Woodbury: (T + A~ A~^T)^{-1} b~ = z0 - Z S^{-1} A~^T z0, S = I + A~^T Z.
+    s11 = F64(1.0)
+    s12 = F64(0.0)
+    s22 = F64(1.0)
+    v1 = F64(0.0)
+    v2 = F64(0.0)
+    for m in range(n_free):
+        ax = work[t, AX, m]
+        ay = work[t, AY, m]
+        s11 = s11 + ax * work[t, ZX, m]
+        s12 = s12 + ax * work[t, ZY, m]
+        s22 = s22 + ay * work[t, ZY, m]
+        v1 = v1 + ax * work[t, Z0, m]
+        v2 = v2 + ay * work[t, Z0, m]
+    det = s11 * s22 - s12 * s12
+    if not (wp.abs(det) > F64(1.0e-14) * (s11 * s11 + s22 * s22 + F64(1.0e-300))):
+        return 0
+    n_pos = int(1)
+    if det > F64(0.0):
+        n_pos = 0
+        if s11 + s22 > F64(0.0):
+            n_pos = 2
+    if n_neg + n_pos != 2:
+        return 0  # the exact Hessian is not positive definite on the free set
+    c1 = (s22 * v1 - s12 * v2) / det
+    c2 = (s11 * v2 - s12 * v1) / det
+    y_prev = F64(0.0)
+    slope = F64(0.0)
+    for m in range(n_free):
+        i = free_index[t, m]
+        y = work[t, Z0, m] - work[t, ZX, m] * c1 - work[t, ZY, m] * c2
+        d = (y - y_prev) / work[t, TP, i]
+        y_prev = y
+        work[t, DIR, i] = d
+        slope = slope + d * work[t, GRAD, i]
+    if not (slope < F64(0.0)):
+        return 0
+    return 1
+
+
+@wp.func
+def reach_diag_scale(weight: wp.array2d(dtype=wp.float64), p: int, work: wp.array3d(dtype=wp.float64),
+                     free_index: wp.array2d(dtype=wp.int32), t: int, n_free: int) -> wp.float64:
+    """Mean control curvature w/theta'^2 on the free set: the unit of the Levenberg shift."""
+    acc = F64(0.0)
+    for m in range(n_free):
+        i = free_index[t, m]
+        tp = work[t, TP, i]
+        acc = acc + weight[p, i] / (tp * tp)
+    return acc / F64(wp.max(n_free, 1))
+
+
+@wp.func
+def reach_kkt(weight: wp.array2d(dtype=wp.float64), p: int, n: int, lower: wp.float64, upper: wp.float64,
+              work: wp.array3d(dtype=wp.float64), t: int) -> wp.float64:
+    """Scaled projected-gradient residual max_k |u_k - P(u_k - g_k/w_k)| over controlled joints."""
+    res = F64(0.0)
+    for k in range(n):
+        w = weight[p, k]
+        if w > F64(0.0):
+            uk = work[t, U, k]
+            step = wp.min(wp.max(uk - work[t, GRAD, k] / w, lower), upper)
+            res = wp.max(res, wp.abs(uk - step))
+    return res
+
+
+@wp.kernel
+def solve_reach_kernel(
+    # model (leading dim 1 = shared, or B)
+    gain: wp.array2d(dtype=wp.float64),
+    alpha: wp.array2d(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float64),
+    lower: wp.array(dtype=wp.float64),
+    upper: wp.array(dtype=wp.float64),
+    link_length: wp.float64,
+    # problem, one row per instance
+    target: wp.array2d(dtype=wp.float64),
+    tau: wp.array(dtype=wp.float64),
+    # solver settings
+    n_starts: int,
+    tol: wp.float64,
+    max_iterations: int,
+    # scratch
+    work: wp.array3d(dtype=wp.float64),
+    free_index: wp.array2d(dtype=wp.int32),
+    # in: starts; out: local minimizers (one row per instance x start)
+    u_io: wp.array2d(dtype=wp.float64),
+    q_out: wp.array3d(dtype=wp.float64),
+    cost_out: wp.array(dtype=wp.float64),
+    control_cost_out: wp.array(dtype=wp.float64),
+    kkt_out: wp.array(dtype=wp.float64),
+    iterations_out: wp.array(dtype=wp.int32),
+    status_out: wp.array(dtype=wp.int32),
+):
+    """Projected Newton for min 1/2 sum w u^2 + |q_N - q*|^2/(2 tau) (paper eq. js) per thread."""
+    t = wp.tid()
+    b = t / n_starts
+    p = b % gain.shape[0]
+    n = gain.shape[1] - 1
+    lo = lower[b % lower.shape[0]]
+    hi = upper[b % upper.shape[0]]
+    inv_tau = F64(1.0) / tau[b]
+    tx = target[b, 0]
+    ty = target[b, 1]
+    for k in range(n + 1):
+        uk = F64(0.0)
+        if k < n and weight[p, k] > F64(0.0):
+            uk = wp.min(wp.max(u_io[t, k], lo), hi)
+        work[t, U, k] = uk
+        work[t, DIR, k] = F64(0.0)
+    control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
+    rx = work[t, QX, n] - tx
+    ry = work[t, QY, n] - ty
+    cost = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
+    status = int(STATUS_MAX_ITERATIONS)
+    kkt = F64(0.0)
+    it = int(0)
+    # Continuation in tau (TAU_START, TAU_START/10, ..., tau): each stage warm-starts the next,
+    # which keeps Newton inside its basin on the narrow valley |q_N - q*| ~ tau.
+    tau_final = tau[b]
+    tau_stage = wp.max(tau_final, TAU_START)
+    done = int(0)
+    while done == 0:
+        final = tau_stage <= tau_final
+        stage_tol = tol
+        if not final:
+            stage_tol = wp.max(tol, STAGE_TOL)
+        inv_tau = F64(1.0) / tau_stage
+        cost = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
+        status = int(STATUS_MAX_ITERATIONS)
+        while it <= max_iterations:
+            reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, work, t)
+            kkt = reach_kkt(weight, p, n, lo, hi, work, t)
+            if kkt <= stage_tol:
+                status = int(STATUS_CONVERGED)
+                break
+            if it == max_iterations:
+                break
+            # epsilon-active set (Bertsekas 1982): at a bound, within eps, and the gradient points out.
+            eps_active = wp.min(ACTIVE_EPS, kkt)
+            qnx = work[t, QX, n]
+            qny = work[t, QY, n]
+            for k in range(n):
+                work[t, BLK, k] = F64(0.0)
+            n_free = int(0)
+            for rounds in range(ACTIVE_ROUNDS):
+                n_free = int(0)
+                for k in range(n):
+                    work[t, DIR, k] = F64(0.0)
+                    w = weight[p, k]
+                    if w > F64(0.0):
+                        uk = work[t, U, k]
+                        gk = work[t, GRAD, k]
+                        tp = work[t, TP, k]
+                        at_bound = (uk <= lo + eps_active and gk > F64(0.0)) or (uk >= hi - eps_active and gk < F64(0.0))
+                        if at_bound or wp.abs(tp) < F64(1.0e-10):
+                            vx = qnx - work[t, QX, k]
+                            vy = qny - work[t, QY, k]
+                            work[t, DIR, k] = -gk / (w + tp * tp * inv_tau * (vx * vx + vy * vy))
+                        elif work[t, BLK, k] == F64(0.0):
+                            free_index[t, n_free] = k
+                            n_free = n_free + 1
+                ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, F64(0.0))
+                if ok == 0:
+                    # Not positive definite: shift the diagonal (Levenberg) until it is, keeping the
+                    # curvature terms that Gauss-Newton drops (they matter for large residuals).
+                    shift = F64(1.0e-3) * reach_diag_scale(weight, p, work, free_index, t, n_free)
+                    for tries in range(12):
+                        ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, shift)
+                        if ok == 1:
+                            break
+                        shift = shift * F64(8.0)
+                if ok == 0:
+                    ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 0, F64(0.0))
+                if ok == 0:
+                    for m in range(n_free):
+                        i = free_index[t, m]
+                        work[t, DIR, i] = -work[t, GRAD, i] / weight[p, i]
+                # Free variables exactly on a bound whose Newton step leaves the box are
+                # fixed on that face and the step recomputed, so the projection does not spoil it.
+                added = int(0)
+                for m in range(n_free):
+                    i = free_index[t, m]
+                    ui = work[t, U, i]
+                    di = work[t, DIR, i]
+                    if (ui <= lo and di < F64(0.0)) or (ui >= hi and di > F64(0.0)):
+                        work[t, BLK, i] = F64(1.0)
+                        added = added + 1
+                if added == 0:
+                    break
+            dmax = F64(0.0)
+            for k in range(n):
+                dmax = wp.max(dmax, wp.abs(work[t, DIR, k]))
+            if dmax > STEP_CAP:
+                for k in range(n):
+                    work[t, DIR, k] = work[t, DIR, k] * (STEP_CAP / dmax)
+            # Armijo backtracking along the projection arc u(a) = P(u + a d).
+            step = F64(1.0)
+            accepted = int(0)
+            trial_cost = F64(0.0)
+            trx = F64(0.0)
+            try_ = F64(0.0)
+            for ls in range(MAX_BACKTRACKS):
+                decrease = F64(0.0)
+                for k in range(n + 1):
+                    uk = work[t, U, k]
+                    ut = uk
+                    if k < n and weight[p, k] > F64(0.0):
+                        ut = wp.min(wp.max(uk + step * work[t, DIR, k], lo), hi)
+                        decrease = decrease + work[t, GRAD, k] * (ut - uk)
+                    work[t, UT, k] = ut
+                trial_control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, UT, QTX, QTY)
+                trx = work[t, QTX, n] - tx
+                try_ = work[t, QTY, n] - ty
+                trial_cost = trial_control + F64(0.5) * inv_tau * (trx * trx + try_ * try_)
+                # Near convergence the cost change drops to round-off (|r| / tau times the
+                # rounding of q_N): there the full Newton step is accepted within that slack.
+                slack = F64(0.0)
+                if ls == 0:
+                    slack = ROUNDOFF * (wp.abs(cost) + F64(1.0))
+                if trial_cost <= cost + ARMIJO * decrease + slack and decrease < F64(0.0):
+                    accepted = 1
+                    control = trial_control
+                    break
+                step = step * F64(0.5)
+            if accepted == 0:
+                status = int(STATUS_STALLED)
+                break
+            for k in range(n + 1):
+                work[t, U, k] = work[t, UT, k]
+                work[t, QX, k] = work[t, QTX, k]
+                work[t, QY, k] = work[t, QTY, k]
+            cost = trial_cost
+            rx = trx
+            ry = try_
+            it = it + 1
+        if final:
+            done = 1
+        else:
+            tau_stage = wp.max(tau_stage * TAU_FACTOR, tau_final)
+    for k in range(n + 1):
+        u_io[t, k] = work[t, U, k]
+        q_out[t, k, 0] = work[t, QX, k]
+        q_out[t, k, 1] = work[t, QY, k]
+    cost_out[t] = cost
+    control_cost_out[t] = control
+    kkt_out[t] = kkt
+    iterations_out[t] = it
+    status_out[t] = status
+
+
+@wp.kernel
+def reach_cost_gradient_kernel(
+    # model
+    gain: wp.array2d(dtype=wp.float64),
+    alpha: wp.array2d(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float64),
+    link_length: wp.float64,
+    # problem
+    target: wp.array2d(dtype=wp.float64),
+    tau: wp.array(dtype=wp.float64),
+    # scratch (work[:, U] holds the controls on input)
+    work: wp.array3d(dtype=wp.float64),
+    # out
+    cost_out: wp.array(dtype=wp.float64),
+    grad_out: wp.array2d(dtype=wp.float64),
+):
+    """J(u) and dJ/du of paper eq. js per instance (closed-form adjoint, CONVENTIONS section 1)."""
+    t = wp.tid()
+    p = t % gain.shape[0]
+    n = gain.shape[1] - 1
+    inv_tau = F64(1.0) / tau[t]
+    control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
+    rx = work[t, QX, n] - target[t, 0]
+    ry = work[t, QY, n] - target[t, 1]
+    cost_out[t] = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
+    reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, work, t)
+    for k in range(n + 1):
+        grad_out[t, k] = work[t, GRAD, k]

@@ -1,0 +1,331 @@
+"""Static optimal reachability (paper Sec. 3.1, eq. js), batched in Warp kernels.
+
+    minimize  J(u) = 1/2 int_{[0,1]\\I} u^2 ds + 1/(2 tau) |q(1) - q*|^2   subject to |u| <= 1
+
+on the discrete equilibrium of CONVENTIONS section 1 (the same relation the dynamics settles
+on at the same N). The integral is the trapezoid rule on the joints (``ArmParams.control_weights``).
+B instances (targets, deactivation sets, parameters) times ``n_starts`` starts are solved in
+ONE kernel launch, one thread per (instance, start), each running a projected Newton method
+with an O(N) structured exact Hessian (see :mod:`warp_softarm.kernels.statics_reach`). The best
+local minimum of each instance is returned; its KKT residual and convergence flag are reported
+per instance, never hidden.
+
+Shapes: B instances, N links; joints k = 0..N. Every array is NumPy float64 unless noted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence, Union
+
+import numpy as np
+
+from .equilibrium import equilibrium_turning_angles, positions_from_turning_angles, signed_curvature
+from .errors import InputError
+from .params import ArmParams
+
+#: Bound used for "no bound" (curvature bound dropped); u never gets near it.
+UNBOUNDED = 1.0e30
+#: Deterministic start family: u = 0, u = +START_LEVEL, u = -START_LEVEL, then seeded random
+#: affine profiles a + b (s - 1/2), a, b ~ U(-1, 1) (shared by every instance of a batch, so an
+#: instance's result does not depend on the batch it is solved in).
+START_LEVEL = 0.5
+
+ParamsLike = Union[ArmParams, Sequence[ArmParams]]
+
+
+@dataclasses.dataclass
+class ReachSolution:
+    """Best local minimizer per instance.
+
+    Attributes:
+        u: optimal controls, (B, N+1); 0 where mu = 0 and at the tip joint.
+        theta: equilibrium turning angles, (B, N+1).
+        q: joint positions, (B, N+1, 2), arm length 1.
+        kappa: discrete signed curvature theta/l, (B, N+1).
+        tip: q_N, (B, 2).
+        cost, control_cost, distance_cost: J, 1/2 int u^2, |q_N - q*|^2/(2 tau); (B,).
+        reach_error: |q_N - q*|, (B,).
+        kkt_residual: max_k |u_k - P(u_k - g_k/w_k)| (scaled projected gradient), (B,).
+        converged: kkt_residual <= tol at the returned start, (B,) bool.
+        iterations: Newton iterations of the returned start, (B,) int.
+        best_start: index of the returned start, (B,) int.
+        n_starts: starts per instance.
+        nodes: N.
+        start_costs: the local minimum reached from every start, (B, n_starts).
+        start_converged: convergence of every start, (B, n_starts) bool.
+        s: joint arclengths, (N+1,).
+        omega_bar: curvature gain, (B, N+1) (rows repeat when params are shared).
+        controlled: mu > 0 mask, (B, N+1) bool.
+        target: (B, 2).
+    """
+
+    u: np.ndarray
+    theta: np.ndarray
+    q: np.ndarray
+    kappa: np.ndarray
+    tip: np.ndarray
+    cost: np.ndarray
+    control_cost: np.ndarray
+    distance_cost: np.ndarray
+    reach_error: np.ndarray
+    kkt_residual: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    best_start: np.ndarray
+    n_starts: int
+    nodes: int
+    start_costs: np.ndarray
+    start_converged: np.ndarray
+    s: np.ndarray
+    omega_bar: np.ndarray
+    controlled: np.ndarray
+    target: np.ndarray
+
+    def __len__(self) -> int:
+        return self.cost.shape[0]
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        """Every array attribute (for arrays.npz; one row per instance)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = np.asarray(v)
+        return out
+
+    def summary(self, i: int = 0) -> dict:
+        """The CONVENTIONS section 4 result.json scalars of instance i."""
+        return {
+            "cost": float(self.cost[i]),
+            "control_cost": float(self.control_cost[i]),
+            "distance_cost": float(self.distance_cost[i]),
+            "tip": [float(x) for x in self.tip[i]],
+            "reach_error": float(self.reach_error[i]),
+            "max_abs_kappa": float(np.max(np.abs(self.kappa[i]))),
+            "converged": bool(self.converged[i]),
+            "kkt_residual": float(self.kkt_residual[i]),
+            "iterations": int(self.iterations[i]),
+            "n_starts": int(self.n_starts),
+            "nodes": int(self.nodes),
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# inputs
+
+
+def as_params_list(params: ParamsLike, batch: int, field: str = "params") -> list[ArmParams]:
+    """One ArmParams per instance (a shared one is repeated); all need the same N."""
+    if isinstance(params, ArmParams):
+        return [params]
+    plist = list(params)
+    if not plist or not all(isinstance(p, ArmParams) for p in plist):
+        raise InputError(field, type(params).__name__, "expected an ArmParams or a list of ArmParams")
+    if len(plist) not in (1, batch):
+        raise InputError(field, len(plist), f"expected 1 or B = {batch} parameter sets")
+    if len({p.nodes for p in plist}) != 1:
+        raise InputError(field + ".nodes", sorted({p.nodes for p in plist}), "all instances need the same N")
+    return plist
+
+
+def as_targets(targets, field: str = "targets") -> np.ndarray:
+    """Targets as a (B, 2) float64 array (a single (2,) target gives B = 1)."""
+    try:
+        arr = np.asarray(targets, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(field, targets, "expected numbers") from None
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] == 0:
+        raise InputError(field, arr.shape, "expected shape (2,) or (B, 2)")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(field, targets, "targets must be finite")
+    return arr
+
+
+def check_positive(value, field: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(field, value, "expected a number") from None
+    if not (np.isfinite(v) and v > 0):
+        raise InputError(field, value, "must be a finite number > 0")
+    return v
+
+
+def model_arrays(plist: list[ArmParams]) -> dict[str, np.ndarray]:
+    """Per-instance model rows (leading dim 1 or B): gain, alpha, weight, lower, upper."""
+    weight = np.stack([p.control_weights for p in plist])
+    weight[:, -1] = 0.0  # theta_N = 0: the tip joint's control has no effect (CONVENTIONS 1)
+    gain = np.stack([p.control_gain for p in plist])
+    gain = np.where(weight > 0, gain, 0.0)
+    alpha = np.stack([p.alpha for p in plist])
+    lower = np.array([-1.0 if p.curvature_bound else -UNBOUNDED for p in plist])
+    upper = -lower
+    return {"gain": gain, "alpha": alpha, "weight": weight, "lower": lower, "upper": upper}
+
+
+def start_controls(nodes: int, n_starts: int, seed: int) -> np.ndarray:
+    """The (n_starts, N+1) start family (see START_LEVEL); deterministic for a seed."""
+    if isinstance(n_starts, bool) or not isinstance(n_starts, (int, np.integer)) or n_starts < 1:
+        raise InputError("n_starts", n_starts, "expected an integer >= 1")
+    s = np.linspace(0.0, 1.0, nodes + 1)
+    fixed = [np.zeros_like(s), np.full_like(s, START_LEVEL), np.full_like(s, -START_LEVEL)]
+    starts = fixed[:n_starts]
+    rng = np.random.default_rng(int(seed))
+    for _ in range(n_starts - len(starts)):
+        a, b = rng.uniform(-1.0, 1.0, size=2)
+        starts.append(np.clip(a + b * (s - 0.5), -1.0, 1.0))
+    return np.stack(starts)
+
+
+# ----------------------------------------------------------------------------------------------
+# Warp plumbing
+
+
+def _warp(device: str):
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    try:
+        wp.get_device(device)
+    except Exception:
+        raise InputError("device", device, "not an available Warp device") from None
+    return wp
+
+
+def _to_wp(wp, arr, device, dtype=None):
+    import warp as wpm
+
+    dtype = dtype or wpm.float64
+    return wp.array(np.ascontiguousarray(arr), dtype=dtype, device=device)
+
+
+def reach_cost_and_gradient(params: ParamsLike, targets, u, tau: float = 1e-4, *, device: str = "cpu"):
+    """J(u) and dJ/du for a batch (paper eq. js on the discrete equilibrium).
+
+    Args:
+        params: one ArmParams or B of them (same N).
+        targets: (B, 2) or (2,).
+        u: controls (B, N+1) (not clipped: pass feasible u).
+        tau: target penalty.
+
+    Returns:
+        (cost (B,), gradient (B, N+1)); the gradient is 0 on uncontrolled joints.
+    """
+    tgt = as_targets(targets)
+    u = np.atleast_2d(np.asarray(u, dtype=np.float64))
+    b = max(tgt.shape[0], u.shape[0])
+    tgt = np.broadcast_to(tgt, (b, 2))
+    plist = as_params_list(params, b)
+    n = plist[0].nodes
+    if u.shape[1] != n + 1:
+        raise InputError("u", u.shape, f"expected (B, {n + 1})")
+    u = np.broadcast_to(u, (b, n + 1))
+    tau = check_positive(tau, "tau")
+    if len(plist) == 1:
+        plist = plist * b  # kernel reads model rows by instance index
+    wp = _warp(device)
+    from .kernels import statics_reach as K
+
+    m = model_arrays(plist)
+    work = np.zeros((b, K.N_FIELDS, n + 1))
+    work[:, int(K.U), :] = u
+    work_wp = _to_wp(wp, work, device)
+    cost = wp.zeros(b, dtype=wp.float64, device=device)
+    grad = wp.zeros((b, n + 1), dtype=wp.float64, device=device)
+    wp.launch(K.reach_cost_gradient_kernel, dim=b, device=device,
+              inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device),
+                      _to_wp(wp, m["weight"], device), wp.float64(1.0 / n),
+                      _to_wp(wp, tgt, device), _to_wp(wp, np.full(b, tau), device), work_wp],
+              outputs=[cost, grad])
+    return cost.numpy(), grad.numpy()
+
+
+def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int = 4, seed: int = 0,
+                tol: float = 1e-6, max_iterations: int = 200, device: str = "cpu") -> ReachSolution:
+    """Static optimal reachability for B instances, n_starts starts each, in one kernel launch.
+
+    Args:
+        params: one ArmParams shared by all instances, or a list of B (same N; e.g. different
+            deactivation sets). ``curvature_bound`` False drops |u| <= 1.
+        targets: (B, 2) targets (or one (2,) target; a single target with B params is broadcast).
+        tau: target penalty (> 0), shared.
+        n_starts: starts per instance (u = 0, +0.5, -0.5, then seeded random affine profiles).
+        seed: seed of the random starts (results are deterministic for a seed).
+        tol: stopping tolerance on the scaled KKT residual.
+        max_iterations: Newton iterations per start.
+        device: Warp device.
+
+    Returns:
+        ReachSolution with the best start per instance.
+    """
+    tgt = as_targets(targets)
+    if not isinstance(params, ArmParams) and tgt.shape[0] == 1:
+        plist0 = list(params)
+        tgt = np.repeat(tgt, max(len(plist0), 1), axis=0)
+    b = tgt.shape[0]
+    plist = as_params_list(params, b)
+    tau = check_positive(tau, "tau")
+    tol = check_positive(tol, "tol")
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 0:
+        raise InputError("max_iterations", max_iterations, "expected an integer >= 0")
+    n = plist[0].nodes
+    starts = start_controls(n, n_starts, seed)
+    threads = b * n_starts
+    wp = _warp(device)
+    from .kernels import statics_reach as K
+
+    m = model_arrays(plist)
+    u_io = _to_wp(wp, np.tile(starts, (b, 1)), device)
+    work = wp.zeros((threads, K.N_FIELDS, n + 1), dtype=wp.float64, device=device)
+    free_index = wp.zeros((threads, n + 1), dtype=wp.int32, device=device)
+    q_out = wp.zeros((threads, n + 1, 2), dtype=wp.float64, device=device)
+    cost = wp.zeros(threads, dtype=wp.float64, device=device)
+    control = wp.zeros(threads, dtype=wp.float64, device=device)
+    kkt = wp.zeros(threads, dtype=wp.float64, device=device)
+    iters = wp.zeros(threads, dtype=wp.int32, device=device)
+    status = wp.zeros(threads, dtype=wp.int32, device=device)
+    wp.launch(K.solve_reach_kernel, dim=threads, device=device,
+              inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device),
+                      _to_wp(wp, m["weight"], device), _to_wp(wp, m["lower"], device),
+                      _to_wp(wp, m["upper"], device), wp.float64(1.0 / n),
+                      _to_wp(wp, tgt, device), _to_wp(wp, np.full(b, tau), device),
+                      int(n_starts), wp.float64(tol), int(max_iterations), work, free_index],
+              outputs=[u_io, q_out, cost, control, kkt, iters, status])
+    wp.synchronize_device(device)
+    return _assemble(plist, tgt, tau, tol, n_starts, u_io.numpy(), q_out.numpy(), cost.numpy(),
+                     control.numpy(), kkt.numpy(), iters.numpy(), status.numpy())
+
+
+def _assemble(plist, tgt, tau, tol, n_starts, u_all, q_all, cost_all, control_all, kkt_all, it_all,
+              status_all) -> ReachSolution:
+    b = tgt.shape[0]
+    n = plist[0].nodes
+    shape = (b, n_starts)
+    cost_bs = cost_all.reshape(shape)
+    conv_bs = (kkt_all.reshape(shape) <= tol) & np.isfinite(cost_bs)
+    ranked = np.where(np.isfinite(cost_bs), cost_bs, np.inf)
+    best = np.argmin(ranked, axis=1)
+    rows = np.arange(b) * n_starts + best
+    u = u_all[rows]
+    q = q_all[rows]
+    theta = np.empty_like(u)
+    omega_bar = np.empty_like(u)
+    controlled = np.empty(u.shape, dtype=bool)
+    for i in range(b):
+        p = plist[i % len(plist)]
+        theta[i] = equilibrium_turning_angles(p, u[i])
+        omega_bar[i] = p.omega_bar
+        controlled[i] = p.controlled
+    tip = q[:, -1, :]
+    err = np.linalg.norm(tip - tgt, axis=1)
+    return ReachSolution(
+        u=u, theta=theta, q=q, kappa=signed_curvature(theta, 1.0 / n), tip=tip,
+        cost=cost_all[rows], control_cost=control_all[rows], distance_cost=0.5 * err**2 / tau,
+        reach_error=err, kkt_residual=kkt_all[rows], converged=conv_bs[np.arange(b), best],
+        iterations=it_all[rows].astype(int), best_start=best.astype(int), n_starts=int(n_starts), nodes=n,
+        start_costs=cost_bs, start_converged=conv_bs, s=plist[0].s.copy(), omega_bar=omega_bar,
+        controlled=controlled, target=tgt.copy(),
+    )
