@@ -12,12 +12,19 @@ import types as _pytypes
 
 import warp as wp
 
+from ..precision import as_precision
+
 from .physics import physics
 from .rollout import rollout
 
 
+def energy(precision):
+    """Cached per Precision (strings and enums share one build)."""
+    return _energy(as_precision(precision))
+
+
 @functools.cache
-def energy(precision) -> _pytypes.SimpleNamespace:
+def _energy(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the observables kernel."""
     P = physics(precision)
     RO = rollout(precision)

@@ -24,11 +24,18 @@ import types as _pytypes
 
 import warp as wp
 
+from ..precision import as_precision
+
 from ..precision import types_of
 
 
+def physics(precision):
+    """Cached per Precision (strings and enums share one build)."""
+    return _physics(as_precision(precision))
+
+
 @functools.cache
-def physics(precision) -> _pytypes.SimpleNamespace:
+def _physics(precision) -> _pytypes.SimpleNamespace:
     """The physics functions and the JointParams struct for one precision (cached)."""
     T = types_of(precision)
     R, V = T.real, T.vec2

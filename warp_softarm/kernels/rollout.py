@@ -25,14 +25,21 @@ import types as _pytypes
 
 import warp as wp
 
+from ..precision import as_precision
+
 from .physics import physics
 
 #: status codes beyond the failing step index are not needed: status[arm] = global step + 1.
 DIVERGENCE_CONSTRAINT = wp.constant(1.0e-4)  # relative |d|^2/l^2 - 1 after projection that counts as blow-up
 
 
+def rollout(precision):
+    """Cached per Precision (strings and enums share one build)."""
+    return _rollout(as_precision(precision))
+
+
 @functools.cache
-def rollout(precision) -> _pytypes.SimpleNamespace:
+def _rollout(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-arm passes and the fused kernels."""
     P = physics(precision)
     R, V, JointParams = P.real, P.vec2, P.JointParams
