@@ -27,7 +27,7 @@ import numpy as np
 
 from .errors import InputError
 from .expressions import parse_expression
-from .params import PROFILE_NAMES, ArmParams
+from .params import PAPER_PROFILES, PROFILE_NAMES, ArmParams
 from .presets import PAPER_TAU, PAPER_TARGET, get_preset, params_from_preset
 from .state import TabulatedControl
 
@@ -146,7 +146,7 @@ def setup_from_config(cfg: dict) -> SimulationSetup:
             if key in preset:
                 merged[key] = preset[key]
         merged["params"] = dict(preset.get("params", {}))
-    merged.setdefault("params", {})
+    merged.setdefault("params", dict(PAPER_PROFILES))
     for key in ("nodes", "T", "dt", "tau", "target", "curvature_bound", "precision", "substeps", "record_every"):
         if key in cfg:
             merged[key] = cfg[key]
