@@ -1,0 +1,147 @@
+"""Static optimal grasping (warp_softarm.grasping): SDFs, gradients, optimality, paper Tests 5-8."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from warp_softarm.equilibrium import equilibrium_shape
+from warp_softarm.errors import InputError
+from warp_softarm.grasping import (Circle, GraspWeight, Polygon, Rectangle, grasp_cost_and_gradient, object_from_spec,
+                                   solve_grasp)
+from warp_softarm.params import make_params
+from warp_softarm.presets import GRASP_R0, get_preset, params_from_preset
+
+FD_STEP = 1e-6
+FD_RTOL = 1e-6  # relative to max |g|; the cost is C^1, FD across a kink of phi'' is still O(h)
+KKT_TOL = 1e-6
+# Penetration allowed by the penalty (measured at N = 50, tau = 1e-4; see docs/statics.md):
+# interval weights push nodes in by ~1e-3, unit point masses (weight 1 vs the obstacle's l) ~1e-2.
+PENETRATION = {"paper-test5": 3e-3, "paper-test6": 3e-3, "paper-test7": 1.5e-2, "paper-test8": 1.5e-2}
+
+
+def grasp_cost_numpy(params, obj, weight, u, tau):
+    q = equilibrium_shape(params, u)
+    w = params.control_weights.copy()
+    w[-1] = 0
+    phi = obj.signed_distance(q)
+    wn = np.where(phi < 0, params.quadrature_weights, weight.node_weights(params))
+    return 0.5 * np.sum(w * u**2) + 0.5 / tau * np.sum(wn * phi**2)
+
+
+def test_signed_distances():
+    c = Circle((0.0, 0.0), 1.0)
+    np.testing.assert_allclose(c.signed_distance([[2.0, 0.0], [0.0, 0.5]]), [1.0, -0.5])
+    sq = Rectangle((0.0, 0.0), 1.0)
+    np.testing.assert_allclose(sq.signed_distance([[2.0, 0.0], [0.0, 0.5], [2.0, 2.0]]), [1.0, -0.5, np.sqrt(2)])
+    # a concave L: the reflex corner at (1, 1)
+    ell = Polygon([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)])
+    np.testing.assert_allclose(ell.signed_distance([[1.5, 1.5], [0.5, 0.5], [1.2, 1.1]]),
+                               [0.5, -0.5, 0.1])
+    cw = Polygon([(0, 0), (0, 2), (2, 2), (2, 0)])  # clockwise input is reoriented
+    assert cw.signed_distance([1.0, 1.0]) == pytest.approx(-1.0)
+    with pytest.raises(InputError, match="object.vertices"):
+        Polygon([(0, 0), (1, 1), (1, 0), (0, 1)])  # bow tie
+    with pytest.raises(InputError, match="object.type"):
+        object_from_spec({"type": "hexagon"})
+
+
+def test_kernel_sdf_matches_numpy(rng):
+    """min_k phi(q_k) of the kernel equals the NumPy SDF (circle, square, concave polygon)."""
+    p = make_params(30)
+    objs = [Circle((0.3, -0.4), 0.1), Rectangle((0.3, -0.4), 0.1),
+            Polygon([(0.1, -0.6), (0.5, -0.6), (0.5, -0.2), (0.3, -0.4), (0.1, -0.2)])]
+    u = rng.uniform(-1, 1, (3, 31))
+    _, _, dmin = grasp_cost_and_gradient(p, objs, GraspWeight(((0.5, 1.0),)), u, 1e-3)
+    for i, o in enumerate(objs):
+        assert dmin[i] == pytest.approx(o.signed_distance(equilibrium_shape(p, u[i])).min(), abs=1e-13)
+
+
+@pytest.mark.parametrize("preset", ["paper-test5", "paper-test6", "paper-test7", "paper-test8"])
+def test_gradient_matches_central_differences(preset, rng):
+    pre = get_preset(preset)
+    p = params_from_preset(pre, nodes=20)
+    obj = object_from_spec(pre["object"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gw = GraspWeight.from_spec(pre["grasp_weight"])
+        for trial in range(2):
+            u = 0.5 + 0.4 * rng.uniform(-1, 1, 21)
+            tau = 1e-2
+            c, g, _ = grasp_cost_and_gradient(p, obj, gw, u, tau)
+            assert c[0] == pytest.approx(grasp_cost_numpy(p, obj, gw, u, tau), rel=1e-12)
+            fd = np.array([(grasp_cost_numpy(p, obj, gw, u + e, tau) - grasp_cost_numpy(p, obj, gw, u - e, tau))
+                           / (2 * FD_STEP) for e in np.eye(21) * FD_STEP])
+            err = np.max(np.abs(fd - g[0])) / np.max(np.abs(g[0]))
+            assert err < FD_RTOL, f"{preset}: relative FD error {err:.2e}"
+
+
+def _solve_preset(preset, **kw):
+    pre = get_preset(preset)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # s0 = 0.55 snaps to 0.56 at N = 50 (CONVENTIONS 3)
+        return solve_grasp(params_from_preset(pre), pre["object"], pre["grasp_weight"], tau=pre["tau"], **kw)
+
+
+@pytest.fixture(scope="module")
+def paper_grasps():
+    return {t: _solve_preset(t) for t in ("paper-test5", "paper-test6", "paper-test7", "paper-test8")}
+
+
+@pytest.mark.parametrize("preset", ["paper-test5", "paper-test6", "paper-test7", "paper-test8"])
+def test_kkt_best_start_and_penetration(paper_grasps, preset):
+    sol = paper_grasps[preset]
+    assert sol.converged[0] and sol.kkt_residual[0] <= KKT_TOL
+    assert sol.cost[0] <= sol.start_costs[0].min() + 1e-15
+    assert sol.min_signed_distance[0] > -PENETRATION[preset], f"penetration {sol.min_signed_distance[0]:.2e}"
+
+
+def test_test5_curvature_plateau_near_inverse_radius(paper_grasps):
+    """Paper: 'a plateau in the graph of kappa right around the value 10' on the contact part."""
+    sol = paper_grasps["paper-test5"]
+    contact = (np.abs(sol.signed_distance[0]) < 5e-3) & (sol.s >= 0.55)
+    k = sol.kappa[0][contact & (sol.kappa[0] > 0)]
+    assert contact.sum() >= 5
+    plateau = k[np.abs(k - 1 / GRASP_R0) < 0.15 / GRASP_R0]
+    assert plateau.size >= 4, f"kappa on contact: {np.round(sol.kappa[0][contact], 2)}"
+
+
+def test_test6_max_curvature_above_ten(paper_grasps):
+    """Paper: 'the maximum of kappa is now slightly larger than 10' (measured: 12.6 at N = 50)."""
+    sol = paper_grasps["paper-test6"]
+    assert 10.0 < np.max(sol.kappa[0]) < 15.0
+    assert sol.control_cost[0] < paper_grasps["paper-test5"].control_cost[0]  # 'better optimized'
+
+
+def count_spikes(kappa, height):
+    """Local maxima of |kappa| above ``height`` separated by a drop below height/2."""
+    a = np.abs(kappa)
+    spikes, armed = 0, True
+    for v in a:
+        if armed and v > height:
+            spikes, armed = spikes + 1, False
+        elif not armed and v < 0.5 * height:
+            armed = True
+    return spikes
+
+
+def test_test7_curvature_spikes_measured(paper_grasps):
+    """Paper: 'three spikes in the graph of kappa, corresponding to the contact points at three corners'.
+
+    DISAGREES: our best optimum (the same from 8, 32 and 64 starts) wraps two corners, so kappa
+    has TWO spikes (16.0 at s = 0.62 and 23.4 at s = 0.80, N = 50); the tip part is nearly
+    uncontrollable (omega_bar -> 0 as mu(1) = 0) and stays straight past the third corner. This
+    test records the measurement (docs/statics.md), it does not assert the paper's claim."""
+    sol = paper_grasps["paper-test7"]
+    n_spikes = count_spikes(sol.kappa[0][sol.s >= 0.5], 12.0)
+    assert n_spikes == SPIKES_MEASURED, f"{n_spikes} spikes: {np.round(sol.kappa[0], 1)}"
+
+
+SPIKES_MEASURED = 2  # the paper claims 3; see the docstring above
+
+
+def test_bad_grasp_inputs():
+    with pytest.raises(InputError, match="grasp_weight"):
+        GraspWeight(((0.7, 0.2),))
+    with pytest.raises(InputError, match="object.radius"):
+        Circle((0, 0), -1)

@@ -1,0 +1,446 @@
+"""Static optimal grasping (paper Sec. 4, eq. contactfunctional), batched in Warp kernels.
+
+    G(u) = 1/2 int_{[0,1]\\I} u^2 ds
+           + 1/(2 tau) int_0^1 dist^2(q, boundary) (chi_inside(q) + mu0(s) chi_outside(q)) ds
+
+Objects are signed distances phi (negative inside): :class:`Circle`, :class:`Rectangle`
+(axis-aligned; a square is a rectangle with equal half sides) and :class:`Polygon` (any simple
+polygon, convex or concave). The grasp weight mu0 (:class:`GraspWeight`) is a sum of interval
+indicators (trapezoid rule on the joints) and unit point masses (no ds weight, CONVENTIONS
+section 3; an off-grid point snaps to the nearest joint with a warning). The obstacle term
+chi_inside uses the trapezoid weights on every joint.
+
+Non-smoothness: dist^2 chi_inside + mu0 dist^2 chi_outside = phi^2 (W_in [phi<0] + W_out [phi>=0])
+is C^1 in q (both one-sided derivatives vanish on the boundary), piecewise C^2; it is used
+exactly, without smoothing. The kinks of phi (medial axis inside a polygon, outside a concave
+one) are minimum-of-smooth kinks, which a local minimizer avoids generically. Penetration is
+only penalized: a node can sit inside the object by O(tau * force / W_in); solutions report
+``min_signed_distance`` (< 0 means penetration depth).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Sequence, Union
+
+import numpy as np
+
+from .equilibrium import equilibrium_turning_angles, signed_curvature
+from .errors import InputError
+from .params import ArmParams
+from .statics import (_to_wp, _warp, as_params_list, check_positive, model_arrays, start_controls)
+
+
+# ----------------------------------------------------------------------------------------------
+# objects
+
+
+def _point(value, field):
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(field, value, "expected two numbers") from None
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise InputError(field, value, "expected two finite numbers")
+    return arr
+
+
+@dataclasses.dataclass(frozen=True)
+class Circle:
+    """Disc of ``radius`` around ``center`` (arm length 1)."""
+
+    center: tuple
+    radius: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", tuple(_point(self.center, "object.center")))
+        object.__setattr__(self, "radius", check_positive(self.radius, "object.radius"))
+
+    def signed_distance(self, points) -> np.ndarray:
+        pts = np.asarray(points, dtype=np.float64)
+        return np.linalg.norm(pts - np.asarray(self.center), axis=-1) - self.radius
+
+    def vertices(self) -> np.ndarray:
+        return np.zeros((0, 2))
+
+    def outline(self, samples: int = 256) -> np.ndarray:
+        a = np.linspace(0, 2 * np.pi, samples)
+        return np.asarray(self.center) + self.radius * np.column_stack([np.cos(a), np.sin(a)])
+
+
+@dataclasses.dataclass(frozen=True)
+class Polygon:
+    """Simple polygon (convex or concave); vertices stored counter-clockwise, no repeat."""
+
+    points: tuple
+
+    def __post_init__(self):
+        try:
+            v = np.asarray(self.points, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError("object.vertices", self.points, "expected a list of [x, y]") from None
+        if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 3 or not np.all(np.isfinite(v)):
+            raise InputError("object.vertices", self.points, "expected >= 3 finite [x, y] vertices")
+        if np.allclose(v[0], v[-1]):
+            v = v[:-1]
+        area = 0.5 * np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1])
+        if abs(area) < 1e-12:
+            raise InputError("object.vertices", self.points, "polygon has zero area")
+        if area < 0:
+            v = v[::-1]
+        if _self_intersects(v):
+            raise InputError("object.vertices", self.points, "polygon is not simple (edges cross)")
+        object.__setattr__(self, "points", tuple(map(tuple, v)))
+
+    def vertices(self) -> np.ndarray:
+        return np.asarray(self.points, dtype=np.float64)
+
+    def signed_distance(self, points) -> np.ndarray:
+        """NumPy reference of the kernel's polygon SDF (even-odd inside test)."""
+        pts = np.asarray(points, dtype=np.float64)
+        flat = pts.reshape(-1, 2)
+        v = self.vertices()
+        a, b = v, np.roll(v, -1, axis=0)
+        e = b - a
+        rel = flat[:, None, :] - a[None]
+        s = np.clip(np.sum(rel * e, -1) / np.sum(e * e, -1), 0, 1)
+        d = np.linalg.norm(rel - s[..., None] * e, axis=-1).min(axis=1)
+        ay, by = a[:, 1][None], b[:, 1][None]
+        y = flat[:, 1:2]
+        crosses = (ay > y) != (by > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xc = a[:, 0][None] + (y - ay) * e[:, 0][None] / e[:, 1][None]
+        inside = np.sum(crosses & (flat[:, 0:1] < xc), axis=1) % 2 == 1
+        return np.where(inside, -d, d).reshape(pts.shape[:-1])
+
+    def outline(self, samples: int = 0) -> np.ndarray:
+        v = self.vertices()
+        return np.vstack([v, v[:1]])
+
+
+def Rectangle(center, half_width, half_height=None) -> Polygon:  # noqa: N802 (a constructor)
+    """Axis-aligned rectangle as a Polygon; ``half_height`` defaults to ``half_width`` (square)."""
+    c = _point(center, "object.center")
+    hw = check_positive(half_width, "object.half_width")
+    hh = hw if half_height is None else check_positive(half_height, "object.half_height")
+    return Polygon(((c[0] - hw, c[1] - hh), (c[0] + hw, c[1] - hh), (c[0] + hw, c[1] + hh), (c[0] - hw, c[1] + hh)))
+
+
+def _self_intersects(v: np.ndarray) -> bool:
+    n = len(v)
+
+    def orient(p, q, r):
+        return np.sign((q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]))
+
+    for i in range(n):
+        a, b = v[i], v[(i + 1) % n]
+        for j in range(i + 1, n):
+            if j == i or (j + 1) % n == i or j == (i + 1) % n:
+                continue
+            c, d = v[j], v[(j + 1) % n]
+            if orient(a, b, c) * orient(a, b, d) < 0 and orient(c, d, a) * orient(c, d, b) < 0:
+                return True
+    return False
+
+
+GraspObject = Union[Circle, Polygon]
+
+
+def object_from_spec(spec, field: str = "object") -> GraspObject:
+    """Object from a preset/CLI dict: {"type": circle|square|rectangle|polygon, ...}."""
+    if isinstance(spec, (Circle, Polygon)):
+        return spec
+    if not isinstance(spec, dict) or "type" not in spec:
+        raise InputError(field, spec, "expected {'type': 'circle'|'square'|'rectangle'|'polygon', ...}")
+    kind = spec["type"]
+    try:
+        if kind == "circle":
+            return Circle(spec["center"], spec["radius"])
+        if kind == "square":
+            return Rectangle(spec["center"], spec["half_side"])
+        if kind == "rectangle":
+            return Rectangle(spec["center"], spec["half_width"], spec["half_height"])
+        if kind == "polygon":
+            return Polygon(spec["vertices"])
+    except KeyError as exc:
+        raise InputError(f"{field}.{exc.args[0]}", None, f"missing for a {kind}") from None
+    raise InputError(f"{field}.type", kind, "expected circle, square, rectangle or polygon")
+
+
+# ----------------------------------------------------------------------------------------------
+# grasp weights
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspWeight:
+    """mu0 = sum of indicators of closed intervals [a, b] plus unit point masses at s."""
+
+    intervals: tuple = ()
+    points: tuple = ()
+
+    def __post_init__(self):
+        iv = []
+        for item in self.intervals:
+            try:
+                a, b = (float(x) for x in item)
+            except (TypeError, ValueError):
+                raise InputError("grasp_weight.intervals", self.intervals, "expected [a, b] pairs") from None
+            if not (0 <= a <= b <= 1):
+                raise InputError("grasp_weight.intervals", self.intervals, "need 0 <= a <= b <= 1")
+            iv.append((a, b))
+        pts = []
+        for s in self.points:
+            try:
+                s = float(s)
+            except (TypeError, ValueError):
+                raise InputError("grasp_weight.points", self.points, "expected numbers in [0, 1]") from None
+            if not 0 <= s <= 1:
+                raise InputError("grasp_weight.points", self.points, "points must lie in [0, 1]")
+            pts.append(s)
+        object.__setattr__(self, "intervals", tuple(iv))
+        object.__setattr__(self, "points", tuple(pts))
+
+    @classmethod
+    def from_spec(cls, spec) -> "GraspWeight":
+        if isinstance(spec, GraspWeight):
+            return spec
+        if spec is None:
+            return cls()
+        if not isinstance(spec, dict):
+            raise InputError("grasp_weight", spec, "expected {'intervals': [[a, b]], 'points': [s]}")
+        return cls(tuple(spec.get("intervals", ())), tuple(spec.get("points", ())))
+
+    def node_weights(self, params: ArmParams) -> np.ndarray:
+        """Quadrature weights of int mu0 f ds on the joints, (N+1,)."""
+        s, n = params.s, params.nodes
+        w = np.zeros(n + 1)
+        for a, b in self.intervals:
+            # trapezoid rule over the joints in [a, b]: half a cell at the end joints
+            idx = np.flatnonzero((s >= a - 1e-9) & (s <= b + 1e-9))
+            if idx.size == 1:
+                w[idx] += b - a
+            elif idx.size > 1:
+                wi = np.full(idx.size, params.link_length)
+                wi[0] *= 0.5
+                wi[-1] *= 0.5
+                w[idx] += wi
+        for p in self.points:
+            k = int(round(p * n))
+            if abs(k / n - p) > 1e-9:
+                warnings.warn(f"grasp_weight.points: {p} is not a joint at N = {n}; snapped to s = {k / n:.6g}",
+                              stacklevel=3)
+            w[k] += 1.0
+        return w
+
+
+# ----------------------------------------------------------------------------------------------
+# solution
+
+
+@dataclasses.dataclass
+class GraspSolution:
+    """Best local minimizer per instance (shapes as :class:`warp_softarm.statics.ReachSolution`).
+
+    Attributes (besides u, theta, q, kappa, tip, costs, kkt_residual, converged, iterations,
+    best_start, n_starts, nodes, start_costs, start_converged, s, omega_bar, controlled):
+        distance_cost: the penalty term 1/(2 tau) int dist^2 (...) ds, (B,).
+        reach_error: |phi(tip)|, the tip's distance to the object boundary, (B,).
+        min_signed_distance: min_k phi(q_k) (< 0: the deepest penetration), (B,).
+        signed_distance: phi(q_k), (B, N+1).
+        grasp_weight: W_out, the mu0 node weights, (B, N+1).
+    """
+
+    u: np.ndarray
+    theta: np.ndarray
+    q: np.ndarray
+    kappa: np.ndarray
+    tip: np.ndarray
+    cost: np.ndarray
+    control_cost: np.ndarray
+    distance_cost: np.ndarray
+    reach_error: np.ndarray
+    min_signed_distance: np.ndarray
+    signed_distance: np.ndarray
+    kkt_residual: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    best_start: np.ndarray
+    n_starts: int
+    nodes: int
+    start_costs: np.ndarray
+    start_converged: np.ndarray
+    s: np.ndarray
+    omega_bar: np.ndarray
+    controlled: np.ndarray
+    grasp_weight: np.ndarray
+
+    def __len__(self) -> int:
+        return self.cost.shape[0]
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def summary(self, i: int = 0) -> dict:
+        return {
+            "cost": float(self.cost[i]),
+            "control_cost": float(self.control_cost[i]),
+            "distance_cost": float(self.distance_cost[i]),
+            "tip": [float(x) for x in self.tip[i]],
+            "reach_error": float(self.reach_error[i]),
+            "max_abs_kappa": float(np.max(np.abs(self.kappa[i]))),
+            "min_signed_distance": float(self.min_signed_distance[i]),
+            "converged": bool(self.converged[i]),
+            "kkt_residual": float(self.kkt_residual[i]),
+            "iterations": int(self.iterations[i]),
+            "n_starts": int(self.n_starts),
+            "nodes": int(self.nodes),
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# solver
+
+
+def _listify(value, kind, batch, field):
+    if isinstance(value, kind):
+        return [value]
+    items = list(value)
+    if len(items) not in (1, batch):
+        raise InputError(field, len(items), f"expected 1 or B = {batch} items")
+    return items
+
+
+def _object_arrays(objects: Sequence[GraspObject]):
+    kinds = np.array([0 if isinstance(o, Circle) else 1 for o in objects], dtype=np.int32)
+    circ = np.array([[*o.center, o.radius] if isinstance(o, Circle) else [0.0, 0.0, 0.0] for o in objects])
+    nv = np.array([len(o.vertices()) for o in objects], dtype=np.int32)
+    verts = np.zeros((len(objects), max(1, int(nv.max())), 2))
+    for i, o in enumerate(objects):
+        v = o.vertices()
+        verts[i, : len(v)] = v
+    return kinds, circ, verts, nv
+
+
+def _problem(params, objects, weights):
+    objs = objects if not isinstance(objects, (Circle, Polygon, dict)) else [objects]
+    objs = [object_from_spec(o) for o in objs]
+    wts = weights if not isinstance(weights, (GraspWeight, dict)) and weights is not None else [weights]
+    wts = [GraspWeight.from_spec(w) for w in wts]
+    nparams = 1 if isinstance(params, ArmParams) else len(list(params))
+    b = max(len(objs), len(wts), nparams)
+    plist = as_params_list(params, b)
+    objs = _listify(objs, (Circle, Polygon), b, "objects")
+    wts = _listify(wts, GraspWeight, b, "grasp_weight")
+    return b, plist, objs, wts
+
+
+def _weight_arrays(plist, wts, b):
+    rows = max(len(plist), len(wts))
+    w_in = np.stack([plist[i % len(plist)].quadrature_weights for i in range(rows)])
+    w_out = np.stack([wts[i % len(wts)].node_weights(plist[i % len(plist)]) for i in range(rows)])
+    return w_in, w_out
+
+
+def grasp_cost_and_gradient(params, objects, weights, u, tau: float = 1e-4, *, device: str = "cpu"):
+    """G(u), dG/du and min_k phi(q_k) for a batch; returns ((B,), (B, N+1), (B,))."""
+    u = np.atleast_2d(np.asarray(u, dtype=np.float64))
+    b, plist, objs, wts = _problem(params, objects, weights)
+    b = max(b, u.shape[0])
+    n = plist[0].nodes
+    u = np.broadcast_to(u, (b, n + 1))
+    tau = check_positive(tau, "tau")
+    plist_b = [plist[i % len(plist)] for i in range(b)]
+    objs_b = [objs[i % len(objs)] for i in range(b)]
+    wts_b = [wts[i % len(wts)] for i in range(b)]
+    wp = _warp(device)
+    from .kernels import statics_grasp as K
+
+    m = model_arrays(plist_b)
+    kinds, circ, verts, nv = _object_arrays(objs_b)
+    w_in, w_out = _weight_arrays(plist_b, wts_b, b)
+    work = np.zeros((b, K.N_FIELDS, n + 1))
+    work[:, int(K.U), :] = u
+    cost = wp.zeros(b, dtype=wp.float64, device=device)
+    grad = wp.zeros((b, n + 1), dtype=wp.float64, device=device)
+    dmin = wp.zeros(b, dtype=wp.float64, device=device)
+    wp.launch(K.grasp_cost_gradient_kernel, dim=b, device=device,
+              inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device), _to_wp(wp, m["weight"], device),
+                      wp.float64(1.0 / n), _to_wp(wp, kinds, device, wp.int32), _to_wp(wp, circ, device),
+                      _to_wp(wp, verts, device), _to_wp(wp, nv, device, wp.int32), _to_wp(wp, w_in, device),
+                      _to_wp(wp, w_out, device), _to_wp(wp, np.full(b, tau), device), _to_wp(wp, work, device)],
+              outputs=[cost, grad, dmin])
+    return cost.numpy(), grad.numpy(), dmin.numpy()
+
+
+def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 8, seed: int = 0,
+                tol: float = 1e-6, max_iterations: int = 300, device: str = "cpu") -> GraspSolution:
+    """Static optimal grasping for B instances, n_starts starts each, in one kernel launch.
+
+    Args:
+        params: one ArmParams or B of them (same N).
+        objects: one object (Circle, Polygon/Rectangle, or a spec dict) or B of them.
+        weights: one GraspWeight (or spec dict) or B of them.
+        tau: penalty (> 0).
+        n_starts, seed, tol, max_iterations, device: as :func:`warp_softarm.statics.solve_reach`.
+    """
+    b, plist, objs, wts = _problem(params, objects, weights)
+    tau = check_positive(tau, "tau")
+    tol = check_positive(tol, "tol")
+    n = plist[0].nodes
+    starts = start_controls(n, n_starts, seed)
+    threads = b * n_starts
+    wp = _warp(device)
+    from .kernels import statics_grasp as K
+
+    m = model_arrays(plist)
+    kinds, circ, verts, nv = _object_arrays(objs)
+    w_in, w_out = _weight_arrays(plist, wts, b)
+    u_io = _to_wp(wp, np.tile(starts, (b, 1)), device)
+    work = wp.zeros((threads, K.N_FIELDS, n + 1), dtype=wp.float64, device=device)
+    free_index = wp.zeros((threads, n + 1), dtype=wp.int32, device=device)
+    hess = wp.zeros((threads, n, n), dtype=wp.float64, device=device)
+    chol = wp.zeros((threads, n, n), dtype=wp.float64, device=device)
+    q_out = wp.zeros((threads, n + 1, 2), dtype=wp.float64, device=device)
+    cost = wp.zeros(threads, dtype=wp.float64, device=device)
+    control = wp.zeros(threads, dtype=wp.float64, device=device)
+    kkt = wp.zeros(threads, dtype=wp.float64, device=device)
+    iters = wp.zeros(threads, dtype=wp.int32, device=device)
+    status = wp.zeros(threads, dtype=wp.int32, device=device)
+    wp.launch(K.solve_grasp_kernel, dim=threads, device=device,
+              inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device), _to_wp(wp, m["weight"], device),
+                      _to_wp(wp, m["lower"], device), _to_wp(wp, m["upper"], device), wp.float64(1.0 / n),
+                      _to_wp(wp, kinds, device, wp.int32), _to_wp(wp, circ, device), _to_wp(wp, verts, device),
+                      _to_wp(wp, nv, device, wp.int32), _to_wp(wp, w_in, device), _to_wp(wp, w_out, device),
+                      _to_wp(wp, np.full(b, tau), device), int(n_starts), wp.float64(tol), int(max_iterations),
+                      work, free_index, hess, chol],
+              outputs=[u_io, q_out, cost, control, kkt, iters, status])
+    wp.synchronize_device(device)
+    u_all, q_all = u_io.numpy(), q_out.numpy()
+    cost_all, kkt_all = cost.numpy(), kkt.numpy()
+    shape = (b, n_starts)
+    cost_bs = cost_all.reshape(shape)
+    conv_bs = (kkt_all.reshape(shape) <= tol) & np.isfinite(cost_bs)
+    best = np.argmin(np.where(np.isfinite(cost_bs), cost_bs, np.inf), axis=1)
+    rows = np.arange(b) * n_starts + best
+    u, q = u_all[rows], q_all[rows]
+    theta = np.empty_like(u)
+    omega_bar = np.empty_like(u)
+    controlled = np.empty(u.shape, dtype=bool)
+    sd = np.empty(u.shape)
+    for i in range(b):
+        p = plist[i % len(plist)]
+        theta[i] = equilibrium_turning_angles(p, u[i])
+        omega_bar[i] = p.omega_bar
+        controlled[i] = p.controlled
+        sd[i] = objs[i % len(objs)].signed_distance(q[i])
+    control_cost = control.numpy()[rows]
+    return GraspSolution(
+        u=u, theta=theta, q=q, kappa=signed_curvature(theta, 1.0 / n), tip=q[:, -1, :].copy(),
+        cost=cost_all[rows], control_cost=control_cost, distance_cost=cost_all[rows] - control_cost,
+        reach_error=np.abs(sd[:, -1]), min_signed_distance=sd.min(axis=1), signed_distance=sd,
+        kkt_residual=kkt_all[rows], converged=conv_bs[np.arange(b), best], iterations=iters.numpy()[rows].astype(int),
+        best_start=best.astype(int), n_starts=int(n_starts), nodes=n, start_costs=cost_bs, start_converged=conv_bs,
+        s=plist[0].s.copy(), omega_bar=omega_bar, controlled=controlled,
+        grasp_weight=np.stack([w_out[i % len(w_out)] for i in range(b)]),
+    )

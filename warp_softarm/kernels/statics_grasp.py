@@ -1,0 +1,508 @@
+"""Static optimal grasping: one Warp thread solves one (instance, start) problem.
+
+Problem (paper eq. contactfunctional, CONVENTIONS section 3) over the controls of the
+controlled joints:
+
+    G(u) = 1/2 sum_k w_k u_k^2 + 1/(2 tau) sum_k phi(q_k)^2 (W_in_k [phi < 0] + W_out_k [phi >= 0])
+
+phi the signed distance to the object (negative inside), W_in the trapezoid weights (the
+obstacle term chi_inside), W_out the grasp weight mu0 (interval indicators times trapezoid
+weights plus unit point masses). phi^2 is C^1 across the boundary (both one-sided derivatives
+vanish there); only the second derivative jumps, so Newton's method sees a piecewise-C^2 cost
+and the treatment is exact, without smoothing. The kinks of phi itself (medial axis) are
+"min of smooth functions" kinks, which local minimizers generically avoid.
+
+Derivatives, with f_k = dG/dq_k and per-node Hessian H_k (O(N) gradient, O(N^2) Hessian):
+    dG/dtheta_i = sum_{k>i} (q_k - q_i) x f_k                               (suffix sums)
+    d2G/dtheta_i dtheta_j = sum_{k>j} [perp(q_k-q_i)^T H_k perp(q_k-q_j) - f_k.(q_k-q_j)], i <= j.
+The projected Newton iteration is the one of :mod:`statics_reach` with a dense Cholesky of the
+free-set Hessian, Levenberg-shifted until it is positive definite.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .statics_reach import (ACTIVE_EPS, ACTIVE_ROUNDS, ARMIJO, DIR, GRAD, MAX_BACKTRACKS, QTX, QTY, QX, QY,
+                            ROUNDOFF, STAGE_TOL, STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_STALLED,
+                            STEP_CAP, TAU_FACTOR, TAU_START, TP, TPP, U, UT, reach_kkt, reach_shape)
+
+wp.set_module_options({"enable_backward": False})
+
+F64 = wp.float64
+
+# Extra per-thread fields (after those of statics_reach, 0..9).
+GT = wp.constant(10)  # dG/dtheta
+FX = wp.constant(11)  # node force f_k = dG/dq_k
+FY = wp.constant(12)
+HA = wp.constant(13)  # per-node Hessian H_k = HA n n^T + HB (I - n n^T), normal n
+HB = wp.constant(14)
+NX = wp.constant(15)
+NY = wp.constant(16)
+S0 = wp.constant(17)  # suffix sums over k > j
+S1X = wp.constant(18)
+S1Y = wp.constant(19)
+S2XX = wp.constant(20)
+S2XY = wp.constant(21)
+S2YY = wp.constant(22)
+PS = wp.constant(23)
+FSX = wp.constant(24)
+FSY = wp.constant(25)
+BLK = wp.constant(26)
+SOL = wp.constant(27)
+N_FIELDS = 28
+
+OBJECT_CIRCLE = 0
+OBJECT_POLYGON = 1
+
+
+@wp.func
+def signed_distance(kind: int, cx: wp.float64, cy: wp.float64, radius: wp.float64,
+                    verts: wp.array3d(dtype=wp.float64), o: int, nv: int,
+                    x: wp.float64, y: wp.float64) -> wp.vec4d:
+    """(phi, n_x, n_y, h): signed distance (< 0 inside), its gradient n, and h with
+    phi * Hess(phi) = h (I - n n^T) (circle: h = phi/|q-c|; polygon edge: 0; vertex: 1)."""
+    if kind == OBJECT_CIRCLE:
+        dx = x - cx
+        dy = y - cy
+        d = wp.sqrt(dx * dx + dy * dy)
+        if d < F64(1.0e-300):
+            return wp.vec4d(-radius, F64(1.0), F64(0.0), F64(0.0))
+        phi = d - radius
+        return wp.vec4d(phi, dx / d, dy / d, phi / d)
+    # polygon (counter-clockwise vertices): nearest feature + even-odd inside test
+    best = F64(1.0e300)
+    px = F64(0.0)
+    py = F64(0.0)
+    vertex = int(0)
+    enx = F64(0.0)
+    eny = F64(0.0)
+    inside = int(0)
+    for e in range(nv):
+        ax = verts[o, e, 0]
+        ay = verts[o, e, 1]
+        e2 = (e + 1) % nv
+        bx = verts[o, e2, 0]
+        by = verts[o, e2, 1]
+        ex = bx - ax
+        ey = by - ay
+        len2 = ex * ex + ey * ey
+        s = ((x - ax) * ex + (y - ay) * ey) / len2
+        is_vertex = int(0)
+        if s <= F64(0.0):
+            s = F64(0.0)
+            is_vertex = 1
+        if s >= F64(1.0):
+            s = F64(1.0)
+            is_vertex = 1
+        cxp = ax + s * ex
+        cyp = ay + s * ey
+        d2 = (x - cxp) * (x - cxp) + (y - cyp) * (y - cyp)
+        if d2 < best:
+            best = d2
+            px = cxp
+            py = cyp
+            vertex = is_vertex
+            ln = wp.sqrt(len2)
+            enx = ey / ln
+            eny = -ex / ln
+        if (ay > y) != (by > y):
+            xc = ax + (y - ay) * ex / ey
+            if x < xc:
+                inside = 1 - inside
+    d = wp.sqrt(best)
+    sign = F64(1.0)
+    if inside == 1:
+        sign = F64(-1.0)
+    if d < F64(1.0e-300):
+        return wp.vec4d(F64(0.0), enx, eny, F64(0.0))
+    h = F64(0.0)
+    if vertex == 1:
+        h = F64(1.0)
+    return wp.vec4d(sign * d, sign * (x - px) / d, sign * (y - py) / d, h)
+
+
+@wp.func
+def grasp_penalty(kind: int, cx: wp.float64, cy: wp.float64, radius: wp.float64,
+                  verts: wp.array3d(dtype=wp.float64), o: int, nv: int,
+                  w_in: wp.array2d(dtype=wp.float64), w_out: wp.array2d(dtype=wp.float64), pw: int, n: int,
+                  inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64), t: int, fqx: int, fqy: int,
+                  derivatives: int) -> wp.float64:
+    """1/(2 tau) sum_k W_k phi_k^2 (paper eq. contactfunctional); with derivatives=1 also f_k, H_k."""
+    total = F64(0.0)
+    for k in range(n + 1):
+        x = work[t, fqx, k]
+        y = work[t, fqy, k]
+        sd = signed_distance(kind, cx, cy, radius, verts, o, nv, x, y)
+        phi = sd[0]
+        wk = w_out[pw, k]
+        if phi < F64(0.0):
+            wk = w_in[pw, k]
+        total = total + F64(0.5) * inv_tau * wk * phi * phi
+        if derivatives == 1:
+            a = inv_tau * wk
+            work[t, FX, k] = a * phi * sd[1]
+            work[t, FY, k] = a * phi * sd[2]
+            work[t, HA, k] = a
+            work[t, HB, k] = a * sd[3]
+            work[t, NX, k] = sd[1]
+            work[t, NY, k] = sd[2]
+    return total
+
+
+@wp.func
+def grasp_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
+                   weight: wp.array2d(dtype=wp.float64), p: int, n: int,
+                   work: wp.array3d(dtype=wp.float64), t: int):
+    """Suffix sums, dG/dtheta_i = Q_i - q_i x F_i and dG/du = w u + theta' dG/dtheta (f_k, H_k set)."""
+    s0 = F64(0.0)
+    s1x = F64(0.0)
+    s1y = F64(0.0)
+    s2xx = F64(0.0)
+    s2xy = F64(0.0)
+    s2yy = F64(0.0)
+    ps = F64(0.0)
+    fsx = F64(0.0)
+    fsy = F64(0.0)
+    qs = F64(0.0)
+    for jj in range(n + 1):
+        j = n - jj
+        qx = work[t, QX, j]
+        qy = work[t, QY, j]
+        work[t, S0, j] = s0
+        work[t, S1X, j] = s1x
+        work[t, S1Y, j] = s1y
+        work[t, S2XX, j] = s2xx
+        work[t, S2XY, j] = s2xy
+        work[t, S2YY, j] = s2yy
+        work[t, PS, j] = ps
+        work[t, FSX, j] = fsx
+        work[t, FSY, j] = fsy
+        work[t, GT, j] = qs - (qx * fsy - qy * fsx)
+        # node j joins the suffix: Ht = P^T H P = HB n n^T + HA (I - n n^T)
+        fx = work[t, FX, j]
+        fy = work[t, FY, j]
+        nx = work[t, NX, j]
+        ny = work[t, NY, j]
+        ha = work[t, HA, j]
+        hb = work[t, HB, j]
+        hxx = hb * nx * nx + ha * (F64(1.0) - nx * nx)
+        hxy = (hb - ha) * nx * ny
+        hyy = hb * ny * ny + ha * (F64(1.0) - ny * ny)
+        hqx = hxx * qx + hxy * qy
+        hqy = hxy * qx + hyy * qy
+        s0 = s0 + qx * hqx + qy * hqy
+        s1x = s1x + hqx
+        s1y = s1y + hqy
+        s2xx = s2xx + hxx
+        s2xy = s2xy + hxy
+        s2yy = s2yy + hyy
+        ps = ps + fx * qx + fy * qy
+        fsx = fsx + fx
+        fsy = fsy + fy
+        qs = qs + (qx * fy - qy * fx)
+    for k in range(n + 1):
+        work[t, GRAD, k] = F64(0.0)
+        work[t, TP, k] = F64(0.0)
+        work[t, TPP, k] = F64(0.0)
+        if k < n:
+            w = weight[p, k]
+            if w > F64(0.0):
+                g = gain[p, k]
+                a = alpha[p, k]
+                uk = work[t, U, k]
+                sa = wp.sin(a * uk)
+                ca = wp.cos(a * uk)
+                s = g * sa
+                c = wp.sqrt(F64(1.0) - s * s)
+                sp = g * a * ca
+                spp = -g * a * a * sa
+                tp = sp / c
+                work[t, TP, k] = tp
+                work[t, TPP, k] = spp / c + s * sp * sp / (c * c * c)
+                work[t, GRAD, k] = w * uk + tp * work[t, GT, k]
+
+
+@wp.func
+def grasp_theta_hessian(work: wp.array3d(dtype=wp.float64), t: int, i: int, j: int) -> wp.float64:
+    """d2G/dtheta_i dtheta_j for i <= j from the suffix sums at j."""
+    qix = work[t, QX, i]
+    qiy = work[t, QY, i]
+    qjx = work[t, QX, j]
+    qjy = work[t, QY, j]
+    val = work[t, S0, j] - ((qix + qjx) * work[t, S1X, j] + (qiy + qjy) * work[t, S1Y, j])
+    val = val + qix * (work[t, S2XX, j] * qjx + work[t, S2XY, j] * qjy)
+    val = val + qiy * (work[t, S2XY, j] * qjx + work[t, S2YY, j] * qjy)
+    val = val - work[t, PS, j] + work[t, FSX, j] * qjx + work[t, FSY, j] * qjy
+    return val
+
+
+@wp.func
+def grasp_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, work: wp.array3d(dtype=wp.float64),
+                           free_index: wp.array2d(dtype=wp.int32), hess: wp.array3d(dtype=wp.float64),
+                           chol: wp.array3d(dtype=wp.float64), t: int, n_free: int) -> int:
+    """Dense Newton step on the free set into work[t, DIR]; Levenberg shift until Cholesky succeeds."""
+    if n_free == 0:
+        return 1
+    scale = F64(0.0)
+    for m in range(n_free):
+        i = free_index[t, m]
+        tpi = work[t, TP, i]
+        for mm in range(m, n_free):
+            j = free_index[t, mm]
+            h = tpi * work[t, TP, j] * grasp_theta_hessian(work, t, i, j)
+            if mm == m:
+                h = h + weight[p, i] + work[t, TPP, i] * work[t, GT, i]
+                scale = scale + wp.abs(h)
+            hess[t, m, mm] = h
+            hess[t, mm, m] = h
+    scale = scale / F64(n_free)
+    shift = F64(0.0)
+    for attempt in range(40):
+        ok = int(1)
+        for j in range(n_free):
+            acc = hess[t, j, j] + shift
+            for k in range(j):
+                acc = acc - chol[t, j, k] * chol[t, j, k]
+            if not (acc > F64(1.0e-14) * scale):
+                ok = 0
+                break
+            ljj = wp.sqrt(acc)
+            chol[t, j, j] = ljj
+            for i in range(j + 1, n_free):
+                acc2 = hess[t, i, j]
+                for k in range(j):
+                    acc2 = acc2 - chol[t, i, k] * chol[t, j, k]
+                chol[t, i, j] = acc2 / ljj
+        if ok == 1:
+            # forward / back substitution of L L^T d = -g
+            for m in range(n_free):
+                acc = -work[t, GRAD, free_index[t, m]]
+                for k in range(m):
+                    acc = acc - chol[t, m, k] * work[t, SOL, k]
+                work[t, SOL, m] = acc / chol[t, m, m]
+            for mm in range(n_free):
+                m = n_free - 1 - mm
+                acc = work[t, SOL, m]
+                for k in range(m + 1, n_free):
+                    acc = acc - chol[t, k, m] * work[t, SOL, k]
+                work[t, SOL, m] = acc / chol[t, m, m]
+            for m in range(n_free):
+                work[t, DIR, free_index[t, m]] = work[t, SOL, m]
+            return 1
+        if shift == F64(0.0):
+            shift = F64(1.0e-6) * scale
+        else:
+            shift = shift * F64(4.0)
+    return 0
+
+
+@wp.kernel
+def solve_grasp_kernel(
+    # model (leading dim 1 = shared, or B)
+    gain: wp.array2d(dtype=wp.float64),
+    alpha: wp.array2d(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float64),
+    lower: wp.array(dtype=wp.float64),
+    upper: wp.array(dtype=wp.float64),
+    link_length: wp.float64,
+    # object and grasp weights (leading dim 1 or B)
+    obj_kind: wp.array(dtype=wp.int32),
+    obj_circle: wp.array2d(dtype=wp.float64),
+    obj_verts: wp.array3d(dtype=wp.float64),
+    obj_nverts: wp.array(dtype=wp.int32),
+    w_in: wp.array2d(dtype=wp.float64),
+    w_out: wp.array2d(dtype=wp.float64),
+    tau: wp.array(dtype=wp.float64),
+    # solver settings
+    n_starts: int,
+    tol: wp.float64,
+    max_iterations: int,
+    # scratch
+    work: wp.array3d(dtype=wp.float64),
+    free_index: wp.array2d(dtype=wp.int32),
+    hess: wp.array3d(dtype=wp.float64),
+    chol: wp.array3d(dtype=wp.float64),
+    # in: starts; out: local minimizers
+    u_io: wp.array2d(dtype=wp.float64),
+    q_out: wp.array3d(dtype=wp.float64),
+    cost_out: wp.array(dtype=wp.float64),
+    control_cost_out: wp.array(dtype=wp.float64),
+    kkt_out: wp.array(dtype=wp.float64),
+    iterations_out: wp.array(dtype=wp.int32),
+    status_out: wp.array(dtype=wp.int32),
+):
+    """Projected Newton for the grasp cost G (paper eq. contactfunctional) per (instance, start)."""
+    t = wp.tid()
+    b = t / n_starts
+    p = b % gain.shape[0]
+    n = gain.shape[1] - 1
+    lo = lower[b % lower.shape[0]]
+    hi = upper[b % upper.shape[0]]
+    o = b % obj_kind.shape[0]
+    kind = obj_kind[o]
+    cx = obj_circle[o, 0]
+    cy = obj_circle[o, 1]
+    radius = obj_circle[o, 2]
+    nv = obj_nverts[o]
+    pw = b % w_in.shape[0]
+    for k in range(n + 1):
+        uk = F64(0.0)
+        if k < n and weight[p, k] > F64(0.0):
+            uk = wp.min(wp.max(u_io[t, k], lo), hi)
+        work[t, U, k] = uk
+        work[t, DIR, k] = F64(0.0)
+    control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
+    cost = F64(0.0)
+    status = int(STATUS_MAX_ITERATIONS)
+    kkt = F64(0.0)
+    it = int(0)
+    tau_final = tau[b]
+    tau_stage = wp.max(tau_final, TAU_START)
+    done = int(0)
+    while done == 0:
+        final = tau_stage <= tau_final
+        stage_tol = tol
+        if not final:
+            stage_tol = wp.max(tol, STAGE_TOL)
+        inv_tau = F64(1.0) / tau_stage
+        cost = control + grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw, n, inv_tau,
+                                       work, t, QX, QY, 1)
+        status = int(STATUS_MAX_ITERATIONS)
+        while it <= max_iterations:
+            grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw, n, inv_tau, work, t, QX, QY, 1)
+            grasp_gradient(gain, alpha, weight, p, n, work, t)
+            kkt = reach_kkt(weight, p, n, lo, hi, work, t)
+            if kkt <= stage_tol:
+                status = int(STATUS_CONVERGED)
+                break
+            if it == max_iterations:
+                break
+            eps_active = wp.min(ACTIVE_EPS, kkt)
+            for k in range(n):
+                work[t, BLK, k] = F64(0.0)
+            n_free = int(0)
+            for rounds in range(ACTIVE_ROUNDS):
+                n_free = int(0)
+                for k in range(n):
+                    work[t, DIR, k] = F64(0.0)
+                    w = weight[p, k]
+                    if w > F64(0.0):
+                        uk = work[t, U, k]
+                        gk = work[t, GRAD, k]
+                        at_bound = (uk <= lo + eps_active and gk > F64(0.0)) or (uk >= hi - eps_active and gk < F64(0.0))
+                        if at_bound or wp.abs(work[t, TP, k]) < F64(1.0e-10):
+                            work[t, DIR, k] = -gk / w
+                        elif work[t, BLK, k] == F64(0.0):
+                            free_index[t, n_free] = k
+                            n_free = n_free + 1
+                ok = grasp_newton_direction(weight, p, work, free_index, hess, chol, t, n_free)
+                if ok == 0:
+                    for m in range(n_free):
+                        i = free_index[t, m]
+                        work[t, DIR, i] = -work[t, GRAD, i] / weight[p, i]
+                added = int(0)
+                for m in range(n_free):
+                    i = free_index[t, m]
+                    ui = work[t, U, i]
+                    di = work[t, DIR, i]
+                    if (ui <= lo and di < F64(0.0)) or (ui >= hi and di > F64(0.0)):
+                        work[t, BLK, i] = F64(1.0)
+                        added = added + 1
+                if added == 0:
+                    break
+            dmax = F64(0.0)
+            for k in range(n):
+                dmax = wp.max(dmax, wp.abs(work[t, DIR, k]))
+            if dmax > STEP_CAP:
+                for k in range(n):
+                    work[t, DIR, k] = work[t, DIR, k] * (STEP_CAP / dmax)
+            step = F64(1.0)
+            accepted = int(0)
+            trial_cost = F64(0.0)
+            trial_control = F64(0.0)
+            for ls in range(MAX_BACKTRACKS):
+                decrease = F64(0.0)
+                for k in range(n + 1):
+                    uk = work[t, U, k]
+                    ut = uk
+                    if k < n and weight[p, k] > F64(0.0):
+                        ut = wp.min(wp.max(uk + step * work[t, DIR, k], lo), hi)
+                        decrease = decrease + work[t, GRAD, k] * (ut - uk)
+                    work[t, UT, k] = ut
+                trial_control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, UT, QTX, QTY)
+                trial_cost = trial_control + grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw,
+                                                           n, inv_tau, work, t, QTX, QTY, 0)
+                slack = F64(0.0)
+                if ls == 0:
+                    slack = ROUNDOFF * (wp.abs(cost) + F64(1.0))
+                if trial_cost <= cost + ARMIJO * decrease + slack and decrease < F64(0.0):
+                    accepted = 1
+                    break
+                step = step * F64(0.5)
+            if accepted == 0:
+                status = int(STATUS_STALLED)
+                break
+            for k in range(n + 1):
+                work[t, U, k] = work[t, UT, k]
+                work[t, QX, k] = work[t, QTX, k]
+                work[t, QY, k] = work[t, QTY, k]
+            cost = trial_cost
+            control = trial_control
+            it = it + 1
+        if final:
+            done = 1
+        else:
+            tau_stage = wp.max(tau_stage * TAU_FACTOR, tau_final)
+    for k in range(n + 1):
+        u_io[t, k] = work[t, U, k]
+        q_out[t, k, 0] = work[t, QX, k]
+        q_out[t, k, 1] = work[t, QY, k]
+    cost_out[t] = cost
+    control_cost_out[t] = control
+    kkt_out[t] = kkt
+    iterations_out[t] = it
+    status_out[t] = status
+
+
+@wp.kernel
+def grasp_cost_gradient_kernel(
+    # model
+    gain: wp.array2d(dtype=wp.float64),
+    alpha: wp.array2d(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float64),
+    link_length: wp.float64,
+    # object and weights
+    obj_kind: wp.array(dtype=wp.int32),
+    obj_circle: wp.array2d(dtype=wp.float64),
+    obj_verts: wp.array3d(dtype=wp.float64),
+    obj_nverts: wp.array(dtype=wp.int32),
+    w_in: wp.array2d(dtype=wp.float64),
+    w_out: wp.array2d(dtype=wp.float64),
+    tau: wp.array(dtype=wp.float64),
+    # scratch (work[:, U] holds the controls)
+    work: wp.array3d(dtype=wp.float64),
+    # out
+    cost_out: wp.array(dtype=wp.float64),
+    grad_out: wp.array2d(dtype=wp.float64),
+    min_distance_out: wp.array(dtype=wp.float64),
+):
+    """G(u), dG/du (paper eq. contactfunctional) and min_k phi(q_k) per instance."""
+    t = wp.tid()
+    p = t % gain.shape[0]
+    n = gain.shape[1] - 1
+    o = t % obj_kind.shape[0]
+    pw = t % w_in.shape[0]
+    inv_tau = F64(1.0) / tau[t]
+    control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
+    pen = grasp_penalty(obj_kind[o], obj_circle[o, 0], obj_circle[o, 1], obj_circle[o, 2], obj_verts, o,
+                        obj_nverts[o], w_in, w_out, pw, n, inv_tau, work, t, QX, QY, 1)
+    cost_out[t] = control + pen
+    grasp_gradient(gain, alpha, weight, p, n, work, t)
+    dmin = F64(1.0e300)
+    for k in range(n + 1):
+        grad_out[t, k] = work[t, GRAD, k]
+        sd = signed_distance(obj_kind[o], obj_circle[o, 0], obj_circle[o, 1], obj_circle[o, 2], obj_verts, o,
+                             obj_nverts[o], work[t, QX, k], work[t, QY, k])
+        dmin = wp.min(dmin, sd[0])
+    min_distance_out[t] = dmin
