@@ -143,6 +143,21 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
             qd[arm, j] = qd[arm, j] + (half_step * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
 
     @wp.func
+    def kick_and_drift(joint: JointRows, pa: int, force: Vec2Rows, fric: Vec2Rows, arm: int, n: int, step: R,
+                       link_length: R, q: Vec2Rows, qd: Vec2Rows, link_out: Vec2Rows):
+        """v_j += h/2 (F_j + F_fric_j)/m_j, then q_j += h v_j, in one pass; keeps the old links r_k."""
+        half = R(0.5) * step
+        q_prev = q[arm, 0]
+        for k in range(1, n + 1):
+            v = qd[arm, k] + (half * joint[pa, k].inv_mass) * (force[arm, k] + fric[arm, k])
+            qd[arm, k] = v
+            qk = q[arm, k]
+            link_out[arm, k] = qk - q_prev
+            q_prev = qk
+            q[arm, k] = qk + step * v
+        link_out[arm, 0] = V(R(0.0), -link_length)
+
+    @wp.func
     def drift(q: Vec2Rows, qd: Vec2Rows, arm: int, n: int, step: R, link_length: R, link_out: Vec2Rows):
         """q_j += h v_j; keeps the links r_k = d_k(q_n) that the position projection moves along."""
         q_prev = q[arm, 0]
@@ -293,8 +308,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         worst = constraint_error_out[arm]
         for i in range(substeps):
             eval_friction_forces(joint, pa, qd, arm, n, link_length, fric)
-            kick(joint, pa, force, fric, arm, n, half, qd)
-            drift(q, qd, arm, n, step, link_length, link)
+            kick_and_drift(joint, pa, force, fric, arm, n, step, link_length, q, qd, link)
             err = project_link_lengths(joint, pa, link, arm, n, step, link_length, tol, max_newton, q, qd, cp, dp)
             if not (err <= R(DIVERGENCE_CONSTRAINT)):
                 status_out[arm] = step_offset + i + 1
@@ -312,7 +326,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(
         physics=P, control_segment=control_segment, control_at=control_at,
         eval_control_targets=eval_control_targets, eval_conservative_forces=eval_conservative_forces,
-        eval_friction_forces=eval_friction_forces, kick=kick, drift=drift,
+        eval_friction_forces=eval_friction_forces, kick=kick, drift=drift, kick_and_drift=kick_and_drift,
         project_link_lengths=project_link_lengths, project_link_velocities=project_link_velocities,
         initialize_forces=initialize_forces, advance_arms=advance_arms,
     )
