@@ -1,0 +1,270 @@
+"""``softarm paper``: everything the paper shows, plus a reachability map, and report.md.
+
+The job composes the other subcommands, each run in-process into its own sub-folder of --out
+(test1..test8, dynamic-test2, reachability-map), so each part leaves the same result.json,
+arrays.npz and figures as when run alone. A part whose result.json is already there (from an
+earlier, interrupted run with the same --out) is reused unless --force is given: rerunning
+resumes. The report compares the measured quantities with the paper's claims (CONVENTIONS
+section 3); it states measurements, it does not check them against expected numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError, SoftArmError
+from ..presets import GRASP_R0, GRASP_S0, PAPER_TARGET
+
+REACH_TESTS = (1, 2, 3, 4)
+GRASP_TESTS = (5, 6, 7, 8)
+
+#: Test 5/7 measures: a joint is in contact when its distance to the boundary is below this.
+CONTACT_TOLERANCE = 5e-3
+#: Test 5 plateau: contact joints whose curvature is within this relative band of 1/r0.
+PLATEAU_BAND = 0.15
+#: Test 7 spikes: local maxima of kappa above this multiple of the median of kappa on [s0, 1].
+SPIKE_FACTOR = 2.0
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--grid", type=int, default=40,
+                   help="reachability map: targets per side of the grid over the reachable disc")
+    p.add_argument("--workers", type=int, default=None, help="worker processes for the map (default: all cores)")
+    p.add_argument("--skip-control", action="store_true", help="skip the dynamic Test 2 comparison")
+    p.add_argument("--skip-map", action="store_true", help="skip the reachability map")
+    p.add_argument("--force", action="store_true", help="recompute parts already finished in --out")
+
+
+def _parts(args) -> list[tuple[str, list[str]]]:
+    parts = [(f"test{k}", ["reach", "--preset", f"paper-test{k}"]) for k in REACH_TESTS]
+    parts += [(f"test{k}", ["grasp", "--preset", f"paper-test{k}"]) for k in GRASP_TESTS]
+    if not args.skip_control:
+        parts.append(("dynamic-test2", ["control", "--preset", "paper-dynamic-test2"]))
+    if not args.skip_map:
+        cmd = ["study", "reachability-map", "--grid", str(args.grid), "--nodes", "50"]
+        if args.workers is not None:
+            cmd += ["--workers", str(args.workers)]
+        parts.append(("reachability-map", cmd))
+    return parts
+
+
+def run(args, timer):
+    from ..cli import main as softarm_main
+
+    if args.grid < 2 or args.grid > 1000:
+        raise InputError("--grid", args.grid, "need 2 <= grid <= 1000")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    parts = _parts(args)
+    status: dict[str, dict] = {}
+    t0 = time.perf_counter()
+    for i, (name, cmd) in enumerate(parts, 1):
+        part_dir = out / name
+        done = (part_dir / "result.json").exists() and not args.force
+        print(f"[{i}/{len(parts)}] {name}: {'reused' if done else ' '.join(cmd)}", file=sys.stderr, flush=True)
+        if done:
+            code = 0
+        else:
+            code = softarm_main(cmd + ["--out", str(part_dir)] + (["--no-figures"] if args.no_figures else []))
+        status[name] = {"command": "softarm " + " ".join(cmd), "exit_code": int(code)}
+        if code == 0:
+            res = json.loads((part_dir / "result.json").read_text())
+            timer.compute_seconds += float(res.get("compute_seconds") or 0.0)
+    measured = measure_claims(out, status)
+    recording = _write_recording(out, status)
+    report = write_report(out, status, measured, recording, wall=time.perf_counter() - t0)
+    failed = [k for k, v in status.items() if v["exit_code"] != 0]
+    result = {
+        "parts": status,
+        "claims": measured,
+        "report": str(report),
+        "recording": recording,
+        "failed_parts": failed,
+    }
+    if failed:
+        result["failure"] = f"parts failed: {', '.join(failed)} (see their messages above)"
+    return result, None
+
+
+def _load(part_dir: Path):
+    res = json.loads((part_dir / "result.json").read_text())
+    arrays = {}
+    if (part_dir / "arrays.npz").exists():
+        with np.load(part_dir / "arrays.npz") as z:
+            arrays = {k: z[k] for k in z.files}
+    return res, arrays
+
+
+def _row(arrays: dict, key: str):
+    a = arrays.get(key)
+    if a is None:
+        return None
+    a = np.asarray(a)
+    return a[0] if a.ndim >= 2 and key != "s" else a
+
+
+def measure_claims(out: Path, status: dict) -> dict:
+    """Measure each of the paper's claims from the parts' result files (CONVENTIONS section 3)."""
+    m: dict[str, dict] = {}
+    for k in REACH_TESTS:
+        name = f"test{k}"
+        if status.get(name, {}).get("exit_code") != 0:
+            continue
+        res, _ = _load(out / name)
+        m[name] = {"claim": "target reachable", "reach_error": res.get("reach_error"),
+                   "cost": res.get("cost"), "max_abs_kappa": res.get("max_abs_kappa"),
+                   "converged": res.get("converged"), "kkt_residual": res.get("kkt_residual")}
+    for k in GRASP_TESTS:
+        name = f"test{k}"
+        if status.get(name, {}).get("exit_code") != 0:
+            continue
+        res, arr = _load(out / name)
+        entry = {"cost": res.get("cost"), "min_signed_distance": res.get("min_signed_distance"),
+                 "max_abs_kappa": res.get("max_abs_kappa"), "converged": res.get("converged")}
+        s, kappa = _row(arr, "s"), _row(arr, "kappa")
+        dist = _row(arr, "signed_distance")
+        if s is not None and kappa is not None:
+            tail = s >= GRASP_S0 - 1e-12
+            if k == 5 and dist is not None:
+                contact = tail & (np.abs(dist) < CONTACT_TOLERANCE)
+                kc = kappa[contact]
+                entry.update(claim="kappa plateau near 1/r0 = 10 on the contact part",
+                             contact_joints=int(contact.sum()),
+                             median_kappa_on_contact=float(np.median(kc)) if kc.size else None,
+                             fraction_within_band=float(np.mean(np.abs(kc * GRASP_R0 - 1) < PLATEAU_BAND))
+                             if kc.size else None)
+            if k == 6:
+                entry.update(claim="max kappa slightly above 10", max_kappa=float(np.max(kappa)))
+            if k == 7:
+                kt = kappa[tail]
+                med = float(np.median(np.abs(kt)))
+                inner = kt[1:-1]
+                peaks = (inner > kt[:-2]) & (inner >= kt[2:]) & (inner > SPIKE_FACTOR * med)
+                entry.update(claim="three curvature spikes at three corners", spikes=int(peaks.sum()),
+                             spike_s=[float(x) for x in s[tail][1:-1][peaks]], median_kappa_tail=med)
+            if k == 8:
+                entry.update(claim="non-trivial balance of contact and curvature energy (qualitative)")
+        m[name] = entry
+    if status.get("dynamic-test2", {}).get("exit_code") == 0:
+        res, arr = _load(out / "dynamic-test2")
+        st = res.get("static", {})
+        entry = {"claim": "u^d: tip near target most of [0,T]; int J_u(u^d) < int J_u(u^s); J_v(T) slightly lower",
+                 "dynamic": {k: res.get(k) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J", "iterations")},
+                 "static": {k: st.get(k) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J")}}
+        for key, label in (("J_q", "dynamic"), ("static_J_q", "static")):
+            if key in arr:
+                jq = np.asarray(arr[key]).reshape(len(arr["t"]), -1)[:, 0]
+                entry[f"{label}_fraction_of_time_tip_within_0.05"] = float(np.mean(np.sqrt(jq) < 0.05))
+        m["dynamic-test2"] = entry
+    if status.get("reachability-map", {}).get("exit_code") == 0:
+        res, _ = _load(out / "reachability-map")
+        m["reachability-map"] = {k: v for k, v in res.items() if isinstance(v, (int, float, str, dict))
+                                 and k not in ("parts",)}
+    return m
+
+
+def _write_recording(out: Path, status: dict):
+    """One Rerun recording of the static solutions and the dynamic comparison (if available)."""
+    try:
+        from .. import recording
+    except ImportError:
+        return None
+    writer = getattr(recording, "record_paper", None)
+    if writer is None:
+        return None
+    try:
+        path = writer(out, status)
+    except SoftArmError:
+        raise
+    except Exception as exc:  # a recording must not cost the report; say why
+        print(f"softarm paper: recording skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return None
+    return str(path) if path else None
+
+
+def _fmt(v, spec=".4g"):
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, float)):
+        return format(v, spec)
+    return str(v)
+
+
+def write_report(out: Path, status: dict, m: dict, recording, *, wall: float) -> Path:
+    """report.md: a table of measured quantities next to the paper's claims, and the figures."""
+    lines = ["# warp_softarm: the paper's tests, reproduced", "",
+             f"Target q* = {PAPER_TARGET}, tau = 1e-4, N = 50 (Test 4: N = 48). Wall time {wall:.1f} s.", "",
+             "| test | paper's claim | measured | agrees |", "|---|---|---|---|"]
+    for k in REACH_TESTS:
+        e = m.get(f"test{k}")
+        if e is None:
+            lines.append(f"| {k} | target reachable | failed (exit {status.get(f'test{k}', {}).get('exit_code')}) | - |")
+            continue
+        ok = e["reach_error"] is not None and e["reach_error"] < 1e-2
+        lines.append(f"| {k} | target reachable | reach error {_fmt(e['reach_error'])}, cost {_fmt(e['cost'])}, "
+                     f"KKT {_fmt(e['kkt_residual'], '.1e')} | {'yes' if ok else 'no'} |")
+    e = m.get("test5")
+    if e:
+        frac = e.get("fraction_within_band")
+        ok = frac is not None and frac >= 0.5
+        lines.append(f"| 5 | kappa plateau near 10 on the contact part | median kappa on contact "
+                     f"{_fmt(e.get('median_kappa_on_contact'))} over {e.get('contact_joints')} joints, "
+                     f"{_fmt(frac, '.0%')} within {PLATEAU_BAND:.0%} of 10 | {'yes' if ok else 'no'} |")
+    e = m.get("test6")
+    if e:
+        mk = e.get("max_kappa")
+        ok = mk is not None and 10 < mk < 13
+        lines.append(f"| 6 | max kappa slightly above 10 | max kappa {_fmt(mk)} | {'yes' if ok else 'no'} |")
+    e = m.get("test7")
+    if e:
+        ok = e.get("spikes") == 3
+        lines.append(f"| 7 | three curvature spikes | {e.get('spikes')} spikes at s = "
+                     f"{', '.join(f'{x:.2f}' for x in e.get('spike_s', []))} | {'yes' if ok else 'no'} |")
+    e = m.get("test8")
+    if e:
+        lines.append(f"| 8 | balance of contact and curvature energy | cost {_fmt(e.get('cost'))}, min signed distance "
+                     f"{_fmt(e.get('min_signed_distance'), '.2e')} | qualitative |")
+    e = m.get("dynamic-test2")
+    if e:
+        d, s = e["dynamic"], e["static"]
+
+        def less(a, b):
+            return a is not None and b is not None and a < b
+
+        lines.append(f"| dyn. 2 | int J_u(u^d) < int J_u(u^s) | {_fmt(d.get('int_Ju'))} vs {_fmt(s.get('int_Ju'))} | "
+                     f"{'yes' if less(d.get('int_Ju'), s.get('int_Ju')) else 'no'} |")
+        lines.append(f"| dyn. 2 | J_v(T) of u^d slightly lower | {_fmt(d.get('Jv_final'), '.3e')} vs "
+                     f"{_fmt(s.get('Jv_final'), '.3e')} | "
+                     f"{'yes' if less(d.get('Jv_final'), s.get('Jv_final')) else 'no'} |")
+        lines.append(f"| dyn. 2 | tip near target most of [0,T] | fraction of time within 0.05: "
+                     f"{_fmt(e.get('dynamic_fraction_of_time_tip_within_0.05'), '.0%')} (static "
+                     f"{_fmt(e.get('static_fraction_of_time_tip_within_0.05'), '.0%')}) | "
+                     f"{'yes' if (e.get('dynamic_fraction_of_time_tip_within_0.05') or 0) > 0.5 else 'no'} |")
+        lines.append(f"| dyn. 2 | J(u^d) < J(u^s) | {_fmt(d.get('total_J'))} vs {_fmt(s.get('total_J'))} | "
+                     f"{'yes' if less(d.get('total_J'), s.get('total_J')) else 'no'} |")
+    lines += ["", "Agreement thresholds (stated, not tuned): reached = reach error < 1e-2; plateau = at least half "
+              f"of the contact joints (distance < {CONTACT_TOLERANCE}) within {PLATEAU_BAND:.0%} of 1/r0; "
+              "slightly above 10 = in (10, 13); spikes = local maxima of kappa on [s0, 1] above "
+              f"{SPIKE_FACTOR}x its median; tip near target = |q(1,t) - q*| < 0.05.", ""]
+    lines += ["## Parts", "", "| part | command | exit |", "|---|---|---|"]
+    for name, st in status.items():
+        lines.append(f"| {name} | `{st['command']}` | {st['exit_code']} |")
+    lines += ["", "## Figures", ""]
+    for fig in sorted(out.glob("*/*.png")):
+        rel = fig.relative_to(out)
+        lines.append(f"![{rel}]({rel})")
+    if recording:
+        lines += ["", f"Rerun recording: `{Path(recording).name}` (open with `softarm view {Path(recording).name}`)."]
+    lines += ["", "Measured values in full: `result.json` (key `claims`)."]
+    path = out / "report.md"
+    from ..results import atomic_write_bytes
+
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+    return path
