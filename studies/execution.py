@@ -137,7 +137,8 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
     """Compute every unfinished shard of ``study`` into ``store``.
 
     Args:
-        workers: worker processes (None: all cores; 1: this process). Ignored with a scheduler.
+        workers: worker processes (None: all cores on the CPU, 1 on CUDA; 1: this process).
+            Ignored with a scheduler.
         scheduler: address of a Dask distributed scheduler (``tcp://host:8786``).
         device: Warp device passed to the solver (``cpu``, ``cuda:0``).
         progress: show a tqdm progress bar (stderr).
@@ -179,7 +180,8 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
             report.executor, report.workers = "dask", 0
             report.workers = _run_dask(tasks, scheduler, done)
         else:
-            n = default_workers() if workers is None else int(workers)
+            # On CUDA one process drives the device (the batch is the parallelism there).
+            n = (default_workers() if device == "cpu" else 1) if workers is None else int(workers)
             n = max(1, min(n, len(tasks)))
             report.workers = n
             if n == 1:

@@ -42,12 +42,25 @@ def _number(row: dict, key: str, *, positive=False, minimum=None, integer=False)
         raise InputError(f"study.{key}", v, f"must be >= {minimum}")
 
 
+_ARM_VALID: set = set()
+
+
 def _validate_arm(row: dict) -> None:
+    key = repr([row.get(k) for k in ARM_INPUTS])
+    if key in _ARM_VALID:  # a study repeats the same arm over many targets: check it once
+        return
+    _check_arm(row)
+    _ARM_VALID.add(key)
+
+
+def _check_arm(row: dict) -> None:
     from warp_softarm.params import MAX_NODES, MIN_NODES, parse_deactivation
     from warp_softarm.presets import REACH_PRESETS
 
-    d = row.get("deactivation", "paper-test1")
-    if isinstance(d, str) and d.startswith("paper-"):
+    d = row.get("deactivation")
+    if d is None:
+        pass
+    elif isinstance(d, str) and d.startswith("paper-"):
         if d not in REACH_PRESETS:
             raise InputError("study.deactivation", d, f"unknown reach preset (known: {', '.join(REACH_PRESETS)})")
     else:
@@ -62,18 +75,23 @@ def _validate_arm(row: dict) -> None:
         raise InputError("study.curvature_bound", cb, "expected true or false")
 
 
-def build_params(row: dict):
-    """ArmParams of one instance's arm inputs (see the module docstring)."""
+def build_params(row: dict, base: dict | None = None):
+    """ArmParams of one instance's arm inputs (see the module docstring).
+
+    ``base`` is the preset dict used when ``deactivation`` is not a preset name (default
+    paper-test1); a grasp study passes its grasp preset.
+    """
     import warnings
 
     from warp_softarm.presets import get_preset, params_from_preset
 
-    d = row.get("deactivation", "paper-test1")
+    d = row.get("deactivation")
     if isinstance(d, str) and d.startswith("paper-"):
         preset = get_preset(d, field="study.deactivation")
     else:
-        preset = get_preset("paper-test1")
-        preset["deactivate"] = d
+        preset = dict(base) if base is not None else get_preset("paper-test1")
+        if d is not None:
+            preset["deactivate"] = d
     if row.get("curvature_bound") is not None:
         preset["curvature_bound"] = bool(row["curvature_bound"])
     with warnings.catch_warnings():  # off-grid control points are snapped; the study records N
@@ -191,7 +209,71 @@ def solve_equilibrium_shard(rows: list[dict], *, seed: int, device: str) -> dict
             "resolved_nodes": np.full(len(rows), params.nodes, dtype=np.int64)}
 
 
+# -- grasp: static optimal grasping (warp_softarm.grasping) ------------------------------------
+GRASP_INPUTS = ARM_INPUTS + ("preset", "object", "grasp_weight", "tau", "n_starts", "tol", "max_iterations")
+GRASP_DEFAULTS = {"preset": "paper-test5", "tau": 1e-4, "n_starts": 8, "tol": 1e-6, "max_iterations": 300}
+
+
+def _grasp_inputs(row: dict) -> tuple[dict, dict]:
+    from warp_softarm.presets import GRASP_PRESETS, get_preset
+
+    merged = {**GRASP_DEFAULTS, **{k: v for k, v in row.items() if v is not None}}
+    if merged["preset"] not in GRASP_PRESETS:
+        raise InputError("study.preset", merged["preset"], f"unknown grasp preset (known: {', '.join(GRASP_PRESETS)})")
+    preset = get_preset(merged["preset"])
+    merged.setdefault("object", preset["object"])
+    merged.setdefault("grasp_weight", preset["grasp_weight"])
+    return merged, preset
+
+
+def _validate_grasp(row: dict) -> None:
+    from warp_softarm.grasping import GraspWeight, object_from_spec
+
+    merged, _ = _grasp_inputs(row)
+    _validate_arm(row)
+    object_from_spec(merged["object"], field="study.object")
+    w = merged["grasp_weight"]
+    if not isinstance(w, dict) or set(w) - {"intervals", "points"}:
+        raise InputError("study.grasp_weight", w, "expected {intervals: [[a, b], ...], points: [s, ...]}")
+    GraspWeight(tuple(tuple(x) for x in w.get("intervals", ())), tuple(w.get("points", ())))
+    _number(row, "tau", positive=True)
+    _number(row, "tol", positive=True)
+    _number(row, "n_starts", integer=True, minimum=1)
+    _number(row, "max_iterations", integer=True, minimum=1)
+
+
+def solve_grasp_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, np.ndarray]:
+    """One batched :func:`warp_softarm.grasping.solve_grasp` call for a shard."""
+    import warnings
+
+    from warp_softarm.grasping import GraspWeight, object_from_spec, solve_grasp
+
+    first, preset = _grasp_inputs(rows[0])
+    params = build_params(first, base=preset)
+    objects, weights = [], []
+    for r in rows:
+        m, _ = _grasp_inputs(r)
+        objects.append(object_from_spec(m["object"], field="study.object"))
+        w = m["grasp_weight"]
+        weights.append(GraspWeight(tuple(tuple(x) for x in w.get("intervals", ())), tuple(w.get("points", ()))))
+    with warnings.catch_warnings():  # off-grid weight points snap to joints (the study records N)
+        warnings.simplefilter("ignore")
+        sol = solve_grasp(params, objects, weights, tau=float(first["tau"]), n_starts=int(first["n_starts"]),
+                          seed=int(seed), tol=float(first["tol"]), max_iterations=int(first["max_iterations"]),
+                          device=device)
+    out = {name: np.asarray(getattr(sol, name)) for name in
+           ("tip", "cost", "control_cost", "distance_cost", "reach_error", "min_signed_distance", "kkt_residual",
+            "converged", "iterations", "u", "kappa")}
+    out["converged"] = out["converged"].astype(bool)
+    out["iterations"] = out["iterations"].astype(np.int64)
+    out["max_abs_kappa"] = np.max(np.abs(out["kappa"]), axis=-1)
+    out["resolved_nodes"] = np.full(len(rows), params.nodes, dtype=np.int64)
+    return out
+
+
 SOLVERS: dict[str, SolverAdapter] = {
+    "grasp": SolverAdapter("grasp", GRASP_INPUTS, ("object", "grasp_weight"), "1", _validate_grasp,
+                           solve_grasp_shard),
     "reach": SolverAdapter("reach", REACH_INPUTS, ("target",), "1", _validate_reach, solve_reach_shard),
     "equilibrium": SolverAdapter("equilibrium", EQUILIBRIUM_INPUTS, ("control", "target"), "1",
                                  _validate_equilibrium, solve_equilibrium_shard),

@@ -14,7 +14,6 @@ and a different study in the same folder is refused (exit 2) instead of mixing r
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import platform
@@ -25,7 +24,7 @@ import numpy as np
 
 from warp_softarm import __version__
 from warp_softarm.errors import InputError
-from warp_softarm.results import atomic_write_bytes, write_json, write_npz
+from warp_softarm.results import atomic_write_bytes, write_json
 
 from .core import Shard, Study
 
@@ -97,7 +96,12 @@ class ShardStore:
         for k, v in arrays.items():
             if np.shape(v)[:1] != (len(shard.instances),):
                 raise ValueError(f"solver output {k!r} has shape {np.shape(v)}, expected ({len(shard.instances)}, ...)")
-        write_npz(self.path(shard), {**arrays, INSTANCE_KEY: shard.instances, HASH_KEY: np.array(self.inputs_hash)})
+        # Uncompressed: solver outputs are float data zlib barely shrinks, and it would cost
+        # the driver more time than the workers spend on a small shard.
+        payload = {**arrays, INSTANCE_KEY: shard.instances, HASH_KEY: np.array(self.inputs_hash)}
+        buf = io.BytesIO()
+        np.savez(buf, **{k: np.asarray(v) for k, v in payload.items()})
+        atomic_write_bytes(self.path(shard), buf.getvalue())
 
     def read(self, shard: Shard) -> dict[str, np.ndarray]:
         with np.load(self.path(shard)) as z:
@@ -106,6 +110,8 @@ class ShardStore:
     # -- the dataset ----------------------------------------------------------------------
     def input_columns(self) -> dict[str, np.ndarray]:
         """Inputs as columns: numbers -> float/int, booleans, pairs -> (n, 2), others -> text."""
+        if getattr(self, "_inputs", None) is not None:
+            return dict(self._inputs)
         rows = self.study.instances()
         names: list[str] = []
         for r in rows:
@@ -116,7 +122,8 @@ class ShardStore:
         for name in names:
             vals = [r.get(name) for r in rows]
             cols[name] = _column(vals)
-        return cols
+        self._inputs = cols
+        return dict(cols)
 
     def assemble(self, shards: list[Shard], failed: set[int]) -> dict[str, np.ndarray]:
         """The tidy dataset: input columns, then outputs; rows of unfinished shards are NaN / -1 / False."""
@@ -148,17 +155,21 @@ class ShardStore:
 
 
 def _column(vals: list) -> np.ndarray:
-    present = [v for v in vals if v is not None]
-    if present and all(isinstance(v, bool) for v in present) and len(present) == len(vals):
+    """One input column: bool, int64, float64 (None -> NaN), (n, k) float for numeric lists, else text."""
+    kinds = {type(v) for v in vals}
+    if kinds == {bool}:
         return np.asarray(vals, dtype=bool)
-    if present and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in present):
-        if len(present) == len(vals) and all(isinstance(v, int) for v in present):
-            return np.asarray(vals, dtype=np.int64)
+    if kinds == {int}:
+        return np.asarray(vals, dtype=np.int64)
+    if kinds <= {int, float, type(None)} and kinds != {type(None)}:
         return np.asarray([np.nan if v is None else v for v in vals], dtype=np.float64)
-    if present and len(present) == len(vals) and all(isinstance(v, list) and len(v) == len(present[0])
-                                                      and all(isinstance(x, (int, float)) for x in v)
-                                                      for v in present):
-        return np.asarray(vals, dtype=np.float64)
+    if kinds == {list}:
+        try:
+            arr = np.asarray(vals, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is not None and arr.ndim == 2:
+            return arr
     return np.asarray([v if isinstance(v, str) else json.dumps(v) for v in vals], dtype=str)
 
 
@@ -186,23 +197,33 @@ def scalar_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def _csv_bytes(columns: dict[str, np.ndarray], _unused) -> bytes:
+    """CSV text of the scalar columns; one %-format per row (fast: no per-cell Python calls)."""
     table = scalar_table(columns)
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
     names = list(table)
-    w.writerow(names)
-    n = len(next(iter(table.values()))) if table else 0
-    for i in range(n):
-        w.writerow([_fmt(table[k][i]) for k in names])
-    return buf.getvalue().encode()
+    if not names:
+        return b""
+    cols, specs = [], []
+    for k in names:
+        v = np.asarray(table[k])
+        if v.dtype == bool:
+            cols.append(np.where(v, "true", "false").tolist())
+            specs.append("%s")
+        elif np.issubdtype(v.dtype, np.integer):
+            cols.append(v.tolist())
+            specs.append("%d")
+        elif np.issubdtype(v.dtype, np.floating):
+            cols.append(v.tolist())
+            specs.append("%r")  # shortest repr that round-trips
+        else:
+            cols.append([_quote(x) for x in v.tolist()])
+            specs.append("%s")
+    fmt = ",".join(specs)
+    lines = [",".join(names)] + [fmt % row for row in zip(*cols)]
+    return ("\n".join(lines) + "\n").encode()
 
 
-def _fmt(x) -> str:
-    if isinstance(x, (np.floating, float)):
-        return repr(float(x))
-    if isinstance(x, (np.bool_, bool)):
-        return "true" if x else "false"
-    return str(x)
+def _quote(x: str) -> str:
+    return '"' + x.replace('"', '""') + '"' if any(c in x for c in ',"\n') else x
 
 
 def write_dataset_csv(path: Path, data: dict[str, np.ndarray]) -> None:

@@ -241,3 +241,18 @@ def test_reachability_map_figures_and_recording(tmp_path):
         assert entities[f"maps/{label}/targets"]["static"]
         assert entities[f"maps/{label}/targets"]["rows"] == 1
         assert f"maps/{label}/reached" in entities
+
+
+def test_grasp_sweep_over_objects(tmp_path):
+    from studies import ShardStore, run_study
+
+    objects = [{"type": "circle", "center": [0.3563, -0.4423], "radius": r} for r in (0.08, 0.1, 0.12)]
+    study = Study("objects", "grasp", Factor("object", objects), fixed={"nodes": 16, "n_starts": 2}, shard_size=2)
+    store = ShardStore(tmp_path, study)
+    report, shards = run_study(study, store, workers=1, progress=False)
+    data = store.assemble(shards, set(report.failed))
+    assert report.as_dict()["shards_computed"] == 2 and data["finished"].all()
+    assert data["object"].dtype.kind == "U" and '"radius": 0.1' in data["object"][1]
+    assert np.all(np.isfinite(data["cost"])) and data["min_signed_distance"].shape == (3,)
+    with pytest.raises(InputError, match="study.object"):
+        Study("bad", "grasp", Factor("object", [{"type": "blob"}])).instances()

@@ -1,0 +1,91 @@
+"""Benchmark: a reachability map on one core, on all cores, and on a local Dask cluster.
+
+Default: a 100 x 100 target grid over the whole square [-1, 1]^2 (``--region square``: 10,000
+targets, so 40,000 solves with the paper's four deactivation sets) at N = 50 (Test 4: 48, its
+preset). Each run is a fresh ``softarm study reachability-map`` process into a fresh folder,
+so the wall time includes interpreter start-up, Warp initialization and worker spawning (the
+kernel cache is warm: a first run compiles once). The Dask run connects to a LocalCluster of
+two worker processes started beforehand; its start-up is reported separately.
+
+    .venv/bin/python benchmarks/bench_study.py                 # the issue's benchmark
+    .venv/bin/python benchmarks/bench_study.py --grid 40       # quicker
+    .venv/bin/python benchmarks/bench_study.py --region disc   # only targets with |q*| <= 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_cli(out: Path, args: argparse.Namespace, extra: list[str]) -> tuple[float, dict]:
+    cmd = [sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", "--grid", str(args.grid),
+           "--region", args.region, "--no-figures", "--no-recording", "--no-progress", "--out", str(out), *extra]
+    if args.nodes:
+        cmd += ["--nodes", str(args.nodes)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    start = time.perf_counter()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        sys.exit(f"failed ({proc.returncode}): {' '.join(cmd)}\n{proc.stderr[-3000:]}")
+    return wall, json.loads((out / "result.json").read_text())
+
+
+def main() -> None:
+    from studies.execution import default_workers
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--grid", type=int, default=100)
+    ap.add_argument("--nodes", type=int, default=None, help="N for every set (default: the presets' 50 / 48)")
+    ap.add_argument("--region", choices=("square", "disc"), default="square")
+    ap.add_argument("--workers", type=int, default=default_workers(), help="'all cores' (default: this machine's)")
+    ap.add_argument("--no-dask", action="store_true")
+    args = ap.parse_args()
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        run_cli(tmp / "warmup", argparse.Namespace(**{**vars(args), "grid": 4}), ["--workers", "1"])  # kernel cache
+        for label, extra in (("1 core (in-process)", ["--workers", "1"]),
+                             (f"{args.workers} worker processes", ["--workers", str(args.workers)])):
+            wall, res = run_cli(tmp / label.split()[0], args, extra)
+            rows.append((label, res, wall, None))
+        if not args.no_dask:
+            from distributed import LocalCluster
+
+            t0 = time.perf_counter()
+            with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+                startup = time.perf_counter() - t0
+                wall, res = run_cli(tmp / "dask", args, ["--scheduler", cluster.scheduler_address])
+            rows.append(("Dask LocalCluster, 2 workers", res, wall, startup))
+
+    solves = rows[0][1]["n_instances"]
+    base = rows[0][2]
+    print(f"\nreachability map: grid {args.grid} x {args.grid} ({args.region}), "
+          f"{len(rows[0][1]['inputs']['deactivation_sets'])} deactivation sets, {solves} solves, "
+          f"N = {args.nodes or '50 (Test 4: 48)'}, {rows[0][1]['execution']['n_shards']} shards, "
+          f"cpu cores = {default_workers()}\n")
+    print(f"| {'run':32s} | {'wall s':>7s} | {'solver s':>8s} | {'solves/s':>8s} | {'speed-up':>8s} | {'efficiency':>10s} |")
+    print(f"|{'-' * 34}|{'-' * 9}|{'-' * 10}|{'-' * 10}|{'-' * 10}|{'-' * 12}|")
+    for label, res, wall, startup in rows:
+        workers = res["execution"]["workers"] or 1
+        speed = base / wall
+        print(f"| {label:32s} | {wall:7.2f} | {res['compute_seconds']:8.2f} | {solves / wall:8.0f} | "
+              f"{speed:7.2f}x | {100 * speed / workers:9.0f}% |")
+    for label, res, wall, startup in rows:
+        if startup is not None:
+            print(f"\n(Dask cluster start-up, not in the wall time above: {startup:.2f} s)")
+    print("wall s: the whole command, start-up included; solver s: time inside the solver summed over shards.")
+
+
+if __name__ == "__main__":
+    main()
