@@ -1,0 +1,98 @@
+"""Dynamic optimal control (issue 4): the functional, the wp.Tape gradient, the optimizers.
+
+Small sizes (N = 10, a few dozen steps) keep the default suite fast; the paper-size run is
+marked slow.
+"""
+
+import numpy as np
+import pytest
+
+#: Central-difference step on the control (float64, J of order 1e2: truncation ~ e^2 J''' and
+#: round-off ~ 1e-16 J / e are both far below the 1e-6 asked for).
+FD_STEP = 1e-5
+#: Relative agreement of the tape gradient with central differences (issue 4).
+FD_RTOL = 1e-6
+#: The plain forward, the taped replay and integrator.simulate compute the same J: they differ
+#: only by round-off and the projection's Newton tolerance (1e-13 relative in simulate).
+SAME_J_RTOL = 1e-9
+
+
+def _stiff_params(nodes=10):
+    """Test 2 parameters with a small omega (alpha_k = 0.3): |u| ~ 1 then drives the joints past
+    alpha, so the curvature-constraint penalty G_k is active during the run."""
+    from warp_softarm.presets import get_preset, params_from_preset
+
+    pr = get_preset("paper-dynamic-test2")
+    pr["nodes"] = nodes
+    p = params_from_preset(pr)
+    return p.with_profiles(omega=np.full(nodes + 1, 3.0))
+
+
+def _turning_angles(q):
+    """theta_k (F, N) of positions (F, N+1, 2) with the clamp ghost d_0 = (0, -l)."""
+    n = q.shape[1] - 1
+    d = q[:, 1:] - q[:, :-1]
+    d = np.concatenate([np.broadcast_to([0.0, -1.0 / n], (q.shape[0], 1, 2)), d], axis=1)
+    c = d[:, :-1, 0] * d[:, 1:, 1] - d[:, :-1, 1] * d[:, 1:, 0]
+    p = np.sum(d[:, :-1] * d[:, 1:], axis=-1)
+    return np.arctan2(c, p)
+
+
+@pytest.fixture(scope="module")
+def fd_problem():
+    from warp_softarm.adjoint import DynamicObjective
+
+    p = _stiff_params()
+    targets = np.array([[0.3563, -0.4423], [0.2, -0.8]])
+    # 2 substeps per output interval, control samples every 2 intervals, segments of 4 intervals
+    # (the last one partial): every index mapping of the checkpointed replay is exercised.
+    obj = DynamicObjective(p, targets, T=0.06, dt=2e-3, control_dt=4e-3, segment_intervals=4, substeps=2)
+    rng = np.random.default_rng(7)
+    u = 0.95 * np.sign(rng.normal(size=obj.control_shape)) * obj.control_mask[:, None, :]
+    u += 0.04 * rng.uniform(-1, 1, size=u.shape) * obj.control_mask[:, None, :]
+    return obj, u, rng
+
+
+def test_curvature_penalty_and_friction_active(fd_problem):
+    from warp_softarm.integrator import simulate
+
+    obj, u, _ = fd_problem
+    p = obj.params[0]
+    assert np.all(p.beta > 0) and np.all(p.gamma > 0)
+    for arm in range(obj.batch):
+        tr = simulate(p, obj.tabulated(u[arm:arm + 1]), T=obj.T, dt=obj.dt, substeps=obj.substeps,
+                      targets=obj.targets[arm])
+        theta = _turning_angles(tr.q[:, 0])
+        over = np.abs(theta) > p.alpha[None, :-1]
+        assert over.sum() > 0, f"arm {arm}: max |theta|/alpha = {np.max(np.abs(theta) / p.alpha[:-1]):.3g}"
+
+
+def test_tape_gradient_matches_central_differences(fd_problem):
+    obj, u, rng = fd_problem
+    parts, grad = obj.gradient(u)
+    assert grad.shape == obj.control_shape
+    assert np.all(grad[:, :, ~obj.control_mask[0]] == 0.0)
+    for trial in range(3):
+        d = rng.normal(size=u.shape) * obj.control_mask[:, None, :]
+        jp = obj.forward(u + FD_STEP * d).total_J
+        jm = obj.forward(u - FD_STEP * d).total_J
+        fd = (jp - jm) / (2 * FD_STEP)
+        an = np.sum(grad * d, axis=(1, 2))  # per arm: the (B,) loss gives every arm's gradient
+        rel = np.abs(fd - an) / np.abs(an)
+        assert np.all(rel < FD_RTOL), f"trial {trial}: tape {an}, central differences {fd}, rel {rel}"
+
+
+def test_same_functional_everywhere(fd_problem):
+    from warp_softarm.integrator import simulate
+
+    obj, u, _ = fd_problem
+    parts, _ = obj.gradient(u)
+    a = obj.weights
+    state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final
+    np.testing.assert_allclose(obj.taped_state_part, state_part, rtol=SAME_J_RTOL)
+    for arm in range(obj.batch):
+        tr = simulate(obj.params[0], obj.tabulated(u[arm:arm + 1]), T=obj.T, dt=obj.dt, substeps=obj.substeps,
+                      targets=obj.targets[arm])
+        ref = tr.integrals(obj.tau)
+        np.testing.assert_allclose(parts.total_J[arm], ref["total_J"][0], rtol=SAME_J_RTOL)
+        np.testing.assert_allclose(parts.int_Ju[arm], ref["int_Ju"][0], rtol=SAME_J_RTOL)

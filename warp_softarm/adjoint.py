@@ -1,0 +1,409 @@
+"""The dynamic functional of paper eq. (dynamicfunc) and its gradient from ``wp.Tape``.
+
+    J(u) = a_q int_0^T |q(1,t) - q*|^2 dt + a_u int_0^T int_{[0,1]\\I} u^2 ds dt + a_v J_v(T),
+    J_v(T) = 1/2 int rho |q_t(s,T)|^2 ds,    defaults a_q = 1/(2 tau), a_u = 1/2, a_v = 1.
+
+Quadrature: the simulation's own (Trajectory.integrals): trapezoid in t over the output frames
+t_f = f dt, trapezoid in s with ``ArmParams.control_weights`` (zero on I, so u is not charged
+where mu = 0), kinetic energy 1/2 sum m_k |v_k|^2 (m_k = rho_k w_k, model.py).
+
+Controls: u(s_k, t) on a control time grid t_m = m * control_dt (m = 0..M-1, M = T/control_dt + 1,
+control_dt a multiple of dt, default dt), linear in t between samples (TabulatedControl). Shape
+(B, M, N+1). Entries on I (mu = 0) and at the tip joint have no effect; they are held at 0
+(``control_mask``).
+
+Gradient: the discrete adjoint of the RATTLE rollout. The forward pass is the fused plain
+rollout (kernels/rollout.py, run with a fixed number of Newton iterations so that J is a smooth
+function of u at round-off) that stores checkpoints (q, v) every ``segment_intervals`` output
+intervals. The backward pass replays segments in reverse order under a ``wp.Tape`` with one
+state per internal step (kernels/taped_step.py; the same physics ``@wp.func``'s), seeds the
+segment's final-state adjoint with the one from the later segment, runs ``tape.backward`` and
+hands the adjoint of the segment's first state on. The control part of J is a closed-form
+quadratic of u, differentiated on the host. Memory: one segment's states plus the checkpoints
+(``memory_bytes``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import numpy as np
+import warp as wp
+
+from .errors import InputError
+from .integrator import MAX_NEWTON, Rollout  # noqa: F401  (MAX_NEWTON documents the plain default)
+from .kernels.rollout import rollout as rollout_kernels
+from .kernels.taped_step import taped_step
+from .model import build_model, choose_substeps, estimate_stable_step
+from .params import ArmParams
+from .precision import as_precision, types_of
+from .presets import PAPER_TARGET
+from .state import TabulatedControl, initial_positions
+
+#: Newton iterations of the position projection in the control rollouts (fixed, no early exit:
+#: from the drift's O(h^2) residual three iterations reach round-off at the paper's step).
+NEWTON_ITERATIONS = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class Weights:
+    """Weights of the three terms: a_q (tip-target distance), a_u (control), a_v (final kinetic)."""
+
+    distance: float
+    control: float = 0.5
+    kinetic: float = 1.0
+
+    @classmethod
+    def paper(cls, tau: float) -> "Weights":
+        return cls(distance=1.0 / (2.0 * tau))
+
+
+@dataclasses.dataclass
+class Parts:
+    """Per-arm values (B,): int_Jq = int |q(1,t)-q*|^2 dt, int_Ju = int int u^2 ds dt,
+    Jv_final = J_v(T); total_J = a_q int_Jq + a_u int_Ju + a_v Jv_final."""
+
+    int_Jq: np.ndarray
+    int_Ju: np.ndarray
+    Jv_final: np.ndarray
+    total_J: np.ndarray
+
+    def row(self, i: int) -> dict:
+        return {k: float(getattr(self, k)[i]) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J")}
+
+    def take(self, rows) -> "Parts":
+        return Parts(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
+
+
+def _segment_weights(times: np.ndarray, t: np.ndarray):
+    """lo, hi, w of linear interpolation u(t) = (1-w) u[lo] + w u[hi] (held outside the grid),
+    the rule of kernels/rollout.py control_segment."""
+    m = times.size
+    if m == 1:
+        z = np.zeros(t.shape, dtype=np.int64)
+        return z, z, np.zeros(t.shape)
+    lo = np.clip(np.searchsorted(times, t, side="right") - 1, 0, m - 2)
+    w = np.clip((t - times[lo]) / (times[lo + 1] - times[lo]), 0.0, 1.0)
+    return lo, lo + 1, w
+
+
+class DynamicObjective:
+    """J(u) and dJ/du for a batch of B instances (see the module docstring).
+
+    Args:
+        params: ArmParams or a list of 1 or B (same N).
+        targets: (2,) or (B, 2) (default the paper's q*).
+        T, dt: horizon and output interval (T a multiple of dt).
+        tau: target penalty; sets a_q = 1/(2 tau) unless ``weights`` is given.
+        control_dt: spacing of the control time grid (a multiple of dt; default dt).
+        batch: B (default: the largest leading dimension of params and targets).
+        substeps: internal steps per output interval (default from the stability estimate).
+        segment_intervals: output intervals per checkpoint segment (default ~sqrt of the count).
+        newton_iterations: fixed Newton iterations of the position projection.
+    """
+
+    def __init__(self, params: ArmParams | Sequence[ArmParams], targets=None, *, T: float, dt: float,
+                 tau: float = 1e-4, control_dt: float | None = None, weights: Weights | None = None,
+                 batch: int | None = None, substeps: int | None = None, segment_intervals: int | None = None,
+                 newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu"):
+        plist = [params] if isinstance(params, ArmParams) else list(params)
+        for name, v in (("T", T), ("dt", dt), ("tau", tau)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not math.isfinite(v) or v <= 0:
+                raise InputError(name, v, "must be a positive number")
+        self.n_intervals = int(round(T / dt))
+        if self.n_intervals < 1 or abs(self.n_intervals * dt - T) > 1e-9 * T:
+            raise InputError("dt", dt, f"T = {T} must be a whole number of output intervals dt")
+        control_dt = dt if control_dt is None else control_dt
+        ratio = int(round(control_dt / dt)) if control_dt > 0 else 0
+        if ratio < 1 or abs(ratio * dt - control_dt) > 1e-9 * control_dt or self.n_intervals % ratio:
+            raise InputError("control_dt", control_dt, f"must be a multiple of dt = {dt} dividing T = {T}")
+        tgt = np.asarray(PAPER_TARGET if targets is None else targets, dtype=np.float64)
+        tgt = tgt[None] if tgt.ndim == 1 else tgt
+        if tgt.ndim != 2 or tgt.shape[1] != 2 or not np.all(np.isfinite(tgt)):
+            raise InputError("target", np.asarray(targets).tolist(), "expected [x, y] or a list of [x, y]")
+        B = batch or max(len(plist), tgt.shape[0])
+        for field, d in (("params", len(plist)), ("target", tgt.shape[0])):
+            if d not in (1, B):
+                raise InputError(field, d, f"leading (batch) dimension must be 1 or B = {B}")
+        self.params, self.batch, self.targets = plist, B, np.broadcast_to(tgt, (B, 2)).copy()
+        self.T, self.dt, self.tau = float(T), float(dt), float(tau)
+        self.weights = weights or Weights.paper(tau)
+        self.precision = as_precision(precision)
+        self.types = types_of(self.precision)
+        self.device = device
+        self.nodes = plist[0].nodes
+        self.substeps = int(substeps or choose_substeps(dt, estimate_stable_step(plist)))
+        self.step = self.dt / self.substeps
+        self.newton_iterations = int(newton_iterations)
+        self.control_dt = ratio * self.dt
+        self.control_times = np.arange(self.n_intervals // ratio + 1) * self.control_dt
+        self.frame_times = np.arange(self.n_intervals + 1) * self.dt
+        self.segment_intervals = int(segment_intervals or max(1, round(math.sqrt(self.n_intervals))))
+        n1 = self.nodes + 1
+        # per-instance joint data (B, N+1)
+        rows = [plist[i % len(plist)] for i in range(B)]
+        self.u_weight = np.stack([p.control_weights for p in rows])
+        self.u_bound = np.array([1.0 if p.curvature_bound else np.inf for p in rows])
+        mask = np.stack([p.controlled for p in rows])
+        mask[:, -1] = False  # u_N has no effect (V_N exerts no force, kernels/physics.py)
+        self.control_mask = mask
+        # quadrature of the frames (trapezoid) and interpolation of u at frames / internal steps
+        c = np.full(self.n_intervals + 1, self.dt)
+        c[0] = c[-1] = 0.5 * self.dt
+        self.frame_weights = c
+        self._frame_lo, self._frame_hi, self._frame_w = _segment_weights(self.control_times, self.frame_times)
+        n_steps = self.n_intervals * self.substeps
+        step_t = self.step * np.arange(n_steps + 1)
+        self._step_lo, self._step_hi, self._step_w = _segment_weights(self.control_times, step_t)
+        # lumped time weight of every control sample (A^T c): the metric of the optimizers
+        cu = np.zeros(self.control_times.size)
+        np.add.at(cu, self._frame_lo, (1.0 - self._frame_w) * c)
+        np.add.at(cu, self._frame_hi, self._frame_w * c)
+        self.control_time_weights = cu
+        self.model = build_model(plist, precision=self.precision, device=device)
+        self.q0 = initial_positions(plist[0], B, None)
+        self._k_plain = rollout_kernels(self.precision)
+        self._k = taped_step(self.precision)
+        self._pool = None
+        self.stats = {"forward_runs": 0, "gradient_runs": 0}
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def control_shape(self) -> tuple[int, int, int]:
+        return (self.batch, self.control_times.size, self.nodes + 1)
+
+    def metric(self) -> np.ndarray:
+        """Diagonal L2(s, t) mass of the control values (B, M, N+1): time weight x ds weight
+        (trapezoid l, l/2; active joints only, 1 elsewhere so it can be inverted)."""
+        ds = np.where(self.control_mask, self.params[0].quadrature_weights[None], 1.0)
+        return self.control_time_weights[None, :, None] * ds[:, None, :]
+
+    def check_control(self, u) -> np.ndarray:
+        u = np.asarray(u, dtype=np.float64)
+        if u.ndim == 2:
+            u = np.broadcast_to(u[None], self.control_shape)
+        if u.shape != self.control_shape:
+            raise InputError("control", u.shape, f"expected {self.control_shape} (B, M, N+1)")
+        return np.ascontiguousarray(u)
+
+    def constant_control(self, u_static) -> np.ndarray:
+        """A time-constant control (B, N+1) or (N+1,) on the control grid, (B, M, N+1)."""
+        us = np.broadcast_to(np.asarray(u_static, dtype=np.float64), (self.batch, self.nodes + 1))
+        return np.repeat(us[:, None, :], self.control_times.size, axis=1) * self.control_mask[:, None, :]
+
+    def tabulated(self, u) -> TabulatedControl:
+        """u (Bu, M, N+1) or (M, N+1) on the control grid as a TabulatedControl (for simulate)."""
+        return TabulatedControl(self.control_times, np.asarray(u, dtype=np.float64))
+
+    def control_energy(self, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(J_u(t_f) (B, F), int_Ju (B,), d int_Ju / du (B, M, N+1)) with the dynamics' clipping."""
+        u = self.check_control(u)
+        lo, hi, w = self._frame_lo, self._frame_hi, self._frame_w
+        uf = (1.0 - w)[None, :, None] * u[:, lo] + w[None, :, None] * u[:, hi]
+        bound = self.u_bound[:, None, None]
+        uc = np.clip(uf, -bound, bound)
+        ju = np.einsum("bfk,bk->bf", uc * uc, self.u_weight)
+        g_f = 2.0 * self.frame_weights[None, :, None] * self.u_weight[:, None, :] * uc * (np.abs(uf) <= bound)
+        grad = np.zeros_like(u)
+        np.add.at(grad, (slice(None), lo), (1.0 - w)[None, :, None] * g_f)
+        np.add.at(grad, (slice(None), hi), w[None, :, None] * g_f)
+        return ju, ju @ self.frame_weights, grad
+
+    def _wp(self, x, dtype, requires_grad=False):
+        return wp.array(np.ascontiguousarray(x, dtype=self.types.np_dtype), dtype=dtype, device=self.device,
+                        requires_grad=requires_grad)
+
+    # ------------------------------------------------------------------ plain forward
+    def forward(self, u, *, checkpoints: bool = False, curves: bool = False):
+        """Plain rollout: Parts (and the checkpoint list, and per-frame curves if asked).
+
+        Curves: dict of J_q, J_u, J_v (B, F), tip (B, F, 2), t (F,)."""
+        T = self.types
+        u = self.check_control(u)
+        m = self.model
+        ro = Rollout(m, self.tabulated(u), self.q0, targets=self.targets, dt=self.dt, substeps=self.substeps,
+                     max_newton=self.newton_iterations)
+        F = self.n_intervals + 1
+        jq = np.zeros((self.batch, F))
+        jv = np.zeros((self.batch, F)) if curves else None
+        tips = np.zeros((self.batch, F, 2)) if curves else None
+        cps = []
+
+        def record(f):
+            obs = ro.measure()
+            jq[:, f] = obs["J_q"]
+            if curves:
+                jv[:, f] = obs["J_v"]
+                tips[:, f] = obs["tip"]
+            return obs
+
+        obs = record(0)
+        for f in range(1, F):
+            if checkpoints and (f - 1) % self.segment_intervals == 0:
+                cps.append((f - 1, wp.clone(ro.state.q), wp.clone(ro.state.qd)))
+            # one output interval, fixed Newton iterations (tol = 0): a smooth map of u
+            wp.launch(ro.kernels.advance_arms, dim=ro.batch,
+                      inputs=[m.joint, T.real(m.link_length), m.nodes, ro.u_values, ro.u_times,
+                              T.real(ro.time), T.real(ro.step), ro.substeps, ro.steps_done,
+                              T.real(0.0), self.newton_iterations,
+                              ro.state.q, ro.state.qd, ro.force, ro.target, ro.fric, ro.link, ro.cp, ro.dp],
+                      outputs=[ro.sigma, ro.status, ro.constraint_error], device=m.device)
+            ro.steps_done += ro.substeps
+            ro.time = ro.steps_done * ro.step
+            obs = record(f)
+        ro.check()
+        self.max_constraint_error = float(np.max(ro.constraint_error.numpy()))
+        ju_f, int_ju, _ = self.control_energy(u)
+        int_jq = jq @ self.frame_weights
+        jv_final = obs["J_v"]
+        a = self.weights
+        parts = Parts(int_jq, int_ju, jv_final, a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final)
+        self.stats["forward_runs"] += 1
+        out = [parts]
+        if checkpoints:
+            out.append(cps)
+        if curves:
+            out.append({"t": self.frame_times.copy(), "J_q": jq, "J_u": ju_f, "J_v": jv, "tip": tips})
+        return out[0] if len(out) == 1 else tuple(out)
+
+    def value(self, u) -> Parts:
+        return self.forward(u)
+
+    # ------------------------------------------------------------------ taped backward
+    def _allocate(self):
+        S = self.segment_intervals * self.substeps
+        B, n1 = self.batch, self.nodes + 1
+        T, dev = self.types, self.device
+
+        def big(count, dtype=None, grad=True):
+            return wp.zeros((count, B, n1), dtype=dtype or T.vec2, device=dev, requires_grad=grad)
+
+        pool = {
+            "Q": big(S + 1), "V": big(S + 1), "F": big(S + 1), "VH": big(S), "QP": big(S), "VP": big(S),
+            "VH2": big(S), "LAM": big(S, T.real, False), "MU": big(S, T.real, False),
+        }
+        pool["views"] = {k: [pool[k][i] for i in range(pool[k].shape[0])] for k in ("Q", "V", "F", "VH", "QP", "VP",
+                                                                                   "VH2", "LAM", "MU")}
+        pool["JQ"] = wp.zeros((self.segment_intervals + 1, B), dtype=T.real, device=dev, requires_grad=True)
+        pool["loss"] = wp.zeros(B, dtype=T.real, device=dev, requires_grad=True)
+        pool["ones"] = wp.array(np.ones(B, dtype=T.np_dtype), dtype=T.real, device=dev)
+        pool["cp"] = wp.zeros((B, n1), dtype=T.real, device=dev)
+        pool["dp"] = wp.zeros((B, n1), dtype=T.real, device=dev)
+        pool["bar"] = wp.zeros((B, n1), dtype=T.vec2, device=dev)
+        pool["targets"] = self._wp(self.targets, T.vec2)
+        self._pool = pool
+        return pool
+
+    def memory_bytes(self) -> dict:
+        """Device bytes held by the taped backward: the segment pool (with gradients) and the
+        checkpoints (two state rows per segment)."""
+        pool = self._pool or self._allocate()
+        seg = 0
+        for k in ("Q", "V", "F", "VH", "QP", "VP", "VH2", "LAM", "MU", "JQ"):
+            a = pool[k]
+            seg += a.capacity * (2 if a.requires_grad else 1)
+        n_seg = -(-self.n_intervals // self.segment_intervals)
+        row = self.batch * (self.nodes + 1) * 2 * self.types.np_dtype().itemsize
+        return {"segment_pool": int(seg), "checkpoints": int(2 * n_seg * row),
+                "total": int(seg + 2 * n_seg * row)}
+
+    def gradient(self, u) -> tuple[Parts, np.ndarray]:
+        """(Parts, dJ/du (B, M, N+1)); entries off ``control_mask`` are zeroed."""
+        u = self.check_control(u)
+        parts, cps = self.forward(u, checkpoints=True)
+        pool = self._pool or self._allocate()
+        T, m, k = self.types, self.model, self._k
+        dev, B = self.device, self.batch
+        u_wp = self._wp(u, T.real, requires_grad=True)
+        a = self.weights
+        adj_q = adj_v = None
+        taped_total = np.zeros(B)
+        for f0, q_cp, v_cp in reversed(cps):
+            K = min(self.segment_intervals, self.n_intervals - f0)
+            S = K * self.substeps
+            last = f0 + K == self.n_intervals
+            views = pool["views"]
+            for name in ("Q", "V", "F", "VH", "QP", "VP", "VH2"):
+                pool[name].grad.zero_()
+            pool["JQ"].zero_()
+            pool["JQ"].grad.zero_()
+            pool["loss"].grad.zero_()
+            Q, Vv, Fo = views["Q"], views["V"], views["F"]
+            wp.copy(Q[0], q_cp)
+            wp.copy(Vv[0], v_cp)
+            fw = np.zeros(self.segment_intervals + 1)
+            fw[1:K + 1] = self.frame_weights[f0 + 1:f0 + K + 1]
+            if f0 == 0:
+                fw[0] = self.frame_weights[0]
+            fw_wp = self._wp(fw, T.real)
+            n0 = f0 * self.substeps
+            l_real, h = T.real(m.link_length), T.real(self.step)
+            tape = wp.Tape()
+            with tape:
+                wp.launch(k.eval_conservative_forces, dim=(B, m.nodes + 1),
+                          inputs=[m.joint, l_real, m.nodes, u_wp, int(self._step_lo[n0]), int(self._step_hi[n0]),
+                                  T.real(self._step_w[n0]), Q[0]], outputs=[Fo[0]], device=dev)
+                if f0 == 0:
+                    wp.launch(k.tip_target_distance, dim=B, inputs=[Q[0], pool["targets"], m.nodes, 0],
+                              outputs=[pool["JQ"]], device=dev)
+                for i in range(S):
+                    self._taped_step(tape, pool, i, n0 + i + 1, u_wp, l_real, h)
+                    if (i + 1) % self.substeps == 0:
+                        wp.launch(k.tip_target_distance, dim=B,
+                                  inputs=[Q[i + 1], pool["targets"], m.nodes, (i + 1) // self.substeps],
+                                  outputs=[pool["JQ"]], device=dev)
+                wp.launch(k.segment_loss, dim=B,
+                          inputs=[m.joint, m.nodes, fw_wp, T.real(a.distance), T.real(a.kinetic if last else 0.0),
+                                  pool["JQ"], Vv[S]], outputs=[pool["loss"]], device=dev)
+            taped_total += pool["loss"].numpy()
+            seeds = {pool["loss"]: pool["ones"]}
+            if adj_q is not None:
+                seeds[Q[S]] = adj_q
+                seeds[Vv[S]] = adj_v
+            tape.backward(grads=seeds)
+            adj_q, adj_v = wp.clone(Q[0].grad), wp.clone(Vv[0].grad)
+            tape.launches = []  # drop the closures; the pool is reused by the next segment
+        grad = u_wp.grad.numpy().astype(np.float64)
+        _, _, grad_u = self.control_energy(u)
+        grad = (grad + a.control * grad_u) * self.control_mask[:, None, :]
+        self.taped_state_part = taped_total  # a_q int_Jq + a_v J_v(T) as the taped replay computed it
+        self.stats["gradient_runs"] += 1
+        return parts, grad
+
+    def _taped_step(self, tape, pool, i, n_next, u_wp, l_real, h):
+        """One RATTLE step under the tape: state i -> state i+1 (internal step index n_next)."""
+        T, m, k, dev, B = self.types, self.model, self._k, self.device, self.batch
+        v = pool["views"]
+        Q, Vv, Fo, VH, QP, VP, VH2, LAM, MU = (v[n] for n in ("Q", "V", "F", "VH", "QP", "VP", "VH2", "LAM", "MU"))
+        n1 = m.nodes + 1
+        wp.launch(k.kick_drift, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, Q[i], Vv[i], Fo[i]],
+                  outputs=[VH[i], QP[i]], device=dev)
+        wp.launch(k.project_positions, dim=B,
+                  inputs=[m.joint, l_real, m.nodes, h, self.newton_iterations, Q[i], QP[i], VH[i], pool["cp"], pool["dp"]],
+                  outputs=[Q[i + 1], VP[i], LAM[i]], device=dev, record_tape=False)
+        q_i, qp_i, vh_i, q1, vp_i, lam_i = Q[i], QP[i], VH[i], Q[i + 1], VP[i], LAM[i]
+
+        def back_positions():
+            wp.launch(k.project_positions_adjoint, dim=B,
+                      inputs=[m.joint, l_real, m.nodes, h, q_i, q1, lam_i, q1.grad, vp_i.grad,
+                              pool["cp"], pool["dp"], pool["bar"], q_i.grad, qp_i.grad, vh_i.grad], device=dev)
+
+        tape.record_func(back_positions, [q_i, qp_i, vh_i, q1, vp_i])
+        wp.launch(k.eval_conservative_forces, dim=(B, n1),
+                  inputs=[m.joint, l_real, m.nodes, u_wp, int(self._step_lo[n_next]), int(self._step_hi[n_next]),
+                          T.real(self._step_w[n_next]), Q[i + 1]], outputs=[Fo[i + 1]], device=dev)
+        wp.launch(k.kick, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, VP[i], Fo[i + 1]], outputs=[VH2[i]],
+                  device=dev)
+        wp.launch(k.project_velocities, dim=B,
+                  inputs=[m.joint, l_real, m.nodes, Q[i + 1], VH2[i], pool["cp"], pool["dp"]],
+                  outputs=[Vv[i + 1], MU[i]], device=dev, record_tape=False)
+        vh2_i, v1, mu_i = VH2[i], Vv[i + 1], MU[i]
+
+        def back_velocities():
+            wp.launch(k.project_velocities_adjoint, dim=B,
+                      inputs=[m.joint, l_real, m.nodes, q1, v1, mu_i, v1.grad, pool["cp"], pool["dp"], pool["bar"],
+                              q1.grad, vh2_i.grad], device=dev)
+
+        tape.record_func(back_velocities, [q1, vh2_i, v1])

@@ -1,0 +1,455 @@
+"""Per-step kernels of a taped RATTLE rollout (one state per step; used by warp_softarm.adjoint).
+
+The fused plain rollout (:mod:`.rollout`) advances states in place, which a ``wp.Tape`` cannot
+differentiate. Here one RATTLE step (see :mod:`warp_softarm.integrator`) is five launches that
+each read the arrays of the previous stage and write fresh ones, never overwriting an array the
+tape has read:
+
+    kick_drift             vh = v + h/2 M^-1 (F + F_fric(v)),  qp = q + h vh        (B, N+1)
+    project_positions      q' = qp + W R^T lambda with |d_k(q')| = l; vp = vh + (q'-qp)/h   (B,)
+    eval_conservative_forces F' = -dV/dq (q', u(t+h))                                  (B, N+1)
+    kick                   vh2 = vp + h/2 M^-1 (F' + F_fric(vp))                        (B, N+1)
+    project_velocities     v' = vh2 + W G(q')^T mu with G(q') v' = 0                    (B,)
+
+The stencil kernels are built from the ``@wp.func``'s of :mod:`.physics` (the same functions
+the fused rollout uses) and are differentiated by Warp's autodiff. The two projections are
+chain recursions (Newton with Thomas solves); Warp cannot differentiate their loop-carried
+recursions, so they are launched outside the tape and their adjoints are recorded with
+``Tape.record_func``: the implicit-function adjoints below (exact for the converged projection;
+the forward runs a fixed number of Newton iterations so that the map is smooth at round-off).
+
+Position projection adjoint (r_k = d_k(q), the links at the start of the step, d'_k = d_k(q'),
+M = D W R^T with D = dC/dq(q') = 2 G(q'), tridiagonal, non-symmetric):
+
+    solve M^T xi = R W qbar',  zbar = qbar' - D^T xi,  qpbar += zbar,
+    rbar_k = lambda_k (w_k zbar_k - w_{k-1} zbar_{k-1})  ->  qbar_k += rbar_k - rbar_{k+1}.
+
+Velocity projection adjoint (A = G W G^T, symmetric tridiagonal):
+
+    solve A nu = G W vbar',  ybar = vbar' - G^T nu,
+    dbar_k = mu_k (w_k ybar_k - w_{k-1} ybar_{k-1}) - nu_k (v'_k - v'_{k-1}).
+
+Gradients are accumulated (+=) into the ``.grad`` arrays: every consumer's adjoint runs before
+its producer's in the reversed tape.
+"""
+
+
+import functools
+import types as _pytypes
+
+import warp as wp
+
+from .physics import physics
+
+
+@functools.cache
+def taped_step(precision) -> _pytypes.SimpleNamespace:
+    """Build (once per precision) the per-step kernels and the projection adjoints."""
+    P = physics(precision)
+    R, V, JointParams = P.real, P.vec2, P.JointParams
+    joint_gradients = P.joint_gradients
+    control_target = P.control_target
+    link_vector = P.link_vector
+    internal_friction_rate = P.internal_friction_rate
+    environmental_friction = P.environmental_friction
+    Vec2Rows = wp.array2d(dtype=V)
+    RealRows = wp.array2d(dtype=R)
+    JointRows = wp.array2d(dtype=JointParams)
+    Controls = wp.array3d(dtype=R)
+
+    @wp.func
+    def joint_control_target(joint: JointRows, pa: int, u: Controls, ua: int, lo: int, hi: int, w: R,
+                             k: int) -> R:
+        """sin(alpha_k clip(u(s_k, t))), u linear in t between control samples lo and hi."""
+        jp = joint[pa, k]
+        uk = (R(1.0) - w) * u[ua, lo, k] + w * u[ua, hi, k]
+        return control_target(uk, jp.alpha, jp.u_bound)
+
+    @wp.func
+    def link_potential_gradient(joint: JointRows, pa: int, q: Vec2Rows, arm: int, i: int, n: int,
+                                link_length: R, u: Controls, ua: int, lo: int, hi: int, w: R) -> V:
+        """g_i = dV_{i-1}/dd_i + dV_i/dd_i for i = 1..N (V_N exerts no force, physics.py)."""
+        a = link_vector(q, arm, i - 1, link_length)
+        b = link_vector(q, arm, i, link_length)
+        ga, gb = joint_gradients(a, b, joint[pa, i - 1], joint_control_target(joint, pa, u, ua, lo, hi, w, i - 1),
+                                 link_length)
+        g = gb
+        if i < n:
+            c = link_vector(q, arm, i + 1, link_length)
+            ga2, gb2 = joint_gradients(b, c, joint[pa, i], joint_control_target(joint, pa, u, ua, lo, hi, w, i),
+                                       link_length)
+            g = gb + ga2
+        return g
+
+    @wp.func
+    def link_rate(qd: Vec2Rows, arm: int, k: int) -> V:
+        """d'_k = v_k - v_{k-1} (k >= 1), d'_0 = 0 (clamped base tangent)."""
+        if k == 0:
+            return V(R(0.0), R(0.0))
+        return qd[arm, k] - qd[arm, k - 1]
+
+    @wp.func
+    def friction_rate(joint: JointRows, pa: int, qd: Vec2Rows, arm: int, k: int, n: int, link_length: R) -> V:
+        """r_k = gamma_k (d'_{k+1} - d'_k) / l^3 for k = 0..N-1, zero beyond (physics.py)."""
+        if k >= n:
+            return V(R(0.0), R(0.0))
+        return internal_friction_rate(link_rate(qd, arm, k + 1) - link_rate(qd, arm, k), joint[pa, k].gamma,
+                                      link_length)
+
+    @wp.func
+    def friction_force(joint: JointRows, pa: int, qd: Vec2Rows, arm: int, j: int, n: int, link_length: R) -> V:
+        """F_fric_j = -beta_j w_j v_j - r_{j-1} + 2 r_j - r_{j+1} (j >= 1), as in the fused rollout."""
+        return (environmental_friction(qd[arm, j], joint[pa, j].beta_w)
+                - friction_rate(joint, pa, qd, arm, j - 1, n, link_length)
+                + R(2.0) * friction_rate(joint, pa, qd, arm, j, n, link_length)
+                - friction_rate(joint, pa, qd, arm, j + 1, n, link_length))
+
+    @wp.kernel(module="unique")
+    def eval_conservative_forces(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # control: samples lo, hi and weight w of u(t)
+        u: Controls, lo: int, hi: int, w: R,
+        # state in
+        q: Vec2Rows,
+        # out
+        force_out: Vec2Rows,
+    ):
+        """F_j = -dV/dq_j = g_{j+1} - g_j (g_{N+1} = 0, F_0 = 0) at (q, u(t)) (paper Sec. 2.1)."""
+        arm, j = wp.tid()
+        pa = arm % joint.shape[0]
+        ua = arm % u.shape[0]
+        f = V(R(0.0), R(0.0))
+        if j >= 1:
+            f = -link_potential_gradient(joint, pa, q, arm, j, nodes, link_length, u, ua, lo, hi, w)
+            if j < nodes:
+                f = f + link_potential_gradient(joint, pa, q, arm, j + 1, nodes, link_length, u, ua, lo, hi, w)
+        force_out[arm, j] = f
+
+    @wp.kernel(module="unique")
+    def kick_drift(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # integration
+        step: R,
+        # state in
+        q: Vec2Rows, qd: Vec2Rows, force: Vec2Rows,
+        # out
+        vh_out: Vec2Rows, qp_out: Vec2Rows,
+    ):
+        """vh = v + h/2 M^-1 (F + F_fric(v)) (half kick), qp = q + h vh (drift)."""
+        arm, j = wp.tid()
+        pa = arm % joint.shape[0]
+        vh = V(R(0.0), R(0.0))
+        if j >= 1:
+            fr = friction_force(joint, pa, qd, arm, j, nodes, link_length)
+            vh = qd[arm, j] + (R(0.5) * step * joint[pa, j].inv_mass) * (force[arm, j] + fr)
+        vh_out[arm, j] = vh
+        qp_out[arm, j] = q[arm, j] + step * vh
+
+    @wp.kernel(module="unique")
+    def kick(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # integration
+        step: R,
+        # state in
+        qd: Vec2Rows, force: Vec2Rows,
+        # out
+        vh_out: Vec2Rows,
+    ):
+        """vh = v + h/2 M^-1 (F + F_fric(v)) (the second half kick)."""
+        arm, j = wp.tid()
+        pa = arm % joint.shape[0]
+        vh = V(R(0.0), R(0.0))
+        if j >= 1:
+            fr = friction_force(joint, pa, qd, arm, j, nodes, link_length)
+            vh = qd[arm, j] + (R(0.5) * step * joint[pa, j].inv_mass) * (force[arm, j] + fr)
+        vh_out[arm, j] = vh
+
+    @wp.kernel(module="unique")
+    def tip_target_distance(
+        # state in
+        q: Vec2Rows, targets: wp.array(dtype=V), nodes: int, frame: int,
+        # out
+        jq_out: RealRows,
+    ):
+        """J_q*(t) = |q(1,t) - q*|^2 of every arm, written to row ``frame`` (paper Sec. 3.2)."""
+        arm = wp.tid()
+        d = q[arm, nodes] - targets[arm % targets.shape[0]]
+        jq_out[frame, arm] = wp.dot(d, d)
+
+    @wp.kernel(module="unique")
+    def segment_loss(
+        # model
+        joint: JointRows, nodes: int,
+        # weights
+        frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R,
+        # state in
+        jq: RealRows, qd_final: Vec2Rows,
+        # out
+        loss_out: wp.array(dtype=R),
+    ):
+        """Per-arm loss of a segment: a_q sum_f c_f J_q(t_f) + a_v J_v(t_end) (last launch)."""
+        arm = wp.tid()
+        pa = arm % joint.shape[0]
+        total = R(0.0)
+        for f in range(frame_weights.shape[0]):
+            total += frame_weights[f] * jq[f, arm]
+        kinetic = R(0.0)
+        for k in range(1, nodes + 1):
+            v = qd_final[arm, k]
+            kinetic += R(0.5) * joint[pa, k].mass * wp.dot(v, v)
+        loss_out[arm] = distance_weight * total + kinetic_weight * kinetic
+
+    # ------------------------------------------------------------------ projections (custom adjoints)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def project_positions(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # integration
+        step: R, iterations: int,
+        # state in: q at the start of the step (links r), predicted positions, half-kick velocities
+        q: Vec2Rows, qp: Vec2Rows, vh: Vec2Rows,
+        # scratch
+        cp: RealRows, dp: RealRows,
+        # out
+        q_out: Vec2Rows, vp_out: Vec2Rows, lam_out: RealRows,
+    ):
+        """RATTLE position projection, a fixed number of Newton iterations (as the fused rollout)."""
+        arm = wp.tid()
+        pa = arm % joint.shape[0]
+        n = nodes
+        l2 = link_length * link_length
+        for k in range(n + 1):
+            q_out[arm, k] = qp[arm, k]
+            lam_out[arm, k] = R(0.0)
+        for it in range(iterations):
+            cprev = R(0.0)
+            dprev = R(0.0)
+            w_prev = R(0.0)
+            for k in range(1, n + 1):
+                w_k = joint[pa, k].inv_mass
+                d = q_out[arm, k] - q_out[arm, k - 1]
+                res = wp.dot(d, d) - l2
+                lower = R(0.0)
+                if k >= 2:
+                    lower = R(-2.0) * w_prev * wp.dot(d, q[arm, k - 1] - q[arm, k - 2])
+                upper = R(0.0)
+                if k < n:
+                    upper = R(-2.0) * w_k * wp.dot(d, q[arm, k + 1] - q[arm, k])
+                diag = R(2.0) * (w_k + w_prev) * wp.dot(d, q[arm, k] - q[arm, k - 1])
+                denom = diag - lower * cprev
+                cprev = upper / denom
+                dprev = (-res - lower * dprev) / denom
+                cp[arm, k] = cprev
+                dp[arm, k] = dprev
+                w_prev = w_k
+            lam_next = R(0.0)
+            r_next = V(R(0.0), R(0.0))
+            for kk in range(n):
+                kb = n - kk
+                lam = dp[arm, kb] - cp[arm, kb] * lam_next
+                r_k = q[arm, kb] - q[arm, kb - 1]
+                q_out[arm, kb] = q_out[arm, kb] + joint[pa, kb].inv_mass * (lam * r_k - lam_next * r_next)
+                lam_out[arm, kb] = lam_out[arm, kb] + lam
+                lam_next = lam
+                r_next = r_k
+        inv_step = R(1.0) / step
+        for k in range(n + 1):
+            vp_out[arm, k] = vh[arm, k] + inv_step * (q_out[arm, k] - qp[arm, k])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def project_positions_adjoint(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # integration
+        step: R,
+        # forward values
+        q: Vec2Rows, q_new: Vec2Rows, lam: RealRows,
+        # incoming adjoints
+        adj_q_new: Vec2Rows, adj_vp: Vec2Rows,
+        # scratch
+        cp: RealRows, dp: RealRows, zbar: Vec2Rows,
+        # adjoints, accumulated
+        adj_q: Vec2Rows, adj_qp: Vec2Rows, adj_vh: Vec2Rows,
+    ):
+        """Implicit-function adjoint of project_positions (module docstring)."""
+        arm = wp.tid()
+        pa = arm % joint.shape[0]
+        n = nodes
+        inv_step = R(1.0) / step
+        # vp = vh + (q' - qp)/h
+        for k in range(1, n + 1):
+            adj_vh[arm, k] = adj_vh[arm, k] + adj_vp[arm, k]
+        # forward sweep of M^T xi = R W qbar'_total (Thomas), qbar'_total = qbar' + vpbar/h
+        cprev = R(0.0)
+        dprev = R(0.0)
+        w_prev = R(0.0)
+        gq_prev = V(R(0.0), R(0.0))  # w_{k-1} qbar'_{k-1}
+        for k in range(1, n + 1):
+            w_k = joint[pa, k].inv_mass
+            r_k = q[arm, k] - q[arm, k - 1]
+            d_k = q_new[arm, k] - q_new[arm, k - 1]
+            gq = w_k * (adj_q_new[arm, k] + inv_step * adj_vp[arm, k])
+            rhs = wp.dot(r_k, gq - gq_prev)
+            lower = R(0.0)
+            if k >= 2:
+                lower = R(-2.0) * w_prev * wp.dot(q_new[arm, k - 1] - q_new[arm, k - 2], r_k)
+            upper = R(0.0)
+            if k < n:
+                upper = R(-2.0) * w_k * wp.dot(q_new[arm, k + 1] - q_new[arm, k], r_k)
+            diag = R(2.0) * (w_k + w_prev) * wp.dot(d_k, r_k)
+            denom = diag - lower * cprev
+            cprev = upper / denom
+            dprev = (rhs - lower * dprev) / denom
+            cp[arm, k] = cprev
+            dp[arm, k] = dprev
+            w_prev = w_k
+            gq_prev = gq
+        # back substitution fused with zbar_j = qbar'_j - 2 (xi_j d'_j - xi_{j+1} d'_{j+1})
+        xi_next = R(0.0)
+        d_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            xi = dp[arm, kb] - cp[arm, kb] * xi_next
+            d_k = q_new[arm, kb] - q_new[arm, kb - 1]
+            z = adj_q_new[arm, kb] + inv_step * adj_vp[arm, kb] - R(2.0) * (xi * d_k - xi_next * d_next)
+            zbar[arm, kb] = z
+            adj_qp[arm, kb] = adj_qp[arm, kb] + z - inv_step * adj_vp[arm, kb]
+            xi_next = xi
+            d_next = d_k
+        # rbar_k = lambda_k (w_k zbar_k - w_{k-1} zbar_{k-1}); qbar_k += rbar_k - rbar_{k+1}
+        rbar_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            wz_prev = V(R(0.0), R(0.0))
+            if kb >= 2:
+                wz_prev = joint[pa, kb - 1].inv_mass * zbar[arm, kb - 1]
+            rbar = lam[arm, kb] * (joint[pa, kb].inv_mass * zbar[arm, kb] - wz_prev)
+            adj_q[arm, kb] = adj_q[arm, kb] + rbar - rbar_next
+            rbar_next = rbar
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def project_velocities(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # state in
+        q: Vec2Rows, vh: Vec2Rows,
+        # scratch
+        cp: RealRows, dp: RealRows,
+        # out
+        v_out: Vec2Rows, mu_out: RealRows,
+    ):
+        """RATTLE velocity projection d_k . (v_k - v_{k-1}) = 0 (one tridiagonal solve)."""
+        arm = wp.tid()
+        pa = arm % joint.shape[0]
+        n = nodes
+        cprev = R(0.0)
+        dprev = R(0.0)
+        w_prev = R(0.0)
+        d_prev = V(R(0.0), R(0.0))
+        for k in range(1, n + 1):
+            w_k = joint[pa, k].inv_mass
+            d = q[arm, k] - q[arm, k - 1]
+            d_next = V(R(0.0), R(0.0))
+            if k < n:
+                d_next = q[arm, k + 1] - q[arm, k]
+            lower = -w_prev * wp.dot(d, d_prev)
+            upper = -w_k * wp.dot(d, d_next)
+            diag = (w_k + w_prev) * wp.dot(d, d)
+            rhs = -wp.dot(d, vh[arm, k] - vh[arm, k - 1])
+            denom = diag - lower * cprev
+            cprev = upper / denom
+            dprev = (rhs - lower * dprev) / denom
+            cp[arm, k] = cprev
+            dp[arm, k] = dprev
+            w_prev = w_k
+            d_prev = d
+        mu_next = R(0.0)
+        d_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            mu_k = dp[arm, kb] - cp[arm, kb] * mu_next
+            d_k = q[arm, kb] - q[arm, kb - 1]
+            v_out[arm, kb] = vh[arm, kb] + joint[pa, kb].inv_mass * (mu_k * d_k - mu_next * d_next)
+            mu_out[arm, kb] = mu_k
+            mu_next = mu_k
+            d_next = d_k
+        v_out[arm, 0] = V(R(0.0), R(0.0))
+        mu_out[arm, 0] = R(0.0)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def project_velocities_adjoint(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # forward values
+        q: Vec2Rows, v_new: Vec2Rows, mu: RealRows,
+        # incoming adjoint
+        adj_v_new: Vec2Rows,
+        # scratch
+        cp: RealRows, dp: RealRows, ybar: Vec2Rows,
+        # adjoints, accumulated
+        adj_q: Vec2Rows, adj_vh: Vec2Rows,
+    ):
+        """Implicit adjoint of project_velocities (module docstring)."""
+        arm = wp.tid()
+        pa = arm % joint.shape[0]
+        n = nodes
+        # A nu = G W vbar'
+        cprev = R(0.0)
+        dprev = R(0.0)
+        w_prev = R(0.0)
+        d_prev = V(R(0.0), R(0.0))
+        ga_prev = V(R(0.0), R(0.0))
+        for k in range(1, n + 1):
+            w_k = joint[pa, k].inv_mass
+            d = q[arm, k] - q[arm, k - 1]
+            d_next = V(R(0.0), R(0.0))
+            if k < n:
+                d_next = q[arm, k + 1] - q[arm, k]
+            ga = w_k * adj_v_new[arm, k]
+            lower = -w_prev * wp.dot(d, d_prev)
+            upper = -w_k * wp.dot(d, d_next)
+            diag = (w_k + w_prev) * wp.dot(d, d)
+            rhs = wp.dot(d, ga - ga_prev)
+            denom = diag - lower * cprev
+            cprev = upper / denom
+            dprev = (rhs - lower * dprev) / denom
+            cp[arm, k] = cprev
+            dp[arm, k] = dprev
+            w_prev = w_k
+            d_prev = d
+            ga_prev = ga
+        # back substitution; nu kept in dp, ybar_j = vbar'_j - (nu_j d_j - nu_{j+1} d_{j+1})
+        nu_next = R(0.0)
+        d_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            nu = dp[arm, kb] - cp[arm, kb] * nu_next
+            d_k = q[arm, kb] - q[arm, kb - 1]
+            y = adj_v_new[arm, kb] - (nu * d_k - nu_next * d_next)
+            ybar[arm, kb] = y
+            adj_vh[arm, kb] = adj_vh[arm, kb] + y
+            dp[arm, kb] = nu
+            nu_next = nu
+            d_next = d_k
+        # dbar_k = mu_k (w_k ybar_k - w_{k-1} ybar_{k-1}) - nu_k (v'_k - v'_{k-1}); q_k += dbar_k - dbar_{k+1}
+        dbar_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            wy_prev = V(R(0.0), R(0.0))
+            if kb >= 2:
+                wy_prev = joint[pa, kb - 1].inv_mass * ybar[arm, kb - 1]
+            dbar = (mu[arm, kb] * (joint[pa, kb].inv_mass * ybar[arm, kb] - wy_prev)
+                    - dp[arm, kb] * (v_new[arm, kb] - v_new[arm, kb - 1]))
+            adj_q[arm, kb] = adj_q[arm, kb] + dbar - dbar_next
+            dbar_next = dbar
+
+    return _pytypes.SimpleNamespace(
+        physics=P, eval_conservative_forces=eval_conservative_forces, kick_drift=kick_drift, kick=kick,
+        tip_target_distance=tip_target_distance, segment_loss=segment_loss,
+        project_positions=project_positions, project_positions_adjoint=project_positions_adjoint,
+        project_velocities=project_velocities, project_velocities_adjoint=project_velocities_adjoint,
+    )
