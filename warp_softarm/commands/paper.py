@@ -46,7 +46,7 @@ def _parts(args) -> list[tuple[str, list[str]]]:
     if not args.skip_control:
         parts.append(("dynamic-test2", ["control", "--preset", "paper-dynamic-test2"]))
     if not args.skip_map:
-        cmd = ["study", "reachability-map", "--grid", str(args.grid), "--nodes", "50"]
+        cmd = ["study", "reachability-map", "--grid", str(args.grid)]
         if args.workers is not None:
             cmd += ["--workers", str(args.workers)]
         parts.append(("reachability-map", cmd))
