@@ -96,3 +96,36 @@ def test_same_functional_everywhere(fd_problem):
         ref = tr.integrals(obj.tau)
         np.testing.assert_allclose(parts.total_J[arm], ref["total_J"][0], rtol=SAME_J_RTOL)
         np.testing.assert_allclose(parts.int_Ju[arm], ref["int_Ju"][0], rtol=SAME_J_RTOL)
+
+
+@pytest.fixture(scope="module")
+def small_test2():
+    """Dynamic Test 2 at N = 10, T = 0.2, control samples every 0.02, from the static optimum."""
+    from warp_softarm.adjoint import DynamicObjective
+    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.statics import solve_reach
+
+    pr = get_preset("paper-dynamic-test2")
+    pr["nodes"] = 10
+    p = params_from_preset(pr)
+    static = solve_reach(p, np.array([pr["target"]]), tau=pr["tau"])
+    obj = DynamicObjective(p, pr["target"], T=0.2, dt=1e-3, control_dt=0.02, tau=pr["tau"])
+    return obj, static
+
+
+@pytest.mark.parametrize("method", ["pg", "lbfgs"])
+def test_optimizer_decreases_J_monotonically_from_static(small_test2, method):
+    from warp_softarm.control import optimize_control
+
+    obj, static = small_test2
+    res = optimize_control(obj, static.u, method=method, max_iterations=4)
+    J = np.array([row["J"][0] for row in res.log])
+    assert np.all(np.diff(J) <= 0), J
+    assert res.parts.total_J[0] < res.initial.total_J[0]
+    assert np.all(np.abs(res.u) <= 1.0)
+    assert np.all(res.u[:, :, ~obj.control_mask[0]] == 0.0)
+    # the log reports the three parts per iteration and they add up to J
+    a = obj.weights
+    for row in res.log:
+        total = a.distance * row["int_Jq"][0] + a.control * row["int_Ju"][0] + a.kinetic * row["Jv_final"][0]
+        assert total == pytest.approx(row["J"][0], rel=1e-12)

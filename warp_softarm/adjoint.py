@@ -42,9 +42,10 @@ from .precision import as_precision, types_of
 from .presets import PAPER_TARGET
 from .state import TabulatedControl, initial_positions
 
-#: Newton iterations of the position projection in the control rollouts (fixed, no early exit:
-#: from the drift's O(h^2) residual three iterations reach round-off at the paper's step).
-NEWTON_ITERATIONS = 3
+#: Newton iterations of the position projection in the control rollouts (fixed, no early exit,
+#: so that J is smooth in u: from the drift's O(h^2) residual three reach round-off at the
+#: paper's step; two more keep the violent trial controls of a line search on the manifold).
+NEWTON_ITERATIONS = 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,10 +217,11 @@ class DynamicObjective:
                         requires_grad=requires_grad)
 
     # ------------------------------------------------------------------ plain forward
-    def forward(self, u, *, checkpoints: bool = False, curves: bool = False):
+    def forward(self, u, *, checkpoints: bool = False, curves: bool = False, allow_divergence: bool = False):
         """Plain rollout: Parts (and the checkpoint list, and per-frame curves if asked).
 
-        Curves: dict of J_q, J_u, J_v (B, F), tip (B, F, 2), t (F,)."""
+        Curves: dict of J_q, J_u, J_v (B, F), tip (B, F, 2), t (F,). A diverged arm raises
+        SimulationDiverged, or with ``allow_divergence`` gets total_J = inf (line searches)."""
         T = self.types
         u = self.check_control(u)
         m = self.model
@@ -253,13 +255,16 @@ class DynamicObjective:
             ro.steps_done += ro.substeps
             ro.time = ro.steps_done * ro.step
             obs = record(f)
-        ro.check()
+        diverged = ro.status.numpy() != 0
+        if not allow_divergence or diverged.all():
+            ro.check()
         self.max_constraint_error = float(np.max(ro.constraint_error.numpy()))
         ju_f, int_ju, _ = self.control_energy(u)
         int_jq = jq @ self.frame_weights
         jv_final = obs["J_v"]
         a = self.weights
-        parts = Parts(int_jq, int_ju, jv_final, a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final)
+        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final
+        parts = Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total))
         self.stats["forward_runs"] += 1
         out = [parts]
         if checkpoints:

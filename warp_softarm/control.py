@@ -1,0 +1,241 @@
+"""Dynamic optimal reachability (paper Sec. 3.2): optimizers over u(s, t), batched over instances.
+
+    minimize J(u) (warp_softarm.adjoint)  subject to |u| <= 1 (unless the curvature bound is
+    dropped), u = 0 where mu = 0 (no effect, no cost) and at the tip joint.
+
+Both methods work in the L2(s, t) metric of the control (``DynamicObjective.metric``: time
+weight x ds weight of every control value), so that a unit step on J's control term is a Newton
+step and the iteration counts do not depend on N or the control grid:
+
+* ``"pg"``: the paper's projected gradient method u <- P(u - alpha M^-1 grad J), with an
+  Armijo backtracking line search (alpha grows by 2 after an accepted first trial).
+* ``"lbfgs"``: projected L-BFGS (two-loop recursion in the metric on the free variables, the
+  ones not held at a bound by the gradient), projected Armijo backtracking from alpha = 1,
+  falling back to the projected gradient step when the quasi-Newton direction is not descent.
+
+Every instance of the batch has its own step sizes, history and stopping decision; the trial
+controls of all instances are evaluated in one batched rollout. Accepted steps satisfy Armijo,
+so J decreases monotonically. Stopping: the projected-gradient residual
+||P(u - M^-1 g) - u||_M <= gtol * (its value at the start), or a relative decrease of J below
+ftol in one iteration, or ``max_iterations``. A log of J and its three parts per iteration is
+returned.
+
+Public API::
+
+    optimize_control(objective, u0, *, method="lbfgs", max_iterations=50, gtol=1e-3, ftol=1e-6,
+                     memory=8, callback=None) -> ControlResult
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import time
+
+import numpy as np
+
+from .adjoint import DynamicObjective, Parts, Weights  # noqa: F401  (re-exported)
+from .errors import InputError
+
+ARMIJO_C1 = 1e-4
+MAX_BACKTRACKS = 12
+
+
+class Method(str, enum.Enum):
+    PG = "pg"
+    LBFGS = "lbfgs"
+
+
+@dataclasses.dataclass
+class ControlResult:
+    """Optimized controls of a batch.
+
+    Attributes:
+        u: (B, M, N+1) optimal controls on ``objective.control_times``.
+        parts: Parts of the final control (per arm).
+        initial: Parts of the initial control.
+        iterations: (B,) accepted iterations per instance.
+        converged: (B,) the gradient or decrease test stopped the instance (not max_iterations).
+        reason: per instance, why it stopped.
+        residual: (B,) final projected-gradient residual (metric norm).
+        log: one dict per iteration: J, int_Jq, int_Ju, Jv_final, residual, step (each (B,) lists).
+        gradients: number of gradient evaluations; forwards: number of extra rollouts.
+        wall_seconds: time of the optimization.
+        method: "pg" or "lbfgs".
+    """
+
+    u: np.ndarray
+    parts: Parts
+    initial: Parts
+    iterations: np.ndarray
+    converged: np.ndarray
+    reason: list
+    residual: np.ndarray
+    log: list
+    gradients: int
+    forwards: int
+    wall_seconds: float
+    method: str
+
+
+def _dot(a, b, m):
+    """Per-arm metric inner product sum m a b over (M, N+1)."""
+    return np.sum(m * a * b, axis=(1, 2))
+
+
+def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_iterations: int = 50,
+                     gtol: float = 1e-3, ftol: float = 1e-6, memory: int = 8, callback=None) -> ControlResult:
+    """Minimize J from ``u0`` (B, M, N+1) or (B, N+1) (time-constant, e.g. the static optimum)."""
+    try:
+        method = Method(method.value if isinstance(method, Method) else str(method))
+    except ValueError:
+        raise InputError("method", method, "expected 'pg' or 'lbfgs'") from None
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 0:
+        raise InputError("max_iterations", max_iterations, "must be a non-negative integer")
+    obj = objective
+    t_start = time.perf_counter()
+    u0 = np.asarray(u0, dtype=np.float64)
+    u = obj.constant_control(u0) if u0.ndim == 2 else obj.check_control(u0)
+    mask = obj.control_mask[:, None, :]
+    bound = obj.u_bound[:, None, None]
+    u = np.clip(u, -bound, bound) * mask
+    M = obj.metric()
+    Minv = 1.0 / M
+    B = obj.batch
+
+    def project(x):
+        return np.clip(x, -bound, bound) * mask
+
+    def residual(x, g):
+        r = project(x - Minv * g) - x
+        return np.sqrt(np.maximum(_dot(r, r, M), 0.0))
+
+    parts, g = obj.gradient(u)
+    n_grad, n_fwd = 1, 0
+    initial = parts
+    J = parts.total_J.copy()
+    res0 = residual(u, g)
+    res = res0.copy()
+    active = np.ones(B, dtype=bool)
+    reason = ["max_iterations"] * B
+    iterations = np.zeros(B, dtype=int)
+    # first step: change u by at most 0.1 (sup norm); later steps start from the last accepted one
+    alpha_pg = np.minimum(1.0, 0.1 / np.maximum(np.max(np.abs(Minv * g), axis=(1, 2)), 1e-300))
+    S, Y = [[] for _ in range(B)], [[] for _ in range(B)]
+    log = [_log_row(0, parts, res, np.zeros(B))]
+    if callback:
+        callback(log[-1])
+    zero_res = res0 <= 0
+    for b in np.flatnonzero(zero_res):
+        active[b], reason[b] = False, "stationary"
+    for it in range(1, max_iterations + 1):
+        if not active.any():
+            break
+        # search directions (metric gradient d = -M^-1 g on the free set, or L-BFGS)
+        free = ~(((u <= -bound) & (g > 0)) | ((u >= bound) & (g < 0))) & mask
+        pgrad = Minv * g
+        direction = -pgrad * free
+        alpha0 = alpha_pg.copy()
+        if method is Method.LBFGS:
+            for b in np.flatnonzero(active):
+                if S[b]:
+                    d = -_two_loop(pgrad[b] * free[b], S[b], Y[b], M[b], free[b])
+                    if np.sum(M[b] * d * pgrad[b]) < 0:
+                        direction[b] = d
+                        alpha0[b] = 1.0
+        alpha = alpha0.copy()
+        accepted = ~active
+        u_new, parts_new = u.copy(), parts
+        new_J = J.copy()
+        for bt in range(MAX_BACKTRACKS + 1):
+            trial = project(u + alpha[:, None, None] * direction)
+            trial[accepted] = u_new[accepted]
+            p = obj.forward(trial, allow_divergence=True)
+            n_fwd += 1
+            decrease = np.sum(g * (trial - u), axis=(1, 2))
+            ok = (p.total_J <= J + ARMIJO_C1 * decrease) & (decrease < 0) & ~accepted & np.isfinite(p.total_J)
+            for b in np.flatnonzero(ok):
+                u_new[b] = trial[b]
+                new_J[b] = p.total_J[b]
+            accepted = accepted | ok
+            if accepted.all():
+                break
+            alpha = np.where(accepted, alpha, 0.5 * alpha)
+        failed = active & ~np.array([np.any(u_new[b] != u[b]) for b in range(B)])
+        for b in np.flatnonzero(failed):
+            active[b], reason[b] = False, "line search failed"
+        if not np.any(active):
+            break
+        # gradient at the accepted controls (one batched taped backward)
+        parts_new, g_new = obj.gradient(u_new)
+        n_grad += 1
+        for b in np.flatnonzero(active):
+            s = (u_new[b] - u[b]).ravel()
+            y = (g_new[b] - g[b]).ravel()
+            # curvature pair in the metric coordinates: s (values), y (M^-1 gradients)
+            y_m = (Minv[b].ravel() * y)
+            sy = float(np.sum(M[b].ravel() * s * y_m))
+            if sy > 1e-12 * np.sqrt(np.sum(M[b].ravel() * s * s) * np.sum(M[b].ravel() * y_m * y_m)):
+                S[b].append(s.reshape(u[b].shape))
+                Y[b].append(y_m.reshape(u[b].shape))
+                if len(S[b]) > memory:
+                    S[b].pop(0)
+                    Y[b].pop(0)
+            alpha_pg[b] = 2.0 * alpha[b] if alpha[b] >= alpha0[b] else alpha[b]
+        step = np.where(active, alpha, 0.0)
+        keep = ~active
+        u_new[keep], g_new[keep] = u[keep], g[keep]
+        rel = (J - parts_new.total_J) / np.maximum(np.abs(J), 1e-300)
+        J_prev = J
+        J = np.where(active, parts_new.total_J, J)
+        parts = _merge(parts, parts_new, active)
+        u, g = u_new, g_new
+        res = np.where(active, residual(u, g), res)
+        iterations += active
+        log.append(_log_row(it, parts, res, step))
+        if callback:
+            callback(log[-1])
+        for b in np.flatnonzero(active):
+            if res[b] <= gtol * res0[b]:
+                active[b], reason[b] = False, "gradient"
+            elif rel[b] < ftol:
+                active[b], reason[b] = False, "relative decrease"
+        del J_prev
+    converged = np.array([r in ("gradient", "relative decrease", "stationary") for r in reason])
+    return ControlResult(u=u, parts=parts, initial=initial, iterations=iterations, converged=converged,
+                         reason=reason, residual=res, log=log, gradients=n_grad, forwards=n_fwd,
+                         wall_seconds=time.perf_counter() - t_start, method=method.value)
+
+
+def _merge(old: Parts, new: Parts, take: np.ndarray) -> Parts:
+    return Parts(*(np.where(take, getattr(new, f.name), getattr(old, f.name)) for f in dataclasses.fields(Parts)))
+
+
+def _log_row(it, parts: Parts, res, step) -> dict:
+    return {"iteration": it, "J": parts.total_J.tolist(), "int_Jq": parts.int_Jq.tolist(),
+            "int_Ju": parts.int_Ju.tolist(), "Jv_final": parts.Jv_final.tolist(),
+            "residual": np.asarray(res).tolist(), "step": np.asarray(step).tolist()}
+
+
+def _two_loop(gm, S, Y, M, free):
+    """L-BFGS two-loop recursion in the metric M (gm: metric gradient M^-1 g), restricted to the
+    free variables; returns H gm."""
+    q = gm.copy()
+    alphas = []
+    rhos = []
+    for s, y in zip(reversed(S), reversed(Y)):
+        sf, yf = s * free, y * free
+        sy = np.sum(M * sf * yf)
+        rho = 1.0 / sy if sy > 0 else 0.0  # a pair without curvature on the free set is skipped
+        a = rho * np.sum(M * sf * q)
+        q = q - a * yf
+        alphas.append(a)
+        rhos.append(rho)
+    s, y = S[-1] * free, Y[-1] * free
+    gamma = np.sum(M * s * y) / max(np.sum(M * y * y), 1e-300)
+    r = gamma * q
+    for (s, y), a, rho in zip(zip(S, Y), reversed(alphas), reversed(rhos)):
+        sf, yf = s * free, y * free
+        b = rho * np.sum(M * yf * r)
+        r = r + (a - b) * sf
+    return r * free
