@@ -113,10 +113,10 @@ def test_same_dataset_on_a_local_dask_cluster(reference, tmp_path):
 
 
 # -- interruption, resume, failures -------------------------------------------------------------
-def _spawn_cli(out: Path, fault: str):
+def _spawn_cli(out: Path, fault: str, workers: int = 1):
     env = {**os.environ, "SOFTARM_STUDY_FAULT": fault, "PYTHONPATH": str(ROOT)}
     return subprocess.Popen([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
-                             "--workers", "1", "--out", str(out)], env=env, stdout=subprocess.PIPE,
+                             "--workers", str(workers), "--out", str(out)], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True)
 
 
@@ -149,8 +149,9 @@ def test_killed_study_resumes_recomputing_only_unfinished_shards(reference, tmp_
     assert_same_dataset(reference[1], data)
 
 
-def test_ctrl_c_keeps_finished_shards_and_exits_130(reference, tmp_path):
-    proc = _spawn_cli(tmp_path, SLOW_SHARD)
+@pytest.mark.parametrize("workers", [1, 2])
+def test_ctrl_c_keeps_finished_shards_and_exits_130(reference, tmp_path, workers):
+    proc = _spawn_cli(tmp_path, SLOW_SHARD, workers)
     _wait_for_shards(tmp_path, proc, 1)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
