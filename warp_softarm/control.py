@@ -239,3 +239,62 @@ def _two_loop(gm, S, Y, M, free):
         b = rho * np.sum(M * yf * r)
         r = r + (a - b) * sf
     return r * free
+
+
+#: |q(1,t) - q*| below this (5% of the arm length) counts as "near the target" in the paper's
+#: first observation (the tip is kept close to the target for most of [0, T]).
+NEAR_TARGET = 0.05
+
+
+def tip_near_fraction(t, tip, target, radius: float = NEAR_TARGET) -> np.ndarray:
+    """Fraction of [0, T] (trapezoid in t) with |tip - target| <= radius, per arm; tip (F, B, 2)."""
+    near = (np.linalg.norm(tip - np.asarray(target)[None], axis=-1) <= radius).astype(float)
+    return np.trapezoid(near, t, axis=0) / (t[-1] - t[0])
+
+
+@dataclasses.dataclass
+class Comparison:
+    """Static vs dynamic optimal control of a batch (paper Sec. 3.2).
+
+    Attributes:
+        objective: the DynamicObjective (grids, weights).
+        static: the ReachSolution of the static problem (u^s = static.u, (B, N+1)).
+        static_seconds: wall time of the static solve.
+        result: the ControlResult of the dynamic optimization from u^s.
+        u_static, u_dynamic: (B, M, N+1) on objective.control_times.
+        traj_static, traj_dynamic: integrator.simulate trajectories of both controls.
+    """
+
+    objective: DynamicObjective
+    static: object
+    static_seconds: float
+    result: ControlResult
+    u_static: np.ndarray
+    u_dynamic: np.ndarray
+    traj_static: object
+    traj_dynamic: object
+
+
+def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, control_dt: float | None = None,
+                           weights: Weights | None = None, method="lbfgs", max_iterations: int = 30,
+                           gtol: float = 1e-3, ftol: float = 1e-6, segment_intervals: int | None = None,
+                           substeps: int | None = None, device: str = "cpu", callback=None) -> Comparison:
+    """u^s from the static Test (solve_reach), u^d by optimize_control from u^s, both simulated."""
+    from .integrator import simulate
+    from .statics import solve_reach
+
+    plist = [params] if not isinstance(params, (list, tuple)) else list(params)
+    tgt = np.atleast_2d(np.asarray(targets, dtype=np.float64))
+    t0 = time.perf_counter()
+    static = solve_reach(plist if len(plist) > 1 else plist[0], tgt, tau=tau, device=device)
+    static_seconds = time.perf_counter() - t0
+    obj = DynamicObjective(plist, tgt, T=T, dt=dt, tau=tau, control_dt=control_dt, weights=weights,
+                           segment_intervals=segment_intervals, substeps=substeps, device=device)
+    u_s = obj.constant_control(static.u)
+    res = optimize_control(obj, u_s, method=method, max_iterations=max_iterations, gtol=gtol, ftol=ftol,
+                           callback=callback)
+    trajs = []
+    for u in (u_s, res.u):
+        trajs.append(simulate(plist, obj.tabulated(u), T=T, dt=dt, targets=obj.targets, substeps=obj.substeps,
+                              device=device))
+    return Comparison(obj, static, static_seconds, res, u_s, res.u, trajs[0], trajs[1])

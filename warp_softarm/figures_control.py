@@ -1,0 +1,48 @@
+"""The paper's Sec. 3.2 figure: J_q*(t), J_u(t), J_v(t) for the static (top) and dynamic
+(bottom) optimal control. matplotlib is imported lazily (Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def plot_control_comparison(t, static: dict, dynamic: dict, out_dir, *, arm: int = 0,
+                            name: str = "energies_static_vs_dynamic.png") -> Path:
+    """Two rows (static, dynamic) of three panels; ``static``/``dynamic``: J_q, J_u, J_v (F, B)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.asarray(t)
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6), sharex=True)
+    titles = (r"$\mathcal{J}_{q^*}(t)=|q(1,t)-q^*|^2$", r"$\mathcal{J}_u(t)=\int u^2\,ds$",
+              r"$\mathcal{J}_v(t)=\frac{1}{2}\int\rho|q_t|^2\,ds$")
+    for row, (label, curves) in enumerate((("static $u^s$", static), ("dynamic $u^d$", dynamic))):
+        for col, key in enumerate(("J_q", "J_u", "J_v")):
+            ax = axes[row, col]
+            y = np.asarray(curves[key])[:, arm]
+            ax.plot(t, y, lw=1.2, color="C0" if row == 0 else "C3")
+            if row == 0:
+                ax.set_title(titles[col])
+            if col == 0:
+                ax.set_ylabel(label)
+            if key == "J_q":
+                ax.set_yscale("log")
+            if row == 1:
+                ax.set_xlabel("t")
+            ax.grid(alpha=0.3)
+    # same y-range per column so the rows compare
+    for col in range(3):
+        lo = min(axes[0, col].get_ylim()[0], axes[1, col].get_ylim()[0])
+        hi = max(axes[0, col].get_ylim()[1], axes[1, col].get_ylim()[1])
+        for row in range(2):
+            axes[row, col].set_ylim(lo, hi)
+    fig.tight_layout()
+    out = Path(out_dir) / name
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
