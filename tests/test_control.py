@@ -129,3 +129,37 @@ def test_optimizer_decreases_J_monotonically_from_static(small_test2, method):
     for row in res.log:
         total = a.distance * row["int_Jq"][0] + a.control * row["int_Ju"][0] + a.kinetic * row["Jv_final"][0]
         assert total == pytest.approx(row["J"][0], rel=1e-12)
+
+
+def test_cli_control_small(tmp_path):
+    import json
+
+    from warp_softarm.cli import main
+
+    out = tmp_path / "c"
+    rc = main(["control", "--nodes", "10", "--T", "0.1", "--control-dt", "0.01", "--max-iterations", "2",
+               "--method", "pg", "--out", str(out)])
+    assert rc == 0
+    r = json.loads((out / "result.json").read_text())
+    for key in ("T", "dt", "substeps", "batch", "tip_final", "int_Jq", "int_Ju", "Jv_final", "total_J",
+                "iterations", "wall_seconds", "max_constraint_error"):
+        assert key in r and key in r["static"], key
+    assert r["total_J"] < r["static"]["total_J"]
+    assert r["T"] == pytest.approx(0.1) and r["batch"] == 1
+    z = np.load(out / "arrays.npz")
+    assert z["u_dynamic"].shape == (1, 11, 11) and z["J_q_static"].shape == (101, 1)
+    assert (out / "energies_static_vs_dynamic.png").exists()
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["--T", "-1"], "--T"),
+    (["--control-dt", "0.0015"], "--control-dt"),
+    (["--preset", "paper-test1"], "--preset"),
+    (["--deactivate", "0.7:0.2"], "deactivate"),
+])
+def test_cli_control_bad_input_exits_2(tmp_path, capsys, argv, field):
+    from warp_softarm.cli import main
+
+    rc = main(["control", "--nodes", "10", "--T", "0.01", *argv, "--out", str(tmp_path / "x")])
+    assert rc == 2
+    assert field in capsys.readouterr().err
