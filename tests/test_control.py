@@ -163,3 +163,25 @@ def test_cli_control_bad_input_exits_2(tmp_path, capsys, argv, field):
     rc = main(["control", "--nodes", "10", "--T", "0.01", *argv, "--out", str(tmp_path / "x")])
     assert rc == 2
     assert field in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_paper_dynamic_test2_observations():
+    """Paper Sec. 3.2 at full size (N = 50, T = 2, dt = 1e-3; ~10 min on 2 cores). Asserts what
+    holds in our measurements (docs/control.md): J(u^d) < J(u^s) with monotone decrease, and
+    the tip-target term improves; the other observations are printed as measured."""
+    from warp_softarm.control import compare_static_dynamic, tip_near_fraction
+    from warp_softarm.presets import get_preset, params_from_preset
+
+    pr = get_preset("paper-dynamic-test2")
+    cmp = compare_static_dynamic(params_from_preset(pr), pr["target"], T=pr["T"], dt=pr["dt"], tau=pr["tau"],
+                                 max_iterations=10)
+    J = np.array([row["J"][0] for row in cmp.result.log])
+    assert np.all(np.diff(J) <= 0)
+    s, d = cmp.traj_static.integrals(pr["tau"]), cmp.traj_dynamic.integrals(pr["tau"])
+    assert d["total_J"][0] < s["total_J"][0]
+    assert d["int_Jq"][0] < s["int_Jq"][0]
+    print("near-target fraction static/dynamic:",
+          tip_near_fraction(cmp.traj_static.t, cmp.traj_static.tip, pr["target"]),
+          tip_near_fraction(cmp.traj_dynamic.t, cmp.traj_dynamic.tip, pr["target"]))
+    print("int Ju static/dynamic:", s["int_Ju"], d["int_Ju"], " Jv(T) static/dynamic:", s["Jv_final"], d["Jv_final"])
