@@ -9,8 +9,8 @@ an ``@wp.func`` over one arm named after the physics it evaluates; the step read
 balance (see :mod:`warp_softarm.integrator` for the scheme):
 
     v      += h/2 M^-1 (F(q) + F_fric(v))           kick
-    q      += h v                                    drift
-    q, v   <- project_link_lengths (Newton, tridiagonal Thomas per iteration)
+    q      += h v                                    drift (+ warm start from the last tension)
+    q, v   <- project_link_lengths (Newton, tridiagonal Thomas per iteration, while residual > tol)
     F      <- eval_conservative_forces(q, u(t+h))
     v      += h/2 M^-1 (F + F_fric(v))               kick
     v, sigma <- project_link_velocities (one tridiagonal solve)
@@ -144,18 +144,48 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def kick_and_drift(joint: JointRows, pa: int, force: Vec2Rows, fric: Vec2Rows, arm: int, n: int, step: R,
-                       link_length: R, q: Vec2Rows, qd: Vec2Rows, link_out: Vec2Rows):
-        """v_j += h/2 (F_j + F_fric_j)/m_j, then q_j += h v_j, in one pass; keeps the old links r_k."""
+                       link_length: R, lam_scale: R, sigma: RealRows, q: Vec2Rows, qd: Vec2Rows,
+                       link_out: Vec2Rows) -> R:
+        """v_j += h/2 (F_j + F_fric_j)/m_j, then q_j += h v_j, in one pass; keeps the old links r_k.
+
+        Warm start of the position projection in the same pass: the multipliers
+        lambda_k = lam_scale sigma_k (lam_scale = -h^2/(2 l): the tension of the previous velocity
+        projection, i.e. the constraint impulse of the first half kick evaluated at t_n) are applied
+        as q_j += w_j (lambda_j r_j - lambda_{j+1} r_{j+1}), v_j += (same)/h; lam_scale = 0 is the
+        cold start. Returns max_k | |d_k|^2 - l^2 | / l^2 of the new positions (computed on the fly).
+        """
         half = R(0.5) * step
-        q_prev = q[arm, 0]
+        inv_step = R(1.0) / step
+        l2 = link_length * link_length
+        q_prev_old = q[arm, 0]
+        q_prev_new = q_prev_old
+        qk = q[arm, 1]
+        lam_k = lam_scale * sigma[arm, 1]
+        worst = R(0.0)
         for k in range(1, n + 1):
-            v = qd[arm, k] + (half * joint[pa, k].inv_mass) * (force[arm, k] + fric[arm, k])
+            r_k = qk - q_prev_old
+            r_next = V(R(0.0), R(0.0))
+            lam_next = R(0.0)
+            q_next = qk
+            if k < n:
+                q_next = q[arm, k + 1]
+                r_next = q_next - qk
+                lam_next = lam_scale * sigma[arm, k + 1]
+            w_k = joint[pa, k].inv_mass
+            dq = w_k * (lam_k * r_k - lam_next * r_next)
+            v = qd[arm, k] + (half * w_k) * (force[arm, k] + fric[arm, k]) + inv_step * dq
             qd[arm, k] = v
-            qk = q[arm, k]
-            link_out[arm, k] = qk - q_prev
-            q_prev = qk
-            q[arm, k] = qk + step * v
+            link_out[arm, k] = r_k
+            qn = qk + step * v
+            q[arm, k] = qn
+            d = qn - q_prev_new
+            worst = wp.max(worst, wp.abs(wp.dot(d, d) - l2))
+            q_prev_old = qk
+            q_prev_new = qn
+            qk = q_next
+            lam_k = lam_next
         link_out[arm, 0] = V(R(0.0), -link_length)
+        return worst / l2
 
     @wp.func
     def drift(q: Vec2Rows, qd: Vec2Rows, arm: int, n: int, step: R, link_length: R, link_out: Vec2Rows):
@@ -170,20 +200,25 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def project_link_lengths(joint: JointRows, pa: int, link: Vec2Rows, arm: int, n: int, step: R,
-                             link_length: R, tol: R, max_newton: int, q: Vec2Rows, qd: Vec2Rows,
+                             link_length: R, tol: R, max_newton: int, residual: R, q: Vec2Rows, qd: Vec2Rows,
                              cp: RealRows, dp: RealRows) -> R:
         """RATTLE position projection: |d_k| = l via Newton in the multipliers lambda_k.
 
         q_j <- q_j + w_j (lambda_j r_j - lambda_{j+1} r_{j+1}) (r: links at the start of the step),
         v_j <- v_j + (same)/h; each Newton step solves the tridiagonal Jacobian of
         C_k = |d_k|^2 - l^2 by the Thomas algorithm (forward sweep fused with the residual).
-        Returns max_k |C_k| / l^2 after the last iteration.
+        ``residual`` is max_k |C_k| / l^2 of the incoming positions (kick_and_drift measures it);
+        the backward sweep measures it again on the updated positions (d_{k+1} is final once q_k
+        is), so the convergence test costs no extra pass. Iterates while the residual exceeds
+        ``tol``, at most ``max_newton`` times (tol = 0: exactly max_newton iterations). Returns
+        max_k |C_k| / l^2 after the last iteration.
         """
         l2 = link_length * link_length
         inv_step = R(1.0) / step
-        worst = R(0.0)
-        for it in range(max_newton + 1):
-            worst = R(0.0)
+        worst = residual
+        it = int(0)
+        while worst > tol and it < max_newton:
+            it += 1
             cprev = R(0.0)
             dprev = R(0.0)
             w_prev = R(0.0)  # inverse mass of the clamp
@@ -191,7 +226,6 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
                 w_k = joint[pa, k].inv_mass
                 d = q[arm, k] - q[arm, k - 1]
                 res = wp.dot(d, d) - l2
-                worst = wp.max(worst, wp.abs(res))
                 lower = R(0.0)
                 if k >= 2:
                     lower = R(-2.0) * w_prev * wp.dot(d, link[arm, k - 1])
@@ -199,26 +233,32 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
                 if k < n:
                     upper = R(-2.0) * w_k * wp.dot(d, link[arm, k + 1])
                 diag = R(2.0) * (w_k + w_prev) * wp.dot(d, link[arm, k])
-                denom = diag - lower * cprev
-                cprev = upper / denom
-                dprev = (-res - lower * dprev) / denom
+                inv_denom = R(1.0) / (diag - lower * cprev)
+                cprev = upper * inv_denom
+                dprev = (-res - lower * dprev) * inv_denom
                 cp[arm, k] = cprev
                 dp[arm, k] = dprev
                 w_prev = w_k
-            worst = worst / l2
-            if worst <= tol or it == max_newton or not wp.isfinite(worst):
-                break
+            worst = R(0.0)
             lam_next = R(0.0)
             r_next = V(R(0.0), R(0.0))
+            q_next = q[arm, n]  # updated q_{k+1} (unused at k = N)
             for kk in range(n):
                 kb = n - kk
                 lam = dp[arm, kb] - cp[arm, kb] * lam_next
                 r_k = link[arm, kb]
                 dq = joint[pa, kb].inv_mass * (lam * r_k - lam_next * r_next)
-                q[arm, kb] = q[arm, kb] + dq
+                qk = q[arm, kb] + dq
+                q[arm, kb] = qk
                 qd[arm, kb] = qd[arm, kb] + inv_step * dq
+                if kb < n:
+                    d = q_next - qk
+                    worst = wp.max(worst, wp.abs(wp.dot(d, d) - l2))
+                q_next = qk
                 lam_next = lam
                 r_next = r_k
+            d = q_next - q[arm, 0]
+            worst = wp.max(worst, wp.abs(wp.dot(d, d) - l2)) / l2
         return worst
 
     @wp.func
@@ -305,11 +345,17 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         ua = arm % u.shape[0]
         n = nodes
         half = R(0.5) * step
+        # warm start of the position projection from the last tension (plain rollouts); tol = 0
+        # asks for a fixed number of Newton iterations from the drift (the adjoint's smooth map)
+        lam_scale = R(0.0)
+        if tol > R(0.0):
+            lam_scale = -step * step / (R(2.0) * link_length)
         worst = constraint_error_out[arm]
         for i in range(substeps):
             eval_friction_forces(joint, pa, qd, arm, n, link_length, fric)
-            kick_and_drift(joint, pa, force, fric, arm, n, step, link_length, q, qd, link)
-            err = project_link_lengths(joint, pa, link, arm, n, step, link_length, tol, max_newton, q, qd, cp, dp)
+            res = kick_and_drift(joint, pa, force, fric, arm, n, step, link_length, lam_scale, sigma_out, q, qd, link)
+            err = project_link_lengths(joint, pa, link, arm, n, step, link_length, tol, max_newton, res, q, qd,
+                                       cp, dp)
             if not (err <= R(DIVERGENCE_CONSTRAINT)):
                 status_out[arm] = step_offset + i + 1
                 constraint_error_out[arm] = err
