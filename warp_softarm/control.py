@@ -163,13 +163,21 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
             alpha = np.where(accepted, alpha, 0.5 * alpha)
         failed = active & ~np.array([np.any(u_new[b] != u[b]) for b in range(B)])
         for b in np.flatnonzero(failed):
-            active[b], reason[b] = False, "line search failed"
+            if method is Method.LBFGS and S[b]:
+                S[b], Y[b] = [], []  # restart from the projected gradient step next iteration
+                alpha_pg[b] = alpha[b]
+            else:
+                active[b], reason[b] = False, "line search failed"
+        restarted = failed & active
         if not np.any(active):
             break
+        if not (active & ~restarted).any():
+            continue  # every remaining instance restarts its L-BFGS memory: no new gradient needed
         # gradient at the accepted controls (one batched taped backward)
         parts_new, g_new = obj.gradient(u_new)
         n_grad += 1
-        for b in np.flatnonzero(active):
+        moved = active & ~restarted
+        for b in np.flatnonzero(moved):
             s = (u_new[b] - u[b]).ravel()
             y = (g_new[b] - g[b]).ravel()
             # curvature pair in the metric coordinates: s (values), y (M^-1 gradients)
@@ -182,20 +190,20 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
                     S[b].pop(0)
                     Y[b].pop(0)
             alpha_pg[b] = 2.0 * alpha[b] if alpha[b] >= alpha0[b] else alpha[b]
-        step = np.where(active, alpha, 0.0)
-        keep = ~active
+        step = np.where(moved, alpha, 0.0)
+        keep = ~moved
         u_new[keep], g_new[keep] = u[keep], g[keep]
         rel = (J - parts_new.total_J) / np.maximum(np.abs(J), 1e-300)
         J_prev = J
-        J = np.where(active, parts_new.total_J, J)
-        parts = _merge(parts, parts_new, active)
+        J = np.where(moved, parts_new.total_J, J)
+        parts = _merge(parts, parts_new, moved)
         u, g = u_new, g_new
-        res = np.where(active, residual(u, g), res)
-        iterations += active
+        res = np.where(moved, residual(u, g), res)
+        iterations += moved
         log.append(_log_row(it, parts, res, step))
         if callback:
             callback(log[-1])
-        for b in np.flatnonzero(active):
+        for b in np.flatnonzero(moved):
             if res[b] <= gtol * res0[b]:
                 active[b], reason[b] = False, "gradient"
             elif rel[b] < ftol:
