@@ -156,10 +156,9 @@ def measure_claims(out: Path, status: dict) -> dict:
         entry = {"claim": "u^d: tip near target most of [0,T]; int J_u(u^d) < int J_u(u^s); J_v(T) slightly lower",
                  "dynamic": {k: res.get(k) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J", "iterations")},
                  "static": {k: st.get(k) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J")}}
-        for key, label in (("J_q", "dynamic"), ("static_J_q", "static")):
-            if key in arr:
-                jq = np.asarray(arr[key]).reshape(len(arr["t"]), -1)[:, 0]
-                entry[f"{label}_fraction_of_time_tip_within_0.05"] = float(np.mean(np.sqrt(jq) < 0.05))
+        entry["dynamic_fraction_of_time_tip_near_target"] = res.get("tip_near_target_fraction")
+        entry["static_fraction_of_time_tip_near_target"] = st.get("tip_near_target_fraction")
+        entry["near_target_radius"] = (res.get("observations") or {}).get("near_target_radius")
         m["dynamic-test2"] = entry
     if status.get("reachability-map", {}).get("exit_code") == 0:
         res, _ = _load(out / "reachability-map")
@@ -238,21 +237,23 @@ def write_report(out: Path, status: dict, m: dict, recording, *, wall: float) ->
         def less(a, b):
             return a is not None and b is not None and a < b
 
-        lines.append(f"| dyn. 2 | int J_u(u^d) < int J_u(u^s) | {_fmt(d.get('int_Ju'))} vs {_fmt(s.get('int_Ju'))} | "
+        lines.append(f"| dyn. 2 | int J_u(u^d) < int J_u(u^s) | {_fmt(d.get('int_Ju'), '.6g')} vs "
+                     f"{_fmt(s.get('int_Ju'), '.6g')} | "
                      f"{'yes' if less(d.get('int_Ju'), s.get('int_Ju')) else 'no'} |")
         lines.append(f"| dyn. 2 | J_v(T) of u^d slightly lower | {_fmt(d.get('Jv_final'), '.3e')} vs "
                      f"{_fmt(s.get('Jv_final'), '.3e')} | "
                      f"{'yes' if less(d.get('Jv_final'), s.get('Jv_final')) else 'no'} |")
-        lines.append(f"| dyn. 2 | tip near target most of [0,T] | fraction of time within 0.05: "
-                     f"{_fmt(e.get('dynamic_fraction_of_time_tip_within_0.05'), '.0%')} (static "
-                     f"{_fmt(e.get('static_fraction_of_time_tip_within_0.05'), '.0%')}) | "
-                     f"{'yes' if (e.get('dynamic_fraction_of_time_tip_within_0.05') or 0) > 0.5 else 'no'} |")
+        frac_d = e.get("dynamic_fraction_of_time_tip_near_target")
+        frac_s = e.get("static_fraction_of_time_tip_near_target")
+        lines.append(f"| dyn. 2 | tip near target most of [0,T] | fraction of time within "
+                     f"{_fmt(e.get('near_target_radius'))}: {_fmt(frac_d, '.0%')} (static {_fmt(frac_s, '.0%')}) | "
+                     f"{'yes' if (frac_d or 0) > 0.5 else 'no'} |")
         lines.append(f"| dyn. 2 | J(u^d) < J(u^s) | {_fmt(d.get('total_J'))} vs {_fmt(s.get('total_J'))} | "
                      f"{'yes' if less(d.get('total_J'), s.get('total_J')) else 'no'} |")
     lines += ["", "Agreement thresholds (stated, not tuned): reached = reach error < 1e-2; plateau = at least half "
               f"of the contact joints (distance < {CONTACT_TOLERANCE}) within {PLATEAU_BAND:.0%} of 1/r0; "
               "slightly above 10 = in (10, 13); spikes = local maxima of kappa on [s0, 1] above "
-              f"{SPIKE_FACTOR}x its median; tip near target = |q(1,t) - q*| < 0.05.", ""]
+              f"{SPIKE_FACTOR}x its median; tip near target = |q(1,t) - q*| below the radius shown for more than half of [0, T].", ""]
     lines += ["## Parts", "", "| part | command | exit |", "|---|---|---|"]
     for name, st in status.items():
         lines.append(f"| {name} | `{st['command']}` | {st['exit_code']} |")
