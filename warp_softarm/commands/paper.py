@@ -38,15 +38,21 @@ def add_arguments(p) -> None:
     p.add_argument("--skip-control", action="store_true", help="skip the dynamic Test 2 comparison")
     p.add_argument("--skip-map", action="store_true", help="skip the reachability map")
     p.add_argument("--force", action="store_true", help="recompute parts already finished in --out")
+    p.add_argument("--quick", action="store_true",
+                   help="a small smoke run (dynamic Test 2 over T = 0.1 with 2 iterations, 4x4 map): for tests, "
+                        "not for the paper's numbers")
 
 
 def _parts(args) -> list[tuple[str, list[str]]]:
     parts = [(f"test{k}", ["reach", "--preset", f"paper-test{k}"]) for k in REACH_TESTS]
     parts += [(f"test{k}", ["grasp", "--preset", f"paper-test{k}"]) for k in GRASP_TESTS]
     if not args.skip_control:
-        parts.append(("dynamic-test2", ["control", "--preset", "paper-dynamic-test2"]))
+        cmd = ["control", "--preset", "paper-dynamic-test2"]
+        if args.quick:
+            cmd += ["--T", "0.1", "--max-iterations", "2"]
+        parts.append(("dynamic-test2", cmd))
     if not args.skip_map:
-        cmd = ["study", "reachability-map", "--grid", str(args.grid)]
+        cmd = ["study", "reachability-map", "--grid", str(4 if args.quick else args.grid)]
         if args.workers is not None:
             cmd += ["--workers", str(args.workers)]
         parts.append(("reachability-map", cmd))
