@@ -38,6 +38,16 @@ def _check(out, *, with_control: bool):
         assert f"{dyn['int_Ju']:.6g}" in report and f"{dyn['static']['int_Ju']:.6g}" in report
     for fig in ("test1/shape.png", "test1/curvature.png", "test7/curvature.png"):
         assert (out / fig).exists() and f"({fig})" in report
+    from warp_softarm.recording import read_recording
+
+    entities = read_recording(out / "paper.rrd")
+    for k in range(1, 9):
+        assert f"world/test{k}/arm/controlled" in entities and f"curvature/test{k}" in entities
+    assert "world/test2/arm/uncontrolled" in entities and "world/test5/object" in entities
+    if with_control:
+        for label in ("static", "dynamic"):
+            assert entities[f"energy/dynamic-test2/{label}/J_v"]["frames"] > 1
+            assert entities[f"world/dynamic-test2/{label}/arm/controlled"]["frames"] > 1
 
 
 def test_paper_quick_run_and_resume(tmp_path, capsys):

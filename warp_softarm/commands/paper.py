@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, SoftArmError
+from ..errors import InputError
 from ..presets import GRASP_R0, GRASP_S0, PAPER_TARGET
 
 REACH_TESTS = (1, 2, 3, 4)
@@ -174,22 +174,50 @@ def measure_claims(out: Path, status: dict) -> dict:
 
 
 def _write_recording(out: Path, status: dict):
-    """One Rerun recording of the static solutions and the dynamic comparison (if available)."""
+    """One Rerun recording (out/paper.rrd) of every finished part: the eight static solutions
+    (arm, uncontrolled segments, target or object, curvature, control), the static and dynamic
+    Test 2 trajectories (arm per frame on the simulation-time timeline, tip trace, J_q*, J_u,
+    J_v) and the reachability map's optimal cost per target and deactivation set."""
+    from ..grasping import object_from_spec
+    from ..presets import get_preset
+    from ..recording import open_recorder
+
+    path = out / "paper.rrd"
     try:
-        from .. import recording
-    except ImportError:
-        return None
-    writer = getattr(recording, "record_paper", None)
-    if writer is None:
-        return None
-    try:
-        path = writer(out, status)
-    except SoftArmError:
-        raise
-    except Exception as exc:  # a recording must not cost the report; say why
-        print(f"softarm paper: recording skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
-        return None
-    return str(path) if path else None
+        with open_recorder(path, application_id="warp_softarm_paper") as rec:
+            for k in REACH_TESTS + GRASP_TESTS:
+                name = f"test{k}"
+                if status.get(name, {}).get("exit_code") != 0:
+                    continue
+                _, arr = _load(out / name)
+                preset = get_preset(f"paper-test{k}")
+                outline = object_from_spec(preset["object"]).outline() if "object" in preset else None
+                rec.log_static(name, q=arr["q"][0], kappa=arr["kappa"][0], u=arr["u"][0], s=arr["s"],
+                               controlled=np.asarray(arr["controlled"]).reshape(-1, arr["q"].shape[1])[0],
+                               target=None if outline is not None else preset["target"], outline=outline)
+            if status.get("dynamic-test2", {}).get("exit_code") == 0:
+                _, arr = _load(out / "dynamic-test2")
+                controlled = get_preset("paper-dynamic-test2")
+                from ..presets import params_from_preset
+
+                params = params_from_preset(controlled)
+                frames = len(arr["t"])
+                stride = max(1, frames // 400)
+                for label in ("static", "dynamic"):
+                    rec.log_trajectory(f"dynamic-test2/{label}", t=arr["t"], q=arr[f"q_{label}"][:, 0],
+                                       tip=arr[f"tip_{label}"][:, 0], controlled=params.controlled, s=params.s,
+                                       energies={key: arr[f"{key}_{label}"][:, 0] for key in ("J_q", "J_u", "J_v")},
+                                       target=PAPER_TARGET, stride=stride)
+            if status.get("reachability-map", {}).get("exit_code") == 0:
+                _, arr = _load(out / "reachability-map")
+                for dset in sorted(set(arr["deactivation"].tolist())):
+                    rows = arr["deactivation"] == dset
+                    rec.log_map(f"reachability/{dset}", targets=arr["target"][rows], values=arr["cost"][rows],
+                                reached=arr["reached"][rows])
+    except (KeyError, ValueError, OSError) as exc:  # a recording must not cost the report; say why
+        print(f"softarm paper: recording incomplete ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return str(path) if path.exists() else None
+    return str(path)
 
 
 def _fmt(v, spec=".4g"):
