@@ -49,15 +49,18 @@ def main() -> None:
     ap.add_argument("--region", choices=("square", "disc"), default="square")
     ap.add_argument("--workers", type=int, default=default_workers(), help="'all cores' (default: this machine's)")
     ap.add_argument("--no-dask", action="store_true")
+    ap.add_argument("--repeat", type=int, default=1, help="runs per configuration; the fastest is reported")
     args = ap.parse_args()
 
     rows = []
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         run_cli(tmp / "warmup", argparse.Namespace(**{**vars(args), "grid": 4}), ["--workers", "1"])  # kernel cache
         for label, extra in (("1 core (in-process)", ["--workers", "1"]),
                              (f"{args.workers} worker processes", ["--workers", str(args.workers)])):
-            wall, res = run_cli(tmp / label.split()[0], args, extra)
+            wall, res = min((run_cli(tmp / f"{label.split()[0]}-{r}", args, extra) for r in range(args.repeat)),
+                            key=lambda x: x[0])
             rows.append((label, res, wall, None))
         if not args.no_dask:
             from distributed import LocalCluster
@@ -65,7 +68,8 @@ def main() -> None:
             t0 = time.perf_counter()
             with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
                 startup = time.perf_counter() - t0
-                wall, res = run_cli(tmp / "dask", args, ["--scheduler", cluster.scheduler_address])
+                wall, res = min((run_cli(tmp / f"dask-{r}", args, ["--scheduler", cluster.scheduler_address])
+                                 for r in range(args.repeat)), key=lambda x: x[0])
             rows.append(("Dask LocalCluster, 2 workers", res, wall, startup))
 
     solves = rows[0][1]["n_instances"]
@@ -84,6 +88,8 @@ def main() -> None:
     for label, res, wall, startup in rows:
         if startup is not None:
             print(f"\n(Dask cluster start-up, not in the wall time above: {startup:.2f} s)")
+    print(f"load average (1 min) before / after: {load_before:.2f} / {os.getloadavg()[0]:.2f} "
+          "(anything else running on the machine skews the numbers)")
     print("wall s: the whole command, start-up included; solver s: time inside the solver summed over shards.")
 
 
