@@ -5,7 +5,8 @@ float64: median arm-steps per second and simulated arm-seconds per wall second, 
 excluded, on one core (one process) and with the batch sharded over all cores (one worker
 process per core; Warp's CPU backend runs a launch on one thread). Then the wall time of the
 paper's dynamic Test 2 setting (T = 2, I = [0.35, 0.65]) for 1024 arms through
-``simulate`` (frames every 0.1 s).
+``simulate`` (frames every 0.1 s), wall and CPU time of this process (on a shared machine the
+wall time includes waiting for a core).
 
     .venv/bin/python benchmarks/bench_dynamics.py [--repeats 3] [--seconds 1.0] [--quick]
 """
@@ -94,9 +95,9 @@ def paper_test2_wall(precision, batch=1024):
 
     p = params_from_preset(get_preset("paper-dynamic-test2"))
     simulate(p, 0.25, T=1e-3, dt=1e-3, precision=precision)  # compile
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     tr = simulate(p, np.full((batch, p.nodes + 1), 0.25), T=2.0, dt=1e-3, precision=precision, record_every=100)
-    return time.perf_counter() - t0, tr
+    return time.perf_counter() - t0, time.process_time() - c0, tr
 
 
 def main():
@@ -119,9 +120,10 @@ def main():
                 print(f"{precision:>9} {batch:>5} {workers:>7} {sub:>8} {h:9.3g} {sps:12.4g} {ass:9.3g}", flush=True)
     if not args.quick:
         for precision in ("float32", "float64"):
-            wall, tr = paper_test2_wall(precision)
-            print(f"paper dynamic Test 2, T = 2, 1024 arms, {precision}, one process: {wall:.2f} s wall "
-                  f"({tr.substeps} substeps of {tr.internal_dt:.3g})")
+            wall, cpu, tr = paper_test2_wall(precision)
+            print(f"paper dynamic Test 2, T = 2, 1024 arms, {precision}, one process: {wall:.2f} s wall, "
+                  f"{cpu:.2f} s CPU ({tr.substeps} substeps of {tr.internal_dt:.3g}; wall >> CPU means "
+                  f"other processes share the cores)")
 
 
 if __name__ == "__main__":
