@@ -9,7 +9,11 @@ holds (segment pool with gradients + checkpoints) and the process peak RSS.
 Optionally (--converge) the time of the whole `softarm control --preset paper-dynamic-test2`
 pipeline (static solve, optimization, two simulations).
 
-    .venv/bin/python benchmarks/bench_control.py [--T 2] [--batches 1 64] [--segment-intervals K] [--converge]
+    .venv/bin/python benchmarks/bench_control.py [--T 2] [--batches 1 64] [--segment-intervals K]
+                                                 [--adjoints fused tape] [--converge]
+
+"gradient" is timed for each adjoint asked for (default: the fused one, DynamicObjective's
+default; "tape" is the wp.Tape replay that the gradient tests check).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ def main(argv=None):
     ap.add_argument("--nodes", type=int, default=50)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64])
     ap.add_argument("--segment-intervals", type=int, default=None)
+    ap.add_argument("--adjoints", nargs="+", default=["fused"], choices=["fused", "tape"])
     ap.add_argument("--converge", action="store_true", help="also time the paper's dynamic Test 2 end to end")
     ap.add_argument("--max-iterations", type=int, default=20)
     args = ap.parse_args(argv)
@@ -43,24 +48,25 @@ def main(argv=None):
     pre["nodes"] = args.nodes
     p = params_from_preset(pre)
     print(f"dynamic Test 2, N = {args.nodes}, T = {args.T}, dt = 1e-3")
-    print(f"{'batch':>5} {'substeps':>8} {'forward s':>10} {'gradient s':>11} {'ratio':>6} "
-          f"{'tape MB':>8} {'peak RSS MB':>11}")
+    print(f"{'batch':>5} {'adjoint':>7} {'substeps':>8} {'forward s':>10} {'gradient s':>11} {'ratio':>6} "
+          f"{'bwd MB':>8} {'peak RSS MB':>11}")
     for B in args.batches:
-        obj = DynamicObjective([p] * B if B > 1 else p, pre["target"], T=args.T, dt=1e-3, tau=pre["tau"],
-                               batch=B, segment_intervals=args.segment_intervals)
-        u = 0.5 * obj.constant_control(np.ones((B, args.nodes + 1)))
-        small = DynamicObjective(p, pre["target"], T=1e-3, dt=1e-3, substeps=1)
-        small.gradient(small.constant_control(np.zeros(args.nodes + 1)))  # compile outside the timings
-        t0 = time.perf_counter()
-        obj.forward(u)
-        t_fwd = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        obj.gradient(u)
-        t_grad = time.perf_counter() - t0
-        mem = obj.memory_bytes()["total"] / 2**20
-        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        print(f"{B:>5} {obj.substeps:>8} {t_fwd:>10.3f} {t_grad:>11.3f} {t_grad / t_fwd:>6.1f} {mem:>8.1f} {rss:>11.0f}",
-              flush=True)
+        for adjoint in args.adjoints:
+            obj = DynamicObjective([p] * B if B > 1 else p, pre["target"], T=args.T, dt=1e-3, tau=pre["tau"],
+                                   batch=B, segment_intervals=args.segment_intervals, adjoint=adjoint)
+            u = 0.5 * obj.constant_control(np.ones((B, args.nodes + 1)))
+            small = DynamicObjective(p, pre["target"], T=1e-3, dt=1e-3, substeps=1, adjoint=adjoint)
+            small.gradient(small.constant_control(np.zeros(args.nodes + 1)))  # compile outside the timings
+            t0 = time.perf_counter()
+            obj.forward(u)
+            t_fwd = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            obj.gradient(u)
+            t_grad = time.perf_counter() - t0
+            mem = obj.memory_bytes()["total"] / 2**20
+            rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            print(f"{B:>5} {adjoint:>7} {obj.substeps:>8} {t_fwd:>10.3f} {t_grad:>11.3f} {t_grad / t_fwd:>6.1f} "
+                  f"{mem:>8.1f} {rss:>11.0f}", flush=True)
     if args.converge:
         from warp_softarm.control import compare_static_dynamic
 

@@ -12,6 +12,9 @@ import pytest
 FD_STEP = 1e-5
 #: Relative agreement of the tape gradient with central differences (issue 4).
 FD_RTOL = 1e-6
+#: The fused adjoint kernel and the wp.Tape replay compute the same discrete adjoint; they differ
+#: by round-off only (measured 3e-15 relative to the largest entry).
+FUSED_VS_TAPE_RTOL = 1e-10
 #: The plain forward, the taped replay and integrator.simulate compute the same J: they differ
 #: only by round-off and the projection's Newton tolerance (1e-13 relative in simulate).
 SAME_J_RTOL = 1e-9
@@ -46,7 +49,8 @@ def fd_problem():
     targets = np.array([[0.3563, -0.4423], [0.2, -0.8]])
     # 2 substeps per output interval, control samples every 2 intervals, segments of 4 intervals
     # (the last one partial): every index mapping of the checkpointed replay is exercised.
-    obj = DynamicObjective(p, targets, T=0.06, dt=2e-3, control_dt=4e-3, segment_intervals=4, substeps=2)
+    obj = DynamicObjective(p, targets, T=0.06, dt=2e-3, control_dt=4e-3, segment_intervals=4, substeps=2,
+                           adjoint="tape")
     rng = np.random.default_rng(7)
     u = 0.95 * np.sign(rng.normal(size=obj.control_shape)) * obj.control_mask[:, None, :]
     u += 0.04 * rng.uniform(-1, 1, size=u.shape) * obj.control_mask[:, None, :]
@@ -80,6 +84,45 @@ def test_tape_gradient_matches_central_differences(fd_problem):
         an = np.sum(grad * d, axis=(1, 2))  # per arm: the (B,) loss gives every arm's gradient
         rel = np.abs(fd - an) / np.abs(an)
         assert np.all(rel < FD_RTOL), f"trial {trial}: tape {an}, central differences {fd}, rel {rel}"
+
+
+def _fused_twin(obj, **kw):
+    """The fused-adjoint DynamicObjective of the same problem as ``obj`` (a tape objective)."""
+    from warp_softarm.adjoint import DynamicObjective
+
+    args = dict(T=obj.T, dt=obj.dt, control_dt=obj.control_dt, segment_intervals=obj.segment_intervals,
+                substeps=obj.substeps, tau=obj.tau)
+    args.update(kw)
+    return DynamicObjective(obj.params, obj.targets, adjoint="fused", **args)
+
+
+def test_fused_adjoint_matches_tape(fd_problem):
+    """The default (fused) gradient equals the wp.Tape gradient to round-off, with friction and
+    the curvature penalty active, partial last segment, substeps and a coarse control grid."""
+    obj, u, _ = fd_problem
+    fused = _fused_twin(obj)
+    assert fused.adjoint == "fused"
+    _, g_tape = obj.gradient(u)
+    _, g_fused = fused.gradient(u)
+    scale = np.max(np.abs(g_tape))
+    assert np.max(np.abs(g_fused - g_tape)) <= FUSED_VS_TAPE_RTOL * scale
+    np.testing.assert_allclose(fused.taped_state_part, obj.taped_state_part, rtol=1e-12)
+
+
+def test_fused_adjoint_matches_tape_at_bounds_and_fine_grid():
+    """Controls exactly at +-1 (the clamp's subgradient), the dt control grid, 3 substeps,
+    segments of one interval, one arm."""
+    from warp_softarm.adjoint import DynamicObjective
+
+    p = _stiff_params(nodes=8)
+    tape = DynamicObjective(p, [0.3, -0.6], T=0.02, dt=2e-3, segment_intervals=1, substeps=3, adjoint="tape")
+    fused = _fused_twin(tape)
+    rng = np.random.default_rng(3)
+    u = np.clip(1.3 * rng.normal(size=tape.control_shape), -1, 1) * tape.control_mask[:, None, :]
+    assert np.any(np.abs(u) == 1.0)
+    _, g_tape = tape.gradient(u)
+    _, g_fused = fused.gradient(u)
+    assert np.max(np.abs(g_fused - g_tape)) <= FUSED_VS_TAPE_RTOL * np.max(np.abs(g_tape))
 
 
 def test_same_functional_everywhere(fd_problem):

@@ -34,6 +34,7 @@ import warp as wp
 
 from .errors import InputError
 from .integrator import MAX_NEWTON, Rollout  # noqa: F401  (MAX_NEWTON documents the plain default)
+from .kernels.fused_adjoint import fused_adjoint
 from .kernels.rollout import rollout as rollout_kernels
 from .kernels.taped_step import taped_step
 from .model import build_model, choose_substeps, estimate_stable_step
@@ -46,6 +47,12 @@ from .state import TabulatedControl, initial_positions
 #: so that J is smooth in u: from the drift's O(h^2) residual three reach round-off at the
 #: paper's step; two more keep the violent trial controls of a line search on the manifold).
 NEWTON_ITERATIONS = 5
+
+#: The two implementations of the same discrete adjoint: "fused" (kernels/fused_adjoint.py, one
+#: launch per checkpoint segment, the default) and "tape" (the wp.Tape replay of
+#: kernels/taped_step.py, ~10 launches per internal step). tests/test_control.py checks that they
+#: agree to round-off and that the tape matches central differences.
+ADJOINTS = ("fused", "tape")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,12 +110,17 @@ class DynamicObjective:
         substeps: internal steps per output interval (default from the stability estimate).
         segment_intervals: output intervals per checkpoint segment (default ~sqrt of the count).
         newton_iterations: fixed Newton iterations of the position projection.
+        adjoint: "fused" (hand-written per-arm adjoint kernel, default) or "tape" (wp.Tape replay).
     """
 
     def __init__(self, params: ArmParams | Sequence[ArmParams], targets=None, *, T: float, dt: float,
                  tau: float = 1e-4, control_dt: float | None = None, weights: Weights | None = None,
                  batch: int | None = None, substeps: int | None = None, segment_intervals: int | None = None,
-                 newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu"):
+                 newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
+                 adjoint: str = "fused"):
+        if adjoint not in ADJOINTS:
+            raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
+        self.adjoint = adjoint
         plist = [params] if isinstance(params, ArmParams) else list(params)
         for name, v in (("T", T), ("dt", dt), ("tau", tau)):
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not math.isfinite(v) or v <= 0:
@@ -167,7 +179,9 @@ class DynamicObjective:
         self.q0 = initial_positions(plist[0], B, None)
         self._k_plain = rollout_kernels(self.precision)
         self._k = taped_step(self.precision)
+        self._kf = fused_adjoint(self.precision)
         self._pool = None
+        self._fpool = None
         self.stats = {"forward_runs": 0, "gradient_runs": 0}
 
     # ------------------------------------------------------------------ helpers
@@ -302,21 +316,54 @@ class DynamicObjective:
         return pool
 
     def memory_bytes(self) -> dict:
-        """Device bytes held by the taped backward: the segment pool (with gradients) and the
-        checkpoints (two state rows per segment)."""
-        pool = self._pool or self._allocate()
+        """Device bytes held by the backward: the segment pool (tape: 9 step arrays with
+        gradients; fused: q, v, lambda, mu per step and ~20 per-arm rows) and the checkpoints
+        (two state rows per segment)."""
         seg = 0
-        for k in ("Q", "V", "F", "VH", "QP", "VP", "VH2", "LAM", "MU", "JQ"):
-            a = pool[k]
-            seg += a.capacity * (2 if a.requires_grad else 1)
+        if self.adjoint == "tape":
+            pool = self._pool or self._allocate()
+            for k in ("Q", "V", "F", "VH", "QP", "VP", "VH2", "LAM", "MU", "JQ"):
+                a = pool[k]
+                seg += a.capacity * (2 if a.requires_grad else 1)
+        else:
+            pool = self._fpool or self._allocate_fused()
+            for k, a in pool.items():
+                if isinstance(a, wp.array):
+                    seg += a.capacity
         n_seg = -(-self.n_intervals // self.segment_intervals)
         row = self.batch * (self.nodes + 1) * 2 * self.types.np_dtype().itemsize
         return {"segment_pool": int(seg), "checkpoints": int(2 * n_seg * row),
                 "total": int(seg + 2 * n_seg * row)}
 
+    def _allocate_fused(self):
+        S = self.segment_intervals * self.substeps
+        B, n1 = self.batch, self.nodes + 1
+        T, dev = self.types, self.device
+        pool = {"Qs": wp.zeros((S + 1, B, n1), dtype=T.vec2, device=dev),
+                "Vs": wp.zeros((S + 1, B, n1), dtype=T.vec2, device=dev),
+                "LAMs": wp.zeros((S, B, n1), dtype=T.real, device=dev),
+                "MUs": wp.zeros((S, B, n1), dtype=T.real, device=dev)}
+        for name in self._FUSED_VEC_ROWS + ("adj_q", "adj_v"):
+            pool[name] = wp.zeros((B, n1), dtype=T.vec2, device=dev)
+        for name in self._FUSED_REAL_ROWS:
+            pool[name] = wp.zeros((B, n1), dtype=T.real, device=dev)
+        pool["loss"] = wp.zeros(B, dtype=T.real, device=dev)
+        pool["targets"] = self._wp(self.targets, T.vec2)
+        pool["step_lo"] = wp.array(self._step_lo.astype(np.int32), dtype=int, device=dev)
+        pool["step_hi"] = wp.array(self._step_hi.astype(np.int32), dtype=int, device=dev)
+        pool["step_w"] = self._wp(self._step_w, T.real)
+        self._fpool = pool
+        return pool
+
+    _FUSED_VEC_ROWS = ("qa", "qb", "v", "vh", "qp", "force", "fric", "tmp", "zbar", "qbar", "qabar", "fbar", "xbar",
+                       "ybar")
+    _FUSED_REAL_ROWS = ("lam", "mu", "cp", "dp")
+
     def gradient(self, u) -> tuple[Parts, np.ndarray]:
         """(Parts, dJ/du (B, M, N+1)); entries off ``control_mask`` are zeroed."""
         u = self.check_control(u)
+        if self.adjoint == "fused":
+            return self._gradient_fused(u)
         parts, cps = self.forward(u, checkpoints=True)
         pool = self._pool or self._allocate()
         T, m, k = self.types, self.model, self._k
@@ -374,6 +421,41 @@ class DynamicObjective:
         _, _, grad_u = self.control_energy(u)
         grad = (grad + a.control * grad_u) * self.control_mask[:, None, :]
         self.taped_state_part = taped_total  # a_q int_Jq + a_v J_v(T) as the taped replay computed it
+        self.stats["gradient_runs"] += 1
+        return parts, grad
+
+    def _gradient_fused(self, u) -> tuple[Parts, np.ndarray]:
+        """The same discrete adjoint as the tape, one kernel launch per checkpoint segment."""
+        parts, cps = self.forward(u, checkpoints=True)
+        pool = self._fpool or self._allocate_fused()
+        T, m, kf = self.types, self.model, self._kf
+        dev, B = self.device, self.batch
+        u_wp = self._wp(u, T.real)
+        u_grad = wp.zeros(u.shape, dtype=T.real, device=dev)
+        a = self.weights
+        pool["adj_q"].zero_()
+        pool["adj_v"].zero_()
+        taped_total = np.zeros(B)
+        rows = [pool[k] for k in self._FUSED_VEC_ROWS + self._FUSED_REAL_ROWS]
+        for f0, q_cp, v_cp in reversed(cps):
+            K = min(self.segment_intervals, self.n_intervals - f0)
+            last = f0 + K == self.n_intervals
+            fw = np.zeros(K + 1)
+            fw[1:] = self.frame_weights[f0 + 1:f0 + K + 1]
+            if f0 == 0:
+                fw[0] = self.frame_weights[0]
+            wp.launch(kf.segment_adjoint, dim=B,
+                      inputs=[m.joint, T.real(m.link_length), m.nodes, u_wp, pool["step_lo"], pool["step_hi"],
+                              pool["step_w"], f0 * self.substeps, K * self.substeps, self.substeps,
+                              T.real(self.step), self.newton_iterations, self._wp(fw, T.real),
+                              T.real(a.distance), T.real(a.kinetic if last else 0.0), pool["targets"], q_cp, v_cp,
+                              pool["Qs"], pool["Vs"], pool["LAMs"], pool["MUs"], *rows, pool["adj_q"], pool["adj_v"],
+                              u_grad, pool["loss"]], device=dev)
+            taped_total += pool["loss"].numpy()
+        grad = u_grad.numpy().astype(np.float64)
+        _, _, grad_u = self.control_energy(u)
+        grad = (grad + a.control * grad_u) * self.control_mask[:, None, :]
+        self.taped_state_part = taped_total
         self.stats["gradient_runs"] += 1
         return parts, grad
 

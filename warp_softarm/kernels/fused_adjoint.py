@@ -1,0 +1,493 @@
+"""Hand-written fused adjoint of a checkpoint segment: one thread per arm, one launch per segment.
+
+The taped replay (:mod:`.taped_step`, ``DynamicObjective(adjoint="tape")``) costs ~10 kernel
+launches per internal step; on Warp's CPU backend launch overhead dominates. This kernel does
+the same discrete adjoint in one launch per checkpoint segment:
+
+1. Recompute the segment forward from its checkpoint (q, v) with exactly the step of the taped
+   replay (kick + drift, fixed-iteration Newton position projection from the drift, forces at
+   the new positions, kick, velocity projection), storing q_i, v_i, the accumulated position
+   multipliers lambda_i and the velocity multipliers mu_i per step in per-arm scratch; the
+   segment loss a_q sum_f c_f |q_N(t_f) - q*|^2 (+ a_v J_v(T) on the last segment) on the way.
+2. The reverse sweep, step by step (adjoints are per-arm rows):
+
+       velocity projection   implicit adjoint (as taped_step.project_velocities_adjoint)
+       second half kick      vpbar = vh2bar + L (h/2 W vh2bar),  Fbar' += h/2 W vh2bar
+       forces at q'          qbar' += Delta^T H_d (-Delta Fbar'),  ubar += (dg/dtarget)^T (...)
+       position projection   implicit adjoint (as taped_step.project_positions_adjoint)
+       drift                 qbar += qpbar, vhbar += h qpbar
+       first half kick       vbar = vhbar + L (h/2 W vhbar),  Fbar = h/2 W vhbar
+
+   L is the (symmetric, linear) friction operator F_fric(v) = L v, so its adjoint is the same
+   friction stencil applied to the adjoint row. H_d is the Hessian of V in the links
+   d_k: per joint V_k = phi(c_k) + psi(p_k) (c = d_k x d_{k+1}, p = d_k . d_{k+1}), so its
+   Hessian-vector product needs phi', phi'' = (eps + mu)/l^5, psi' and psi'' = 2 nu/l^7 where the
+   curvature penalty is active. Subgradients at the kinks follow Warp's autodiff (wp.max: the
+   penalty's second derivative is taken where cos(alpha) - p/l^2 > 0; wp.clamp: the control
+   passes for -bound <= u < bound), so the result equals the tape's to round-off
+   (tests/test_control.py checks it).
+
+The result is accumulated into ``u_grad`` (B, M, N+1); ``adj_q``/``adj_v`` carry the adjoint of
+the segment's last state in and of its first state out.
+"""
+
+
+import functools
+import types as _pytypes
+
+import warp as wp
+
+from .physics import physics
+
+
+@functools.cache
+def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
+    P = physics(precision)
+    R, V, JointParams = P.real, P.vec2, P.JointParams
+    joint_gradients = P.joint_gradients
+    control_target = P.control_target
+    internal_friction_rate = P.internal_friction_rate
+    environmental_friction = P.environmental_friction
+    cross2 = P.cross2
+    Vec2Rows = wp.array2d(dtype=V)
+    RealRows = wp.array2d(dtype=R)
+    JointRows = wp.array2d(dtype=JointParams)
+    Controls = wp.array3d(dtype=R)
+    Vec2Steps = wp.array3d(dtype=V)
+    RealSteps = wp.array3d(dtype=R)
+
+    @wp.func
+    def control_value(u: Controls, ua: int, lo: int, hi: int, w: R, k: int) -> R:
+        return (R(1.0) - w) * u[ua, lo, k] + w * u[ua, hi, k]
+
+    @wp.func
+    def forces(joint: JointRows, pa: int, q: Vec2Rows, arm: int, n: int, link_length: R,
+               u: Controls, ua: int, lo: int, hi: int, w: R, out: Vec2Rows):
+        """F = -dV/dq at (q, u(t)), streamed over the joints (as kernels/rollout.py)."""
+        a = V(R(0.0), -link_length)
+        carry = V(R(0.0), R(0.0))
+        pending = V(R(0.0), R(0.0))
+        for k in range(n):
+            b = q[arm, k + 1] - q[arm, k]
+            jp = joint[pa, k]
+            tgt = control_target(control_value(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
+            ga, gb = joint_gradients(a, b, jp, tgt, link_length)
+            if k >= 1:
+                g = carry + ga
+                if k >= 2:
+                    out[arm, k - 1] = pending + g
+                pending = -g
+            carry = gb
+            a = b
+        if n >= 2:
+            out[arm, n - 1] = pending + carry
+        out[arm, n] = -carry
+        out[arm, 0] = V(R(0.0), R(0.0))
+
+    @wp.func
+    def friction(joint: JointRows, pa: int, x: Vec2Rows, arm: int, n: int, link_length: R, out: Vec2Rows):
+        """out = L x, the friction force of velocities x (x_0 = 0), rows j = 1..N (out_0 = 0)."""
+        dv_prev = V(R(0.0), R(0.0))
+        r_km2 = V(R(0.0), R(0.0))
+        r_km1 = V(R(0.0), R(0.0))
+        for k in range(n + 2):
+            r_k = V(R(0.0), R(0.0))
+            if k < n:
+                dv = x[arm, k + 1] - x[arm, k]
+                if k == 0:
+                    dv = x[arm, 1]
+                r_k = internal_friction_rate(dv - dv_prev, joint[pa, k].gamma, link_length)
+                dv_prev = dv
+            if k >= 2:
+                j = k - 1
+                out[arm, j] = environmental_friction(x[arm, j], joint[pa, j].beta_w) - r_km2 + R(2.0) * r_km1 - r_k
+            r_km2 = r_km1
+            r_km1 = r_k
+        out[arm, 0] = V(R(0.0), R(0.0))
+
+    @wp.func
+    def force_adjoint(joint: JointRows, pa: int, q: Vec2Rows, arm: int, n: int, link_length: R,
+                      u: Controls, ua: int, lo: int, hi: int, w: R, fbar: Vec2Rows, dbar: Vec2Rows,
+                      qbar: Vec2Rows, u_grad: Controls):
+        """qbar += (dF/dq)^T fbar, u_grad += (dF/du)^T fbar (fbar_0 ignored: F_0 = 0)."""
+        l2 = link_length * link_length
+        l3 = l2 * link_length
+        l5 = l3 * l2
+        l7 = l5 * l2
+        for k in range(n + 1):
+            dbar[arm, k] = V(R(0.0), R(0.0))
+        a = V(R(0.0), -link_length)
+        abar = V(R(0.0), R(0.0))
+        for k in range(n):
+            b = q[arm, k + 1] - q[arm, k]
+            # gbar_{k+1} = Fbar_k - Fbar_{k+1}, gbar = -Delta Fbar (F = -Delta^T g)
+            bbar = -fbar[arm, k + 1]
+            if k >= 1:
+                bbar = fbar[arm, k] - fbar[arm, k + 1]
+            jp = joint[pa, k]
+            uk = control_value(u, ua, lo, hi, w, k)
+            uc = wp.clamp(uk, -jp.u_bound, jp.u_bound)
+            tgt = wp.sin(jp.alpha * uc)
+            c = cross2(a, b)
+            p = wp.dot(a, b)
+            phi1 = jp.eps * c / l5 - jp.mu * (tgt - c / l2) / l3
+            phi2 = (jp.eps + jp.mu) / l5
+            graw = jp.cos_alpha - p / l2
+            psi1 = R(0.0)
+            psi2 = R(0.0)
+            if graw > R(0.0):
+                psi1 = R(-2.0) * jp.nu * graw / l5
+                psi2 = R(2.0) * jp.nu / l7
+            dc = cross2(a, bbar) + cross2(abar, b)
+            dp = wp.dot(abar, b) + wp.dot(a, bbar)
+            t1 = phi2 * dc
+            t2 = psi2 * dp
+            da = t1 * V(b[1], -b[0]) + phi1 * V(bbar[1], -bbar[0]) + t2 * b + psi1 * bbar
+            db = t1 * V(-a[1], a[0]) + phi1 * V(-abar[1], abar[0]) + t2 * a + psi1 * abar
+            if k >= 1:
+                dbar[arm, k] = dbar[arm, k] + da
+            dbar[arm, k + 1] = dbar[arm, k + 1] + db
+            # target_k = sin(alpha clamp(u)): d(dV/dd)/dtarget = -mu/l^3 grad c
+            if jp.mu != R(0.0) and uk >= -jp.u_bound and uk < jp.u_bound:
+                ub = (-jp.mu / l3) * dc * jp.alpha * wp.cos(jp.alpha * uc)
+                u_grad[ua, lo, k] = u_grad[ua, lo, k] + (R(1.0) - w) * ub
+                u_grad[ua, hi, k] = u_grad[ua, hi, k] + w * ub
+            a = b
+            abar = bbar
+        for j in range(1, n + 1):
+            nxt = V(R(0.0), R(0.0))
+            if j < n:
+                nxt = dbar[arm, j + 1]
+            qbar[arm, j] = qbar[arm, j] + dbar[arm, j] - nxt
+
+    @wp.func
+    def kick_adjoint(joint: JointRows, pa: int, xbar: Vec2Rows, arm: int, n: int, link_length: R, step: R,
+                     tmp: Vec2Rows, fric: Vec2Rows, vbar_out: Vec2Rows, fbar: Vec2Rows):
+        """x = v + h/2 W (F + L v): vbar_out = xbar + L (h/2 W xbar) (set), fbar += h/2 W xbar."""
+        half = R(0.5) * step
+        tmp[arm, 0] = V(R(0.0), R(0.0))
+        for j in range(1, n + 1):
+            tmp[arm, j] = (half * joint[pa, j].inv_mass) * xbar[arm, j]
+        friction(joint, pa, tmp, arm, n, link_length, fric)
+        for j in range(1, n + 1):
+            vbar_out[arm, j] = xbar[arm, j] + fric[arm, j]
+            fbar[arm, j] = fbar[arm, j] + tmp[arm, j]
+        vbar_out[arm, 0] = V(R(0.0), R(0.0))
+
+    @wp.func
+    def project_positions(joint: JointRows, pa: int, arm: int, n: int, link_length: R, step: R, iterations: int,
+                          q: Vec2Rows, qp: Vec2Rows, vh: Vec2Rows, cp: RealRows, dp: RealRows,
+                          q_out: Vec2Rows, vp_out: Vec2Rows, lam_out: RealRows):
+        """As taped_step.project_positions (fixed Newton iterations from the drift)."""
+        l2 = link_length * link_length
+        for k in range(n + 1):
+            q_out[arm, k] = qp[arm, k]
+            lam_out[arm, k] = R(0.0)
+        for it in range(iterations):
+            cprev = R(0.0)
+            dprev = R(0.0)
+            w_prev = R(0.0)
+            for k in range(1, n + 1):
+                w_k = joint[pa, k].inv_mass
+                d = q_out[arm, k] - q_out[arm, k - 1]
+                res = wp.dot(d, d) - l2
+                lower = R(0.0)
+                if k >= 2:
+                    lower = R(-2.0) * w_prev * wp.dot(d, q[arm, k - 1] - q[arm, k - 2])
+                upper = R(0.0)
+                if k < n:
+                    upper = R(-2.0) * w_k * wp.dot(d, q[arm, k + 1] - q[arm, k])
+                diag = R(2.0) * (w_k + w_prev) * wp.dot(d, q[arm, k] - q[arm, k - 1])
+                denom = diag - lower * cprev
+                cprev = upper / denom
+                dprev = (-res - lower * dprev) / denom
+                cp[arm, k] = cprev
+                dp[arm, k] = dprev
+                w_prev = w_k
+            lam_next = R(0.0)
+            r_next = V(R(0.0), R(0.0))
+            for kk in range(n):
+                kb = n - kk
+                lam = dp[arm, kb] - cp[arm, kb] * lam_next
+                r_k = q[arm, kb] - q[arm, kb - 1]
+                q_out[arm, kb] = q_out[arm, kb] + joint[pa, kb].inv_mass * (lam * r_k - lam_next * r_next)
+                lam_out[arm, kb] = lam_out[arm, kb] + lam
+                lam_next = lam
+                r_next = r_k
+        inv_step = R(1.0) / step
+        for k in range(n + 1):
+            vp_out[arm, k] = vh[arm, k] + inv_step * (q_out[arm, k] - qp[arm, k])
+
+    @wp.func
+    def project_velocities(joint: JointRows, pa: int, arm: int, n: int, q: Vec2Rows, vh: Vec2Rows,
+                           cp: RealRows, dp: RealRows, v_out: Vec2Rows, mu_out: RealRows):
+        """As taped_step.project_velocities (v_out may alias vh)."""
+        cprev = R(0.0)
+        dprev = R(0.0)
+        w_prev = R(0.0)
+        d_prev = V(R(0.0), R(0.0))
+        for k in range(1, n + 1):
+            w_k = joint[pa, k].inv_mass
+            d = q[arm, k] - q[arm, k - 1]
+            d_next = V(R(0.0), R(0.0))
+            if k < n:
+                d_next = q[arm, k + 1] - q[arm, k]
+            lower = -w_prev * wp.dot(d, d_prev)
+            upper = -w_k * wp.dot(d, d_next)
+            diag = (w_k + w_prev) * wp.dot(d, d)
+            rhs = -wp.dot(d, vh[arm, k] - vh[arm, k - 1])
+            denom = diag - lower * cprev
+            cprev = upper / denom
+            dprev = (rhs - lower * dprev) / denom
+            cp[arm, k] = cprev
+            dp[arm, k] = dprev
+            w_prev = w_k
+            d_prev = d
+        mu_next = R(0.0)
+        d_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            mu_k = dp[arm, kb] - cp[arm, kb] * mu_next
+            d_k = q[arm, kb] - q[arm, kb - 1]
+            v_out[arm, kb] = vh[arm, kb] + joint[pa, kb].inv_mass * (mu_k * d_k - mu_next * d_next)
+            mu_out[arm, kb] = mu_k
+            mu_next = mu_k
+            d_next = d_k
+        v_out[arm, 0] = V(R(0.0), R(0.0))
+        mu_out[arm, 0] = R(0.0)
+
+    @wp.func
+    def project_positions_adjoint(joint: JointRows, pa: int, arm: int, n: int, step: R,
+                                  q: Vec2Rows, q_new: Vec2Rows, lam: RealRows, adj_q_new: Vec2Rows,
+                                  adj_vp: Vec2Rows, cp: RealRows, dp: RealRows, zbar: Vec2Rows,
+                                  adj_q: Vec2Rows, adj_qp: Vec2Rows, adj_vh: Vec2Rows):
+        """As taped_step.project_positions_adjoint (accumulates into adj_q, adj_qp, adj_vh)."""
+        inv_step = R(1.0) / step
+        for k in range(1, n + 1):
+            adj_vh[arm, k] = adj_vh[arm, k] + adj_vp[arm, k]
+        cprev = R(0.0)
+        dprev = R(0.0)
+        w_prev = R(0.0)
+        gq_prev = V(R(0.0), R(0.0))
+        for k in range(1, n + 1):
+            w_k = joint[pa, k].inv_mass
+            r_k = q[arm, k] - q[arm, k - 1]
+            d_k = q_new[arm, k] - q_new[arm, k - 1]
+            gq = w_k * (adj_q_new[arm, k] + inv_step * adj_vp[arm, k])
+            rhs = wp.dot(r_k, gq - gq_prev)
+            lower = R(0.0)
+            if k >= 2:
+                lower = R(-2.0) * w_prev * wp.dot(q_new[arm, k - 1] - q_new[arm, k - 2], r_k)
+            upper = R(0.0)
+            if k < n:
+                upper = R(-2.0) * w_k * wp.dot(q_new[arm, k + 1] - q_new[arm, k], r_k)
+            diag = R(2.0) * (w_k + w_prev) * wp.dot(d_k, r_k)
+            denom = diag - lower * cprev
+            cprev = upper / denom
+            dprev = (rhs - lower * dprev) / denom
+            cp[arm, k] = cprev
+            dp[arm, k] = dprev
+            w_prev = w_k
+            gq_prev = gq
+        xi_next = R(0.0)
+        d_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            xi = dp[arm, kb] - cp[arm, kb] * xi_next
+            d_k = q_new[arm, kb] - q_new[arm, kb - 1]
+            z = adj_q_new[arm, kb] + inv_step * adj_vp[arm, kb] - R(2.0) * (xi * d_k - xi_next * d_next)
+            zbar[arm, kb] = z
+            adj_qp[arm, kb] = adj_qp[arm, kb] + z - inv_step * adj_vp[arm, kb]
+            xi_next = xi
+            d_next = d_k
+        rbar_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            wz_prev = V(R(0.0), R(0.0))
+            if kb >= 2:
+                wz_prev = joint[pa, kb - 1].inv_mass * zbar[arm, kb - 1]
+            rbar = lam[arm, kb] * (joint[pa, kb].inv_mass * zbar[arm, kb] - wz_prev)
+            adj_q[arm, kb] = adj_q[arm, kb] + rbar - rbar_next
+            rbar_next = rbar
+
+    @wp.func
+    def project_velocities_adjoint(joint: JointRows, pa: int, arm: int, n: int, q: Vec2Rows, v_new: Vec2Rows,
+                                   mu: RealRows, adj_v_new: Vec2Rows, cp: RealRows, dp: RealRows,
+                                   ybar: Vec2Rows, adj_q: Vec2Rows, adj_vh: Vec2Rows):
+        """As taped_step.project_velocities_adjoint (accumulates into adj_q, adj_vh)."""
+        cprev = R(0.0)
+        dprev = R(0.0)
+        w_prev = R(0.0)
+        d_prev = V(R(0.0), R(0.0))
+        ga_prev = V(R(0.0), R(0.0))
+        for k in range(1, n + 1):
+            w_k = joint[pa, k].inv_mass
+            d = q[arm, k] - q[arm, k - 1]
+            d_next = V(R(0.0), R(0.0))
+            if k < n:
+                d_next = q[arm, k + 1] - q[arm, k]
+            ga = w_k * adj_v_new[arm, k]
+            lower = -w_prev * wp.dot(d, d_prev)
+            upper = -w_k * wp.dot(d, d_next)
+            diag = (w_k + w_prev) * wp.dot(d, d)
+            rhs = wp.dot(d, ga - ga_prev)
+            denom = diag - lower * cprev
+            cprev = upper / denom
+            dprev = (rhs - lower * dprev) / denom
+            cp[arm, k] = cprev
+            dp[arm, k] = dprev
+            w_prev = w_k
+            d_prev = d
+            ga_prev = ga
+        nu_next = R(0.0)
+        d_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            nu = dp[arm, kb] - cp[arm, kb] * nu_next
+            d_k = q[arm, kb] - q[arm, kb - 1]
+            y = adj_v_new[arm, kb] - (nu * d_k - nu_next * d_next)
+            ybar[arm, kb] = y
+            adj_vh[arm, kb] = adj_vh[arm, kb] + y
+            dp[arm, kb] = nu
+            nu_next = nu
+            d_next = d_k
+        dbar_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            wy_prev = V(R(0.0), R(0.0))
+            if kb >= 2:
+                wy_prev = joint[pa, kb - 1].inv_mass * ybar[arm, kb - 1]
+            dbar = (mu[arm, kb] * (joint[pa, kb].inv_mass * ybar[arm, kb] - wy_prev)
+                    - dp[arm, kb] * (v_new[arm, kb] - v_new[arm, kb - 1]))
+            adj_q[arm, kb] = adj_q[arm, kb] + dbar - dbar_next
+            dbar_next = dbar
+
+    @wp.func
+    def load(src: Vec2Steps, i: int, arm: int, n: int, dst: Vec2Rows):
+        for k in range(n + 1):
+            dst[arm, k] = src[i, arm, k]
+
+    @wp.func
+    def load_real(src: RealSteps, i: int, arm: int, n: int, dst: RealRows):
+        for k in range(n + 1):
+            dst[arm, k] = src[i, arm, k]
+
+    @wp.func
+    def zero_row(x: Vec2Rows, arm: int, n: int):
+        for k in range(n + 1):
+            x[arm, k] = V(R(0.0), R(0.0))
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def segment_adjoint(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # control and its interpolation weights per global internal step
+        u: Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
+        # segment: first global step, steps, substeps per frame, step size, Newton iterations
+        n0: int, steps: int, substeps: int, step: R, iterations: int,
+        # loss: frame weights of the segment (row 0 = its first frame), a_q, a_v (0 unless last)
+        frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R, targets: wp.array(dtype=V),
+        # checkpoint
+        q_cp: Vec2Rows, v_cp: Vec2Rows,
+        # per-step storage (steps + 1, B, N+1)
+        Qs: Vec2Steps, Vs: Vec2Steps, LAMs: RealSteps, MUs: RealSteps,
+        # per-arm scratch rows (B, N+1)
+        qa: Vec2Rows, qb: Vec2Rows, v: Vec2Rows, vh: Vec2Rows, qp: Vec2Rows, force: Vec2Rows, fric: Vec2Rows,
+        tmp: Vec2Rows, zbar: Vec2Rows, qbar: Vec2Rows, qabar: Vec2Rows, fbar: Vec2Rows, xbar: Vec2Rows,
+        ybar: Vec2Rows, lam: RealRows, mu: RealRows, cp: RealRows, dp: RealRows,
+        # adjoint of the last state in, of the first state out
+        adj_q: Vec2Rows, adj_v: Vec2Rows,
+        # out
+        u_grad: Controls, loss_out: wp.array(dtype=R),
+    ):
+        arm = wp.tid()
+        pa = arm % joint.shape[0]
+        ua = arm % u.shape[0]
+        n = nodes
+        half = R(0.5) * step
+        tgt = targets[arm % targets.shape[0]]
+        # ---------------- forward recompute
+        for k in range(n + 1):
+            qa[arm, k] = q_cp[arm, k]
+            v[arm, k] = v_cp[arm, k]
+            Qs[0, arm, k] = q_cp[arm, k]
+            Vs[0, arm, k] = v_cp[arm, k]
+        loss = R(0.0)
+        d0 = qa[arm, n] - tgt
+        loss += frame_weights[0] * wp.dot(d0, d0)
+        forces(joint, pa, qa, arm, n, link_length, u, ua, step_lo[n0], step_hi[n0], step_w[n0], force)
+        for i in range(steps):
+            friction(joint, pa, v, arm, n, link_length, fric)
+            vh[arm, 0] = V(R(0.0), R(0.0))
+            qp[arm, 0] = qa[arm, 0]
+            for j in range(1, n + 1):
+                x = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
+                vh[arm, j] = x
+                qp[arm, j] = qa[arm, j] + step * x
+            project_positions(joint, pa, arm, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
+            s = n0 + i + 1
+            forces(joint, pa, qb, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], force)
+            friction(joint, pa, v, arm, n, link_length, fric)
+            for j in range(1, n + 1):
+                v[arm, j] = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
+            project_velocities(joint, pa, arm, n, qb, v, cp, dp, v, mu)
+            for k in range(n + 1):
+                qa[arm, k] = qb[arm, k]
+                Qs[i + 1, arm, k] = qb[arm, k]
+                Vs[i + 1, arm, k] = v[arm, k]
+                LAMs[i, arm, k] = lam[arm, k]
+                MUs[i, arm, k] = mu[arm, k]
+            if (i + 1) % substeps == 0:
+                d = qb[arm, n] - tgt
+                loss += frame_weights[(i + 1) // substeps] * wp.dot(d, d)
+        kinetic = R(0.0)
+        for k in range(1, n + 1):
+            kinetic += R(0.5) * joint[pa, k].mass * wp.dot(v[arm, k], v[arm, k])
+        loss_out[arm] = distance_weight * loss + kinetic_weight * kinetic
+        # ---------------- reverse sweep
+        for k in range(n + 1):
+            qbar[arm, k] = adj_q[arm, k]
+            xbar[arm, k] = adj_v[arm, k] + (kinetic_weight * joint[pa, k].mass) * v[arm, k]  # vbar of state S
+        zero_row(fbar, arm, n)
+        for ii in range(steps):
+            i = steps - 1 - ii
+            load(Qs, i, arm, n, qa)
+            load(Qs, i + 1, arm, n, qb)
+            load(Vs, i + 1, arm, n, v)
+            load_real(LAMs, i, arm, n, lam)
+            load_real(MUs, i, arm, n, mu)
+            if (i + 1) % substeps == 0:
+                d = qb[arm, n] - tgt
+                qbar[arm, n] = qbar[arm, n] + (R(2.0) * distance_weight * frame_weights[(i + 1) // substeps]) * d
+            # velocity projection: xbar = vbar' -> ybar (vh2bar), qbar += ...
+            zero_row(ybar, arm, n)
+            project_velocities_adjoint(joint, pa, arm, n, qb, v, mu, xbar, cp, dp, zbar, qbar, ybar)
+            # second half kick: xbar = vpbar, fbar += h/2 W vh2bar
+            kick_adjoint(joint, pa, ybar, arm, n, link_length, step, tmp, fric, xbar, fbar)
+            # forces at q_{i+1}
+            s = n0 + i + 1
+            force_adjoint(joint, pa, qb, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], fbar, zbar,
+                          qbar, u_grad)
+            # position projection: adj of q_i (qabar), qp (tmp), vh (ybar)
+            zero_row(qabar, arm, n)
+            zero_row(tmp, arm, n)
+            zero_row(ybar, arm, n)
+            project_positions_adjoint(joint, pa, arm, n, step, qa, qb, lam, qbar, xbar, cp, dp, zbar, qabar, tmp,
+                                      ybar)
+            # drift qp = q + h vh
+            for j in range(1, n + 1):
+                qabar[arm, j] = qabar[arm, j] + tmp[arm, j]
+                ybar[arm, j] = ybar[arm, j] + step * tmp[arm, j]
+            # first half kick: xbar = vbar_i, fbar = h/2 W vhbar (F_i)
+            zero_row(fbar, arm, n)
+            kick_adjoint(joint, pa, ybar, arm, n, link_length, step, tmp, fric, xbar, fbar)
+            for k in range(n + 1):
+                qbar[arm, k] = qabar[arm, k]
+        # forces at the segment's first state
+        force_adjoint(joint, pa, qa, arm, n, link_length, u, ua, step_lo[n0], step_hi[n0], step_w[n0], fbar, zbar,
+                      qbar, u_grad)
+        for k in range(n + 1):
+            adj_q[arm, k] = qbar[arm, k]
+            adj_v[arm, k] = xbar[arm, k]
+
+    return _pytypes.SimpleNamespace(physics=P, segment_adjoint=segment_adjoint)
