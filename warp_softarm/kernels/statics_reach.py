@@ -73,6 +73,11 @@ TAU_FACTOR = wp.constant(wp.float64(0.1))  # tau reduction per stage
 STAGE_TOL = wp.constant(wp.float64(1.0e-3))  # KKT tolerance of the intermediate stages
 ROUNDOFF = wp.constant(wp.float64(1.0e-13))  # relative cost slack of a full step
 STEP_CAP = wp.constant(wp.float64(1.0))  # largest |du| of a full step
+LAM_MIN = wp.constant(wp.float64(1.0e-3))  # smallest Levenberg-Marquardt shift (units of W)
+LAM_GROW = wp.constant(wp.float64(4.0))
+LAM_DECAY = wp.constant(wp.float64(0.25))
+LAM_TRIES = wp.constant(30)
+TP_REL = wp.constant(wp.float64(1.0e-3))  # free joints need theta' >= TP_REL max theta'
 
 # Status codes written to status_out.
 STATUS_MAX_ITERATIONS = 0
@@ -166,7 +171,7 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
         d = weight[p, i]
         if exact == 1:
             d = d + work[t, TPP, i] * work[t, GT, i]
-        work[t, DP, m] = d / (tp * tp) + shift
+        work[t, DP, m] = (d + shift * weight[p, i]) / (tp * tp)
         work[t, RB, m] = -work[t, GRAD, i] / tp
     scale = F64(0.0)
     for m in range(n_free):
@@ -206,7 +211,12 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
             work[t, Z0, m] = work[t, Z0, m] - lm * work[t, Z0, m - 1]
             work[t, ZX, m] = work[t, ZX, m] - lm * work[t, ZX, m - 1]
             work[t, ZY, m] = work[t, ZY, m] - lm * work[t, ZY, m - 1]
-        if not (wp.abs(piv) > F64(1.0e-13) * scale):
+        # singular pivot relative to its own row (the near-tip rows, theta' -> 0 as mu -> 0,
+        # are ~1e12 times larger than the others at N = 800: a global scale would reject all)
+        row = wp.abs(work[t, TA, m]) + wp.abs(work[t, TB, m])
+        if m > 0:
+            row = row + wp.abs(work[t, TB, m - 1])
+        if not (wp.abs(piv) > F64(1.0e-13) * row):
             return 0
         if piv < F64(0.0):
             n_neg = n_neg + 1
@@ -346,6 +356,7 @@ def solve_reach_kernel(
     tau_final = tau[b]
     tau_stage = wp.max(tau_final, TAU_START)
     done = int(0)
+    lam_mem = F64(0.0)
     while done == 0:
         final = tau_stage <= tau_final
         stage_tol = tol
@@ -366,8 +377,13 @@ def solve_reach_kernel(
             eps_active = wp.min(ACTIVE_EPS, kkt)
             qnx = work[t, QX, n]
             qny = work[t, QY, n]
+            # Joints with theta' below TP_REL of the largest (the near-tip joints, mu -> 0) take a
+            # diagonal step: in the cumulative variables their huge w/theta'^2 rows would cancel
+            # ~log10(ratio^2) digits of their neighbours' pivots (N = 800: 1e12, Newton stalls).
+            tp_max = F64(0.0)
             for k in range(n):
                 work[t, BLK, k] = F64(0.0)
+                tp_max = wp.max(tp_max, wp.abs(work[t, TP, k]))
             n_free = int(0)
             for rounds in range(ACTIVE_ROUNDS):
                 n_free = int(0)
@@ -379,7 +395,7 @@ def solve_reach_kernel(
                         gk = work[t, GRAD, k]
                         tp = work[t, TP, k]
                         at_bound = (uk <= lo + eps_active and gk > F64(0.0)) or (uk >= hi - eps_active and gk < F64(0.0))
-                        if at_bound or wp.abs(tp) < F64(1.0e-10):
+                        if at_bound or wp.abs(tp) <= TP_REL * tp_max:
                             vx = qnx - work[t, QX, k]
                             vy = qny - work[t, QY, k]
                             work[t, DIR, k] = -gk / (w + tp * tp * inv_tau * (vx * vx + vy * vy))
@@ -388,14 +404,16 @@ def solve_reach_kernel(
                             n_free = n_free + 1
                 ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, F64(0.0))
                 if ok == 0:
-                    # Not positive definite: shift the diagonal (Levenberg) until it is, keeping the
-                    # curvature terms that Gauss-Newton drops (they matter for large residuals).
-                    shift = F64(1.0e-3) * reach_diag_scale(weight, p, work, free_index, t, n_free)
-                    for tries in range(12):
+                    # Not positive definite: Levenberg-Marquardt shift H + lam W (W = diag(w), the L2
+                    # metric, i.e. relative to each joint's control curvature), grown x4 until the
+                    # exact inertia says PD; lam is remembered across iterations (start at lam/4).
+                    shift = wp.max(lam_mem * LAM_DECAY, LAM_MIN)
+                    for tries in range(LAM_TRIES):
                         ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, shift)
                         if ok == 1:
                             break
-                        shift = shift * F64(8.0)
+                        shift = shift * LAM_GROW
+                    lam_mem = shift
                 if ok == 0:
                     ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 0, F64(0.0))
                 if ok == 0:
