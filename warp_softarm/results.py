@@ -60,14 +60,22 @@ def write_json(path: Path, payload: dict) -> None:
     atomic_write_bytes(Path(path), (text + "\n").encode())
 
 
-def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Atomically write a compressed npz archive."""
+#: Archives larger than this are written uncompressed: compressing a study's tens of MB of
+#: float rows costs seconds of serial time for little gain (np.load reads both kinds).
+COMPRESS_BELOW_BYTES = 16 * 2**20
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray], *, compress: bool | None = None) -> None:
+    """Atomically write an npz archive (compressed when small, unless ``compress`` says)."""
     path = Path(path)
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    if compress is None:
+        compress = sum(a.nbytes for a in arrays.values()) < COMPRESS_BELOW_BYTES
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
     os.close(fd)
     try:
-        np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
+        (np.savez_compressed if compress else np.savez)(tmp, **arrays)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
