@@ -26,10 +26,11 @@ from typing import Sequence, Union
 
 import numpy as np
 
-from .equilibrium import equilibrium_turning_angles, signed_curvature
+from .equilibrium import signed_curvature
 from .errors import InputError
 from .params import ArmParams
-from .statics import (_to_wp, _warp, as_params_list, check_positive, model_arrays, start_controls)
+from .statics import (_to_wp, _warp, as_params_list, best_starts, check_positive, model_arrays, shape_fields,
+                      solution_summary, solver_outputs, start_controls)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,20 +283,7 @@ class GraspSolution:
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     def summary(self, i: int = 0) -> dict:
-        return {
-            "cost": float(self.cost[i]),
-            "control_cost": float(self.control_cost[i]),
-            "distance_cost": float(self.distance_cost[i]),
-            "tip": [float(x) for x in self.tip[i]],
-            "reach_error": float(self.reach_error[i]),
-            "max_abs_kappa": float(np.max(np.abs(self.kappa[i]))),
-            "min_signed_distance": float(self.min_signed_distance[i]),
-            "converged": bool(self.converged[i]),
-            "kkt_residual": float(self.kkt_residual[i]),
-            "iterations": int(self.iterations[i]),
-            "n_starts": int(self.n_starts),
-            "nodes": int(self.nodes),
-        }
+        return solution_summary(self, i, min_signed_distance=float(self.min_signed_distance[i]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -401,12 +389,7 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
     free_index = wp.zeros((threads, n + 1), dtype=wp.int32, device=device)
     hess = wp.zeros((threads, n, n), dtype=wp.float64, device=device)
     chol = wp.zeros((threads, n, n), dtype=wp.float64, device=device)
-    q_out = wp.zeros((threads, n + 1, 2), dtype=wp.float64, device=device)
-    cost = wp.zeros(threads, dtype=wp.float64, device=device)
-    control = wp.zeros(threads, dtype=wp.float64, device=device)
-    kkt = wp.zeros(threads, dtype=wp.float64, device=device)
-    iters = wp.zeros(threads, dtype=wp.int32, device=device)
-    status = wp.zeros(threads, dtype=wp.int32, device=device)
+    outputs = solver_outputs(wp, threads, n, device)
     wp.launch(K.solve_grasp_kernel, dim=threads, device=device,
               inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device), _to_wp(wp, m["weight"], device),
                       _to_wp(wp, m["lower"], device), _to_wp(wp, m["upper"], device), wp.float64(1.0 / n),
@@ -414,32 +397,20 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
                       _to_wp(wp, nv, device, wp.int32), _to_wp(wp, w_in, device), _to_wp(wp, w_out, device),
                       _to_wp(wp, np.full(b, tau), device), int(n_starts), wp.float64(tol), int(max_iterations),
                       work, free_index, hess, chol],
-              outputs=[u_io, q_out, cost, control, kkt, iters, status])
+              outputs=[u_io, *outputs])
     wp.synchronize_device(device)
-    u_all, q_all = u_io.numpy(), q_out.numpy()
-    cost_all, kkt_all = cost.numpy(), kkt.numpy()
-    shape = (b, n_starts)
-    cost_bs = cost_all.reshape(shape)
-    conv_bs = (kkt_all.reshape(shape) <= tol) & np.isfinite(cost_bs)
-    best = np.argmin(np.where(np.isfinite(cost_bs), cost_bs, np.inf), axis=1)
-    rows = np.arange(b) * n_starts + best
+    q_all, cost_all, control_all, kkt_all, it_all, _ = (a.numpy() for a in outputs)
+    u_all = u_io.numpy()
+    cost_bs, conv_bs, best, rows = best_starts(cost_all, kkt_all, b, n_starts, tol)
     u, q = u_all[rows], q_all[rows]
-    theta = np.empty_like(u)
-    omega_bar = np.empty_like(u)
-    controlled = np.empty(u.shape, dtype=bool)
-    sd = np.empty(u.shape)
-    for i in range(b):
-        p = plist[i % len(plist)]
-        theta[i] = equilibrium_turning_angles(p, u[i])
-        omega_bar[i] = p.omega_bar
-        controlled[i] = p.controlled
-        sd[i] = objs[i % len(objs)].signed_distance(q[i])
-    control_cost = control.numpy()[rows]
+    theta, omega_bar, controlled = shape_fields(plist, u)
+    sd = np.stack([objs[i % len(objs)].signed_distance(q[i]) for i in range(b)])
+    control_cost = control_all[rows]
     return GraspSolution(
         u=u, theta=theta, q=q, kappa=signed_curvature(theta, 1.0 / n), tip=q[:, -1, :].copy(),
         cost=cost_all[rows], control_cost=control_cost, distance_cost=cost_all[rows] - control_cost,
         reach_error=np.abs(sd[:, -1]), min_signed_distance=sd.min(axis=1), signed_distance=sd,
-        kkt_residual=kkt_all[rows], converged=conv_bs[np.arange(b), best], iterations=iters.numpy()[rows].astype(int),
+        kkt_residual=kkt_all[rows], converged=conv_bs[np.arange(b), best], iterations=it_all[rows].astype(int),
         best_start=best.astype(int), n_starts=int(n_starts), nodes=n, start_costs=cost_bs, start_converged=conv_bs,
         s=plist[0].s.copy(), omega_bar=omega_bar, controlled=controlled,
         grasp_weight=np.stack([w_out[i % len(w_out)] for i in range(b)]),

@@ -95,19 +95,28 @@ class ReachSolution:
 
     def summary(self, i: int = 0) -> dict:
         """The CONVENTIONS section 4 result.json scalars of instance i."""
-        return {
-            "cost": float(self.cost[i]),
-            "control_cost": float(self.control_cost[i]),
-            "distance_cost": float(self.distance_cost[i]),
-            "tip": [float(x) for x in self.tip[i]],
-            "reach_error": float(self.reach_error[i]),
-            "max_abs_kappa": float(np.max(np.abs(self.kappa[i]))),
-            "converged": bool(self.converged[i]),
-            "kkt_residual": float(self.kkt_residual[i]),
-            "iterations": int(self.iterations[i]),
-            "n_starts": int(self.n_starts),
-            "nodes": int(self.nodes),
-        }
+        return solution_summary(self, i)
+
+
+def solution_summary(sol, i: int = 0, **extra) -> dict:
+    """result.json scalars of instance i of a Reach/GraspSolution; ``extra`` keys follow max_abs_kappa."""
+    out = {
+        "cost": float(sol.cost[i]),
+        "control_cost": float(sol.control_cost[i]),
+        "distance_cost": float(sol.distance_cost[i]),
+        "tip": [float(x) for x in sol.tip[i]],
+        "reach_error": float(sol.reach_error[i]),
+        "max_abs_kappa": float(np.max(np.abs(sol.kappa[i]))),
+    }
+    out.update(extra)
+    out.update({
+        "converged": bool(sol.converged[i]),
+        "kkt_residual": float(sol.kkt_residual[i]),
+        "iterations": int(sol.iterations[i]),
+        "n_starts": int(sol.n_starts),
+        "nodes": int(sol.nodes),
+    })
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -281,44 +290,57 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
     u_io = _to_wp(wp, np.tile(starts, (b, 1)), device)
     work = wp.zeros((threads, K.N_FIELDS, n + 1), dtype=wp.float64, device=device)
     free_index = wp.zeros((threads, n + 1), dtype=wp.int32, device=device)
-    q_out = wp.zeros((threads, n + 1, 2), dtype=wp.float64, device=device)
-    cost = wp.zeros(threads, dtype=wp.float64, device=device)
-    control = wp.zeros(threads, dtype=wp.float64, device=device)
-    kkt = wp.zeros(threads, dtype=wp.float64, device=device)
-    iters = wp.zeros(threads, dtype=wp.int32, device=device)
-    status = wp.zeros(threads, dtype=wp.int32, device=device)
+    outputs = solver_outputs(wp, threads, n, device)
     wp.launch(K.solve_reach_kernel, dim=threads, device=device,
               inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device),
                       _to_wp(wp, m["weight"], device), _to_wp(wp, m["lower"], device),
                       _to_wp(wp, m["upper"], device), wp.float64(1.0 / n),
                       _to_wp(wp, tgt, device), _to_wp(wp, np.full(b, tau), device),
                       int(n_starts), wp.float64(tol), int(max_iterations), work, free_index],
-              outputs=[u_io, q_out, cost, control, kkt, iters, status])
+              outputs=[u_io, *outputs])
     wp.synchronize_device(device)
-    return _assemble(plist, tgt, tau, tol, n_starts, u_io.numpy(), q_out.numpy(), cost.numpy(),
-                     control.numpy(), kkt.numpy(), iters.numpy(), status.numpy())
+    return _assemble(plist, tgt, tau, tol, n_starts, u_io.numpy(), *(a.numpy() for a in outputs))
+
+
+def solver_outputs(wp, threads: int, n: int, device: str) -> list:
+    """Kernel outputs after u_io: q (threads, N+1, 2), cost, control cost, KKT, iterations, status."""
+    return [wp.zeros((threads, n + 1, 2), dtype=wp.float64, device=device),
+            wp.zeros(threads, dtype=wp.float64, device=device), wp.zeros(threads, dtype=wp.float64, device=device),
+            wp.zeros(threads, dtype=wp.float64, device=device), wp.zeros(threads, dtype=wp.int32, device=device),
+            wp.zeros(threads, dtype=wp.int32, device=device)]
+
+
+def best_starts(cost_all, kkt_all, b: int, n_starts: int, tol: float):
+    """Per instance the start of least (finite) cost: (start costs (B, S), converged (B, S), best (B,),
+    row of the best start in the (B * S) thread arrays (B,))."""
+    shape = (b, n_starts)
+    cost_bs = cost_all.reshape(shape)
+    conv_bs = (kkt_all.reshape(shape) <= tol) & np.isfinite(cost_bs)
+    best = np.argmin(np.where(np.isfinite(cost_bs), cost_bs, np.inf), axis=1)
+    return cost_bs, conv_bs, best, np.arange(b) * n_starts + best
+
+
+def shape_fields(plist, u):
+    """theta, omega_bar and the controlled mask per instance for the controls u (B, N+1)."""
+    theta = np.empty_like(u)
+    omega_bar = np.empty_like(u)
+    controlled = np.empty(u.shape, dtype=bool)
+    for i in range(u.shape[0]):
+        p = plist[i % len(plist)]
+        theta[i] = equilibrium_turning_angles(p, u[i])
+        omega_bar[i] = p.omega_bar
+        controlled[i] = p.controlled
+    return theta, omega_bar, controlled
 
 
 def _assemble(plist, tgt, tau, tol, n_starts, u_all, q_all, cost_all, control_all, kkt_all, it_all,
               status_all) -> ReachSolution:
     b = tgt.shape[0]
     n = plist[0].nodes
-    shape = (b, n_starts)
-    cost_bs = cost_all.reshape(shape)
-    conv_bs = (kkt_all.reshape(shape) <= tol) & np.isfinite(cost_bs)
-    ranked = np.where(np.isfinite(cost_bs), cost_bs, np.inf)
-    best = np.argmin(ranked, axis=1)
-    rows = np.arange(b) * n_starts + best
+    cost_bs, conv_bs, best, rows = best_starts(cost_all, kkt_all, b, n_starts, tol)
     u = u_all[rows]
     q = q_all[rows]
-    theta = np.empty_like(u)
-    omega_bar = np.empty_like(u)
-    controlled = np.empty(u.shape, dtype=bool)
-    for i in range(b):
-        p = plist[i % len(plist)]
-        theta[i] = equilibrium_turning_angles(p, u[i])
-        omega_bar[i] = p.omega_bar
-        controlled[i] = p.controlled
+    theta, omega_bar, controlled = shape_fields(plist, u)
     tip = q[:, -1, :]
     err = np.linalg.norm(tip - tgt, axis=1)
     return ReachSolution(

@@ -15,7 +15,7 @@ and the treatment is exact, without smoothing. The kinks of phi itself (medial a
 Derivatives, with f_k = dG/dq_k and per-node Hessian H_k (O(N) gradient, O(N^2) Hessian):
     dG/dtheta_i = sum_{k>i} (q_k - q_i) x f_k                               (suffix sums)
     d2G/dtheta_i dtheta_j = sum_{k>j} [perp(q_k-q_i)^T H_k perp(q_k-q_j) - f_k.(q_k-q_j)], i <= j.
-The projected Newton iteration is the one of :mod:`statics_reach` with a dense Cholesky of the
+The projected Newton iteration (:mod:`statics_common`) is the one of :mod:`statics_reach` with a dense Cholesky of the
 free-set Hessian, Levenberg-shifted until it is positive definite.
 """
 
@@ -23,16 +23,17 @@ from __future__ import annotations
 
 import warp as wp
 
-from .statics_reach import (ACTIVE_EPS, ACTIVE_ROUNDS, ARMIJO, DIR, GRAD, MAX_BACKTRACKS, QTX, QTY, QX, QY,
-                            ROUNDOFF, STAGE_TOL, STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_STALLED,
-                            STEP_CAP, TAU_FACTOR, TAU_START, TP, TPP, U, UT, reach_kkt, reach_shape)
+from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, DIR, GRAD, GT, MAX_BACKTRACKS, N_COMMON_FIELDS, QTX, QTY,
+                             QX, QY, STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT,
+                             accept_trial, arm_shape, armijo_accepts, at_bound, block_leaving, cap_step, first_stage,
+                             gradient_step_on_free, kkt_residual, load_start, next_stage, project_trial,
+                             stage_tolerance, store_result, turning_derivatives)
 
 wp.set_module_options({"enable_backward": False})
 
 F64 = wp.float64
 
-# Extra per-thread fields (after those of statics_reach, 0..9).
-GT = wp.constant(10)  # dG/dtheta
+# Per-thread fields after the common ones (statics_common: U ... TPP, GT = dG/dtheta; 0..10).
 FX = wp.constant(11)  # node force f_k = dG/dq_k
 FY = wp.constant(12)
 HA = wp.constant(13)  # per-node Hessian H_k = HA n n^T + HB (I - n n^T), normal n
@@ -51,6 +52,7 @@ FSY = wp.constant(25)
 BLK = wp.constant(26)
 SOL = wp.constant(27)
 N_FIELDS = 28
+assert N_COMMON_FIELDS == 11
 
 OBJECT_CIRCLE = 0
 OBJECT_POLYGON = 1
@@ -208,18 +210,11 @@ def grasp_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=w
         if k < n:
             w = weight[p, k]
             if w > F64(0.0):
-                g = gain[p, k]
-                a = alpha[p, k]
                 uk = work[t, U, k]
-                sa = wp.sin(a * uk)
-                ca = wp.cos(a * uk)
-                s = g * sa
-                c = wp.sqrt(F64(1.0) - s * s)
-                sp = g * a * ca
-                spp = -g * a * a * sa
-                tp = sp / c
+                td = turning_derivatives(gain[p, k], alpha[p, k], uk)
+                tp = td[0]
                 work[t, TP, k] = tp
-                work[t, TPP, k] = spp / c + s * sp * sp / (c * c * c)
+                work[t, TPP, k] = td[1]
                 work[t, GRAD, k] = w * uk + tp * work[t, GT, k]
 
 
@@ -346,25 +341,18 @@ def solve_grasp_kernel(
     radius = obj_circle[o, 2]
     nv = obj_nverts[o]
     pw = b % w_in.shape[0]
-    for k in range(n + 1):
-        uk = F64(0.0)
-        if k < n and weight[p, k] > F64(0.0):
-            uk = wp.min(wp.max(u_io[t, k], lo), hi)
-        work[t, U, k] = uk
-        work[t, DIR, k] = F64(0.0)
-    control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
+    load_start(u_io, weight, p, n, lo, hi, work, t)
+    control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
     cost = F64(0.0)
     status = int(STATUS_MAX_ITERATIONS)
     kkt = F64(0.0)
     it = int(0)
     tau_final = tau[b]
-    tau_stage = wp.max(tau_final, TAU_START)
+    tau_stage = first_stage(tau_final)
     done = int(0)
     while done == 0:
         final = tau_stage <= tau_final
-        stage_tol = tol
-        if not final:
-            stage_tol = wp.max(tol, STAGE_TOL)
+        stage_tol = stage_tolerance(final, tol)
         inv_tau = F64(1.0) / tau_stage
         cost = control + grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw, n, inv_tau,
                                        work, t, QX, QY, 1)
@@ -372,7 +360,7 @@ def solve_grasp_kernel(
         while it <= max_iterations:
             grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw, n, inv_tau, work, t, QX, QY, 1)
             grasp_gradient(gain, alpha, weight, p, n, work, t)
-            kkt = reach_kkt(weight, p, n, lo, hi, work, t)
+            kkt = kkt_residual(weight, p, n, lo, hi, work, t)
             if kkt <= stage_tol:
                 status = int(STATUS_CONVERGED)
                 break
@@ -390,79 +378,43 @@ def solve_grasp_kernel(
                     if w > F64(0.0):
                         uk = work[t, U, k]
                         gk = work[t, GRAD, k]
-                        at_bound = (uk <= lo + eps_active and gk > F64(0.0)) or (uk >= hi - eps_active and gk < F64(0.0))
-                        if at_bound or wp.abs(work[t, TP, k]) < F64(1.0e-10):
+                        if at_bound(uk, gk, lo, hi, eps_active) or wp.abs(work[t, TP, k]) < F64(1.0e-10):
                             work[t, DIR, k] = -gk / w
                         elif work[t, BLK, k] == F64(0.0):
                             free_index[t, n_free] = k
                             n_free = n_free + 1
                 ok = grasp_newton_direction(weight, p, work, free_index, hess, chol, t, n_free)
                 if ok == 0:
-                    for m in range(n_free):
-                        i = free_index[t, m]
-                        work[t, DIR, i] = -work[t, GRAD, i] / weight[p, i]
-                added = int(0)
-                for m in range(n_free):
-                    i = free_index[t, m]
-                    ui = work[t, U, i]
-                    di = work[t, DIR, i]
-                    if (ui <= lo and di < F64(0.0)) or (ui >= hi and di > F64(0.0)):
-                        work[t, BLK, i] = F64(1.0)
-                        added = added + 1
-                if added == 0:
+                    gradient_step_on_free(weight, p, work, free_index, t, n_free)
+                if block_leaving(work, free_index, t, n_free, lo, hi, BLK) == 0:
                     break
-            dmax = F64(0.0)
-            for k in range(n):
-                dmax = wp.max(dmax, wp.abs(work[t, DIR, k]))
-            if dmax > STEP_CAP:
-                for k in range(n):
-                    work[t, DIR, k] = work[t, DIR, k] * (STEP_CAP / dmax)
+            cap_step(work, t, n)
             step = F64(1.0)
             accepted = int(0)
             trial_cost = F64(0.0)
             trial_control = F64(0.0)
             for ls in range(MAX_BACKTRACKS):
-                decrease = F64(0.0)
-                for k in range(n + 1):
-                    uk = work[t, U, k]
-                    ut = uk
-                    if k < n and weight[p, k] > F64(0.0):
-                        ut = wp.min(wp.max(uk + step * work[t, DIR, k], lo), hi)
-                        decrease = decrease + work[t, GRAD, k] * (ut - uk)
-                    work[t, UT, k] = ut
-                trial_control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, UT, QTX, QTY)
+                decrease = project_trial(weight, p, n, lo, hi, step, work, t)
+                trial_control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, UT, QTX, QTY)
                 trial_cost = trial_control + grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw,
                                                            n, inv_tau, work, t, QTX, QTY, 0)
-                slack = F64(0.0)
-                if ls == 0:
-                    slack = ROUNDOFF * (wp.abs(cost) + F64(1.0))
-                if trial_cost <= cost + ARMIJO * decrease + slack and decrease < F64(0.0):
+                if armijo_accepts(trial_cost, cost, decrease, ls):
                     accepted = 1
                     break
                 step = step * F64(0.5)
             if accepted == 0:
                 status = int(STATUS_STALLED)
                 break
-            for k in range(n + 1):
-                work[t, U, k] = work[t, UT, k]
-                work[t, QX, k] = work[t, QTX, k]
-                work[t, QY, k] = work[t, QTY, k]
+            accept_trial(work, t, n)
             cost = trial_cost
             control = trial_control
             it = it + 1
         if final:
             done = 1
         else:
-            tau_stage = wp.max(tau_stage * TAU_FACTOR, tau_final)
-    for k in range(n + 1):
-        u_io[t, k] = work[t, U, k]
-        q_out[t, k, 0] = work[t, QX, k]
-        q_out[t, k, 1] = work[t, QY, k]
-    cost_out[t] = cost
-    control_cost_out[t] = control
-    kkt_out[t] = kkt
-    iterations_out[t] = it
-    status_out[t] = status
+            tau_stage = next_stage(tau_stage, tau_final)
+    store_result(work, t, n, cost, control, kkt, it, status, u_io, q_out, cost_out, control_cost_out, kkt_out,
+                 iterations_out, status_out)
 
 
 @wp.kernel
@@ -494,7 +446,7 @@ def grasp_cost_gradient_kernel(
     o = t % obj_kind.shape[0]
     pw = t % w_in.shape[0]
     inv_tau = F64(1.0) / tau[t]
-    control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
+    control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
     pen = grasp_penalty(obj_kind[o], obj_circle[o, 0], obj_circle[o, 1], obj_circle[o, 2], obj_verts, o,
                         obj_nverts[o], w_in, w_out, pw, n, inv_tau, work, t, QX, QY, 1)
     cost_out[t] = control + pen

@@ -34,22 +34,19 @@ from __future__ import annotations
 
 import warp as wp
 
+from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, DIR, GRAD, GT, LAM_DECAY, LAM_GROW, LAM_MIN, LAM_TRIES,
+                             MAX_BACKTRACKS, N_COMMON_FIELDS, QTX, QTY, QX, QY, STATUS_CONVERGED,
+                             STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT, accept_trial, arm_shape,
+                             armijo_accepts, at_bound, block_leaving, cap_step, first_stage, gradient_step_on_free,
+                             kkt_residual, load_start, next_stage, project_trial, stage_tolerance, store_result,
+                             turning_derivatives)
+
 wp.set_module_options({"enable_backward": False})
 
 F64 = wp.float64
 
-# Fields of the per-thread scratch array work[thread, field, joint].
-U = wp.constant(0)  # current controls
-UT = wp.constant(1)  # trial controls
-DIR = wp.constant(2)  # search direction
-GRAD = wp.constant(3)  # gradient dJ/du
-QX = wp.constant(4)  # current joint positions, x
-QY = wp.constant(5)
-QTX = wp.constant(6)  # trial joint positions
-QTY = wp.constant(7)
-TP = wp.constant(8)  # dtheta/du
-TPP = wp.constant(9)  # d2theta/du2
-GT = wp.constant(10)  # dJ_distance/dtheta
+# Fields of the per-thread scratch array work[thread, field, joint] after the common ones
+# (statics_common: U, UT, DIR, GRAD, QX, QY, QTX, QTY, TP, TPP, GT = 0..10).
 DP = wp.constant(11)  # diagonal D in angle increments
 RB = wp.constant(12)  # right-hand side -g/theta'
 TA = wp.constant(13)  # tridiagonal: diagonal
@@ -63,58 +60,9 @@ AX = wp.constant(20)  # A~_x
 AY = wp.constant(21)  # A~_y
 BLK = wp.constant(22)  # free variable held on its bound face this iteration
 N_FIELDS = 23
+assert N_COMMON_FIELDS == 11
 
-ARMIJO = wp.constant(wp.float64(1.0e-4))
-MAX_BACKTRACKS = wp.constant(50)
-ACTIVE_ROUNDS = wp.constant(6)  # face refinements of the active set per iteration
-ACTIVE_EPS = wp.constant(wp.float64(0.05))
-TAU_START = wp.constant(wp.float64(1.0e-1))  # first continuation stage
-TAU_FACTOR = wp.constant(wp.float64(0.1))  # tau reduction per stage
-STAGE_TOL = wp.constant(wp.float64(1.0e-3))  # KKT tolerance of the intermediate stages
-ROUNDOFF = wp.constant(wp.float64(1.0e-13))  # relative cost slack of a full step
-STEP_CAP = wp.constant(wp.float64(1.0))  # largest |du| of a full step
-LAM_MIN = wp.constant(wp.float64(1.0e-3))  # smallest Levenberg-Marquardt shift (units of W)
-LAM_GROW = wp.constant(wp.float64(4.0))
-LAM_DECAY = wp.constant(wp.float64(0.25))
-LAM_TRIES = wp.constant(30)
 TP_REL = wp.constant(wp.float64(1.0e-3))  # free joints need theta' >= TP_REL max theta'
-
-# Status codes written to status_out.
-STATUS_MAX_ITERATIONS = 0
-STATUS_CONVERGED = 1
-STATUS_STALLED = 2
-
-
-@wp.func
-def reach_shape(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
-                weight: wp.array2d(dtype=wp.float64), p: int, n: int, link_length: wp.float64,
-                work: wp.array3d(dtype=wp.float64), t: int, fu: int, fqx: int, fqy: int) -> wp.float64:
-    """Equilibrium positions from u (CONVENTIONS section 1) into work[t, fqx/fqy]; returns 1/2 sum w u^2."""
-    ex = F64(0.0)
-    ey = F64(-1.0)
-    qx = F64(0.0)
-    qy = F64(0.0)
-    work[t, fqx, 0] = qx
-    work[t, fqy, 0] = qy
-    control = F64(0.0)
-    for k in range(n):
-        sk = F64(0.0)
-        ck = F64(1.0)
-        w = weight[p, k]
-        if w > F64(0.0):
-            uk = work[t, fu, k]
-            sk = gain[p, k] * wp.sin(alpha[p, k] * uk)
-            ck = wp.sqrt(F64(1.0) - sk * sk)
-            control = control + F64(0.5) * w * uk * uk
-        nx = ck * ex - sk * ey
-        ny = sk * ex + ck * ey
-        ex = nx
-        ey = ny
-        qx = qx + link_length * ex
-        qy = qy + link_length * ey
-        work[t, fqx, k + 1] = qx
-        work[t, fqy, k + 1] = qy
-    return control
 
 
 @wp.func
@@ -133,17 +81,10 @@ def reach_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=w
         if k < n:
             w = weight[p, k]
             if w > F64(0.0):
-                g = gain[p, k]
-                a = alpha[p, k]
                 uk = work[t, U, k]
-                sa = wp.sin(a * uk)
-                ca = wp.cos(a * uk)
-                s = g * sa
-                c = wp.sqrt(F64(1.0) - s * s)
-                sp = g * a * ca
-                spp = -g * a * a * sa
-                tp = sp / c
-                tpp = spp / c + s * sp * sp / (c * c * c)
+                td = turning_derivatives(gain[p, k], alpha[p, k], uk)
+                tp = td[0]
+                tpp = td[1]
                 vx = qnx - work[t, QX, k]
                 vy = qny - work[t, QY, k]
                 gt = inv_tau * (vx * ry - vy * rx)
@@ -274,32 +215,6 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
     return 1
 
 
-@wp.func
-def reach_diag_scale(weight: wp.array2d(dtype=wp.float64), p: int, work: wp.array3d(dtype=wp.float64),
-                     free_index: wp.array2d(dtype=wp.int32), t: int, n_free: int) -> wp.float64:
-    """Mean control curvature w/theta'^2 on the free set: the unit of the Levenberg shift."""
-    acc = F64(0.0)
-    for m in range(n_free):
-        i = free_index[t, m]
-        tp = work[t, TP, i]
-        acc = acc + weight[p, i] / (tp * tp)
-    return acc / F64(wp.max(n_free, 1))
-
-
-@wp.func
-def reach_kkt(weight: wp.array2d(dtype=wp.float64), p: int, n: int, lower: wp.float64, upper: wp.float64,
-              work: wp.array3d(dtype=wp.float64), t: int) -> wp.float64:
-    """Scaled projected-gradient residual max_k |u_k - P(u_k - g_k/w_k)| over controlled joints."""
-    res = F64(0.0)
-    for k in range(n):
-        w = weight[p, k]
-        if w > F64(0.0):
-            uk = work[t, U, k]
-            step = wp.min(wp.max(uk - work[t, GRAD, k] / w, lower), upper)
-            res = wp.max(res, wp.abs(uk - step))
-    return res
-
-
 @wp.kernel
 def solve_reach_kernel(
     # model (leading dim 1 = shared, or B)
@@ -338,42 +253,33 @@ def solve_reach_kernel(
     inv_tau = F64(1.0) / tau[b]
     tx = target[b, 0]
     ty = target[b, 1]
-    for k in range(n + 1):
-        uk = F64(0.0)
-        if k < n and weight[p, k] > F64(0.0):
-            uk = wp.min(wp.max(u_io[t, k], lo), hi)
-        work[t, U, k] = uk
-        work[t, DIR, k] = F64(0.0)
-    control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
+    load_start(u_io, weight, p, n, lo, hi, work, t)
+    control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
     rx = work[t, QX, n] - tx
     ry = work[t, QY, n] - ty
     cost = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
     status = int(STATUS_MAX_ITERATIONS)
     kkt = F64(0.0)
     it = int(0)
-    # Continuation in tau (TAU_START, TAU_START/10, ..., tau): each stage warm-starts the next,
-    # which keeps Newton inside its basin on the narrow valley |q_N - q*| ~ tau.
+    # Continuation in tau keeps Newton inside its basin on the narrow valley |q_N - q*| ~ tau.
     tau_final = tau[b]
-    tau_stage = wp.max(tau_final, TAU_START)
+    tau_stage = first_stage(tau_final)
     done = int(0)
     lam_mem = F64(0.0)
     while done == 0:
         final = tau_stage <= tau_final
-        stage_tol = tol
-        if not final:
-            stage_tol = wp.max(tol, STAGE_TOL)
+        stage_tol = stage_tolerance(final, tol)
         inv_tau = F64(1.0) / tau_stage
         cost = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
         status = int(STATUS_MAX_ITERATIONS)
         while it <= max_iterations:
             reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, work, t)
-            kkt = reach_kkt(weight, p, n, lo, hi, work, t)
+            kkt = kkt_residual(weight, p, n, lo, hi, work, t)
             if kkt <= stage_tol:
                 status = int(STATUS_CONVERGED)
                 break
             if it == max_iterations:
                 break
-            # epsilon-active set (Bertsekas 1982): at a bound, within eps, and the gradient points out.
             eps_active = wp.min(ACTIVE_EPS, kkt)
             qnx = work[t, QX, n]
             qny = work[t, QY, n]
@@ -394,8 +300,7 @@ def solve_reach_kernel(
                         uk = work[t, U, k]
                         gk = work[t, GRAD, k]
                         tp = work[t, TP, k]
-                        at_bound = (uk <= lo + eps_active and gk > F64(0.0)) or (uk >= hi - eps_active and gk < F64(0.0))
-                        if at_bound or wp.abs(tp) <= TP_REL * tp_max:
+                        if at_bound(uk, gk, lo, hi, eps_active) or wp.abs(tp) <= TP_REL * tp_max:
                             vx = qnx - work[t, QX, k]
                             vy = qny - work[t, QY, k]
                             work[t, DIR, k] = -gk / (w + tp * tp * inv_tau * (vx * vx + vy * vy))
@@ -417,27 +322,10 @@ def solve_reach_kernel(
                 if ok == 0:
                     ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 0, F64(0.0))
                 if ok == 0:
-                    for m in range(n_free):
-                        i = free_index[t, m]
-                        work[t, DIR, i] = -work[t, GRAD, i] / weight[p, i]
-                # Free variables exactly on a bound whose Newton step leaves the box are
-                # fixed on that face and the step recomputed, so the projection does not spoil it.
-                added = int(0)
-                for m in range(n_free):
-                    i = free_index[t, m]
-                    ui = work[t, U, i]
-                    di = work[t, DIR, i]
-                    if (ui <= lo and di < F64(0.0)) or (ui >= hi and di > F64(0.0)):
-                        work[t, BLK, i] = F64(1.0)
-                        added = added + 1
-                if added == 0:
+                    gradient_step_on_free(weight, p, work, free_index, t, n_free)
+                if block_leaving(work, free_index, t, n_free, lo, hi, BLK) == 0:
                     break
-            dmax = F64(0.0)
-            for k in range(n):
-                dmax = wp.max(dmax, wp.abs(work[t, DIR, k]))
-            if dmax > STEP_CAP:
-                for k in range(n):
-                    work[t, DIR, k] = work[t, DIR, k] * (STEP_CAP / dmax)
+            cap_step(work, t, n)
             # Armijo backtracking along the projection arc u(a) = P(u + a d).
             step = F64(1.0)
             accepted = int(0)
@@ -445,24 +333,12 @@ def solve_reach_kernel(
             trx = F64(0.0)
             try_ = F64(0.0)
             for ls in range(MAX_BACKTRACKS):
-                decrease = F64(0.0)
-                for k in range(n + 1):
-                    uk = work[t, U, k]
-                    ut = uk
-                    if k < n and weight[p, k] > F64(0.0):
-                        ut = wp.min(wp.max(uk + step * work[t, DIR, k], lo), hi)
-                        decrease = decrease + work[t, GRAD, k] * (ut - uk)
-                    work[t, UT, k] = ut
-                trial_control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, UT, QTX, QTY)
+                decrease = project_trial(weight, p, n, lo, hi, step, work, t)
+                trial_control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, UT, QTX, QTY)
                 trx = work[t, QTX, n] - tx
                 try_ = work[t, QTY, n] - ty
                 trial_cost = trial_control + F64(0.5) * inv_tau * (trx * trx + try_ * try_)
-                # Near convergence the cost change drops to round-off (|r| / tau times the
-                # rounding of q_N): there the full Newton step is accepted within that slack.
-                slack = F64(0.0)
-                if ls == 0:
-                    slack = ROUNDOFF * (wp.abs(cost) + F64(1.0))
-                if trial_cost <= cost + ARMIJO * decrease + slack and decrease < F64(0.0):
+                if armijo_accepts(trial_cost, cost, decrease, ls):
                     accepted = 1
                     control = trial_control
                     break
@@ -470,10 +346,7 @@ def solve_reach_kernel(
             if accepted == 0:
                 status = int(STATUS_STALLED)
                 break
-            for k in range(n + 1):
-                work[t, U, k] = work[t, UT, k]
-                work[t, QX, k] = work[t, QTX, k]
-                work[t, QY, k] = work[t, QTY, k]
+            accept_trial(work, t, n)
             cost = trial_cost
             rx = trx
             ry = try_
@@ -481,16 +354,9 @@ def solve_reach_kernel(
         if final:
             done = 1
         else:
-            tau_stage = wp.max(tau_stage * TAU_FACTOR, tau_final)
-    for k in range(n + 1):
-        u_io[t, k] = work[t, U, k]
-        q_out[t, k, 0] = work[t, QX, k]
-        q_out[t, k, 1] = work[t, QY, k]
-    cost_out[t] = cost
-    control_cost_out[t] = control
-    kkt_out[t] = kkt
-    iterations_out[t] = it
-    status_out[t] = status
+            tau_stage = next_stage(tau_stage, tau_final)
+    store_result(work, t, n, cost, control, kkt, it, status, u_io, q_out, cost_out, control_cost_out, kkt_out,
+                 iterations_out, status_out)
 
 
 @wp.kernel
@@ -514,7 +380,7 @@ def reach_cost_gradient_kernel(
     p = t % gain.shape[0]
     n = gain.shape[1] - 1
     inv_tau = F64(1.0) / tau[t]
-    control = reach_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
+    control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
     rx = work[t, QX, n] - target[t, 0]
     ry = work[t, QY, n] - target[t, 1]
     cost_out[t] = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
