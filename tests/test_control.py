@@ -107,6 +107,12 @@ def test_fused_adjoint_matches_tape(fd_problem):
     scale = np.max(np.abs(g_tape))
     assert np.max(np.abs(g_fused - g_tape)) <= FUSED_VS_TAPE_RTOL * scale
     np.testing.assert_allclose(fused.taped_state_part, obj.taped_state_part, rtol=1e-12)
+    # the fused default: one segment (the storage fits the budget), no checkpoint forward
+    whole = _fused_twin(obj, segment_intervals=None)
+    assert whole.segment_intervals == whole.n_intervals
+    parts, g_whole = whole.gradient(u)
+    assert np.max(np.abs(g_whole - g_tape)) <= FUSED_VS_TAPE_RTOL * scale
+    np.testing.assert_allclose(parts.total_J, obj.forward(u).total_J, rtol=SAME_J_RTOL)
 
 
 def test_fused_adjoint_matches_tape_at_bounds_and_fine_grid():

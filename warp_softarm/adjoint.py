@@ -54,6 +54,11 @@ NEWTON_ITERATIONS = 5
 #: agree to round-off and that the tape matches central differences.
 ADJOINTS = ("fused", "tape")
 
+#: Default memory budget of the fused adjoint's per-step storage (q, v, lambda, mu of every step
+#: of a segment): segments are as long as this allows, so a problem that fits is one segment and
+#: its gradient needs no separate checkpoint forward (B = 1, N = 50, T = 2: 26,000 steps, 64 MB).
+FUSED_SEGMENT_BUDGET_BYTES = 256 * 2**20
+
 
 @dataclasses.dataclass(frozen=True)
 class Weights:
@@ -108,7 +113,8 @@ class DynamicObjective:
         control_dt: spacing of the control time grid (a multiple of dt; default dt).
         batch: B (default: the largest leading dimension of params and targets).
         substeps: internal steps per output interval (default from the stability estimate).
-        segment_intervals: output intervals per checkpoint segment (default ~sqrt of the count).
+        segment_intervals: output intervals per checkpoint segment (default: tape ~sqrt of the
+            count; fused as long as FUSED_SEGMENT_BUDGET_BYTES allows, in balanced segments).
         newton_iterations: fixed Newton iterations of the position projection.
         adjoint: "fused" (hand-written per-arm adjoint kernel, default) or "tape" (wp.Tape replay).
     """
@@ -153,7 +159,15 @@ class DynamicObjective:
         self.control_dt = ratio * self.dt
         self.control_times = np.arange(self.n_intervals // ratio + 1) * self.control_dt
         self.frame_times = np.arange(self.n_intervals + 1) * self.dt
-        self.segment_intervals = int(segment_intervals or max(1, round(math.sqrt(self.n_intervals))))
+        if segment_intervals:
+            self.segment_intervals = int(segment_intervals)
+        elif adjoint == "tape":
+            self.segment_intervals = max(1, round(math.sqrt(self.n_intervals)))
+        else:
+            per_interval = B * self.substeps * (self.nodes + 1) * 6 * self.types.np_dtype().itemsize
+            longest = max(1, FUSED_SEGMENT_BUDGET_BYTES // per_interval)
+            n_seg = -(-self.n_intervals // longest)
+            self.segment_intervals = -(-self.n_intervals // n_seg)
         n1 = self.nodes + 1
         # per-instance joint data (B, N+1)
         rows = [plist[i % len(plist)] for i in range(B)]
@@ -270,7 +284,7 @@ class DynamicObjective:
             ro.time = ro.steps_done * ro.step
             obs = record(f)
         diverged = ro.status.numpy() != 0
-        if not allow_divergence or diverged.all():
+        if not allow_divergence:
             ro.check()
         self.max_constraint_error = float(np.max(ro.constraint_error.numpy()))
         ju_f, int_ju, _ = self.control_energy(u)
@@ -339,15 +353,16 @@ class DynamicObjective:
         S = self.segment_intervals * self.substeps
         B, n1 = self.batch, self.nodes + 1
         T, dev = self.types, self.device
-        pool = {"Qs": wp.zeros((S + 1, B, n1), dtype=T.vec2, device=dev),
-                "Vs": wp.zeros((S + 1, B, n1), dtype=T.vec2, device=dev),
-                "LAMs": wp.zeros((S, B, n1), dtype=T.real, device=dev),
-                "MUs": wp.zeros((S, B, n1), dtype=T.real, device=dev)}
+        pool = {"Qs": wp.zeros((B, S + 1, n1), dtype=T.vec2, device=dev),
+                "Vs": wp.zeros((B, S + 1, n1), dtype=T.vec2, device=dev),
+                "LAMs": wp.zeros((B, S, n1), dtype=T.real, device=dev),
+                "MUs": wp.zeros((B, S, n1), dtype=T.real, device=dev)}
         for name in self._FUSED_VEC_ROWS + ("adj_q", "adj_v"):
             pool[name] = wp.zeros((B, n1), dtype=T.vec2, device=dev)
         for name in self._FUSED_REAL_ROWS:
             pool[name] = wp.zeros((B, n1), dtype=T.real, device=dev)
-        pool["loss"] = wp.zeros(B, dtype=T.real, device=dev)
+        pool["jq"] = wp.zeros(B, dtype=T.real, device=dev)
+        pool["kinetic"] = wp.zeros(B, dtype=T.real, device=dev)
         pool["targets"] = self._wp(self.targets, T.vec2)
         pool["step_lo"] = wp.array(self._step_lo.astype(np.int32), dtype=int, device=dev)
         pool["step_hi"] = wp.array(self._step_hi.astype(np.int32), dtype=int, device=dev)
@@ -424,9 +439,36 @@ class DynamicObjective:
         self.stats["gradient_runs"] += 1
         return parts, grad
 
+    def _checkpoints(self, u):
+        """(q, v) at the start of every segment but the first's, from the fused plain rollout
+        (one launch per segment, fixed Newton iterations as in ``forward``); the last segment is
+        not advanced (the adjoint kernel recomputes it)."""
+        T, m = self.types, self.model
+        ro = Rollout(m, self.tabulated(u), self.q0, targets=self.targets, dt=self.dt, substeps=self.substeps,
+                     max_newton=self.newton_iterations)
+        cps = []
+        f0 = 0
+        while True:
+            cps.append((f0, wp.clone(ro.state.q), wp.clone(ro.state.qd)))
+            K = min(self.segment_intervals, self.n_intervals - f0)
+            if f0 + K >= self.n_intervals:
+                break
+            wp.launch(ro.kernels.advance_arms, dim=ro.batch,
+                      inputs=[m.joint, T.real(m.link_length), m.nodes, ro.u_values, ro.u_times,
+                              T.real(f0 * self.dt), T.real(ro.step), K * self.substeps, f0 * self.substeps,
+                              T.real(0.0), self.newton_iterations,
+                              ro.state.q, ro.state.qd, ro.force, ro.target, ro.fric, ro.link, ro.cp, ro.dp],
+                      outputs=[ro.sigma, ro.status, ro.constraint_error], device=m.device)
+            f0 += K
+        ro.check()
+        return cps
+
     def _gradient_fused(self, u) -> tuple[Parts, np.ndarray]:
-        """The same discrete adjoint as the tape, one kernel launch per checkpoint segment."""
-        parts, cps = self.forward(u, checkpoints=True)
+        """The same discrete adjoint as the tape, one kernel launch per checkpoint segment; J's
+        parts come from the kernel's recompute (the taped replay's values)."""
+        from .errors import SimulationDiverged
+
+        cps = self._checkpoints(u)
         pool = self._fpool or self._allocate_fused()
         T, m, kf = self.types, self.model, self._kf
         dev, B = self.device, self.batch
@@ -435,7 +477,8 @@ class DynamicObjective:
         a = self.weights
         pool["adj_q"].zero_()
         pool["adj_v"].zero_()
-        taped_total = np.zeros(B)
+        int_jq = np.zeros(B)
+        jv_final = None
         rows = [pool[k] for k in self._FUSED_VEC_ROWS + self._FUSED_REAL_ROWS]
         for f0, q_cp, v_cp in reversed(cps):
             K = min(self.segment_intervals, self.n_intervals - f0)
@@ -450,14 +493,19 @@ class DynamicObjective:
                               T.real(self.step), self.newton_iterations, self._wp(fw, T.real),
                               T.real(a.distance), T.real(a.kinetic if last else 0.0), pool["targets"], q_cp, v_cp,
                               pool["Qs"], pool["Vs"], pool["LAMs"], pool["MUs"], *rows, pool["adj_q"], pool["adj_v"],
-                              u_grad, pool["loss"]], device=dev)
-            taped_total += pool["loss"].numpy()
+                              u_grad, pool["jq"], pool["kinetic"]], device=dev)
+            int_jq += pool["jq"].numpy()
+            if last:
+                jv_final = pool["kinetic"].numpy().astype(np.float64)
         grad = u_grad.numpy().astype(np.float64)
-        _, _, grad_u = self.control_energy(u)
+        if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(int_jq)) and np.all(np.isfinite(jv_final))):
+            raise SimulationDiverged("the adjoint's recompute of the rollout is not finite")
+        _, int_ju, grad_u = self.control_energy(u)
         grad = (grad + a.control * grad_u) * self.control_mask[:, None, :]
-        self.taped_state_part = taped_total
+        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final
+        self.taped_state_part = a.distance * int_jq + a.kinetic * jv_final
         self.stats["gradient_runs"] += 1
-        return parts, grad
+        return Parts(int_jq, int_ju, jv_final, total), grad
 
     def _taped_step(self, tape, pool, i, n_next, u_wp, l_real, h):
         """One RATTLE step under the tape: state i -> state i+1 (internal step index n_next)."""

@@ -136,6 +136,7 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
         pgrad = Minv * g
         direction = -pgrad * free
         alpha0 = alpha_pg.copy()
+        quasi_newton = np.zeros(B, dtype=bool)
         if method is Method.LBFGS:
             for b in np.flatnonzero(active):
                 if S[b]:
@@ -143,6 +144,7 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
                     if np.sum(M[b] * d * pgrad[b]) < 0:
                         direction[b] = d
                         alpha0[b] = 1.0
+                        quasi_newton[b] = True
         alpha = alpha0.copy()
         accepted = ~active
         u_new, parts_new = u.copy(), parts
@@ -164,8 +166,9 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
         failed = active & ~np.array([np.any(u_new[b] != u[b]) for b in range(B)])
         for b in np.flatnonzero(failed):
             if method is Method.LBFGS and S[b]:
-                S[b], Y[b] = [], []  # restart from the projected gradient step next iteration
-                alpha_pg[b] = alpha[b]
+                # restart from the projected gradient step next iteration, from the last gradient
+                # step length (the failed quasi-Newton step length is on another scale)
+                S[b], Y[b] = [], []
             else:
                 active[b], reason[b] = False, "line search failed"
         restarted = failed & active
@@ -189,7 +192,8 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
                 if len(S[b]) > memory:
                     S[b].pop(0)
                     Y[b].pop(0)
-            alpha_pg[b] = 2.0 * alpha[b] if alpha[b] >= alpha0[b] else alpha[b]
+            if not quasi_newton[b]:  # the gradient step length, kept on its own scale
+                alpha_pg[b] = 2.0 * alpha[b] if alpha[b] >= alpha0[b] else alpha[b]
         step = np.where(moved, alpha, 0.0)
         keep = ~moved
         u_new[keep], g_new[keep] = u[keep], g[keep]

@@ -7,8 +7,9 @@ the same discrete adjoint in one launch per checkpoint segment:
 1. Recompute the segment forward from its checkpoint (q, v) with exactly the step of the taped
    replay (kick + drift, fixed-iteration Newton position projection from the drift, forces at
    the new positions, kick, velocity projection), storing q_i, v_i, the accumulated position
-   multipliers lambda_i and the velocity multipliers mu_i per step in per-arm scratch; the
-   segment loss a_q sum_f c_f |q_N(t_f) - q*|^2 (+ a_v J_v(T) on the last segment) on the way.
+   multipliers lambda_i and the velocity multipliers mu_i per step in per-arm scratch; on the
+   way the segment's sum_f c_f |q_N(t_f) - q*|^2 (``jq_out``) and the kinetic energy of its last
+   state (``kinetic_out``), so a gradient needs no separate observable pass.
 2. The reverse sweep, step by step (adjoints are per-arm rows):
 
        velocity projection   implicit adjoint (as taped_step.project_velocities_adjoint)
@@ -365,12 +366,12 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
     @wp.func
     def load(src: Vec2Steps, i: int, arm: int, n: int, dst: Vec2Rows):
         for k in range(n + 1):
-            dst[arm, k] = src[i, arm, k]
+            dst[arm, k] = src[arm, i, k]
 
     @wp.func
     def load_real(src: RealSteps, i: int, arm: int, n: int, dst: RealRows):
         for k in range(n + 1):
-            dst[arm, k] = src[i, arm, k]
+            dst[arm, k] = src[arm, i, k]
 
     @wp.func
     def zero_row(x: Vec2Rows, arm: int, n: int):
@@ -389,7 +390,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R, targets: wp.array(dtype=V),
         # checkpoint
         q_cp: Vec2Rows, v_cp: Vec2Rows,
-        # per-step storage (steps + 1, B, N+1)
+        # per-step storage (B, steps + 1, N+1), arm-major
         Qs: Vec2Steps, Vs: Vec2Steps, LAMs: RealSteps, MUs: RealSteps,
         # per-arm scratch rows (B, N+1)
         qa: Vec2Rows, qb: Vec2Rows, v: Vec2Rows, vh: Vec2Rows, qp: Vec2Rows, force: Vec2Rows, fric: Vec2Rows,
@@ -398,7 +399,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         # adjoint of the last state in, of the first state out
         adj_q: Vec2Rows, adj_v: Vec2Rows,
         # out
-        u_grad: Controls, loss_out: wp.array(dtype=R),
+        u_grad: Controls, jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R),
     ):
         arm = wp.tid()
         pa = arm % joint.shape[0]
@@ -410,8 +411,8 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         for k in range(n + 1):
             qa[arm, k] = q_cp[arm, k]
             v[arm, k] = v_cp[arm, k]
-            Qs[0, arm, k] = q_cp[arm, k]
-            Vs[0, arm, k] = v_cp[arm, k]
+            Qs[arm, 0, k] = q_cp[arm, k]
+            Vs[arm, 0, k] = v_cp[arm, k]
         loss = R(0.0)
         d0 = qa[arm, n] - tgt
         loss += frame_weights[0] * wp.dot(d0, d0)
@@ -433,17 +434,18 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
             project_velocities(joint, pa, arm, n, qb, v, cp, dp, v, mu)
             for k in range(n + 1):
                 qa[arm, k] = qb[arm, k]
-                Qs[i + 1, arm, k] = qb[arm, k]
-                Vs[i + 1, arm, k] = v[arm, k]
-                LAMs[i, arm, k] = lam[arm, k]
-                MUs[i, arm, k] = mu[arm, k]
+                Qs[arm, i + 1, k] = qb[arm, k]
+                Vs[arm, i + 1, k] = v[arm, k]
+                LAMs[arm, i, k] = lam[arm, k]
+                MUs[arm, i, k] = mu[arm, k]
             if (i + 1) % substeps == 0:
                 d = qb[arm, n] - tgt
                 loss += frame_weights[(i + 1) // substeps] * wp.dot(d, d)
         kinetic = R(0.0)
         for k in range(1, n + 1):
             kinetic += R(0.5) * joint[pa, k].mass * wp.dot(v[arm, k], v[arm, k])
-        loss_out[arm] = distance_weight * loss + kinetic_weight * kinetic
+        jq_out[arm] = loss
+        kinetic_out[arm] = kinetic
         # ---------------- reverse sweep
         for k in range(n + 1):
             qbar[arm, k] = adj_q[arm, k]
