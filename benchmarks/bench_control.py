@@ -2,9 +2,10 @@
 
 Setting: the paper's dynamic Test 2 (N = 50, T = 2, dt = 1e-3, internal step from the stability
 estimate), controls on the 1e-3 grid, u = the constant 0.5 (any control costs the same).
-"forward" is DynamicObjective.forward (the fused plain rollout plus the per-frame observables,
-what a line search pays); "gradient" is DynamicObjective.gradient (forward with checkpoints +
-the checkpointed wp.Tape replay and backward). Memory: the device bytes the taped backward
+"forward" is the forward simulation: the fused plain rollout of kernels/rollout.py plus the
+per-frame observables (DynamicObjective.forward of a tape objective); "line-search" is
+DynamicObjective.forward of the adjoint being timed (for "fused": its own one-launch replay);
+"gradient" is DynamicObjective.gradient (J's parts + dJ/du). Memory: the device bytes the taped backward
 holds (segment pool with gradients + checkpoints) and the process peak RSS.
 Optionally (--converge) the time of the whole `softarm control --preset paper-dynamic-test2`
 pipeline (static solve, optimization, two simulations).
@@ -48,25 +49,33 @@ def main(argv=None):
     pre["nodes"] = args.nodes
     p = params_from_preset(pre)
     print(f"dynamic Test 2, N = {args.nodes}, T = {args.T}, dt = 1e-3")
-    print(f"{'batch':>5} {'adjoint':>7} {'substeps':>8} {'forward s':>10} {'gradient s':>11} {'ratio':>6} "
-          f"{'bwd MB':>8} {'peak RSS MB':>11}")
+    print("forward = the rollout of kernels/rollout.py with per-frame observables (the tape objective's forward);\n"
+          "line-search = DynamicObjective.forward of that adjoint; ratio = gradient / forward")
+    print(f"{'batch':>5} {'adjoint':>7} {'substeps':>8} {'forward s':>10} {'line-search s':>13} {'gradient s':>11} "
+          f"{'ratio':>6} {'bwd MB':>8} {'peak RSS MB':>11}")
     for B in args.batches:
         for adjoint in args.adjoints:
-            obj = DynamicObjective([p] * B if B > 1 else p, pre["target"], T=args.T, dt=1e-3, tau=pre["tau"],
-                                   batch=B, segment_intervals=args.segment_intervals, adjoint=adjoint)
+            kw = dict(T=args.T, dt=1e-3, tau=pre["tau"], batch=B, segment_intervals=args.segment_intervals)
+            obj = DynamicObjective([p] * B if B > 1 else p, pre["target"], adjoint=adjoint, **kw)
+            ref = DynamicObjective([p] * B if B > 1 else p, pre["target"], adjoint="tape", **kw)
             u = 0.5 * obj.constant_control(np.ones((B, args.nodes + 1)))
             small = DynamicObjective(p, pre["target"], T=1e-3, dt=1e-3, substeps=1, adjoint=adjoint)
-            small.gradient(small.constant_control(np.zeros(args.nodes + 1)))  # compile outside the timings
+            us = small.constant_control(np.zeros(args.nodes + 1))
+            small.gradient(us)  # compile outside the timings
+            small.forward(us)
+            t0 = time.perf_counter()
+            ref.forward(u)
+            t_fwd = time.perf_counter() - t0
             t0 = time.perf_counter()
             obj.forward(u)
-            t_fwd = time.perf_counter() - t0
+            t_ls = time.perf_counter() - t0
             t0 = time.perf_counter()
             obj.gradient(u)
             t_grad = time.perf_counter() - t0
             mem = obj.memory_bytes()["total"] / 2**20
             rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-            print(f"{B:>5} {adjoint:>7} {obj.substeps:>8} {t_fwd:>10.3f} {t_grad:>11.3f} {t_grad / t_fwd:>6.1f} "
-                  f"{mem:>8.1f} {rss:>11.0f}", flush=True)
+            print(f"{B:>5} {adjoint:>7} {obj.substeps:>8} {t_fwd:>10.3f} {t_ls:>13.3f} {t_grad:>11.3f} "
+                  f"{t_grad / t_fwd:>6.1f} {mem:>8.1f} {rss:>11.0f}", flush=True)
     if args.converge:
         from warp_softarm.control import compare_static_dynamic
 

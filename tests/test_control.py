@@ -113,6 +113,22 @@ def test_fused_adjoint_matches_tape(fd_problem):
     parts, g_whole = whole.gradient(u)
     assert np.max(np.abs(g_whole - g_tape)) <= FUSED_VS_TAPE_RTOL * scale
     np.testing.assert_allclose(parts.total_J, obj.forward(u).total_J, rtol=SAME_J_RTOL)
+    # its line-search value is the replay it differentiates, bit for bit
+    assert np.array_equal(whole.forward(u).total_J, parts.total_J)
+
+
+@pytest.mark.parametrize("adjoint", ["fused", "tape"])
+def test_diverged_trial_is_inf_for_line_searches(adjoint):
+    """A step beyond the stability limit (h = 5e-3 > 4.5e-3 estimated): the line-search forward
+    gives J = inf (also with a single arm), the plain forward raises."""
+    from warp_softarm.adjoint import DynamicObjective
+    from warp_softarm.errors import SimulationDiverged
+
+    obj = DynamicObjective(_stiff_params(), [0.3, -0.5], T=0.1, dt=5e-3, substeps=1, adjoint=adjoint)
+    u = np.sign(np.random.default_rng(1).normal(size=obj.control_shape)) * obj.control_mask[:, None, :]
+    assert np.isinf(obj.forward(u, allow_divergence=True).total_J[0])
+    with pytest.raises(SimulationDiverged):
+        obj.forward(u)
 
 
 def test_fused_adjoint_matches_tape_at_bounds_and_fine_grid():
@@ -216,9 +232,10 @@ def test_cli_control_bad_input_exits_2(tmp_path, capsys, argv, field):
 
 @pytest.mark.slow
 def test_paper_dynamic_test2_observations():
-    """Paper Sec. 3.2 at full size (N = 50, T = 2, dt = 1e-3; ~10 min on 2 cores). Asserts what
-    holds in our measurements (docs/control.md): J(u^d) < J(u^s) with monotone decrease, and
-    the tip-target term improves; the other observations are printed as measured."""
+    """Paper Sec. 3.2 at full size (N = 50, T = 2, dt = 1e-3; ~10 s with the fused adjoint, ~10 min
+    with the tape). Asserts what holds in our measurements (docs/control.md): J(u^d) < J(u^s)
+    with monotone decrease, and the tip-target term improves; the other observations are printed
+    as measured."""
     from warp_softarm.control import compare_static_dynamic, tip_near_fraction
     from warp_softarm.presets import get_preset, params_from_preset
 

@@ -35,6 +35,7 @@ import warp as wp
 from .errors import InputError
 from .integrator import MAX_NEWTON, Rollout  # noqa: F401  (MAX_NEWTON documents the plain default)
 from .kernels.fused_adjoint import fused_adjoint
+from .kernels.rollout import DIVERGENCE_CONSTRAINT
 from .kernels.rollout import rollout as rollout_kernels
 from .kernels.taped_step import taped_step
 from .model import build_model, choose_substeps, estimate_stable_step
@@ -248,10 +249,16 @@ class DynamicObjective:
     def forward(self, u, *, checkpoints: bool = False, curves: bool = False, allow_divergence: bool = False):
         """Plain rollout: Parts (and the checkpoint list, and per-frame curves if asked).
 
+        A fused objective's plain value (no checkpoints, no curves: the line searches) comes from
+        the fused adjoint's own one-launch replay (``_forward_replay``), the same arithmetic its
+        gradient differentiates; everything else runs the fused rollout of kernels/rollout.py.
+
         Curves: dict of J_q, J_u, J_v (B, F), tip (B, F, 2), t (F,). A diverged arm raises
         SimulationDiverged, or with ``allow_divergence`` gets total_J = inf (line searches)."""
         T = self.types
         u = self.check_control(u)
+        if self.adjoint == "fused" and not checkpoints and not curves:
+            return self._forward_replay(u, allow_divergence)
         m = self.model
         ro = Rollout(m, self.tabulated(u), self.q0, targets=self.targets, dt=self.dt, substeps=self.substeps,
                      max_newton=self.newton_iterations)
@@ -300,6 +307,42 @@ class DynamicObjective:
         if curves:
             out.append({"t": self.frame_times.copy(), "J_q": jq, "J_u": ju_f, "J_v": jv, "tip": tips})
         return out[0] if len(out) == 1 else tuple(out)
+
+    def _forward_replay(self, u, allow_divergence: bool) -> Parts:
+        """J of the fused adjoint's own rollout (the taped replay's step, one launch, no per-frame
+        observable launches): the value the fused gradient differentiates, bit for bit."""
+        from .errors import SimulationDiverged
+
+        pool = self._fpool or self._allocate_fused()
+        T, m, kf = self.types, self.model, self._kf
+        dev, B = self.device, self.batch
+        if "q0" not in pool:
+            pool["q0"] = self._wp(self.q0, T.vec2)
+            pool["frame_weights"] = self._wp(self.frame_weights, T.real)
+            pool["status"] = wp.zeros(B, dtype=int, device=dev)
+            pool["error"] = wp.zeros(B, dtype=T.real, device=dev)
+        rows = [pool[k] for k in ("qa", "qb", "v", "vh", "qp", "force", "fric", "lam", "mu", "cp", "dp")]
+        wp.launch(kf.replay_forward, dim=B,
+                  inputs=[m.joint, T.real(m.link_length), m.nodes, self._wp(u, T.real), pool["step_lo"],
+                          pool["step_hi"], pool["step_w"], self.n_intervals * self.substeps, self.substeps,
+                          T.real(self.step), self.newton_iterations, T.real(DIVERGENCE_CONSTRAINT),
+                          pool["frame_weights"], pool["targets"], pool["q0"], *rows,
+                          pool["jq"], pool["kinetic"], pool["status"], pool["error"]], device=dev)
+        status = pool["status"].numpy()
+        int_jq = pool["jq"].numpy().astype(np.float64)
+        jv_final = pool["kinetic"].numpy().astype(np.float64)
+        diverged = (status != 0) | ~np.isfinite(int_jq) | ~np.isfinite(jv_final)
+        if diverged.any() and not allow_divergence:
+            b = int(np.flatnonzero(diverged)[0])
+            raise SimulationDiverged(f"arm {b} diverged at internal step {int(status[b])} "
+                                     f"(t = {status[b] * self.step:.6g}): link-length residual "
+                                     f"{float(pool['error'].numpy()[b]):.3g} after projection")
+        self.max_constraint_error = float(np.max(pool["error"].numpy()))
+        _, int_ju, _ = self.control_energy(u)
+        a = self.weights
+        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final
+        self.stats["forward_runs"] += 1
+        return Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total))
 
     def value(self, u) -> Parts:
         return self.forward(u)

@@ -378,6 +378,89 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         for k in range(n + 1):
             x[arm, k] = V(R(0.0), R(0.0))
 
+    @wp.func
+    def replay_step(joint: JointRows, pa: int, arm: int, n: int, link_length: R, u: Controls, ua: int,
+                    lo: int, hi: int, w: R, step: R, iterations: int, qa: Vec2Rows, qb: Vec2Rows, v: Vec2Rows,
+                    vh: Vec2Rows, qp: Vec2Rows, force: Vec2Rows, fric: Vec2Rows, lam: RealRows, mu: RealRows,
+                    cp: RealRows, dp: RealRows):
+        """One step of the taped replay: (qa, v, force = F(qa)) -> (qb, v, force = F(qb, u(lo, hi, w))),
+        with the step's multipliers in lam, mu."""
+        half = R(0.5) * step
+        friction(joint, pa, v, arm, n, link_length, fric)
+        vh[arm, 0] = V(R(0.0), R(0.0))
+        qp[arm, 0] = qa[arm, 0]
+        for j in range(1, n + 1):
+            x = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
+            vh[arm, j] = x
+            qp[arm, j] = qa[arm, j] + step * x
+        project_positions(joint, pa, arm, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
+        forces(joint, pa, qb, arm, n, link_length, u, ua, lo, hi, w, force)
+        friction(joint, pa, v, arm, n, link_length, fric)
+        for j in range(1, n + 1):
+            v[arm, j] = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
+        project_velocities(joint, pa, arm, n, qb, v, cp, dp, v, mu)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def replay_forward(
+        # model
+        joint: JointRows, link_length: R, nodes: int,
+        # control and its interpolation weights per global internal step
+        u: Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
+        # steps (the whole horizon from rest at q0), substeps per frame, step size, Newton iterations
+        steps: int, substeps: int, step: R, iterations: int, divergence: R,
+        # trapezoid weights of the frames, targets, initial positions
+        frame_weights: wp.array(dtype=R), targets: wp.array(dtype=V), q0: Vec2Rows,
+        # per-arm scratch rows (B, N+1)
+        qa: Vec2Rows, qb: Vec2Rows, v: Vec2Rows, vh: Vec2Rows, qp: Vec2Rows, force: Vec2Rows, fric: Vec2Rows,
+        lam: RealRows, mu: RealRows, cp: RealRows, dp: RealRows,
+        # out: sum_f c_f |q_N(t_f) - q*|^2, J_v(T), status (failing step + 1, 0 = fine), worst
+        # relative link-length residual after a projection
+        jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R), status_out: wp.array(dtype=int),
+        error_out: wp.array(dtype=R),
+    ):
+        """J's state parts of the taped replay's rollout (what the fused adjoint differentiates),
+        with no storage: the line searches' objective."""
+        arm = wp.tid()
+        pa = arm % joint.shape[0]
+        ua = arm % u.shape[0]
+        n = nodes
+        l2 = link_length * link_length
+        tgt = targets[arm % targets.shape[0]]
+        for k in range(n + 1):
+            qa[arm, k] = q0[arm, k]
+            v[arm, k] = V(R(0.0), R(0.0))
+        status_out[arm] = 0
+        d0 = qa[arm, n] - tgt
+        total = frame_weights[0] * wp.dot(d0, d0)
+        worst = R(0.0)
+        forces(joint, pa, qa, arm, n, link_length, u, ua, step_lo[0], step_hi[0], step_w[0], force)
+        for i in range(steps):
+            s = i + 1
+            replay_step(joint, pa, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], step, iterations,
+                        qa, qb, v, vh, qp, force, fric, lam, mu, cp, dp)
+            err = R(0.0)
+            for k in range(1, n + 1):
+                d = qb[arm, k] - qb[arm, k - 1]
+                err = wp.max(err, wp.abs(wp.dot(d, d) - l2))
+                qa[arm, k] = qb[arm, k]
+            err = err / l2
+            if not (err <= divergence):
+                status_out[arm] = i + 1
+                error_out[arm] = err
+                jq_out[arm] = R(0.0)
+                kinetic_out[arm] = R(0.0)
+                return
+            worst = wp.max(worst, err)
+            if s % substeps == 0:
+                d = qb[arm, n] - tgt
+                total += frame_weights[s // substeps] * wp.dot(d, d)
+        kinetic = R(0.0)
+        for k in range(1, n + 1):
+            kinetic += R(0.5) * joint[pa, k].mass * wp.dot(v[arm, k], v[arm, k])
+        jq_out[arm] = total
+        kinetic_out[arm] = kinetic
+        error_out[arm] = worst
+
     @wp.kernel(enable_backward=False, module="unique")
     def segment_adjoint(
         # model
@@ -418,20 +501,9 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         loss += frame_weights[0] * wp.dot(d0, d0)
         forces(joint, pa, qa, arm, n, link_length, u, ua, step_lo[n0], step_hi[n0], step_w[n0], force)
         for i in range(steps):
-            friction(joint, pa, v, arm, n, link_length, fric)
-            vh[arm, 0] = V(R(0.0), R(0.0))
-            qp[arm, 0] = qa[arm, 0]
-            for j in range(1, n + 1):
-                x = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
-                vh[arm, j] = x
-                qp[arm, j] = qa[arm, j] + step * x
-            project_positions(joint, pa, arm, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
             s = n0 + i + 1
-            forces(joint, pa, qb, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], force)
-            friction(joint, pa, v, arm, n, link_length, fric)
-            for j in range(1, n + 1):
-                v[arm, j] = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
-            project_velocities(joint, pa, arm, n, qb, v, cp, dp, v, mu)
+            replay_step(joint, pa, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], step, iterations,
+                        qa, qb, v, vh, qp, force, fric, lam, mu, cp, dp)
             for k in range(n + 1):
                 qa[arm, k] = qb[arm, k]
                 Qs[arm, i + 1, k] = qb[arm, k]
@@ -492,4 +564,4 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
             adj_q[arm, k] = qbar[arm, k]
             adj_v[arm, k] = xbar[arm, k]
 
-    return _pytypes.SimpleNamespace(physics=P, segment_adjoint=segment_adjoint)
+    return _pytypes.SimpleNamespace(physics=P, segment_adjoint=segment_adjoint, replay_forward=replay_forward)
