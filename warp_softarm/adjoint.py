@@ -21,6 +21,13 @@ segment's final-state adjoint with the one from the later segment, runs ``tape.b
 hands the adjoint of the segment's first state on. The control part of J is a closed-form
 quadratic of u, differentiated on the host. Memory: one segment's states plus the checkpoints
 (``memory_bytes``).
+
+That is ``adjoint="tape"``, the reference the gradient tests check against central differences.
+The default ``adjoint="fused"`` computes the same discrete adjoint of the same replay in one
+kernel launch per checkpoint segment (kernels/fused_adjoint.py: recompute + hand-written reverse
+sweep, one thread per arm; equal to the tape's to round-off, tested), with segments sized by
+FUSED_SEGMENT_BUDGET_BYTES, and its line-search value ``forward(u)`` is that replay's J in one
+launch. docs/control.md has the costs.
 """
 
 from __future__ import annotations
