@@ -16,14 +16,16 @@ Derivatives, with f_k = dG/dq_k and per-node Hessian H_k (O(N) gradient, O(N^2) 
     dG/dtheta_i = sum_{k>i} (q_k - q_i) x f_k                               (suffix sums)
     d2G/dtheta_i dtheta_j = sum_{k>j} [perp(q_k-q_i)^T H_k perp(q_k-q_j) - f_k.(q_k-q_j)], i <= j.
 The projected Newton iteration (:mod:`statics_common`) is the one of :mod:`statics_reach` with a dense Cholesky of the
-free-set Hessian, Levenberg-shifted until it is positive definite.
+free-set Hessian; where it is not positive definite, the Levenberg-Marquardt shift H + lam W
+with memory of the reach kernel.
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, DIR, GRAD, GT, MAX_BACKTRACKS, N_COMMON_FIELDS, QTX, QTY,
+from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, DIR, GRAD, GT, LAM_DECAY, LAM_GROW, LAM_MIN, LAM_TRIES,
+                             MAX_BACKTRACKS, N_COMMON_FIELDS, QTX, QTY,
                              QX, QY, STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT,
                              accept_trial, arm_shape, armijo_accepts, at_bound, block_leaving, cap_step, first_stage,
                              gradient_step_on_free, kkt_residual, load_start, next_stage, project_trial,
@@ -233,12 +235,52 @@ def grasp_theta_hessian(work: wp.array3d(dtype=wp.float64), t: int, i: int, j: i
 
 
 @wp.func
+def grasp_cholesky_solve(hess: wp.array3d(dtype=wp.float64), chol: wp.array3d(dtype=wp.float64),
+                         weight: wp.array2d(dtype=wp.float64), p: int, work: wp.array3d(dtype=wp.float64),
+                         free_index: wp.array2d(dtype=wp.int32), t: int, n_free: int, shift: wp.float64,
+                         scale: wp.float64) -> int:
+    """Cholesky of H + shift W on the free set (W = diag(w)) and the step -(H + shift W)^{-1} g into
+    work[t, DIR]; returns 0 (nothing written) if a pivot is not > 1e-14 scale."""
+    for j in range(n_free):
+        acc = hess[t, j, j] + shift * weight[p, free_index[t, j]]
+        for k in range(j):
+            acc = acc - chol[t, j, k] * chol[t, j, k]
+        if not (acc > F64(1.0e-14) * scale):
+            return 0
+        ljj = wp.sqrt(acc)
+        chol[t, j, j] = ljj
+        for i in range(j + 1, n_free):
+            acc2 = hess[t, i, j]
+            for k in range(j):
+                acc2 = acc2 - chol[t, i, k] * chol[t, j, k]
+            chol[t, i, j] = acc2 / ljj
+    # forward / back substitution of L L^T d = -g
+    for m in range(n_free):
+        acc = -work[t, GRAD, free_index[t, m]]
+        for k in range(m):
+            acc = acc - chol[t, m, k] * work[t, SOL, k]
+        work[t, SOL, m] = acc / chol[t, m, m]
+    for mm in range(n_free):
+        m = n_free - 1 - mm
+        acc = work[t, SOL, m]
+        for k in range(m + 1, n_free):
+            acc = acc - chol[t, k, m] * work[t, SOL, k]
+        work[t, SOL, m] = acc / chol[t, m, m]
+    for m in range(n_free):
+        work[t, DIR, free_index[t, m]] = work[t, SOL, m]
+    return 1
+
+
+@wp.func
 def grasp_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, work: wp.array3d(dtype=wp.float64),
                            free_index: wp.array2d(dtype=wp.int32), hess: wp.array3d(dtype=wp.float64),
-                           chol: wp.array3d(dtype=wp.float64), t: int, n_free: int) -> int:
-    """Dense Newton step on the free set into work[t, DIR]; Levenberg shift until Cholesky succeeds."""
+                           chol: wp.array3d(dtype=wp.float64), t: int, n_free: int,
+                           lam_mem: wp.float64) -> wp.vec2d:
+    """Dense Newton step on the free set into work[t, DIR]: the exact Hessian if it is positive
+    definite, else Levenberg-Marquardt H + lam W (W = diag(w), the L2 metric, as in statics_reach),
+    lam = max(lam_mem / 4, LAM_MIN) grown x4 until Cholesky succeeds. Returns (ok, lam to remember)."""
     if n_free == 0:
-        return 1
+        return wp.vec2d(F64(1.0), lam_mem)
     scale = F64(0.0)
     for m in range(n_free):
         i = free_index[t, m]
@@ -252,44 +294,14 @@ def grasp_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, work: w
             hess[t, m, mm] = h
             hess[t, mm, m] = h
     scale = scale / F64(n_free)
-    shift = F64(0.0)
-    for attempt in range(40):
-        ok = int(1)
-        for j in range(n_free):
-            acc = hess[t, j, j] + shift
-            for k in range(j):
-                acc = acc - chol[t, j, k] * chol[t, j, k]
-            if not (acc > F64(1.0e-14) * scale):
-                ok = 0
-                break
-            ljj = wp.sqrt(acc)
-            chol[t, j, j] = ljj
-            for i in range(j + 1, n_free):
-                acc2 = hess[t, i, j]
-                for k in range(j):
-                    acc2 = acc2 - chol[t, i, k] * chol[t, j, k]
-                chol[t, i, j] = acc2 / ljj
-        if ok == 1:
-            # forward / back substitution of L L^T d = -g
-            for m in range(n_free):
-                acc = -work[t, GRAD, free_index[t, m]]
-                for k in range(m):
-                    acc = acc - chol[t, m, k] * work[t, SOL, k]
-                work[t, SOL, m] = acc / chol[t, m, m]
-            for mm in range(n_free):
-                m = n_free - 1 - mm
-                acc = work[t, SOL, m]
-                for k in range(m + 1, n_free):
-                    acc = acc - chol[t, k, m] * work[t, SOL, k]
-                work[t, SOL, m] = acc / chol[t, m, m]
-            for m in range(n_free):
-                work[t, DIR, free_index[t, m]] = work[t, SOL, m]
-            return 1
-        if shift == F64(0.0):
-            shift = F64(1.0e-6) * scale
-        else:
-            shift = shift * F64(4.0)
-    return 0
+    if grasp_cholesky_solve(hess, chol, weight, p, work, free_index, t, n_free, F64(0.0), scale) == 1:
+        return wp.vec2d(F64(1.0), lam_mem)
+    shift = wp.max(lam_mem * LAM_DECAY, LAM_MIN)
+    for tries in range(LAM_TRIES):
+        if grasp_cholesky_solve(hess, chol, weight, p, work, free_index, t, n_free, shift, scale) == 1:
+            return wp.vec2d(F64(1.0), shift)
+        shift = shift * LAM_GROW
+    return wp.vec2d(F64(0.0), shift)
 
 
 @wp.kernel
@@ -350,6 +362,7 @@ def solve_grasp_kernel(
     tau_final = tau[b]
     tau_stage = first_stage(tau_final)
     done = int(0)
+    lam_mem = F64(0.0)
     while done == 0:
         final = tau_stage <= tau_final
         stage_tol = stage_tolerance(final, tol)
@@ -383,8 +396,9 @@ def solve_grasp_kernel(
                         elif work[t, BLK, k] == F64(0.0):
                             free_index[t, n_free] = k
                             n_free = n_free + 1
-                ok = grasp_newton_direction(weight, p, work, free_index, hess, chol, t, n_free)
-                if ok == 0:
+                res = grasp_newton_direction(weight, p, work, free_index, hess, chol, t, n_free, lam_mem)
+                lam_mem = res[1]
+                if res[0] == F64(0.0):
                     gradient_step_on_free(weight, p, work, free_index, t, n_free)
                 if block_leaving(work, free_index, t, n_free, lo, hi, BLK) == 0:
                     break
