@@ -7,7 +7,8 @@ direction on the free set is computed. This module holds what they share: the pe
 layout of the common fields, the solver constants, the forward shape from the controls, the
 joint derivatives theta'(u), theta''(u), the start clamp, the scaled KKT residual, the
 continuation schedule, the epsilon-active test, the face-blocking of free variables, the
-fallback gradient step, the step cap, the projection arc of the Armijo search and the outputs.
+fallback gradient step, the step cap, the projection arc of the Armijo search (fused with the
+trial shape, whose sin/cos the next gradient reuses) and the outputs.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ wp.set_module_options({"enable_backward": False})
 
 F64 = wp.float64
 
-# Fields 0..10 of the per-thread scratch array work[thread, field, joint], common to both kernels.
+# Fields 0..14 of the per-thread scratch array work[thread, field, joint], common to both kernels.
 U = wp.constant(0)  # current controls
 UT = wp.constant(1)  # trial controls
 DIR = wp.constant(2)  # search direction
@@ -30,7 +31,11 @@ QTY = wp.constant(7)
 TP = wp.constant(8)  # dtheta/du
 TPP = wp.constant(9)  # d2theta/du2
 GT = wp.constant(10)  # dJ_penalty/dtheta
-N_COMMON_FIELDS = 11
+SN = wp.constant(11)  # sin(alpha u) at the current controls (kept from the shape pass)
+CS = wp.constant(12)  # cos(theta) = sqrt(1 - (g sin(alpha u))^2) at the current controls
+SNT = wp.constant(13)  # the same at the trial controls
+CST = wp.constant(14)
+N_COMMON_FIELDS = 15
 
 ARMIJO = wp.constant(wp.float64(1.0e-4))
 MAX_BACKTRACKS = wp.constant(50)
@@ -56,7 +61,8 @@ STATUS_STALLED = 2
 def arm_shape(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
               weight: wp.array2d(dtype=wp.float64), p: int, n: int, link_length: wp.float64,
               work: wp.array3d(dtype=wp.float64), t: int, fu: int, fqx: int, fqy: int) -> wp.float64:
-    """Equilibrium positions from u (CONVENTIONS section 1) into work[t, fqx/fqy]; returns 1/2 sum w u^2."""
+    """Equilibrium positions from u (CONVENTIONS section 1) into work[t, fqx/fqy], sin(alpha u) and
+    cos(theta) of the controlled joints into work[t, SN/CS]; returns 1/2 sum w u^2."""
     ex = F64(0.0)
     ey = F64(-1.0)
     qx = F64(0.0)
@@ -70,8 +76,11 @@ def arm_shape(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.flo
         w = weight[p, k]
         if w > F64(0.0):
             uk = work[t, fu, k]
-            sk = gain[p, k] * wp.sin(alpha[p, k] * uk)
+            sa = wp.sin(alpha[p, k] * uk)
+            sk = gain[p, k] * sa
             ck = wp.sqrt(F64(1.0) - sk * sk)
+            work[t, SN, k] = sa
+            work[t, CS, k] = ck
             control = control + F64(0.5) * w * uk * uk
         nx = ck * ex - sk * ey
         ny = sk * ex + ck * ey
@@ -85,12 +94,11 @@ def arm_shape(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.flo
 
 
 @wp.func
-def turning_derivatives(g: wp.float64, a: wp.float64, uk: wp.float64) -> wp.vec2d:
-    """(theta', theta'') of theta = asin(g sin(a u)) at u."""
-    sa = wp.sin(a * uk)
+def turning_derivatives(g: wp.float64, a: wp.float64, uk: wp.float64, sa: wp.float64, c: wp.float64) -> wp.vec2d:
+    """(theta', theta'') of theta = asin(g sin(a u)) at u, given sa = sin(a u) and c = cos(theta)
+    from the shape pass (only cos(a u) is evaluated here)."""
     ca = wp.cos(a * uk)
     s = g * sa
-    c = wp.sqrt(F64(1.0) - s * s)
     sp = g * a * ca
     spp = -g * a * a * sa
     tp = sp / c
@@ -186,18 +194,46 @@ def cap_step(work: wp.array3d(dtype=wp.float64), t: int, n: int):
 
 
 @wp.func
-def project_trial(weight: wp.array2d(dtype=wp.float64), p: int, n: int, lo: wp.float64, hi: wp.float64,
-                  step: wp.float64, work: wp.array3d(dtype=wp.float64), t: int) -> wp.float64:
-    """Trial point on the projection arc, UT = P(U + step DIR); returns the model decrease g.(UT - U)."""
+def arc_shape(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
+              weight: wp.array2d(dtype=wp.float64), p: int, n: int, link_length: wp.float64,
+              lo: wp.float64, hi: wp.float64, step: wp.float64, work: wp.array3d(dtype=wp.float64),
+              t: int) -> wp.vec2d:
+    """Trial point on the projection arc, UT = P(U + step DIR), and its shape (arm_shape into
+    QTX, QTY, SNT, CST) in one pass; returns (decrease, 1/2 sum w ut^2)."""
+    ex = F64(0.0)
+    ey = F64(-1.0)
+    qx = F64(0.0)
+    qy = F64(0.0)
+    work[t, QTX, 0] = qx
+    work[t, QTY, 0] = qy
+    control = F64(0.0)
     decrease = F64(0.0)
-    for k in range(n + 1):
+    for k in range(n):
+        sk = F64(0.0)
+        ck = F64(1.0)
+        w = weight[p, k]
         uk = work[t, U, k]
         ut = uk
-        if k < n and weight[p, k] > F64(0.0):
+        if w > F64(0.0):
             ut = wp.min(wp.max(uk + step * work[t, DIR, k], lo), hi)
             decrease = decrease + work[t, GRAD, k] * (ut - uk)
+            sa = wp.sin(alpha[p, k] * ut)
+            sk = gain[p, k] * sa
+            ck = wp.sqrt(F64(1.0) - sk * sk)
+            work[t, SNT, k] = sa
+            work[t, CST, k] = ck
+            control = control + F64(0.5) * w * ut * ut
         work[t, UT, k] = ut
-    return decrease
+        nx = ck * ex - sk * ey
+        ny = sk * ex + ck * ey
+        ex = nx
+        ey = ny
+        qx = qx + link_length * ex
+        qy = qy + link_length * ey
+        work[t, QTX, k + 1] = qx
+        work[t, QTY, k + 1] = qy
+    work[t, UT, n] = work[t, U, n]
+    return wp.vec2d(decrease, control)
 
 
 @wp.func
@@ -212,11 +248,13 @@ def armijo_accepts(trial_cost: wp.float64, cost: wp.float64, decrease: wp.float6
 
 @wp.func
 def accept_trial(work: wp.array3d(dtype=wp.float64), t: int, n: int):
-    """The trial point becomes the current one (controls and positions)."""
+    """The trial point becomes the current one (controls, positions, SN, CS)."""
     for k in range(n + 1):
         work[t, U, k] = work[t, UT, k]
         work[t, QX, k] = work[t, QTX, k]
         work[t, QY, k] = work[t, QTY, k]
+        work[t, SN, k] = work[t, SNT, k]
+        work[t, CS, k] = work[t, CST, k]
 
 
 @wp.func

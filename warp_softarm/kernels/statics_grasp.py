@@ -24,37 +24,37 @@ from __future__ import annotations
 
 import warp as wp
 
-from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, DIR, GRAD, GT, LAM_DECAY, LAM_GROW, LAM_MIN, LAM_TRIES,
+from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, CS, DIR, GRAD, GT, SN, LAM_DECAY, LAM_GROW, LAM_MIN, LAM_TRIES,
                              MAX_BACKTRACKS, N_COMMON_FIELDS, QTX, QTY,
                              QX, QY, STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT,
                              accept_trial, arm_shape, armijo_accepts, at_bound, block_leaving, cap_step, first_stage,
-                             gradient_step_on_free, kkt_residual, load_start, next_stage, project_trial,
+                             gradient_step_on_free, kkt_residual, load_start, next_stage, arc_shape,
                              stage_tolerance, store_result, turning_derivatives)
 
 wp.set_module_options({"enable_backward": False})
 
 F64 = wp.float64
 
-# Per-thread fields after the common ones (statics_common: U ... TPP, GT = dG/dtheta; 0..10).
-FX = wp.constant(11)  # node force f_k = dG/dq_k
-FY = wp.constant(12)
-HA = wp.constant(13)  # per-node Hessian H_k = HA n n^T + HB (I - n n^T), normal n
-HB = wp.constant(14)
-NX = wp.constant(15)
-NY = wp.constant(16)
-S0 = wp.constant(17)  # suffix sums over k > j
-S1X = wp.constant(18)
-S1Y = wp.constant(19)
-S2XX = wp.constant(20)
-S2XY = wp.constant(21)
-S2YY = wp.constant(22)
-PS = wp.constant(23)
-FSX = wp.constant(24)
-FSY = wp.constant(25)
-BLK = wp.constant(26)
-SOL = wp.constant(27)
-N_FIELDS = 28
-assert N_COMMON_FIELDS == 11
+# Per-thread fields after the common ones (statics_common: U ... TPP, GT = dG/dtheta, SN, CS, SNT, CST; 0..14).
+FX = wp.constant(15)  # node force f_k = dG/dq_k
+FY = wp.constant(16)
+HA = wp.constant(17)  # per-node Hessian H_k = HA n n^T + HB (I - n n^T), normal n
+HB = wp.constant(18)
+NX = wp.constant(19)
+NY = wp.constant(20)
+S0 = wp.constant(21)  # suffix sums over k > j
+S1X = wp.constant(22)
+S1Y = wp.constant(23)
+S2XX = wp.constant(24)
+S2XY = wp.constant(25)
+S2YY = wp.constant(26)
+PS = wp.constant(27)
+FSX = wp.constant(28)
+FSY = wp.constant(29)
+BLK = wp.constant(30)
+SOL = wp.constant(31)
+N_FIELDS = 32
+assert N_COMMON_FIELDS == 15
 
 OBJECT_CIRCLE = 0
 OBJECT_POLYGON = 1
@@ -213,7 +213,7 @@ def grasp_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=w
             w = weight[p, k]
             if w > F64(0.0):
                 uk = work[t, U, k]
-                td = turning_derivatives(gain[p, k], alpha[p, k], uk)
+                td = turning_derivatives(gain[p, k], alpha[p, k], uk, work[t, SN, k], work[t, CS, k])
                 tp = td[0]
                 work[t, TP, k] = tp
                 work[t, TPP, k] = td[1]
@@ -408,8 +408,9 @@ def solve_grasp_kernel(
             trial_cost = F64(0.0)
             trial_control = F64(0.0)
             for ls in range(MAX_BACKTRACKS):
-                decrease = project_trial(weight, p, n, lo, hi, step, work, t)
-                trial_control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, UT, QTX, QTY)
+                arc = arc_shape(gain, alpha, weight, p, n, link_length, lo, hi, step, work, t)
+                decrease = arc[0]
+                trial_control = arc[1]
                 trial_cost = trial_control + grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw,
                                                            n, inv_tau, work, t, QTX, QTY, 0)
                 if armijo_accepts(trial_cost, cost, decrease, ls):

@@ -34,11 +34,11 @@ from __future__ import annotations
 
 import warp as wp
 
-from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, DIR, GRAD, GT, LAM_DECAY, LAM_GROW, LAM_MIN, LAM_TRIES,
+from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, CS, DIR, GRAD, GT, SN, LAM_DECAY, LAM_GROW, LAM_MIN, LAM_TRIES,
                              MAX_BACKTRACKS, N_COMMON_FIELDS, QTX, QTY, QX, QY, STATUS_CONVERGED,
                              STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT, accept_trial, arm_shape,
                              armijo_accepts, at_bound, block_leaving, cap_step, first_stage, gradient_step_on_free,
-                             kkt_residual, load_start, next_stage, project_trial, stage_tolerance, store_result,
+                             load_start, next_stage, arc_shape, stage_tolerance, store_result,
                              turning_derivatives)
 
 wp.set_module_options({"enable_backward": False})
@@ -46,12 +46,8 @@ wp.set_module_options({"enable_backward": False})
 F64 = wp.float64
 
 # Fields of the per-thread scratch array work[thread, field, joint] after the common ones
-# (statics_common: U, UT, DIR, GRAD, QX, QY, QTX, QTY, TP, TPP, GT = 0..10).
-DP = wp.constant(11)  # diagonal D in angle increments
-RB = wp.constant(12)  # right-hand side -g/theta'
-TA = wp.constant(13)  # tridiagonal: diagonal
-TB = wp.constant(14)  # tridiagonal: super-diagonal
-PIV = wp.constant(15)  # LDL^T pivots
+# (statics_common: U, UT, DIR, GRAD, QX, QY, QTX, QTY, TP, TPP, GT, SN, CS, SNT, CST = 0..14).
+PIV = wp.constant(15)  # LDL^T pivots of the tridiagonal T
 LL = wp.constant(16)  # LDL^T multipliers
 Z0 = wp.constant(17)  # T^{-1} b~
 ZX = wp.constant(18)  # T^{-1} A~_x
@@ -60,7 +56,7 @@ AX = wp.constant(20)  # A~_x
 AY = wp.constant(21)  # A~_y
 BLK = wp.constant(22)  # free variable held on its bound face this iteration
 N_FIELDS = 23
-assert N_COMMON_FIELDS == 11
+assert N_COMMON_FIELDS == 15
 
 TP_REL = wp.constant(wp.float64(1.0e-3))  # free joints need theta' >= TP_REL max theta'
 
@@ -68,30 +64,39 @@ TP_REL = wp.constant(wp.float64(1.0e-3))  # free joints need theta' >= TP_REL ma
 @wp.func
 def reach_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
                    weight: wp.array2d(dtype=wp.float64), p: int, n: int,
-                   rx: wp.float64, ry: wp.float64, inv_tau: wp.float64,
-                   work: wp.array3d(dtype=wp.float64), t: int):
-    """theta', theta'' and dJ/du = w u + theta' (1/tau) (q_N - q_k) x r into work[t, TP/TPP/GT/GRAD]."""
+                   rx: wp.float64, ry: wp.float64, inv_tau: wp.float64, lo: wp.float64, hi: wp.float64,
+                   work: wp.array3d(dtype=wp.float64), t: int) -> wp.vec2d:
+    """theta', theta'' and dJ/du = w u + theta' (1/tau) (q_N - q_k) x r into work[t, TP/TPP/GT/GRAD],
+    work[t, BLK] = 0; returns (KKT residual (statics_common.kkt_residual), max |theta'|), one pass."""
     qnx = work[t, QX, n]
     qny = work[t, QY, n]
+    res = F64(0.0)
+    tp_max = F64(0.0)
     for k in range(n + 1):
-        work[t, GRAD, k] = F64(0.0)
-        work[t, TP, k] = F64(0.0)
-        work[t, TPP, k] = F64(0.0)
-        work[t, GT, k] = F64(0.0)
+        work[t, BLK, k] = F64(0.0)
+        gk = F64(0.0)
+        tp = F64(0.0)
+        tpp = F64(0.0)
+        gt = F64(0.0)
         if k < n:
             w = weight[p, k]
             if w > F64(0.0):
                 uk = work[t, U, k]
-                td = turning_derivatives(gain[p, k], alpha[p, k], uk)
+                td = turning_derivatives(gain[p, k], alpha[p, k], uk, work[t, SN, k], work[t, CS, k])
                 tp = td[0]
                 tpp = td[1]
                 vx = qnx - work[t, QX, k]
                 vy = qny - work[t, QY, k]
                 gt = inv_tau * (vx * ry - vy * rx)
-                work[t, TP, k] = tp
-                work[t, TPP, k] = tpp
-                work[t, GT, k] = gt
-                work[t, GRAD, k] = w * uk + tp * gt
+                gk = w * uk + tp * gt
+                step = wp.min(wp.max(uk - gk / w, lo), hi)
+                res = wp.max(res, wp.abs(uk - step))
+                tp_max = wp.max(tp_max, wp.abs(tp))
+        work[t, TP, k] = tp
+        work[t, TPP, k] = tpp
+        work[t, GT, k] = gt
+        work[t, GRAD, k] = gk
+    return wp.vec2d(res, tp_max)
 
 
 @wp.func
@@ -99,96 +104,123 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
                            rx: wp.float64, ry: wp.float64, inv_tau: wp.float64,
                            work: wp.array3d(dtype=wp.float64), free_index: wp.array2d(dtype=wp.int32),
                            t: int, n_free: int, exact: int, shift: wp.float64) -> int:
-    """Newton (exact=1, diagonal shift in angle increments) or Gauss-Newton (exact=0) step into
-    work[t, DIR]; returns 0 if that Hessian is not positive definite on the free set."""
+    """Newton (exact=1, shift lam W) or Gauss-Newton (exact=0) step into work[t, DIR]; returns 0 if
+    that Hessian is not positive definite on the free set.
+
+    Three passes over the free set: (1) assemble the tridiagonal T, A~ and b~ and eliminate
+    (LDL^T, forward solves of the three right-hand sides) in the same sweep; (2) back
+    substitution with the 2x2 Woodbury products accumulated on the way; (3) the step."""
     if n_free == 0:
         return 1
     sqrt_inv_tau = wp.sqrt(inv_tau)
     qnx = work[t, QX, n]
     qny = work[t, QY, n]
+    # pass 1: row m needs D_m, D_{m+1}, b_m, b_{m+1}: carry the next ones
+    i = free_index[t, 0]
+    tp = work[t, TP, i]
+    d = weight[p, i]
+    if exact == 1:
+        d = d + work[t, TPP, i] * work[t, GT, i]
+    d_cur = (d + shift * weight[p, i]) / (tp * tp)
+    rb_cur = -work[t, GRAD, i] / tp
+    off_prev = F64(0.0)
+    piv_prev = F64(1.0)
+    z0_prev = F64(0.0)
+    zx_prev = F64(0.0)
+    zy_prev = F64(0.0)
+    n_neg = int(0)
     for m in range(n_free):
-        i = free_index[t, m]
-        tp = work[t, TP, i]
-        d = weight[p, i]
-        if exact == 1:
-            d = d + work[t, TPP, i] * work[t, GT, i]
-        work[t, DP, m] = (d + shift * weight[p, i]) / (tp * tp)
-        work[t, RB, m] = -work[t, GRAD, i] / tp
-    scale = F64(0.0)
-    for m in range(n_free):
-        i = free_index[t, m]
         qix = work[t, QX, i]
         qiy = work[t, QY, i]
         jx = qnx
         jy = qny
-        diag = work[t, DP, m]
+        diag = d_cur
         off = F64(0.0)
-        rhs = work[t, RB, m]
+        rhs = rb_cur
+        j = i
         if m < n_free - 1:
             j = free_index[t, m + 1]
             jx = work[t, QX, j]
             jy = work[t, QY, j]
-            diag = diag + work[t, DP, m + 1]
-            off = -work[t, DP, m + 1]
-            rhs = rhs - work[t, RB, m + 1]
+            tpj = work[t, TP, j]
+            dj = weight[p, j]
+            if exact == 1:
+                dj = dj + work[t, TPP, j] * work[t, GT, j]
+            d_cur = (dj + shift * weight[p, j]) / (tpj * tpj)
+            rb_cur = -work[t, GRAD, j] / tpj
+            diag = diag + d_cur
+            off = -d_cur
+            rhs = rhs - rb_cur
         if exact == 1:
             diag = diag - inv_tau * (rx * (jx - qix) + ry * (jy - qiy))
-        work[t, TA, m] = diag
-        work[t, TB, m] = off
-        work[t, Z0, m] = rhs
-        work[t, AX, m] = (jx - qix) * sqrt_inv_tau
-        work[t, AY, m] = (jy - qiy) * sqrt_inv_tau
-        work[t, ZX, m] = work[t, AX, m]
-        work[t, ZY, m] = work[t, AY, m]
-        scale = wp.max(scale, wp.abs(diag))
-    # LDL^T of the tridiagonal T with the forward solve of three right-hand sides.
-    n_neg = int(0)
-    for m in range(n_free):
-        piv = work[t, TA, m]
+        ax = (jx - qix) * sqrt_inv_tau
+        ay = (jy - qiy) * sqrt_inv_tau
+        work[t, AX, m] = ax
+        work[t, AY, m] = ay
+        piv = diag
+        z0 = rhs
+        zx = ax
+        zy = ay
+        row = wp.abs(diag) + wp.abs(off)
         if m > 0:
-            lm = work[t, TB, m - 1] / work[t, PIV, m - 1]
-            piv = piv - lm * work[t, TB, m - 1]
+            lm = off_prev / piv_prev
+            piv = piv - lm * off_prev
             work[t, LL, m] = lm
-            work[t, Z0, m] = work[t, Z0, m] - lm * work[t, Z0, m - 1]
-            work[t, ZX, m] = work[t, ZX, m] - lm * work[t, ZX, m - 1]
-            work[t, ZY, m] = work[t, ZY, m] - lm * work[t, ZY, m - 1]
+            z0 = z0 - lm * z0_prev
+            zx = zx - lm * zx_prev
+            zy = zy - lm * zy_prev
+            row = row + wp.abs(off_prev)
         # singular pivot relative to its own row (the near-tip rows, theta' -> 0 as mu -> 0,
         # are ~1e12 times larger than the others at N = 800: a global scale would reject all)
-        row = wp.abs(work[t, TA, m]) + wp.abs(work[t, TB, m])
-        if m > 0:
-            row = row + wp.abs(work[t, TB, m - 1])
         if not (wp.abs(piv) > F64(1.0e-13) * row):
             return 0
         if piv < F64(0.0):
             n_neg = n_neg + 1
+            if n_neg > 2:
+                return 0
         work[t, PIV, m] = piv
-    if n_neg > 2:
-        return 0
-    for m in range(n_free):
-        piv = work[t, PIV, m]
-        work[t, Z0, m] = work[t, Z0, m] / piv
-        work[t, ZX, m] = work[t, ZX, m] / piv
-        work[t, ZY, m] = work[t, ZY, m] / piv
-    for mm in range(n_free - 1):
-        m = n_free - 2 - mm
-        lm = work[t, LL, m + 1]
-        work[t, Z0, m] = work[t, Z0, m] - lm * work[t, Z0, m + 1]
-        work[t, ZX, m] = work[t, ZX, m] - lm * work[t, ZX, m + 1]
-        work[t, ZY, m] = work[t, ZY, m] - lm * work[t, ZY, m + 1]
-    # Woodbury: (T + A~ A~^T)^{-1} b~ = z0 - Z S^{-1} A~^T z0, S = I + A~^T Z.
+        work[t, Z0, m] = z0
+        work[t, ZX, m] = zx
+        work[t, ZY, m] = zy
+        off_prev = off
+        piv_prev = piv
+        z0_prev = z0
+        zx_prev = zx
+        zy_prev = zy
+        i = j
+    # pass 2: back substitution; Woodbury (T + A~ A~^T)^{-1} b~ = z0 - Z S^{-1} A~^T z0, S = I + A~^T Z.
     s11 = F64(1.0)
     s12 = F64(0.0)
     s22 = F64(1.0)
     v1 = F64(0.0)
     v2 = F64(0.0)
-    for m in range(n_free):
+    z0_next = F64(0.0)
+    zx_next = F64(0.0)
+    zy_next = F64(0.0)
+    for mm in range(n_free):
+        m = n_free - 1 - mm
+        piv = work[t, PIV, m]
+        z0 = work[t, Z0, m] / piv
+        zx = work[t, ZX, m] / piv
+        zy = work[t, ZY, m] / piv
+        if mm > 0:
+            lm = work[t, LL, m + 1]
+            z0 = z0 - lm * z0_next
+            zx = zx - lm * zx_next
+            zy = zy - lm * zy_next
+        work[t, Z0, m] = z0
+        work[t, ZX, m] = zx
+        work[t, ZY, m] = zy
         ax = work[t, AX, m]
         ay = work[t, AY, m]
-        s11 = s11 + ax * work[t, ZX, m]
-        s12 = s12 + ax * work[t, ZY, m]
-        s22 = s22 + ay * work[t, ZY, m]
-        v1 = v1 + ax * work[t, Z0, m]
-        v2 = v2 + ay * work[t, Z0, m]
+        s11 = s11 + ax * zx
+        s12 = s12 + ax * zy
+        s22 = s22 + ay * zy
+        v1 = v1 + ax * z0
+        v2 = v2 + ay * z0
+        z0_next = z0
+        zx_next = zx
+        zy_next = zy
     det = s11 * s22 - s12 * s12
     if not (wp.abs(det) > F64(1.0e-14) * (s11 * s11 + s22 * s22 + F64(1.0e-300))):
         return 0
@@ -201,6 +233,7 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
         return 0  # the exact Hessian is not positive definite on the free set
     c1 = (s22 * v1 - s12 * v2) / det
     c2 = (s11 * v2 - s12 * v1) / det
+    # pass 3: back from the cumulative variables y to du
     y_prev = F64(0.0)
     slope = F64(0.0)
     for m in range(n_free):
@@ -273,8 +306,8 @@ def solve_reach_kernel(
         cost = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
         status = int(STATUS_MAX_ITERATIONS)
         while it <= max_iterations:
-            reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, work, t)
-            kkt = kkt_residual(weight, p, n, lo, hi, work, t)
+            kt = reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, lo, hi, work, t)
+            kkt = kt[0]
             if kkt <= stage_tol:
                 status = int(STATUS_CONVERGED)
                 break
@@ -286,10 +319,7 @@ def solve_reach_kernel(
             # Joints with theta' below TP_REL of the largest (the near-tip joints, mu -> 0) take a
             # diagonal step: in the cumulative variables their huge w/theta'^2 rows would cancel
             # ~log10(ratio^2) digits of their neighbours' pivots (N = 800: 1e12, Newton stalls).
-            tp_max = F64(0.0)
-            for k in range(n):
-                work[t, BLK, k] = F64(0.0)
-                tp_max = wp.max(tp_max, wp.abs(work[t, TP, k]))
+            tp_max = kt[1]
             n_free = int(0)
             for rounds in range(ACTIVE_ROUNDS):
                 n_free = int(0)
@@ -333,8 +363,9 @@ def solve_reach_kernel(
             trx = F64(0.0)
             try_ = F64(0.0)
             for ls in range(MAX_BACKTRACKS):
-                decrease = project_trial(weight, p, n, lo, hi, step, work, t)
-                trial_control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, UT, QTX, QTY)
+                arc = arc_shape(gain, alpha, weight, p, n, link_length, lo, hi, step, work, t)
+                decrease = arc[0]
+                trial_control = arc[1]
                 trx = work[t, QTX, n] - tx
                 try_ = work[t, QTY, n] - ty
                 trial_cost = trial_control + F64(0.5) * inv_tau * (trx * trx + try_ * try_)
@@ -384,6 +415,6 @@ def reach_cost_gradient_kernel(
     rx = work[t, QX, n] - target[t, 0]
     ry = work[t, QY, n] - target[t, 1]
     cost_out[t] = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
-    reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, work, t)
+    reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, F64(-1.0e300), F64(1.0e300), work, t)
     for k in range(n + 1):
         grad_out[t, k] = work[t, GRAD, k]
