@@ -43,7 +43,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ftol", type=float, default=1e-6, help="relative decrease tolerance")
     parser.add_argument("--segment-intervals", type=int, default=None,
                         help="output intervals per checkpoint segment of the taped backward")
-    parser.add_argument("--substeps", type=int, default=None, help="internal steps per output interval")
+    parser.add_argument("--substeps", type=int, default=None,
+                        help=f"internal steps per output interval (default: {ACCURACY_FACTOR}x the stability "
+                             "choice of simulate; see docs/control.md)")
+
+
+#: The optimizer drives the arm into regimes where the stability-limited step of `simulate`
+#: leaves J rough in u: at a 4-iteration u^d of the paper's Test 2, |dJ/du| reached 2.3e9 at
+#: 13 substeps against 1.6e5 at 26, and the line search failed. Twice the stability choice
+#: keeps J smooth enough for L-BFGS to run its 30 iterations (measured, docs/control.md).
+ACCURACY_FACTOR = 2
 
 
 def _setup(args):
@@ -153,11 +162,16 @@ def run(args, timer):
     warm.gradient(warm.constant_control(np.zeros(p0.nodes + 1)))
     simulate(p0, np.zeros(p0.nodes + 1), T=dt, dt=dt, substeps=1, device=args.device)
     solve_reach(p0, targets[:1], tau=tau, max_iterations=0, n_starts=1, device=args.device)
+    substeps = args.substeps
+    if substeps is None:
+        from ..model import choose_substeps, estimate_stable_step
+
+        substeps = ACCURACY_FACTOR * choose_substeps(dt, estimate_stable_step(list(params)))
     with timer:
         cmp = compare_static_dynamic(params if len(params) > 1 else params[0], targets, T=T, dt=dt, tau=tau,
                                      control_dt=args.control_dt, weights=weights, method=args.method,
                                      max_iterations=args.max_iterations, gtol=args.gtol, ftol=args.ftol,
-                                     segment_intervals=args.segment_intervals, substeps=args.substeps,
+                                     segment_intervals=args.segment_intervals, substeps=substeps,
                                      device=args.device, callback=_progress)
     obj, res = cmp.objective, cmp.result
     tgt = obj.targets
