@@ -251,3 +251,23 @@ def test_paper_dynamic_test2_observations():
           tip_near_fraction(cmp.traj_static.t, cmp.traj_static.tip, pr["target"]),
           tip_near_fraction(cmp.traj_dynamic.t, cmp.traj_dynamic.tip, pr["target"]))
     print("int Ju static/dynamic:", s["int_Ju"], d["int_Ju"], " Jv(T) static/dynamic:", s["Jv_final"], d["Jv_final"])
+
+
+@pytest.mark.slow
+def test_paper_dynamic_test2_cli_defaults_reproduce_all_observations(tmp_path):
+    """`softarm control --preset paper-dynamic-test2` with its defaults (26 substeps, 30 L-BFGS
+    iterations; ~1 min): the four observations of CONVENTIONS section 3 hold as measured in
+    docs/control.md. They hold at this unconverged optimum, not for every stopping point (the same
+    run at 39 substeps stops with J_v(T) above u^s), so this pins the default path only."""
+    import json
+
+    from warp_softarm.cli import main
+
+    assert main(["control", "--preset", "paper-dynamic-test2", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "result.json").read_text())
+    obs = res["observations"]
+    assert obs["total_J_dynamic_below_static"] == [True] or obs["total_J_dynamic_below_static"] is True
+    for key in ("tip_near_target_most_of_time", "int_Ju_dynamic_below_static", "Jv_final_dynamic_at_most_static"):
+        value = obs[key]
+        assert (value is True) or (value == [True]), (key, res["tip_near_target_fraction"], res["int_Ju"],
+                                                      res["static"]["int_Ju"], res["Jv_final"], res["static"]["Jv_final"])
