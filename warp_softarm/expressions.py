@@ -103,7 +103,7 @@ class Expression:
                 self._check(c)
         elif isinstance(node, ast.Call):
             if not isinstance(node.func, ast.Name) or node.func.id not in _FUNCTIONS:
-                name = node.func.id if isinstance(node.func, ast.Name) else ast.dump(node.func)[:40]
+                name = node.func.id if isinstance(node.func, ast.Name) else ast.unparse(node.func)[:40]
                 allowed = ", ".join(_FUNCTIONS)
                 self._reject(f"call of {name!r} is not allowed (functions: {allowed})")
             if node.keywords:

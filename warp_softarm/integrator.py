@@ -46,6 +46,7 @@ import warp as wp
 from .errors import InputError, SimulationDiverged
 from .kernels.energy import energy as energy_kernels
 from .kernels.rollout import rollout as rollout_kernels
+from .kernels.rollout_groups import GroupRollout
 from .model import Model, build_model, choose_substeps, estimate_stable_step
 from .params import ArmParams
 from .precision import as_precision, types_of
@@ -77,8 +78,11 @@ class Rollout:
     """
 
     def __init__(self, model: Model, control: TabulatedControl, q0: np.ndarray, *, targets: np.ndarray,
-                 dt: float, substeps: int, max_newton: int = MAX_NEWTON):
+                 dt: float, substeps: int, max_newton: int = MAX_NEWTON, lanes: int | None = None):
         self.model = model
+        #: arms per thread of the grouped kernel (None: rollout_groups.LANES; 0: the single-arm kernel)
+        self.lanes = lanes
+        self._groups = None
         self.types = types_of(model.precision)
         self.kernels = rollout_kernels(model.precision)
         self.energy = energy_kernels(model.precision)
@@ -114,6 +118,15 @@ class Rollout:
         """Advance every arm by ``intervals`` output intervals (one launch)."""
         T, m = self.types, self.model
         steps = int(intervals) * self.substeps
+        if self.lanes != 0:
+            if self._groups is None:
+                self._groups = GroupRollout(m, self.batch, self.lanes)
+            self._groups.launch(m, self.u_values, self.u_times, self.time, self.step, steps, self.steps_done,
+                                self.types.constraint_tol, self.max_newton, self.state.q, self.state.qd,
+                                self.force, self.target, self.sigma, self.status, self.constraint_error)
+            self.steps_done += steps
+            self.time = self.steps_done * self.step
+            return
         wp.launch(self.kernels.advance_arms, dim=self.batch,
                   inputs=[m.joint, T.real(m.link_length), m.nodes, self.u_values, self.u_times,
                           T.real(self.time), T.real(self.step), steps, self.steps_done,
@@ -134,7 +147,7 @@ class Rollout:
             err = float(self.constraint_error.numpy()[arm])
             raise SimulationDiverged(
                 f"arm {arm} diverged at t = {t_fail:.6g} (internal step {self.step:.3g}): constraint residual "
-                f"{err:.3g} after projection (NaN or a step beyond stability; try smaller --substeps/dt)")
+                f"{err:.3g} after projection (NaN or a step beyond stability; try more --substeps or a smaller dt)")
 
     def measure(self) -> dict[str, np.ndarray]:
         """Observables of the current state as host float64 arrays (B,) / (B, 2)."""
