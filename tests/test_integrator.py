@@ -170,3 +170,56 @@ def test_convergence_in_nodes_of_the_paper_setting():
     order = np.log2(errs[0] / errs[1])
     print(f"tip errors vs N=200: {errs}, observed order {order:.2f}")
     assert order > 0.8, f"observed order {order:.2f}, errors {errs}"
+
+
+def _rollout_state(params, u, *, lanes, precision="float64", intervals=40, substeps=4):
+    """q, qdot, sigma after ``intervals`` output intervals of a plain Rollout (lanes = 0: one arm per thread)."""
+    from warp_softarm.integrator import Rollout
+    from warp_softarm.model import build_model
+    from warp_softarm.state import as_tabulated, initial_positions
+
+    plist = params if isinstance(params, list) else [params]
+    n = plist[0].nodes
+    tab = u if isinstance(u, TabulatedControl) else as_tabulated(u, n)
+    B = max(len(plist), tab.values.shape[0])
+    ro = Rollout(build_model(plist, precision=precision), tab, initial_positions(plist[0], B),
+                 targets=np.zeros((1, 2)), dt=1e-3, substeps=substeps, lanes=lanes)
+    ro.advance(intervals)
+    ro.check()
+    q, qd = ro.state.numpy()
+    return q, qd, ro.sigma.numpy(), ro.constraint_error.numpy()
+
+
+def test_grouped_kernel_matches_single_arm_kernel():
+    """Several arms per thread (SIMD lanes) integrate the same map as one arm per thread, to round-off.
+
+    7 arms (per-arm parameters, a control tabulated in time) in groups of 4: the last group is
+    padded. Folded constants and one reciprocal per Thomas row change round-off only.
+    """
+    rng = np.random.default_rng(3)
+    ps = [make_params(16, nu="0.3", beta=str(0.1 * i), gamma="1e-3") for i in range(7)]
+    vals = rng.uniform(-0.8, 0.8, (7, 3, 17))
+    tab = TabulatedControl([0.0, 0.02, 0.04], vals)
+    q1, v1, s1, e1 = _rollout_state(ps, tab, lanes=0)
+    q4, v4, s4, e4 = _rollout_state(ps, tab, lanes=4)
+    assert np.abs(q4 - q1).max() < 1e-12
+    assert np.abs(v4 - v1).max() < 1e-9 * np.abs(v1).max()
+    assert np.abs(s4 - s1).max() < 1e-8 * np.abs(s1).max()
+    assert np.all(e4 < 2 * LINK_TOL_F64)
+
+
+def test_grouped_kernel_batch_independence():
+    """An arm's trajectory in the grouped kernel does not depend on its lane or its group's other arms."""
+    rng = np.random.default_rng(4)
+    p = make_params(12, nu="0.3", gamma="1e-3")
+    u = rng.uniform(-0.8, 0.8, (11, 13))
+    perm = rng.permutation(11)
+    for precision in ("float64", "float32"):
+        q, v, s, _ = _rollout_state(p, u, lanes=None, precision=precision, intervals=20)
+        qp, vp, sp, _ = _rollout_state(p, u[perm], lanes=None, precision=precision, intervals=20)
+        np.testing.assert_array_equal(qp, q[perm])
+        np.testing.assert_array_equal(vp, v[perm])
+        np.testing.assert_array_equal(sp, s[perm])
+        qa, va, _, _ = _rollout_state(p, u[5:6], lanes=None, precision=precision, intervals=20)
+        np.testing.assert_array_equal(qa[0], q[5])
+        np.testing.assert_array_equal(va[0], v[5])

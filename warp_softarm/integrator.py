@@ -22,8 +22,10 @@ by the explicit friction); the chosen step and its reason are returned in
 cannot remove, the symptom of an exploding step) raises :class:`SimulationDiverged` naming the
 arm and the time.
 
-Plain rollouts run the fused kernel of :mod:`warp_softarm.kernels.rollout`: one thread per arm,
-every substep of ``record_every`` output intervals in one launch. Public API::
+Plain rollouts run the grouped kernel of :mod:`warp_softarm.kernels.rollout_groups`: one thread per
+group of K arms in vector lanes (the passes of :mod:`warp_softarm.kernels.rollout`, whose one-arm-per-thread
+kernel the adjoint uses and ``Rollout(lanes=0)`` selects), every substep of ``record_every`` output
+intervals in one launch. Public API::
 
     simulate(params, control, *, T, dt, targets=None, initial_kappa=None, precision="float64",
              device="cpu", substeps=None, record_every=1, progress=False) -> Trajectory
@@ -80,7 +82,7 @@ class Rollout:
     def __init__(self, model: Model, control: TabulatedControl, q0: np.ndarray, *, targets: np.ndarray,
                  dt: float, substeps: int, max_newton: int = MAX_NEWTON, lanes: int | None = None):
         self.model = model
-        #: arms per thread of the grouped kernel (None: rollout_groups.LANES; 0: the single-arm kernel)
+        #: arms per thread of the grouped kernel (None: rollout_groups.default_lanes; 0: the single-arm kernel)
         self.lanes = lanes
         self._groups = None
         self.types = types_of(model.precision)
