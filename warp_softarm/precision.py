@@ -2,9 +2,10 @@
 
 Every kernel of :mod:`warp_softarm.kernels` is built for one :class:`Precision` by a cached
 factory; the pair of aliases below (Warp scalar, Warp vec2, NumPy dtype) is the only place the
-choice appears. The default is float64: measured on this 2-core Xeon (benchmarks/bench_dynamics.py,
-N = 50, one core) float32 is ~1.4x faster on Warp's scalar CPU code (4.9e5 vs 3.4e5 arm-steps/s at
-B = 1024), but its link-length error is ~3e-6 relative instead of ~4e-14, and the energy-order
+choice appears. The default is float64: measured on this 2-core Xeon (docs/dynamics.md, N = 50,
+one core, B = 1024, the grouped kernel: 8 float32 / 4 float64 arms per thread) float32 is ~2.3x
+faster (paper Test 2 for 1024 arms: 8.9 vs 20.7 CPU s; ~1.4x with one arm per thread), but its
+link-length error is ~5e-6 relative instead of ~4e-14, and the energy-order
 test, finite-difference gradient checks and issue 4's adjoints need float64 (docs/dynamics.md).
 float32 remains available (``precision="float32"``) for large sweeps and GPUs.
 """
