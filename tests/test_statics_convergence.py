@@ -9,7 +9,9 @@ Reach: N = 50 ... 800. Grasp: N = 40, 80, 160, 320, where s0 = 0.55 and (s0+1)/2
 N = 50, 100 they snap to a neighbour, a jump that masks the rate), and not 640/800: the dense
 O(N^2) Hessian and O(N^3) Cholesky per iteration cost ~10-40 s per test at N = 320, ~8x that at 640.
 Test 8 does NOT self-converge with the default 8 starts: the best start lands in different basins
-at different N (xfail, numbers in docs/statics.md).
+at different N (0.0755, 0.0706, 0.0915, 0.0914 at N = 40 ... 320; docs/statics.md). It is run with
+mesh-continued starts instead: 64 starts of the default family at N = 40, then at each finer N the
+8 default starts plus the previous level's optimum interpolated in s (one basin followed in N).
 """
 
 import warnings
@@ -17,6 +19,7 @@ import warnings
 import numpy as np
 import pytest
 
+import warp_softarm.grasping as grasping
 from warp_softarm.grasping import solve_grasp
 from warp_softarm.presets import get_preset, params_from_preset
 from warp_softarm.statics import solve_reach
@@ -25,7 +28,8 @@ REACH_LEVELS = (50, 100, 200, 400, 800)
 GRASP_LEVELS = (40, 80, 160, 320)
 # Finest observed order asserted where the rates are monotone (Tests 5, 6); Test 7's finest
 # differences change sign (|d| ~ 2e-5), so only their size is asserted.
-GRASP_MIN_ORDER = {"paper-test5": 0.6, "paper-test6": 0.6}
+GRASP_MIN_ORDER = {"paper-test5": 0.6, "paper-test6": 0.6, "paper-test8": 0.6}
+MESH_CONTINUED = {"paper-test8": 64}  # starts at the coarsest level; finer: 8 + the interpolated optimum
 
 
 def observed_orders(costs):
@@ -59,18 +63,30 @@ def test_reach_cost_self_convergence(preset):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset", ["paper-test5", "paper-test6", "paper-test7", pytest.param(
-    "paper-test8", marks=pytest.mark.xfail(reason="best start changes basin with N: 0.0755, 0.0890, 0.0707, 0.0914",
-                                           strict=False))])
-def test_grasp_cost_self_convergence(preset):
+@pytest.mark.parametrize("preset", ["paper-test5", "paper-test6", "paper-test7", "paper-test8"])
+def test_grasp_cost_self_convergence(preset, monkeypatch):
     pre = get_preset(preset)
     costs = []
+    previous = None
     for n in GRASP_LEVELS:
+        n_starts = 8
+        if preset in MESH_CONTINUED:
+            default = grasping.start_controls
+            if previous is None:
+                n_starts = MESH_CONTINUED[preset]
+            else:
+                extra = np.interp(np.linspace(0, 1, n + 1), np.linspace(0, 1, previous.size), previous)[None]
+                n_starts = 9
+                monkeypatch.setattr(grasping, "start_controls",
+                                    lambda nodes, count, seed, extra=extra: np.vstack([extra, default(nodes, 8, seed)]))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # s0 = 0.55 snaps to a joint at some N
-            sol = solve_grasp(params_from_preset(pre, nodes=n), pre["object"], pre["grasp_weight"], tau=pre["tau"])
+            sol = solve_grasp(params_from_preset(pre, nodes=n), pre["object"], pre["grasp_weight"], tau=pre["tau"],
+                              n_starts=n_starts)
+        monkeypatch.undo()
         assert sol.converged[0], f"{preset} N = {n}: KKT {sol.kkt_residual[0]:.2e}"
         costs.append(sol.cost[0])
+        previous = sol.u[0]
     d, p = _report(preset, GRASP_LEVELS, costs)
     # converging: the finest difference is small and at least first order (the contact set and the
     # s0 snapping make the coarse rates erratic; see docs/statics.md for the measured table)
