@@ -70,6 +70,7 @@ def shared_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="also print result.json to stdout")
     p.add_argument("--device", default="cpu", help="Warp device: cpu (default) or cuda[:i]")
     p.add_argument("--no-figures", action="store_true", help="skip the matplotlib figures")
+    p.add_argument("--no-recording", action="store_true", help="skip the Rerun recording (.rrd in DIR)")
     return p
 
 

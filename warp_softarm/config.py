@@ -238,6 +238,9 @@ def setup_from_config(cfg: dict) -> SimulationSetup:
     else:
         targets = np.array([_target(merged["target"], "target")])
 
+    if targets.shape[0] == 1 and B > 1:  # `copies`: the batch size is carried by the targets
+        targets = np.repeat(targets, B, axis=0)
+
     if "initial.kappa" in lists:
         kappa = np.stack([_kappa(k, s, f"batch.initial.kappa[{i}]") for i, k in enumerate(lists["initial.kappa"])])
     elif "kappa" in initial_tab:

@@ -214,4 +214,9 @@ def run(args, timer):
         fig = plot_control_comparison(td.t, {"J_q": ts.J_q, "J_u": ts.J_u, "J_v": ts.J_v},
                                       {"J_q": td.J_q, "J_u": td.J_u, "J_v": td.J_v}, args.out)
         result["figures"] = [str(fig)]
+    if not args.no_recording:
+        from ._recording import record_trajectories
+
+        result["recording"] = str(record_trajectories(args.out, {"static": ts, "dynamic": td}, params=p0,
+                                                      target=tgt))
     return result, arrays

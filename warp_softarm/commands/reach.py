@@ -138,6 +138,10 @@ def run(args, timer):
                    title=f"{args.preset}: q(s), N = {sol.nodes}")
         plot_curvature(args.out / "curvature.png", sol.s, sol.kappa[0], sol.omega_bar[0], sol.controlled[0],
                        title=f"{args.preset}: kappa(s)")
+    if not args.no_recording:
+        from ._recording import record_static
+
+        result["recording"] = str(record_static(args.out, args.preset or "reach", sol))
     return result, sol.as_arrays()
 
 

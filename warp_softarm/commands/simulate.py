@@ -72,6 +72,11 @@ def run(args, timer):
         from ..figures import plot_trajectory
 
         result["figures"] = [str(p) for p in plot_trajectory(traj, args.out, target=setup.targets[0])]
+    if not args.no_recording and traj.t.size > 1:
+        from ._recording import record_trajectories
+
+        result["recording"] = str(record_trajectories(args.out, {"simulate": traj}, params=setup.params[0],
+                                                      target=setup.targets))
     if traj.interrupted:
         from ..results import write_results
 

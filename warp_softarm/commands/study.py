@@ -27,7 +27,6 @@ def _common(p: argparse.ArgumentParser) -> None:
     g.add_argument("--shard-size", type=int, default=None, help="instances per solver call (default: the study's)")
     g.add_argument("--seed", type=int, default=0, help="seed of the solvers' random starts")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
-    g.add_argument("--no-recording", action="store_true", help="skip the Rerun recording")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
