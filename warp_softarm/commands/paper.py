@@ -32,7 +32,7 @@ SPIKE_FACTOR = 2.0
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--grid", type=int, default=40,
+    p.add_argument("--grid", type=int, default=100,
                    help="reachability map: targets per side of the grid over the reachable disc")
     p.add_argument("--workers", type=int, default=None, help="worker processes for the map (default: all cores)")
     p.add_argument("--skip-control", action="store_true", help="skip the dynamic Test 2 comparison")
