@@ -60,8 +60,17 @@ def test_kkt_and_best_start(batch_solution):
     params, targets, sol = batch_solution
     assert sol.converged.all(), f"not converged: {np.flatnonzero(~sol.converged)}, kkt {sol.kkt_residual.max():.2e}"
     assert np.all(sol.kkt_residual <= KKT_TOL)
-    # the returned cost is the smallest local minimum over the starts
-    assert np.all(sol.cost <= sol.start_costs.min(axis=1) + 1e-15)
+    # the returned cost is <= the local minimum of every start that ran to convergence; abandoned
+    # starts (stopped after a continuation stage) are reported with the cost J of their point at
+    # abandonment, never returned, never marked converged, and every instance keeps >= 1 start
+    completed = ~sol.start_abandoned
+    assert np.all(completed.any(axis=1)) and not np.any(sol.start_abandoned[np.arange(len(sol)), sol.best_start])
+    assert not np.any(sol.start_converged & sol.start_abandoned)
+    ran = completed & sol.start_converged
+    assert np.all(sol.cost <= np.where(ran, sol.start_costs, np.inf).min(axis=1) + 1e-15)
+    assert np.all(sol.cost <= np.where(completed, sol.start_costs, np.inf).min(axis=1) + 1e-15)
+    np.testing.assert_array_equal(sol.starts_abandoned, sol.start_abandoned.sum(axis=1))
+    assert sol.starts_abandoned.sum() > 0  # the rule is exercised on this batch
     # and it is the cost of the returned shape
     for i in range(0, len(sol), 7):
         assert sol.cost[i] == pytest.approx(numpy_reach_cost(params, targets[i], sol.u[i], 1e-4), rel=1e-10)
@@ -74,6 +83,19 @@ def test_deterministic_and_batch_independent(batch_solution):
     again = solve_reach(params, targets[5:9], n_starts=6, seed=3)
     np.testing.assert_array_equal(again.u, sol.u[5:9])
     np.testing.assert_array_equal(again.cost, sol.cost[5:9])
+    # abandonment is decided per instance from its own starts: the same starts are abandoned
+    np.testing.assert_array_equal(again.start_abandoned, sol.start_abandoned[5:9])
+    np.testing.assert_array_equal(again.start_costs, sol.start_costs[5:9])
+
+
+def test_abandoning_keeps_the_best_of_the_completed_starts(batch_solution):
+    """abandon=False runs every start to the end: the abandoned run returns the same minimum
+    wherever the full run's best start converged (to round-off of the KKT tolerance)."""
+    params, targets, sol = batch_solution
+    full = solve_reach(params, targets, n_starts=6, seed=3, abandon=False)
+    assert not full.start_abandoned.any()
+    np.testing.assert_array_equal(full.converged, sol.converged)
+    np.testing.assert_allclose(sol.cost, full.cost, rtol=1e-9)
 
 
 def test_per_instance_params_and_uncontrolled_straight():

@@ -298,7 +298,10 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
     plist = [params] if not isinstance(params, (list, tuple)) else list(params)
     tgt = np.atleast_2d(np.asarray(targets, dtype=np.float64))
     t0 = time.perf_counter()
-    static = solve_reach(plist if len(plist) > 1 else plist[0], tgt, tau=tau, device=device)
+    # every start runs to the end (abandon=False): u^s is then the same bits as before start
+    # abandonment existed (among starts converging to one minimum the argmin is decided by an ulp of
+    # the cost, and the default L-BFGS path pinned by tests/test_control.py is sensitive to it)
+    static = solve_reach(plist if len(plist) > 1 else plist[0], tgt, tau=tau, abandon=False, device=device)
     static_seconds = time.perf_counter() - t0
     obj = DynamicObjective(plist, tgt, T=T, dt=dt, tau=tau, control_dt=control_dt, weights=weights,
                            segment_intervals=segment_intervals, substeps=substeps, device=device)

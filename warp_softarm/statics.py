@@ -4,11 +4,12 @@
 
 on the discrete equilibrium of CONVENTIONS section 1 (the same relation the dynamics settles
 on at the same N). The integral is the trapezoid rule on the joints (``ArmParams.control_weights``).
-B instances (targets, deactivation sets, parameters) times ``n_starts`` starts are solved in
-ONE kernel launch, one thread per (instance, start), each running a projected Newton method
-with an O(N) structured exact Hessian (see :mod:`warp_softarm.kernels.statics_reach`). The best
-local minimum of each instance is returned; its KKT residual and convergence flag are reported
-per instance, never hidden.
+B instances (targets, deactivation sets, parameters) times ``n_starts`` starts are solved by
+one thread per (instance, start), each running a projected Newton method with an O(N)
+structured exact Hessian (see :mod:`warp_softarm.kernels.statics_reach`), one launch per
+tau-continuation stage; between stages hopeless starts are abandoned per instance (ABANDON_*).
+The best local minimum of the starts that ran to the end is returned; its KKT residual and
+convergence flag are reported per instance, never hidden.
 
 Shapes: B instances, N links; joints k = 0..N. Every array is NumPy float64 unless noted.
 """
@@ -24,12 +25,21 @@ from .equilibrium import equilibrium_turning_angles, positions_from_turning_angl
 from .errors import InputError
 from .params import ArmParams
 
+#: status of an abandoned start (kernels/statics_common.STATUS_ABANDONED)
+STATUS_ABANDONED = 3
 #: Bound used for "no bound" (curvature bound dropped); u never gets near it.
 UNBOUNDED = 1.0e30
 #: Deterministic start family: u = 0, u = +START_LEVEL, u = -START_LEVEL, then seeded random
 #: affine profiles a + b (s - 1/2), a, b ~ U(-1, 1) (shared by every instance of a batch, so an
 #: instance's result does not depend on the batch it is solved in).
 START_LEVEL = 0.5
+#: Hopeless starts: after each intermediate continuation stage, a start whose stage cost exceeds
+#: ABANDON_RATIO x the best stage cost of its instance's starts + ABANDON_MARGIN is abandoned.
+ABANDON_RATIO = 2.0
+ABANDON_MARGIN = 1.0e-2
+#: ... and a start whose controls are within ABANDON_SAME_POINT (max norm) of an earlier running
+#: start's at the end of a stage is abandoned too (it has joined that start's path).
+ABANDON_SAME_POINT = 1.0e-2
 
 ParamsLike = Union[ArmParams, Sequence[ArmParams]]
 
@@ -52,12 +62,17 @@ class ReachSolution:
         best_start: index of the returned start, (B,) int.
         n_starts: starts per instance.
         nodes: N.
-        start_costs: the local minimum reached from every start, (B, n_starts).
-        start_converged: convergence of every start, (B, n_starts) bool.
+        start_costs: the local minimum reached from every start that ran to the end; for an
+            abandoned start, the cost J (final tau) of its point at abandonment, (B, n_starts).
+        start_converged: convergence of every start, (B, n_starts) bool (False if abandoned).
         s: joint arclengths, (N+1,).
         omega_bar: curvature gain, (B, N+1) (rows repeat when params are shared).
         controlled: mu > 0 mask, (B, N+1) bool.
         target: (B, 2).
+        start_abandoned: starts stopped after a continuation stage (see ABANDON_RATIO,
+            ABANDON_SAME_POINT), (B, n_starts) bool; never the returned one.
+        starts_abandoned: how many per instance, (B,) int.
+        start_iterations: Newton iterations of every start (to abandonment), (B, n_starts) int.
     """
 
     u: np.ndarray
@@ -81,6 +96,9 @@ class ReachSolution:
     omega_bar: np.ndarray
     controlled: np.ndarray
     target: np.ndarray
+    start_abandoned: np.ndarray = None
+    starts_abandoned: np.ndarray = None
+    start_iterations: np.ndarray = None
 
     def __len__(self) -> int:
         return self.cost.shape[0]
@@ -253,8 +271,10 @@ def reach_cost_and_gradient(params: ParamsLike, targets, u, tau: float = 1e-4, *
 
 
 def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int = 4, seed: int = 0,
-                tol: float = 1e-6, max_iterations: int = 200, device: str = "cpu") -> ReachSolution:
-    """Static optimal reachability for B instances, n_starts starts each, in one kernel launch.
+                tol: float = 1e-6, max_iterations: int = 200, abandon: bool = True,
+                device: str = "cpu") -> ReachSolution:
+    """Static optimal reachability for B instances, n_starts starts each, one kernel launch per
+    continuation stage (one thread per instance x start), hopeless starts abandoned between stages.
 
     Args:
         params: one ArmParams shared by all instances, or a list of B (same N; e.g. different
@@ -265,6 +285,10 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
         seed: seed of the random starts (results are deterministic for a seed).
         tol: stopping tolerance on the scaled KKT residual.
         max_iterations: Newton iterations per start.
+        abandon: stop hopeless starts after each intermediate continuation stage (stage cost above
+            ABANDON_RATIO x the instance's best + ABANDON_MARGIN, or the stage point of an earlier
+            start within ABANDON_SAME_POINT); decided per instance from its own starts only.
+            False runs every start to the end.
         device: Warp device.
 
     Returns:
@@ -287,19 +311,38 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
     from .kernels import statics_reach as K
 
     m = model_arrays(plist)
+    model = [_to_wp(wp, m[k], device) for k in ("gain", "alpha", "weight", "lower", "upper")]
+    tau_wp = _to_wp(wp, np.full(b, tau), device)
+    tgt_wp = _to_wp(wp, tgt, device)
     u_io = _to_wp(wp, np.tile(starts, (b, 1)), device)
     work = wp.zeros((threads, K.N_FIELDS, n + 1), dtype=wp.float64, device=device)
     free_index = wp.zeros((threads, n + 1), dtype=wp.int32, device=device)
+    state_f = wp.zeros((threads, K.N_STATE_F), dtype=wp.float64, device=device)
+    state_i = wp.zeros((threads, K.N_STATE_I), dtype=wp.int32, device=device)
     outputs = solver_outputs(wp, threads, n, device)
-    wp.launch(K.solve_reach_kernel, dim=threads, device=device,
-              inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device),
-                      _to_wp(wp, m["weight"], device), _to_wp(wp, m["lower"], device),
-                      _to_wp(wp, m["upper"], device), wp.float64(1.0 / n),
-                      _to_wp(wp, tgt, device), _to_wp(wp, np.full(b, tau), device),
-                      int(n_starts), wp.float64(tol), int(max_iterations), work, free_index],
-              outputs=[u_io, *outputs])
+    stages = continuation_stages(tau)
+    for stage in range(len(stages)):
+        wp.launch(K.reach_stage_kernel, dim=threads, device=device,
+                  inputs=[*model, wp.float64(1.0 / n), tgt_wp, tau_wp,
+                          int(n_starts), wp.float64(tol), int(max_iterations), work, free_index, state_f, state_i],
+                  outputs=[u_io, *outputs])
+        if stage < len(stages) - 1 and n_starts > 1 and abandon:
+            wp.launch(K.reach_abandon_kernel, dim=b, device=device,
+                      inputs=[*model, tau_wp, int(n_starts), wp.float64(ABANDON_RATIO),
+                              wp.float64(ABANDON_MARGIN), wp.float64(ABANDON_SAME_POINT), work, state_f, state_i],
+                      outputs=[u_io, *outputs])
     wp.synchronize_device(device)
     return _assemble(plist, tgt, tau, tol, n_starts, u_io.numpy(), *(a.numpy() for a in outputs))
+
+
+def continuation_stages(tau: float) -> list[float]:
+    """The tau-continuation stages (kernels/statics_common.first_stage/next_stage): 1e-1, 1e-2, ..., tau."""
+    stage = max(tau, 0.1)
+    out = [stage]
+    while stage > tau:
+        stage = max(stage * 0.1, tau)
+        out.append(stage)
+    return out
 
 
 def solver_outputs(wp, threads: int, n: int, device: str) -> list:
@@ -310,13 +353,16 @@ def solver_outputs(wp, threads: int, n: int, device: str) -> list:
             wp.zeros(threads, dtype=wp.int32, device=device)]
 
 
-def best_starts(cost_all, kkt_all, b: int, n_starts: int, tol: float):
-    """Per instance the start of least (finite) cost: (start costs (B, S), converged (B, S), best (B,),
-    row of the best start in the (B * S) thread arrays (B,))."""
+def best_starts(cost_all, kkt_all, b: int, n_starts: int, tol: float, abandoned=None):
+    """Per instance the start of least (finite) cost among those not abandoned: (start costs (B, S),
+    converged (B, S), best (B,), row of the best start in the (B * S) thread arrays (B,))."""
     shape = (b, n_starts)
     cost_bs = cost_all.reshape(shape)
-    conv_bs = (kkt_all.reshape(shape) <= tol) & np.isfinite(cost_bs)
-    best = np.argmin(np.where(np.isfinite(cost_bs), cost_bs, np.inf), axis=1)
+    ok = np.isfinite(cost_bs)
+    if abandoned is not None:
+        ok &= ~abandoned
+    conv_bs = (kkt_all.reshape(shape) <= tol) & ok
+    best = np.argmin(np.where(ok, cost_bs, np.inf), axis=1)
     return cost_bs, conv_bs, best, np.arange(b) * n_starts + best
 
 
@@ -337,7 +383,8 @@ def _assemble(plist, tgt, tau, tol, n_starts, u_all, q_all, cost_all, control_al
               status_all) -> ReachSolution:
     b = tgt.shape[0]
     n = plist[0].nodes
-    cost_bs, conv_bs, best, rows = best_starts(cost_all, kkt_all, b, n_starts, tol)
+    abandoned = status_all.reshape(b, n_starts) == STATUS_ABANDONED
+    cost_bs, conv_bs, best, rows = best_starts(cost_all, kkt_all, b, n_starts, tol, abandoned)
     u = u_all[rows]
     q = q_all[rows]
     theta, omega_bar, controlled = shape_fields(plist, u)
@@ -349,5 +396,6 @@ def _assemble(plist, tgt, tau, tol, n_starts, u_all, q_all, cost_all, control_al
         reach_error=err, kkt_residual=kkt_all[rows], converged=conv_bs[np.arange(b), best],
         iterations=it_all[rows].astype(int), best_start=best.astype(int), n_starts=int(n_starts), nodes=n,
         start_costs=cost_bs, start_converged=conv_bs, s=plist[0].s.copy(), omega_bar=omega_bar,
-        controlled=controlled, target=tgt.copy(),
+        controlled=controlled, target=tgt.copy(), start_abandoned=abandoned,
+        starts_abandoned=abandoned.sum(axis=1).astype(int), start_iterations=it_all.reshape(b, n_starts).astype(int),
     )

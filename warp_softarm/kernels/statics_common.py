@@ -55,6 +55,25 @@ LAM_TRIES = wp.constant(30)
 STATUS_MAX_ITERATIONS = 0
 STATUS_CONVERGED = 1
 STATUS_STALLED = 2
+STATUS_ABANDONED = wp.constant(3)  # stopped after a stage far above the instance's best start
+
+# Per-thread state carried between the stage launches: state_f[thread, SF_*], state_i[thread, ST_*].
+SF_CONTROL = wp.constant(0)  # 1/2 sum w u^2 at the current controls
+SF_RX = wp.constant(1)  # q_N - q*, x
+SF_RY = wp.constant(2)
+SF_LAM = wp.constant(3)  # remembered Levenberg-Marquardt shift
+SF_TAU = wp.constant(4)  # tau of the next stage
+SF_COST = wp.constant(5)  # cost at the end of the last stage (at that stage's tau)
+SF_KKT = wp.constant(6)  # KKT residual at the end of the last stage
+N_STATE_F = 7
+ST_IT = wp.constant(0)  # iterations so far (all stages)
+ST_STATUS = wp.constant(1)
+ST_PHASE = wp.constant(2)
+N_STATE_I = 3
+PHASE_NEW = wp.constant(0)
+PHASE_RUNNING = wp.constant(1)
+PHASE_DONE = wp.constant(2)
+PHASE_ABANDONED = wp.constant(3)
 
 
 @wp.func

@@ -36,7 +36,9 @@ import warp as wp
 
 from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, CS, DIR, GRAD, GT, SN, LAM_DECAY, LAM_GROW, LAM_MIN, LAM_TRIES,
                              MAX_BACKTRACKS, N_COMMON_FIELDS, QTX, QTY, QX, QY, STATUS_CONVERGED,
-                             STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT, accept_trial, arm_shape,
+                             STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT, PHASE_NEW, PHASE_RUNNING,
+                             PHASE_DONE, PHASE_ABANDONED, SF_CONTROL, SF_RX, SF_RY, SF_LAM, SF_TAU, SF_COST, SF_KKT,
+                             ST_IT, ST_STATUS, ST_PHASE, STATUS_ABANDONED, N_STATE_F, N_STATE_I, accept_trial, arm_shape,
                              armijo_accepts, at_bound, block_leaving, cap_step, first_stage, gradient_step_on_free,
                              load_start, next_stage, arc_shape, stage_tolerance, store_result,
                              turning_derivatives)
@@ -249,7 +251,7 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
 
 
 @wp.kernel
-def solve_reach_kernel(
+def reach_stage_kernel(
     # model (leading dim 1 = shared, or B)
     gain: wp.array2d(dtype=wp.float64),
     alpha: wp.array2d(dtype=wp.float64),
@@ -264,9 +266,11 @@ def solve_reach_kernel(
     n_starts: int,
     tol: wp.float64,
     max_iterations: int,
-    # scratch
+    # scratch and the state carried from one stage launch to the next
     work: wp.array3d(dtype=wp.float64),
     free_index: wp.array2d(dtype=wp.int32),
+    state_f: wp.array2d(dtype=wp.float64),
+    state_i: wp.array2d(dtype=wp.int32),
     # in: starts; out: local minimizers (one row per instance x start)
     u_io: wp.array2d(dtype=wp.float64),
     q_out: wp.array3d(dtype=wp.float64),
@@ -276,118 +280,206 @@ def solve_reach_kernel(
     iterations_out: wp.array(dtype=wp.int32),
     status_out: wp.array(dtype=wp.int32),
 ):
-    """Projected Newton for min 1/2 sum w u^2 + |q_N - q*|^2/(2 tau) (paper eq. js) per thread."""
+    """One tau-continuation stage of projected Newton for min 1/2 sum w u^2 + |q_N - q*|^2/(2 tau)
+    (paper eq. js) per (instance, start) thread; the first launch loads the start, the final
+    stage writes the outputs. Abandoned (reach_abandon_kernel) and finished threads return."""
     t = wp.tid()
+    phase = state_i[t, ST_PHASE]
+    if phase >= PHASE_DONE:
+        return
     b = t / n_starts
     p = b % gain.shape[0]
     n = gain.shape[1] - 1
     lo = lower[b % lower.shape[0]]
     hi = upper[b % upper.shape[0]]
-    inv_tau = F64(1.0) / tau[b]
     tx = target[b, 0]
     ty = target[b, 1]
-    load_start(u_io, weight, p, n, lo, hi, work, t)
-    control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
-    rx = work[t, QX, n] - tx
-    ry = work[t, QY, n] - ty
+    tau_final = tau[b]
+    control = F64(0.0)
+    rx = F64(0.0)
+    ry = F64(0.0)
+    it = int(0)
+    lam_mem = F64(0.0)
+    tau_stage = first_stage(tau_final)
+    if phase == PHASE_NEW:
+        load_start(u_io, weight, p, n, lo, hi, work, t)
+        control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
+        rx = work[t, QX, n] - tx
+        ry = work[t, QY, n] - ty
+    else:
+        control = state_f[t, SF_CONTROL]
+        rx = state_f[t, SF_RX]
+        ry = state_f[t, SF_RY]
+        lam_mem = state_f[t, SF_LAM]
+        tau_stage = state_f[t, SF_TAU]
+        it = state_i[t, ST_IT]
+    # Continuation in tau keeps Newton inside its basin on the narrow valley |q_N - q*| ~ tau.
+    final = tau_stage <= tau_final
+    stage_tol = stage_tolerance(final, tol)
+    inv_tau = F64(1.0) / tau_stage
     cost = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
     status = int(STATUS_MAX_ITERATIONS)
     kkt = F64(0.0)
-    it = int(0)
-    # Continuation in tau keeps Newton inside its basin on the narrow valley |q_N - q*| ~ tau.
-    tau_final = tau[b]
-    tau_stage = first_stage(tau_final)
-    done = int(0)
-    lam_mem = F64(0.0)
-    while done == 0:
-        final = tau_stage <= tau_final
-        stage_tol = stage_tolerance(final, tol)
-        inv_tau = F64(1.0) / tau_stage
-        cost = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
-        status = int(STATUS_MAX_ITERATIONS)
-        while it <= max_iterations:
-            kt = reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, lo, hi, work, t)
-            kkt = kt[0]
-            if kkt <= stage_tol:
-                status = int(STATUS_CONVERGED)
-                break
-            if it == max_iterations:
-                break
-            eps_active = wp.min(ACTIVE_EPS, kkt)
-            qnx = work[t, QX, n]
-            qny = work[t, QY, n]
-            # Joints with theta' below TP_REL of the largest (the near-tip joints, mu -> 0) take a
-            # diagonal step: in the cumulative variables their huge w/theta'^2 rows would cancel
-            # ~log10(ratio^2) digits of their neighbours' pivots (N = 800: 1e12, Newton stalls).
-            tp_max = kt[1]
+    while it <= max_iterations:
+        kt = reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, lo, hi, work, t)
+        kkt = kt[0]
+        if kkt <= stage_tol:
+            status = int(STATUS_CONVERGED)
+            break
+        if it == max_iterations:
+            break
+        eps_active = wp.min(ACTIVE_EPS, kkt)
+        qnx = work[t, QX, n]
+        qny = work[t, QY, n]
+        # Joints with theta' below TP_REL of the largest (the near-tip joints, mu -> 0) take a
+        # diagonal step: in the cumulative variables their huge w/theta'^2 rows would cancel
+        # ~log10(ratio^2) digits of their neighbours' pivots (N = 800: 1e12, Newton stalls).
+        tp_max = kt[1]
+        n_free = int(0)
+        for rounds in range(ACTIVE_ROUNDS):
             n_free = int(0)
-            for rounds in range(ACTIVE_ROUNDS):
-                n_free = int(0)
-                for k in range(n):
-                    work[t, DIR, k] = F64(0.0)
-                    w = weight[p, k]
-                    if w > F64(0.0):
-                        uk = work[t, U, k]
-                        gk = work[t, GRAD, k]
-                        tp = work[t, TP, k]
-                        if at_bound(uk, gk, lo, hi, eps_active) or wp.abs(tp) <= TP_REL * tp_max:
-                            vx = qnx - work[t, QX, k]
-                            vy = qny - work[t, QY, k]
-                            work[t, DIR, k] = -gk / (w + tp * tp * inv_tau * (vx * vx + vy * vy))
-                        elif work[t, BLK, k] == F64(0.0):
-                            free_index[t, n_free] = k
-                            n_free = n_free + 1
-                ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, F64(0.0))
-                if ok == 0:
-                    # Not positive definite: Levenberg-Marquardt shift H + lam W (W = diag(w), the L2
-                    # metric, i.e. relative to each joint's control curvature), grown x4 until the
-                    # exact inertia says PD; lam is remembered across iterations (start at lam/4).
-                    shift = wp.max(lam_mem * LAM_DECAY, LAM_MIN)
-                    for tries in range(LAM_TRIES):
-                        ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, shift)
-                        if ok == 1:
-                            break
-                        shift = shift * LAM_GROW
-                    lam_mem = shift
-                if ok == 0:
-                    ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 0, F64(0.0))
-                if ok == 0:
-                    gradient_step_on_free(weight, p, work, free_index, t, n_free)
-                if block_leaving(work, free_index, t, n_free, lo, hi, BLK) == 0:
-                    break
-            cap_step(work, t, n)
-            # Armijo backtracking along the projection arc u(a) = P(u + a d).
-            step = F64(1.0)
-            accepted = int(0)
-            trial_cost = F64(0.0)
-            trx = F64(0.0)
-            try_ = F64(0.0)
-            for ls in range(MAX_BACKTRACKS):
-                arc = arc_shape(gain, alpha, weight, p, n, link_length, lo, hi, step, work, t)
-                decrease = arc[0]
-                trial_control = arc[1]
-                trx = work[t, QTX, n] - tx
-                try_ = work[t, QTY, n] - ty
-                trial_cost = trial_control + F64(0.5) * inv_tau * (trx * trx + try_ * try_)
-                if armijo_accepts(trial_cost, cost, decrease, ls):
-                    accepted = 1
-                    control = trial_control
-                    break
-                step = step * F64(0.5)
-            if accepted == 0:
-                status = int(STATUS_STALLED)
+            for k in range(n):
+                work[t, DIR, k] = F64(0.0)
+                w = weight[p, k]
+                if w > F64(0.0):
+                    uk = work[t, U, k]
+                    gk = work[t, GRAD, k]
+                    tp = work[t, TP, k]
+                    if at_bound(uk, gk, lo, hi, eps_active) or wp.abs(tp) <= TP_REL * tp_max:
+                        vx = qnx - work[t, QX, k]
+                        vy = qny - work[t, QY, k]
+                        work[t, DIR, k] = -gk / (w + tp * tp * inv_tau * (vx * vx + vy * vy))
+                    elif work[t, BLK, k] == F64(0.0):
+                        free_index[t, n_free] = k
+                        n_free = n_free + 1
+            ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, F64(0.0))
+            if ok == 0:
+                # Not positive definite: Levenberg-Marquardt shift H + lam W (W = diag(w), the L2
+                # metric, i.e. relative to each joint's control curvature), grown x4 until the
+                # exact inertia says PD; lam is remembered across iterations (start at lam/4).
+                shift = wp.max(lam_mem * LAM_DECAY, LAM_MIN)
+                for tries in range(LAM_TRIES):
+                    ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, shift)
+                    if ok == 1:
+                        break
+                    shift = shift * LAM_GROW
+                lam_mem = shift
+            if ok == 0:
+                ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 0, F64(0.0))
+            if ok == 0:
+                gradient_step_on_free(weight, p, work, free_index, t, n_free)
+            if block_leaving(work, free_index, t, n_free, lo, hi, BLK) == 0:
                 break
-            accept_trial(work, t, n)
-            cost = trial_cost
-            rx = trx
-            ry = try_
-            it = it + 1
-        if final:
-            done = 1
-        else:
-            tau_stage = next_stage(tau_stage, tau_final)
-    store_result(work, t, n, cost, control, kkt, it, status, u_io, q_out, cost_out, control_cost_out, kkt_out,
-                 iterations_out, status_out)
+        cap_step(work, t, n)
+        # Armijo backtracking along the projection arc u(a) = P(u + a d).
+        step = F64(1.0)
+        accepted = int(0)
+        trial_cost = F64(0.0)
+        trx = F64(0.0)
+        try_ = F64(0.0)
+        for ls in range(MAX_BACKTRACKS):
+            arc = arc_shape(gain, alpha, weight, p, n, link_length, lo, hi, step, work, t)
+            decrease = arc[0]
+            trial_control = arc[1]
+            trx = work[t, QTX, n] - tx
+            try_ = work[t, QTY, n] - ty
+            trial_cost = trial_control + F64(0.5) * inv_tau * (trx * trx + try_ * try_)
+            if armijo_accepts(trial_cost, cost, decrease, ls):
+                accepted = 1
+                control = trial_control
+                break
+            step = step * F64(0.5)
+        if accepted == 0:
+            status = int(STATUS_STALLED)
+            break
+        accept_trial(work, t, n)
+        cost = trial_cost
+        rx = trx
+        ry = try_
+        it = it + 1
+    state_f[t, SF_CONTROL] = control
+    state_f[t, SF_RX] = rx
+    state_f[t, SF_RY] = ry
+    state_f[t, SF_LAM] = lam_mem
+    state_f[t, SF_COST] = cost
+    state_f[t, SF_KKT] = kkt
+    state_i[t, ST_IT] = it
+    state_i[t, ST_STATUS] = status
+    if final:
+        state_i[t, ST_PHASE] = PHASE_DONE
+        store_result(work, t, n, cost, control, kkt, it, status, u_io, q_out, cost_out, control_cost_out, kkt_out,
+                     iterations_out, status_out)
+    else:
+        state_f[t, SF_TAU] = next_stage(tau_stage, tau_final)
+        state_i[t, ST_PHASE] = PHASE_RUNNING
+
+
+@wp.kernel
+def reach_abandon_kernel(
+    gain: wp.array2d(dtype=wp.float64),
+    alpha: wp.array2d(dtype=wp.float64),
+    weight: wp.array2d(dtype=wp.float64),
+    lower: wp.array(dtype=wp.float64),
+    upper: wp.array(dtype=wp.float64),
+    tau: wp.array(dtype=wp.float64),
+    n_starts: int,
+    ratio: wp.float64,
+    margin: wp.float64,
+    same_point: wp.float64,
+    work: wp.array3d(dtype=wp.float64),
+    state_f: wp.array2d(dtype=wp.float64),
+    state_i: wp.array2d(dtype=wp.int32),
+    u_io: wp.array2d(dtype=wp.float64),
+    q_out: wp.array3d(dtype=wp.float64),
+    cost_out: wp.array(dtype=wp.float64),
+    control_cost_out: wp.array(dtype=wp.float64),
+    kkt_out: wp.array(dtype=wp.float64),
+    iterations_out: wp.array(dtype=wp.int32),
+    status_out: wp.array(dtype=wp.int32),
+):
+    """After an intermediate stage, per instance, abandon a running start (in start order) whose
+    stage cost exceeds ratio x the best stage cost of the instance's running starts + margin
+    (equal tau: comparable costs), or whose controls are within same_point (max norm) of an
+    earlier running start's (it has reached that start's stage point and would follow it). An
+    abandoned start's outputs are its point at abandonment with the cost and KKT residual of
+    the FINAL problem (tau), status STATUS_ABANDONED; the instance's best start is never
+    abandoned, so at least one start per instance always runs to the end."""
+    b = wp.tid()
+    t0 = b * n_starts
+    best = F64(1.0e300)
+    for s in range(n_starts):
+        t = t0 + s
+        if state_i[t, ST_PHASE] == PHASE_RUNNING:
+            best = wp.min(best, state_f[t, SF_COST])
+    limit = ratio * best + margin
+    p = b % gain.shape[0]
+    n = gain.shape[1] - 1
+    lo = lower[b % lower.shape[0]]
+    hi = upper[b % upper.shape[0]]
+    inv_tau = F64(1.0) / tau[b]
+    for s in range(n_starts):
+        t = t0 + s
+        if state_i[t, ST_PHASE] != PHASE_RUNNING:
+            continue
+        drop = state_f[t, SF_COST] > limit
+        for r in range(s):
+            if drop:
+                break
+            tr = t0 + r
+            if state_i[tr, ST_PHASE] == PHASE_RUNNING:
+                dist = F64(0.0)
+                for k in range(n):
+                    dist = wp.max(dist, wp.abs(work[t, U, k] - work[tr, U, k]))
+                drop = dist < same_point
+        if drop:
+            state_i[t, ST_PHASE] = PHASE_ABANDONED
+            rx = state_f[t, SF_RX]
+            ry = state_f[t, SF_RY]
+            control = state_f[t, SF_CONTROL]
+            kt = reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, lo, hi, work, t)
+            store_result(work, t, n, control + F64(0.5) * inv_tau * (rx * rx + ry * ry), control, kt[0],
+                         state_i[t, ST_IT], STATUS_ABANDONED, u_io, q_out, cost_out, control_cost_out, kkt_out,
+                         iterations_out, status_out)
 
 
 @wp.kernel
