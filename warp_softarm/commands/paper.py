@@ -287,7 +287,11 @@ def write_report(out: Path, status: dict, m: dict, recording, *, wall: float) ->
     lines += ["", "Agreement thresholds (stated, not tuned): reached = reach error < 1e-2; plateau = at least half "
               f"of the contact joints (distance < {CONTACT_TOLERANCE}) within {PLATEAU_BAND:.0%} of 1/r0; "
               "slightly above 10 = in (10, 13); spikes = local maxima of kappa on [s0, 1] above "
-              f"{SPIKE_FACTOR}x its median; tip near target = |q(1,t) - q*| below the radius shown for more than half of [0, T].", ""]
+              f"{SPIKE_FACTOR}x its median; tip near target = |q(1,t) - q*| below the radius shown for more than half of [0, T].",
+              "", "The dynamic optimum is not converged (the optimizer stops on its iteration limit or a failed "
+              "line search): J(u^d) < J(u^s) and the tip-near-target fraction held at every step size measured, "
+              "while the int J_u (differences of about 0.01%) and J_v(T) comparisons depend on where it stops "
+              "(docs/control.md).", ""]
     lines += ["## Parts", "", "| part | command | exit |", "|---|---|---|"]
     for name, st in status.items():
         lines.append(f"| {name} | `{st['command']}` | {st['exit_code']} |")
