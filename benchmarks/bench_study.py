@@ -78,19 +78,23 @@ def main() -> None:
           f"{len(rows[0][1]['inputs']['deactivation_sets'])} deactivation sets, {solves} solves, "
           f"N = {args.nodes or '50 (Test 4: 48)'}, {rows[0][1]['execution']['n_shards']} shards, "
           f"cpu cores = {default_workers()}\n")
-    print(f"| {'run':32s} | {'wall s':>7s} | {'solver s':>8s} | {'solves/s':>8s} | {'speed-up':>8s} | {'efficiency':>10s} |")
-    print(f"|{'-' * 34}|{'-' * 9}|{'-' * 10}|{'-' * 10}|{'-' * 10}|{'-' * 12}|")
+    print(f"| {'run':32s} | {'wall s':>7s} | {'solver s':>8s} | {'overhead s':>10s} | {'solves/s':>8s} | "
+          f"{'speed-up':>8s} | {'efficiency':>10s} |")
+    print(f"|{'-' * 34}|{'-' * 9}|{'-' * 10}|{'-' * 12}|{'-' * 10}|{'-' * 10}|{'-' * 12}|")
     for label, res, wall, startup in rows:
         workers = res["execution"]["workers"] or 1
         speed = base / wall
-        print(f"| {label:32s} | {wall:7.2f} | {res['compute_seconds']:8.2f} | {solves / wall:8.0f} | "
+        overhead = wall - res["compute_seconds"] / workers
+        print(f"| {label:32s} | {wall:7.2f} | {res['compute_seconds']:8.2f} | {overhead:10.2f} | {solves / wall:8.0f} | "
               f"{speed:7.2f}x | {100 * speed / workers:9.0f}% |")
     for label, res, wall, startup in rows:
         if startup is not None:
             print(f"\n(Dask cluster start-up, not in the wall time above: {startup:.2f} s)")
     print(f"load average (1 min) before / after: {load_before:.2f} / {os.getloadavg()[0]:.2f} "
           "(anything else running on the machine skews the numbers)")
-    print("wall s: the whole command, start-up included; solver s: time inside the solver summed over shards.")
+    print("wall s: the whole command, start-up included; solver s: time inside the solver summed over shards;\n"
+          "overhead s: wall - solver s / workers (start-up, expansion, writing, waiting on the last shard): the\n"
+          "serial part, less sensitive than the wall time to the host's varying speed.")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@
     report, shards = run_study(study, store, workers=None)   # all cores; scheduler="tcp://..." for Dask
     data = store.assemble(shards, set(report.failed))        # one row per instance, inputs + outputs
 
-Modules: core (factors, studies, shards, inputs hash), solvers (reach, grasp, equilibrium
+Modules: core (factors, studies, shards, inputs hash), solvers (reach, grasp, equilibrium, simulate
 adapters), store (output folder, resume, the tidy dataset), execution (this process, worker
 processes, Dask), reachability (the reachability-map study, its figures and recording).
 See docs/studies.md.

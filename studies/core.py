@@ -247,13 +247,30 @@ class Study:
     def instances(self) -> list[dict]:
         """Every instance's full inputs (fixed values, then factors), in dataset order."""
         if self._rows is None:
-            rows = []
-            for r in self.factors.rows():
-                rows.append({**self.fixed, **r})
-            for r in rows:
-                self._solver.validate(r)
-            self._rows = rows
+            self._expand()
         return self._rows
+
+    def _expand(self) -> None:
+        """Rows, their batch keys, and validation: the full check once per batch key when the
+        solver can check per-row inputs alone (``validate_row``), else every row in full."""
+        fixed = self.fixed
+        per_row = set(self._solver.per_row)
+        shared = [k for k in dict.fromkeys([*fixed, *self.factors.names]) if k not in per_row]
+        validate, validate_row = self._solver.validate, self._solver.validate_row
+        rows, keys, seen = [], [], set()
+        for r in self.factors.rows():
+            row = {**fixed, **r}
+            # repr of the shared values in a fixed order: the same grouping as the canonical JSON
+            # of those inputs (values are canonical: 1, 1.0 and True stay distinct), much cheaper
+            key = repr(tuple(row.get(k) for k in shared))
+            if validate_row is None or key not in seen:
+                validate(row)
+                seen.add(key)
+            else:
+                validate_row(row)
+            rows.append(row)
+            keys.append(key)
+        self._rows, self._keys = rows, keys
 
     def __len__(self) -> int:
         return len(self.factors)
@@ -261,9 +278,8 @@ class Study:
     def shards(self) -> list[Shard]:
         """Instances grouped by their batch key, then cut into chunks of ``shard_size``."""
         groups: dict[str, list[int]] = {}
-        per_row = set(self._solver.per_row)
-        for i, row in enumerate(self.instances()):
-            key = json.dumps({k: v for k, v in row.items() if k not in per_row}, sort_keys=True)
+        self.instances()
+        for i, key in enumerate(self._keys):
             groups.setdefault(key, []).append(i)
         shards = []
         for ids in groups.values():

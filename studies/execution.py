@@ -68,10 +68,29 @@ def run_shard(task: ShardTask) -> tuple[dict[str, np.ndarray], float]:
     return {k: np.asarray(v) for k, v in arrays.items()}, time.perf_counter() - start
 
 
-def _worker_init() -> None:
-    """Pool workers leave Ctrl-C to the driver (which stops the pool) and keep Warp quiet."""
+def _worker_init(solver: str | None = None, device: str = "cpu") -> None:
+    """Pool workers leave Ctrl-C to the driver (which stops the pool), keep Warp quiet, and warm up.
+
+    The warm-up (the solver's imports and kernel loads, see ``SolverAdapter.warm``) runs while
+    the driver is still expanding the study and writing instances.csv, so the first shard does
+    not pay for it.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _quiet_warp()
+    if solver is not None:
+        from .solvers import get_solver
+
+        warm = get_solver(solver).warm
+        if warm is not None:
+            try:
+                warm(device)
+            except Exception:  # pragma: no cover - a failing warm-up shows again in the first shard
+                pass
+
+
+def _ready() -> bool:
+    """A no-op task: submitting one per worker makes the pool spawn every worker now."""
+    return True
 
 
 def _quiet_warp() -> None:
@@ -148,17 +167,44 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
     """
     from tqdm import tqdm
 
-    store.prepare()
+    # Start (and warm up) the worker processes first: spawning them, importing Warp and loading
+    # the kernels then overlaps the driver's expansion of the instances and instances.csv.
+    store.check()  # a folder holding another study is refused before any process starts
+    pool, n_pool = None, 1
+    if not scheduler:
+        n_pool = (default_workers() if device == "cpu" else 1) if workers is None else int(workers)
+        n_pool = max(1, min(n_pool, len(study)))  # the shards are not counted yet: that is the overlap
+        if n_pool > 1:
+            pool = _start_pool(n_pool, study.solver, device)
+    try:
+        return _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm)
+    finally:
+        if pool is not None:  # every result is in (or we are interrupted): no need to wait for the exits
+            pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm):
+    rows = study.instances()  # expands and validates (InputError before anything is written)
     shards = study.shards()
-    rows = study.instances()
+    fresh = not (store.out_dir / "study.json").exists()  # check() passed: a fresh folder holds no shards
     report = RunReport(n_shards=len(shards))
     todo = []
     for shard in shards:
-        (report.resumed if store.is_finished(shard) else todo).append(shard)
+        (report.resumed if not fresh and store.is_finished(shard) else todo).append(shard)
     report.resumed = [s.index for s in report.resumed]
     fault = os.environ.get(FAULT_ENV, "")
     tasks = [ShardTask(study.solver, s.index, tuple(rows[i] for i in s.instances), study.seed, device, fault)
              for s in todo]
+    futures = None
+    if pool is not None and tasks and not scheduler:
+        # Hand the workers their shards first; study.json and instances.csv are written while they
+        # compute (the driver writes every shard itself, after prepare, so the folder stays valid).
+        try:
+            futures = {pool.submit(run_shard, t): t.index for t in tasks}
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+    store.prepare()
     by_index = {s.index: s for s in shards}
     bar = tqdm(total=len(shards), initial=len(report.resumed), unit="shard", desc=study.name,
                disable=not progress, dynamic_ncols=True)
@@ -181,10 +227,9 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
             report.workers = _run_dask(tasks, scheduler, done)
         else:
             # On CUDA one process drives the device (the batch is the parallelism there).
-            n = (default_workers() if device == "cpu" else 1) if workers is None else int(workers)
-            n = max(1, min(n, len(tasks)))
+            n = max(1, min(n_pool, len(tasks)))
             report.workers = n
-            if n == 1:
+            if pool is None:
                 report.executor = "serial"
                 for task in tasks:
                     try:
@@ -195,23 +240,32 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
                         done(task.index, outcome)
             else:
                 report.executor = "processes"
-                _run_processes(tasks, n, done)
+                _collect(pool, futures, done)
     finally:
         bar.close()
     report.computed.sort()
     return report, shards
 
 
-def _run_processes(tasks: list[ShardTask], n: int, done: Callable) -> None:
+def _start_pool(n: int, solver: str, device: str):
+    """A spawn-context pool of ``n`` workers, every one started and warming up (not waited for)."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
+    from concurrent.futures import ProcessPoolExecutor
 
     with _single_threaded_children():
         pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_worker_init)
+                                   initializer=_worker_init, initargs=(solver, device))
+        for _ in range(n):  # the pool spawns a worker per submitted task while none is idle
+            pool.submit(_ready)
+    return pool
+
+
+def _collect(pool, futures: dict, done: Callable) -> None:
+    """Hand each finished shard of ``futures`` (future -> shard index) to ``done`` as it arrives."""
+    from concurrent.futures import as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
     try:
-        futures = {pool.submit(run_shard, t): t.index for t in tasks}
         for fut in as_completed(futures):
             try:
                 outcome = fut.result()
@@ -224,7 +278,6 @@ def _run_processes(tasks: list[ShardTask], n: int, done: Callable) -> None:
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
-    pool.shutdown(wait=True)
 
 
 def _run_dask(tasks: list[ShardTask], address: str, done: Callable) -> int:

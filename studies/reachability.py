@@ -193,7 +193,7 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
         result["failure"] = (f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
                              "the others are kept, rerun with the same --out to retry")
     if csv:
-        write_dataset_csv(out_dir / "dataset.csv", {k: v for k, v in data.items() if k not in ("u", "kappa")})
+        write_dataset_csv(out_dir / "dataset.csv", {k: v for k, v in data.items() if k not in ("u", "kappa")}, store)
     if figures:
         from .reachability_figures import write_figures
 

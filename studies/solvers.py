@@ -14,6 +14,11 @@ Inputs shared by the arm-parameter adapters:
     nodes: N, overriding the preset's (null: the preset's own N; Test 4 uses 48).
     eps_scale, mu_scale, omega_scale: factors multiplying the sampled profiles.
     curvature_bound: override of the preset's |u| <= 1 bound.
+
+Solvers: ``reach`` (statics.solve_reach), ``grasp`` (grasping.solve_grasp), ``equilibrium``
+(the static shape under a control) and ``simulate`` (integrator.simulate: controls u(s, t),
+targets, initial shapes per row; T, dt, tau, precision, substeps and the dynamic profile
+scalings rho/nu/beta/gamma_scale per batch). See docs/studies.md for every input and output.
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ import numpy as np
 from warp_softarm.errors import InputError
 
 ARM_INPUTS = ("deactivation", "nodes", "eps_scale", "mu_scale", "omega_scale", "curvature_bound")
+#: Profiles only the dynamics read (density, internal viscosity, friction); ``simulate`` scales them too.
+DYNAMIC_SCALES = ("rho", "nu", "beta", "gamma")
 
 
 def _number(row: dict, key: str, *, positive=False, minimum=None, integer=False):
@@ -98,7 +105,7 @@ def build_params(row: dict, base: dict | None = None):
         warnings.simplefilter("ignore")
         params = params_from_preset(preset, nodes=row.get("nodes"))
     changes = {}
-    for name in ("eps", "mu", "omega"):
+    for name in ("eps", "mu", "omega") + DYNAMIC_SCALES:
         scale = row.get(f"{name}_scale")
         if scale is not None and scale != 1:
             changes[name] = getattr(params, name) * float(scale)
@@ -127,6 +134,10 @@ class SolverAdapter:
         version: bumped when the adapter's outputs change (part of the inputs hash).
         validate: raises InputError for a bad instance.
         solve: (rows, *, seed, device) -> dict of arrays, one row per instance.
+        validate_row: optional check of the per-row inputs alone; with it, ``validate`` runs once
+            per batch key (the first row of each group) and ``validate_row`` on every other row.
+        warm: optional (device) -> None run once in each worker process before its first shard:
+            imports the solver and loads its kernels (a tiny solve), overlapping the driver's setup.
     """
 
     name: str
@@ -135,6 +146,8 @@ class SolverAdapter:
     version: str
     validate: Callable
     solve: Callable
+    validate_row: Callable | None = None
+    warm: Callable | None = None
 
 
 # -- reach: static optimal reachability (warp_softarm.statics) --------------------------------
@@ -271,12 +284,292 @@ def solve_grasp_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, 
     return out
 
 
+# -- simulate: batched dynamics (warp_softarm.integrator.simulate) ---------------------------
+SIMULATE_INPUTS = ARM_INPUTS + tuple(f"{n}_scale" for n in DYNAMIC_SCALES) + ("control", "target", "initial_kappa", "T", "dt", "tau", "precision", "substeps",
+                                "record_every", "settle_tol", "tip_samples")
+SIMULATE_PER_ROW = ("control", "target", "initial_kappa")
+#: Frames held in memory per simulate call (q and qdot, float64); a larger shard is run in chunks
+#: (rows are independent of their batch, so the chunking does not change any row).
+SIMULATE_CHUNK_BYTES = 256 * 2**20
+#: At most this many diverging instances are split off one by one before the rest of the chunk is
+#: run an instance at a time.
+SIMULATE_MAX_SPLITS = 4
+
+
+def _simulate_defaults() -> dict:
+    from warp_softarm.presets import PAPER_TARGET, PAPER_TAU
+
+    return {"T": 2.0, "dt": 1e-3, "tau": PAPER_TAU, "precision": "float64", "substeps": None, "record_every": 1,
+            "settle_tol": 1e-3, "tip_samples": 0, "target": list(PAPER_TARGET)}
+
+
+def _profile_spec(value, field: str, variables: tuple) -> None:
+    """An expression (string), a number, or a list of numbers (one per joint, checked against N later)."""
+    from warp_softarm.expressions import parse_expression
+
+    if isinstance(value, list):
+        if not value or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+            raise InputError(field, value, "expected an expression, a number or a list of N+1 numbers")
+        return
+    if isinstance(value, bool) or not isinstance(value, (str, int, float)):
+        raise InputError(field, value, "expected an expression, a number or a list of N+1 numbers")
+    parse_expression(value, field, variables=variables)
+
+
+def _validate_simulate(row: dict) -> None:
+    _validate_arm(row)
+    _validate_target(row, required=False)
+    if row.get("control") is None:
+        raise InputError("study.control", None, "every instance needs a control u(s, t) (expression, number or "
+                                                "list of N+1 numbers)")
+    _profile_spec(row["control"], "study.control", ("s", "t"))
+    if row.get("initial_kappa") is not None:
+        _profile_spec(row["initial_kappa"], "study.initial_kappa", ("s",))
+    for key in ("T", "dt", "tau", "settle_tol", "rho_scale"):
+        _number(row, key, positive=True)
+    for key in ("nu_scale", "beta_scale", "gamma_scale"):
+        _number(row, key, minimum=0)
+    for key in ("substeps", "record_every"):
+        _number(row, key, integer=True, minimum=1)
+    _number(row, "tip_samples", integer=True, minimum=0)
+    p = row.get("precision")
+    if p is not None and p not in ("float32", "float64"):
+        raise InputError("study.precision", p, "expected 'float32' or 'float64'")
+    T, dt = row.get("T"), row.get("dt")
+    if T is not None or dt is not None:
+        d = _simulate_defaults()
+        T, dt = float(T if T is not None else d["T"]), float(dt if dt is not None else d["dt"])
+        if dt > T or abs(round(T / dt) * dt - T) > 1e-6 * dt:
+            raise InputError("study.dt", dt, f"T = {T} must be a whole number of output intervals dt")
+
+
+def _joint_profile(value, s: np.ndarray, field: str, times: np.ndarray | None) -> np.ndarray:
+    """(M, N+1) samples of a profile: M = 1 unless it is an expression using t (then on ``times``)."""
+    from warp_softarm.expressions import parse_expression
+
+    if isinstance(value, list):
+        u = np.asarray(value, dtype=np.float64)
+        if u.shape != s.shape:
+            raise InputError(field, value, f"a list needs N+1 = {s.size} values, got {u.size}")
+        if not np.all(np.isfinite(u)):
+            raise InputError(field, value, "non-finite value")
+        return u[None]
+    expr = parse_expression(value, field, variables=("s", "t") if times is not None else ("s",))
+    if times is None or "t" not in expr.uses:
+        return expr.evaluate(s, 0.0)[None]
+    return expr.evaluate(s[None, :], times[:, None])
+
+
+def simulate_instance_inputs(row: dict, params=None) -> dict:
+    """The arguments of the direct ``simulate`` call one instance stands for (for tests and scripts).
+
+    Returns ``{"params", "control" (TabulatedControl), "targets" (1, 2), "initial_kappa" (N+1,) or None,
+    "T", "dt", "tau", "precision", "substeps", "record_every"}``. A control that depends on t is
+    tabulated on the output grid ``t_k = k dt`` (linear in between, as ``softarm simulate`` does).
+    """
+    from warp_softarm.state import TabulatedControl
+
+    m = {**_simulate_defaults(), **{k: v for k, v in row.items() if v is not None}}
+    params = build_params(m) if params is None else params
+    T, dt = float(m["T"]), float(m["dt"])
+    times = np.arange(int(round(T / dt)) + 1) * dt
+    u = _joint_profile(m["control"], params.s, "study.control", times)
+    control = TabulatedControl(np.zeros(1) if u.shape[0] == 1 else times, u)
+    kappa = None
+    if m.get("initial_kappa") is not None:
+        kappa = _joint_profile(m["initial_kappa"], params.s, "study.initial_kappa", None)[0]
+    return {"params": params, "control": control, "targets": np.asarray([m["target"]], dtype=np.float64),
+            "initial_kappa": kappa, "T": T, "dt": dt, "tau": float(m["tau"]), "precision": m["precision"],
+            "substeps": None if m["substeps"] is None else int(m["substeps"]),
+            "record_every": int(m["record_every"])}
+
+
+def _simulate_outputs(traj, b: np.ndarray, tau: float, settle_tol: float, tip_samples: int) -> dict:
+    """Per-instance outputs of arms ``b`` of a trajectory."""
+    # Trajectory.integrals per arm on a one-arm copy: the same sums (in the same order) as a direct
+    # B = 1 call, so a row equals its own simulate call to the last bit.
+    integ = {k: np.empty(b.size) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J")}
+    for j, arm in enumerate(b):
+        one = dataclasses.replace(traj, **{k: np.ascontiguousarray(getattr(traj, k)[:, arm:arm + 1])
+                                           for k in ("q", "J_q", "J_u", "J_v")})
+        for k, v in one.integrals(tau).items():
+            integ[k][j] = v[0]
+    b = np.asarray(b)
+    speed = np.linalg.norm(traj.qdot[-1][b], axis=-1).max(axis=-1)
+    out = {"tip_final": traj.tip[-1][b], "int_Jq": integ["int_Jq"], "int_Ju": integ["int_Ju"],
+           "Jv_final": integ["Jv_final"], "total_J": integ["total_J"],
+           "max_constraint_error": traj.link_error[:, b].max(axis=0), "max_speed_final": speed,
+           "settled": speed <= settle_tol,
+           "internal_substeps": np.full(b.size, traj.substeps, dtype=np.int64)}
+    if tip_samples:
+        frames = np.unique(np.rint(np.linspace(0, traj.t.size - 1, tip_samples)).astype(np.int64))
+        frames = np.resize(frames, tip_samples)  # fewer frames than samples: repeat the last
+        out["tip_t"] = np.broadcast_to(traj.t[frames], (b.size, tip_samples)).copy()
+        out["tip_trajectory"] = np.moveaxis(traj.tip[frames][:, b], 0, 1)
+    return out
+
+
+def solve_simulate_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, np.ndarray]:
+    """Batched :func:`warp_softarm.integrator.simulate` over a shard (controls, targets, initial shapes per row).
+
+    Rows whose control is time-constant and rows tabulated in t are run as separate calls (so are
+    rows with and without ``initial_kappa``), and a large shard in chunks of at most :data:`SIMULATE_CHUNK_BYTES` of frames; an arm's result
+    does not depend on its batch, so every row equals the direct ``simulate`` call of
+    :func:`simulate_instance_inputs`. An instance that diverges is split off and reported in
+    ``failed`` / ``error`` (its outputs NaN); the others are kept.
+    """
+    import re
+
+    from warp_softarm.errors import SimulationDiverged
+    from warp_softarm.integrator import simulate
+    from warp_softarm.state import TabulatedControl
+
+    first = {**_simulate_defaults(), **{k: v for k, v in rows[0].items() if v is not None}}
+    params = build_params(first)
+    inputs = [simulate_instance_inputs(r, params) for r in rows]
+    common = inputs[0]
+    tau, settle_tol, tip_samples = common["tau"], float(first["settle_tol"]), int(first["tip_samples"])
+    n_frames = int(round(common["T"] / common["dt"])) // common["record_every"] + 2
+    per_arm = n_frames * (params.nodes + 1) * 2 * 8 * 4  # q, qdot + the measured rows
+    chunk = max(1, SIMULATE_CHUNK_BYTES // per_arm)
+    B = len(rows)
+    results: dict[str, np.ndarray] = {}
+    errors = np.full(B, "", dtype=object)
+
+    def run(ids: list[int]):
+        ctl = [inputs[i]["control"] for i in ids]
+        kap = [inputs[i]["initial_kappa"] for i in ids]
+        if any(k is not None for k in kap):
+            zero = np.zeros(params.nodes + 1)
+            kap = np.stack([zero if k is None else k for k in kap])
+        else:
+            kap = None
+        return simulate(params, TabulatedControl(ctl[0].times, np.concatenate([c.values for c in ctl])),
+                        T=common["T"], dt=common["dt"], targets=np.concatenate([inputs[i]["targets"] for i in ids]),
+                        initial_kappa=kap, precision=common["precision"], device=device,
+                        substeps=common["substeps"], record_every=common["record_every"])
+
+    def store(ids: list[int], traj) -> None:
+        out = _simulate_outputs(traj, np.arange(len(ids)), tau, settle_tol, tip_samples)
+        for k, v in out.items():
+            if k not in results:
+                results[k] = np.zeros((B,) + v.shape[1:], dtype=v.dtype)
+            results[k][ids] = v
+
+    def message(exc) -> tuple[int | None, str]:
+        m = re.match(r"arm (\d+) ", str(exc))
+        text = f"SimulationDiverged: {exc}"
+        return (int(m.group(1)), text.replace(m.group(0), "this instance ", 1)) if m else (None, text)
+
+    def solve(ids: list[int], splits: int) -> None:
+        try:
+            traj = run(ids)
+        except SimulationDiverged as exc:
+            arm, text = message(exc)
+            if len(ids) == 1:
+                errors[ids[0]] = text
+            elif arm is None or splits >= SIMULATE_MAX_SPLITS:  # one instance at a time
+                for i in ids:
+                    solve([i], SIMULATE_MAX_SPLITS)
+            else:  # split the diverging instance off and rerun the others (same results: independent rows)
+                errors[ids[arm]] = text
+                solve([i for k, i in enumerate(ids) if k != arm], splits + 1)
+            return
+        if traj.interrupted:
+            raise KeyboardInterrupt
+        store(ids, traj)
+
+    # time-constant controls (one sample) and t-tabulated ones cannot share a control table; rows
+    # with and without an initial shape run apart too, so each gets exactly its direct call's start
+    groups: dict[tuple, list[int]] = {}
+    for i, inp in enumerate(inputs):
+        groups.setdefault((inp["control"].times.size, inp["initial_kappa"] is None), []).append(i)
+    for ids in groups.values():
+        for start in range(0, len(ids), chunk):
+            solve(ids[start:start + chunk], 0)
+    failed = errors != ""
+    if not results:  # every instance diverged: shapes from a one-frame dry run are not worth it
+        raise SimulationDiverged("every instance of the shard diverged: " + str(errors[0]))
+    for k, v in results.items():
+        if failed.any():
+            if v.dtype == bool:
+                v[failed] = False
+            elif np.issubdtype(v.dtype, np.floating):
+                v[failed] = np.nan
+            elif np.issubdtype(v.dtype, np.integer):
+                v[failed] = -1
+    results["failed"] = failed
+    results["error"] = errors.astype(str)
+    results["resolved_nodes"] = np.full(B, params.nodes, dtype=np.int64)
+    return results
+
+
+def _validate_reach_row(row: dict) -> None:
+    _validate_target(row, required=True)
+
+
+def _validate_equilibrium_row(row: dict) -> None:
+    _validate_target(row, required=False)
+    _validate_control(row.get("control"), ("s",))
+
+
+def _validate_simulate_row(row: dict) -> None:
+    _validate_target(row, required=False)
+    _validate_control(row.get("control"), ("s", "t"))
+    if row.get("initial_kappa") is not None:
+        _profile_spec(row["initial_kappa"], "study.initial_kappa", ("s",))
+
+
+_CONTROL_VALID: set = set()
+
+
+def _validate_control(c, variables: tuple) -> None:
+    """A control: expression / number (parsed once per distinct text) or, for simulate, a list."""
+    if c is None:
+        raise InputError("study.control", None, "every instance needs a control (expression or number)")
+    if isinstance(c, (str, int, float)) and not isinstance(c, bool):
+        key = (c, variables)
+        if key in _CONTROL_VALID:
+            return
+    if variables == ("s",):
+        from warp_softarm.expressions import parse_expression
+
+        if isinstance(c, bool) or not isinstance(c, (str, int, float)):
+            raise InputError("study.control", c, "expected an expression in s or a number")
+        parse_expression(c, "study.control", variables=variables)
+    else:
+        _profile_spec(c, "study.control", variables)
+    if not isinstance(c, list):
+        _CONTROL_VALID.add((c, variables))
+
+
+def _warm_reach(device: str) -> None:
+    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.statics import solve_reach
+
+    params = params_from_preset(get_preset("paper-test1"), nodes=8)
+    solve_reach(params, np.array([[0.3, -0.4]]), n_starts=1, max_iterations=2, device=device)
+
+
+def _warm_simulate(device: str) -> None:
+    from warp_softarm.integrator import simulate
+    from warp_softarm.presets import get_preset, params_from_preset
+
+    params = params_from_preset(get_preset("paper-test1"), nodes=4)
+    for precision in ("float64", "float32"):
+        simulate(params, 0.0, T=1e-3, dt=1e-3, substeps=1, precision=precision, device=device)
+
+
 SOLVERS: dict[str, SolverAdapter] = {
     "grasp": SolverAdapter("grasp", GRASP_INPUTS, ("object", "grasp_weight"), "1", _validate_grasp,
                            solve_grasp_shard),
-    "reach": SolverAdapter("reach", REACH_INPUTS, ("target",), "1", _validate_reach, solve_reach_shard),
+    "reach": SolverAdapter("reach", REACH_INPUTS, ("target",), "1", _validate_reach, solve_reach_shard,
+                           validate_row=_validate_reach_row, warm=_warm_reach),
     "equilibrium": SolverAdapter("equilibrium", EQUILIBRIUM_INPUTS, ("control", "target"), "1",
-                                 _validate_equilibrium, solve_equilibrium_shard),
+                                 _validate_equilibrium, solve_equilibrium_shard,
+                                 validate_row=_validate_equilibrium_row),
+    "simulate": SolverAdapter("simulate", SIMULATE_INPUTS, SIMULATE_PER_ROW, "1", _validate_simulate,
+                              solve_simulate_shard, validate_row=_validate_simulate_row, warm=_warm_simulate),
 }
 
 

@@ -34,12 +34,19 @@ INSTANCE_KEY = "instance"
 
 def provenance(study: Study) -> dict:
     """Versions and environment recorded next to the spec (not part of the hash)."""
+    # The installed distribution's version: importing warp here would cost the driver ~0.3 s of
+    # start-up that the worker processes do not need it for.
     try:
-        import warp
+        from importlib.metadata import version
 
-        warp_version = warp.config.version
-    except Exception:  # pragma: no cover - warp is a dependency
-        warp_version = None
+        warp_version = version("warp-lang")
+    except Exception:  # pragma: no cover - not installed as a distribution
+        try:
+            import warp
+
+            warp_version = warp.config.version
+        except Exception:
+            warp_version = None
     return {"package": "warp_softarm", "version": __version__, "warp": warp_version,
             "numpy": np.__version__, "python": sys.version.split()[0], "platform": platform.platform()}
 
@@ -57,9 +64,21 @@ class ShardStore:
         self.study = study
         self.inputs_hash = study.inputs_hash()
         self.shard_dir = self.out_dir / "shards"
+        self._written: dict[int, dict[str, np.ndarray]] = {}  # shards written by this run, kept for assemble
+        self._input_lines: list[str] | None = None  # instances.csv rows, reused by dataset.csv
 
     def prepare(self) -> None:
         """Create the folder, or check that it holds this same study (InputError otherwise)."""
+        meta_path = self.check()
+        self.shard_dir.mkdir(parents=True, exist_ok=True)
+        if not meta_path.exists():
+            lines = self._inputs_csv_lines()  # expands and validates: a bad study leaves no study.json
+            write_json(meta_path, {"inputs_hash": self.inputs_hash, "study": self.study.spec(),
+                                   "n_instances": len(self.study), "provenance": provenance(self.study)})
+            atomic_write_bytes(self.out_dir / "instances.csv", _join_lines(lines))
+
+    def check(self) -> Path:
+        """InputError unless the folder is new or holds this same study; returns study.json's path."""
         meta_path = self.out_dir / "study.json"
         if meta_path.exists():
             try:
@@ -72,11 +91,12 @@ class ShardStore:
                                  f"{self.inputs_hash}); use another folder or delete it to start over")
         elif self.shard_dir.exists() and any(self.shard_dir.glob("shard_*.npz")):
             raise InputError("--out", str(self.out_dir), "holds shards but no study.json; use another folder")
-        self.shard_dir.mkdir(parents=True, exist_ok=True)
-        if not meta_path.exists():
-            write_json(meta_path, {"inputs_hash": self.inputs_hash, "study": self.study.spec(),
-                                   "n_instances": len(self.study), "provenance": provenance(self.study)})
-            atomic_write_bytes(self.out_dir / "instances.csv", _csv_bytes(self.input_columns(), None))
+        return meta_path
+
+    def _inputs_csv_lines(self) -> list[str]:
+        if self._input_lines is None:
+            self._input_lines = _csv_lines(scalar_table(self.input_columns()))
+        return self._input_lines
 
     def path(self, shard: Shard | int) -> Path:
         index = shard.index if isinstance(shard, Shard) else int(shard)
@@ -102,8 +122,11 @@ class ShardStore:
         buf = io.BytesIO()
         np.savez(buf, **{k: np.asarray(v) for k, v in payload.items()})
         atomic_write_bytes(self.path(shard), buf.getvalue())
+        self._written[shard.index] = {k: np.asarray(v) for k, v in arrays.items()}
 
     def read(self, shard: Shard) -> dict[str, np.ndarray]:
+        if shard.index in self._written:  # written by this run: no need to load it back
+            return self._written[shard.index]
         with np.load(self.path(shard)) as z:
             return {k: z[k] for k in z.files if k not in (HASH_KEY, INSTANCE_KEY)}
 
@@ -196,12 +219,20 @@ def scalar_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
-def _csv_bytes(columns: dict[str, np.ndarray], _unused) -> bytes:
+def _csv_bytes(columns: dict[str, np.ndarray], _unused=None) -> bytes:
     """CSV text of the scalar columns; one %-format per row (fast: no per-cell Python calls)."""
-    table = scalar_table(columns)
+    return _join_lines(_csv_lines(scalar_table(columns)))
+
+
+def _join_lines(lines: list[str]) -> bytes:
+    return ("\n".join(lines) + "\n").encode() if lines else b""
+
+
+def _csv_lines(table: dict[str, np.ndarray]) -> list[str]:
+    """Header and rows of a CSV of 1-D columns."""
     names = list(table)
     if not names:
-        return b""
+        return []
     cols, specs = [], []
     for k in names:
         v = np.asarray(table[k])
@@ -218,14 +249,25 @@ def _csv_bytes(columns: dict[str, np.ndarray], _unused) -> bytes:
             cols.append([_quote(x) for x in v.tolist()])
             specs.append("%s")
     fmt = ",".join(specs)
-    lines = [",".join(names)] + [fmt % row for row in zip(*cols)]
-    return ("\n".join(lines) + "\n").encode()
+    return [",".join(names)] + [fmt % row for row in zip(*cols)]
 
 
 def _quote(x: str) -> str:
     return '"' + x.replace('"', '""') + '"' if any(c in x for c in ',"\n') else x
 
 
-def write_dataset_csv(path: Path, data: dict[str, np.ndarray]) -> None:
-    """Atomically write the scalar columns of a dataset as CSV."""
-    atomic_write_bytes(Path(path), _csv_bytes(data, None))
+def write_dataset_csv(path: Path, data: dict[str, np.ndarray], store: "ShardStore | None" = None) -> None:
+    """Atomically write the scalar columns of a dataset as CSV.
+
+    With the ``store`` that assembled ``data``, the input columns' text is taken from the
+    instances.csv rows it already formatted (the same bytes), and only the outputs are formatted.
+    """
+    inputs = getattr(store, "_inputs", None) if store is not None else None
+    names = list(data)
+    if inputs is not None and names[:len(inputs)] == list(inputs) and all(data[k] is inputs[k] for k in inputs):
+        head = store._inputs_csv_lines()
+        tail = _csv_lines(scalar_table({k: data[k] for k in names[len(inputs):]}))
+        lines = head if not tail else [a + "," + b for a, b in zip(head, tail)]
+    else:
+        lines = _csv_lines(scalar_table(data))
+    atomic_write_bytes(Path(path), _join_lines(lines))

@@ -257,3 +257,107 @@ def test_grasp_sweep_over_objects(tmp_path):
     assert np.all(np.isfinite(data["cost"])) and data["min_signed_distance"].shape == (3,)
     with pytest.raises(InputError, match="study.object"):
         Study("bad", "grasp", Factor("object", [{"type": "blob"}])).instances()
+
+
+# -- dynamic sweeps (the simulate adapter) --------------------------------------------------------
+#: A small dynamic sweep: 2 arms (deactivation x omega scaling) x 3 controls (constant, in s, in t,
+#: and a list of N+1 values) x 2 targets, N = 8, T = 0.2; shards of 5 so one batch spans shards.
+DYNAMIC_SPEC = {
+    "name": "dyn", "solver": "simulate", "shard_size": 5,
+    "fixed": {"nodes": 8, "T": 0.2, "dt": 0.01, "tip_samples": 4, "settle_tol": 1e-2},
+    "factors": {"product": [
+        {"zip": [{"factor": "deactivation", "values": ["paper-test1", "0.35:0.65"]},
+                 {"factor": "omega_scale", "values": [1.0, 0.5]}]},
+        {"factor": "control", "values": ["0.3", "0.5*s", "0.6*sin(pi*t/0.2)*s", [0.1] * 9]},
+        {"factor": "target", "values": [[0.3563, -0.4423], [0.5, -0.3]]},
+    ]},
+}
+
+
+def _dynamic_sweep(tmp_path, name, workers, spec=DYNAMIC_SPEC):
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps(spec))
+    out = tmp_path / name
+    code = main(["study", "sweep", "--spec", str(path), "--workers", str(workers), "--no-progress", "--out", str(out)])
+    with np.load(out / "arrays.npz") as z:
+        return code, json.loads((out / "result.json").read_text()), {k: z[k] for k in z.files}
+
+
+def test_dynamic_sweep_same_in_one_and_two_processes_and_equal_to_direct_simulate(tmp_path):
+    from studies.solvers import simulate_instance_inputs
+    from warp_softarm.integrator import simulate
+
+    code1, res1, one = _dynamic_sweep(tmp_path, "one", 1)
+    code2, res2, two = _dynamic_sweep(tmp_path, "two", 2)
+    assert code1 == code2 == 0
+    assert res1["execution"]["executor"] == "serial" and res2["execution"]["executor"] == "processes"
+    assert_same_dataset(one, two)
+    n = 2 * 4 * 2
+    assert one["tip_final"].shape == (n, 2) and one["tip_trajectory"].shape == (n, 4, 2)
+    assert one["finished"].all() and not one["failed"].any()
+    np.testing.assert_allclose(one["tip_t"][0], [0.0, 0.07, 0.13, 0.2])  # frames nearest 4 even samples
+
+    # every row is the direct simulate call of that instance alone (B = 1): batch independence
+    study_rows = [{**DYNAMIC_SPEC["fixed"], "deactivation": d, "omega_scale": w, "control": c, "target": t}
+                  for d, w in zip(["paper-test1", "0.35:0.65"], [1.0, 0.5])
+                  for c in DYNAMIC_SPEC["factors"]["product"][1]["values"]
+                  for t in DYNAMIC_SPEC["factors"]["product"][2]["values"]]
+    for i, row in enumerate(study_rows):
+        args = simulate_instance_inputs(row)
+        tau = args.pop("tau")
+        traj = simulate(args.pop("params"), args.pop("control"), **args)
+        integ = traj.integrals(tau)
+        np.testing.assert_array_equal(one["tip_final"][i], traj.tip[-1, 0], err_msg=f"row {i}")
+        for k in ("int_Jq", "int_Ju", "Jv_final", "total_J"):
+            assert one[k][i] == integ[k][0], (i, k)
+        assert one["max_constraint_error"][i] == traj.link_error[:, 0].max()
+        speed = np.linalg.norm(traj.qdot[-1, 0], axis=-1).max()
+        assert one["max_speed_final"][i] == speed and one["settled"][i] == (speed <= 1e-2)
+        np.testing.assert_array_equal(one["tip_trajectory"][i, -1], traj.tip[-1, 0])
+    # the controls act: a bent arm is not where the straight one hangs, targets only change J_q
+    assert np.all(np.abs(one["tip_final"][:, 0]) > 1e-3)
+    np.testing.assert_array_equal(one["tip_final"][0], one["tip_final"][1])
+    assert one["int_Jq"][0] != one["int_Jq"][1]
+
+
+def test_dynamic_sweep_reports_a_diverging_instance(tmp_path):
+    # an absurdly curled initial shape (kappa = 1e8 s) blows up; its batch mates do not
+    spec = {"name": "div", "solver": "simulate", "shard_size": 8,
+            "fixed": {"nodes": 8, "T": 0.05, "dt": 0.01, "control": 0.2},
+            "factors": {"factor": "initial_kappa", "values": [0, "1e8*s", 0.5]}}
+    code, result, data = _dynamic_sweep(tmp_path, "div", 1, spec)
+    assert code == 1 and "1 of 3 instances failed" in result["failure"]
+    assert result["failed_instances"] == [1]
+    assert data["failed"].tolist() == [False, True, False] and data["finished"].all()
+    assert "this instance diverged" in data["error"][1] and np.isnan(data["total_J"][1])
+    assert np.isfinite(data["total_J"][[0, 2]]).all() and data["error"][0] == ""
+    from studies.solvers import simulate_instance_inputs
+    from warp_softarm.integrator import simulate
+
+    args = simulate_instance_inputs({**spec["fixed"], "initial_kappa": 0.5})  # the survivors are unchanged
+    tau = args.pop("tau")
+    assert data["total_J"][2] == simulate(args.pop("params"), args.pop("control"), **args).integrals(tau)["total_J"][0]
+
+
+def test_dynamic_sweep_bad_inputs_exit_2(tmp_path, capsys):
+    for j, (bad, field) in enumerate((({"control": "import os"}, "study.control"), ({"T": 0.25, "dt": 0.1}, "study.dt"),
+                       ({"precision": "float16"}, "study.precision"), ({"beta_scale": -1}, "study.beta_scale"))):
+        spec = {"name": "bad", "solver": "simulate", "fixed": {"nodes": 8, "T": 0.1, "dt": 0.01, **bad},
+                "factors": {"factor": "target", "values": [[0.3, -0.4]]}}
+        if "control" not in bad:
+            spec["fixed"]["control"] = 0.1
+        path = tmp_path / "bad.json"
+        path.write_text(json.dumps(spec))
+        assert main(["study", "sweep", "--spec", str(path), "--out", str(tmp_path / f"bad{j}")]) == 2, bad
+        assert field in capsys.readouterr().err
+        assert not (tmp_path / f"bad{j}" / "study.json").exists()  # nothing written for a bad study
+
+
+def test_dynamic_example_spec_parses():
+    from importlib.resources import files
+
+    from warp_softarm.commands.study import load_spec
+
+    spec = load_spec(Path(str(files("warp_softarm") / "examples" / "dynamic_sweep.toml")))
+    study = Study.from_spec(spec)
+    assert study.solver == "simulate" and len(study) == 32 and len(study.shards()) == 4

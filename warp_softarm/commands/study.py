@@ -2,7 +2,9 @@
 
 Studies:
     reachability-map   static optimal reach over a grid of targets x deactivation sets
-    sweep              any study given as a JSON or TOML file (factors, fixed inputs, solver)
+    sweep              any study given as a JSON or TOML file (factors, fixed inputs, solver:
+                       reach, grasp, equilibrium or simulate, the batched dynamics;
+                       example: warp_softarm/examples/dynamic_sweep.toml)
 
 Every study shards its instances across worker processes (default: all cores), or a Dask
 cluster (``--scheduler``); rerunning with the same ``--out`` resumes (only unfinished shards
@@ -55,7 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     p = sub.add_parser("sweep", parents=[shared], formatter_class=fmt, help="a study from a JSON/TOML file",
                        description="Run the study described by --spec: {name, solver, factors, fixed, shard_size, "
-                                   "seed}; factors are {factor, values} or {product|zip: [...]}.")
+                                   "seed}; factors are {factor, values} or {product|zip: [...]}; solver reach, grasp, "
+                                   "equilibrium or simulate (docs/studies.md; example: "
+                                   "warp_softarm/examples/dynamic_sweep.toml).")
     p.add_argument("--spec", type=Path, required=True, help="study file (.json or .toml)")
     _common(p)
     p.set_defaults(_study=_sweep)
@@ -126,10 +130,22 @@ def _sweep(args, timer):
         report, shards = run_study(study, store, workers=args.workers, scheduler=args.scheduler, device=args.device,
                                    progress=not args.no_progress)
     data = store.assemble(shards, set(report.failed))
-    write_dataset_csv(Path(args.out) / "dataset.csv", {k: v for k, v in data.items() if v.ndim <= 2})
+    write_dataset_csv(Path(args.out) / "dataset.csv", {k: v for k, v in data.items() if v.ndim <= 2}, store)
     result = {"study": study.name, "solver": study.solver, "inputs": study.spec(), "inputs_hash": store.inputs_hash,
               "n_instances": len(study), "execution": report.as_dict(), "compute_seconds": report.shard_seconds}
+    failures = []
     if report.failed:
-        result["failure"] = (f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
-                             "the others are kept, rerun with the same --out to retry")
+        failures.append(f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
+                        "the others are kept, rerun with the same --out to retry")
+    if "failed" in data:  # solvers that report instances (simulate: a diverging arm) rather than shards
+        import numpy as np
+
+        bad = np.flatnonzero(data["failed"] & data["finished"])
+        result["failed_instances"] = bad.tolist()
+        if bad.size:
+            first = str(data["error"][bad[0]]) if "error" in data else ""
+            failures.append(f"{bad.size} of {len(study)} instances failed (columns failed / error; their outputs "
+                            f"are NaN), first: instance {bad[0]}: {first}")
+    if failures:
+        result["failure"] = "; ".join(failures)
     return result, data
