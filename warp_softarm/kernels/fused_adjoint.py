@@ -38,7 +38,9 @@ import types as _pytypes
 
 import warp as wp
 
+from .chain_solves import chain_solves
 from .physics import physics
+from .rollout import rollout
 
 
 @functools.cache
@@ -47,8 +49,6 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
     R, V, JointParams = P.real, P.vec2, P.JointParams
     joint_gradients = P.joint_gradients
     control_target = P.control_target
-    internal_friction_rate = P.internal_friction_rate
-    environmental_friction = P.environmental_friction
     cross2 = P.cross2
     Vec2Rows = wp.array2d(dtype=V)
     RealRows = wp.array2d(dtype=R)
@@ -56,6 +56,10 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
     Controls = wp.array3d(dtype=R)
     Vec2Steps = wp.array3d(dtype=V)
     RealSteps = wp.array3d(dtype=R)
+    C = chain_solves(precision)
+    project_positions, project_positions_adjoint = C.project_positions, C.project_positions_adjoint
+    project_velocities, project_velocities_adjoint = C.project_velocities, C.project_velocities_adjoint
+    friction = rollout(precision).eval_friction_forces  # out = L x, the friction force of velocities x
 
     @wp.func
     def control_value(u: Controls, ua: int, lo: int, hi: int, w: R, k: int) -> R:
@@ -83,27 +87,6 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         if n >= 2:
             out[arm, n - 1] = pending + carry
         out[arm, n] = -carry
-        out[arm, 0] = V(R(0.0), R(0.0))
-
-    @wp.func
-    def friction(joint: JointRows, pa: int, x: Vec2Rows, arm: int, n: int, link_length: R, out: Vec2Rows):
-        """out = L x, the friction force of velocities x (x_0 = 0), rows j = 1..N (out_0 = 0)."""
-        dv_prev = V(R(0.0), R(0.0))
-        r_km2 = V(R(0.0), R(0.0))
-        r_km1 = V(R(0.0), R(0.0))
-        for k in range(n + 2):
-            r_k = V(R(0.0), R(0.0))
-            if k < n:
-                dv = x[arm, k + 1] - x[arm, k]
-                if k == 0:
-                    dv = x[arm, 1]
-                r_k = internal_friction_rate(dv - dv_prev, joint[pa, k].gamma, link_length)
-                dv_prev = dv
-            if k >= 2:
-                j = k - 1
-                out[arm, j] = environmental_friction(x[arm, j], joint[pa, j].beta_w) - r_km2 + R(2.0) * r_km1 - r_k
-            r_km2 = r_km1
-            r_km1 = r_k
         out[arm, 0] = V(R(0.0), R(0.0))
 
     @wp.func
@@ -176,194 +159,6 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         vbar_out[arm, 0] = V(R(0.0), R(0.0))
 
     @wp.func
-    def project_positions(joint: JointRows, pa: int, arm: int, n: int, link_length: R, step: R, iterations: int,
-                          q: Vec2Rows, qp: Vec2Rows, vh: Vec2Rows, cp: RealRows, dp: RealRows,
-                          q_out: Vec2Rows, vp_out: Vec2Rows, lam_out: RealRows):
-        """As taped_step.project_positions (fixed Newton iterations from the drift)."""
-        l2 = link_length * link_length
-        for k in range(n + 1):
-            q_out[arm, k] = qp[arm, k]
-            lam_out[arm, k] = R(0.0)
-        for it in range(iterations):
-            cprev = R(0.0)
-            dprev = R(0.0)
-            w_prev = R(0.0)
-            for k in range(1, n + 1):
-                w_k = joint[pa, k].inv_mass
-                d = q_out[arm, k] - q_out[arm, k - 1]
-                res = wp.dot(d, d) - l2
-                lower = R(0.0)
-                if k >= 2:
-                    lower = R(-2.0) * w_prev * wp.dot(d, q[arm, k - 1] - q[arm, k - 2])
-                upper = R(0.0)
-                if k < n:
-                    upper = R(-2.0) * w_k * wp.dot(d, q[arm, k + 1] - q[arm, k])
-                diag = R(2.0) * (w_k + w_prev) * wp.dot(d, q[arm, k] - q[arm, k - 1])
-                denom = diag - lower * cprev
-                cprev = upper / denom
-                dprev = (-res - lower * dprev) / denom
-                cp[arm, k] = cprev
-                dp[arm, k] = dprev
-                w_prev = w_k
-            lam_next = R(0.0)
-            r_next = V(R(0.0), R(0.0))
-            for kk in range(n):
-                kb = n - kk
-                lam = dp[arm, kb] - cp[arm, kb] * lam_next
-                r_k = q[arm, kb] - q[arm, kb - 1]
-                q_out[arm, kb] = q_out[arm, kb] + joint[pa, kb].inv_mass * (lam * r_k - lam_next * r_next)
-                lam_out[arm, kb] = lam_out[arm, kb] + lam
-                lam_next = lam
-                r_next = r_k
-        inv_step = R(1.0) / step
-        for k in range(n + 1):
-            vp_out[arm, k] = vh[arm, k] + inv_step * (q_out[arm, k] - qp[arm, k])
-
-    @wp.func
-    def project_velocities(joint: JointRows, pa: int, arm: int, n: int, q: Vec2Rows, vh: Vec2Rows,
-                           cp: RealRows, dp: RealRows, v_out: Vec2Rows, mu_out: RealRows):
-        """As taped_step.project_velocities (v_out may alias vh)."""
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        d_prev = V(R(0.0), R(0.0))
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            d = q[arm, k] - q[arm, k - 1]
-            d_next = V(R(0.0), R(0.0))
-            if k < n:
-                d_next = q[arm, k + 1] - q[arm, k]
-            lower = -w_prev * wp.dot(d, d_prev)
-            upper = -w_k * wp.dot(d, d_next)
-            diag = (w_k + w_prev) * wp.dot(d, d)
-            rhs = -wp.dot(d, vh[arm, k] - vh[arm, k - 1])
-            denom = diag - lower * cprev
-            cprev = upper / denom
-            dprev = (rhs - lower * dprev) / denom
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
-            w_prev = w_k
-            d_prev = d
-        mu_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            mu_k = dp[arm, kb] - cp[arm, kb] * mu_next
-            d_k = q[arm, kb] - q[arm, kb - 1]
-            v_out[arm, kb] = vh[arm, kb] + joint[pa, kb].inv_mass * (mu_k * d_k - mu_next * d_next)
-            mu_out[arm, kb] = mu_k
-            mu_next = mu_k
-            d_next = d_k
-        v_out[arm, 0] = V(R(0.0), R(0.0))
-        mu_out[arm, 0] = R(0.0)
-
-    @wp.func
-    def project_positions_adjoint(joint: JointRows, pa: int, arm: int, n: int, step: R,
-                                  q: Vec2Rows, q_new: Vec2Rows, lam: RealRows, adj_q_new: Vec2Rows,
-                                  adj_vp: Vec2Rows, cp: RealRows, dp: RealRows, zbar: Vec2Rows,
-                                  adj_q: Vec2Rows, adj_qp: Vec2Rows, adj_vh: Vec2Rows):
-        """As taped_step.project_positions_adjoint (accumulates into adj_q, adj_qp, adj_vh)."""
-        inv_step = R(1.0) / step
-        for k in range(1, n + 1):
-            adj_vh[arm, k] = adj_vh[arm, k] + adj_vp[arm, k]
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        gq_prev = V(R(0.0), R(0.0))
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            r_k = q[arm, k] - q[arm, k - 1]
-            d_k = q_new[arm, k] - q_new[arm, k - 1]
-            gq = w_k * (adj_q_new[arm, k] + inv_step * adj_vp[arm, k])
-            rhs = wp.dot(r_k, gq - gq_prev)
-            lower = R(0.0)
-            if k >= 2:
-                lower = R(-2.0) * w_prev * wp.dot(q_new[arm, k - 1] - q_new[arm, k - 2], r_k)
-            upper = R(0.0)
-            if k < n:
-                upper = R(-2.0) * w_k * wp.dot(q_new[arm, k + 1] - q_new[arm, k], r_k)
-            diag = R(2.0) * (w_k + w_prev) * wp.dot(d_k, r_k)
-            denom = diag - lower * cprev
-            cprev = upper / denom
-            dprev = (rhs - lower * dprev) / denom
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
-            w_prev = w_k
-            gq_prev = gq
-        xi_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            xi = dp[arm, kb] - cp[arm, kb] * xi_next
-            d_k = q_new[arm, kb] - q_new[arm, kb - 1]
-            z = adj_q_new[arm, kb] + inv_step * adj_vp[arm, kb] - R(2.0) * (xi * d_k - xi_next * d_next)
-            zbar[arm, kb] = z
-            adj_qp[arm, kb] = adj_qp[arm, kb] + z - inv_step * adj_vp[arm, kb]
-            xi_next = xi
-            d_next = d_k
-        rbar_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            wz_prev = V(R(0.0), R(0.0))
-            if kb >= 2:
-                wz_prev = joint[pa, kb - 1].inv_mass * zbar[arm, kb - 1]
-            rbar = lam[arm, kb] * (joint[pa, kb].inv_mass * zbar[arm, kb] - wz_prev)
-            adj_q[arm, kb] = adj_q[arm, kb] + rbar - rbar_next
-            rbar_next = rbar
-
-    @wp.func
-    def project_velocities_adjoint(joint: JointRows, pa: int, arm: int, n: int, q: Vec2Rows, v_new: Vec2Rows,
-                                   mu: RealRows, adj_v_new: Vec2Rows, cp: RealRows, dp: RealRows,
-                                   ybar: Vec2Rows, adj_q: Vec2Rows, adj_vh: Vec2Rows):
-        """As taped_step.project_velocities_adjoint (accumulates into adj_q, adj_vh)."""
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        d_prev = V(R(0.0), R(0.0))
-        ga_prev = V(R(0.0), R(0.0))
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            d = q[arm, k] - q[arm, k - 1]
-            d_next = V(R(0.0), R(0.0))
-            if k < n:
-                d_next = q[arm, k + 1] - q[arm, k]
-            ga = w_k * adj_v_new[arm, k]
-            lower = -w_prev * wp.dot(d, d_prev)
-            upper = -w_k * wp.dot(d, d_next)
-            diag = (w_k + w_prev) * wp.dot(d, d)
-            rhs = wp.dot(d, ga - ga_prev)
-            denom = diag - lower * cprev
-            cprev = upper / denom
-            dprev = (rhs - lower * dprev) / denom
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
-            w_prev = w_k
-            d_prev = d
-            ga_prev = ga
-        nu_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            nu = dp[arm, kb] - cp[arm, kb] * nu_next
-            d_k = q[arm, kb] - q[arm, kb - 1]
-            y = adj_v_new[arm, kb] - (nu * d_k - nu_next * d_next)
-            ybar[arm, kb] = y
-            adj_vh[arm, kb] = adj_vh[arm, kb] + y
-            dp[arm, kb] = nu
-            nu_next = nu
-            d_next = d_k
-        dbar_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            wy_prev = V(R(0.0), R(0.0))
-            if kb >= 2:
-                wy_prev = joint[pa, kb - 1].inv_mass * ybar[arm, kb - 1]
-            dbar = (mu[arm, kb] * (joint[pa, kb].inv_mass * ybar[arm, kb] - wy_prev)
-                    - dp[arm, kb] * (v_new[arm, kb] - v_new[arm, kb - 1]))
-            adj_q[arm, kb] = adj_q[arm, kb] + dbar - dbar_next
-            dbar_next = dbar
-
-    @wp.func
     def load(src: Vec2Steps, i: int, arm: int, n: int, dst: Vec2Rows):
         for k in range(n + 1):
             dst[arm, k] = src[arm, i, k]
@@ -398,7 +193,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         friction(joint, pa, v, arm, n, link_length, fric)
         for j in range(1, n + 1):
             v[arm, j] = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
-        project_velocities(joint, pa, arm, n, qb, v, cp, dp, v, mu)
+        project_velocities(joint, pa, arm, n, qb, v, cp, dp, R(1.0), v, mu)
 
     @wp.kernel(enable_backward=False, module="unique")
     def replay_forward(

@@ -27,6 +27,7 @@ import warp as wp
 
 from ..precision import as_precision
 
+from .chain_solves import chain_solves
 from .physics import physics
 
 #: status codes beyond the failing step index are not needed: status[arm] = global step + 1.
@@ -50,6 +51,9 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
     Vec2Rows = wp.array2d(dtype=V)
     RealRows = wp.array2d(dtype=R)
     JointRows = wp.array2d(dtype=JointParams)
+    C = chain_solves(precision)
+    back_substitute, constraint_impulse = C.back_substitute, C.constraint_impulse
+    project_velocities = C.project_velocities
 
     @wp.func
     def control_segment(u_times: wp.array(dtype=R), t: R):
@@ -172,7 +176,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
                 r_next = q_next - qk
                 lam_next = lam_scale * sigma[arm, k + 1]
             w_k = joint[pa, k].inv_mass
-            dq = w_k * (lam_k * r_k - lam_next * r_next)
+            dq = constraint_impulse(w_k, lam_k, r_k, lam_next, r_next)
             v = qd[arm, k] + (half * w_k) * (force[arm, k] + fric[arm, k]) + inv_step * dq
             qd[arm, k] = v
             link_out[arm, k] = r_k
@@ -245,9 +249,9 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
             q_next = q[arm, n]  # updated q_{k+1} (unused at k = N)
             for kk in range(n):
                 kb = n - kk
-                lam = dp[arm, kb] - cp[arm, kb] * lam_next
+                lam = back_substitute(cp[arm, kb], dp[arm, kb], lam_next)
                 r_k = link[arm, kb]
-                dq = joint[pa, kb].inv_mass * (lam * r_k - lam_next * r_next)
+                dq = constraint_impulse(joint[pa, kb].inv_mass, lam, r_k, lam_next, r_next)
                 qk = q[arm, kb] + dq
                 q[arm, kb] = qk
                 qd[arm, kb] = qd[arm, kb] + inv_step * dq
@@ -269,40 +273,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         v_j <- v_j + w_j (mu_j d_j - mu_{j+1} d_{j+1}); the tension is sigma_k = -2 l mu_k / h, the
         multiplier of the second half kick (force -sigma_k d_k/l on q_k, paper's sigma).
         """
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        d_prev = V(R(0.0), R(0.0))
-        d = q[arm, 1] - q[arm, 0]
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            d_next = V(R(0.0), R(0.0))
-            if k < n:
-                d_next = q[arm, k + 1] - q[arm, k]
-            lower = -w_prev * wp.dot(d, d_prev)
-            upper = -w_k * wp.dot(d, d_next)
-            diag = (w_k + w_prev) * wp.dot(d, d)
-            rhs = -wp.dot(d, qd[arm, k] - qd[arm, k - 1])
-            denom = diag - lower * cprev
-            cprev = upper / denom
-            dprev = (rhs - lower * dprev) / denom
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
-            w_prev = w_k
-            d_prev = d
-            d = d_next
-        mu_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        scale = R(-2.0) * link_length / step
-        for kk in range(n):
-            kb = n - kk
-            mu_k = dp[arm, kb] - cp[arm, kb] * mu_next
-            d_k = q[arm, kb] - q[arm, kb - 1]
-            qd[arm, kb] = qd[arm, kb] + joint[pa, kb].inv_mass * (mu_k * d_k - mu_next * d_next)
-            sigma_out[arm, kb] = scale * mu_k
-            mu_next = mu_k
-            d_next = d_k
-        sigma_out[arm, 0] = R(0.0)
+        project_velocities(joint, pa, arm, n, q, qd, cp, dp, R(-2.0) * link_length / step, qd, sigma_out)
 
     @wp.kernel(module="unique")
     def initialize_forces(

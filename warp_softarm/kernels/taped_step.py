@@ -14,7 +14,7 @@ tape has read:
 The stencil kernels are built from the ``@wp.func``'s of :mod:`.physics` (the same functions
 the fused rollout uses) and are differentiated by Warp's autodiff. The two projections are
 chain recursions (Newton with Thomas solves); Warp cannot differentiate their loop-carried
-recursions, so they are launched outside the tape and their adjoints are recorded with
+recursions, so they (:mod:`.chain_solves`, shared with the fused adjoint) are launched outside the tape and their adjoints are recorded with
 ``Tape.record_func``: the implicit-function adjoints below (exact for the converged projection;
 the forward runs a fixed number of Newton iterations so that the map is smooth at round-off).
 
@@ -39,6 +39,7 @@ import types as _pytypes
 
 import warp as wp
 
+from .chain_solves import chain_solves
 from .physics import physics
 
 
@@ -56,6 +57,9 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     RealRows = wp.array2d(dtype=R)
     JointRows = wp.array2d(dtype=JointParams)
     Controls = wp.array3d(dtype=R)
+    C = chain_solves(precision)
+    C_project_positions, C_project_positions_adjoint = C.project_positions, C.project_positions_adjoint
+    C_project_velocities, C_project_velocities_adjoint = C.project_velocities, C.project_velocities_adjoint
 
     @wp.func
     def joint_control_target(joint: JointRows, pa: int, u: Controls, ua: int, lo: int, hi: int, w: R,
@@ -104,6 +108,16 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
                 + R(2.0) * friction_rate(joint, pa, qd, arm, j, n, link_length)
                 - friction_rate(joint, pa, qd, arm, j + 1, n, link_length))
 
+    @wp.func
+    def half_kick(joint: JointRows, pa: int, qd: Vec2Rows, force: Vec2Rows, arm: int, j: int, n: int,
+                  link_length: R, step: R) -> V:
+        """vh_j = v_j + h/2 w_j (F_j + F_fric_j(v)) for j >= 1, vh_0 = 0 (velocity Verlet half kick)."""
+        vh = V(R(0.0), R(0.0))
+        if j >= 1:
+            fr = friction_force(joint, pa, qd, arm, j, n, link_length)
+            vh = qd[arm, j] + (R(0.5) * step * joint[pa, j].inv_mass) * (force[arm, j] + fr)
+        return vh
+
     @wp.kernel(module="unique")
     def eval_conservative_forces(
         # model
@@ -140,10 +154,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
         """vh = v + h/2 M^-1 (F + F_fric(v)) (half kick), qp = q + h vh (drift)."""
         arm, j = wp.tid()
         pa = arm % joint.shape[0]
-        vh = V(R(0.0), R(0.0))
-        if j >= 1:
-            fr = friction_force(joint, pa, qd, arm, j, nodes, link_length)
-            vh = qd[arm, j] + (R(0.5) * step * joint[pa, j].inv_mass) * (force[arm, j] + fr)
+        vh = half_kick(joint, pa, qd, force, arm, j, nodes, link_length, step)
         vh_out[arm, j] = vh
         qp_out[arm, j] = q[arm, j] + step * vh
 
@@ -161,10 +172,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
         """vh = v + h/2 M^-1 (F + F_fric(v)) (the second half kick)."""
         arm, j = wp.tid()
         pa = arm % joint.shape[0]
-        vh = V(R(0.0), R(0.0))
-        if j >= 1:
-            fr = friction_force(joint, pa, qd, arm, j, nodes, link_length)
-            vh = qd[arm, j] + (R(0.5) * step * joint[pa, j].inv_mass) * (force[arm, j] + fr)
+        vh = half_kick(joint, pa, qd, force, arm, j, nodes, link_length, step)
         vh_out[arm, j] = vh
 
     @wp.kernel(module="unique")
@@ -219,46 +227,8 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     ):
         """RATTLE position projection, a fixed number of Newton iterations (as the fused rollout)."""
         arm = wp.tid()
-        pa = arm % joint.shape[0]
-        n = nodes
-        l2 = link_length * link_length
-        for k in range(n + 1):
-            q_out[arm, k] = qp[arm, k]
-            lam_out[arm, k] = R(0.0)
-        for it in range(iterations):
-            cprev = R(0.0)
-            dprev = R(0.0)
-            w_prev = R(0.0)
-            for k in range(1, n + 1):
-                w_k = joint[pa, k].inv_mass
-                d = q_out[arm, k] - q_out[arm, k - 1]
-                res = wp.dot(d, d) - l2
-                lower = R(0.0)
-                if k >= 2:
-                    lower = R(-2.0) * w_prev * wp.dot(d, q[arm, k - 1] - q[arm, k - 2])
-                upper = R(0.0)
-                if k < n:
-                    upper = R(-2.0) * w_k * wp.dot(d, q[arm, k + 1] - q[arm, k])
-                diag = R(2.0) * (w_k + w_prev) * wp.dot(d, q[arm, k] - q[arm, k - 1])
-                denom = diag - lower * cprev
-                cprev = upper / denom
-                dprev = (-res - lower * dprev) / denom
-                cp[arm, k] = cprev
-                dp[arm, k] = dprev
-                w_prev = w_k
-            lam_next = R(0.0)
-            r_next = V(R(0.0), R(0.0))
-            for kk in range(n):
-                kb = n - kk
-                lam = dp[arm, kb] - cp[arm, kb] * lam_next
-                r_k = q[arm, kb] - q[arm, kb - 1]
-                q_out[arm, kb] = q_out[arm, kb] + joint[pa, kb].inv_mass * (lam * r_k - lam_next * r_next)
-                lam_out[arm, kb] = lam_out[arm, kb] + lam
-                lam_next = lam
-                r_next = r_k
-        inv_step = R(1.0) / step
-        for k in range(n + 1):
-            vp_out[arm, k] = vh[arm, k] + inv_step * (q_out[arm, k] - qp[arm, k])
+        C_project_positions(joint, arm % joint.shape[0], arm, nodes, link_length, step, iterations, q, qp, vh, cp, dp,
+                            q_out, vp_out, lam_out)
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_positions_adjoint(
@@ -277,59 +247,8 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     ):
         """Implicit-function adjoint of project_positions (module docstring)."""
         arm = wp.tid()
-        pa = arm % joint.shape[0]
-        n = nodes
-        inv_step = R(1.0) / step
-        # vp = vh + (q' - qp)/h
-        for k in range(1, n + 1):
-            adj_vh[arm, k] = adj_vh[arm, k] + adj_vp[arm, k]
-        # forward sweep of M^T xi = R W qbar'_total (Thomas), qbar'_total = qbar' + vpbar/h
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        gq_prev = V(R(0.0), R(0.0))  # w_{k-1} qbar'_{k-1}
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            r_k = q[arm, k] - q[arm, k - 1]
-            d_k = q_new[arm, k] - q_new[arm, k - 1]
-            gq = w_k * (adj_q_new[arm, k] + inv_step * adj_vp[arm, k])
-            rhs = wp.dot(r_k, gq - gq_prev)
-            lower = R(0.0)
-            if k >= 2:
-                lower = R(-2.0) * w_prev * wp.dot(q_new[arm, k - 1] - q_new[arm, k - 2], r_k)
-            upper = R(0.0)
-            if k < n:
-                upper = R(-2.0) * w_k * wp.dot(q_new[arm, k + 1] - q_new[arm, k], r_k)
-            diag = R(2.0) * (w_k + w_prev) * wp.dot(d_k, r_k)
-            denom = diag - lower * cprev
-            cprev = upper / denom
-            dprev = (rhs - lower * dprev) / denom
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
-            w_prev = w_k
-            gq_prev = gq
-        # back substitution fused with zbar_j = qbar'_j - 2 (xi_j d'_j - xi_{j+1} d'_{j+1})
-        xi_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            xi = dp[arm, kb] - cp[arm, kb] * xi_next
-            d_k = q_new[arm, kb] - q_new[arm, kb - 1]
-            z = adj_q_new[arm, kb] + inv_step * adj_vp[arm, kb] - R(2.0) * (xi * d_k - xi_next * d_next)
-            zbar[arm, kb] = z
-            adj_qp[arm, kb] = adj_qp[arm, kb] + z - inv_step * adj_vp[arm, kb]
-            xi_next = xi
-            d_next = d_k
-        # rbar_k = lambda_k (w_k zbar_k - w_{k-1} zbar_{k-1}); qbar_k += rbar_k - rbar_{k+1}
-        rbar_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            wz_prev = V(R(0.0), R(0.0))
-            if kb >= 2:
-                wz_prev = joint[pa, kb - 1].inv_mass * zbar[arm, kb - 1]
-            rbar = lam[arm, kb] * (joint[pa, kb].inv_mass * zbar[arm, kb] - wz_prev)
-            adj_q[arm, kb] = adj_q[arm, kb] + rbar - rbar_next
-            rbar_next = rbar
+        C_project_positions_adjoint(joint, arm % joint.shape[0], arm, nodes, step, q, q_new, lam, adj_q_new, adj_vp,
+                                    cp, dp, zbar, adj_q, adj_qp, adj_vh)
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_velocities(
@@ -344,41 +263,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     ):
         """RATTLE velocity projection d_k . (v_k - v_{k-1}) = 0 (one tridiagonal solve)."""
         arm = wp.tid()
-        pa = arm % joint.shape[0]
-        n = nodes
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        d_prev = V(R(0.0), R(0.0))
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            d = q[arm, k] - q[arm, k - 1]
-            d_next = V(R(0.0), R(0.0))
-            if k < n:
-                d_next = q[arm, k + 1] - q[arm, k]
-            lower = -w_prev * wp.dot(d, d_prev)
-            upper = -w_k * wp.dot(d, d_next)
-            diag = (w_k + w_prev) * wp.dot(d, d)
-            rhs = -wp.dot(d, vh[arm, k] - vh[arm, k - 1])
-            denom = diag - lower * cprev
-            cprev = upper / denom
-            dprev = (rhs - lower * dprev) / denom
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
-            w_prev = w_k
-            d_prev = d
-        mu_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            mu_k = dp[arm, kb] - cp[arm, kb] * mu_next
-            d_k = q[arm, kb] - q[arm, kb - 1]
-            v_out[arm, kb] = vh[arm, kb] + joint[pa, kb].inv_mass * (mu_k * d_k - mu_next * d_next)
-            mu_out[arm, kb] = mu_k
-            mu_next = mu_k
-            d_next = d_k
-        v_out[arm, 0] = V(R(0.0), R(0.0))
-        mu_out[arm, 0] = R(0.0)
+        C_project_velocities(joint, arm % joint.shape[0], arm, nodes, q, vh, cp, dp, R(1.0), v_out, mu_out)
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_velocities_adjoint(
@@ -395,57 +280,8 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     ):
         """Implicit adjoint of project_velocities (module docstring)."""
         arm = wp.tid()
-        pa = arm % joint.shape[0]
-        n = nodes
-        # A nu = G W vbar'
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        d_prev = V(R(0.0), R(0.0))
-        ga_prev = V(R(0.0), R(0.0))
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            d = q[arm, k] - q[arm, k - 1]
-            d_next = V(R(0.0), R(0.0))
-            if k < n:
-                d_next = q[arm, k + 1] - q[arm, k]
-            ga = w_k * adj_v_new[arm, k]
-            lower = -w_prev * wp.dot(d, d_prev)
-            upper = -w_k * wp.dot(d, d_next)
-            diag = (w_k + w_prev) * wp.dot(d, d)
-            rhs = wp.dot(d, ga - ga_prev)
-            denom = diag - lower * cprev
-            cprev = upper / denom
-            dprev = (rhs - lower * dprev) / denom
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
-            w_prev = w_k
-            d_prev = d
-            ga_prev = ga
-        # back substitution; nu kept in dp, ybar_j = vbar'_j - (nu_j d_j - nu_{j+1} d_{j+1})
-        nu_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            nu = dp[arm, kb] - cp[arm, kb] * nu_next
-            d_k = q[arm, kb] - q[arm, kb - 1]
-            y = adj_v_new[arm, kb] - (nu * d_k - nu_next * d_next)
-            ybar[arm, kb] = y
-            adj_vh[arm, kb] = adj_vh[arm, kb] + y
-            dp[arm, kb] = nu
-            nu_next = nu
-            d_next = d_k
-        # dbar_k = mu_k (w_k ybar_k - w_{k-1} ybar_{k-1}) - nu_k (v'_k - v'_{k-1}); q_k += dbar_k - dbar_{k+1}
-        dbar_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            wy_prev = V(R(0.0), R(0.0))
-            if kb >= 2:
-                wy_prev = joint[pa, kb - 1].inv_mass * ybar[arm, kb - 1]
-            dbar = (mu[arm, kb] * (joint[pa, kb].inv_mass * ybar[arm, kb] - wy_prev)
-                    - dp[arm, kb] * (v_new[arm, kb] - v_new[arm, kb - 1]))
-            adj_q[arm, kb] = adj_q[arm, kb] + dbar - dbar_next
-            dbar_next = dbar
+        C_project_velocities_adjoint(joint, arm % joint.shape[0], arm, nodes, q, v_new, mu, adj_v_new, cp, dp, ybar,
+                                     adj_q, adj_vh)
 
     return _pytypes.SimpleNamespace(
         physics=P, eval_conservative_forces=eval_conservative_forces, kick_drift=kick_drift, kick=kick,
