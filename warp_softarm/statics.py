@@ -40,6 +40,14 @@ ABANDON_MARGIN = 1.0e-2
 #: ... and a start whose controls are within ABANDON_SAME_POINT (max norm) of an earlier running
 #: start's at the end of a stage is abandoned too (it has joined that start's path).
 ABANDON_SAME_POINT = 1.0e-2
+#: First tau-continuation stage of the reach solver (then /10 per stage down to tau). At tau = 1
+#: the problem is nearly quadratic (the distance term is as weak as the control cost) and Newton
+#: converges in a few iterations; starting at 0.1 spent ~half the iterations in a slow global
+#: phase (docs/statics.md, "First continuation stage").
+REACH_TAU_START = 1.0
+#: KKT tolerance of that first stage only (later intermediate stages: STAGE_TOL = 1e-3 of
+#: kernels/statics_common; the final stage: tol). Its point only warm-starts the next stage.
+REACH_FIRST_STAGE_TOL = 1.0e-2
 
 ParamsLike = Union[ArmParams, Sequence[ArmParams]]
 
@@ -324,7 +332,8 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
     for stage in range(len(stages)):
         wp.launch(K.reach_stage_kernel, dim=threads, device=device,
                   inputs=[*model, wp.float64(1.0 / n), tgt_wp, tau_wp,
-                          int(n_starts), wp.float64(tol), int(max_iterations), work, free_index, state_f, state_i],
+                          int(n_starts), wp.float64(tol), int(max_iterations), wp.float64(REACH_TAU_START),
+                          wp.float64(REACH_FIRST_STAGE_TOL), work, free_index, state_f, state_i],
                   outputs=[u_io, *outputs])
         if stage < len(stages) - 1 and n_starts > 1 and abandon:
             wp.launch(K.reach_abandon_kernel, dim=b, device=device,
@@ -335,9 +344,11 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
     return _assemble(plist, tgt, tau, tol, n_starts, u_io.numpy(), *(a.numpy() for a in outputs))
 
 
-def continuation_stages(tau: float) -> list[float]:
-    """The tau-continuation stages (kernels/statics_common.first_stage/next_stage): 1e-1, 1e-2, ..., tau."""
-    stage = max(tau, 0.1)
+def continuation_stages(tau: float, first: float = None) -> list[float]:
+    """The reach tau-continuation stages: first (REACH_TAU_START), first/10, ..., tau
+    (kernels/statics_common.next_stage)."""
+    first = REACH_TAU_START if first is None else first
+    stage = max(tau, first)
     out = [stage]
     while stage > tau:
         stage = max(stage * 0.1, tau)

@@ -39,7 +39,7 @@ from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, CS, DIR, GRAD, GT, SN, L
                              STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT, PHASE_NEW, PHASE_RUNNING,
                              PHASE_DONE, PHASE_ABANDONED, SF_CONTROL, SF_RX, SF_RY, SF_LAM, SF_TAU, SF_COST, SF_KKT,
                              ST_IT, ST_STATUS, ST_PHASE, STATUS_ABANDONED, N_STATE_F, N_STATE_I, accept_trial, arm_shape,
-                             armijo_accepts, at_bound, block_leaving, cap_step, first_stage, gradient_step_on_free,
+                             armijo_accepts, at_bound, block_leaving, cap_step, gradient_step_on_free,
                              load_start, next_stage, arc_shape, stage_tolerance, store_result,
                              turning_derivatives)
 
@@ -266,6 +266,8 @@ def reach_stage_kernel(
     n_starts: int,
     tol: wp.float64,
     max_iterations: int,
+    tau_first: wp.float64,  # first continuation stage (statics.REACH_TAU_START)
+    first_tol: wp.float64,  # KKT tolerance of the first stage when it is not the final one
     # scratch and the state carried from one stage launch to the next
     work: wp.array3d(dtype=wp.float64),
     free_index: wp.array2d(dtype=wp.int32),
@@ -300,7 +302,7 @@ def reach_stage_kernel(
     ry = F64(0.0)
     it = int(0)
     lam_mem = F64(0.0)
-    tau_stage = first_stage(tau_final)
+    tau_stage = wp.max(tau_final, tau_first)
     if phase == PHASE_NEW:
         load_start(u_io, weight, p, n, lo, hi, work, t)
         control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
@@ -316,6 +318,8 @@ def reach_stage_kernel(
     # Continuation in tau keeps Newton inside its basin on the narrow valley |q_N - q*| ~ tau.
     final = tau_stage <= tau_final
     stage_tol = stage_tolerance(final, tol)
+    if phase == PHASE_NEW and not final:
+        stage_tol = wp.max(tol, first_tol)
     inv_tau = F64(1.0) / tau_stage
     cost = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
     status = int(STATUS_MAX_ITERATIONS)
