@@ -32,7 +32,7 @@ import warp as wp
 from ..precision import as_precision, types_of
 
 from .physics import physics
-from .rollout import DIVERGENCE_CONSTRAINT
+from .rollout import DIVERGENCE_CONSTRAINT, rollout
 
 #: lanes per thread: one 256-bit register (8 float32 / 4 float64).
 LANES = {"float32": 8, "float64": 4}
@@ -110,25 +110,7 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
     def lane_arm(g: int, lane: int, batch: int) -> int:
         return wp.min(g * K + lane, batch - 1)
 
-    @wp.func
-    def control_segment(u_times: wp.array(dtype=R), t: R):
-        m = u_times.shape[0]
-        lo = int(0)
-        w = R(0.0)
-        if m > 1:
-            if t >= u_times[m - 1]:
-                lo = m - 2
-                w = R(1.0)
-            elif t > u_times[0]:
-                hi = m - 1
-                while hi - lo > 1:
-                    mid = (lo + hi) // 2
-                    if u_times[mid] <= t:
-                        lo = mid
-                    else:
-                        hi = mid
-                w = (t - u_times[lo]) / (u_times[lo + 1] - u_times[lo])
-        return lo, w
+    control_segment = rollout(precision).control_segment  # (lo, w) of u(t), as the single-arm kernel
 
     @wp.func
     def eval_control_targets(gj: GJRows, g: int, batch: int, u: wp.array3d(dtype=R), u_times: wp.array(dtype=R),
@@ -194,57 +176,10 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         fy[g, 0] = zero
 
     @wp.func
-    def eval_friction_forces(gj: GJRows, g: int, vx: Rows, vy: Rows, n: int, frx: Rows, fry: Rows):
-        """F_j = -beta_j w_j v_j - r_{j-1} + 2 r_j - r_{j+1}, r_k = gamma_k/l^3 e_k (as in rollout)."""
-        zero = RL()
-        two = R(2.0)
-        dpx = RL()
-        dpy = RL()
-        r2x = RL()
-        r2y = RL()
-        r1x = RL()
-        r1y = RL()
-        vmx = RL()  # v_{k-1}
-        vmy = RL()
-        vkx = vx[g, 0]  # v_k
-        vky = vy[g, 0]
-        for k in range(n + 2):
-            rkx = RL()
-            rky = RL()
-            vnx = zero
-            vny = zero
-            if k < n:
-                vnx = vx[g, k + 1]
-                vny = vy[g, k + 1]
-                dvx = vnx - vkx
-                dvy = vny - vky
-                if k == 0:
-                    dvx = vnx
-                    dvy = vny
-                gl = gj[g, k].gl
-                rkx = wp.cw_mul(dvx - dpx, gl)
-                rky = wp.cw_mul(dvy - dpy, gl)
-                dpx = dvx
-                dpy = dvy
-            if k >= 2:
-                j = k - 1
-                bw = gj[g, j].bw
-                frx[g, j] = (-wp.cw_mul(bw, vmx) - r2x) + two * r1x - rkx
-                fry[g, j] = (-wp.cw_mul(bw, vmy) - r2y) + two * r1y - rky
-            vmx = vkx
-            vmy = vky
-            vkx = vnx
-            vky = vny
-            r2x = r1x
-            r2y = r1y
-            r1x = rkx
-            r1y = rky
-        frx[g, 0] = zero
-        fry[g, 0] = zero
-
-    @wp.func
-    def kick_with_friction(gj: GJRows, g: int, fx: Rows, fy: Rows, n: int, half_step: R, vx: Rows, vy: Rows):
-        """eval_friction_forces and kick in one pass: v_j += h/2 w_j (F_j + F_fric_j(v)) (v_j old in the stencil)."""
+    def friction_pass(gj: GJRows, g: int, vx: Rows, vy: Rows, n: int, apply_kick: int, half_step: R,
+                      fx: Rows, fy: Rows, frx: Rows, fry: Rows):
+        """F_fric_j = -beta_j w_j v_j - r_{j-1} + 2 r_j - r_{j+1}, r_k = gamma_k/l^3 e_k, streamed over j;
+        into (frx, fry), or (apply_kick != 0) applied as v_j += h/2 w_j (F_j + F_fric_j) (v_j old in the stencil)."""
         zero = RL()
         two = R(2.0)
         dpx = RL()
@@ -279,11 +214,15 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
                 j = k - 1
                 jp = gj[g, j]
                 bw = jp.bw
-                hw = half_step * jp.w
                 ffx = (-wp.cw_mul(bw, vmx) - r2x) + two * r1x - rkx
                 ffy = (-wp.cw_mul(bw, vmy) - r2y) + two * r1y - rky
-                vx[g, j] = vmx + wp.cw_mul(hw, fx[g, j] + ffx)
-                vy[g, j] = vmy + wp.cw_mul(hw, fy[g, j] + ffy)
+                if apply_kick != 0:
+                    hw = half_step * jp.w
+                    vx[g, j] = vmx + wp.cw_mul(hw, fx[g, j] + ffx)
+                    vy[g, j] = vmy + wp.cw_mul(hw, fy[g, j] + ffy)
+                else:
+                    frx[g, j] = ffx
+                    fry[g, j] = ffy
             vmx = vkx
             vmy = vky
             vkx = vnx
@@ -292,6 +231,19 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             r2y = r1y
             r1x = rkx
             r1y = rky
+        if apply_kick == 0:
+            frx[g, 0] = zero
+            fry[g, 0] = zero
+
+    @wp.func
+    def eval_friction_forces(gj: GJRows, g: int, vx: Rows, vy: Rows, n: int, frx: Rows, fry: Rows):
+        """F_fric(v) into (frx, fry) (friction_pass; as rollout.eval_friction_forces)."""
+        friction_pass(gj, g, vx, vy, n, 0, R(0.0), frx, fry, frx, fry)
+
+    @wp.func
+    def kick_with_friction(gj: GJRows, g: int, fx: Rows, fy: Rows, n: int, half_step: R, vx: Rows, vy: Rows):
+        """eval_friction_forces and kick in one pass: v_j += h/2 w_j (F_j + F_fric_j(v)) (friction_pass)."""
+        friction_pass(gj, g, vx, vy, n, 1, half_step, fx, fy, fx, fy)
 
     @wp.func
     def kick(gj: GJRows, g: int, fx: Rows, fy: Rows, frx: Rows, fry: Rows, n: int, half_step: R,
