@@ -262,7 +262,7 @@ class Study:
             row = {**fixed, **r}
             # repr of the shared values in a fixed order: the same grouping as the canonical JSON
             # of those inputs (values are canonical: 1, 1.0 and True stay distinct), much cheaper
-            key = repr(tuple(row.get(k) for k in shared))
+            key = repr(tuple(map(row.get, shared)))
             if validate_row is None or key not in seen:
                 validate(row)
                 seen.add(key)

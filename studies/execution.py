@@ -53,9 +53,12 @@ def _parse_fault(text: str) -> dict:
     return out
 
 
-def run_shard(task: ShardTask) -> tuple[dict[str, np.ndarray], float]:
-    """Solve one shard; returns its output arrays and the seconds spent in the solver."""
+def run_shard(task: ShardTask) -> tuple[dict[str, np.ndarray], float, tuple | None]:
+    """Solve one shard; returns its output arrays, the seconds spent in the solver, and the
+    shard's dataset.csv text (:func:`studies.store.shard_csv_text`: the output columns' header
+    and one line per row, formatted here so that the driver only places them)."""
     from .solvers import get_solver
+    from .store import shard_csv_text
 
     fault = _parse_fault(task.fault)
     if fault["sleep"]:
@@ -65,7 +68,9 @@ def run_shard(task: ShardTask) -> tuple[dict[str, np.ndarray], float]:
     _quiet_warp()
     start = time.perf_counter()
     arrays = get_solver(task.solver).solve(list(task.rows), seed=task.seed, device=task.device)
-    return {k: np.asarray(v) for k, v in arrays.items()}, time.perf_counter() - start
+    seconds = time.perf_counter() - start
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    return arrays, seconds, shard_csv_text(arrays)
 
 
 def _worker_init(solver: str | None = None, device: str = "cpu") -> None:
@@ -213,8 +218,8 @@ def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm):
         if error is not None:
             report.failed[index] = f"{type(error).__name__}: {error}"
         else:
-            arrays, seconds = outcome
-            store.write(by_index[index], arrays)
+            arrays, seconds, *text = outcome
+            store.write(by_index[index], arrays, text=text[0] if text else None)
             report.computed.append(index)
             report.shard_seconds += seconds
         bar.update(1)

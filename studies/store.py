@@ -66,6 +66,9 @@ class ShardStore:
         self.shard_dir = self.out_dir / "shards"
         self._written: dict[int, dict[str, np.ndarray]] = {}  # shards written by this run, kept for assemble
         self._input_lines: list[str] | None = None  # instances.csv rows, reused by dataset.csv
+        self._text: dict[int, tuple] = {}  # shard -> (output column names, CSV lines) formatted by its worker
+        self._assembled: list[tuple[int, np.ndarray]] = []  # (shard, rows) of the last assemble
+        self._finished: np.ndarray | None = None  # its ``finished`` column
 
     def prepare(self) -> None:
         """Create the folder, or check that it holds this same study (InputError otherwise)."""
@@ -112,7 +115,8 @@ class ShardStore:
         except Exception:  # a foreign or damaged file is recomputed
             return False
 
-    def write(self, shard: Shard, arrays: dict[str, np.ndarray]) -> None:
+    def write(self, shard: Shard, arrays: dict[str, np.ndarray], text: tuple | None = None) -> None:
+        """Write a finished shard atomically; ``text``: its worker's :func:`shard_csv_text`."""
         for k, v in arrays.items():
             if np.shape(v)[:1] != (len(shard.instances),):
                 raise ValueError(f"solver output {k!r} has shape {np.shape(v)}, expected ({len(shard.instances)}, ...)")
@@ -123,6 +127,8 @@ class ShardStore:
         np.savez(buf, **{k: np.asarray(v) for k, v in payload.items()})
         atomic_write_bytes(self.path(shard), buf.getvalue())
         self._written[shard.index] = {k: np.asarray(v) for k, v in arrays.items()}
+        if text is not None and len(text[1]) == len(shard.instances):
+            self._text[shard.index] = text
 
     def read(self, shard: Shard) -> dict[str, np.ndarray]:
         if shard.index in self._written:  # written by this run: no need to load it back
@@ -152,29 +158,77 @@ class ShardStore:
         """The tidy dataset: input columns, then outputs; rows of unfinished shards are NaN / -1 / False."""
         n = len(self.study)
         data = self.input_columns()
-        outputs: dict[str, np.ndarray] = {}
+        parts: dict[str, list] = {}  # output -> [(rows, values)] in shard order
         finished = np.zeros(n, dtype=bool)
+        assembled = []
         for shard in shards:
             if shard.index in failed or not self.path(shard).exists():
                 continue
-            arrays = self.read(shard)
-            for k, v in arrays.items():
-                if k not in outputs:
-                    outputs[k] = _empty(v, n)
-                dest = outputs[k]
-                if v.ndim >= 2 and v.shape[1] > dest.shape[1]:  # a wider profile (larger N): widen
-                    wider = _empty(v, n)
-                    wider[:, :dest.shape[1]] = dest
-                    outputs[k] = dest = wider
-                if v.ndim >= 2:
-                    dest[shard.instances, :v.shape[1]] = v
-                else:
-                    dest[shard.instances] = v
+            for k, v in self.read(shard).items():
+                parts.setdefault(k, []).append((shard.instances, v))
             finished[shard.instances] = True
+            assembled.append((shard.index, shard.instances))
+        outputs = {k: _gather(items, n) for k, items in parts.items()}
         data["finished"] = finished
+        self._assembled, self._finished = assembled, finished
         for k, v in outputs.items():
             data.setdefault(k, v)
         return data
+
+    def _output_lines(self, table: dict[str, np.ndarray]) -> list[str] | None:
+        """dataset.csv text of the output columns (``finished`` first) of the last assemble, from
+        the lines the workers formatted; rows they did not format (resumed, failed shards) are
+        formatted here. None when the columns are not the workers' (the caller formats all)."""
+        names = list(table)
+        if not self._text or not names or names[0] != "finished" or table["finished"] is not self._finished:
+            return None
+        n = len(self.study)
+        rows: list = [None] * n
+        covered = np.zeros(n, dtype=bool)
+        for index, instances in self._assembled:
+            text = self._text.get(index)
+            if text is None or list(text[0]) != names[1:]:
+                continue
+            for i, line in zip(instances.tolist(), text[1]):
+                rows[i] = "true," + line
+            covered[instances] = True
+        if not covered.any():
+            return None
+        rest = np.flatnonzero(~covered)
+        if rest.size:
+            for i, line in zip(rest.tolist(), _csv_lines({k: np.asarray(v)[rest] for k, v in table.items()})[1:]):
+                rows[i] = line
+        return [",".join(names)] + rows
+
+
+def _gather(items: list, n: int) -> np.ndarray:
+    """One output column over all ``n`` rows from its shards' (rows, values); missing rows NaN / -1 / False.
+
+    Shards of one width fill a single uninitialised array (each row written once); mixed widths
+    (a wider profile, larger N) widen as they come, as they always did.
+    """
+    first = items[0][1]
+    if all(v.shape[1:] == first.shape[1:] for _, v in items):
+        fill = _empty(first[:1], 1)
+        dest = np.empty((n,) + first.shape[1:], dtype=fill.dtype)
+        covered = np.zeros(n, dtype=bool)
+        for rows, v in items:
+            dest[rows] = v
+            covered[rows] = True
+        if not covered.all():
+            dest[~covered] = fill[0]
+        return dest
+    dest = _empty(first, n)
+    for rows, v in items:
+        if v.ndim >= 2 and v.shape[1] > dest.shape[1]:  # a wider profile (larger N): widen
+            wider = _empty(v, n)
+            wider[:, :dest.shape[1]] = dest
+            dest = wider
+        if v.ndim >= 2:
+            dest[rows, :v.shape[1]] = v
+        else:
+            dest[rows] = v
+    return dest
 
 
 def _column(vals: list) -> np.ndarray:
@@ -246,10 +300,33 @@ def _csv_lines(table: dict[str, np.ndarray]) -> list[str]:
             cols.append(v.tolist())
             specs.append("%r")  # shortest repr that round-trips
         else:
-            cols.append([_quote(x) for x in v.tolist()])
+            quoted: dict[str, str] = {}  # text columns repeat few values (a factor's)
+            cols.append([quoted[x] if x in quoted else quoted.setdefault(x, _quote(x)) for x in v.tolist()])
             specs.append("%s")
     fmt = ",".join(specs)
     return [",".join(names)] + [fmt % row for row in zip(*cols)]
+
+
+def shard_csv_text(arrays: dict[str, np.ndarray]) -> tuple | None:
+    """A shard's output columns as dataset.csv text, formatted in its worker: (column names, one
+    line per row), the same text as the driver's for the assembled rows (numbers are widened to
+    int64 / float64 as :meth:`ShardStore.assemble` does). None when a column is text (the driver
+    formats those, with the dataset's common width)."""
+    norm = {}
+    for k, v in arrays.items():
+        v = np.asarray(v)
+        if v.dtype == bool:
+            norm[k] = v
+        elif np.issubdtype(v.dtype, np.integer):
+            norm[k] = v.astype(np.int64, copy=False)
+        elif np.issubdtype(v.dtype, np.floating):
+            norm[k] = v.astype(np.float64, copy=False)
+        else:
+            return None
+    table = scalar_table(norm)
+    if not table:
+        return None
+    return tuple(table), _csv_lines(table)[1:]
 
 
 def _quote(x: str) -> str:
@@ -266,7 +343,8 @@ def write_dataset_csv(path: Path, data: dict[str, np.ndarray], store: "ShardStor
     names = list(data)
     if inputs is not None and names[:len(inputs)] == list(inputs) and all(data[k] is inputs[k] for k in inputs):
         head = store._inputs_csv_lines()
-        tail = _csv_lines(scalar_table({k: data[k] for k in names[len(inputs):]}))
+        table = scalar_table({k: data[k] for k in names[len(inputs):]})
+        tail = store._output_lines(table) or _csv_lines(table)
         lines = head if not tail else [a + "," + b for a, b in zip(head, tail)]
     else:
         lines = _csv_lines(scalar_table(data))
