@@ -18,7 +18,7 @@ import numpy as np
 from warp_softarm.errors import InputError
 
 from .core import Factor, Product, Study
-from .execution import run_study
+from .execution import default_workers, run_study
 from .store import ShardStore, write_dataset_csv
 
 PAPER_SETS = ("paper-test1", "paper-test2", "paper-test3", "paper-test4")
@@ -192,14 +192,21 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
     if report.failed:
         result["failure"] = (f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
                              "the others are kept, rerun with the same --out to retry")
+    pending = None
+    if figures:
+        # Drawn in spawned processes (two at most) while the driver writes dataset.csv and the
+        # recording, unless the run was asked to stay in this process (--workers 1).
+        from .reachability_figures import start_figures
+
+        result["figures"] = []
+        n_fig = 1 if workers == 1 or device != "cpu" else min(2, workers or default_workers())
+        pending = start_figures(data, sets, grid, out_dir / "figures", processes=n_fig)
     if csv:
         write_dataset_csv(out_dir / "dataset.csv", {k: v for k, v in data.items() if k not in ("u", "kappa")}, store)
-    if figures:
-        from .reachability_figures import write_figures
-
-        result["figures"] = [str(p.relative_to(out_dir)) for p in write_figures(data, sets, grid, out_dir / "figures")]
     if recording:
         result["recording"] = str(record_map(data, sets, grid, out_dir / "reachability.rrd").relative_to(out_dir))
+    if pending is not None:
+        result["figures"] = [str(p.relative_to(out_dir)) for p in pending.result()]
     return result, data
 
 

@@ -29,42 +29,107 @@ def _decorate(ax):
     ax.set_ylabel("y")
 
 
-def write_figures(data: dict, sets: list[str], grid: int, fig_dir: Path) -> list[Path]:
-    """A heat map of log10(optimal cost) per set, and a comparison of the reached regions."""
+def write_figures(data: dict, sets: list[str], grid: int, fig_dir: Path, *, processes: int = 1) -> list[Path]:
+    """A heat map of log10(optimal cost) per set, and a comparison of the reached regions.
+
+    ``processes`` > 1 draws the figures in that many spawned processes (the same figures, byte
+    for byte: each is drawn by the same function from the same columns); the caller can do
+    other work meanwhile with :func:`start_figures` / ``.result()``.
+    """
+    return start_figures(data, sets, grid, fig_dir, processes=processes).result()
+
+
+class _Done:
+    def __init__(self, value):
+        self._value = value
+
+    def result(self):
+        return self._value
+
+
+class _Pending:
+    def __init__(self, pool, futures):
+        self._pool, self._futures = pool, futures
+
+    def result(self) -> list[Path]:
+        try:
+            return [f.result() for f in self._futures]
+        finally:
+            self._pool.shutdown(wait=True)
+
+
+FIGURE_COLUMNS = ("deactivation", "finished", "target", "cost", "reached")
+
+
+def start_figures(data: dict, sets: list[str], grid: int, fig_dir: Path, *, processes: int = 1):
+    """Start drawing the figures; returns an object whose ``result()`` is the list of paths.
+
+    With ``processes`` <= 1 they are drawn here, now; otherwise in spawned processes (one heat
+    map or the comparison per task), so the driver can write the recording and the tables meanwhile.
+    """
+    fig_dir = Path(fig_dir)
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    costs = [_image(data, item, grid, "cost") for item in sets]
+    finite = np.concatenate([c[np.isfinite(c) & (c > 0)] for c in costs]) if costs else np.array([1.0])
+    vmin, vmax = (np.log10(finite.min()), np.log10(finite.max())) if finite.size else (0, 1)
+    if processes <= 1:
+        paths = [_heatmap(data, item, grid, vmin, vmax, fig_dir) for item in sets]
+        paths.append(_comparison(data, sets, grid, fig_dir))
+        return _Done(paths)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    slim = {k: data[k] for k in FIGURE_COLUMNS}
+    pool = ProcessPoolExecutor(max_workers=min(int(processes), len(sets) + 1),
+                               mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = [pool.submit(_comparison, slim, sets, grid, fig_dir)]  # the largest first
+        futures += [pool.submit(_heatmap, slim, item, grid, vmin, vmax, fig_dir) for item in sets]
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    return _Pending(pool, futures[1:] + futures[:1])
+
+
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _heatmap(data, item, grid, vmin, vmax, fig_dir) -> Path:
+    from .reachability import set_label
+
+    plt = _pyplot()
+    extent = (-1, 1, -1, 1)
+    cost = _image(data, item, grid, "cost")
+    reached = _image(data, item, grid, "reached")
+    fig, ax = plt.subplots(figsize=(5.4, 4.6), constrained_layout=True)
+    im = ax.imshow(np.log10(np.where(cost > 0, cost, np.nan)), origin="lower", extent=extent, cmap="viridis",
+                   vmin=vmin, vmax=vmax, interpolation="nearest")
+    if np.nanmax(np.nan_to_num(reached, nan=0)) > 0 and np.nanmin(np.nan_to_num(reached, nan=1)) < 1:
+        axis = -1 + (np.arange(grid) + 0.5) * 2 / grid
+        ax.contour(axis, axis, np.nan_to_num(reached, nan=0.0), levels=[0.5], colors="w", linewidths=0.8)
+    _decorate(ax)
+    frac = np.nanmean(reached) if np.isfinite(reached).any() else float("nan")
+    ax.set_title(f"{set_label(item)}: log10 optimal cost (reached {100 * frac:.1f}% of targets)", fontsize=9)
+    fig.colorbar(im, ax=ax, label="log10 J")
+    p = fig_dir / f"reachability_{set_label(item).replace('=', '_').replace(':', '-').replace(',', '_')}.png"
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    return p
+
+
+def _comparison(data, sets, grid, fig_dir) -> Path:
     from matplotlib.colors import ListedColormap
 
     from .reachability import set_label
 
-    fig_dir = Path(fig_dir)
-    fig_dir.mkdir(parents=True, exist_ok=True)
+    plt = _pyplot()
     extent = (-1, 1, -1, 1)
-    paths = []
-    costs = [_image(data, item, grid, "cost") for item in sets]
-    finite = np.concatenate([c[np.isfinite(c) & (c > 0)] for c in costs]) if costs else np.array([1.0])
-    vmin, vmax = (np.log10(finite.min()), np.log10(finite.max())) if finite.size else (0, 1)
-    for item, cost in zip(sets, costs):
-        reached = _image(data, item, grid, "reached")
-        fig, ax = plt.subplots(figsize=(5.4, 4.6), constrained_layout=True)
-        im = ax.imshow(np.log10(np.where(cost > 0, cost, np.nan)), origin="lower", extent=extent, cmap="viridis",
-                       vmin=vmin, vmax=vmax, interpolation="nearest")
-        if np.nanmax(np.nan_to_num(reached, nan=0)) > 0 and np.nanmin(np.nan_to_num(reached, nan=1)) < 1:
-            axis = -1 + (np.arange(grid) + 0.5) * 2 / grid
-            ax.contour(axis, axis, np.nan_to_num(reached, nan=0.0), levels=[0.5], colors="w", linewidths=0.8)
-        _decorate(ax)
-        frac = np.nanmean(reached) if np.isfinite(reached).any() else float("nan")
-        ax.set_title(f"{set_label(item)}: log10 optimal cost (reached {100 * frac:.1f}% of targets)", fontsize=9)
-        fig.colorbar(im, ax=ax, label="log10 J")
-        p = fig_dir / f"reachability_{set_label(item).replace('=', '_').replace(':', '-').replace(',', '_')}.png"
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
-        paths.append(p)
-
-    # Comparison: each set's reached region against the first set's (Test 1: no deactivation);
-    # red marks targets the first set reaches and this one does not (lost to the uncontrolled part).
     base = np.nan_to_num(_image(data, sets[0], grid, "reached"), nan=0.0) > 0.5
     n = len(sets)
     fig, axes = plt.subplots(1, n + 1, figsize=(3.2 * (n + 1), 3.4), constrained_layout=True, squeeze=False)
@@ -88,5 +153,4 @@ def write_figures(data: dict, sets: list[str], grid: int, fig_dir: Path) -> list
     p = fig_dir / "reachability_comparison.png"
     fig.savefig(p, dpi=110)
     plt.close(fig)
-    paths.append(p)
-    return paths
+    return p
