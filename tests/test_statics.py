@@ -88,6 +88,27 @@ def test_deterministic_and_batch_independent(batch_solution):
     np.testing.assert_array_equal(again.start_costs, sol.start_costs[5:9])
 
 
+def test_chunked_launches_give_the_same_bits(batch_solution, monkeypatch):
+    """Instances are solved in groups of REACH_CHUNK sharing one scratch: any grouping (here 5
+    instances, the last group partial) returns exactly the one-group result."""
+    import warp_softarm.statics as S
+
+    params, targets, sol = batch_solution
+    monkeypatch.setattr(S, "REACH_CHUNK", 5)
+    small = solve_reach(params, targets, n_starts=6, seed=3)
+    for name, value in sol.as_arrays().items():
+        np.testing.assert_array_equal(getattr(small, name), value, err_msg=name)
+
+
+def test_continuation_stages_end_exactly_at_tau():
+    """1 * 0.1^4 is 1.0000000000000003e-4 in floating point: no extra stage before tau = 1e-4."""
+    from warp_softarm.statics import continuation_stages
+
+    assert continuation_stages(1e-4) == [1.0, 0.1, 0.1 * 0.1, 0.1 * 0.1 * 0.1, 1e-4]
+    assert continuation_stages(2e-4)[-2:] == [0.1 * 0.1 * 0.1, 2e-4]
+    assert continuation_stages(3.0) == [3.0]
+
+
 def test_abandoning_keeps_the_best_of_the_completed_starts(batch_solution):
     """abandon=False runs every start to the end: the abandoned run returns the same minimum
     wherever the full run's best start converged (to round-off of the KKT tolerance)."""

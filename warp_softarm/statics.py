@@ -48,6 +48,8 @@ REACH_TAU_START = 1.0
 #: KKT tolerance of that first stage only (later intermediate stages: STAGE_TOL = 1e-3 of
 #: kernels/statics_common; the final stage: tol). Its point only warm-starts the next stage.
 REACH_FIRST_STAGE_TOL = 1.0e-2
+#: Instances solved per launch group (one shared scratch of REACH_CHUNK x n_starts threads).
+REACH_CHUNK = 1024
 
 ParamsLike = Union[ArmParams, Sequence[ArmParams]]
 
@@ -323,35 +325,51 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
     tau_wp = _to_wp(wp, np.full(b, tau), device)
     tgt_wp = _to_wp(wp, tgt, device)
     u_io = _to_wp(wp, np.tile(starts, (b, 1)), device)
-    work = wp.zeros((threads, K.N_FIELDS, n + 1), dtype=wp.float64, device=device)
-    free_index = wp.zeros((threads, n + 1), dtype=wp.int32, device=device)
-    state_f = wp.zeros((threads, K.N_STATE_F), dtype=wp.float64, device=device)
-    state_i = wp.zeros((threads, K.N_STATE_I), dtype=wp.int32, device=device)
-    outputs = solver_outputs(wp, threads, n, device)
+    # Outputs: written for every thread (by the final stage or at abandonment), so not zeroed.
+    outputs = [wp.empty((threads, n + 1, 2), dtype=wp.float64, device=device),
+               *(wp.empty(threads, dtype=wp.float64, device=device) for _ in range(3)),
+               wp.empty(threads, dtype=wp.int32, device=device), wp.empty(threads, dtype=wp.int32, device=device)]
+    # Instances in chunks of REACH_CHUNK sharing one scratch (instances are independent: the
+    # results are those of one launch over the whole batch; the scratch stays small instead of
+    # ~N_FIELDS (N+1) doubles per thread of the batch to allocate and page in).
+    chunk = min(b, REACH_CHUNK)
+    work = wp.empty((chunk * n_starts, K.N_FIELDS, n + 1), dtype=wp.float64, device=device)
+    free_index = wp.empty((chunk * n_starts, n + 1), dtype=wp.int32, device=device)
+    state_f = wp.empty((chunk * n_starts, K.N_STATE_F), dtype=wp.float64, device=device)
+    state_i = wp.empty((chunk * n_starts, K.N_STATE_I), dtype=wp.int32, device=device)
     stages = continuation_stages(tau)
-    for stage in range(len(stages)):
-        wp.launch(K.reach_stage_kernel, dim=threads, device=device,
-                  inputs=[*model, wp.float64(1.0 / n), tgt_wp, tau_wp,
-                          int(n_starts), wp.float64(tol), int(max_iterations), wp.float64(REACH_TAU_START),
-                          wp.float64(REACH_FIRST_STAGE_TOL), work, free_index, state_f, state_i],
-                  outputs=[u_io, *outputs])
-        if stage < len(stages) - 1 and n_starts > 1 and abandon:
-            wp.launch(K.reach_abandon_kernel, dim=b, device=device,
-                      inputs=[*model, tau_wp, int(n_starts), wp.float64(ABANDON_RATIO),
-                              wp.float64(ABANDON_MARGIN), wp.float64(ABANDON_SAME_POINT), work, state_f, state_i],
-                      outputs=[u_io, *outputs])
+    for b0 in range(0, b, chunk):
+        b1 = min(b, b0 + chunk)
+        t0, t1 = b0 * n_starts, b1 * n_starts
+        state_i.zero_()  # PHASE_NEW: the first stage loads the start; nothing else is read before written
+        mdl = [a if a.shape[0] == 1 else a[b0:b1] for a in model]
+        tg, ta, uo = tgt_wp[b0:b1], tau_wp[b0:b1], u_io[t0:t1]
+        outs = [o[t0:t1] for o in outputs]
+        for stage in range(len(stages)):
+            wp.launch(K.reach_stage_kernel, dim=t1 - t0, device=device,
+                      inputs=[*mdl, wp.float64(1.0 / n), tg, ta,
+                              int(n_starts), wp.float64(tol), int(max_iterations), wp.float64(REACH_TAU_START),
+                              wp.float64(REACH_FIRST_STAGE_TOL), work, free_index, state_f, state_i],
+                      outputs=[uo, *outs])
+            if stage < len(stages) - 1 and n_starts > 1 and abandon:
+                wp.launch(K.reach_abandon_kernel, dim=b1 - b0, device=device,
+                          inputs=[*mdl, ta, int(n_starts), wp.float64(ABANDON_RATIO),
+                                  wp.float64(ABANDON_MARGIN), wp.float64(ABANDON_SAME_POINT), work, state_f, state_i],
+                          outputs=[uo, *outs])
     wp.synchronize_device(device)
     return _assemble(plist, tgt, tau, tol, n_starts, u_io.numpy(), *(a.numpy() for a in outputs))
 
 
 def continuation_stages(tau: float, first: float = None) -> list[float]:
-    """The reach tau-continuation stages: first (REACH_TAU_START), first/10, ..., tau
-    (kernels/statics_common.next_stage)."""
+    """The reach tau-continuation stages: first (REACH_TAU_START), first/10, ..., tau; a stage
+    within round-off (1e-9 relative) of tau is tau (kernels/statics_common.next_reach_stage)."""
     first = REACH_TAU_START if first is None else first
     stage = max(tau, first)
     out = [stage]
     while stage > tau:
-        stage = max(stage * 0.1, tau)
+        stage = stage * 0.1
+        if stage <= tau * (1.0 + 1.0e-9):
+            stage = tau
         out.append(stage)
     return out
 
@@ -379,6 +397,10 @@ def best_starts(cost_all, kkt_all, b: int, n_starts: int, tol: float, abandoned=
 
 def shape_fields(plist, u):
     """theta, omega_bar and the controlled mask per instance for the controls u (B, N+1)."""
+    if len(plist) == 1 or all(p is plist[0] for p in plist):
+        p = plist[0]  # one parameter set: one vectorized call (elementwise, the same values)
+        return (equilibrium_turning_angles(p, u), np.broadcast_to(p.omega_bar, u.shape).copy(),
+                np.broadcast_to(p.controlled, u.shape).copy())
     theta = np.empty_like(u)
     omega_bar = np.empty_like(u)
     controlled = np.empty(u.shape, dtype=bool)

@@ -162,6 +162,19 @@ def next_stage(tau_stage: wp.float64, tau_final: wp.float64) -> wp.float64:
     return wp.max(tau_stage * TAU_FACTOR, tau_final)
 
 
+STAGE_MERGE = wp.constant(wp.float64(1.0 + 1.0e-9))  # relative round-off of the stage products
+
+
+@wp.func
+def next_reach_stage(tau_stage: wp.float64, tau_final: wp.float64) -> wp.float64:
+    """next_stage, but a stage within round-off of tau is tau itself: 1 * 0.1^4 is
+    1.0000000000000003e-4, which next_stage runs as an extra stage before tau = 1e-4."""
+    nxt = tau_stage * TAU_FACTOR
+    if nxt <= tau_final * STAGE_MERGE:
+        return tau_final
+    return nxt
+
+
 @wp.func
 def stage_tolerance(final: bool, tol: wp.float64) -> wp.float64:
     """KKT tolerance of a stage: tol on the final one, max(tol, STAGE_TOL) before."""
@@ -218,7 +231,8 @@ def arc_shape(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.flo
               lo: wp.float64, hi: wp.float64, step: wp.float64, work: wp.array3d(dtype=wp.float64),
               t: int) -> wp.vec2d:
     """Trial point on the projection arc, UT = P(U + step DIR), and its shape (arm_shape into
-    QTX, QTY, SNT, CST) in one pass; returns (decrease, 1/2 sum w ut^2)."""
+    QTX, QTY, SNT, CST) in one pass; returns (decrease, 1/2 sum w ut^2). Joints whose trial
+    control equals the current one reuse SN, CS (which must hold the current point's values)."""
     ex = F64(0.0)
     ey = F64(-1.0)
     qx = F64(0.0)
@@ -236,9 +250,15 @@ def arc_shape(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.flo
         if w > F64(0.0):
             ut = wp.min(wp.max(uk + step * work[t, DIR, k], lo), hi)
             decrease = decrease + work[t, GRAD, k] * (ut - uk)
-            sa = wp.sin(alpha[p, k] * ut)
-            sk = gain[p, k] * sa
-            ck = wp.sqrt(F64(1.0) - sk * sk)
+            sa = F64(0.0)
+            if ut == uk:  # held on a bound (or a zero step): the current point's values, same bits
+                sa = work[t, SN, k]
+                sk = gain[p, k] * sa
+                ck = work[t, CS, k]
+            else:
+                sa = wp.sin(alpha[p, k] * ut)
+                sk = gain[p, k] * sa
+                ck = wp.sqrt(F64(1.0) - sk * sk)
             work[t, SNT, k] = sa
             work[t, CST, k] = ck
             control = control + F64(0.5) * w * ut * ut

@@ -40,8 +40,8 @@ from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, CS, DIR, GRAD, GT, SN, L
                              PHASE_DONE, PHASE_ABANDONED, SF_CONTROL, SF_RX, SF_RY, SF_LAM, SF_TAU, SF_COST, SF_KKT,
                              ST_IT, ST_STATUS, ST_PHASE, STATUS_ABANDONED, N_STATE_F, N_STATE_I, accept_trial, arm_shape,
                              armijo_accepts, at_bound, block_leaving, cap_step, gradient_step_on_free,
-                             load_start, next_stage, arc_shape, stage_tolerance, store_result,
-                             turning_derivatives)
+                             load_start, next_reach_stage, arc_shape, stage_tolerance, store_result,
+                             )
 
 wp.set_module_options({"enable_backward": False})
 
@@ -49,18 +49,35 @@ F64 = wp.float64
 
 # Fields of the per-thread scratch array work[thread, field, joint] after the common ones
 # (statics_common: U, UT, DIR, GRAD, QX, QY, QTX, QTY, TP, TPP, GT, SN, CS, SNT, CST = 0..14).
-PIV = wp.constant(15)  # LDL^T pivots of the tridiagonal T
+PIV = wp.constant(15)  # inverse LDL^T pivots of the tridiagonal T
 LL = wp.constant(16)  # LDL^T multipliers
-Z0 = wp.constant(17)  # T^{-1} b~
-ZX = wp.constant(18)  # T^{-1} A~_x
-ZY = wp.constant(19)  # T^{-1} A~_y
-AX = wp.constant(20)  # A~_x
-AY = wp.constant(21)  # A~_y
-BLK = wp.constant(22)  # free variable held on its bound face this iteration
-N_FIELDS = 23
+Z0 = wp.constant(17)  # L^{-1} b~ (forward solve)
+ZX = wp.constant(18)  # L^{-1} A~_x
+ZY = wp.constant(19)  # L^{-1} A~_y
+BLK = wp.constant(20)  # free variable held on its bound face this iteration
+N_FIELDS = 21
 assert N_COMMON_FIELDS == 15
 
 TP_REL = wp.constant(wp.float64(1.0e-3))  # free joints need theta' >= TP_REL max theta'
+COS_BY_SQRT = wp.constant(wp.float64(1.0))  # |alpha u| below this: cos(alpha u) = sqrt(1 - sin^2)
+
+
+@wp.func
+def reach_turning_derivatives(g: wp.float64, a: wp.float64, uk: wp.float64, sa: wp.float64,
+                              c: wp.float64) -> wp.vec2d:
+    """(theta', theta'') of theta = asin(g sin(a u)) as statics_common.turning_derivatives, with
+    cos(a u) = sqrt(1 - sa^2) where |a u| < COS_BY_SQRT (the box |u| <= 1 keeps |a u| <= ~0.52;
+    cos otherwise) and one division: theta'' = (s'' + s theta'^2) / cos(theta)."""
+    au = a * uk
+    ca = F64(0.0)
+    if wp.abs(au) < COS_BY_SQRT:
+        ca = wp.sqrt(F64(1.0) - sa * sa)
+    else:
+        ca = wp.cos(au)
+    ic = F64(1.0) / c
+    tp = g * a * ca * ic
+    tpp = (g * sa * tp * tp - g * a * a * sa) * ic
+    return wp.vec2d(tp, tpp)
 
 
 @wp.func
@@ -84,7 +101,7 @@ def reach_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=w
             w = weight[p, k]
             if w > F64(0.0):
                 uk = work[t, U, k]
-                td = turning_derivatives(gain[p, k], alpha[p, k], uk, work[t, SN, k], work[t, CS, k])
+                td = reach_turning_derivatives(gain[p, k], alpha[p, k], uk, work[t, SN, k], work[t, CS, k])
                 tp = td[0]
                 tpp = td[1]
                 vx = qnx - work[t, QX, k]
@@ -109,9 +126,13 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
     """Newton (exact=1, shift lam W) or Gauss-Newton (exact=0) step into work[t, DIR]; returns 0 if
     that Hessian is not positive definite on the free set.
 
-    Three passes over the free set: (1) assemble the tridiagonal T, A~ and b~ and eliminate
-    (LDL^T, forward solves of the three right-hand sides) in the same sweep; (2) back
-    substitution with the 2x2 Woodbury products accumulated on the way; (3) the step."""
+    Two passes over the free set: (1) assemble the tridiagonal T = L P L^T, A~ and b~ and
+    eliminate (LDL^T, forward solves z = L^{-1} [b~, A~]) in the same sweep, accumulating the
+    2x2 Woodbury products from the forward solves (A~^T T^{-1} A~ = sum_m zA_m zA_m^T / P_m, and
+    A~^T T^{-1} b~ likewise), so the exact inertia (Haynsworth) is known after this pass and a
+    Hessian that is not positive definite costs one pass; (2) one back substitution of
+    T y = b~ - A~ c (Woodbury: c = S^{-1} A~^T T^{-1} b~, S = I + A~^T T^{-1} A~) fused with the
+    step du = (y_m - y_{m-1}) / theta'."""
     if n_free == 0:
         return 1
     sqrt_inv_tau = wp.sqrt(inv_tau)
@@ -126,10 +147,15 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
     d_cur = (d + shift * weight[p, i]) / (tp * tp)
     rb_cur = -work[t, GRAD, i] / tp
     off_prev = F64(0.0)
-    piv_prev = F64(1.0)
+    ipiv_prev = F64(1.0)
     z0_prev = F64(0.0)
     zx_prev = F64(0.0)
     zy_prev = F64(0.0)
+    s11 = F64(1.0)
+    s12 = F64(0.0)
+    s22 = F64(1.0)
+    v1 = F64(0.0)
+    v2 = F64(0.0)
     n_neg = int(0)
     for m in range(n_free):
         qix = work[t, QX, i]
@@ -155,17 +181,13 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
             rhs = rhs - rb_cur
         if exact == 1:
             diag = diag - inv_tau * (rx * (jx - qix) + ry * (jy - qiy))
-        ax = (jx - qix) * sqrt_inv_tau
-        ay = (jy - qiy) * sqrt_inv_tau
-        work[t, AX, m] = ax
-        work[t, AY, m] = ay
         piv = diag
         z0 = rhs
-        zx = ax
-        zy = ay
+        zx = (jx - qix) * sqrt_inv_tau
+        zy = (jy - qiy) * sqrt_inv_tau
         row = wp.abs(diag) + wp.abs(off)
         if m > 0:
-            lm = off_prev / piv_prev
+            lm = off_prev * ipiv_prev
             piv = piv - lm * off_prev
             work[t, LL, m] = lm
             z0 = z0 - lm * z0_prev
@@ -180,49 +202,22 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
             n_neg = n_neg + 1
             if n_neg > 2:
                 return 0
-        work[t, PIV, m] = piv
+        ipiv = F64(1.0) / piv
+        s11 = s11 + zx * zx * ipiv
+        s12 = s12 + zx * zy * ipiv
+        s22 = s22 + zy * zy * ipiv
+        v1 = v1 + zx * z0 * ipiv
+        v2 = v2 + zy * z0 * ipiv
+        work[t, PIV, m] = ipiv
         work[t, Z0, m] = z0
         work[t, ZX, m] = zx
         work[t, ZY, m] = zy
         off_prev = off
-        piv_prev = piv
+        ipiv_prev = ipiv
         z0_prev = z0
         zx_prev = zx
         zy_prev = zy
         i = j
-    # pass 2: back substitution; Woodbury (T + A~ A~^T)^{-1} b~ = z0 - Z S^{-1} A~^T z0, S = I + A~^T Z.
-    s11 = F64(1.0)
-    s12 = F64(0.0)
-    s22 = F64(1.0)
-    v1 = F64(0.0)
-    v2 = F64(0.0)
-    z0_next = F64(0.0)
-    zx_next = F64(0.0)
-    zy_next = F64(0.0)
-    for mm in range(n_free):
-        m = n_free - 1 - mm
-        piv = work[t, PIV, m]
-        z0 = work[t, Z0, m] / piv
-        zx = work[t, ZX, m] / piv
-        zy = work[t, ZY, m] / piv
-        if mm > 0:
-            lm = work[t, LL, m + 1]
-            z0 = z0 - lm * z0_next
-            zx = zx - lm * zx_next
-            zy = zy - lm * zy_next
-        work[t, Z0, m] = z0
-        work[t, ZX, m] = zx
-        work[t, ZY, m] = zy
-        ax = work[t, AX, m]
-        ay = work[t, AY, m]
-        s11 = s11 + ax * zx
-        s12 = s12 + ax * zy
-        s22 = s22 + ay * zy
-        v1 = v1 + ax * z0
-        v2 = v2 + ay * z0
-        z0_next = z0
-        zx_next = zx
-        zy_next = zy
     det = s11 * s22 - s12 * s12
     if not (wp.abs(det) > F64(1.0e-14) * (s11 * s11 + s22 * s22 + F64(1.0e-300))):
         return 0
@@ -235,16 +230,24 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
         return 0  # the exact Hessian is not positive definite on the free set
     c1 = (s22 * v1 - s12 * v2) / det
     c2 = (s11 * v2 - s12 * v1) / det
-    # pass 3: back from the cumulative variables y to du
-    y_prev = F64(0.0)
+    # pass 2: back substitution of L^T y = P^{-1} (z0 - zx c1 - zy c2), from the cumulative
+    # variables y to du on the way (du_m = (y_m - y_{m-1}) / theta'_m, written once y_{m-1} is known)
+    y_next = F64(0.0)
+    i_next = int(0)
     slope = F64(0.0)
-    for m in range(n_free):
-        i = free_index[t, m]
-        y = work[t, Z0, m] - work[t, ZX, m] * c1 - work[t, ZY, m] * c2
-        d = (y - y_prev) / work[t, TP, i]
-        y_prev = y
-        work[t, DIR, i] = d
-        slope = slope + d * work[t, GRAD, i]
+    for mm in range(n_free):
+        m = n_free - 1 - mm
+        y = (work[t, Z0, m] - work[t, ZX, m] * c1 - work[t, ZY, m] * c2) * work[t, PIV, m]
+        if mm > 0:
+            y = y - work[t, LL, m + 1] * y_next
+            dn = (y_next - y) / work[t, TP, i_next]
+            work[t, DIR, i_next] = dn
+            slope = slope + dn * work[t, GRAD, i_next]
+        y_next = y
+        i_next = free_index[t, m]
+    d0 = y_next / work[t, TP, i_next]
+    work[t, DIR, i_next] = d0
+    slope = slope + d0 * work[t, GRAD, i_next]
     if not (slope < F64(0.0)):
         return 0
     return 1
@@ -414,7 +417,7 @@ def reach_stage_kernel(
         store_result(work, t, n, cost, control, kkt, it, status, u_io, q_out, cost_out, control_cost_out, kkt_out,
                      iterations_out, status_out)
     else:
-        state_f[t, SF_TAU] = next_stage(tau_stage, tau_final)
+        state_f[t, SF_TAU] = next_reach_stage(tau_stage, tau_final)
         state_i[t, ST_PHASE] = PHASE_RUNNING
 
 
