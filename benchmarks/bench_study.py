@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -49,52 +51,65 @@ def main() -> None:
     ap.add_argument("--region", choices=("square", "disc"), default="square")
     ap.add_argument("--workers", type=int, default=default_workers(), help="'all cores' (default: this machine's)")
     ap.add_argument("--no-dask", action="store_true")
-    ap.add_argument("--repeat", type=int, default=1, help="runs per configuration; the fastest is reported")
+    ap.add_argument("--repeat", type=int, default=3, help="rounds (each runs every configuration once)")
     args = ap.parse_args()
 
-    rows = []
+    configs = [("1 core (in-process)", ["--workers", "1"]),
+               (f"{args.workers} worker threads", ["--workers", str(args.workers), "--executor", "threads"]),
+               (f"{args.workers} worker processes", ["--workers", str(args.workers), "--executor", "processes"])]
+    runs: dict[str, list] = {label: [] for label, _ in configs}
     load_before = os.getloadavg()[0]
+    startup = None
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         run_cli(tmp / "warmup", argparse.Namespace(**{**vars(args), "grid": 4}), ["--workers", "1"])  # kernel cache
-        for label, extra in (("1 core (in-process)", ["--workers", "1"]),
-                             (f"{args.workers} worker processes", ["--workers", str(args.workers)])):
-            wall, res = min((run_cli(tmp / f"{label.split()[0]}-{r}", args, extra) for r in range(args.repeat)),
-                            key=lambda x: x[0])
-            rows.append((label, res, wall, None))
+        for r in range(args.repeat):  # rounds: every configuration once per round, so drifts hit all alike
+            for k, (label, extra) in enumerate(configs):
+                runs[label].append(run_cli(tmp / f"round{r}-config{k}", args, extra))
         if not args.no_dask:
             from distributed import LocalCluster
 
+            label = "Dask LocalCluster, 2 workers"
             t0 = time.perf_counter()
             with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
                 startup = time.perf_counter() - t0
-                wall, res = min((run_cli(tmp / f"dask-{r}", args, ["--scheduler", cluster.scheduler_address])
-                                 for r in range(args.repeat)), key=lambda x: x[0])
-            rows.append(("Dask LocalCluster, 2 workers", res, wall, startup))
+                runs[label] = [run_cli(tmp / f"dask-{r}", args, ["--scheduler", cluster.scheduler_address])
+                               for r in range(args.repeat)]
 
-    solves = rows[0][1]["n_instances"]
-    base = rows[0][2]
+    first = runs[configs[0][0]]
+    res0 = first[0][1]
+    solves = res0["n_instances"]
     print(f"\nreachability map: grid {args.grid} x {args.grid} ({args.region}), "
-          f"{len(rows[0][1]['inputs']['deactivation_sets'])} deactivation sets, {solves} solves, "
-          f"N = {args.nodes or '50 (Test 4: 48)'}, {rows[0][1]['execution']['n_shards']} shards, "
-          f"cpu cores = {default_workers()}\n")
-    print(f"| {'run':32s} | {'wall s':>7s} | {'solver s':>8s} | {'overhead s':>10s} | {'solves/s':>8s} | "
-          f"{'speed-up':>8s} | {'efficiency':>10s} |")
-    print(f"|{'-' * 34}|{'-' * 9}|{'-' * 10}|{'-' * 12}|{'-' * 10}|{'-' * 10}|{'-' * 12}|")
-    for label, res, wall, startup in rows:
+          f"{len(res0['inputs']['deactivation_sets'])} deactivation sets, {solves} solves, "
+          f"N = {args.nodes or '50 (Test 4: 48)'}, {res0['execution']['n_shards']} shards, "
+          f"cpu cores = {default_workers()}, {args.repeat} round(s)\n")
+    print(f"| {'run':32s} | {'wall s best':>11s} | {'wall s median':>13s} | {'solver s':>8s} | {'overhead s':>10s} | "
+          f"{'solves/s':>8s} | {'speed-up best':>13s} | {'speed-up median':>15s} | {'efficiency':>10s} |")
+    print(f"|{'-' * 34}|{'-' * 13}|{'-' * 15}|{'-' * 10}|{'-' * 12}|{'-' * 10}|{'-' * 15}|{'-' * 17}|{'-' * 12}|")
+    base_best = min(w for w, _ in first)
+    for label, items in runs.items():
+        walls = [w for w, _ in items]
+        best = min(walls)
+        res = items[walls.index(best)][1]
         workers = res["execution"]["workers"] or 1
-        speed = base / wall
-        overhead = wall - res["compute_seconds"] / workers
-        print(f"| {label:32s} | {wall:7.2f} | {res['compute_seconds']:8.2f} | {overhead:10.2f} | {solves / wall:8.0f} | "
-              f"{speed:7.2f}x | {100 * speed / workers:9.0f}% |")
-    for label, res, wall, startup in rows:
-        if startup is not None:
-            print(f"\n(Dask cluster start-up, not in the wall time above: {startup:.2f} s)")
+        overhead = float(np.median([w - r["compute_seconds"] / (r["execution"]["workers"] or 1) for w, r in items]))
+        # per-round ratios against the same round's one-core run (the Dask runs: against the median)
+        if len(items) == len(first) and label != "Dask LocalCluster, 2 workers":
+            ratios = [a[0] / b[0] for a, b in zip(first, items)]
+        else:
+            ratios = [float(np.median([w for w, _ in first])) / w for w in walls]
+        speed = base_best / best
+        print(f"| {label:32s} | {best:11.2f} | {np.median(walls):13.2f} | {res['compute_seconds']:8.2f} | "
+              f"{overhead:10.2f} | {solves / best:8.0f} | {speed:12.2f}x | {np.median(ratios):14.2f}x | "
+              f"{100 * speed / workers:9.0f}% |")
+    if startup is not None:
+        print(f"\n(Dask cluster start-up, not in the wall time above: {startup:.2f} s)")
     print(f"load average (1 min) before / after: {load_before:.2f} / {os.getloadavg()[0]:.2f} "
           "(anything else running on the machine skews the numbers)")
-    print("wall s: the whole command, start-up included; solver s: time inside the solver summed over shards;\n"
-          "overhead s: wall - solver s / workers (start-up, expansion, writing, waiting on the last shard): the\n"
-          "serial part, less sensitive than the wall time to the host's varying speed.")
+    print("wall s: the whole command, start-up included; solver s: time inside the solver summed over shards (best\n"
+          "run); overhead s: wall - solver s / workers (start-up, expansion, writing, waiting on the last shard), the\n"
+          "median over rounds: the serial part, less sensitive than the wall time to the host's varying speed;\n"
+          "speed-up median: the median over rounds of (that round's one-core wall) / (this run's wall).")
 
 
 if __name__ == "__main__":

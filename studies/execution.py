@@ -1,9 +1,18 @@
-"""Running a study's shards: in this process, on a pool of worker processes, or on Dask.
+"""Running a study's shards: in this process, on worker threads or processes, or on Dask.
 
 Warp's CPU backend runs a kernel launch on one thread, so the shards of a study are spread
-over worker processes (one per core by default). Workers are started with the ``spawn``
-context, never ``fork``: Warp holds native state that does not survive a fork. With
-``scheduler=ADDRESS`` the same shard function runs on a Dask distributed cluster. In every
+over workers, one per core by default. Two local executors:
+
+- ``threads`` (the default on the CPU): a thread per core in this process. Warp >= 1.19
+  generates reentrant CPU kernels (the thread index is an argument, not a static) and calls
+  them through ctypes, which releases the GIL, so shards solve in parallel; only the
+  solvers' Python glue between launches is serialised. Nothing is spawned, Warp is imported
+  and the kernels loaded once, and results need no pickling.
+- ``processes``: a pool of spawned worker processes (``spawn``, never ``fork``: Warp holds
+  native state that does not survive a fork), for solvers whose Python part dominates or
+  where a crashing shard must not take the driver down (it is reported as a failed shard).
+
+With ``scheduler=ADDRESS`` the same shard function runs on a Dask distributed cluster. In every
 mode the workers only compute: the driver writes each finished shard atomically as it
 arrives, so the folder always holds complete shards, a failing shard is recorded without
 losing the others, and an interrupt (Ctrl-C, a kill) loses nothing already written.
@@ -27,6 +36,7 @@ from .core import Shard, Study
 from .store import ShardStore
 
 FAULT_ENV = "SOFTARM_STUDY_FAULT"
+EXECUTORS = ("threads", "processes")
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -81,16 +91,10 @@ def _worker_init(solver: str | None = None, device: str = "cpu") -> None:
     not pay for it.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _quiet_warp()
-    if solver is not None:
-        from .solvers import get_solver
-
-        warm = get_solver(solver).warm
-        if warm is not None:
-            try:
-                warm(device)
-            except Exception:  # pragma: no cover - a failing warm-up shows again in the first shard
-                pass
+    if solver is None:
+        _quiet_warp()
+    else:
+        _warm_here(solver, device)
 
 
 def _ready() -> bool:
@@ -157,12 +161,15 @@ class RunReport:
 
 
 def run_study(study: Study, store: ShardStore, *, workers: int | None = None, scheduler: str | None = None,
-              device: str = "cpu", progress: bool = True) -> tuple[RunReport, list[Shard]]:
+              device: str = "cpu", progress: bool = True,
+              executor: str | None = None) -> tuple[RunReport, list[Shard]]:
     """Compute every unfinished shard of ``study`` into ``store``.
 
     Args:
-        workers: worker processes (None: all cores on the CPU, 1 on CUDA; 1: this process).
+        workers: workers (None: all cores on the CPU, 1 on CUDA; 1: this process, serially).
             Ignored with a scheduler.
+        executor: ``threads`` (default) or ``processes`` (see the module docstring); used when
+            more than one worker runs.
         scheduler: address of a Dask distributed scheduler (``tcp://host:8786``).
         device: Warp device passed to the solver (``cpu``, ``cuda:0``).
         progress: show a tqdm progress bar (stderr).
@@ -174,13 +181,18 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
 
     # Start (and warm up) the worker processes first: spawning them, importing Warp and loading
     # the kernels then overlaps the driver's expansion of the instances and instances.csv.
+    executor = executor or "threads"
+    if executor not in EXECUTORS:
+        from warp_softarm.errors import InputError
+
+        raise InputError("--executor", executor, f"expected one of {', '.join(EXECUTORS)}")
     store.check()  # a folder holding another study is refused before any process starts
     pool, n_pool = None, 1
     if not scheduler:
         n_pool = (default_workers() if device == "cpu" else 1) if workers is None else int(workers)
         n_pool = max(1, min(n_pool, len(study)))  # the shards are not counted yet: that is the overlap
         if n_pool > 1:
-            pool = _start_pool(n_pool, study.solver, device)
+            pool = (_start_threads if executor == "threads" else _start_pool)(n_pool, study.solver, device)
     try:
         return _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm)
     finally:
@@ -205,10 +217,14 @@ def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm):
         # Hand the workers their shards first; study.json and instances.csv are written while they
         # compute (the driver writes every shard itself, after prepare, so the folder stays valid).
         try:
-            futures = {pool.submit(run_shard, t): t.index for t in tasks}
+            futures = {pool.submit(getattr(pool, "softarm_run_shard", run_shard), t): t.index for t in tasks}
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
+    if hasattr(pool, "wait_warm"):
+        # On threads the driver's Python work competes with the warm-up for the GIL: let the
+        # workers start on their kernels first, then write study.json / instances.csv meanwhile.
+        pool.wait_warm()
     store.prepare()
     by_index = {s.index: s for s in shards}
     bar = tqdm(total=len(shards), initial=len(report.resumed), unit="shard", desc=study.name,
@@ -244,12 +260,60 @@ def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm):
                     else:
                         done(task.index, outcome)
             else:
-                report.executor = "processes"
+                report.executor = getattr(pool, "softarm_executor", "processes")
                 _collect(pool, futures, done)
     finally:
         bar.close()
     report.computed.sort()
     return report, shards
+
+
+class _ShardThreads:
+    """``n`` worker threads of this process; the first shard of each waits for one warm-up.
+
+    The warm-up (the solver's imports and kernel loads) runs on a worker thread while the
+    driver expands the study, once for all threads, so that no two threads load a module.
+    """
+
+    softarm_executor = "threads"
+
+    def __init__(self, n: int, solver: str, device: str):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="softarm-shard")
+        self._warm = self._pool.submit(_warm_here, solver, device)
+
+    def wait_warm(self) -> None:
+        with contextlib.suppress(Exception):
+            self._warm.result()
+
+    def softarm_run_shard(self, task: ShardTask):
+        self._warm.result()
+        return run_shard(task)
+
+    def submit(self, fn, *args):
+        return self._pool.submit(fn, *args)
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        # Running shards cannot be stopped from outside a thread; they end (and are dropped)
+        # before the interpreter exits. Queued ones are cancelled.
+        self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
+
+
+def _warm_here(solver: str, device: str) -> None:
+    _quiet_warp()
+    from .solvers import get_solver
+
+    warm = get_solver(solver).warm
+    if warm is not None:
+        try:
+            warm(device)
+        except Exception:  # pragma: no cover - a failing warm-up shows again in the first shard
+            pass
+
+
+def _start_threads(n: int, solver: str, device: str) -> _ShardThreads:
+    return _ShardThreads(n, solver, device)
 
 
 def _start_pool(n: int, solver: str, device: str):

@@ -160,6 +160,7 @@ def summarize(data: dict[str, np.ndarray], sets: list[str], grid: int) -> dict:
 def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, deactivation_sets="paper",
                          tau: float = 1e-4, tolerance: float = 1e-2, n_starts: int = 4, seed: int = 0,
                          region: str = "disc", shard_size: int = DEFAULT_SHARD_SIZE, workers: int | None = None,
+                         executor: str | None = None,
                          scheduler: str | None = None, device: str = "cpu", progress: bool = True,
                          figures: bool = True, recording: bool = True, csv: bool = True) -> tuple[dict, dict]:
     """Run (or resume) a reachability map into ``out_dir``; returns (result dict, dataset arrays).
@@ -172,7 +173,8 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
                                tolerance=tolerance, n_starts=n_starts, seed=seed, region=region,
                                shard_size=shard_size)
     store = ShardStore(out_dir, study)
-    report, shards = run_study(study, store, workers=workers, scheduler=scheduler, device=device, progress=progress)
+    report, shards = run_study(study, store, workers=workers, executor=executor, scheduler=scheduler, device=device,
+                               progress=progress)
     data = store.assemble(shards, set(report.failed))
     sets = list(study.factors.parts[0].values)
     result = {

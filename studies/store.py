@@ -77,7 +77,8 @@ class ShardStore:
         if not meta_path.exists():
             lines = self._inputs_csv_lines()  # expands and validates: a bad study leaves no study.json
             write_json(meta_path, {"inputs_hash": self.inputs_hash, "study": self.study.spec(),
-                                   "n_instances": len(self.study), "provenance": provenance(self.study)})
+                                   "n_instances": len(self.study), "provenance": provenance(self.study)},
+                       indent_depth=3)  # the factor values (thousands of targets) on one line each
             atomic_write_bytes(self.out_dir / "instances.csv", _join_lines(lines))
 
     def check(self) -> Path:

@@ -98,10 +98,20 @@ def test_dataset_rows_inputs_and_outputs(reference):
     assert set(result["sets"]) == {"test1", "test2"}
 
 
-def test_same_dataset_in_several_processes(reference, tmp_path):
-    result, data = _small(tmp_path, workers=2)
-    assert result["execution"]["executor"] == "processes" and result["execution"]["workers"] == 2
+@pytest.mark.parametrize("executor", ["threads", "processes"])
+def test_same_dataset_on_several_workers(reference, tmp_path, executor):
+    result, data = _small(tmp_path, workers=2, executor=executor)
+    assert result["execution"]["executor"] == executor and result["execution"]["workers"] == 2
     assert_same_dataset(reference[1], data)
+
+
+def test_threads_are_the_default_executor_and_a_bad_one_is_refused(tmp_path, capsys):
+    result, _ = _small(tmp_path / "default", workers=2)
+    assert result["execution"]["executor"] == "threads"
+    with pytest.raises(InputError, match="--executor"):
+        _small(tmp_path / "bad", workers=2, executor="fibres")
+    assert main(["study", "reachability-map", *SMALL_ARGS, "--executor", "fibres", "--out", str(tmp_path / "x")]) == 2
+    assert "--executor" in capsys.readouterr().err
 
 
 def test_same_dataset_on_a_local_dask_cluster(reference, tmp_path):
@@ -113,11 +123,11 @@ def test_same_dataset_on_a_local_dask_cluster(reference, tmp_path):
 
 
 # -- interruption, resume, failures -------------------------------------------------------------
-def _spawn_cli(out: Path, fault: str, workers: int = 1):
+def _spawn_cli(out: Path, fault: str, workers: int = 1, executor: str = "threads"):
     env = {**os.environ, "SOFTARM_STUDY_FAULT": fault, "PYTHONPATH": str(ROOT)}
     return subprocess.Popen([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
-                             "--workers", str(workers), "--out", str(out)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True)
+                             "--workers", str(workers), "--executor", executor, "--out", str(out)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
 
 
 def _wait_for_shards(out: Path, proc, count: int, timeout: float = 60.0) -> None:
@@ -149,9 +159,9 @@ def test_killed_study_resumes_recomputing_only_unfinished_shards(reference, tmp_
     assert_same_dataset(reference[1], data)
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_ctrl_c_keeps_finished_shards_and_exits_130(reference, tmp_path, workers):
-    proc = _spawn_cli(tmp_path, SLOW_SHARD, workers)
+@pytest.mark.parametrize("workers, executor", [(1, "threads"), (2, "threads"), (2, "processes")])
+def test_ctrl_c_keeps_finished_shards_and_exits_130(reference, tmp_path, workers, executor):
+    proc = _spawn_cli(tmp_path, SLOW_SHARD, workers, executor)
     _wait_for_shards(tmp_path, proc, 1)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
@@ -163,9 +173,11 @@ def test_ctrl_c_keeps_finished_shards_and_exits_130(reference, tmp_path, workers
     assert_same_dataset(reference[1], data)
 
 
-def test_failing_shard_is_reported_and_the_others_kept(reference, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("executor", ["threads", "processes"])
+def test_failing_shard_is_reported_and_the_others_kept(reference, tmp_path, monkeypatch, capsys, executor):
     monkeypatch.setenv("SOFTARM_STUDY_FAULT", "fail=1+3")
-    code = main(["study", "reachability-map", *SMALL_ARGS, "--workers", "2", "--out", str(tmp_path)])
+    code = main(["study", "reachability-map", *SMALL_ARGS, "--workers", "2", "--executor", executor,
+                 "--out", str(tmp_path)])
     assert code == 1
     result = json.loads((tmp_path / "result.json").read_text())
     assert result["execution"]["failed_shards"] == [1, 3]
@@ -274,11 +286,12 @@ DYNAMIC_SPEC = {
 }
 
 
-def _dynamic_sweep(tmp_path, name, workers, spec=DYNAMIC_SPEC):
+def _dynamic_sweep(tmp_path, name, workers, spec=DYNAMIC_SPEC, executor="threads"):
     path = tmp_path / f"{name}.json"
     path.write_text(json.dumps(spec))
     out = tmp_path / name
-    code = main(["study", "sweep", "--spec", str(path), "--workers", str(workers), "--no-progress", "--out", str(out)])
+    code = main(["study", "sweep", "--spec", str(path), "--workers", str(workers), "--executor", executor,
+                 "--no-progress", "--out", str(out)])
     with np.load(out / "arrays.npz") as z:
         return code, json.loads((out / "result.json").read_text()), {k: z[k] for k in z.files}
 
@@ -289,9 +302,12 @@ def test_dynamic_sweep_same_in_one_and_two_processes_and_equal_to_direct_simulat
 
     code1, res1, one = _dynamic_sweep(tmp_path, "one", 1)
     code2, res2, two = _dynamic_sweep(tmp_path, "two", 2)
-    assert code1 == code2 == 0
-    assert res1["execution"]["executor"] == "serial" and res2["execution"]["executor"] == "processes"
+    code3, res3, three = _dynamic_sweep(tmp_path, "three", 2, executor="processes")
+    assert code1 == code2 == code3 == 0
+    assert res1["execution"]["executor"] == "serial" and res2["execution"]["executor"] == "threads"
+    assert res3["execution"]["executor"] == "processes"
     assert_same_dataset(one, two)
+    assert_same_dataset(one, three)
     n = 2 * 4 * 2
     assert one["tip_final"].shape == (n, 2) and one["tip_trajectory"].shape == (n, 4, 2)
     assert one["finished"].all() and not one["failed"].any()

@@ -54,10 +54,27 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def write_json(path: Path, payload: dict) -> None:
-    """Atomically write a JSON file (NaN/inf become null)."""
-    text = json.dumps(_jsonable(payload), indent=2, sort_keys=False, allow_nan=False)
+def write_json(path: Path, payload: dict, *, indent_depth: int | None = None) -> None:
+    """Atomically write a JSON file (NaN/inf become null).
+
+    ``indent_depth``: indent only the dicts of the first that many levels and write what lies
+    below on one line each; Python's C encoder does the unindented parts, the pure-Python one
+    every indented level (a study.json with 10,000 targets: ~10x faster).
+    """
+    value = _jsonable(payload)
+    if indent_depth is None:
+        text = json.dumps(value, indent=2, sort_keys=False, allow_nan=False)
+    else:
+        text = _dumps_shallow(value, indent_depth, 0)
     atomic_write_bytes(Path(path), (text + "\n").encode())
+
+
+def _dumps_shallow(value, depth: int, level: int) -> str:
+    if depth <= 0 or not isinstance(value, dict) or not value:
+        return json.dumps(value, allow_nan=False, separators=(", ", ": "))
+    pad = "  " * (level + 1)
+    items = [f"{pad}{json.dumps(str(k))}: {_dumps_shallow(v, depth - 1, level + 1)}" for k, v in value.items()]
+    return "{\n" + ",\n".join(items) + "\n" + "  " * level + "}"
 
 
 #: Archives larger than this are written uncompressed: compressing a study's tens of MB of

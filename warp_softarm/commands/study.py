@@ -6,8 +6,8 @@ Studies:
                        reach, grasp, equilibrium or simulate, the batched dynamics;
                        example: warp_softarm/examples/dynamic_sweep.toml)
 
-Every study shards its instances across worker processes (default: all cores), or a Dask
-cluster (``--scheduler``); rerunning with the same ``--out`` resumes (only unfinished shards
+Every study shards its instances across workers (default: a thread per core, ``--executor
+processes`` for worker processes), or a Dask cluster (``--scheduler``); rerunning with the same ``--out`` resumes (only unfinished shards
 are computed; a different study in that folder is refused with exit 2); failed shards are
 listed in result.json (exit 1) and the others kept. arrays.npz holds one row per instance.
 """
@@ -23,7 +23,10 @@ from ..errors import InputError
 
 def _common(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("execution")
-    g.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores; 1: this process)")
+    g.add_argument("--workers", type=int, default=None, help="workers (default: all cores; 1: this process, serially)")
+    g.add_argument("--executor", default="threads", metavar="{threads,processes}",
+                   help="how the workers run: threads of this process (Warp CPU kernels release the GIL) or "
+                        "spawned worker processes")
     g.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the shards on a Dask distributed scheduler (e.g. tcp://host:8786)")
     g.add_argument("--shard-size", type=int, default=None, help="instances per solver call (default: the study's)")
@@ -76,6 +79,8 @@ def run(args, timer):
 def _check_execution(args) -> None:
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", args.workers, "expected an integer >= 1")
+    if args.executor not in ("threads", "processes"):
+        raise InputError("--executor", args.executor, "expected threads or processes")
     if args.shard_size is not None and args.shard_size < 1:
         raise InputError("--shard-size", args.shard_size, "expected an integer >= 1")
     if args.seed < 0:
@@ -91,7 +96,8 @@ def _reachability_map(args, timer):
         result, data = run_reachability_map(
             args.out, grid=args.grid, nodes=args.nodes, deactivation_sets=args.deactivation_sets, tau=args.tau,
             tolerance=args.tolerance, n_starts=args.n_starts, seed=args.seed, region=args.region,
-            shard_size=args.shard_size or DEFAULT_SHARD_SIZE, workers=args.workers, scheduler=args.scheduler,
+            shard_size=args.shard_size or DEFAULT_SHARD_SIZE, workers=args.workers, executor=args.executor,
+            scheduler=args.scheduler,
             device=args.device, progress=not args.no_progress, figures=not args.no_figures,
             recording=not args.no_recording)
     return result, data
@@ -127,7 +133,8 @@ def _sweep(args, timer):
     study = Study.from_spec(spec)
     store = ShardStore(args.out, study)
     with timer:
-        report, shards = run_study(study, store, workers=args.workers, scheduler=args.scheduler, device=args.device,
+        report, shards = run_study(study, store, workers=args.workers, executor=args.executor,
+                                   scheduler=args.scheduler, device=args.device,
                                    progress=not args.no_progress)
     data = store.assemble(shards, set(report.failed))
     write_dataset_csv(Path(args.out) / "dataset.csv", {k: v for k, v in data.items() if v.ndim <= 2}, store)
