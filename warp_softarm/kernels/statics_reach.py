@@ -59,6 +59,7 @@ N_FIELDS = 21
 assert N_COMMON_FIELDS == 15
 
 TP_REL = wp.constant(wp.float64(1.0e-3))  # free joints need theta' >= TP_REL max theta'
+LAM_FRESH_K = wp.constant(6)  # a start's first LM search enters the x4 ladder at LAM_MIN x 4^6
 COS_BY_SQRT = wp.constant(wp.float64(1.0))  # |alpha u| below this: cos(alpha u) = sqrt(1 - sin^2)
 
 
@@ -364,12 +365,37 @@ def reach_stage_kernel(
                 # Not positive definite: Levenberg-Marquardt shift H + lam W (W = diag(w), the L2
                 # metric, i.e. relative to each joint's control curvature), grown x4 until the
                 # exact inertia says PD; lam is remembered across iterations (start at lam/4).
+                # The shift taken is the first PD one of the ladder base x 4^k, k = 0 ..
+                # LAM_TRIES - 1 (PD is monotone in lam). A start's first search (no memory)
+                # enters the ladder at k = LAM_FRESH_K and walks down while PD, else up: the
+                # same shift as walking up from k = 0 (x4 steps are exact), ~2-3 tries
+                # instead of ~8 (at tau = 1 the fresh shifts are k = 6..8).
                 shift = wp.max(lam_mem * LAM_DECAY, LAM_MIN)
-                for tries in range(LAM_TRIES):
-                    ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, shift)
-                    if ok == 1:
-                        break
-                    shift = shift * LAM_GROW
+                k = int(0)
+                if lam_mem == F64(0.0):
+                    for kk in range(LAM_FRESH_K):
+                        shift = shift * LAM_GROW
+                    k = LAM_FRESH_K
+                ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, shift)
+                if ok == 1:
+                    down = int(1)
+                    while k > 0 and down == 1:
+                        down = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free,
+                                                      1, shift * LAM_DECAY)
+                        if down == 1:
+                            shift = shift * LAM_DECAY
+                            k = k - 1
+                    if down == 0:  # the last try overwrote the step: recompute it at the PD shift
+                        ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free,
+                                                    1, shift)
+                else:
+                    while ok == 0 and k < LAM_TRIES - 1:
+                        shift = shift * LAM_GROW
+                        k = k + 1
+                        ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free,
+                                                    1, shift)
+                    if ok == 0:
+                        shift = shift * LAM_GROW
                 lam_mem = shift
             if ok == 0:
                 ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 0, F64(0.0))
