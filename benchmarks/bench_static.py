@@ -66,17 +66,16 @@ def scipy_baseline(targets, n_starts, tol, tau=1e-4):
     from scipy.optimize import minimize
 
     from warp_softarm.params import make_params
-    from warp_softarm.statics import model_arrays, start_controls
+    from warp_softarm.statics import model_arrays, reach_starts
 
     p = make_params(50)
     w = model_arrays([p])["weight"][0]
     ctrl = w > 0
-    starts = start_controls(50, n_starts, 0)
     costs, kkts, iters = [], [], []
     t0 = time.perf_counter()
     for tg in targets:
         best = (np.inf, None)
-        for st in starts:
+        for st in reach_starts([p], tg[None, :], n_starts, 0, tau)[0]:  # the solver's starts for this target
             def f(x):
                 u = np.zeros(51)
                 u[ctrl] = x

@@ -100,6 +100,32 @@ def test_chunked_launches_give_the_same_bits(batch_solution, monkeypatch):
         np.testing.assert_array_equal(getattr(small, name), value, err_msg=name)
 
 
+def test_target_aware_starts_per_instance():
+    """Starts 1-3 are the best affine profiles for the instance's own target and parameters
+    (curling one way, the other way, any): the same whether computed alone or in a mixed batch,
+    slots 0 and 4+ are the fixed family, and each is the grid profile of least first-stage cost."""
+    import warp_softarm.statics as S
+
+    p1, p2 = make_params(30), make_params(30, deactivate="0.35:0.65")
+    targets = np.array([PAPER_TARGET, [0.1, -0.5], [-0.4, -0.3], [0.6, 0.2]])
+    plist = [p1, p2, p1, p2]
+    both = S.reach_starts(plist, targets, 6, 3, 1e-4)
+    fixed = S.start_controls(30, 6, 3)
+    for i in range(4):
+        alone = S.reach_starts([plist[i]], targets[i:i + 1], 6, 3, 1e-4)[0]
+        np.testing.assert_array_equal(both[i], alone)
+        np.testing.assert_array_equal(both[i][[0, 4, 5]], fixed[[0, 4, 5]])
+        w = S.model_arrays([plist[i]])["weight"][0]
+        assert np.all(both[i][1:4][:, w == 0] == 0)
+        # brute force over the same grid with the NumPy reference cost at tau = REACH_TAU_START
+        a, b = S.warm_profiles()
+        prof = np.where(w > 0, np.clip(a[:, None] + b[:, None] * (plist[i].s - 0.5), -1, 1), 0.0)
+        cost = np.array([numpy_reach_cost(plist[i], targets[i], u, S.REACH_TAU_START) for u in prof])
+        for slot, allowed in [(1, a >= S.WARM_CURL), (2, a <= -S.WARM_CURL), (3, a == a)]:
+            k = np.flatnonzero(allowed)[np.argmin(cost[allowed])]
+            np.testing.assert_allclose(both[i][slot], prof[k], atol=0)
+
+
 def test_continuation_stages_end_exactly_at_tau():
     """1 * 0.1^4 is 1.0000000000000003e-4 in floating point: no extra stage before tau = 1e-4."""
     from warp_softarm.statics import continuation_stages

@@ -33,6 +33,15 @@ UNBOUNDED = 1.0e30
 #: affine profiles a + b (s - 1/2), a, b ~ U(-1, 1) (shared by every instance of a batch, so an
 #: instance's result does not depend on the batch it is solved in).
 START_LEVEL = 0.5
+#: Reach starts 1, 2, 3 are target-aware (closed form, no solve): the affine profiles
+#: a + b (s - 1/2) on the WARM_GRID x WARM_GRID grid of (a, b) in [-1, 1]^2 with the least cost of
+#: the first continuation stage (tau = REACH_TAU_START) for the instance's target, over a >=
+#: WARM_CURL (curling one way; replaces u = +START_LEVEL), a <= -WARM_CURL (the other way;
+#: replaces -START_LEVEL) and the whole grid (replaces the first random profile). They reach the
+#: same basins as the constant starts in about half the first-stage iterations
+#: (docs/statics.md). Slots 4... keep the seeded random profiles of start_controls.
+WARM_GRID = 9
+WARM_CURL = 0.25
 #: Hopeless starts: after each intermediate continuation stage, a start whose stage cost exceeds
 #: ABANDON_RATIO x the best stage cost of its instance's starts + ABANDON_MARGIN is abandoned.
 ABANDON_RATIO = 2.0
@@ -216,6 +225,53 @@ def start_controls(nodes: int, n_starts: int, seed: int) -> np.ndarray:
     return np.stack(starts)
 
 
+def warm_profiles(grid: int = None) -> tuple[np.ndarray, np.ndarray]:
+    """The (a, b) grid of the target-aware starts: a, b each (grid^2,), a-major."""
+    g = np.linspace(-1.0, 1.0, WARM_GRID if grid is None else grid)
+    a, b = np.meshgrid(g, g, indexing="ij")
+    return a.ravel(), b.ravel()
+
+
+def reach_starts(plist: list[ArmParams], tgt: np.ndarray, n_starts: int, seed: int, tau: float) -> np.ndarray:
+    """Per instance the reach start family, (B, n_starts, N+1): start_controls with slots 1, 2, 3
+    replaced by the target-aware affine profiles (WARM_GRID; an instance's starts depend on its own
+    target and parameters only). Profiles are scored on the discrete equilibrium like the kernel:
+    1/2 sum w u^2 + |q_N - q*|^2 / (2 max(tau, REACH_TAU_START))."""
+    base = start_controls(plist[0].nodes, n_starts, seed)
+    b = tgt.shape[0]
+    out = np.repeat(base[None], b, axis=0)
+    if n_starts < 2:
+        return out
+    n = plist[0].nodes
+    m = model_arrays([plist[0]] if all(p is plist[0] for p in plist) else plist)
+    s = np.linspace(0.0, 1.0, n + 1)
+    a, bb = warm_profiles()
+    prof = np.clip(a[:, None] + bb[:, None] * (s[None, :] - 0.5), -1.0, 1.0)  # (K, N+1)
+    slots = [(1, a >= WARM_CURL), (2, a <= -WARM_CURL), (3, np.ones_like(a, dtype=bool))][:n_starts - 1]
+    inv_tau = 1.0 / max(tau, REACH_TAU_START)
+    rows = np.hstack([m["gain"], m["alpha"], m["weight"]])
+    if rows.shape[0] == 1:
+        keys, inverse = rows, np.zeros(b, dtype=int)
+    else:
+        keys, inverse = np.unique(rows, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+    for gi in range(keys.shape[0]):
+        g, al, w = keys[gi, :n + 1], keys[gi, n + 1:2 * n + 2], keys[gi, 2 * n + 2:]
+        u = np.where(w > 0, prof, 0.0)
+        theta = np.where(w > 0, np.arcsin(g * np.sin(al * u)), 0.0)
+        phi = -0.5 * np.pi + np.cumsum(theta[:, :-1], axis=1)
+        tip = (1.0 / n) * np.stack([np.cos(phi).sum(axis=1), np.sin(phi).sum(axis=1)], axis=1)  # (K, 2)
+        control = 0.5 * (w * u * u).sum(axis=1)
+        members = np.flatnonzero(inverse == gi)
+        for c0 in range(0, len(members), 8192):
+            idx = members[c0:c0 + 8192]
+            d = tgt[idx, None, :] - tip[None, :, :]
+            cost = control[None, :] + 0.5 * inv_tau * (d * d).sum(axis=2)  # (instances, K)
+            for slot, allowed in slots:
+                out[idx, slot] = u[np.argmin(np.where(allowed[None, :], cost, np.inf), axis=1)]
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # Warp plumbing
 
@@ -291,7 +347,8 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
             deactivation sets). ``curvature_bound`` False drops |u| <= 1.
         targets: (B, 2) targets (or one (2,) target; a single target with B params is broadcast).
         tau: target penalty (> 0), shared.
-        n_starts: starts per instance (u = 0, +0.5, -0.5, then seeded random affine profiles).
+        n_starts: starts per instance (u = 0, the target-aware affine profiles curling one way, the
+            other way and the best one (WARM_GRID), then seeded random affine profiles).
         seed: seed of the random starts (results are deterministic for a seed).
         tol: stopping tolerance on the scaled KKT residual.
         max_iterations: Newton iterations per start.
@@ -315,7 +372,7 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 0:
         raise InputError("max_iterations", max_iterations, "expected an integer >= 0")
     n = plist[0].nodes
-    starts = start_controls(n, n_starts, seed)
+    starts = reach_starts(plist, tgt, n_starts, seed, tau)
     threads = b * n_starts
     wp = _warp(device)
     from .kernels import statics_reach as K
@@ -324,7 +381,7 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
     model = [_to_wp(wp, m[k], device) for k in ("gain", "alpha", "weight", "lower", "upper")]
     tau_wp = _to_wp(wp, np.full(b, tau), device)
     tgt_wp = _to_wp(wp, tgt, device)
-    u_io = _to_wp(wp, np.tile(starts, (b, 1)), device)
+    u_io = _to_wp(wp, starts.reshape(threads, n + 1), device)
     # Outputs: written for every thread (by the final stage or at abandonment), so not zeroed.
     outputs = [wp.empty((threads, n + 1, 2), dtype=wp.float64, device=device),
                *(wp.empty(threads, dtype=wp.float64, device=device) for _ in range(3)),
