@@ -247,7 +247,11 @@ def reach_starts(plist: list[ArmParams], tgt: np.ndarray, n_starts: int, seed: i
     s = np.linspace(0.0, 1.0, n + 1)
     a, bb = warm_profiles()
     prof = np.clip(a[:, None] + bb[:, None] * (s[None, :] - 0.5), -1.0, 1.0)  # (K, N+1)
-    slots = [(1, a >= WARM_CURL), (2, a <= -WARM_CURL), (3, np.ones_like(a, dtype=bool))][:n_starts - 1]
+    # a-major grid: each slot's profiles are one contiguous range of columns
+    curl_pos, curl_neg = np.flatnonzero(a >= WARM_CURL), np.flatnonzero(a <= -WARM_CURL)
+    slots = [(1, (curl_pos[0], curl_pos[-1] + 1)), (2, (curl_neg[0], curl_neg[-1] + 1)), (3, (0, len(a)))]
+    assert len(curl_pos) == curl_pos[-1] + 1 - curl_pos[0] and len(curl_neg) == curl_neg[-1] + 1 - curl_neg[0]
+    slots = slots[:n_starts - 1]
     inv_tau = 1.0 / max(tau, REACH_TAU_START)
     rows = np.hstack([m["gain"], m["alpha"], m["weight"]])
     if rows.shape[0] == 1:
@@ -262,13 +266,15 @@ def reach_starts(plist: list[ArmParams], tgt: np.ndarray, n_starts: int, seed: i
         phi = -0.5 * np.pi + np.cumsum(theta[:, :-1], axis=1)
         tip = (1.0 / n) * np.stack([np.cos(phi).sum(axis=1), np.sin(phi).sum(axis=1)], axis=1)  # (K, 2)
         control = 0.5 * (w * u * u).sum(axis=1)
-        members = np.flatnonzero(inverse == gi)
-        for c0 in range(0, len(members), 8192):
-            idx = members[c0:c0 + 8192]
-            d = tgt[idx, None, :] - tip[None, :, :]
-            cost = control[None, :] + 0.5 * inv_tau * (d * d).sum(axis=2)  # (instances, K)
-            for slot, allowed in slots:
-                out[idx, slot] = u[np.argmin(np.where(allowed[None, :], cost, np.inf), axis=1)]
+        # cost - |q*|^2 / (2 tau) = control + (|tip|^2 / 2 - q* . tip) / tau, (instances, K)
+        const = control + 0.5 * inv_tau * (tip * tip).sum(axis=1)
+        members = np.flatnonzero(inverse == gi) if keys.shape[0] > 1 else np.arange(b)
+        for c0 in range(0, len(members), 1024):
+            idx = members[c0:c0 + 1024]
+            t = tgt[idx]
+            cost = const[None, :] - inv_tau * (t[:, 0:1] * tip[None, :, 0] + t[:, 1:2] * tip[None, :, 1])
+            for slot, (k0, k1) in slots:
+                out[idx, slot] = u[k0 + np.argmin(cost[:, k0:k1], axis=1)]
     return out
 
 
