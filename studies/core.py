@@ -258,11 +258,18 @@ class Study:
         shared = [k for k in dict.fromkeys([*fixed, *self.factors.names]) if k not in per_row]
         validate, validate_row = self._solver.validate, self._solver.validate_row
         rows, keys, seen = [], [], set()
+        reprs: dict[tuple, str] = {}  # ids of the shared value objects -> their repr
         for r in self.factors.rows():
             row = {**fixed, **r}
             # repr of the shared values in a fixed order: the same grouping as the canonical JSON
-            # of those inputs (values are canonical: 1, 1.0 and True stay distinct), much cheaper
-            key = repr(tuple(map(row.get, shared)))
+            # of those inputs (values are canonical: 1, 1.0 and True stay distinct), much cheaper.
+            # Rows of a product share the value objects, so the repr is cached by their ids (the
+            # objects live in the rows, so an id is not reused during the expansion).
+            values = tuple(map(row.get, shared))
+            ids = tuple(map(id, values))
+            key = reprs.get(ids)
+            if key is None:
+                key = reprs[ids] = repr(values)
             if validate_row is None or key not in seen:
                 validate(row)
                 seen.add(key)

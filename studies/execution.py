@@ -8,9 +8,10 @@ over workers, one per core by default. Two local executors:
   them through ctypes, which releases the GIL, so shards solve in parallel; only the
   solvers' Python glue between launches is serialised. Nothing is spawned, Warp is imported
   and the kernels loaded once, and results need no pickling.
-- ``processes``: a pool of spawned worker processes (``spawn``, never ``fork``: Warp holds
-  native state that does not survive a fork), for solvers whose Python part dominates or
-  where a crashing shard must not take the driver down (it is reported as a failed shard).
+- ``processes``: a pool of worker processes, for solvers whose Python part dominates or where
+  a crashing shard must not take the driver down (it is reported as a failed shard). They are
+  forked while the driver has not initialized Warp (the CLI's case: fast start, the imports
+  inherited), spawned otherwise: Warp's native runtime does not survive a fork.
 
 With ``scheduler=ADDRESS`` the same shard function runs on a Dask distributed cluster. In every
 mode the workers only compute: the driver writes each finished shard atomically as it
@@ -27,6 +28,7 @@ import contextlib
 import dataclasses
 import os
 import signal
+import sys
 import time
 from typing import Callable
 
@@ -37,6 +39,15 @@ from .store import ShardStore
 
 FAULT_ENV = "SOFTARM_STUDY_FAULT"
 EXECUTORS = ("threads", "processes")
+#: sys.setswitchinterval while worker threads run (seconds).
+THREAD_SWITCH_INTERVAL = 5e-4
+#: A parallel run hands out its last TAIL_SHARDS_PER_WORKER x workers shards in TAIL_PIECES
+#: pieces each, so that the workers run out of work together instead of one waiting on the
+#: other's last (possibly slowest) shard. The solvers are batch-independent (an instance's
+#: result does not depend on the rows solved with it; tested), so a shard solved in pieces is
+#: the same bits as solved whole; it is merged and written as one shard.
+TAIL_SHARDS_PER_WORKER = 2
+TAIL_PIECES = 4
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -50,6 +61,7 @@ class ShardTask:
     seed: int
     device: str
     fault: str = ""
+    piece: int = 0  # which piece of the shard ``rows`` are (see TAIL_PIECES)
 
 
 def _parse_fault(text: str) -> dict:
@@ -216,8 +228,10 @@ def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm):
     if pool is not None and tasks and not scheduler:
         # Hand the workers their shards first; study.json and instances.csv are written while they
         # compute (the driver writes every shard itself, after prepare, so the folder stays valid).
+        pieces = _split_tail(tasks, n_pool)
         try:
-            futures = {pool.submit(getattr(pool, "softarm_run_shard", run_shard), t): t.index for t in tasks}
+            futures = {pool.submit(getattr(pool, "softarm_run_shard", run_shard), t): (t.index, t.piece, n)
+                       for t, n in pieces}
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
@@ -261,11 +275,68 @@ def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm):
                         done(task.index, outcome)
             else:
                 report.executor = getattr(pool, "softarm_executor", "processes")
-                _collect(pool, futures, done)
+                _collect(pool, futures, _PieceMerger(done))
     finally:
         bar.close()
     report.computed.sort()
     return report, shards
+
+
+def _split_tail(tasks: list[ShardTask], workers: int) -> list[tuple[ShardTask, int]]:
+    """(task, pieces of its shard) in dispatch order: the last shards split (TAIL_PIECES)."""
+    out = []
+    cut = len(tasks) - TAIL_SHARDS_PER_WORKER * workers
+    for k, task in enumerate(tasks):
+        n = 1 if k < cut else min(TAIL_PIECES, len(task.rows))
+        bounds = np.linspace(0, len(task.rows), n + 1).round().astype(int)
+        out += [(dataclasses.replace(task, rows=task.rows[a:b], piece=j), n)
+                for j, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
+    return out
+
+
+class _PieceMerger:
+    """Collects the pieces of split shards; calls ``done(index, outcome | error=)`` once per shard."""
+
+    def __init__(self, done: Callable):
+        self._done = done
+        self._parts: dict[int, dict[int, tuple]] = {}
+        self._failed: set[int] = set()
+
+    def __call__(self, key, outcome=None, error: BaseException | None = None) -> None:
+        index, piece, n = key
+        if n == 1:
+            return self._done(index, outcome, error=error)
+        if index in self._failed:
+            return
+        if error is not None:
+            self._failed.add(index)
+            self._parts.pop(index, None)
+            return self._done(index, error=error)
+        parts = self._parts.setdefault(index, {})
+        parts[piece] = outcome
+        if len(parts) == n:
+            del self._parts[index]
+            self._done(index, _merge_pieces([parts[j] for j in range(n)]))
+
+
+def _merge_pieces(outcomes: list[tuple]) -> tuple:
+    """One shard's outcome from its pieces' (arrays, seconds, text), rows in order."""
+    from .store import _gather
+
+    arrays = {}
+    sizes = [len(next(iter(o[0].values()))) if o[0] else 0 for o in outcomes]
+    for key in outcomes[0][0]:
+        values = [np.asarray(o[0][key]) for o in outcomes]
+        try:
+            arrays[key] = np.concatenate(values)
+        except ValueError:  # pieces of different widths: widen as the dataset assembly does
+            starts = np.cumsum([0] + sizes)
+            arrays[key] = _gather([(np.arange(a, a + len(v)), v) for a, v in zip(starts, values)], starts[-1])
+    texts = [o[2] if len(o) > 2 else None for o in outcomes]
+    text = None
+    if all(t is not None and tuple(t[0]) == tuple(texts[0][0]) for t in texts):
+        text = (texts[0][0], [line for t in texts for line in t[1]])
+    return arrays, sum(o[1] for o in outcomes), text
 
 
 class _ShardThreads:
@@ -282,6 +353,12 @@ class _ShardThreads:
 
         self._pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="softarm-shard")
         self._warm = self._pool.submit(_warm_here, solver, device)
+        # A thread back from a kernel waits for the GIL until the holder yields it: at most the
+        # switch interval (5 ms by default, long against a shard's ~10 ms of Python glue) while
+        # the driver formats files. A shorter interval for the study's duration (restored on
+        # shutdown) cut the summed solver time of a 40,000-solve map by ~5 % (docs/studies.md).
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch, THREAD_SWITCH_INTERVAL))
 
     def wait_warm(self) -> None:
         with contextlib.suppress(Exception):
@@ -298,6 +375,7 @@ class _ShardThreads:
         # Running shards cannot be stopped from outside a thread; they end (and are dropped)
         # before the interpreter exits. Queued ones are cancelled.
         self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
+        sys.setswitchinterval(self._switch)
 
 
 def _warm_here(solver: str, device: str) -> None:
@@ -317,20 +395,42 @@ def _start_threads(n: int, solver: str, device: str) -> _ShardThreads:
 
 
 def _start_pool(n: int, solver: str, device: str):
-    """A spawn-context pool of ``n`` workers, every one started and warming up (not waited for)."""
-    import multiprocessing
+    """A pool of ``n`` worker processes, every one started and warming up (not waited for)."""
     from concurrent.futures import ProcessPoolExecutor
 
     with _single_threaded_children():
-        pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
+        pool = ProcessPoolExecutor(max_workers=n, mp_context=_process_context(solver, device),
                                    initializer=_worker_init, initargs=(solver, device))
-        for _ in range(n):  # the pool spawns a worker per submitted task while none is idle
+        for _ in range(n):  # the pool starts a worker per submitted task while none is idle
             pool.submit(_ready)
     return pool
 
 
+def _process_context(solver: str, device: str):
+    """``fork`` while this process holds no Warp runtime (Linux, CPU): the solver's modules and
+    Warp are imported here first (no runtime is started by an import), the workers inherit them
+    and are ready in ~0.1 s instead of ~0.6 s for a fresh interpreter that imports NumPy and
+    Warp again. ``spawn`` otherwise: an initialized Warp runtime (CUDA above all) does not
+    survive a fork."""
+    import importlib
+    import multiprocessing
+    import sys
+
+    from .solvers import get_solver
+
+    def runtime_started() -> bool:
+        return getattr(sys.modules.get("warp._src.context"), "runtime", None) is not None
+
+    if device == "cpu" and sys.platform.startswith("linux") and not runtime_started():
+        for name in ("warp", *get_solver(solver).preload):
+            importlib.import_module(name)
+        if not runtime_started():
+            return multiprocessing.get_context("fork")
+    return multiprocessing.get_context("spawn")
+
+
 def _collect(pool, futures: dict, done: Callable) -> None:
-    """Hand each finished shard of ``futures`` (future -> shard index) to ``done`` as it arrives."""
+    """Hand each finished task of ``futures`` (future -> its key) to ``done`` as it arrives."""
     from concurrent.futures import as_completed
     from concurrent.futures.process import BrokenProcessPool
 

@@ -377,3 +377,31 @@ def test_dynamic_example_spec_parses():
     spec = load_spec(Path(str(files("warp_softarm") / "examples" / "dynamic_sweep.toml")))
     study = Study.from_spec(spec)
     assert study.solver == "simulate" and len(study) == 32 and len(study.shards()) == 4
+
+
+def test_kernel_factories_build_each_specialization_once_across_threads():
+    """Threads that miss a factory's cache together get the same build (the thread executor's
+    dynamic sweeps launch the rollout kernels of warp_softarm.kernels from several threads; two
+    builds of one specialization made Warp refuse a launch: kernel and struct of different builds)."""
+    import threading
+
+    from warp_softarm.kernels.factory import kernel_factory
+
+    builds = []
+
+    @kernel_factory
+    def slow_factory(precision):
+        time.sleep(0.05)  # long enough for every thread to miss the cache without the lock
+        builds.append(precision)
+        return object()
+
+    barrier, got = threading.Barrier(4), []
+
+    def call():
+        barrier.wait()
+        got.append(slow_factory("float32"))
+
+    threads = [threading.Thread(target=call) for _ in range(4)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    assert builds == ["float32"] and len(got) == 4 and all(g is got[0] for g in got)

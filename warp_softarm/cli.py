@@ -149,5 +149,19 @@ def _check_device(device: str) -> None:
         raise InputError("--device", device, f"not available (devices: {[str(d) for d in wp.get_devices()]})") from None
 
 
+def entry() -> int:
+    """The ``softarm`` console script: :func:`main`, then the interpreter's exit made cheap.
+
+    Every output is written and closed when main returns; freezing the collector's objects
+    skips its final pass over them at shutdown (the rows and arrays of a 40,000-instance study:
+    ~0.1 s of a 4 s command). Tests call main() directly and are not affected.
+    """
+    code = main()
+    import gc
+
+    gc.freeze()
+    return code
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())

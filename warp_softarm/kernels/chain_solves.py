@@ -13,15 +13,15 @@ All functions work on one arm (rows ``[arm, k]`` of per-arm arrays).
 """
 
 
-import functools
 import types as _pytypes
 
 import warp as wp
 
+from .factory import kernel_factory
 from .physics import physics
 
 
-@functools.cache
+@kernel_factory
 def chain_solves(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the chain solve functions."""
     P = physics(precision)

@@ -7,13 +7,13 @@ m_k = rho_k w_k), total mechanical energy E = J_v + sum_{k<N} V_k (paper Sec. 2.
 """
 
 
-import functools
 import types as _pytypes
 
 import warp as wp
 
 from ..precision import as_precision
 
+from .factory import kernel_factory
 from .physics import physics
 from .rollout import rollout
 
@@ -23,7 +23,7 @@ def energy(precision):
     return _energy(as_precision(precision))
 
 
-@functools.cache
+@kernel_factory
 def _energy(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the observables kernel."""
     P = physics(precision)

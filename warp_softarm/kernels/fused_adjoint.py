@@ -33,17 +33,17 @@ the segment's last state in and of its first state out.
 """
 
 
-import functools
 import types as _pytypes
 
 import warp as wp
 
 from .chain_solves import chain_solves
+from .factory import kernel_factory
 from .physics import physics
 from .rollout import rollout
 
 
-@functools.cache
+@kernel_factory
 def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
     P = physics(precision)
     R, V, JointParams = P.real, P.vec2, P.JointParams

@@ -19,14 +19,12 @@ no force (it is only a constant in the reported energy, which we drop).
 """
 
 
-import functools
 import types as _pytypes
 
 import warp as wp
 
-from ..precision import as_precision
-
-from ..precision import types_of
+from ..precision import as_precision, types_of
+from .factory import kernel_factory
 
 
 def physics(precision):
@@ -34,7 +32,7 @@ def physics(precision):
     return _physics(as_precision(precision))
 
 
-@functools.cache
+@kernel_factory
 def _physics(precision) -> _pytypes.SimpleNamespace:
     """The physics functions and the JointParams struct for one precision (cached)."""
     T = types_of(precision)

@@ -20,7 +20,6 @@ The in-place updates make these kernels unsuitable for a tape; the taped path us
 """
 
 
-import functools
 import types as _pytypes
 
 import warp as wp
@@ -28,6 +27,7 @@ import warp as wp
 from ..precision import as_precision
 
 from .chain_solves import chain_solves
+from .factory import kernel_factory
 from .physics import physics
 
 #: status codes beyond the failing step index are not needed: status[arm] = global step + 1.
@@ -39,7 +39,7 @@ def rollout(precision):
     return _rollout(as_precision(precision))
 
 
-@functools.cache
+@kernel_factory
 def _rollout(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-arm passes and the fused kernels."""
     P = physics(precision)

@@ -23,7 +23,6 @@ The adjoint keeps the single-arm kernel (:mod:`.rollout`), whose tol = 0 map it 
 """
 
 
-import functools
 import types as _pytypes
 
 import numpy as np
@@ -31,6 +30,7 @@ import warp as wp
 
 from ..precision import as_precision, types_of
 
+from .factory import kernel_factory
 from .physics import physics
 from .rollout import DIVERGENCE_CONSTRAINT, rollout
 
@@ -81,7 +81,7 @@ def group_joint_table(joint_np: np.ndarray, link_length: float, batch: int, lane
             for k, v in cols.items()}
 
 
-@functools.cache
+@kernel_factory
 def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
     P = physics(precision)
     T = types_of(precision)

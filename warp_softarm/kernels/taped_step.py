@@ -34,16 +34,16 @@ its producer's in the reversed tape.
 """
 
 
-import functools
 import types as _pytypes
 
 import warp as wp
 
 from .chain_solves import chain_solves
+from .factory import kernel_factory
 from .physics import physics
 
 
-@functools.cache
+@kernel_factory
 def taped_step(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-step kernels and the projection adjoints."""
     P = physics(precision)
