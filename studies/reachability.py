@@ -162,10 +162,13 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
                          region: str = "disc", shard_size: int = DEFAULT_SHARD_SIZE, workers: int | None = None,
                          executor: str | None = None,
                          scheduler: str | None = None, device: str = "cpu", progress: bool = True,
-                         figures: bool = True, recording: bool = True, csv: bool = True) -> tuple[dict, dict]:
+                         figures: bool = True, recording: bool = True, csv: bool = True,
+                         write_arrays: bool = False) -> tuple[dict, dict]:
     """Run (or resume) a reachability map into ``out_dir``; returns (result dict, dataset arrays).
 
-    The caller writes result.json / arrays.npz (the CLI does it; see :mod:`warp_softarm.results`).
+    The caller writes result.json (the CLI does it; see :mod:`warp_softarm.results`), and
+    arrays.npz unless ``write_arrays``: then it is written here, on a thread while dataset.csv
+    and the recording are (its CRC and file writes release the GIL).
     ``result["failure"]`` is set when shards failed (the others are kept; rerun to retry them).
     """
     out_dir = Path(out_dir)
@@ -195,6 +198,22 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
         result["failure"] = (f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
                              "the others are kept, rerun with the same --out to retry")
     pending = None
+    arrays_writer = None
+    if write_arrays:
+        import threading
+
+        from warp_softarm.results import write_npz
+
+        errors = []
+
+        def _write():
+            try:
+                write_npz(out_dir / "arrays.npz", data)
+            except BaseException as exc:  # re-raised in the caller's thread
+                errors.append(exc)
+
+        arrays_writer = threading.Thread(target=_write, name="softarm-arrays")
+        arrays_writer.start()
     if figures:
         # Drawn in spawned processes (two at most) while the driver writes dataset.csv and the
         # recording, unless the run was asked to stay in this process (--workers 1).
@@ -209,6 +228,10 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
         result["recording"] = str(record_map(data, sets, grid, out_dir / "reachability.rrd").relative_to(out_dir))
     if pending is not None:
         result["figures"] = [str(p.relative_to(out_dir)) for p in pending.result()]
+    if arrays_writer is not None:
+        arrays_writer.join()
+        if errors:
+            raise errors[0]
     return result, data
 
 

@@ -219,6 +219,22 @@ def _gather(items: list, n: int) -> np.ndarray:
         if not covered.all():
             dest[~covered] = fill[0]
         return dest
+    if all(v.ndim == first.ndim >= 2 and v.shape[2:] == first.shape[2:] and v.dtype == first.dtype
+           for _, v in items):
+        # Profiles of several N (the paper sets: N = 50 and 48): one array at the widest, each
+        # element written once (the narrower rows padded with the fill).
+        fill = _empty(first[:1, :1], 1)
+        width = max(v.shape[1] for _, v in items)
+        dest = np.empty((n, width) + first.shape[2:], dtype=fill.dtype)
+        covered = np.zeros(n, dtype=bool)
+        for rows, v in items:
+            dest[rows, :v.shape[1]] = v
+            if v.shape[1] < width:
+                dest[rows, v.shape[1]:] = fill[0, 0]
+            covered[rows] = True
+        if not covered.all():
+            dest[~covered] = fill[0, 0]
+        return dest
     dest = _empty(first, n)
     for rows, v in items:
         if v.ndim >= 2 and v.shape[1] > dest.shape[1]:  # a wider profile (larger N): widen

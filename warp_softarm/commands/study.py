@@ -99,8 +99,8 @@ def _reachability_map(args, timer):
             shard_size=args.shard_size or DEFAULT_SHARD_SIZE, workers=args.workers, executor=args.executor,
             scheduler=args.scheduler,
             device=args.device, progress=not args.no_progress, figures=not args.no_figures,
-            recording=not args.no_recording)
-    return result, data
+            recording=not args.no_recording, write_arrays=True)
+    return result, None  # arrays.npz is written (alongside dataset.csv); main writes result.json
 
 
 def load_spec(path: Path) -> dict:
