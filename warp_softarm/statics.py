@@ -32,6 +32,7 @@ UNBOUNDED = 1.0e30
 #: Deterministic start family: u = 0, u = +START_LEVEL, u = -START_LEVEL, then seeded random
 #: affine profiles a + b (s - 1/2), a, b ~ U(-1, 1) (shared by every instance of a batch, so an
 #: instance's result does not depend on the batch it is solved in).
+#: (start_controls; grasp uses it as is, reach replaces slots 1-3 per instance: reach_starts.)
 START_LEVEL = 0.5
 #: Reach starts 1, 2, 3 are target-aware (closed form, no solve): the affine profiles
 #: a + b (s - 1/2) on the WARM_GRID x WARM_GRID grid of (a, b) in [-1, 1]^2 with the least cost of
