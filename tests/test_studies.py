@@ -105,6 +105,25 @@ def test_same_dataset_on_several_workers(reference, tmp_path, executor):
     assert_same_dataset(reference[1], data)
 
 
+def test_forked_worker_processes_from_the_cli_give_the_same_dataset(reference, tmp_path):
+    """The CLI's driver has no Warp runtime when its pool starts, so its workers are forked
+    (in this pytest process they are spawned: Warp is initialized here)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    probe = subprocess.run([sys.executable, "-c", "from studies.execution import _process_context; "
+                            "print(_process_context('reach', 'cpu').get_start_method())"],
+                           env=env, capture_output=True, text=True, check=True)
+    assert probe.stdout.strip() == "fork"
+    from studies.execution import _process_context
+
+    assert _process_context("reach", "cpu").get_start_method() == "spawn"  # Warp runs here
+    proc = subprocess.run([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
+                           "--workers", "2", "--executor", "processes", "--out", str(tmp_path)], env=env,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    with np.load(tmp_path / "arrays.npz") as z:
+        assert_same_dataset(reference[1], {k: z[k] for k in z.files})
+
+
 def test_threads_are_the_default_executor_and_a_bad_one_is_refused(tmp_path, capsys):
     result, _ = _small(tmp_path / "default", workers=2)
     assert result["execution"]["executor"] == "threads"
