@@ -18,7 +18,7 @@ increments x_m = theta'(u_{i_m}) du_{i_m}, is
 
 With the cumulative variables y = U^T x (U the upper-triangular matrix of ones),
 U^{-1} (D + M) U^{-T} is tridiagonal, so a Newton step costs one tridiagonal LDL^T factorization,
-three solves and a 2x2 Woodbury correction. Positive definiteness of H is read off exactly from
+three forward solves, a 2x2 Woodbury correction and one back substitution. Positive definiteness of H is read off exactly from
 the inertia (Haynsworth): n_neg(H) = n_neg(T) + n_pos(I + A~^T T^{-1} A~) - 2. When the exact
 Hessian is not positive definite the step falls back to Gauss-Newton (M and the theta'' term
 dropped, always positive definite because w_k > 0 on free joints).
@@ -40,8 +40,7 @@ from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, CS, DIR, GRAD, GT, SN, L
                              PHASE_DONE, PHASE_ABANDONED, SF_CONTROL, SF_RX, SF_RY, SF_LAM, SF_TAU, SF_COST, SF_KKT,
                              ST_IT, ST_STATUS, ST_PHASE, STATUS_ABANDONED, N_STATE_F, N_STATE_I, accept_trial, arm_shape,
                              armijo_accepts, at_bound, block_leaving, cap_step, gradient_step_on_free,
-                             load_start, next_reach_stage, arc_shape, stage_tolerance, store_result,
-                             )
+                             load_start, next_reach_stage, arc_shape, stage_tolerance, store_result)
 
 wp.set_module_options({"enable_backward": False})
 
