@@ -19,9 +19,10 @@ increments x_m = theta'(u_{i_m}) du_{i_m}, is
 With the cumulative variables y = U^T x (U the upper-triangular matrix of ones),
 U^{-1} (D + M) U^{-T} is tridiagonal, so a Newton step costs one tridiagonal LDL^T factorization,
 three forward solves, a 2x2 Woodbury correction and one back substitution. Positive
-definiteness of H is read off exactly from the inertia (Haynsworth): n_neg(H) = n_neg(T) + n_pos(I + A~^T T^{-1} A~) - 2. When the exact
-Hessian is not positive definite the step falls back to Gauss-Newton (M and the theta'' term
-dropped, always positive definite because w_k > 0 on free joints).
+definiteness of H is read off exactly from the inertia (Haynsworth):
+n_neg(H) = n_neg(T) + n_pos(I + A~^T T^{-1} A~) - 2. When the exact Hessian is not positive
+definite the step takes a Levenberg-Marquardt shift, and falls back to Gauss-Newton (M and the
+theta'' term dropped, always positive definite because w_k > 0 on free joints).
 
 The outer method is Bertsekas' projected Newton (SIAM J. Control Optim. 20, 1982): an
 epsilon-active set, Newton on the free variables, a scaled gradient step on the active ones,
