@@ -3,15 +3,17 @@
 Warp's CPU backend runs a kernel launch on one thread, so the shards of a study are spread
 over workers, one per core by default. Two local executors:
 
-- ``threads`` (the default on the CPU): a thread per core in this process. Warp >= 1.19
+- ``threads``: a thread per core in this process. Warp >= 1.19
   generates reentrant CPU kernels (the thread index is an argument, not a static) and calls
   them through ctypes, which releases the GIL, so shards solve in parallel; only the
   solvers' Python glue between launches is serialised. Nothing is spawned, Warp is imported
   and the kernels loaded once, and results need no pickling.
-- ``processes``: a pool of worker processes, for solvers whose Python part dominates or where
-  a crashing shard must not take the driver down (it is reported as a failed shard). They are
-  forked while the driver has not initialized Warp (the CLI's case: fast start, the imports
-  inherited), spawned otherwise: Warp's native runtime does not survive a fork.
+- ``processes`` (the default): a pool of worker processes: no GIL is shared, so the solvers'
+  Python glue runs in parallel too (on the reach map the threads' summed solver time is
+  ~10-25 % above one core's, the processes' within the host's noise), and a crashing shard is
+  reported as a failed shard instead of taking the driver down. They are forked while the
+  driver has not initialized Warp (the CLI's case: fast start, the imports inherited), spawned
+  otherwise: Warp's native runtime does not survive a fork.
 
 With ``scheduler=ADDRESS`` the same shard function runs on a Dask distributed cluster. In every
 mode the workers only compute: the driver writes each finished shard atomically as it
@@ -180,7 +182,7 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
     Args:
         workers: workers (None: all cores on the CPU, 1 on CUDA; 1: this process, serially).
             Ignored with a scheduler.
-        executor: ``threads`` (default) or ``processes`` (see the module docstring); used when
+        executor: ``processes`` (default) or ``threads`` (see the module docstring); used when
             more than one worker runs.
         scheduler: address of a Dask distributed scheduler (``tcp://host:8786``).
         device: Warp device passed to the solver (``cpu``, ``cuda:0``).
@@ -193,7 +195,7 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
 
     # Start (and warm up) the worker processes first: spawning them, importing Warp and loading
     # the kernels then overlaps the driver's expansion of the instances and instances.csv.
-    executor = executor or "threads"
+    executor = executor or "processes"
     if executor not in EXECUTORS:
         from warp_softarm.errors import InputError
 

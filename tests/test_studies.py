@@ -124,9 +124,9 @@ def test_forked_worker_processes_from_the_cli_give_the_same_dataset(reference, t
         assert_same_dataset(reference[1], {k: z[k] for k in z.files})
 
 
-def test_threads_are_the_default_executor_and_a_bad_one_is_refused(tmp_path, capsys):
+def test_processes_are_the_default_executor_and_a_bad_one_is_refused(tmp_path, capsys):
     result, _ = _small(tmp_path / "default", workers=2)
-    assert result["execution"]["executor"] == "threads"
+    assert result["execution"]["executor"] == "processes"
     with pytest.raises(InputError, match="--executor"):
         _small(tmp_path / "bad", workers=2, executor="fibres")
     assert main(["study", "reachability-map", *SMALL_ARGS, "--executor", "fibres", "--out", str(tmp_path / "x")]) == 2
@@ -142,7 +142,7 @@ def test_same_dataset_on_a_local_dask_cluster(reference, tmp_path):
 
 
 # -- interruption, resume, failures -------------------------------------------------------------
-def _spawn_cli(out: Path, fault: str, workers: int = 1, executor: str = "threads"):
+def _spawn_cli(out: Path, fault: str, workers: int = 1, executor: str = "processes"):
     env = {**os.environ, "SOFTARM_STUDY_FAULT": fault, "PYTHONPATH": str(ROOT)}
     return subprocess.Popen([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
                              "--workers", str(workers), "--executor", executor, "--out", str(out)], env=env,
@@ -305,7 +305,7 @@ DYNAMIC_SPEC = {
 }
 
 
-def _dynamic_sweep(tmp_path, name, workers, spec=DYNAMIC_SPEC, executor="threads"):
+def _dynamic_sweep(tmp_path, name, workers, spec=DYNAMIC_SPEC, executor="processes"):
     path = tmp_path / f"{name}.json"
     path.write_text(json.dumps(spec))
     out = tmp_path / name
@@ -321,10 +321,10 @@ def test_dynamic_sweep_same_in_one_and_two_processes_and_equal_to_direct_simulat
 
     code1, res1, one = _dynamic_sweep(tmp_path, "one", 1)
     code2, res2, two = _dynamic_sweep(tmp_path, "two", 2)
-    code3, res3, three = _dynamic_sweep(tmp_path, "three", 2, executor="processes")
+    code3, res3, three = _dynamic_sweep(tmp_path, "three", 2, executor="threads")
     assert code1 == code2 == code3 == 0
-    assert res1["execution"]["executor"] == "serial" and res2["execution"]["executor"] == "threads"
-    assert res3["execution"]["executor"] == "processes"
+    assert res1["execution"]["executor"] == "serial" and res2["execution"]["executor"] == "processes"
+    assert res3["execution"]["executor"] == "threads"
     assert_same_dataset(one, two)
     assert_same_dataset(one, three)
     n = 2 * 4 * 2

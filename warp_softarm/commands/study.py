@@ -6,8 +6,8 @@ Studies:
                        reach, grasp, equilibrium or simulate, the batched dynamics;
                        example: warp_softarm/examples/dynamic_sweep.toml)
 
-Every study shards its instances across workers (default: a thread per core, ``--executor
-processes`` for worker processes), or a Dask cluster (``--scheduler``); rerunning with the same ``--out`` resumes (only unfinished shards
+Every study shards its instances across workers (default: a worker process per core,
+``--executor threads`` for threads of this process), or a Dask cluster (``--scheduler``); rerunning with the same ``--out`` resumes (only unfinished shards
 are computed; a different study in that folder is refused with exit 2); failed shards are
 listed in result.json (exit 1) and the others kept. arrays.npz holds one row per instance.
 """
@@ -24,9 +24,9 @@ from ..errors import InputError
 def _common(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("execution")
     g.add_argument("--workers", type=int, default=None, help="workers (default: all cores; 1: this process, serially)")
-    g.add_argument("--executor", default="threads", metavar="{threads,processes}",
-                   help="how the workers run: threads of this process (Warp CPU kernels release the GIL) or "
-                        "spawned worker processes")
+    g.add_argument("--executor", default="processes", metavar="{processes,threads}",
+                   help="how the workers run: worker processes, or threads of this process (Warp CPU kernels "
+                        "release the GIL; the solvers' Python glue shares it)")
     g.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the shards on a Dask distributed scheduler (e.g. tcp://host:8786)")
     g.add_argument("--shard-size", type=int, default=None, help="instances per solver call (default: the study's)")
