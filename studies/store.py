@@ -69,6 +69,7 @@ class ShardStore:
         self._text: dict[int, tuple] = {}  # shard -> (output column names, CSV lines) formatted by its worker
         self._assembled: list[tuple[int, np.ndarray]] = []  # (shard, rows) of the last assemble
         self._finished: np.ndarray | None = None  # its ``finished`` column
+        self._live = _LiveColumns(len(study))  # numeric outputs of this run's shards, filled as they come
 
     def prepare(self) -> None:
         """Create the folder, or check that it holds this same study (InputError otherwise)."""
@@ -128,6 +129,7 @@ class ShardStore:
         np.savez(buf, **{k: np.asarray(v) for k, v in payload.items()})
         atomic_write_bytes(self.path(shard), buf.getvalue())
         self._written[shard.index] = {k: np.asarray(v) for k, v in arrays.items()}
+        self._live.add(shard.index, shard.instances, self._written[shard.index])
         if text is not None and len(text[1]) == len(shard.instances):
             self._text[shard.index] = text
 
@@ -162,14 +164,25 @@ class ShardStore:
         parts: dict[str, list] = {}  # output -> [(rows, values)] in shard order
         finished = np.zeros(n, dtype=bool)
         assembled = []
+        live = self._live
+        use_live = all(shard.index in live.shards for shard in shards
+                       if shard.index not in failed and self.path(shard).exists())
         for shard in shards:
             if shard.index in failed or not self.path(shard).exists():
                 continue
             for k, v in self.read(shard).items():
-                parts.setdefault(k, []).append((shard.instances, v))
+                if not (use_live and k in live.columns):
+                    parts.setdefault(k, []).append((shard.instances, v))
             finished[shard.instances] = True
             assembled.append((shard.index, shard.instances))
         outputs = {k: _gather(items, n) for k, items in parts.items()}
+        if use_live and assembled:
+            # the shards of this run, assembled as they were written: only the rows of shards
+            # not in the dataset (failed, not computed) are filled now; columns in the order
+            # they first appear in the shards, as gathered
+            outputs.update(live.finish(finished))
+            order = dict.fromkeys(k for index, _ in assembled for k in self._written[index])
+            outputs = {k: outputs[k] for k in order}
         data["finished"] = finished
         self._assembled, self._finished = assembled, finished
         for k, v in outputs.items():
@@ -200,6 +213,60 @@ class ShardStore:
             for i, line in zip(rest.tolist(), _csv_lines({k: np.asarray(v)[rest] for k, v in table.items()})[1:]):
                 rows[i] = line
         return [",".join(names)] + rows
+
+
+class _LiveColumns:
+    """Numeric output columns filled as each shard is written, so that assembling the dataset
+    after the last shard is only filling the rows no shard gave (NaN / -1 / False, as
+    :func:`_gather`). A column whose shards disagree in kind, rank or trailing shape is dropped
+    from here and gathered at the end as before; profiles of several widths (several N) widen
+    to the widest, the narrower rows padded with the fill, as :func:`_gather` does."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.columns: dict[str, np.ndarray] = {}
+        self.shards: set[int] = set()
+        self._dropped: set[str] = set()
+        self._fill: dict[str, np.ndarray] = {}
+
+    def add(self, index: int, rows: np.ndarray, arrays: dict[str, np.ndarray]) -> None:
+        for k, v in arrays.items():
+            if k in self._dropped:
+                continue
+            if v.dtype.kind not in "biuf" or v.ndim < 1:
+                self._drop(k)
+                continue
+            col = self.columns.get(k)
+            if col is None:
+                fill = _empty(v[:1, :1] if v.ndim >= 2 else v[:1], 1)[0]
+                col = self.columns[k] = np.empty((self.n,) + v.shape[1:], dtype=fill.dtype)
+                self._fill[k] = fill
+            elif (col.dtype.kind == "b") != (v.dtype.kind == "b") or (col.dtype.kind == "f") != (v.dtype.kind == "f") \
+                    or col.ndim != v.ndim or col.shape[2:] != v.shape[2:]:
+                self._drop(k)
+                continue
+            if v.ndim >= 2 and v.shape[1] != col.shape[1]:
+                if v.shape[1] > col.shape[1]:  # a wider profile: widen (every row padded, then overwritten)
+                    wider = np.empty((self.n, v.shape[1]) + col.shape[2:], dtype=col.dtype)
+                    wider[:, :col.shape[1]] = col
+                    wider[:, col.shape[1]:] = self._fill[k]
+                    col = self.columns[k] = wider
+                col[rows, :v.shape[1]] = v
+                col[rows, v.shape[1]:] = self._fill[k]
+            else:
+                col[rows] = v
+        self.shards.add(index)
+
+    def _drop(self, k: str) -> None:
+        self._dropped.add(k)
+        self.columns.pop(k, None)
+
+    def finish(self, covered: np.ndarray) -> dict[str, np.ndarray]:
+        missing = ~covered
+        if missing.any():
+            for k, col in self.columns.items():
+                col[missing] = self._fill[k]
+        return dict(self.columns)
 
 
 def _gather(items: list, n: int) -> np.ndarray:
