@@ -193,8 +193,8 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
     """
     from tqdm import tqdm
 
-    # Start (and warm up) the worker processes first: spawning them, importing Warp and loading
-    # the kernels then overlaps the driver's expansion of the instances and instances.csv.
+    # Start (and warm up) the workers first: their start-up (a fork or a spawn, importing Warp,
+    # loading the kernels) then overlaps the driver's expansion of the instances.
     executor = executor or "processes"
     if executor not in EXECUTORS:
         from warp_softarm.errors import InputError
@@ -206,7 +206,7 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
         n_pool = (default_workers() if device == "cpu" else 1) if workers is None else int(workers)
         n_pool = max(1, min(n_pool, len(study)))  # the shards are not counted yet: that is the overlap
         if n_pool > 1:
-            pool = (_start_threads if executor == "threads" else _start_pool)(n_pool, study.solver, device)
+            pool = (_ShardThreads if executor == "threads" else _start_pool)(n_pool, study.solver, device)
     try:
         return _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm)
     finally:
@@ -358,7 +358,8 @@ class _ShardThreads:
         # A thread back from a kernel waits for the GIL until the holder yields it: at most the
         # switch interval (5 ms by default, long against a shard's ~10 ms of Python glue) while
         # the driver formats files. A shorter interval for the study's duration (restored on
-        # shutdown) cut the summed solver time of a 40,000-solve map by ~5 % (docs/studies.md).
+        # shutdown) cut the threads' summed solver time of a 40,000-solve map by ~7 %
+        # (docs/studies.md).
         self._switch = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch, THREAD_SWITCH_INTERVAL))
 
@@ -392,10 +393,6 @@ def _warm_here(solver: str, device: str) -> None:
             pass
 
 
-def _start_threads(n: int, solver: str, device: str) -> _ShardThreads:
-    return _ShardThreads(n, solver, device)
-
-
 def _start_pool(n: int, solver: str, device: str):
     """A pool of ``n`` worker processes, every one started and warming up (not waited for)."""
     from concurrent.futures import ProcessPoolExecutor
@@ -409,21 +406,23 @@ def _start_pool(n: int, solver: str, device: str):
 
 
 def _process_context(solver: str, device: str):
-    """``fork`` while this process holds no Warp runtime (Linux, CPU): the solver's modules and
-    Warp are imported here first (no runtime is started by an import), the workers inherit them
-    and are ready in ~0.1 s instead of ~0.6 s for a fresh interpreter that imports NumPy and
-    Warp again. ``spawn`` otherwise: an initialized Warp runtime (CUDA above all) does not
-    survive a fork."""
+    """``fork`` while this process holds no Warp runtime and runs no other Python thread
+    (Linux, CPU): the solver's modules and Warp are imported here first (no runtime is started
+    by an import), the workers inherit them and are ready in ~0.1 s instead of ~0.6 s for a
+    fresh interpreter that imports NumPy and Warp again. ``spawn`` otherwise: an initialized
+    Warp runtime (CUDA above all) does not survive a fork, and a fork taken while another
+    thread holds a lock (a notebook kernel's threads) can leave the child deadlocked."""
     import importlib
     import multiprocessing
-    import sys
+    import threading
 
     from .solvers import get_solver
 
     def runtime_started() -> bool:
         return getattr(sys.modules.get("warp._src.context"), "runtime", None) is not None
 
-    if device == "cpu" and sys.platform.startswith("linux") and not runtime_started():
+    if device == "cpu" and sys.platform.startswith("linux") and threading.active_count() == 1 \
+            and not runtime_started():
         for name in ("warp", *get_solver(solver).preload):
             importlib.import_module(name)
         if not runtime_started():

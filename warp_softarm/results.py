@@ -58,8 +58,8 @@ def write_json(path: Path, payload: dict, *, indent_depth: int | None = None) ->
     """Atomically write a JSON file (NaN/inf become null).
 
     ``indent_depth``: indent only the dicts of the first that many levels and write what lies
-    below on one line each; Python's C encoder does the unindented parts, the pure-Python one
-    every indented level (a study.json with 10,000 targets: ~10x faster).
+    below on one line each (a study.json with 10,000 targets: 0.059 -> 0.042 s, and one line
+    per factor instead of one per number).
     """
     value = _jsonable(payload)
     if indent_depth is None:
