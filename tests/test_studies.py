@@ -288,6 +288,11 @@ def test_grasp_sweep_over_objects(tmp_path):
     assert np.all(np.isfinite(data["cost"])) and data["min_signed_distance"].shape == (3,)
     with pytest.raises(InputError, match="study.object"):
         Study("bad", "grasp", Factor("object", [{"type": "blob"}])).instances()
+    for executor in ("threads", "processes"):  # the grasp kernels from two workers, shards in pieces
+        store = ShardStore(tmp_path / executor, study)
+        report, shards = run_study(study, store, workers=2, executor=executor, progress=False)
+        assert report.executor == executor
+        assert_same_dataset(data, store.assemble(shards, set(report.failed)))
 
 
 # -- dynamic sweeps (the simulate adapter) --------------------------------------------------------
