@@ -109,6 +109,11 @@ def _worker_init(solver: str | None = None, device: str = "cpu") -> None:
         _quiet_warp()
     else:
         _warm_here(solver, device)
+    # Warp's and the solver's module objects (~10^5) stay for the worker's life: leaving them
+    # out of the collector's full passes saves each worker a ~50 ms pause between two shards.
+    import gc
+
+    gc.freeze()
 
 
 def _ready() -> bool:
@@ -191,7 +196,10 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
     Returns:
         The run report and the study's shards.
     """
-    from tqdm import tqdm
+    if progress:
+        from tqdm import tqdm
+    else:  # the bar is not shown: tqdm's import (~0.02 s of the driver's start-up) is skipped
+        tqdm = _NoProgress
 
     # Start (and warm up) the workers first: their start-up (a fork or a spawn, importing Warp,
     # loading the kernels) then overlaps the driver's expansion of the instances.
@@ -208,13 +216,44 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
         if n_pool > 1:
             pool = (_ShardThreads if executor == "threads" else _start_pool)(n_pool, study.solver, device)
     try:
-        return _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm)
+        with _CollectorPause() as pause_collector:
+            return _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm, pause_collector)
     finally:
         if pool is not None:  # every result is in (or we are interrupted): no need to wait for the exits
             pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm):
+class _CollectorPause:
+    """Full garbage-collector passes skip the study's rows (gc.freeze once they exist).
+
+    A study's driver holds a row dict per instance; a full collection over 40,000 of them holds
+    the GIL for ~50 ms, and the pool's feeder thread waits meanwhile: both workers were seen
+    idle together for that long. Objects made later are collected as usual; everything frozen
+    is unfrozen when the run ends. Left alone when the caller has frozen objects itself
+    (unfreezing would undo theirs).
+    """
+
+    def __init__(self):
+        import gc
+
+        self._gc = gc
+        self._mine = gc.get_freeze_count() == 0
+        self._frozen = False
+
+    def __call__(self) -> None:
+        if self._mine and not self._frozen:
+            self._gc.freeze()
+            self._frozen = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._frozen:
+            self._gc.unfreeze()
+
+
+def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm, pause_collector=lambda: None):
     rows = study.instances()  # expands and validates (InputError before anything is written)
     shards = study.shards()
     fresh = not (store.out_dir / "study.json").exists()  # check() passed: a fresh folder holds no shards
@@ -226,6 +265,7 @@ def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm):
     fault = os.environ.get(FAULT_ENV, "")
     tasks = [ShardTask(study.solver, s.index, tuple(rows[i] for i in s.instances), study.seed, device, fault)
              for s in todo]
+    pause_collector()
     futures = None
     if pool is not None and tasks and not scheduler:
         # Hand the workers their shards first; study.json and instances.csv are written while they
@@ -282,6 +322,19 @@ def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm):
         bar.close()
     report.computed.sort()
     return report, shards
+
+
+class _NoProgress:
+    """The part of tqdm's interface a run uses, doing nothing (``progress=False``)."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _split_tail(tasks: list[ShardTask], workers: int) -> list[tuple[ShardTask, int]]:
@@ -400,9 +453,37 @@ def _start_pool(n: int, solver: str, device: str):
     with _single_threaded_children():
         pool = ProcessPoolExecutor(max_workers=n, mp_context=_process_context(solver, device),
                                    initializer=_worker_init, initargs=(solver, device))
+        _widen_pipes(pool)
         for _ in range(n):  # the pool starts a worker per submitted task while none is idle
             pool.submit(_ready)
     return pool
+
+
+#: Capacity asked for the pool's pipes (Linux; the default 64 KiB is less than one shard's
+#: result, ~0.5 MB on the reach map). The default /proc/sys/fs/pipe-max-size allows 1 MiB.
+PIPE_BYTES = 1 << 20
+
+
+def _widen_pipes(pool) -> None:
+    """Let a worker write a whole result into the pipe and go on to its next shard.
+
+    With a 64 KiB pipe a worker's result (pickled, ~0.5 MB) goes across in eight chunks, each
+    waiting for the driver's reader thread, which waits for the GIL whenever the driver's main
+    thread writes a shard (up to the 5 ms switch interval per chunk). A wider pipe takes the
+    result at once. Best effort: the pool's queues are private attributes, and other systems
+    or a smaller pipe-max-size keep the default.
+    """
+    try:
+        import fcntl
+
+        for queue in (pool._result_queue, pool._call_queue):
+            for end in ("_reader", "_writer"):
+                conn = getattr(queue, end, None)
+                if conn is not None:
+                    fcntl.fcntl(conn.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+                    break  # one end sizes the pipe
+    except Exception:  # pragma: no cover - not Linux, or a limit: the default capacity
+        pass
 
 
 def _process_context(solver: str, device: str):

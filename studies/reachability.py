@@ -179,25 +179,6 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
     report, shards = run_study(study, store, workers=workers, executor=executor, scheduler=scheduler, device=device,
                                progress=progress)
     data = store.assemble(shards, set(report.failed))
-    sets = list(study.factors.parts[0].values)
-    result = {
-        "study": study.name,
-        "inputs": {"grid": grid, "nodes": nodes, "deactivation_sets": sets, "tau": tau, "tolerance": tolerance,
-                   "n_starts": n_starts, "seed": seed, "region": region, "shard_size": shard_size,
-                   "device": device},
-        "inputs_hash": store.inputs_hash,
-        "n_instances": len(study),
-        "targets_per_set": len(study) // len(sets),
-        "execution": report.as_dict(),
-        "compute_seconds": report.shard_seconds,
-        "sets": summarize(data, sets, grid),
-        "files": {"dataset": "arrays.npz", "table": "dataset.csv" if csv else None, "study": "study.json",
-                  "shards": "shards/"},
-    }
-    if report.failed:
-        result["failure"] = (f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
-                             "the others are kept, rerun with the same --out to retry")
-    pending = None
     arrays_writer = None
     if write_arrays:
         import threading
@@ -214,6 +195,25 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
 
         arrays_writer = threading.Thread(target=_write, name="softarm-arrays")
         arrays_writer.start()
+    sets = list(study.factors.parts[0].values)
+    result = {
+        "study": study.name,
+        "inputs": {"grid": grid, "nodes": nodes, "deactivation_sets": sets, "tau": tau, "tolerance": tolerance,
+                   "n_starts": n_starts, "seed": seed, "region": region, "shard_size": shard_size,
+                   "device": device},
+        "inputs_hash": store.inputs_hash,
+        "n_instances": len(study),
+        "targets_per_set": len(study) // len(sets),
+        "execution": report.as_dict(),
+        "compute_seconds": report.shard_seconds,
+        "sets": summarize(data, sets, grid),  # while arrays.npz is written
+        "files": {"dataset": "arrays.npz", "table": "dataset.csv" if csv else None, "study": "study.json",
+                  "shards": "shards/"},
+    }
+    if report.failed:
+        result["failure"] = (f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
+                             "the others are kept, rerun with the same --out to retry")
+    pending = None
     if figures:
         # Drawn in spawned processes (two at most) while the driver writes dataset.csv and the
         # recording, unless the run was asked to stay in this process (--workers 1).

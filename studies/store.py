@@ -14,7 +14,6 @@ and a different study in the same folder is refused (exit 2) instead of mixing r
 
 from __future__ import annotations
 
-import io
 import json
 import platform
 import sys
@@ -24,7 +23,7 @@ import numpy as np
 
 from warp_softarm import __version__
 from warp_softarm.errors import InputError
-from warp_softarm.results import atomic_write_bytes, write_json
+from warp_softarm.results import atomic_write_bytes, write_json, write_npz
 
 from .core import Shard, Study
 
@@ -34,18 +33,16 @@ INSTANCE_KEY = "instance"
 
 def provenance(study: Study) -> dict:
     """Versions and environment recorded next to the spec (not part of the hash)."""
-    # The installed distribution's version: importing warp here would cost the driver ~0.3 s of
-    # start-up that the worker processes do not need it for.
-    try:
-        from importlib.metadata import version
-
-        warp_version = version("warp-lang")
-    except Exception:  # pragma: no cover - not installed as a distribution
+    # Warp's own version when it is imported already (a forking driver preloads it), else the
+    # installed distribution's: importing warp here would cost ~0.3 s of start-up, and
+    # importlib.metadata ~0.01 s.
+    warp_version = getattr(getattr(sys.modules.get("warp"), "config", None), "version", None)
+    if warp_version is None:
         try:
-            import warp
+            from importlib.metadata import version
 
-            warp_version = warp.config.version
-        except Exception:
+            warp_version = version("warp-lang")
+        except Exception:  # pragma: no cover - not installed as a distribution
             warp_version = None
     return {"package": "warp_softarm", "version": __version__, "warp": warp_version,
             "numpy": np.__version__, "python": sys.version.split()[0], "platform": platform.platform()}
@@ -67,6 +64,7 @@ class ShardStore:
         self._written: dict[int, dict[str, np.ndarray]] = {}  # shards written by this run, kept for assemble
         self._input_lines: list[str] | None = None  # instances.csv rows, reused by dataset.csv
         self._text: dict[int, tuple] = {}  # shard -> (output column names, CSV lines) formatted by its worker
+        self._blocks: dict[int, tuple] = {}  # shard -> (output column names, its dataset.csv rows as bytes)
         self._assembled: list[tuple[int, np.ndarray]] = []  # (shard, rows) of the last assemble
         self._finished: np.ndarray | None = None  # its ``finished`` column
         self._live = _LiveColumns(len(study))  # numeric outputs of this run's shards, filled as they come
@@ -125,13 +123,17 @@ class ShardStore:
         # Uncompressed: solver outputs are float data zlib barely shrinks, and it would cost
         # the driver more time than the workers spend on a small shard.
         payload = {**arrays, INSTANCE_KEY: shard.instances, HASH_KEY: np.array(self.inputs_hash)}
-        buf = io.BytesIO()
-        np.savez(buf, **{k: np.asarray(v) for k, v in payload.items()})
-        atomic_write_bytes(self.path(shard), buf.getvalue())
+        write_npz(self.path(shard), payload, compress=False, fsync=True)
         self._written[shard.index] = {k: np.asarray(v) for k, v in arrays.items()}
         self._live.add(shard.index, shard.instances, self._written[shard.index])
         if text is not None and len(text[1]) == len(shard.instances):
             self._text[shard.index] = text
+            if self._input_lines is not None:
+                # this shard's dataset.csv rows, joined now while the workers compute, so that
+                # writing dataset.csv after the last shard is one join of the shards' bytes
+                head = self._input_lines
+                rows = [head[i + 1] + ",true," + line for i, line in zip(shard.instances.tolist(), text[1])]
+                self._blocks[shard.index] = (tuple(text[0]), _join_lines(rows))
 
     def read(self, shard: Shard) -> dict[str, np.ndarray]:
         if shard.index in self._written:  # written by this run: no need to load it back
@@ -188,6 +190,28 @@ class ShardStore:
         for k, v in outputs.items():
             data.setdefault(k, v)
         return data
+
+    def _dataset_csv_bytes(self, table: dict[str, np.ndarray]) -> bytes | None:
+        """dataset.csv from the rows joined as the shards were written (:meth:`write`), when the
+        last assemble finished every row with such shards, each a contiguous run of instances,
+        and their columns are the table's outputs (``finished`` first); None otherwise."""
+        names = list(table)
+        if not names or names[0] != "finished" or table["finished"] is not self._finished \
+                or not self._assembled or not self._finished.all():
+            return None
+        runs = sorted(((rows[0], rows, index) for index, rows in self._assembled if len(rows)), key=lambda t: t[0])
+        start, blocks = 0, []
+        for first, rows, index in runs:
+            block = self._blocks.get(index)
+            if block is None or block[0] != tuple(names[1:]) or first != start \
+                    or rows[-1] != start + len(rows) - 1 or (len(rows) > 2 and not (np.diff(rows) == 1).all()):
+                return None
+            blocks.append(block[1])
+            start += len(rows)
+        if start != len(self.study):
+            return None
+        header = self._input_lines[0] + "," + ",".join(names) + "\n"
+        return b"".join([header.encode(), *blocks])
 
     def _output_lines(self, table: dict[str, np.ndarray]) -> list[str] | None:
         """dataset.csv text of the output columns (``finished`` first) of the last assemble, from
@@ -426,8 +450,12 @@ def write_dataset_csv(path: Path, data: dict[str, np.ndarray], store: "ShardStor
     inputs = getattr(store, "_inputs", None) if store is not None else None
     names = list(data)
     if inputs is not None and names[:len(inputs)] == list(inputs) and all(data[k] is inputs[k] for k in inputs):
-        head = store._inputs_csv_lines()
         table = scalar_table({k: data[k] for k in names[len(inputs):]})
+        blob = store._dataset_csv_bytes(table)
+        if blob is not None:
+            atomic_write_bytes(Path(path), blob)
+            return
+        head = store._inputs_csv_lines()
         tail = store._output_lines(table) or _csv_lines(table)
         lines = head if not tail else [a + "," + b for a, b in zip(head, tail)]
     else:
