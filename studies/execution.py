@@ -12,8 +12,9 @@ over workers, one per core by default. Two local executors:
   Python glue runs in parallel too (on the reach map the threads' summed solver time is
   ~10-25 % above one core's, the processes' within the host's noise), and a crashing shard is
   reported as a failed shard instead of taking the driver down. They are forked while the
-  driver has not initialized Warp (the CLI's case: fast start, the imports inherited), spawned
-  otherwise: Warp's native runtime does not survive a fork.
+  driver has not initialized Warp (the CLI's case: fast start, NumPy and this package
+  inherited, Warp imported by each worker in parallel), spawned otherwise: Warp's native
+  runtime does not survive a fork.
 
 With ``scheduler=ADDRESS`` the same shard function runs on a Dask distributed cluster. In every
 mode the workers only compute: the driver writes each finished shard atomically as it
@@ -487,27 +488,24 @@ def _widen_pipes(pool) -> None:
 
 
 def _process_context(solver: str, device: str):
-    """``fork`` while this process holds no Warp runtime and runs no other Python thread
-    (Linux, CPU): the solver's modules and Warp are imported here first (no runtime is started
-    by an import), the workers inherit them and are ready in ~0.1 s instead of ~0.6 s for a
-    fresh interpreter that imports NumPy and Warp again. ``spawn`` otherwise: an initialized
-    Warp runtime (CUDA above all) does not survive a fork, and a fork taken while another
-    thread holds a lock (a notebook kernel's threads) can leave the child deadlocked."""
-    import importlib
+    """``fork`` while this process has not started Warp and runs no other Python thread
+    (Linux, CPU): the workers inherit NumPy and this package's modules and (the CLI's case)
+    import Warp themselves, in parallel, while the driver expands the study; the first shard starts
+    ~0.5-0.6 s after launch. Importing Warp here before the fork instead (so the workers
+    would inherit it) started the first shard later, ~0.65-0.9 s: the 0.25 s import is then
+    serial, and (likely) copy-on-write faults on its large inherited heap slow the driver and
+    the workers after the fork (6 interleaved pairs of 40,000-solve maps: wall median 4.44 s
+    with the import here, 4.19 s without).
+    ``spawn`` otherwise: a Warp runtime (CUDA above all) does not survive a fork, and a fork
+    taken while another thread holds a lock (a notebook kernel's threads) can leave the child
+    deadlocked. (A driver that imported Warp without starting it still forks: the workers
+    inherit the import.)"""
     import multiprocessing
     import threading
 
-    from .solvers import get_solver
-
-    def runtime_started() -> bool:
-        return getattr(sys.modules.get("warp._src.context"), "runtime", None) is not None
-
-    if device == "cpu" and sys.platform.startswith("linux") and threading.active_count() == 1 \
-            and not runtime_started():
-        for name in ("warp", *get_solver(solver).preload):
-            importlib.import_module(name)
-        if not runtime_started():
-            return multiprocessing.get_context("fork")
+    runtime = getattr(sys.modules.get("warp._src.context"), "runtime", None)
+    if device == "cpu" and sys.platform.startswith("linux") and threading.active_count() == 1 and runtime is None:
+        return multiprocessing.get_context("fork")
     return multiprocessing.get_context("spawn")
 
 

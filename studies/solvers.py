@@ -114,6 +114,10 @@ def build_params(row: dict, base: dict | None = None):
 
 def _validate_target(row: dict, *, required: bool) -> None:
     t = row.get("target")
+    if type(t) is list and len(t) == 2:  # the common case, checked cheaply (run per row)
+        x, y = t
+        if (type(x) is float or type(x) is int) and (type(y) is float or type(y) is int):
+            return
     if t is None:
         if required:
             raise InputError("study.target", None, "every instance needs a target (x, y)")
@@ -138,8 +142,6 @@ class SolverAdapter:
             per batch key (the first row of each group) and ``validate_row`` on every other row.
         warm: optional (device) -> None run once in each worker process before its first shard:
             imports the solver and loads its kernels (a tiny solve), overlapping the driver's setup.
-        preload: modules imported by the driver before it forks worker processes (Warp's kernel
-            definitions; no runtime is started), so that the workers inherit them.
     """
 
     name: str
@@ -150,7 +152,6 @@ class SolverAdapter:
     solve: Callable
     validate_row: Callable | None = None
     warm: Callable | None = None
-    preload: tuple = ()
 
 
 # -- reach: static optimal reachability (warp_softarm.statics) --------------------------------
@@ -565,16 +566,14 @@ def _warm_simulate(device: str) -> None:
 
 SOLVERS: dict[str, SolverAdapter] = {
     "grasp": SolverAdapter("grasp", GRASP_INPUTS, ("object", "grasp_weight"), "1", _validate_grasp,
-                           solve_grasp_shard, preload=("warp_softarm.grasping",)),
+                           solve_grasp_shard),
     "reach": SolverAdapter("reach", REACH_INPUTS, ("target",), "1", _validate_reach, solve_reach_shard,
-                           validate_row=_validate_reach_row, warm=_warm_reach,
-                           preload=("warp_softarm.statics",)),
+                           validate_row=_validate_reach_row, warm=_warm_reach),
     "equilibrium": SolverAdapter("equilibrium", EQUILIBRIUM_INPUTS, ("control", "target"), "1",
                                  _validate_equilibrium, solve_equilibrium_shard,
                                  validate_row=_validate_equilibrium_row),
     "simulate": SolverAdapter("simulate", SIMULATE_INPUTS, SIMULATE_PER_ROW, "1", _validate_simulate,
-                              solve_simulate_shard, validate_row=_validate_simulate_row, warm=_warm_simulate,
-                              preload=("warp_softarm.integrator",)),
+                              solve_simulate_shard, validate_row=_validate_simulate_row, warm=_warm_simulate),
 }
 
 
