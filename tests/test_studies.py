@@ -429,3 +429,77 @@ def test_kernel_factories_build_each_specialization_once_across_threads():
     [t.start() for t in threads]
     [t.join() for t in threads]
     assert builds == ["float32"] and len(got) == 4 and all(g is got[0] for g in got)
+
+
+# -- the driver's bookkeeping -------------------------------------------------------------------
+def test_dataset_csv_joined_per_shard_is_the_csv_formatted_whole(tmp_path):
+    """dataset.csv from the rows joined as each shard was written is byte for byte the CSV a
+    resumed run (every shard read back, nothing joined) and a from-scratch formatting write."""
+    from studies.execution import run_study
+    from studies.reachability import reachability_study
+    from studies.store import ShardStore, scalar_table, write_dataset_csv
+
+    study = reachability_study(**SMALL)
+    store = ShardStore(tmp_path, study)
+    report, shards = run_study(study, store, workers=1, progress=False)
+    data = store.assemble(shards, set())
+    table = {k: v for k, v in data.items() if k not in ("u", "kappa")}
+    outputs = scalar_table({k: table[k] for k in list(table)[len(store.input_columns()):]})
+    assert store._dataset_csv_bytes(outputs) is not None  # the joined rows are used
+    write_dataset_csv(tmp_path / "joined.csv", table, store)
+
+    resumed = ShardStore(tmp_path, study)  # a rerun: every shard finished, read from disk
+    data2 = resumed.assemble(shards, set())
+    table2 = {k: v for k, v in data2.items() if k not in ("u", "kappa")}
+    assert resumed._dataset_csv_bytes(scalar_table(table2)) is None
+    write_dataset_csv(tmp_path / "resumed.csv", table2, resumed)
+    write_dataset_csv(tmp_path / "whole.csv", table)  # no store: every cell formatted here
+    joined = (tmp_path / "joined.csv").read_bytes()
+    assert joined == (tmp_path / "resumed.csv").read_bytes() == (tmp_path / "whole.csv").read_bytes()
+    assert joined.count(b"\n") == len(study) + 1
+
+    # a failed shard: the blocks of the others are not enough, every row is formatted
+    store._text.clear()
+    data3 = store.assemble(shards, {shards[1].index})
+    table3 = {k: v for k, v in data3.items() if k not in ("u", "kappa")}
+    outputs3 = scalar_table({k: table3[k] for k in list(table3)[len(store.input_columns()):]})
+    assert store._dataset_csv_bytes(outputs3) is None
+    write_dataset_csv(tmp_path / "failed.csv", table3, store)
+    lines = (tmp_path / "failed.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    col = header.index("finished")
+    for i in range(len(study)):
+        missing = i in set(shards[1].instances.tolist())
+        assert lines[i + 1].split(",")[col] == ("false" if missing else "true")
+        assert (lines[i + 1] == joined.decode().splitlines()[i + 1]) != missing
+
+
+def test_the_collector_is_unfrozen_after_a_run_and_a_callers_freeze_kept(tmp_path):
+    import gc
+
+    gc.unfreeze()
+    _small(tmp_path / "a", workers=1)
+    assert gc.get_freeze_count() == 0  # the run froze its rows and unfroze them
+    gc.freeze()
+    try:
+        frozen = gc.get_freeze_count()
+        _small(tmp_path / "b", workers=1)
+        # left alone: not unfrozen (0), not frozen further (more); frozen objects may be freed
+        assert frozen - 100 < gc.get_freeze_count() <= frozen
+    finally:
+        gc.unfreeze()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="pipe capacity is a Linux setting")
+def test_worker_pool_pipes_hold_a_whole_shard_result():
+    import fcntl
+
+    from studies.execution import PIPE_BYTES, _start_pool
+
+    pool = _start_pool(2, "reach", "cpu")
+    try:
+        capacity = fcntl.fcntl(pool._result_queue._reader.fileno(), fcntl.F_GETPIPE_SZ)
+        assert capacity >= min(PIPE_BYTES, int(Path("/proc/sys/fs/pipe-max-size").read_text()))
+        assert capacity > 64 * 1024
+    finally:
+        pool.shutdown(wait=True)
