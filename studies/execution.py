@@ -123,10 +123,9 @@ def _ready() -> bool:
 
 
 def _quiet_warp() -> None:
-    import warp as wp
+    from warp_softarm.runtime import init_warp
 
-    wp.config.quiet = True
-    wp.init()
+    init_warp()
 
 
 @contextlib.contextmanager

@@ -6,10 +6,9 @@ import pytest
 
 @pytest.fixture(scope="session", autouse=True)
 def quiet_warp():
-    import warp as wp
+    from warp_softarm.runtime import init_warp
 
-    wp.config.quiet = True
-    wp.init()
+    init_warp()
     yield
 
 

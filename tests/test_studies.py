@@ -503,3 +503,14 @@ def test_worker_pool_pipes_hold_a_whole_shard_result():
         assert capacity > 64 * 1024
     finally:
         pool.shutdown(wait=True)
+
+
+def test_json_output_of_a_study_with_worker_processes_is_only_json(tmp_path):
+    """stdout of ``--json`` holds the result alone: the workers' Warp start-up messages (LOG_INFO
+    on stdout in Warp >= 1.19, where ``config.quiet`` no longer exists) are off."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
+                           "--workers", "2", "--json", "--out", str(tmp_path)], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(proc.stdout)
+    assert result["execution"]["workers"] == 2 and "Warp" not in proc.stdout

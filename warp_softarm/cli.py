@@ -139,10 +139,9 @@ def main(argv=None) -> int:
 
 
 def _check_device(device: str) -> None:
-    import warp as wp
+    from .runtime import init_warp
 
-    wp.config.quiet = True
-    wp.init()
+    wp = init_warp()
     try:
         wp.get_device(device)
     except Exception:

@@ -284,10 +284,9 @@ def reach_starts(plist: list[ArmParams], tgt: np.ndarray, n_starts: int, seed: i
 
 
 def _warp(device: str):
-    import warp as wp
+    from .runtime import init_warp
 
-    wp.config.quiet = True
-    wp.init()
+    wp = init_warp()
     try:
         wp.get_device(device)
     except Exception:

@@ -145,11 +145,9 @@ def _progress(row):
 
 
 def run(args, timer):
-    import warp as wp
+    from ..runtime import quiet_warp
 
-    wp.config.quiet = True
-    if hasattr(wp, "LOG_WARNING"):
-        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    wp = quiet_warp()
     from ..adjoint import DynamicObjective
     from ..control import NEAR_TARGET, compare_static_dynamic
     from ..integrator import simulate

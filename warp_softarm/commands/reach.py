@@ -93,11 +93,9 @@ def static_setup(args, kind: str):
 
 
 def _quiet_warp():
-    import warp as wp
+    from ..runtime import quiet_warp
 
-    wp.config.quiet = True
-    if hasattr(wp, "LOG_WARNING"):
-        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    quiet_warp()
 
 
 def run(args, timer):

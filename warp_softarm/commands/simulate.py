@@ -31,11 +31,9 @@ def _per_arm(x):
 
 
 def run(args, timer):
-    import warp as wp
+    from ..runtime import quiet_warp
 
-    wp.config.quiet = True
-    if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.19 reports module loads at LOG_INFO on stdout
-        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    wp = quiet_warp()
     from ..config import load_config, setup_from_config
     from ..errors import InputError
     from ..integrator import simulate
