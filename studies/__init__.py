@@ -14,6 +14,22 @@ processes, Dask), reachability (the reachability-map study, its figures and reco
 See docs/studies.md.
 """
 
-from .core import Factor, Product, Shard, Study, Zip  # noqa: F401
-from .execution import RunReport, run_study  # noqa: F401
-from .store import ShardStore  # noqa: F401
+import importlib
+
+# Imported on first use (PEP 562), so that ``studies.worker_server`` can be imported, and the
+# worker server started, before NumPy and the rest of the package load.
+_EXPORTS = {"Factor": "core", "Product": "core", "Shard": "core", "Study": "core", "Zip": "core",
+            "RunReport": "execution", "run_study": "execution", "ShardStore": "store"}
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -11,10 +11,10 @@ over workers, one per core by default. Two local executors:
 - ``processes`` (the default): a pool of worker processes: no GIL is shared, so the solvers'
   Python glue runs in parallel too (on the reach map the threads' summed solver time is
   ~10-25 % above one core's, the processes' within the host's noise), and a crashing shard is
-  reported as a failed shard instead of taking the driver down. They are forked while the
-  driver has not initialized Warp (the CLI's case: fast start, NumPy and this package
-  inherited, Warp imported by each worker in parallel), spawned otherwise: Warp's native
-  runtime does not survive a fork.
+  reported as a failed shard instead of taking the driver down. On Linux CPU workers are
+  forked from a server process that imported Warp and warmed up the solver beside the
+  driver's start-up (:mod:`studies.worker_server`), so each is ready at once; elsewhere (and
+  CUDA workers) they are spawned.
 
 With ``scheduler=ADDRESS`` the same shard function runs on a Dask distributed cluster. In every
 mode the workers only compute: the driver writes each finished shard atomically as it
@@ -201,8 +201,8 @@ def run_study(study: Study, store: ShardStore, *, workers: int | None = None, sc
     else:  # the bar is not shown: tqdm's import (~0.02 s of the driver's start-up) is skipped
         tqdm = _NoProgress
 
-    # Start (and warm up) the workers first: their start-up (a fork or a spawn, importing Warp,
-    # loading the kernels) then overlaps the driver's expansion of the instances.
+    # Start (and warm up) the workers first: their start-up (the server's Warp import and
+    # warm-up, or a spawn) then overlaps the driver's expansion of the instances.
     executor = executor or "processes"
     if executor not in EXECUTORS:
         from warp_softarm.errors import InputError
@@ -270,18 +270,14 @@ def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm, pa
     if pool is not None and tasks and not scheduler:
         # Hand the workers their shards first; study.json and instances.csv are written while they
         # compute (the driver writes every shard itself, after prepare, so the folder stays valid).
-        pieces = _split_tail(tasks, n_pool)
-        try:
-            futures = {pool.submit(getattr(pool, "softarm_run_shard", run_shard), t): (t.index, t.piece, n)
-                       for t, n in pieces}
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+        futures = _Submission(pool, _split_tail(tasks, n_pool))
     if hasattr(pool, "wait_warm"):
         # On threads the driver's Python work competes with the warm-up for the GIL: let the
         # workers start on their kernels first, then write study.json / instances.csv meanwhile.
         pool.wait_warm()
     store.prepare()
+    if futures is not None:
+        futures = futures.result()
     by_index = {s.index: s for s in shards}
     bar = tqdm(total=len(shards), initial=len(report.resumed), unit="shard", desc=study.name,
                disable=not progress, dynamic_ncols=True)
@@ -322,6 +318,43 @@ def _run_study(study, store, pool, n_pool, scheduler, device, progress, tqdm, pa
         bar.close()
     report.computed.sort()
     return report, shards
+
+
+class _Submission:
+    """Submits ``pieces`` ((task, pieces of its shard) pairs) to ``pool``; ``result()`` gives
+    the futures (future -> (index, piece, pieces)).
+
+    While the pool's workers are still being started (a fork server that is importing Warp
+    answers only when ready) a submission would wait for them: it is then made on a thread, so
+    that the driver writes study.json and instances.csv meanwhile.
+    """
+
+    def __init__(self, pool, pieces: list[tuple[ShardTask, int]]):
+        self._pool, self._pieces = pool, pieces
+        self._futures, self._error, self._thread = None, None, None
+        launcher = getattr(pool, "softarm_launcher", None)
+        if launcher is not None and launcher.is_alive():
+            import threading
+
+            self._thread = threading.Thread(target=self._submit, name="softarm-submit", daemon=True)
+            self._thread.start()
+        else:
+            self._submit()
+
+    def _submit(self) -> None:
+        run = getattr(self._pool, "softarm_run_shard", run_shard)
+        try:
+            self._futures = {self._pool.submit(run, t): (t.index, t.piece, n) for t, n in self._pieces}
+        except BaseException as exc:
+            self._error = exc
+
+    def result(self) -> dict:
+        if self._thread is not None:
+            self._thread.join()
+        if self._error is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            raise self._error
+        return self._futures
 
 
 class _NoProgress:
@@ -434,8 +467,14 @@ class _ShardThreads:
         sys.setswitchinterval(self._switch)
 
 
+#: (solver, device) pairs this process has warmed up (a forked worker inherits its server's).
+_WARMED: set = set()
+
+
 def _warm_here(solver: str, device: str) -> None:
     _quiet_warp()
+    if (solver, device) in _WARMED:
+        return
     from .solvers import get_solver
 
     warm = get_solver(solver).warm
@@ -443,20 +482,41 @@ def _warm_here(solver: str, device: str) -> None:
         try:
             warm(device)
         except Exception:  # pragma: no cover - a failing warm-up shows again in the first shard
-            pass
+            return
+    _WARMED.add((solver, device))
 
 
 def _start_pool(n: int, solver: str, device: str):
-    """A pool of ``n`` worker processes, every one started and warming up (not waited for)."""
+    """A pool of ``n`` worker processes, every one started and warming up (not waited for).
+
+    From a fork server the workers are started on a thread (``pool.softarm_launcher``): the
+    server answers once it has imported Warp and warmed up, and the driver goes on meanwhile.
+    """
     from concurrent.futures import ProcessPoolExecutor
 
+    context = _process_context(solver, device)
     with _single_threaded_children():
-        pool = ProcessPoolExecutor(max_workers=n, mp_context=_process_context(solver, device),
+        pool = ProcessPoolExecutor(max_workers=n, mp_context=context,
                                    initializer=_worker_init, initargs=(solver, device))
         _widen_pipes(pool)
-        for _ in range(n):  # the pool starts a worker per submitted task while none is idle
-            pool.submit(_ready)
+        if context.get_start_method() == "forkserver":
+            import threading
+
+            pool.softarm_launcher = threading.Thread(target=_launch_workers, args=(pool, n),
+                                                     name="softarm-launch", daemon=True)
+            pool.softarm_launcher.start()
+        else:
+            _launch_workers(pool, n)
     return pool
+
+
+def _launch_workers(pool, n: int) -> None:
+    """Start the pool's ``n`` workers now (it starts one per submitted task while none is idle)."""
+    try:
+        for _ in range(n):
+            pool.submit(_ready)
+    except Exception:  # a pool shut down meanwhile (an interrupt); a broken one shows in the shards
+        pass
 
 
 #: Capacity asked for the pool's pipes (Linux; the default 64 KiB is less than one shard's
@@ -487,24 +547,24 @@ def _widen_pipes(pool) -> None:
 
 
 def _process_context(solver: str, device: str):
-    """``fork`` while this process has not started Warp and runs no other Python thread
-    (Linux, CPU): the workers inherit NumPy and this package's modules and (the CLI's case)
-    import Warp themselves, in parallel, while the driver expands the study; the first shard starts
-    ~0.5-0.6 s after launch. Importing Warp here before the fork instead (so the workers
-    would inherit it) started the first shard later, ~0.65-0.9 s: the 0.25 s import is then
-    serial, and (likely) copy-on-write faults on its large inherited heap slow the driver and
-    the workers after the fork (6 interleaved pairs of 40,000-solve maps: wall median 4.44 s
-    with the import here, 4.19 s without).
-    ``spawn`` otherwise: a Warp runtime (CUDA above all) does not survive a fork, and a fork
-    taken while another thread holds a lock (a notebook kernel's threads) can leave the child
-    deadlocked. (A driver that imported Warp without starting it still forks: the workers
-    inherit the import.)"""
-    import multiprocessing
-    import threading
+    """Where the worker processes come from.
 
-    runtime = getattr(sys.modules.get("warp._src.context"), "runtime", None)
-    if device == "cpu" and sys.platform.startswith("linux") and threading.active_count() == 1 and runtime is None:
-        return multiprocessing.get_context("fork")
+    ``forkserver`` on Linux for CPU workers: multiprocessing's fork server, a fresh interpreter
+    started by :func:`studies.worker_server.start_worker_server` (the CLI starts it before it
+    builds the study, at the latest it starts here) that imports Warp and warms up for
+    ``solver`` once, beside the driver, and forks every worker from there: a worker is ready in
+    ~10 ms instead of importing Warp (~0.25 s) and loading the kernels itself. The server is a
+    process of its own, so a Warp runtime or other threads in the driver (pytest, a notebook,
+    ``softarm paper``) do not stand in the way (a fork of the driver itself would not be safe
+    then: Warp's runtime does not survive a fork).
+    ``spawn`` otherwise (another system, CUDA workers: each initializes its own runtime).
+    """
+    import multiprocessing
+
+    from .worker_server import start_worker_server
+
+    if start_worker_server(solver, device):
+        return multiprocessing.get_context("forkserver")
     return multiprocessing.get_context("spawn")
 
 

@@ -105,23 +105,65 @@ def test_same_dataset_on_several_workers(reference, tmp_path, executor):
     assert_same_dataset(reference[1], data)
 
 
-def test_forked_worker_processes_from_the_cli_give_the_same_dataset(reference, tmp_path):
-    """The CLI's driver has no Warp runtime when its pool starts, so its workers are forked
-    (in this pytest process they are spawned: Warp is initialized here)."""
+def test_worker_processes_from_the_cli_give_the_same_dataset(reference, tmp_path):
+    """The CLI starts the workers' fork server before it builds the study; the dataset is the
+    in-process one."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    probe = subprocess.run([sys.executable, "-c", "from studies.execution import _process_context; "
-                            "print(_process_context('reach', 'cpu').get_start_method())"],
-                           env=env, capture_output=True, text=True, check=True)
-    assert probe.stdout.strip() == "fork"
-    from studies.execution import _process_context
-
-    assert _process_context("reach", "cpu").get_start_method() == "spawn"  # Warp runs here
     proc = subprocess.run([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
                            "--workers", "2", "--executor", "processes", "--out", str(tmp_path)], env=env,
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     with np.load(tmp_path / "arrays.npz") as z:
         assert_same_dataset(reference[1], {k: z[k] for k in z.files})
+
+
+def _worker_facts():
+    from studies import execution
+
+    return (os.getppid(), sorted(execution._WARMED), "warp" in sys.modules,
+            os.environ.get("CUDA_VISIBLE_DEVICES"), os.environ.get("SOFTARM_WORKER_WARM"))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the fork server is used on Linux")
+def test_worker_processes_are_forked_warm_from_the_server_even_where_warp_runs():
+    """Warp is initialized in this process (a fork of it would not be safe): the workers come
+    from the server, which has imported Warp and warmed up for the solver before forking them."""
+    import warp as wp
+
+    from studies.execution import _process_context, _start_pool
+
+    wp.init()
+    assert _process_context("reach", "cpu").get_start_method() == "forkserver"
+    assert _process_context("reach", "cuda:0").get_start_method() == "spawn"
+    pool = _start_pool(2, "reach", "cpu")
+    try:
+        facts = [pool.submit(_worker_facts).result(timeout=120) for _ in range(4)]
+    finally:
+        pool.shutdown(wait=True)
+    for parent, warmed, warp_loaded, cuda_devices, warm_spec in facts:
+        assert parent != os.getpid()  # forked by the server, not by this process
+        assert ["reach", "cpu"] in [list(w) for w in warmed] and warp_loaded
+        assert cuda_devices == "" and warm_spec is None  # CPU workers; the server's variable is gone
+
+
+@pytest.mark.parametrize("argv, started", [
+    (["reachability-map", "--grid", "4"], [("reach", "cpu")]),
+    (["reachability-map", "--workers", "2", "--device", "cpu"], [("reach", "cpu")]),
+    (["reachability-map", "--workers", "1"], []),
+    (["reachability-map", "--executor", "threads"], []),
+    (["reachability-map", "--scheduler", "tcp://x:1"], []),
+    (["sweep", "--spec", "s.toml"], []),
+    ([], []),
+])
+def test_the_cli_starts_the_worker_server_early_only_for_a_map_on_worker_processes(monkeypatch, argv, started):
+    from studies import worker_server
+
+    from warp_softarm.commands import study as study_command
+
+    calls = []
+    monkeypatch.setattr(worker_server, "start_worker_server", lambda solver, device="cpu": calls.append((solver, device)))
+    study_command.early_start(argv)
+    assert calls == started
 
 
 def test_processes_are_the_default_executor_and_a_bad_one_is_refused(tmp_path, capsys):

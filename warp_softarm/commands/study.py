@@ -76,6 +76,26 @@ def run(args, timer):
     return study(args, timer)
 
 
+def early_start(argv: list[str]) -> None:
+    """Before the CLI parses: a reachability map on worker processes starts their server now.
+
+    The server (studies.worker_server) imports Warp and warms up the reach solver in its own
+    process while this one loads NumPy and builds the study; the workers forked from it later
+    are ready at once. Only the execution flags are read here (unvalidated); when they are bad
+    the command fails as usual and the idle server exits with it.
+    """
+    if argv[:1] != ["reachability-map"]:
+        return
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    for flag in ("--workers", "--executor", "--scheduler", "--device"):
+        pre.add_argument(flag)
+    known, _ = pre.parse_known_args(argv[1:])
+    if (known.executor or "processes") == "processes" and known.workers != "1" and not known.scheduler:
+        from studies.worker_server import start_worker_server
+
+        start_worker_server("reach", known.device or "cpu")
+
+
 def _check_execution(args) -> None:
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", args.workers, "expected an integer >= 1")
