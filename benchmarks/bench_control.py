@@ -37,11 +37,9 @@ def main(argv=None):
     ap.add_argument("--max-iterations", type=int, default=20)
     args = ap.parse_args(argv)
 
-    import warp as wp
+    from warp_softarm.runtime import quiet_warp
 
-    wp.config.quiet = True
-    if hasattr(wp, "LOG_WARNING"):
-        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    quiet_warp()
     from warp_softarm.adjoint import DynamicObjective
     from warp_softarm.presets import get_preset, params_from_preset
 

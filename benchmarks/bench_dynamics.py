@@ -23,11 +23,9 @@ import numpy as np
 
 
 def _setup(batch, precision, nodes=50):
-    import warp as wp
+    from warp_softarm.runtime import quiet_warp
 
-    wp.config.quiet = True
-    if hasattr(wp, "LOG_WARNING"):
-        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    quiet_warp()
     from warp_softarm.integrator import Rollout
     from warp_softarm.model import build_model, choose_substeps, estimate_stable_step
     from warp_softarm.presets import get_preset, params_from_preset
@@ -87,9 +85,9 @@ def measure(batch, precision, *, workers=1, seconds=1.0, repeats=3):
 
 
 def paper_test2_wall(precision, batch=1024):
-    import warp as wp
+    from warp_softarm.runtime import quiet_warp
 
-    wp.config.quiet = True
+    quiet_warp()
     from warp_softarm.integrator import simulate
     from warp_softarm.presets import get_preset, params_from_preset
 

@@ -31,9 +31,9 @@ def grid_targets(count: int) -> np.ndarray:
 
 def _solve_shard(args):
     targets, n_starts, tol = args
-    import warp as wp
+    from warp_softarm.runtime import quiet_warp
 
-    wp.config.quiet = True
+    quiet_warp()
     from warp_softarm.params import make_params
     from warp_softarm.statics import solve_reach
 
@@ -101,8 +101,10 @@ def main():
     ap.add_argument("--starts", type=int, default=4)
     ap.add_argument("--tol", type=float, default=1e-6)
     ap.add_argument("--workers", type=int, default=os.cpu_count())
-    ap.add_argument("--scipy-sample", type=int, default=100)
+    ap.add_argument("--scipy-sample", type=int, default=100, help="targets for the SciPy comparison (0: skip it)")
     args = ap.parse_args()
+    if args.targets < 1 or args.starts < 1 or args.scipy_sample < 0:
+        ap.error("need --targets >= 1, --starts >= 1 and --scipy-sample >= 0")
     targets = grid_targets(args.targets)
     print(f"Test 1, N = 50, {len(targets)} grid targets in |q| <= 0.95, {args.starts} starts, tol {args.tol:g}")
 
@@ -126,6 +128,8 @@ def main():
         dtk = time.perf_counter() - t0
     print(f"{k} cores : {len(targets) / dtk:9.0f} targets/s  ({dtk:.2f} s wall, worker pool already started)")
 
+    if args.scipy_sample == 0:
+        return
     rng = np.random.default_rng(0)
     idx = rng.choice(len(targets), size=min(args.scipy_sample, len(targets)), replace=False)
     dts, scost, skkt, sit = scipy_baseline(targets[idx], args.starts, args.tol)

@@ -25,9 +25,9 @@ def main() -> None:
     ap.add_argument("--finest", type=int, default=1280, help="finest N (40 x a power of two)")
     args = ap.parse_args()
 
-    import warp as wp
+    from warp_softarm.runtime import quiet_warp
 
-    wp.config.quiet = True
+    quiet_warp()
     import warp_softarm.grasping as grasping
     from warp_softarm.grasping import solve_grasp
     from warp_softarm.presets import get_preset, params_from_preset

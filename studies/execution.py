@@ -563,8 +563,11 @@ def _process_context(solver: str, device: str):
 
     from .worker_server import start_worker_server
 
-    if start_worker_server(solver, device):
-        return multiprocessing.get_context("forkserver")
+    try:
+        if start_worker_server(solver, device):
+            return multiprocessing.get_context("forkserver")
+    except OSError:  # no server (no socket in the temporary folder, a process limit): spawned workers
+        pass
     return multiprocessing.get_context("spawn")
 
 

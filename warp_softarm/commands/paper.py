@@ -67,6 +67,10 @@ def run(args, timer):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     parts = _parts(args)
+    if not args.skip_map and args.workers != 1:
+        from studies.worker_server import start_worker_server
+
+        start_worker_server("reach", args.device)  # the map's workers' server warms up during Tests 1-8
     status: dict[str, dict] = {}
     t0 = time.perf_counter()
     for i, (name, cmd) in enumerate(parts, 1):
