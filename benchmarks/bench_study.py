@@ -102,6 +102,15 @@ def main() -> None:
         print(f"| {label:32s} | {best:11.2f} | {np.median(walls):13.2f} | {res['compute_seconds']:8.2f} | "
               f"{overhead:10.2f} | {solves / best:8.0f} | {speed:12.2f}x | {np.median(ratios):14.2f}x | "
               f"{100 * speed / workers:9.0f}% |")
+    if len(configs) > 1 and args.repeat > 1:
+        print("\nper round: one-core wall s / each configuration's wall s (speed-up)")
+        for r in range(args.repeat):
+            cells = [f"{first[r][0]:.2f}"] + [f"{runs[label][r][0]:.2f} ({first[r][0] / runs[label][r][0]:.2f}x)"
+                                              for label, _ in configs[1:]]
+            print(f"  round {r + 1}: " + " | ".join(cells))
+        ratios = [first[r][0] / runs[configs[-1][0]][r][0] for r in range(args.repeat)]
+        print(f"  {configs[-1][0]}: speed-up quartiles {np.percentile(ratios, 25):.2f} / {np.median(ratios):.2f} / "
+              f"{np.percentile(ratios, 75):.2f}x, {sum(x >= 1.8 for x in ratios)} of {len(ratios)} rounds >= 1.8x")
     if startup is not None:
         print(f"\n(Dask cluster start-up, not in the wall time above: {startup:.2f} s)")
     print(f"load average (1 min) before / after: {load_before:.2f} / {os.getloadavg()[0]:.2f} "
