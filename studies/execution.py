@@ -51,7 +51,6 @@ THREAD_SWITCH_INTERVAL = 5e-4
 #: the same bits as solved whole; it is merged and written as one shard.
 TAIL_SHARDS_PER_WORKER = 2
 TAIL_PIECES = 4
-_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,20 +127,11 @@ def _quiet_warp() -> None:
     init_warp()
 
 
-@contextlib.contextmanager
 def _single_threaded_children():
     """Spawned workers inherit one BLAS/OpenMP thread each: the processes are the parallelism."""
-    saved = {k: os.environ.get(k) for k in _THREAD_ENV}
-    for k in _THREAD_ENV:
-        os.environ.setdefault(k, "1")
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    from .worker_server import environment, single_thread_env
+
+    return environment(single_thread_env())
 
 
 def default_workers() -> int:

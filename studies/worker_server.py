@@ -13,6 +13,7 @@ This module imports nothing heavy, so the driver can start the server before Num
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -45,19 +46,29 @@ def start_worker_server(solver: str, device: str = "cpu") -> bool:
     from multiprocessing import forkserver
 
     multiprocessing.get_context("forkserver").set_forkserver_preload([__name__])
-    extra = {WORKER_WARM_ENV: f"{solver}:{device}", "CUDA_VISIBLE_DEVICES": ""}
-    extra.update({k: os.environ.get(k, "1") for k in _THREAD_ENV})
-    saved = {k: os.environ.get(k) for k in extra}
-    os.environ.update(extra)
-    try:
+    with environment({WORKER_WARM_ENV: f"{solver}:{device}", "CUDA_VISIBLE_DEVICES": "", **single_thread_env()}):
         forkserver.ensure_running()
+    return True
+
+
+def single_thread_env() -> dict[str, str]:
+    """One BLAS/OpenMP thread for a child process, unless this environment already says."""
+    return {k: os.environ.get(k, "1") for k in _THREAD_ENV}
+
+
+@contextlib.contextmanager
+def environment(values: dict[str, str]):
+    """Set ``values`` in os.environ (so in the processes started meanwhile), restored after."""
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
     finally:
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-    return True
 
 
 def _warm_server() -> None:

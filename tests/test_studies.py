@@ -133,7 +133,9 @@ def test_worker_processes_are_forked_warm_from_the_server_even_where_warp_runs()
     from studies.execution import _process_context, _start_pool
 
     wp.init()
+    before = dict(os.environ)
     assert _process_context("reach", "cpu").get_start_method() == "forkserver"
+    assert dict(os.environ) == before  # the server's variables were set for its start only
     assert _process_context("reach", "cuda:0").get_start_method() == "spawn"
     pool = _start_pool(2, "reach", "cpu")
     try:
