@@ -96,7 +96,7 @@ def _positive(value, field):
 def reachability_study(*, grid: int = 100, nodes: int | None = None, deactivation_sets="paper", tau: float = 1e-4,
                        tolerance: float = 1e-2, n_starts: int = 4, seed: int = 0, region: str = "disc",
                        shard_size: int = DEFAULT_SHARD_SIZE, tol: float = 1e-6,
-                       max_iterations: int = 200) -> Study:
+                       max_iterations: int = 200, discretization: str | None = None) -> Study:
     """The reachability-map study (targets x deactivation sets), ready for :func:`run_study`.
 
     Args:
@@ -108,6 +108,7 @@ def reachability_study(*, grid: int = 100, nodes: int | None = None, deactivatio
         n_starts, seed, tol, max_iterations: passed to the solver.
         region: ``disc`` (targets with |q*| <= 1) or ``square`` (all G^2 cells).
         shard_size: targets per solver call.
+        discretization: "consistent" or "paper" (None: the library default).
     """
     targets = grid_targets(grid, region=region)
     sets = parse_sets(deactivation_sets)
@@ -115,6 +116,9 @@ def reachability_study(*, grid: int = 100, nodes: int | None = None, deactivatio
              "tol": _positive(tol, "--tol"), "n_starts": n_starts, "max_iterations": max_iterations}
     if nodes is not None:
         fixed["nodes"] = nodes
+    from warp_softarm.params import DEFAULT_DISCRETIZATION, check_discretization
+
+    fixed["discretization"] = check_discretization(discretization or DEFAULT_DISCRETIZATION, "--discretization")
     for key, field in (("n_starts", "--n-starts"), ("max_iterations", "--max-iterations")):
         v = fixed[key]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -163,7 +167,7 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
                          executor: str | None = None,
                          scheduler: str | None = None, device: str = "cpu", progress: bool = True,
                          figures: bool = True, recording: bool = True, csv: bool = True,
-                         write_arrays: bool = False) -> tuple[dict, dict]:
+                         write_arrays: bool = False, discretization: str | None = None) -> tuple[dict, dict]:
     """Run (or resume) a reachability map into ``out_dir``; returns (result dict, dataset arrays).
 
     The caller writes result.json (the CLI does it; see :mod:`warp_softarm.results`), and
@@ -174,7 +178,7 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
     out_dir = Path(out_dir)
     study = reachability_study(grid=grid, nodes=nodes, deactivation_sets=deactivation_sets, tau=tau,
                                tolerance=tolerance, n_starts=n_starts, seed=seed, region=region,
-                               shard_size=shard_size)
+                               shard_size=shard_size, discretization=discretization)
     store = ShardStore(out_dir, study)
     report, shards = run_study(study, store, workers=workers, executor=executor, scheduler=scheduler, device=device,
                                progress=progress)
@@ -198,6 +202,7 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
     sets = list(study.factors.parts[0].values)
     result = {
         "study": study.name,
+        "discretization": study.fixed["discretization"],
         "inputs": {"grid": grid, "nodes": nodes, "deactivation_sets": sets, "tau": tau, "tolerance": tolerance,
                    "n_starts": n_starts, "seed": seed, "region": region, "shard_size": shard_size,
                    "device": device},

@@ -14,6 +14,7 @@ Inputs shared by the arm-parameter adapters:
     nodes: N, overriding the preset's (null: the preset's own N; Test 4 uses 48).
     eps_scale, mu_scale, omega_scale: factors multiplying the sampled profiles.
     curvature_bound: override of the preset's |u| <= 1 bound.
+    discretization: "consistent" (default) or "paper" (docs/model.md).
 
 Solvers: ``reach`` (statics.solve_reach), ``grasp`` (grasping.solve_grasp), ``equilibrium``
 (the static shape under a control) and ``simulate`` (integrator.simulate: controls u(s, t),
@@ -30,7 +31,7 @@ import numpy as np
 
 from warp_softarm.errors import InputError
 
-ARM_INPUTS = ("deactivation", "nodes", "eps_scale", "mu_scale", "omega_scale", "curvature_bound")
+ARM_INPUTS = ("deactivation", "nodes", "eps_scale", "mu_scale", "omega_scale", "curvature_bound", "discretization")
 #: Profiles only the dynamics read (density, internal viscosity, friction); ``simulate`` scales them too.
 DYNAMIC_SCALES = ("rho", "nu", "beta", "gamma")
 
@@ -80,6 +81,10 @@ def _check_arm(row: dict) -> None:
     cb = row.get("curvature_bound")
     if cb is not None and not isinstance(cb, bool):
         raise InputError("study.curvature_bound", cb, "expected true or false")
+    if row.get("discretization") is not None:
+        from warp_softarm.params import check_discretization
+
+        check_discretization(row["discretization"], "study.discretization")
 
 
 def build_params(row: dict, base: dict | None = None):
@@ -101,15 +106,17 @@ def build_params(row: dict, base: dict | None = None):
             preset["deactivate"] = d
     if row.get("curvature_bound") is not None:
         preset["curvature_bound"] = bool(row["curvature_bound"])
+    if row.get("discretization") is not None:
+        preset["discretization"] = row["discretization"]
     with warnings.catch_warnings():  # off-grid control points are snapped; the study records N
         warnings.simplefilter("ignore")
         params = params_from_preset(preset, nodes=row.get("nodes"))
-    changes = {}
+    factors = {}
     for name in ("eps", "mu", "omega") + DYNAMIC_SCALES:
         scale = row.get(f"{name}_scale")
         if scale is not None and scale != 1:
-            changes[name] = getattr(params, name) * float(scale)
-    return params.with_profiles(**changes) if changes else params
+            factors[name] = float(scale)
+    return params.rescaled(**factors) if factors else params
 
 
 def _validate_target(row: dict, *, required: bool) -> None:
@@ -216,7 +223,7 @@ def solve_equilibrium_shard(rows: list[dict], *, seed: int, device: str) -> dict
     if params.curvature_bound:
         u = np.clip(u, -1.0, 1.0)
     q = equilibrium_shape(params, u)
-    kappa = signed_curvature(equilibrium_turning_angles(params, u), params.link_length)
+    kappa = signed_curvature(equilibrium_turning_angles(params, u), params.curvature_lengths)
     tip = q[:, -1, :]
     targets = np.asarray([r["target"] if r.get("target") is not None else [np.nan, np.nan] for r in rows])
     return {"tip": tip, "u": u, "kappa": kappa,

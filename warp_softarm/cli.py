@@ -74,6 +74,15 @@ def shared_parser() -> argparse.ArgumentParser:
     return p
 
 
+def model_parser() -> argparse.ArgumentParser:
+    """The flags every model command takes (all but view)."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--discretization", choices=("consistent", "paper"), default=None,
+                   help="discretization of the arm: consistent (dual cells, second order) or paper (the paper's "
+                        "literal model, first order); default: the config's, else consistent")
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="softarm", description=__doc__.splitlines()[0],
                      formatter_class=HelpFormatter)
@@ -83,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND",
                                 parser_class=lambda **kw: _Parser(**{"formatter_class": HelpFormatter, **kw}))
     shared = shared_parser()
+    model = model_parser()
     for name, help_text in COMMANDS.items():
         try:
             module = importlib.import_module(f".commands.{name}", __package__)
@@ -90,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
             if exc.name and exc.name.endswith(f"commands.{name}"):
                 continue  # command not built yet
             raise
-        p = sub.add_parser(name, help=help_text, description=help_text, parents=[shared],
+        parents = [shared] if name in NO_OUT else [shared, model]
+        p = sub.add_parser(name, help=help_text, description=help_text, parents=parents,
                            formatter_class=HelpFormatter)
         module.add_arguments(p)
         p.set_defaults(_module=module)

@@ -5,6 +5,7 @@ unknown key is an :class:`InputError` naming it, exit code 2), every profile is 
 of the safe evaluator (:mod:`warp_softarm.expressions`), nothing is executed.
 
 Top-level keys: ``preset``, ``nodes``, ``T``, ``dt``, ``target``, ``tau``, ``curvature_bound``,
+``discretization`` ("consistent" default | "paper", docs/model.md),
 and the run options ``precision`` ("float64" default | "float32"), ``substeps`` (internal steps
 per output interval; default from the stiffness estimate), ``record_every`` (store every k-th
 output frame; default 1, raised automatically when the frames of a large batch would exceed
@@ -27,7 +28,7 @@ import numpy as np
 
 from .errors import InputError
 from .expressions import parse_expression
-from .params import PAPER_PROFILES, PROFILE_NAMES, ArmParams
+from .params import DEFAULT_DISCRETIZATION, PAPER_PROFILES, PROFILE_NAMES, ArmParams, check_discretization
 from .presets import PAPER_TAU, PAPER_TARGET, get_preset, params_from_preset
 from .state import TabulatedControl
 
@@ -36,7 +37,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-TOP_KEYS = ("preset", "nodes", "T", "dt", "target", "tau", "curvature_bound", "precision", "substeps",
+TOP_KEYS = ("preset", "nodes", "T", "dt", "target", "tau", "curvature_bound", "discretization", "precision", "substeps",
             "record_every", "params", "control", "initial", "batch")
 PARAM_KEYS = PROFILE_NAMES + ("deactivate", "controlled_points")
 CONTROL_KEYS = ("u",)
@@ -134,8 +135,8 @@ def _control(spec, s: np.ndarray, T: float, dt: float, field: str) -> np.ndarray
     return expr.evaluate(s[None, :], times[:, None])
 
 
-def setup_from_config(cfg: dict) -> SimulationSetup:
-    """Validate a parsed config and build the batch."""
+def setup_from_config(cfg: dict, *, discretization: str | None = None) -> SimulationSetup:
+    """Validate a parsed config and build the batch (``discretization`` overrides the config's)."""
     _check_keys(cfg, TOP_KEYS, "")
     merged = dict(DEFAULTS)
     if "preset" in cfg:
@@ -172,6 +173,10 @@ def setup_from_config(cfg: dict) -> SimulationSetup:
     if abs(round(T / dt) * dt - T) > 1e-6 * dt:
         raise InputError("dt", dt, f"T = {T} must be a whole number of output intervals dt")
     tau = float(_number(merged["tau"], "tau", positive=True))
+    if discretization is not None:
+        discretization = check_discretization(discretization, "--discretization")
+    else:
+        discretization = check_discretization(cfg.get("discretization", DEFAULT_DISCRETIZATION))
     if not isinstance(merged["curvature_bound"], bool):
         raise InputError("curvature_bound", merged["curvature_bound"], "expected true or false")
     precision = merged.get("precision", "float64")
@@ -214,7 +219,7 @@ def setup_from_config(cfg: dict) -> SimulationSetup:
                     extra[key] = lists[field][i]
         preset_like = {"nodes": nodes, "params": prof, "deactivate": extra.get("deactivate", merged.get("deactivate")),
                        "controlled_points": extra.get("controlled_points", merged.get("controlled_points")),
-                       "curvature_bound": merged["curvature_bound"]}
+                       "curvature_bound": merged["curvature_bound"], "discretization": discretization}
         return params_from_preset(preset_like)
 
     per_instance_params = any(k.startswith("params.") for k in lists)
@@ -252,7 +257,7 @@ def setup_from_config(cfg: dict) -> SimulationSetup:
     if record_every is None:
         record_every = max(1, math.ceil(frames_bytes / MAX_FRAME_BYTES))
     echo = {k: merged[k] for k in ("nodes", "T", "dt", "tau", "target", "curvature_bound") if k in merged}
-    echo.update({"preset": cfg.get("preset"), "params": merged["params"], "deactivate": merged.get("deactivate"),
+    echo.update({"discretization": discretization, "preset": cfg.get("preset"), "params": merged["params"], "deactivate": merged.get("deactivate"),
                  "control": control_tab, "initial": initial_tab, "batch": batch_tab})
     return SimulationSetup(params=params, control=control, targets=targets, initial_kappa=kappa, T=T, dt=dt, tau=tau,
                            batch=B, precision=precision, substeps=substeps, record_every=record_every, echo=echo)

@@ -1,11 +1,12 @@
 """The discrete equilibrium shared by the dynamics and the static solvers (CONVENTIONS section 1).
 
-Under a time-constant control u the discrete arm's equilibrium minimizes, joint by joint,
-B_k/(2 l^5) + H_k/(2 l) over the turning angle theta_k, which gives
+Under a time-constant control u the discrete arm's equilibrium minimizes, joint by joint, the
+joint potential over the turning angle theta_k, which gives
 
-    sin(theta_k) = mu_k sin(alpha_k u_k) / (mu_k + eps_k),      alpha_k = l omega_k,
+    sin(theta_k) = g_k sin(a_k u_k)       (ArmParams.control_gain, ArmParams.alpha)
 
-and theta_k = 0 where mu_k = 0 (uncontrolled joints are straight). theta_N = 0 always (ghost
+("paper": g = mu/(mu+eps), a = l omega; "consistent": g = 1, a = W_k, so theta_k = W_k u_k),
+and theta_k = 0 where the control does not act (uncontrolled joints are straight). theta_N = 0 always (ghost
 joint q_{N+1} = q_N + d_N). Positions follow by summing link directions from the clamp
 q_0 = (0, 0) with the base tangent (0, -1). These NumPy functions are the reference that the
 Warp kernels of :mod:`warp_softarm.statics` and the dynamics' settling tests are checked against.
@@ -22,7 +23,7 @@ BASE_ANGLE = -0.5 * np.pi  # phi(0): the arm hangs along -y
 
 
 def equilibrium_turning_angles(params: ArmParams, u: np.ndarray) -> np.ndarray:
-    """theta_k = asin(mu_k sin(alpha_k u_k)/(mu_k+eps_k)); shape of u (..., N+1), same out."""
+    """theta_k = asin(g_k sin(a_k u_k)); shape of u (..., N+1), same out."""
     u = np.asarray(u, dtype=np.float64)
     if params.curvature_bound:
         u = np.clip(u, -1.0, 1.0)
@@ -67,6 +68,10 @@ def equilibrium_shape(params: ArmParams, u: np.ndarray) -> np.ndarray:
     return positions_from_turning_angles(equilibrium_turning_angles(params, u), params.link_length)
 
 
-def signed_curvature(theta: np.ndarray, link_length: float) -> np.ndarray:
-    """Discrete signed curvature kappa_k = theta_k / l at the joints (tends to dphi/ds)."""
-    return np.asarray(theta) / link_length
+def signed_curvature(theta: np.ndarray, lengths) -> np.ndarray:
+    """Discrete signed curvature kappa_k = theta_k / length_k at the joints (tends to dphi/ds).
+
+    ``lengths``: ``ArmParams.curvature_lengths`` (l in "paper", the dual cell |D_k| in
+    "consistent"), or a scalar l.
+    """
+    return np.asarray(theta) / np.asarray(lengths)

@@ -58,23 +58,27 @@ class Model:
 
 
 def joint_table(params: ArmParams) -> dict[str, np.ndarray]:
-    """The JointParams fields of one instance as float64 arrays of shape (N+1,)."""
-    w = params.quadrature_weights
+    """The JointParams fields of one instance as float64 arrays of shape (N+1,).
+
+    Both discretizations fill the same table from :attr:`ArmParams.coefficients`; every kernel
+    path reads its coefficients from it.
+    """
+    c = params.coefficients
+    w = c.mass_weight
     mass = params.rho * w
     inv_mass = 1.0 / mass
     inv_mass[0] = 0.0  # the clamp q_0 = (0, 0) never moves
-    alpha = params.alpha
     return {
         "inv_mass": inv_mass,
         "mass": mass,
-        "eps": params.eps,
-        "mu": params.mu,
-        "nu": params.nu,
-        "alpha": alpha,
-        "cos_alpha": np.cos(alpha),
+        "eps": c.bending,
+        "mu": c.control_stiffness,
+        "nu": c.constraint,
+        "alpha": c.control_angle,
+        "cos_alpha": np.cos(c.max_angle),
         "beta_w": params.beta * w,
-        "gamma": params.gamma,
-        "u_weight": params.control_weights,
+        "gamma": c.internal_friction,
+        "u_weight": c.control_weight,
         "u_bound": np.full(params.nodes + 1, 1.0 if params.curvature_bound else 1e30),
     }
 
@@ -139,9 +143,10 @@ def estimate_stable_step(params: ArmParams | Sequence[ArmParams]) -> StepEstimat
     for p in plist:
         l = p.link_length
         t = joint_table(p)
-        k_eff = p.eps + p.mu + 2.0 * p.nu * np.sin(p.alpha) ** 2 / l**2
+        c = p.coefficients
+        k_eff = c.bending + c.control_stiffness + 2.0 * c.constraint * np.sin(c.max_angle) ** 2 / l**2
         # a joint's stencil spans its neighbours: take the stiffest of k-1, k, k+1
-        k_win, g_win = _window_max(k_eff), _window_max(p.gamma)
+        k_win, g_win = _window_max(k_eff), _window_max(c.internal_friction)
         inv_m = t["inv_mass"][1:]
         omega2 = _STENCIL_EIGEN * k_win[1:] / l**3 * inv_m
         rate = _STENCIL_EIGEN * g_win[1:] / l**3 * inv_m + t["beta_w"][1:] * inv_m

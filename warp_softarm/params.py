@@ -5,12 +5,25 @@ numbers, callables of an array s, or arrays of length N+1, and sampled at the jo
 s_k = k l, l = 1/N, k = 0..N. The deactivation set I (closed intervals and points) zeroes mu
 there (paper Remark "Deactivated controls"); where mu = 0 the control has no effect and no cost.
 
+Two discretizations of the same discrete energy form (``discretization``, docs/model.md):
+
+- ``"paper"``: the paper's literal arm. Profiles sampled at the joints, mu zeroed on the joints
+  inside I, the ghost joint at the clamp with a full cell. First order in l.
+- ``"consistent"`` (the default): joint k = 0..N-1 at s_k = k l owns its dual cell
+  D_k = [s_k - l/2, s_k + l/2] ∩ [0, 1] (a half cell at the base; the tip half cell has no
+  joint), and the model's coefficients are integrals of the profiles over the cells, cut
+  exactly by I (:class:`CellIntegrals`, Gauss-Legendre on every piece). Second order in l.
+
+:attr:`ArmParams.coefficients` turns either into the one table of per-joint coefficients that
+every solver reads (:class:`JointCoefficients`).
+
 Every array attribute of :class:`ArmParams` has shape (N+1,), dtype float64, arm length 1.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 from typing import Callable, Sequence, Union
 
@@ -23,6 +36,11 @@ ProfileSpec = Union[str, float, int, Callable, Sequence[float], np.ndarray]
 Deactivation = tuple  # tuple of (a, b) intervals; a point is (a, a)
 
 PROFILE_NAMES = ("eps", "mu", "omega", "rho", "nu", "beta", "gamma")
+DISCRETIZATIONS = ("consistent", "paper")
+DEFAULT_DISCRETIZATION = "consistent"
+#: Gauss-Legendre points per piece of a dual cell: exact for polynomials of degree 15, so the
+#: cell integrals of smooth profiles are exact to round-off at any N the solvers run.
+GAUSS_POINTS = 8
 
 #: The paper's profiles (Tables 4 and 5), as expressions in s.
 PAPER_PROFILES: dict[str, str] = {
@@ -57,6 +75,9 @@ class ArmParams:
             a point is (a, a).
         controlled_points: if not empty, mu is zero everywhere but at these joints (Test 4).
         curvature_bound: whether |u| <= 1 is imposed (and nu is in force).
+        discretization: "consistent" (dual cells, second order) or "paper" (the literal model).
+        cells: the dual-cell integrals of the profiles (consistent only, else None).
+        specs: the profile specifications the arrays were sampled from (for :meth:`rescaled`).
     """
 
     nodes: int
@@ -71,31 +92,47 @@ class ArmParams:
     deactivation: Deactivation = ()
     controlled_points: tuple = ()
     curvature_bound: bool = True
+    discretization: str = DEFAULT_DISCRETIZATION
+    cells: "CellIntegrals | None" = dataclasses.field(default=None, compare=False, repr=False)
+    specs: dict = dataclasses.field(default=None, compare=False, repr=False)
 
     @property
     def link_length(self) -> float:
         """l = 1/N (arm length 1)."""
         return 1.0 / self.nodes
 
+    @functools.cached_property
+    def coefficients(self) -> "JointCoefficients":
+        """The per-joint coefficients of the discrete model every solver reads."""
+        if self.discretization == "paper":
+            return _paper_coefficients(self)
+        return _consistent_coefficients(self)
+
     @property
     def alpha(self) -> np.ndarray:
-        """Maximal joint turning angle alpha_k = l*omega_k (paper Sec. 2.1), shape (N+1,)."""
-        return self.link_length * self.omega
+        """Angle gain of the control a_k: theta_k = asin(g_k sin(a_k u_k)) at equilibrium, shape (N+1,).
+
+        "paper": a_k = l omega_k, the maximal joint angle (paper Sec. 2.1); "consistent":
+        a_k = W_k = int_{D_k \\ I} omega_bar ds (with g_k = 1, theta_k = W_k u_k).
+        """
+        return self.coefficients.control_angle
 
     @property
     def controlled(self) -> np.ndarray:
-        """Boolean mask of joints where the control acts (mu_k > 0), shape (N+1,)."""
-        return self.mu > 0.0
+        """Boolean mask of joints where the control acts and is charged, shape (N+1,)."""
+        if self.discretization == "paper":
+            return self.mu > 0.0
+        return self.coefficients.control_weight > 0.0
 
     @property
     def omega_bar(self) -> np.ndarray:
-        """Equilibrium curvature gain omega_bar = mu*omega/(mu+eps) (paper eq. reducedstationary)."""
+        """Equilibrium curvature gain omega_bar = mu*omega/(mu+eps) at the joints (paper eq. reducedstationary)."""
         return self.mu * self.omega / (self.mu + self.eps)
 
     @property
     def control_gain(self) -> np.ndarray:
-        """mu/(mu+eps): at equilibrium sin(theta_k) = control_gain_k * sin(alpha_k u_k)."""
-        return self.mu / (self.mu + self.eps)
+        """g_k of the equilibrium sin(theta_k) = g_k sin(a_k u_k): mu/(mu+eps) ("paper"), 1 ("consistent")."""
+        return self.coefficients.control_gain
 
     @property
     def quadrature_weights(self) -> np.ndarray:
@@ -107,15 +144,135 @@ class ArmParams:
 
     @property
     def control_weights(self) -> np.ndarray:
-        """Weights of 1/2 int_{[0,1]\\I} u^2 ds: trapezoid weights, zero where mu = 0."""
-        return np.where(self.controlled, self.quadrature_weights, 0.0)
+        """Weights c_k of 1/2 int_{[0,1]\\I} u^2 ds: "paper" trapezoid weights zeroed where mu = 0;
+        "consistent" c_k = |D_k \\ I|."""
+        return self.coefficients.control_weight
+
+    @property
+    def curvature_lengths(self) -> np.ndarray:
+        """Lengths that turn joint angles into curvature, kappa_k = theta_k / length_k: l ("paper"),
+        |D_k| ("consistent"; l at the tip joint, whose angle is 0), shape (N+1,)."""
+        return self.coefficients.curvature_length
 
     def with_profiles(self, **changes) -> "ArmParams":
-        """A copy with some sampled arrays replaced (shapes are checked)."""
+        """A copy with some sampled arrays replaced (shapes are checked).
+
+        "consistent" integrates a replaced profile as the piecewise-linear interpolant of its
+        array (second order); :meth:`rescaled` keeps the exact integrals of a scaled profile.
+        """
         for name, value in changes.items():
             if name in PROFILE_NAMES and np.shape(value) != (self.nodes + 1,):
                 raise InputError(f"params.{name}", np.shape(value), f"expected shape ({self.nodes + 1},)")
-        return dataclasses.replace(self, **changes)
+        if self.discretization == "paper" or not set(changes) & set(PROFILE_NAMES):
+            return dataclasses.replace(self, **changes)
+        specs = dict(self.specs)
+        specs.update({k: np.asarray(v, dtype=np.float64) for k, v in changes.items() if k in PROFILE_NAMES})
+        return self._rebuilt(specs)
+
+    def rescaled(self, **factors: float) -> "ArmParams":
+        """A copy with profiles multiplied by constant factors, e.g. ``rescaled(eps=2.0)``."""
+        for name, f in factors.items():
+            if name not in PROFILE_NAMES:
+                raise InputError("profile", name, f"expected one of {', '.join(PROFILE_NAMES)}")
+        specs = dict(self.specs)
+        specs.update({k: ScaledProfile(self.specs[k], float(f)) for k, f in factors.items()})
+        return self._rebuilt(specs)
+
+    def _rebuilt(self, specs: dict) -> "ArmParams":
+        return make_params(self.nodes, **specs, deactivate=[list(x) for x in self.deactivation],
+                           controlled_points=self.controlled_points or None, curvature_bound=self.curvature_bound,
+                           discretization=self.discretization)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScaledProfile:
+    """factor x a profile spec (picklable; :meth:`ArmParams.rescaled`)."""
+
+    spec: object
+    factor: float
+
+    def __call__(self, s):
+        return self.factor * _profile_function(self.spec, "profile", np.linspace(0.0, 1.0, 2))(s)
+
+
+@dataclasses.dataclass(frozen=True)
+class JointCoefficients:
+    """The per-joint coefficients of the discrete energy form, shape (N+1,) each.
+
+    The dynamics' joint potential of joint k (kernels/physics.py; c = l^2 sin theta_k on the
+    constraint, p = l^2 cos theta_k) is
+
+        bending c^2/(2 l^5) + control_stiffness (sin(a_k u_k) - c/l^2)^2/(2 l)
+        + constraint (cos(max_angle) - p/l^2)_+^2 / l^3,
+
+    internal friction internal_friction |e_k|^2/(2 l^3), masses rho_k mass_weight_k; its
+    equilibrium is sin theta_k = control_gain_k sin(control_angle_k u_k), which is the static
+    solvers' joint relation, with the control cost 1/2 sum control_weight_k u_k^2.
+    """
+
+    bending: np.ndarray
+    control_stiffness: np.ndarray
+    control_angle: np.ndarray
+    control_gain: np.ndarray
+    control_weight: np.ndarray
+    max_angle: np.ndarray
+    constraint: np.ndarray
+    internal_friction: np.ndarray
+    mass_weight: np.ndarray
+    curvature_length: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class CellIntegrals:
+    """Integrals of the profiles over the dual cells D_k (k = 0..N-1; row N is 0), shape (N+1,).
+
+    length |D_k|, free_length |D_k \\ I|, and the integrals over D_k of eps, omega, nu, gamma,
+    over D_k \\ I of mu and of omega_bar = mu omega/(mu + eps) (where the control acts).
+    """
+
+    length: np.ndarray
+    free_length: np.ndarray
+    eps: np.ndarray
+    mu_free: np.ndarray
+    omega: np.ndarray
+    omega_bar_free: np.ndarray
+    nu: np.ndarray
+    gamma: np.ndarray
+
+
+def _paper_coefficients(p: ArmParams) -> JointCoefficients:
+    """The literal model: node samples, full cells (the ghost joint's) everywhere."""
+    l = p.link_length
+    w = p.quadrature_weights
+    mu_eps = p.mu + p.eps
+    return JointCoefficients(
+        bending=p.eps.copy(), control_stiffness=p.mu.copy(), control_angle=l * p.omega,
+        control_gain=p.mu / mu_eps, control_weight=np.where(p.mu > 0.0, w, 0.0), max_angle=l * p.omega,
+        constraint=p.nu.copy(), internal_friction=p.gamma.copy(), mass_weight=w, curvature_length=np.full_like(w, l))
+
+
+def _consistent_coefficients(p: ArmParams) -> JointCoefficients:
+    """Dual cells: the potential K_k/2 (sin theta_k - sin(W_k u_k))^2, K_k = int (eps + mu) / |D_k|^2.
+
+    Its equilibrium is theta_k = W_k u_k exactly (|W_k u_k| < pi/2), the static relation; as a
+    joint energy it is the cell's share of int (eps + mu)/2 (kappa - omega_bar u)^2 ds (equal to
+    the paper's B + H up to a u-only term) with kappa = theta_k / |D_k|. The same cell scaling
+    gives the curvature penalty (cos A_k - cos theta_k)_+^2 nu_k / |D_k|^3 (A_k = int omega) and
+    the internal friction gamma_k |e_k|^2 / (2 l^2 |D_k|).
+    """
+    c = p.cells
+    l = p.link_length
+    n = p.nodes
+    length = np.where(c.length > 0.0, c.length, l)
+    stiffness = l * (c.eps + c.mu_free) / length**2
+    stiffness[n] = 0.0
+    zero = np.zeros(n + 1)
+    return JointCoefficients(
+        bending=zero, control_stiffness=stiffness, control_angle=c.omega_bar_free.copy(),
+        control_gain=np.where(c.free_length > 0.0, 1.0, 0.0), control_weight=c.free_length.copy(),
+        max_angle=c.omega.copy(), constraint=(c.nu / length) * (l / length) ** 3,
+        internal_friction=(c.gamma / length) * (l / length), mass_weight=p.quadrature_weights,
+        curvature_length=length)
 
 
 def sample_profile(spec: ProfileSpec, s: np.ndarray, field: str) -> np.ndarray:
@@ -223,6 +380,7 @@ def make_params(
     deactivate=None,
     controlled_points: Sequence[float] | None = None,
     curvature_bound: bool = True,
+    discretization: str = DEFAULT_DISCRETIZATION,
 ) -> ArmParams:
     """Sample the profiles on N+1 joints and apply the deactivation set.
 
@@ -232,8 +390,11 @@ def make_params(
         deactivate: the set I where mu = 0 (see :func:`parse_deactivation`).
         controlled_points: alternatively, the only joints where mu is kept (paper Test 4:
             "all but the points 0, 0.25, 0.5, 0.75"); combined with ``deactivate`` by union of I.
-        curvature_bound: if False, |u| <= 1 is not imposed and nu = 0 (CONVENTIONS section 3).
+        curvature_bound: if False, |u| <= 1 is not imposed and nu = 0 (docs/conventions.md).
+        discretization: "consistent" (dual cells, second order; default) or "paper" (the
+            literal model of the paper, first order), see the module docstring.
     """
+    discretization = check_discretization(discretization)
     if isinstance(nodes, bool) or not isinstance(nodes, (int, np.integer)):
         raise InputError("nodes", nodes, "expected an integer number of links")
     if not MIN_NODES <= int(nodes) <= MAX_NODES:
@@ -261,8 +422,114 @@ def make_params(
     sampled["mu"] = np.where(mask, 0.0, sampled["mu"])
     if not curvature_bound:
         sampled["nu"] = np.zeros_like(s)
+    specs = dict(zip(PROFILE_NAMES, (eps, mu, omega, rho, nu, beta, gamma)))
+    cells = None
+    if discretization == "consistent":
+        cells = cell_integrals(specs, n, deactivation, points, bool(curvature_bound))
     return ArmParams(nodes=n, s=s, deactivation=deactivation, controlled_points=points,
-                     curvature_bound=bool(curvature_bound), **sampled)
+                     curvature_bound=bool(curvature_bound), discretization=discretization, cells=cells,
+                     specs=specs, **sampled)
+
+
+def check_discretization(value, field: str = "discretization") -> str:
+    """The discretization name, or InputError naming ``field``."""
+    if value not in DISCRETIZATIONS:
+        raise InputError(field, value, f"expected one of {', '.join(DISCRETIZATIONS)}")
+    return value
+
+
+def _profile_function(spec: ProfileSpec, field: str, s_nodes: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """f(s) of a profile spec at any s in [0, 1]; an array spec is its piecewise-linear interpolant."""
+    if callable(spec) and not isinstance(spec, str):
+        return lambda x: np.broadcast_to(np.asarray(spec(x), dtype=np.float64), np.shape(x))
+    if isinstance(spec, (str, int, float)) and not isinstance(spec, bool):
+        expr = parse_expression(spec, field, variables=("s",))
+        return lambda x: np.broadcast_to(expr.evaluate(x, finite=False), np.shape(x))
+    values = np.asarray(spec, dtype=np.float64)
+    nodes = np.linspace(0.0, 1.0, values.size)
+    return lambda x: np.interp(x, nodes, values)
+
+
+def _subtract_intervals(a: np.ndarray, b: np.ndarray, intervals) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Pieces (cell index, lo, hi) of the cells [a_k, b_k] minus the closed intervals (points are null sets)."""
+    pieces = [(np.arange(a.size), a.copy(), b.copy())]
+    for lo_i, hi_i in sorted(intervals):
+        if hi_i <= lo_i:
+            continue
+        out = []
+        for idx, lo, hi in pieces:
+            left_hi = np.minimum(hi, lo_i)  # the part below the interval
+            right_lo = np.maximum(lo, hi_i)  # the part above it
+            keep_left = left_hi > lo
+            keep_right = hi > right_lo
+            out.append((idx[keep_left], lo[keep_left], left_hi[keep_left]))
+            out.append((idx[keep_right], right_lo[keep_right], hi[keep_right]))
+        pieces = out
+    return pieces
+
+
+def _integrate_pieces(functions: dict, pieces, size: int, fields: dict) -> dict[str, np.ndarray]:
+    """sum over pieces of Gauss-Legendre integrals of f(s) into cell rows; returns {name: (size,)}."""
+    x, w = np.polynomial.legendre.leggauss(GAUSS_POINTS)
+    idx = np.concatenate([p[0] for p in pieces])
+    lo = np.concatenate([p[1] for p in pieces])
+    hi = np.concatenate([p[2] for p in pieces])
+    half = 0.5 * (hi - lo)
+    pts = (0.5 * (hi + lo))[:, None] + half[:, None] * x[None, :]
+    weights = half[:, None] * w[None, :]
+    values = {name: f(pts) for name, f in functions.items()}
+    for name, v in values.items():
+        if not np.all(np.isfinite(v)):
+            bad = pts[~np.isfinite(v)][0]
+            raise InputError(fields.get(name, f"params.{name}"), "<profile>", f"non-finite value at s = {bad:.6g}")
+    out = {}
+    for name, integrand in fields.items():
+        total = np.zeros(size)
+        np.add.at(total, idx, np.sum(integrand(values) * weights, axis=1) if callable(integrand)
+                  else np.sum(values[integrand] * weights, axis=1))
+        out[name] = total
+    return out
+
+
+def cell_integrals(specs: dict, nodes: int, deactivation: Deactivation, controlled_points: tuple,
+                   curvature_bound: bool) -> CellIntegrals:
+    """The dual-cell integrals of the consistent discretization (exact to round-off for smooth profiles).
+
+    D_k = [s_k - l/2, s_k + l/2] ∩ [0, 1] for k = 0..N-1. I is the deactivation intervals (its
+    points are null sets, they change no integral). With controlled points (paper Test 4: I is
+    all of [0, 1] but the points, a null set of controls) the control acts on the dual cells of
+    the points' joints instead, minus the deactivation intervals: a point control is the control
+    of its joint's cell.
+    """
+    n = nodes
+    l = 1.0 / n
+    s = np.linspace(0.0, 1.0, n + 1)[:n]
+    a = np.maximum(s - 0.5 * l, 0.0)
+    b = s + 0.5 * l
+    functions = {name: _profile_function(specs[name], f"params.{name}", s) for name in ("eps", "mu", "omega", "nu", "gamma")}
+    whole = _integrate_pieces(functions, [(np.arange(n), a, b)], n + 1, {"eps": "eps", "omega": "omega", "nu": "nu",
+                                                                           "gamma": "gamma"})
+    intervals = [(lo, hi) for lo, hi in deactivation if hi > lo]
+    if controlled_points:
+        keep = np.zeros(n, dtype=bool)
+        for point in controlled_points:
+            k = int(round(point * n))
+            if k < n:
+                keep[k] = True
+        pieces = [(idx[keep[idx]], lo[keep[idx]], hi[keep[idx]]) for idx, lo, hi in _subtract_intervals(a, b, intervals)]
+    else:
+        pieces = _subtract_intervals(a, b, intervals)
+    pieces = [p for p in pieces if p[0].size] or [(np.zeros(0, dtype=int), np.zeros(0), np.zeros(0))]
+    free = _integrate_pieces(functions, pieces, n + 1, {
+        "mu_free": "mu",
+        "omega_bar_free": lambda v: v["mu"] * v["omega"] / (v["mu"] + v["eps"]),
+        "free_length": lambda v: np.ones_like(v["mu"]),
+    })
+    length = np.zeros(n + 1)
+    length[:n] = b - a
+    nu = whole["nu"] if curvature_bound else np.zeros(n + 1)
+    return CellIntegrals(length=length, free_length=free["free_length"], eps=whole["eps"], mu_free=free["mu_free"],
+                         omega=whole["omega"], omega_bar_free=free["omega_bar_free"], nu=nu, gamma=whole["gamma"])
 
 
 def _spec_text(spec):

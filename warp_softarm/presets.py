@@ -14,7 +14,7 @@ from __future__ import annotations
 import copy
 
 from .errors import InputError
-from .params import PAPER_PROFILES
+from .params import DEFAULT_DISCRETIZATION, PAPER_PROFILES
 
 PAPER_TARGET = (0.3563, -0.4423)
 PAPER_TAU = 1e-4
@@ -64,7 +64,7 @@ def get_preset(name: str, field: str = "preset") -> dict:
 
 
 def params_from_preset(preset: dict, **overrides):
-    """ArmParams of a preset dict (profiles, nodes, deactivation, curvature bound)."""
+    """ArmParams of a preset dict (profiles, nodes, deactivation, curvature bound, discretization)."""
     from .params import make_params
 
     merged = {**preset, **{k: v for k, v in overrides.items() if v is not None}}
@@ -75,4 +75,5 @@ def params_from_preset(preset: dict, **overrides):
         deactivate=merged.get("deactivate"),
         controlled_points=merged.get("controlled_points"),
         curvature_bound=merged.get("curvature_bound", True),
+        discretization=merged.get("discretization", DEFAULT_DISCRETIZATION),
     )

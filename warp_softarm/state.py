@@ -96,7 +96,8 @@ class ArmState:
 
 
 def initial_positions(params: ArmParams, batch: int, initial_kappa=None) -> np.ndarray:
-    """Rest shape from an initial curvature profile kappa(s_k): theta_k = l kappa_k, theta_N = 0.
+    """Rest shape from an initial curvature profile kappa(s_k): theta_k = length_k kappa_k, theta_N = 0
+    (length_k = ``params.curvature_lengths``: l, or the dual cell |D_k| in "consistent").
 
     ``initial_kappa`` is None (straight, hanging along -y), an array (N+1,) or (B, N+1).
     Returns (B, N+1, 2) float64.
@@ -114,7 +115,7 @@ def initial_positions(params: ArmParams, batch: int, initial_kappa=None) -> np.n
             raise InputError("initial.kappa", kappa.shape, f"leading dimension must be 1 or B = {batch}")
         if not np.all(np.isfinite(kappa)):
             raise InputError("initial.kappa", "...", "non-finite value")
-    theta = params.link_length * kappa
+    theta = params.curvature_lengths * kappa
     theta[:, -1] = 0.0
     q = positions_from_turning_angles(theta, params.link_length)
     return np.broadcast_to(q, (batch, n + 1, 2)).copy()

@@ -62,7 +62,7 @@ def _setup(args):
     if args.config is not None:
         from ..config import load_config, setup_from_config
 
-        setup = setup_from_config(load_config(args.config))
+        setup = setup_from_config(load_config(args.config), discretization=args.discretization)
         if setup.initial_kappa is not None:
             raise InputError("initial.kappa", "...", "softarm control starts from the straight rest shape")
         params, targets, T, dt, tau = setup.params, setup.targets, setup.T, setup.dt, setup.tau
@@ -74,7 +74,7 @@ def _setup(args):
             raise InputError("--preset", args.preset, "not a control preset")
         if args.nodes is not None and args.nodes < 3:
             raise InputError("--nodes", args.nodes, "need N >= 3")
-        overrides = {"nodes": args.nodes}
+        overrides = {"nodes": args.nodes, "discretization": args.discretization}
         if args.deactivate is not None:
             overrides["deactivate"] = parse_deactivation(args.deactivate, "--deactivate")
         if args.no_curvature_bound:
@@ -189,7 +189,7 @@ def run(args, timer):
     mem = obj.memory_bytes()
     result = {
         **dyn, "static": sta, "observations": obs,
-        "nodes": obj.nodes, "tau": tau, "target": _per_arm(tgt), "control_dt": obj.control_dt,
+        "nodes": obj.nodes, "discretization": p0.discretization, "tau": tau, "target": _per_arm(tgt), "control_dt": obj.control_dt,
         "control_samples": int(obj.control_times.size), "internal_dt": obj.step,
         "weights": {"distance": obj.weights.distance, "control": obj.weights.control, "kinetic": obj.weights.kinetic},
         "method": res.method, "converged": _per_arm(res.converged), "stop_reason": res.reason,

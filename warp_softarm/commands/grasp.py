@@ -103,7 +103,7 @@ def run(args, timer):
               "object": object_spec(args, pre), "grasp_weight": {"intervals": [list(x) for x in weight.intervals],
                                                                   "points": list(weight.points)},
               "deactivate": [list(x) for x in params.deactivation], "curvature_bound": params.curvature_bound,
-              "penetration_depth": float(max(0.0, -sol.min_signed_distance[0])), "notes": notes}
+              "discretization": params.discretization, "penetration_depth": float(max(0.0, -sol.min_signed_distance[0])), "notes": notes}
     if not sol.converged[0]:
         result["failure"] = f"not converged: KKT residual {sol.kkt_residual[0]:.3e} > tol {args.tol:g}"
     if not args.no_figures:

@@ -66,7 +66,11 @@ def run(args, timer):
         raise InputError("--grid", args.grid, "need 2 <= grid <= 1000")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    parts = _parts(args)
+    from ..params import DEFAULT_DISCRETIZATION
+
+    discretization = args.discretization or DEFAULT_DISCRETIZATION
+    parts = [(name, cmd[:2] + ["--discretization", discretization] + cmd[2:] if cmd[0] == "study" else
+              cmd + ["--discretization", discretization]) for name, cmd in _parts(args)]
     if not args.skip_map and args.workers != 1:
         from studies.worker_server import start_worker_server
 
@@ -75,7 +79,7 @@ def run(args, timer):
     t0 = time.perf_counter()
     for i, (name, cmd) in enumerate(parts, 1):
         part_dir = out / name
-        done = (part_dir / "result.json").exists() and not args.force
+        done = not args.force and _finished_with(part_dir, discretization)
         print(f"[{i}/{len(parts)}] {name}: {'reused' if done else ' '.join(cmd)}", file=sys.stderr, flush=True)
         if done:
             code = 0
@@ -86,10 +90,12 @@ def run(args, timer):
             res = json.loads((part_dir / "result.json").read_text())
             timer.compute_seconds += float(res.get("compute_seconds") or 0.0)
     measured = measure_claims(out, status)
-    recording = _write_recording(out, status)
-    report = write_report(out, status, measured, recording, wall=time.perf_counter() - t0)
+    recording = _write_recording(out, status, discretization)
+    report = write_report(out, status, measured, recording, wall=time.perf_counter() - t0,
+                          discretization=discretization)
     failed = [k for k, v in status.items() if v["exit_code"] != 0]
     result = {
+        "discretization": discretization,
         "parts": status,
         "claims": measured,
         "report": str(report),
@@ -99,6 +105,14 @@ def run(args, timer):
     if failed:
         result["failure"] = f"parts failed: {', '.join(failed)} (see their messages above)"
     return result, None
+
+
+def _finished_with(part_dir: Path, discretization: str) -> bool:
+    """A part finished earlier with the same discretization (another one is recomputed)."""
+    try:
+        return json.loads((part_dir / "result.json").read_text()).get("discretization") == discretization
+    except (OSError, ValueError):
+        return False
 
 
 def _load(part_dir: Path):
@@ -177,7 +191,7 @@ def measure_claims(out: Path, status: dict) -> dict:
     return m
 
 
-def _write_recording(out: Path, status: dict):
+def _write_recording(out: Path, status: dict, discretization: str):
     """One Rerun recording (out/paper.rrd) of every finished part: the eight static solutions
     (arm, uncontrolled segments, target or object, curvature, control), the static and dynamic
     Test 2 trajectories (arm per frame on the simulation-time timeline, tip trace, J_q*, J_u,
@@ -204,7 +218,7 @@ def _write_recording(out: Path, status: dict):
                 controlled = get_preset("paper-dynamic-test2")
                 from ..presets import params_from_preset
 
-                params = params_from_preset(controlled)
+                params = params_from_preset(controlled, discretization=discretization)
                 frames = len(arr["t"])
                 stride = max(1, frames // 400)
                 for label in ("static", "dynamic"):
@@ -234,10 +248,11 @@ def _fmt(v, spec=".4g"):
     return str(v)
 
 
-def write_report(out: Path, status: dict, m: dict, recording, *, wall: float) -> Path:
+def write_report(out: Path, status: dict, m: dict, recording, *, wall: float, discretization: str) -> Path:
     """report.md: a table of measured quantities next to the paper's claims, and the figures."""
     lines = ["# warp_softarm: the paper's tests, reproduced", "",
-             f"Target q* = {PAPER_TARGET}, tau = 1e-4, N = 50 (Test 4: N = 48). Wall time {wall:.1f} s.", "",
+             f"Target q* = {PAPER_TARGET}, tau = 1e-4, N = 50 (Test 4: N = 48). Discretization: {discretization} "
+             f"(docs/model.md). Wall time {wall:.1f} s.", "",
              "| test | paper's claim | measured | agrees |", "|---|---|---|---|"]
     for k in REACH_TESTS:
         e = m.get(f"test{k}")

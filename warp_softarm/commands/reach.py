@@ -64,6 +64,14 @@ def read_targets_csv(path: Path) -> np.ndarray:
     return np.array(out)
 
 
+def discretization_of(args, config_value=None) -> str:
+    """--discretization, else the config's value, else the library default."""
+    from ..params import DEFAULT_DISCRETIZATION, check_discretization
+
+    value = getattr(args, "discretization", None) or config_value or DEFAULT_DISCRETIZATION
+    return check_discretization(value, "--discretization" if getattr(args, "discretization", None) else "discretization")
+
+
 def static_setup(args, kind: str):
     """Preset + overrides -> (preset dict, ArmParams, tau, n_starts); validates the numbers."""
     from ..params import parse_deactivation
@@ -74,7 +82,7 @@ def static_setup(args, kind: str):
         raise InputError("--preset", args.preset, f"not a {kind} preset")
     if args.nodes is not None and args.nodes < 3:
         raise InputError("--nodes", args.nodes, "need N >= 3")
-    overrides = {"nodes": args.nodes}
+    overrides = {"nodes": args.nodes, "discretization": discretization_of(args)}
     if args.deactivate is not None:
         overrides["deactivate"] = parse_deactivation(args.deactivate, "--deactivate")
     if args.no_curvature_bound:
@@ -119,7 +127,7 @@ def run(args, timer):
         sol = solve_reach(params, targets, **kw)
     echo = {"preset": args.preset, "tau": tau, "seed": args.seed, "tol": args.tol,
             "deactivate": [list(x) for x in params.deactivation], "controlled_points": list(params.controlled_points),
-            "curvature_bound": params.curvature_bound}
+            "curvature_bound": params.curvature_bound, "discretization": params.discretization}
     if args.targets is None:
         result = {**sol.summary(0), "target": targets[0].tolist(), **echo}
         if not sol.converged[0]:

@@ -38,7 +38,7 @@ def run(args, timer):
     from ..errors import InputError
     from ..integrator import simulate
 
-    setup = setup_from_config(load_config(args.config))
+    setup = setup_from_config(load_config(args.config), discretization=args.discretization)
     precision = args.precision or setup.precision
     substeps = args.substeps if args.substeps is not None else setup.substeps
     record_every = args.record_every if args.record_every is not None else setup.record_every
@@ -54,7 +54,7 @@ def run(args, timer):
         traj = simulate(setup.params, setup.control, progress=not args.no_progress, **kwargs)
     integ = traj.integrals(setup.tau)
     result = {
-        "T": setup.T, "dt": setup.dt, "substeps": traj.substeps, "internal_dt": traj.internal_dt,
+        "discretization": setup.params[0].discretization, "T": setup.T, "dt": setup.dt, "substeps": traj.substeps, "internal_dt": traj.internal_dt,
         "stable_step": traj.stable_step, "batch": traj.batch, "nodes": traj.nodes, "precision": traj.precision,
         "record_every": traj.record_every, "tau": setup.tau,
         "tip_final": _per_arm(traj.tip[-1]),

@@ -35,12 +35,13 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..cli import _Parser, shared_parser
+    from ..cli import _Parser, model_parser, shared_parser
 
     sub = parser.add_subparsers(dest="study_name", metavar="NAME", parser_class=_Parser)
     shared = shared_parser()
+    model = model_parser()
     fmt = argparse.ArgumentDefaultsHelpFormatter
-    p = sub.add_parser("reachability-map", parents=[shared], formatter_class=fmt,
+    p = sub.add_parser("reachability-map", parents=[shared, model], formatter_class=fmt,
                        help="optimal reach over a grid of targets x deactivation sets",
                        description="Static optimal reach (paper eq. js) for every target of a grid covering the "
                                    "reachable disc, for each deactivation set: cost, control energy, reach error, "
@@ -58,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _common(p)
     p.set_defaults(_study=_reachability_map)
 
-    p = sub.add_parser("sweep", parents=[shared], formatter_class=fmt, help="a study from a JSON/TOML file",
+    p = sub.add_parser("sweep", parents=[shared, model], formatter_class=fmt, help="a study from a JSON/TOML file",
                        description="Run the study described by --spec: {name, solver, factors, fixed, shard_size, "
                                    "seed}; factors are {factor, values} or {product|zip: [...]}; solver reach, grasp, "
                                    "equilibrium or simulate (docs/studies.md; example: "
@@ -119,7 +120,7 @@ def _reachability_map(args, timer):
             shard_size=args.shard_size or DEFAULT_SHARD_SIZE, workers=args.workers, executor=args.executor,
             scheduler=args.scheduler,
             device=args.device, progress=not args.no_progress, figures=not args.no_figures,
-            recording=not args.no_recording, write_arrays=True)
+            recording=not args.no_recording, write_arrays=True, discretization=args.discretization)
     return result, None  # arrays.npz is written (alongside dataset.csv); main writes result.json
 
 
@@ -150,6 +151,10 @@ def _sweep(args, timer):
         spec["shard_size"] = args.shard_size
     if args.seed:
         spec["seed"] = args.seed
+    if args.discretization is not None:
+        if not isinstance(spec.get("fixed", {}), dict):
+            raise InputError("fixed", spec.get("fixed"), "expected a table of inputs")
+        spec.setdefault("fixed", {})["discretization"] = args.discretization
     study = Study.from_spec(spec)
     store = ShardStore(args.out, study)
     with timer:
@@ -158,7 +163,12 @@ def _sweep(args, timer):
                                    progress=not args.no_progress)
     data = store.assemble(shards, set(report.failed))
     write_dataset_csv(Path(args.out) / "dataset.csv", {k: v for k, v in data.items() if v.ndim <= 2}, store)
-    result = {"study": study.name, "solver": study.solver, "inputs": study.spec(), "inputs_hash": store.inputs_hash,
+    from warp_softarm.params import DEFAULT_DISCRETIZATION
+
+    discretization = ("per instance" if "discretization" in study.factors.names
+                      else study.fixed.get("discretization", DEFAULT_DISCRETIZATION))
+    result = {"study": study.name, "solver": study.solver, "discretization": discretization,
+              "inputs": study.spec(), "inputs_hash": store.inputs_hash,
               "n_instances": len(study), "execution": report.as_dict(), "compute_seconds": report.shard_seconds}
     failures = []
     if report.failed:
