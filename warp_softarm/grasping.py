@@ -29,7 +29,8 @@ import numpy as np
 from .equilibrium import signed_curvature
 from .errors import InputError
 from .params import ArmParams
-from .statics import (_to_wp, _warp, as_params_list, best_starts, check_positive, model_arrays, shape_fields,
+from .statics import (_to_wp, _warp, as_params_list, best_starts, check_positive, curvature_lengths,
+                      model_arrays, shape_fields,
                       solution_summary, solver_outputs, start_controls)
 
 
@@ -407,7 +408,7 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
     sd = np.stack([objs[i % len(objs)].signed_distance(q[i]) for i in range(b)])
     control_cost = control_all[rows]
     return GraspSolution(
-        u=u, theta=theta, q=q, kappa=signed_curvature(theta, 1.0 / n), tip=q[:, -1, :].copy(),
+        u=u, theta=theta, q=q, kappa=signed_curvature(theta, curvature_lengths(plist)), tip=q[:, -1, :].copy(),
         cost=cost_all[rows], control_cost=control_cost, distance_cost=cost_all[rows] - control_cost,
         reach_error=np.abs(sd[:, -1]), min_signed_distance=sd.min(axis=1), signed_distance=sd,
         kkt_residual=kkt_all[rows], converged=conv_bs[np.arange(b), best], iterations=it_all[rows].astype(int),

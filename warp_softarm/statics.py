@@ -458,6 +458,13 @@ def best_starts(cost_all, kkt_all, b: int, n_starts: int, tol: float, abandoned=
     return cost_bs, conv_bs, best, np.arange(b) * n_starts + best
 
 
+def curvature_lengths(plist) -> np.ndarray:
+    """Per instance the lengths of kappa = theta / length (``ArmParams.curvature_lengths``: l for
+    "paper", the dual cell |D_k| for "consistent"), (len(plist), N+1); broadcasts over a batch."""
+    return np.stack([np.asarray(getattr(p, "curvature_lengths", np.full(p.nodes + 1, p.link_length)))
+                     for p in plist])
+
+
 def shape_fields(plist, u):
     """theta, omega_bar and the controlled mask per instance for the controls u (B, N+1)."""
     if len(plist) == 1 or all(p is plist[0] for p in plist):
@@ -487,7 +494,7 @@ def _assemble(plist, tgt, tau, tol, n_starts, u_all, q_all, cost_all, control_al
     tip = q[:, -1, :]
     err = np.linalg.norm(tip - tgt, axis=1)
     return ReachSolution(
-        u=u, theta=theta, q=q, kappa=signed_curvature(theta, 1.0 / n), tip=tip,
+        u=u, theta=theta, q=q, kappa=signed_curvature(theta, curvature_lengths(plist)), tip=tip,
         cost=cost_all[rows], control_cost=control_all[rows], distance_cost=0.5 * err**2 / tau,
         reach_error=err, kkt_residual=kkt_all[rows], converged=conv_bs[np.arange(b), best],
         iterations=it_all[rows].astype(int), best_start=best.astype(int), n_starts=int(n_starts), nodes=n,
