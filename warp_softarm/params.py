@@ -226,14 +226,14 @@ class JointCoefficients:
 class CellIntegrals:
     """Integrals of the profiles over the dual cells D_k (k = 0..N-1; row N is 0), shape (N+1,).
 
-    length |D_k|, free_length |D_k \\ I|, and the integrals over D_k of eps, omega, nu, gamma,
-    over D_k \\ I of mu and of omega_bar = mu omega/(mu + eps) (where the control acts).
+    length |D_k|, free_length |D_k \\ I|, compliance int_{D_k} ds / (eps + mu 1_{D_k \\ I}) (the
+    bending compliance of the cell; the control stiffens the arm only where it acts), the
+    integrals over D_k of omega, nu, gamma and over D_k \\ I of omega_bar = mu omega/(mu + eps).
     """
 
     length: np.ndarray
     free_length: np.ndarray
-    eps: np.ndarray
-    mu_free: np.ndarray
+    compliance: np.ndarray
     omega: np.ndarray
     omega_bar_free: np.ndarray
     nu: np.ndarray
@@ -252,20 +252,22 @@ def _paper_coefficients(p: ArmParams) -> JointCoefficients:
 
 
 def _consistent_coefficients(p: ArmParams) -> JointCoefficients:
-    """Dual cells: the potential K_k/2 (sin theta_k - sin(W_k u_k))^2, K_k = int (eps + mu) / |D_k|^2.
+    """Dual cells: the potential K_k/2 (sin theta_k - sin(W_k u_k))^2, K_k = 1 / int_{D_k} ds/(eps + mu).
 
-    Its equilibrium is theta_k = W_k u_k exactly (|W_k u_k| < pi/2), the static relation; as a
-    joint energy it is the cell's share of int (eps + mu)/2 (kappa - omega_bar u)^2 ds (equal to
-    the paper's B + H up to a u-only term) with kappa = theta_k / |D_k|. The same cell scaling
-    gives the curvature penalty (cos A_k - cos theta_k)_+^2 nu_k / |D_k|^3 (A_k = int omega) and
-    the internal friction gamma_k |e_k|^2 / (2 l^2 |D_k|).
+    The continuum's elastic energy is int (eps + mu)/2 (kappa - omega_bar u)^2 ds (the paper's
+    B + H up to a u-only term). Its least value over a cell whose curvature turns the tangent by
+    theta_k is K_k/2 (theta_k - W_k u_k)^2 with the harmonic K_k above: the arithmetic mean
+    would be first order in a cell cut by an end of I, where eps + mu jumps. The equilibrium is
+    theta_k = W_k u_k exactly (|W_k u_k| < pi/2), the static relation. The cell scaling with
+    kappa = theta_k / |D_k| gives the curvature penalty (cos A_k - cos theta_k)_+^2 nu_k / |D_k|^3
+    (A_k = int omega) and the internal friction gamma_k |e_k|^2 / (2 l^2 |D_k|).
     """
     c = p.cells
     l = p.link_length
     n = p.nodes
     length = np.where(c.length > 0.0, c.length, l)
-    stiffness = l * (c.eps + c.mu_free) / length**2
-    stiffness[n] = 0.0
+    stiffness = np.zeros(n + 1)
+    stiffness[:n] = l / c.compliance[:n]
     zero = np.zeros(n + 1)
     return JointCoefficients(
         bending=zero, control_stiffness=stiffness, control_angle=c.omega_bar_free.copy(),
@@ -507,8 +509,8 @@ def cell_integrals(specs: dict, nodes: int, deactivation: Deactivation, controll
     a = np.maximum(s - 0.5 * l, 0.0)
     b = s + 0.5 * l
     functions = {name: _profile_function(specs[name], f"params.{name}", s) for name in ("eps", "mu", "omega", "nu", "gamma")}
-    whole = _integrate_pieces(functions, [(np.arange(n), a, b)], n + 1, {"eps": "eps", "omega": "omega", "nu": "nu",
-                                                                           "gamma": "gamma"})
+    whole = _integrate_pieces(functions, [(np.arange(n), a, b)], n + 1, {
+        "omega": "omega", "nu": "nu", "gamma": "gamma", "compliance": lambda v: 1.0 / v["eps"]})
     intervals = [(lo, hi) for lo, hi in deactivation if hi > lo]
     if controlled_points:
         keep = np.zeros(n, dtype=bool)
@@ -521,15 +523,16 @@ def cell_integrals(specs: dict, nodes: int, deactivation: Deactivation, controll
         pieces = _subtract_intervals(a, b, intervals)
     pieces = [p for p in pieces if p[0].size] or [(np.zeros(0, dtype=int), np.zeros(0), np.zeros(0))]
     free = _integrate_pieces(functions, pieces, n + 1, {
-        "mu_free": "mu",
         "omega_bar_free": lambda v: v["mu"] * v["omega"] / (v["mu"] + v["eps"]),
         "free_length": lambda v: np.ones_like(v["mu"]),
+        "compliance": lambda v: 1.0 / (v["eps"] + v["mu"]) - 1.0 / v["eps"],  # where the control stiffens the arm
     })
     length = np.zeros(n + 1)
     length[:n] = b - a
     nu = whole["nu"] if curvature_bound else np.zeros(n + 1)
-    return CellIntegrals(length=length, free_length=free["free_length"], eps=whole["eps"], mu_free=free["mu_free"],
-                         omega=whole["omega"], omega_bar_free=free["omega_bar_free"], nu=nu, gamma=whole["gamma"])
+    return CellIntegrals(length=length, free_length=free["free_length"],
+                         compliance=whole["compliance"] + free["compliance"], omega=whole["omega"],
+                         omega_bar_free=free["omega_bar_free"], nu=nu, gamma=whole["gamma"])
 
 
 def _spec_text(spec):
