@@ -65,8 +65,8 @@ def _cantilever_curvature(s):
     return b**2 * (np.cosh(b * s) + np.cos(b * s) - sig * (np.sinh(b * s) + np.sin(b * s)))
 
 
-def _first_frequency(nodes, eps=0.1):
-    p = make_params(nodes, eps=str(eps), mu="0", rho="1", nu="0", beta="0", gamma="0")
+def _first_frequency(nodes, eps=0.1, discretization="consistent"):
+    p = make_params(nodes, eps=str(eps), mu="0", rho="1", nu="0", beta="0", gamma="0", discretization=discretization)
     kappa = 1e-3 * _cantilever_curvature(p.s)
     tr = simulate(p, 0.0, T=12.0, dt=1e-2, initial_kappa=kappa)
     x, t = tr.tip[:, 0, 0], tr.t
@@ -75,18 +75,21 @@ def _first_frequency(nodes, eps=0.1):
     return 2 * np.pi / np.mean(np.diff(crossings))
 
 
-def test_euler_bernoulli_first_frequency():
+@pytest.mark.parametrize("discretization, order_range, bound50", [("paper", (0.8, 1.2), 0.025),
+                                                                   ("consistent", (1.8, 2.3), 1e-3)])
+def test_euler_bernoulli_first_frequency(discretization, order_range, bound50):
     """Small free oscillations of a uniform cantilever (mu = 0): omega_1 = 1.8751^2 sqrt(EI/(rho L^4)).
 
-    The discrete model converges to it at first order in l (the clamp ghost makes theta_0 count a
-    full cell): measured relative errors -3.9% (N = 25), -2.0% (N = 50).
+    The paper's model converges to it at first order in l (the clamp ghost makes theta_0 count a
+    full cell): measured relative errors -3.9% (N = 25), -2.0% (N = 50); the consistent one at
+    second order: -0.13%, -0.033% (the release shape's higher modes included).
     """
     exact = EB_BETA1**2 * np.sqrt(0.1)
-    e25 = _first_frequency(25) / exact - 1
-    e50 = _first_frequency(50) / exact - 1
-    assert abs(e50) < 0.025, e50
+    e25 = _first_frequency(25, discretization=discretization) / exact - 1
+    e50 = _first_frequency(50, discretization=discretization) / exact - 1
+    assert abs(e50) < bound50, e50
     order = np.log2(abs(e25) / abs(e50))
-    assert 0.8 < order < 1.2, f"observed order {order:.2f} ({e25:.4f}, {e50:.4f})"
+    assert order_range[0] < order < order_range[1], f"observed order {order:.2f} ({e25:.4f}, {e50:.4f})"
 
 
 def test_batch_independence():
@@ -194,7 +197,8 @@ def test_grouped_kernel_matches_single_arm_kernel():
     """Several arms per thread (SIMD lanes) integrate the same map as one arm per thread, to round-off.
 
     7 arms (per-arm parameters, a control tabulated in time) in groups of 4: the last group is
-    padded. Folded constants and one reciprocal per Thomas row change round-off only.
+    padded. Folded constants and one reciprocal per Thomas row change round-off only (a few
+    1e-12 in q after the 40 steps; the consistent discretization's stiffer base cell).
     """
     rng = np.random.default_rng(3)
     ps = [make_params(16, nu="0.3", beta=str(0.1 * i), gamma="1e-3") for i in range(7)]
@@ -202,7 +206,7 @@ def test_grouped_kernel_matches_single_arm_kernel():
     tab = TabulatedControl([0.0, 0.02, 0.04], vals)
     q1, v1, s1, e1 = _rollout_state(ps, tab, lanes=0)
     q4, v4, s4, e4 = _rollout_state(ps, tab, lanes=4)
-    assert np.abs(q4 - q1).max() < 1e-12
+    assert np.abs(q4 - q1).max() < 1e-11
     assert np.abs(v4 - v1).max() < 1e-9 * np.abs(v1).max()
     assert np.abs(s4 - s1).max() < 1e-8 * np.abs(s1).max()
     assert np.all(e4 < 2 * LINK_TOL_F64)

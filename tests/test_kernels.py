@@ -25,27 +25,30 @@ N = 12
 
 
 def numpy_potential(p, q, u):
-    """Slow reference of V = sum_{k<N} G_k/l^3 + B_k/(2 l^5) + H_k/(2 l) (CONVENTIONS section 1)."""
+    """Slow reference of V = sum_{k<N} G_k/l^3 + B_k/(2 l^5) + H_k/(2 l) (docs/model.md), on the
+    coefficients of the joint table (either discretization)."""
     l = p.link_length
+    t = joint_table(p)
     d = np.vstack([[0.0, -l], np.diff(q, axis=0)])
     a, b = d[:-1], d[1:]
     c = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
     dot = np.sum(a * b, axis=1)
     k = slice(0, p.nodes)
-    target = np.sin(p.alpha[k] * np.clip(u[k], -1, 1))
-    G = p.nu[k] * np.maximum(np.cos(p.alpha[k]) - dot / l**2, 0.0) ** 2
-    B = p.eps[k] * c**2
-    H = p.mu[k] * (target - c / l**2) ** 2
+    target = np.sin(t["alpha"][k] * np.clip(u[k], -1, 1))
+    G = t["nu"][k] * np.maximum(t["cos_alpha"][k] - dot / l**2, 0.0) ** 2
+    B = t["eps"][k] * c**2
+    H = t["mu"][k] * (target - c / l**2) ** 2
     return np.sum(G / l**3 + B / (2 * l**5) + H / (2 * l))
 
 
 def numpy_rayleigh(p, v):
     """R = sum_{k<N} gamma_k |d'_{k+1} - d'_k|^2 / (2 l^3) + (environmental) 1/2 sum beta_k w_k |v_k|^2."""
     l = p.link_length
+    t = joint_table(p)
     dv = np.vstack([[0.0, 0.0], np.diff(v, axis=0)])
     e = dv[1:] - dv[:-1]
-    internal = np.sum(p.gamma[:-1] * np.sum(e**2, axis=1)) / (2 * l**3)
-    env = 0.5 * np.sum(p.beta * p.quadrature_weights * np.sum(v**2, axis=1))
+    internal = np.sum(t["gamma"][:-1] * np.sum(e**2, axis=1)) / (2 * l**3)
+    env = 0.5 * np.sum(t["beta_w"] * np.sum(v**2, axis=1))
     return internal + env
 
 

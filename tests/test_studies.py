@@ -405,9 +405,11 @@ def test_dynamic_sweep_same_in_one_and_two_processes_and_equal_to_direct_simulat
 
 
 def test_dynamic_sweep_reports_a_diverging_instance(tmp_path):
-    # an absurdly curled initial shape (kappa = 1e8 s) blows up; its batch mates do not
+    # an absurdly curled initial shape (kappa = 1e8 s) blows up at the paper model's stable step
+    # (the consistent model's stiffer base cell takes a smaller step and survives it); its batch
+    # mates do not
     spec = {"name": "div", "solver": "simulate", "shard_size": 8,
-            "fixed": {"nodes": 8, "T": 0.05, "dt": 0.01, "control": 0.2},
+            "fixed": {"nodes": 8, "T": 0.05, "dt": 0.01, "control": 0.2, "discretization": "paper"},
             "factors": {"factor": "initial_kappa", "values": [0, "1e8*s", 0.5]}}
     code, result, data = _dynamic_sweep(tmp_path, "div", 1, spec)
     assert code == 1 and "1 of 3 instances failed" in result["failure"]

@@ -341,8 +341,9 @@ def parse_deactivation(spec, field: str = "params.deactivate") -> Deactivation:
     return tuple(items)
 
 
-def deactivation_mask(deactivation: Deactivation, s: np.ndarray, *, field: str = "params.deactivate") -> np.ndarray:
-    """Joints inside the closed set I; an off-grid point is snapped to the nearest joint (warns)."""
+def deactivation_mask(deactivation: Deactivation, s: np.ndarray, *, field: str = "params.deactivate",
+                      warn: bool = True) -> np.ndarray:
+    """Joints inside the closed set I; an off-grid point is snapped to the nearest joint (warns if ``warn``)."""
     n = s.size - 1
     mask = np.zeros(s.size, dtype=bool)
     tol = 1e-9
@@ -351,7 +352,7 @@ def deactivation_mask(deactivation: Deactivation, s: np.ndarray, *, field: str =
             mask |= (s >= a - tol) & (s <= b + tol)
         else:
             k = int(round(a * n))
-            if abs(k / n - a) > tol:
+            if warn and abs(k / n - a) > tol:
                 warnings.warn(f"{field}: point {a} is not a joint at N = {n}; snapped to s = {k / n:.6g}", stacklevel=3)
             mask[k] = True
     return mask
@@ -413,7 +414,7 @@ def make_params(
         if np.any(sampled[name] <= 0):
             raise InputError(f"params.{name}", _spec_text(locals()[name]), "must be > 0 on [0, 1]")
     deactivation = parse_deactivation(deactivate)
-    mask = deactivation_mask(deactivation, s)
+    mask = deactivation_mask(deactivation, s, warn=discretization == "paper")  # "consistent": points are null sets
     points: tuple = ()
     if controlled_points is not None:
         points = tuple(sorted(float(p) for p in controlled_points))
