@@ -3,8 +3,9 @@
 N = 40, 80, ..., 1280 (s0 = 0.55 and (s0 + 1)/2 are joints at every level). The coarsest level
 uses the default starts (64 for Test 8, whose default-start optimum changes basin with N, 8 for
 the others); every finer level adds the coarser level's optimum, interpolated in s, to the 8
-default starts (one basin followed in N); the finest level (1280, dense O(N^3) Cholesky per
-iteration) starts from that interpolated optimum alone. Prints costs, successive differences and
+default starts (one basin followed in N; ``solve_grasp(extra_starts=..., mesh_continuation=False)``);
+the finest level (1280, dense O(N^3) Cholesky per iteration) starts from that interpolated
+optimum alone. Prints costs, successive differences and
 observed orders p = log2(|d_k| / |d_k+1|) (first order is the discrete model's, docs/model.md).
 
     .venv/bin/python benchmarks/grasp_convergence.py [--presets paper-test6,paper-test8] [--finest 1280]
@@ -28,40 +29,32 @@ def main() -> None:
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
-    import warp_softarm.grasping as grasping
     from warp_softarm.grasping import solve_grasp
     from warp_softarm.presets import get_preset, params_from_preset
 
     levels = [40]
     while levels[-1] * 2 <= args.finest:
         levels.append(levels[-1] * 2)
-    default = grasping.start_controls
     rows = []
     for preset in args.presets.split(","):
         pre = get_preset(preset)
         previous, costs = None, []
         for n in levels:
+            p = params_from_preset(pre, nodes=n)
+            kw = dict(tau=pre["tau"], mesh_continuation=False)  # the levels here are the continuation
             if previous is None:
-                starts, family = (64 if preset == "paper-test8" else 8), default
+                kw["n_starts"] = 64 if preset == "paper-test8" else 8
             else:
-                extra = np.interp(np.linspace(0, 1, n + 1), np.linspace(0, 1, previous.size), previous)[None]
+                kw["extra_starts"] = np.interp(p.s, np.linspace(0, 1, previous.size), previous)
                 if n == levels[-1]:
-                    starts, family = 1, (lambda nodes, count, seed, extra=extra: extra)
-                else:
-                    starts, family = 9, (lambda nodes, count, seed, extra=extra:
-                                         np.vstack([extra, default(nodes, 8, seed)]))
-            grasping.start_controls = family
+                    kw["n_starts"] = 0  # the interpolated optimum alone
             t0 = time.perf_counter()
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    sol = solve_grasp(params_from_preset(pre, nodes=n), pre["object"], pre["grasp_weight"],
-                                      tau=pre["tau"], n_starts=starts)
-            finally:
-                grasping.start_controls = default
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sol = solve_grasp(p, pre["object"], pre["grasp_weight"], **kw)
             costs.append(float(sol.cost[0]))
             previous = sol.u[0]
-            print(f"{preset} N = {n:5d}: starts {starts}, cost {sol.cost[0]:.8f}, KKT {sol.kkt_residual[0]:.1e}, "
+            print(f"{preset} N = {n:5d}: starts {sol.n_starts}, cost {sol.cost[0]:.8f}, KKT {sol.kkt_residual[0]:.1e}, "
                   f"converged {bool(sol.converged[0])}, {time.perf_counter() - t0:.1f} s", flush=True)
         d = np.diff(costs)
         orders = np.log2(np.abs(d[:-1]) / np.abs(d[1:]))

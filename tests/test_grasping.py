@@ -145,3 +145,82 @@ def test_bad_grasp_inputs():
         GraspWeight(((0.7, 0.2),))
     with pytest.raises(InputError, match="object.radius"):
         Circle((0, 0), -1)
+    p = make_params(10)
+    obj, gw = Circle((0.3, -0.4), 0.1), GraspWeight(((0.5, 1.0),))
+    with pytest.raises(InputError, match="extra_starts"):
+        solve_grasp(p, obj, gw, extra_starts=np.zeros((2, 7)))
+    with pytest.raises(InputError, match="mesh_continuation"):
+        solve_grasp(p, obj, gw, mesh_continuation="yes")
+    with pytest.raises(InputError, match="n_starts"):
+        solve_grasp(p, obj, gw, n_starts=0)
+    alone = solve_grasp(p, obj, gw, n_starts=0, extra_starts=np.zeros(11), max_iterations=3)
+    assert alone.n_starts == 1 and alone.start_costs.shape == (1, 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# mesh continuation (issue 11): large N from the defaults lands in the coarse-to-fine basin
+
+MESH_RTOL = 1e-6  # same basin: both runs converge (KKT <= 1e-6) to the same local minimum; the
+# Test 8 basins at N = 400 differ by >= 1% (0.0708 / 0.0918 / 0.0935 "paper", docs/statics.md)
+
+
+def test_mesh_levels_and_params_at():
+    from warp_softarm.grasping import MESH_COARSEST, mesh_levels, params_at
+
+    assert mesh_levels(400) == (50, 100, 200, 400)
+    assert mesh_levels(99) == (99,) and mesh_levels(100) == (50, 100) and mesh_levels(301) == (75, 150, 301)
+    assert mesh_levels(2 * MESH_COARSEST - 1) == (2 * MESH_COARSEST - 1,)
+    pre = get_preset("paper-test3")  # a deactivation set: mu = 0 on I at the coarse joints too
+    for disc in ("paper", "consistent"):
+        fine = params_from_preset(pre, nodes=200, discretization=disc)
+        coarse, direct = params_at(fine, 50), params_from_preset(pre, nodes=50, discretization=disc)
+        assert coarse.discretization == disc and coarse.deactivation == direct.deactivation
+        for name in ("mu", "eps", "omega", "alpha", "control_weights", "control_gain"):
+            np.testing.assert_allclose(getattr(coarse, name), getattr(direct, name), rtol=1e-13, atol=1e-15,
+                                       err_msg=f"{disc} {name}")
+
+
+def test_mesh_continuation_adds_the_coarse_optimum_as_a_start():
+    """N = 100 (levels 50, 100): the default solve runs the 8 default starts plus the interpolated
+    N = 50 optimum; those 8 are the mesh_continuation=False run, thread for thread."""
+    pre = get_preset("paper-test8")
+    p = params_from_preset(pre, nodes=100, discretization="paper")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        on = solve_grasp(p, pre["object"], pre["grasp_weight"], tau=pre["tau"])
+        off = solve_grasp(p, pre["object"], pre["grasp_weight"], tau=pre["tau"], mesh_continuation=False)
+        coarse = solve_grasp(params_from_preset(pre, nodes=50, discretization="paper"), pre["object"],
+                             pre["grasp_weight"], tau=pre["tau"])
+        extra = solve_grasp(p, pre["object"], pre["grasp_weight"], tau=pre["tau"], mesh_continuation=False,
+                            extra_starts=np.interp(p.s, coarse.s, coarse.u[0]))
+    assert on.mesh_levels == (50, 100) and off.mesh_levels == (100,) and coarse.mesh_levels == (50,)
+    assert on.n_starts == 9 and off.n_starts == 8 and on.summary()["mesh_levels"] == [50, 100]
+    np.testing.assert_array_equal(on.start_costs[:, :8], off.start_costs)
+    np.testing.assert_array_equal(on.start_costs, extra.start_costs)
+    assert on.cost[0] <= off.cost[0] and on.converged[0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("discretization", ["paper", "consistent"])
+def test_test8_large_n_defaults_reach_the_continuation_basin(discretization):
+    """Paper Test 8 at N = 400 from the library defaults (what `softarm grasp --preset paper-test8
+    --nodes 400` runs) reaches the cost of an explicit 50 -> 100 -> 200 -> 400 continuation (each
+    level: the 8 default starts plus the coarser optimum interpolated in s), not the cold basin."""
+    pre = get_preset("paper-test8")
+    args = (pre["object"], pre["grasp_weight"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        default = solve_grasp(params_from_preset(pre, nodes=400, discretization=discretization), *args,
+                              tau=pre["tau"])
+        previous = None
+        for n in (50, 100, 200, 400):
+            p = params_from_preset(pre, nodes=n, discretization=discretization)
+            extra = None if previous is None else np.interp(p.s, np.linspace(0, 1, previous.size), previous)
+            explicit = solve_grasp(p, *args, tau=pre["tau"], mesh_continuation=False, extra_starts=extra)
+            previous = explicit.u[0]
+    cold = explicit.start_costs[0, :8].min()  # the 8 default starts at N = 400: the cold solve
+    assert default.mesh_levels == (50, 100, 200, 400) and default.converged[0] and explicit.converged[0]
+    assert default.cost[0] == pytest.approx(explicit.cost[0], rel=MESH_RTOL)
+    assert default.cost[0] <= cold * (1 + 1e-12)
+    print(f"\nTest 8 N = 400 {discretization}: default {default.cost[0]:.8f}, explicit continuation "
+          f"{explicit.cost[0]:.8f}, cold {cold:.8f}")

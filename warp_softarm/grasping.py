@@ -251,6 +251,9 @@ class GraspSolution:
         min_signed_distance: min_k phi(q_k) (< 0: the deepest penetration), (B,).
         signed_distance: phi(q_k), (B, N+1).
         grasp_weight: W_out, the mu0 node weights, (B, N+1).
+        mesh_levels: the N of every mesh-continuation level solved, coarsest first, N last ((N,):
+            no continuation); n_starts then counts the finest level's starts (the defaults, the
+            interpolated coarser optimum, any extra starts) and best_start indexes them.
     """
 
     u: np.ndarray
@@ -276,6 +279,7 @@ class GraspSolution:
     omega_bar: np.ndarray
     controlled: np.ndarray
     grasp_weight: np.ndarray
+    mesh_levels: tuple = ()
 
     def __len__(self) -> int:
         return self.cost.shape[0]
@@ -284,7 +288,8 @@ class GraspSolution:
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     def summary(self, i: int = 0) -> dict:
-        return solution_summary(self, i, min_signed_distance=float(self.min_signed_distance[i]))
+        return solution_summary(self, i, min_signed_distance=float(self.min_signed_distance[i]),
+                                mesh_levels=[int(x) for x in self.mesh_levels])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -362,22 +367,82 @@ def grasp_cost_and_gradient(params, objects, weights, u, tau: float = 1e-4, *, d
     return cost.numpy(), grad.numpy(), dmin.numpy()
 
 
-def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 8, seed: int = 0,
-                tol: float = 1e-6, max_iterations: int = 300, device: str = "cpu") -> GraspSolution:
-    """Static optimal grasping for B instances, n_starts starts each, in one kernel launch.
+#: Mesh continuation (``solve_grasp(mesh_continuation=None)``, the default from N >= 2 MESH_COARSEST):
+#: the problem is solved first at MESH_COARSEST links (about; N halved until the next halving
+#: would go below it), then at every doubling up to N, each level from the default starts plus
+#: the coarser level's optimum interpolated in s (one basin followed in N). Large N alone lands
+#: in worse basins (paper Test 8, N = 400: 30% above the continued optimum, docs/statics.md).
+MESH_COARSEST = 50
 
-    Args:
-        params: one ArmParams or B of them (same N).
-        objects: one object (Circle, Polygon/Rectangle, or a spec dict) or B of them.
-        weights: one GraspWeight (or spec dict) or B of them.
-        tau: penalty (> 0).
-        n_starts, seed, tol, max_iterations, device: as :func:`warp_softarm.statics.solve_reach`.
-    """
-    b, plist, objs, wts = _problem(params, objects, weights)
-    tau = check_positive(tau, "tau")
-    tol = check_positive(tol, "tol")
+
+def mesh_levels(nodes: int, coarsest: int = MESH_COARSEST) -> tuple:
+    """The mesh-continuation levels for N = ``nodes``: N halved (floor) while the half is >= coarsest,
+    coarsest first, N last; (N,) below 2 coarsest (no continuation)."""
+    levels = [int(nodes)]
+    while levels[-1] // 2 >= coarsest:
+        levels.append(levels[-1] // 2)
+    return tuple(reversed(levels))
+
+
+class _Interpolant:
+    """A sampled profile as a function of s: its piecewise-linear interpolant (picklable)."""
+
+    def __init__(self, values):
+        self.values = np.asarray(values, dtype=np.float64)
+
+    def __call__(self, s):
+        return np.interp(s, np.linspace(0.0, 1.0, self.values.size), self.values)
+
+
+def params_at(params: ArmParams, nodes: int) -> ArmParams:
+    """The same arm at another N (mesh continuation): "consistent" from its profile specs, "paper"
+    (whose sampled arrays are the truth, with_profiles keeps no specs) from its arrays; array specs
+    become their piecewise-linear interpolants; deactivation, bound and discretization kept."""
+    if nodes == params.nodes:
+        return params
+    from .params import PROFILE_NAMES, make_params
+
+    discretization = getattr(params, "discretization", "paper")
+    specs = getattr(params, "specs", None)
+    if discretization == "paper" or specs is None:
+        specs = {name: getattr(params, name) for name in PROFILE_NAMES}
+    specs = {k: (v if isinstance(v, str) or callable(v) or np.ndim(v) == 0 else _Interpolant(v))
+             for k, v in specs.items() if k in PROFILE_NAMES}
+    kw = {} if not hasattr(params, "discretization") else {"discretization": discretization}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return make_params(int(nodes), **specs, deactivate=[list(x) for x in params.deactivation] or None,
+                           controlled_points=params.controlled_points or None,
+                           curvature_bound=params.curvature_bound, **kw)
+
+
+def _as_extra_starts(extra, b: int, n: int) -> np.ndarray:
+    """Extra starts as (B, K, N+1) (a (K, N+1) or (N+1,) array is shared by every instance)."""
+    if extra is None:
+        return np.zeros((b, 0, n + 1))
+    try:
+        arr = np.asarray(extra, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("extra_starts", type(extra).__name__, "expected an array of controls") from None
+    if arr.ndim == 1:
+        arr = arr[None]
+    if arr.ndim == 2:
+        arr = np.broadcast_to(arr[None], (b,) + arr.shape)
+    if arr.ndim != 3 or arr.shape[0] not in (1, b) or arr.shape[2] != n + 1 or not np.all(np.isfinite(arr)):
+        raise InputError("extra_starts", arr.shape, f"expected finite (K, {n + 1}) or (B, K, {n + 1}) controls")
+    return np.broadcast_to(arr, (b,) + arr.shape[1:])
+
+
+def _interpolated(u: np.ndarray, nodes: int) -> np.ndarray:
+    """Controls (B, M+1) interpolated in s onto N+1 joints, (B, N+1)."""
+    s_new, s_old = np.linspace(0.0, 1.0, nodes + 1), np.linspace(0.0, 1.0, u.shape[1])
+    return np.stack([np.interp(s_new, s_old, row) for row in u])
+
+
+def _solve_level(plist, objs, wts, b, starts, *, tau, tol, max_iterations, device) -> dict:
+    """One batched grasp solve from per-instance starts (B, S, N+1): the per-thread outputs."""
     n = plist[0].nodes
-    starts = start_controls(n, n_starts, seed)
+    n_starts = starts.shape[1]
     threads = b * n_starts
     wp = _warp(device)
     from .kernels import statics_grasp as K
@@ -385,7 +450,7 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
     m = model_arrays(plist)
     kinds, circ, verts, nv = _object_arrays(objs)
     w_in, w_out = _weight_arrays(plist, wts, b)
-    u_io = _to_wp(wp, np.tile(starts, (b, 1)), device)
+    u_io = _to_wp(wp, starts.reshape(threads, n + 1), device)
     work = wp.zeros((threads, K.N_FIELDS, n + 1), dtype=wp.float64, device=device)
     free_index = wp.zeros((threads, n + 1), dtype=wp.int32, device=device)
     hess = wp.zeros((threads, n, n), dtype=wp.float64, device=device)
@@ -400,19 +465,75 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
                       work, free_index, hess, chol],
               outputs=[u_io, *outputs])
     wp.synchronize_device(device)
-    q_all, cost_all, control_all, kkt_all, it_all, _ = (a.numpy() for a in outputs)
-    u_all = u_io.numpy()
-    cost_bs, conv_bs, best, rows = best_starts(cost_all, kkt_all, b, n_starts, tol)
-    u, q = u_all[rows], q_all[rows]
+    q_all, cost_all, control_all, kkt_all, it_all, status_all = (a.numpy() for a in outputs)
+    return {"u": u_io.numpy(), "q": q_all, "cost": cost_all, "control": control_all, "kkt": kkt_all,
+            "iterations": it_all, "status": status_all, "w_out": w_out}
+
+
+def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 8, seed: int = 0,
+                tol: float = 1e-6, max_iterations: int = 300, mesh_continuation=None, extra_starts=None,
+                device: str = "cpu") -> GraspSolution:
+    """Static optimal grasping for B instances, n_starts starts each (one kernel launch per mesh level).
+
+    Args:
+        params: one ArmParams or B of them (same N).
+        objects: one object (Circle, Polygon/Rectangle, or a spec dict) or B of them.
+        weights: one GraspWeight (or spec dict) or B of them.
+        tau: penalty (> 0).
+        n_starts, seed, tol, max_iterations, device: as :func:`warp_softarm.statics.solve_reach`.
+        mesh_continuation: None (default): on where :func:`mesh_levels` has more than one level
+            (N >= 2 MESH_COARSEST); True: the same; False: off, one solve at N from the starts.
+            With it, each level (MESH_COARSEST ... N, doubling) adds the coarser level's optimum,
+            interpolated in s, to the default starts; ``mesh_levels`` of the result records the
+            levels solved ((N,) when off).
+        extra_starts: further starts, (K, N+1) shared or (B, K, N+1) per instance, after the
+            default ones (at N; with mesh continuation they join the finest level only). With
+            extra starts, n_starts = 0 runs them alone (and no mesh continuation).
+    """
+    b, plist, objs, wts = _problem(params, objects, weights)
+    tau = check_positive(tau, "tau")
+    tol = check_positive(tol, "tol")
+    if mesh_continuation not in (None, True, False):
+        raise InputError("mesh_continuation", mesh_continuation, "expected None (auto), True or False")
+    n = plist[0].nodes
+    extra = _as_extra_starts(extra_starts, b, n)
+    if extra.shape[1] and isinstance(n_starts, (int, np.integer)) and not isinstance(n_starts, bool) and n_starts == 0:
+        base, levels = np.zeros((0, n + 1)), (n,)  # the extra starts alone (nothing to continue from)
+    else:
+        base = start_controls(n, n_starts, seed)  # validates n_starts
+        levels = mesh_levels(n) if mesh_continuation is not False else (n,)
+    kw = dict(tau=tau, tol=tol, max_iterations=max_iterations, device=device)
+    previous = None
+    for level in levels[:-1]:
+        coarse = [params_at(p, level) for p in plist]
+        starts = np.repeat(start_controls(level, n_starts, seed)[None], b, axis=0)
+        if previous is not None:
+            starts = np.concatenate([starts, _interpolated(previous, level)[:, None]], axis=1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # point masses snap to joints at the coarse levels
+            out = _solve_level(coarse, objs, wts, b, starts, **kw)
+        *_, rows = best_starts(out["cost"], out["kkt"], b, starts.shape[1], tol)
+        previous = out["u"][rows]
+    starts = np.repeat(base[None], b, axis=0)
+    if previous is not None:
+        starts = np.concatenate([starts, _interpolated(previous, n)[:, None]], axis=1)
+    starts = np.concatenate([starts, extra], axis=1)
+    out = _solve_level(plist, objs, wts, b, starts, **kw)
+    total = starts.shape[1]
+    cost_all, control_all = out["cost"], out["control"]
+    cost_bs, conv_bs, best, rows = best_starts(cost_all, out["kkt"], b, total, tol)
+    u, q = out["u"][rows], out["q"][rows]
     theta, omega_bar, controlled = shape_fields(plist, u)
     sd = np.stack([objs[i % len(objs)].signed_distance(q[i]) for i in range(b)])
     control_cost = control_all[rows]
+    w_out = out["w_out"]
     return GraspSolution(
         u=u, theta=theta, q=q, kappa=signed_curvature(theta, curvature_lengths(plist)), tip=q[:, -1, :].copy(),
         cost=cost_all[rows], control_cost=control_cost, distance_cost=cost_all[rows] - control_cost,
         reach_error=np.abs(sd[:, -1]), min_signed_distance=sd.min(axis=1), signed_distance=sd,
-        kkt_residual=kkt_all[rows], converged=conv_bs[np.arange(b), best], iterations=it_all[rows].astype(int),
-        best_start=best.astype(int), n_starts=int(n_starts), nodes=n, start_costs=cost_bs, start_converged=conv_bs,
-        s=plist[0].s.copy(), omega_bar=omega_bar, controlled=controlled,
-        grasp_weight=np.stack([w_out[i % len(w_out)] for i in range(b)]),
+        kkt_residual=out["kkt"][rows], converged=conv_bs[np.arange(b), best],
+        iterations=out["iterations"][rows].astype(int), best_start=best.astype(int), n_starts=int(total), nodes=n,
+        start_costs=cost_bs, start_converged=conv_bs, s=plist[0].s.copy(), omega_bar=omega_bar,
+        controlled=controlled, grasp_weight=np.stack([w_out[i % len(w_out)] for i in range(b)]),
+        mesh_levels=tuple(int(x) for x in levels),
     )
