@@ -227,3 +227,40 @@ def test_static_optimum_is_the_dynamics_equilibrium(discretization):
     gap = np.linalg.norm(traj.tip[-1, 0] - sol.tip[0])
     assert gap < 1e-5, gap
     assert np.linalg.norm(traj.tip[0, 0] - sol.tip[0]) > 0.3
+
+
+# ------------------------------------------------------------------ interface
+
+
+def test_cli_discretization_flag_reaches_result_json(tmp_path):
+    """--discretization picks the model and is echoed; the paper's cost is the literal model's."""
+    import json
+
+    from warp_softarm.cli import main
+
+    costs = {}
+    for d in ("paper", "consistent"):
+        out = tmp_path / d
+        assert main(["reach", "--preset", "paper-test1", "--nodes", "20", "--no-figures", "--no-recording",
+                     "--discretization", d, "--out", str(out)]) == 0
+        res = json.loads((out / "result.json").read_text())
+        assert res["discretization"] == d
+        costs[d] = res["cost"]
+        expected = solve_reach(params_from_preset(get_preset("paper-test1"), nodes=20, discretization=d),
+                               np.array([PAPER_TARGET]), n_starts=res["n_starts"]).cost[0]
+        assert res["cost"] == pytest.approx(expected, rel=1e-12)
+    assert costs["paper"] != costs["consistent"]
+    assert main(["reach", "--preset", "paper-test1", "--discretization", "midpoint", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_config_discretization_key_and_override():
+    from warp_softarm.config import setup_from_config
+
+    base = setup_from_config({"nodes": 10})
+    assert base.params[0].discretization == "consistent" and base.echo["discretization"] == "consistent"
+    paper = setup_from_config({"nodes": 10, "discretization": "paper"})
+    assert paper.params[0].discretization == "paper"
+    assert setup_from_config({"nodes": 10, "discretization": "paper"},
+                             discretization="consistent").params[0].discretization == "consistent"
+    with pytest.raises(InputError, match="discretization"):
+        setup_from_config({"nodes": 10, "discretization": "exact"})
