@@ -250,7 +250,9 @@ def test_cli_discretization_flag_reaches_result_json(tmp_path):
                                np.array([PAPER_TARGET]), n_starts=res["n_starts"]).cost[0]
         assert res["cost"] == pytest.approx(expected, rel=1e-12)
     assert costs["paper"] != costs["consistent"]
-    assert main(["reach", "--preset", "paper-test1", "--discretization", "midpoint", "--out", str(tmp_path / "x")]) == 2
+    with pytest.raises(SystemExit) as exc:  # argparse names the flag and its choices, exit code 2
+        main(["reach", "--preset", "paper-test1", "--discretization", "midpoint", "--out", str(tmp_path / "x")])
+    assert exc.value.code == 2
 
 
 def test_config_discretization_key_and_override():
