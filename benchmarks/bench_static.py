@@ -29,15 +29,20 @@ def grid_targets(count: int) -> np.ndarray:
     return pts[:count] if len(pts) >= count else pts
 
 
+def _params(discretization=None):
+    from warp_softarm.params import make_params
+
+    return make_params(50) if discretization is None else make_params(50, discretization=discretization)
+
+
 def _solve_shard(args):
-    targets, n_starts, tol = args
+    targets, n_starts, tol, discretization = args
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
-    from warp_softarm.params import make_params
     from warp_softarm.statics import solve_reach
 
-    p = make_params(50)
+    p = _params(discretization)
     solve_reach(p, targets[:1], max_iterations=0, n_starts=1)  # load the kernel
     t0 = time.perf_counter()
     sol = solve_reach(p, targets, n_starts=n_starts, tol=tol)
@@ -62,13 +67,12 @@ def numpy_cost_grad(p, w, target, u, tau):
     return cost, np.where(ctrl, w * u + tp * gt, 0.0)
 
 
-def scipy_baseline(targets, n_starts, tol, tau=1e-4):
+def scipy_baseline(targets, n_starts, tol, tau=1e-4, discretization=None):
     from scipy.optimize import minimize
 
-    from warp_softarm.params import make_params
     from warp_softarm.statics import model_arrays, reach_starts
 
-    p = make_params(50)
+    p = _params(discretization)
     w = model_arrays([p])["weight"][0]
     ctrl = w > 0
     costs, kkts, iters = [], [], []
@@ -102,19 +106,21 @@ def main():
     ap.add_argument("--tol", type=float, default=1e-6)
     ap.add_argument("--workers", type=int, default=os.cpu_count())
     ap.add_argument("--scipy-sample", type=int, default=100, help="targets for the SciPy comparison (0: skip it)")
+    ap.add_argument("--discretization", default=None, help="consistent or paper (default: make_params' default)")
     args = ap.parse_args()
     if args.targets < 1 or args.starts < 1 or args.scipy_sample < 0:
         ap.error("need --targets >= 1, --starts >= 1 and --scipy-sample >= 0")
     targets = grid_targets(args.targets)
+    print(f"discretization: {_params(args.discretization).discretization}")
     print(f"Test 1, N = 50, {len(targets)} grid targets in |q| <= 0.95, {args.starts} starts, tol {args.tol:g}")
 
-    dt1, kkt, conv, err, cost = _solve_shard((targets, args.starts, args.tol))
+    dt1, kkt, conv, err, cost = _solve_shard((targets, args.starts, args.tol, args.discretization))
     print(f"one core : {len(targets) / dt1:9.0f} targets/s  ({dt1:.2f} s; {1e3 * dt1 / len(targets):.3f} ms/target)")
     print(f"           median KKT {np.median(kkt):.2e}, max KKT {kkt.max():.2e}, converged {conv.mean():.4f}, "
           f"reached (|tip-q*| < 1e-3) {np.mean(err < 1e-3):.4f}")
 
     reach = targets[err < 1e-3]
-    dtr, kkr, convr, _, _ = _solve_shard((reach, args.starts, args.tol))
+    dtr, kkr, convr, _, _ = _solve_shard((reach, args.starts, args.tol, args.discretization))
     print(f"reachable subset only ({len(reach)} targets reached in the pass above): "
           f"{len(reach) / dtr:.0f} targets/s on one core, converged {convr.mean():.4f}")
 
@@ -122,9 +128,9 @@ def main():
     shards = np.array_split(targets, k)
     ctx = mp.get_context("spawn")
     with ctx.Pool(k) as pool:
-        pool.map(_solve_shard, [(s[:2], 1, args.tol) for s in shards])  # warm the workers
+        pool.map(_solve_shard, [(s[:2], 1, args.tol, args.discretization) for s in shards])  # warm the workers
         t0 = time.perf_counter()
-        outs = pool.map(_solve_shard, [(s, args.starts, args.tol) for s in shards])
+        outs = pool.map(_solve_shard, [(s, args.starts, args.tol, args.discretization) for s in shards])
         dtk = time.perf_counter() - t0
     print(f"{k} cores : {len(targets) / dtk:9.0f} targets/s  ({dtk:.2f} s wall, worker pool already started)")
 
@@ -132,7 +138,7 @@ def main():
         return
     rng = np.random.default_rng(0)
     idx = rng.choice(len(targets), size=min(args.scipy_sample, len(targets)), replace=False)
-    dts, scost, skkt, sit = scipy_baseline(targets[idx], args.starts, args.tol)
+    dts, scost, skkt, sit = scipy_baseline(targets[idx], args.starts, args.tol, discretization=args.discretization)
     ours = cost[idx]
     print(f"SciPy L-BFGS-B (NumPy closed-form gradient, one target at a time, same {args.starts} starts):")
     print(f"           {len(idx) / dts:9.1f} targets/s ({1e3 * dts / len(idx):.2f} ms/target), "

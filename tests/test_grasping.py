@@ -224,3 +224,33 @@ def test_test8_large_n_defaults_reach_the_continuation_basin(discretization):
     assert default.cost[0] <= cold * (1 + 1e-12)
     print(f"\nTest 8 N = 400 {discretization}: default {default.cost[0]:.8f}, explicit continuation "
           f"{explicit.cost[0]:.8f}, cold {cold:.8f}")
+
+
+def test_grasp_chunks_and_abandoning(monkeypatch):
+    """The grasp runs the reach solver's skeleton (kernels/statics_newton): instances in launch groups
+    bounded by STATIC_SCRATCH_BYTES (here one instance a group: the same bits as one group), and
+    hopeless starts abandoned between continuation stages (abandon=False runs them all: the same
+    minima)."""
+    import warp_softarm.grasping as grasping
+    import warp_softarm.statics as S
+
+    p = make_params(30)
+    objs = [Circle((0.3, -0.4), 0.12), Rectangle((0.25, -0.45), 0.1),
+            Polygon([(0.1, -0.6), (0.5, -0.6), (0.5, -0.2), (0.3, -0.4), (0.1, -0.2)])]
+    gw = GraspWeight(((0.5, 1.0),), (1.0,))
+    sol = solve_grasp(p, objs, gw, tau=1e-3)
+    monkeypatch.setattr(S, "STATIC_SCRATCH_BYTES", 1)
+    small = solve_grasp(p, objs, gw, tau=1e-3)
+    for name, value in sol.as_arrays().items():
+        np.testing.assert_array_equal(getattr(small, name), value, err_msg=name)
+    monkeypatch.undo()
+    full = solve_grasp(p, objs, gw, tau=1e-3, abandon=False)
+    assert not full.start_abandoned.any()
+    assert not np.any(sol.start_abandoned[np.arange(3), sol.best_start])
+    assert sol.converged.all() and full.converged.all()
+    np.testing.assert_allclose(sol.cost, full.cost, rtol=1e-9)
+    # the reach rule's same-point test would lose the square's best basin here (start 3 is within
+    # 1e-2 of start 2 after the tau = 0.1 stage, then ends 4% lower): grasp runs without it
+    monkeypatch.setattr(grasping, "GRASP_ABANDON_SAME_POINT", S.ABANDON_SAME_POINT)
+    merged = solve_grasp(p, objs[1], gw, tau=1e-3)
+    assert merged.start_abandoned[0, 3] and merged.cost[0] > full.cost[1] * 1.03

@@ -29,9 +29,19 @@ import numpy as np
 from .equilibrium import signed_curvature
 from .errors import InputError
 from .params import ArmParams
-from .statics import (_to_wp, _warp, as_params_list, best_starts, check_positive, curvature_lengths,
-                      model_arrays, shape_fields,
-                      solution_summary, solver_outputs, start_controls)
+from .statics import (REACH_CHUNK, STATUS_ABANDONED, StaticSolution, _to_wp, _warp, as_params_list, best_starts, check_positive,
+                      cost_gradient, curvature_lengths, model_arrays, run_projected_newton, shape_fields,
+                      solution_summary, start_controls)
+
+#: First tau-continuation stage of the grasp solver (then /10 per stage down to tau;
+#: kernels/statics_common.TAU_START) and the KKT tolerance of the intermediate stages (STAGE_TOL).
+GRASP_TAU_START = 1.0e-1
+GRASP_STAGE_TOL = 1.0e-3
+#: Abandoning (``solve_grasp(abandon=True)``): the reach rule on the stage costs (statics.ABANDON_RATIO,
+#: ABANDON_MARGIN) without its same-point rule: grasp starts that meet at a soft stage (large tau)
+#: split again when the contact sets form (a start within 1e-2 of an earlier one at tau = 0.1
+#: ended 4% below it, tests/test_grasping.py::test_grasp_chunks_and_abandoning).
+GRASP_ABANDON_SAME_POINT = 0.0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -240,8 +250,8 @@ class GraspWeight:
 # solution
 
 
-@dataclasses.dataclass
-class GraspSolution:
+@dataclasses.dataclass(kw_only=True)
+class GraspSolution(StaticSolution):
     """Best local minimizer per instance (shapes as :class:`warp_softarm.statics.ReachSolution`).
 
     Attributes (besides u, theta, q, kappa, tip, costs, kkt_residual, converged, iterations,
@@ -251,41 +261,17 @@ class GraspSolution:
         min_signed_distance: min_k phi(q_k) (< 0: the deepest penetration), (B,).
         signed_distance: phi(q_k), (B, N+1).
         grasp_weight: W_out, the mu0 node weights, (B, N+1).
+        start_abandoned, starts_abandoned, start_iterations: as ReachSolution (abandoned starts:
+            stopped after a continuation stage, never returned).
         mesh_levels: the N of every mesh-continuation level solved, coarsest first, N last ((N,):
             no continuation); n_starts then counts the finest level's starts (the defaults, the
             interpolated coarser optimum, any extra starts) and best_start indexes them.
     """
 
-    u: np.ndarray
-    theta: np.ndarray
-    q: np.ndarray
-    kappa: np.ndarray
-    tip: np.ndarray
-    cost: np.ndarray
-    control_cost: np.ndarray
-    distance_cost: np.ndarray
-    reach_error: np.ndarray
     min_signed_distance: np.ndarray
     signed_distance: np.ndarray
-    kkt_residual: np.ndarray
-    converged: np.ndarray
-    iterations: np.ndarray
-    best_start: np.ndarray
-    n_starts: int
-    nodes: int
-    start_costs: np.ndarray
-    start_converged: np.ndarray
-    s: np.ndarray
-    omega_bar: np.ndarray
-    controlled: np.ndarray
     grasp_weight: np.ndarray
     mesh_levels: tuple = ()
-
-    def __len__(self) -> int:
-        return self.cost.shape[0]
-
-    def as_arrays(self) -> dict[str, np.ndarray]:
-        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     def summary(self, i: int = 0) -> dict:
         return solution_summary(self, i, min_signed_distance=float(self.min_signed_distance[i]),
@@ -330,10 +316,50 @@ def _problem(params, objects, weights):
 
 
 def _weight_arrays(plist, wts, b):
+    """W_in (trapezoid weights) and W_out (GraspWeight.node_weights) on the joints, rows 1 or B."""
     rows = max(len(plist), len(wts))
     w_in = np.stack([plist[i % len(plist)].quadrature_weights for i in range(rows)])
     w_out = np.stack([wts[i % len(wts)].node_weights(plist[i % len(plist)]) for i in range(rows)])
     return w_in, w_out
+
+
+def contact_quadrature(params: ArmParams, weight: "GraspWeight") -> dict:
+    """The contact points of the grasp functional: link (ascending; 0 = the base joint), fraction
+    along the link in (0, 1] (1 = the joint q_k), W_in and W_out per point.
+
+    The joint rule (both discretizations for now): the joints k = 0..N (link k, fraction 1) with
+    the trapezoid weights and GraspWeight.node_weights."""
+    n = params.nodes
+    return {"link": np.arange(n + 1, dtype=np.int32), "frac": np.ones(n + 1),
+            "w_in": params.quadrature_weights, "w_out": weight.node_weights(params)}
+
+
+def _grasp_data(wp, K, plist, objs, wts, b, device):
+    """The GraspData rows (objects: 1 or B; contact quadrature: max(len(plist), len(wts))) and the
+    instances' W_out on the joints (the result's grasp_weight)."""
+    kinds, circ, verts, nv = _object_arrays(objs)
+    rows = max(len(plist), len(wts))
+    quad = [contact_quadrature(plist[i % len(plist)], wts[i % len(wts)]) for i in range(rows)]
+    m = max(len(q["link"]) for q in quad)
+    pad = {"link": np.zeros((rows, m), dtype=np.int32), "frac": np.ones((rows, m)), "w_in": np.zeros((rows, m)),
+           "w_out": np.zeros((rows, m))}
+    for i, q in enumerate(quad):
+        for key, arr in pad.items():
+            arr[i, :len(q["link"])] = q[key]
+    arrays = {"obj_kind": _to_wp(wp, kinds, device, wp.int32), "obj_circle": _to_wp(wp, circ, device),
+              "obj_verts": _to_wp(wp, verts, device), "obj_nverts": _to_wp(wp, nv, device, wp.int32),
+              "pt_link": _to_wp(wp, pad["link"], device, wp.int32), "pt_frac": _to_wp(wp, pad["frac"], device),
+              "pt_w_in": _to_wp(wp, pad["w_in"], device), "pt_w_out": _to_wp(wp, pad["w_out"], device),
+              "pt_count": _to_wp(wp, np.array([len(q["link"]) for q in quad], dtype=np.int32), device, wp.int32)}
+
+    def data(b0=0, b1=b):
+        d = K.GraspData()
+        for name, arr in arrays.items():
+            setattr(d, name, arr if arr.shape[0] == 1 else arr[b0:b1])
+        return d
+
+    _, w_out = _weight_arrays(plist, wts, b)
+    return data, w_out
 
 
 def grasp_cost_and_gradient(params, objects, weights, u, tau: float = 1e-4, *, device: str = "cpu"):
@@ -350,21 +376,12 @@ def grasp_cost_and_gradient(params, objects, weights, u, tau: float = 1e-4, *, d
     wp = _warp(device)
     from .kernels import statics_grasp as K
 
-    m = model_arrays(plist_b)
-    kinds, circ, verts, nv = _object_arrays(objs_b)
-    w_in, w_out = _weight_arrays(plist_b, wts_b, b)
-    work = np.zeros((b, K.N_FIELDS, n + 1))
-    work[:, int(K.U), :] = u
-    cost = wp.zeros(b, dtype=wp.float64, device=device)
-    grad = wp.zeros((b, n + 1), dtype=wp.float64, device=device)
+    data, _ = _grasp_data(wp, K, plist_b, objs_b, wts_b, b, device)
+    d = data()
+    cost, grad, q = cost_gradient(wp, K, model_arrays(plist_b), d, tau, u, device)
     dmin = wp.zeros(b, dtype=wp.float64, device=device)
-    wp.launch(K.grasp_cost_gradient_kernel, dim=b, device=device,
-              inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device), _to_wp(wp, m["weight"], device),
-                      wp.float64(1.0 / n), _to_wp(wp, kinds, device, wp.int32), _to_wp(wp, circ, device),
-                      _to_wp(wp, verts, device), _to_wp(wp, nv, device, wp.int32), _to_wp(wp, w_in, device),
-                      _to_wp(wp, w_out, device), _to_wp(wp, np.full(b, tau), device), _to_wp(wp, work, device)],
-              outputs=[cost, grad, dmin])
-    return cost.numpy(), grad.numpy(), dmin.numpy()
+    wp.launch(K.grasp_min_distance_kernel, dim=b, device=device, inputs=[d, _to_wp(wp, q, device)], outputs=[dmin])
+    return cost, grad, dmin.numpy()
 
 
 #: Mesh continuation (``solve_grasp(mesh_continuation=None)``, the default from N >= 2 MESH_COARSEST):
@@ -439,40 +456,23 @@ def _interpolated(u: np.ndarray, nodes: int) -> np.ndarray:
     return np.stack([np.interp(s_new, s_old, row) for row in u])
 
 
-def _solve_level(plist, objs, wts, b, starts, *, tau, tol, max_iterations, device) -> dict:
+def _solve_level(plist, objs, wts, b, starts, *, tau, tol, max_iterations, abandon, device) -> dict:
     """One batched grasp solve from per-instance starts (B, S, N+1): the per-thread outputs."""
-    n = plist[0].nodes
-    n_starts = starts.shape[1]
-    threads = b * n_starts
     wp = _warp(device)
     from .kernels import statics_grasp as K
 
-    m = model_arrays(plist)
-    kinds, circ, verts, nv = _object_arrays(objs)
-    w_in, w_out = _weight_arrays(plist, wts, b)
-    u_io = _to_wp(wp, starts.reshape(threads, n + 1), device)
-    work = wp.zeros((threads, K.N_FIELDS, n + 1), dtype=wp.float64, device=device)
-    free_index = wp.zeros((threads, n + 1), dtype=wp.int32, device=device)
-    hess = wp.zeros((threads, n, n), dtype=wp.float64, device=device)
-    chol = wp.zeros((threads, n, n), dtype=wp.float64, device=device)
-    outputs = solver_outputs(wp, threads, n, device)
-    wp.launch(K.solve_grasp_kernel, dim=threads, device=device,
-              inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device), _to_wp(wp, m["weight"], device),
-                      _to_wp(wp, m["lower"], device), _to_wp(wp, m["upper"], device), wp.float64(1.0 / n),
-                      _to_wp(wp, kinds, device, wp.int32), _to_wp(wp, circ, device), _to_wp(wp, verts, device),
-                      _to_wp(wp, nv, device, wp.int32), _to_wp(wp, w_in, device), _to_wp(wp, w_out, device),
-                      _to_wp(wp, np.full(b, tau), device), int(n_starts), wp.float64(tol), int(max_iterations),
-                      work, free_index, hess, chol],
-              outputs=[u_io, *outputs])
-    wp.synchronize_device(device)
-    q_all, cost_all, control_all, kkt_all, it_all, status_all = (a.numpy() for a in outputs)
-    return {"u": u_io.numpy(), "q": q_all, "cost": cost_all, "control": control_all, "kkt": kkt_all,
-            "iterations": it_all, "status": status_all, "w_out": w_out}
+    data, w_out = _grasp_data(wp, K, plist, objs, wts, b, device)
+    u, q, cost, control, kkt, iterations, status = run_projected_newton(
+        wp, K.KERNELS, model_arrays(plist), data, np.full(b, tau), starts, tol=tol, max_iterations=max_iterations,
+        tau_first=GRASP_TAU_START, first_tol=GRASP_STAGE_TOL, abandon=abandon, n_fields=K.N_FIELDS,
+        chunk=REACH_CHUNK, dense=True, same_point=GRASP_ABANDON_SAME_POINT, device=device)
+    return {"u": u, "q": q, "cost": cost, "control": control, "kkt": kkt, "iterations": iterations,
+            "status": status, "w_out": w_out}
 
 
 def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 8, seed: int = 0,
-                tol: float = 1e-6, max_iterations: int = 300, mesh_continuation=None, extra_starts=None,
-                device: str = "cpu") -> GraspSolution:
+                tol: float = 1e-6, max_iterations: int = 300, abandon: bool = True, mesh_continuation=None,
+                extra_starts=None, device: str = "cpu") -> GraspSolution:
     """Static optimal grasping for B instances, n_starts starts each (one kernel launch per mesh level).
 
     Args:
@@ -480,7 +480,9 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
         objects: one object (Circle, Polygon/Rectangle, or a spec dict) or B of them.
         weights: one GraspWeight (or spec dict) or B of them.
         tau: penalty (> 0).
-        n_starts, seed, tol, max_iterations, device: as :func:`warp_softarm.statics.solve_reach`.
+        n_starts, seed, tol, max_iterations, abandon, device: as :func:`warp_softarm.statics.solve_reach`
+            (the same projected-Newton skeleton, kernels/statics_newton; abandoning hopeless starts
+            between continuation stages by the same rule).
         mesh_continuation: None (default): on where :func:`mesh_levels` has more than one level
             (N >= 2 MESH_COARSEST); True: the same; False: off, one solve at N from the starts.
             With it, each level (MESH_COARSEST ... N, doubling) adds the coarser level's optimum,
@@ -502,7 +504,9 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
     else:
         base = start_controls(n, n_starts, seed)  # validates n_starts
         levels = mesh_levels(n) if mesh_continuation is not False else (n,)
-    kw = dict(tau=tau, tol=tol, max_iterations=max_iterations, device=device)
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 0:
+        raise InputError("max_iterations", max_iterations, "expected an integer >= 0")
+    kw = dict(tau=tau, tol=tol, max_iterations=max_iterations, abandon=bool(abandon), device=device)
     previous = None
     for level in levels[:-1]:
         coarse = [params_at(p, level) for p in plist]
@@ -512,7 +516,8 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # point masses snap to joints at the coarse levels
             out = _solve_level(coarse, objs, wts, b, starts, **kw)
-        *_, rows = best_starts(out["cost"], out["kkt"], b, starts.shape[1], tol)
+        *_, rows = best_starts(out["cost"], out["kkt"], b, starts.shape[1], tol,
+                               out["status"].reshape(b, -1) == STATUS_ABANDONED)
         previous = out["u"][rows]
     starts = np.repeat(base[None], b, axis=0)
     if previous is not None:
@@ -521,7 +526,8 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
     out = _solve_level(plist, objs, wts, b, starts, **kw)
     total = starts.shape[1]
     cost_all, control_all = out["cost"], out["control"]
-    cost_bs, conv_bs, best, rows = best_starts(cost_all, out["kkt"], b, total, tol)
+    abandoned = out["status"].reshape(b, total) == STATUS_ABANDONED
+    cost_bs, conv_bs, best, rows = best_starts(cost_all, out["kkt"], b, total, tol, abandoned)
     u, q = out["u"][rows], out["q"][rows]
     theta, omega_bar, controlled = shape_fields(plist, u)
     sd = np.stack([objs[i % len(objs)].signed_distance(q[i]) for i in range(b)])
@@ -535,5 +541,7 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
         iterations=out["iterations"][rows].astype(int), best_start=best.astype(int), n_starts=int(total), nodes=n,
         start_costs=cost_bs, start_converged=conv_bs, s=plist[0].s.copy(), omega_bar=omega_bar,
         controlled=controlled, grasp_weight=np.stack([w_out[i % len(w_out)] for i in range(b)]),
-        mesh_levels=tuple(int(x) for x in levels),
+        mesh_levels=tuple(int(x) for x in levels), start_abandoned=abandoned,
+        starts_abandoned=abandoned.sum(axis=1).astype(int),
+        start_iterations=out["iterations"].reshape(b, total).astype(int),
     )

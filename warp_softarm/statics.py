@@ -60,12 +60,58 @@ REACH_TAU_START = 1.0
 REACH_FIRST_STAGE_TOL = 1.0e-2
 #: Instances solved per launch group (one shared scratch of REACH_CHUNK x n_starts threads).
 REACH_CHUNK = 1024
+#: Largest scratch of one launch group of the static solvers (bytes; a group is at least one
+#: instance): bounds the memory at any batch size (the grasp's dense Hessians are 16 N^2 bytes a thread).
+STATIC_SCRATCH_BYTES = 256 * 2**20
+#: State carried per thread between stage launches (kernels/statics_common SF_*, ST_*).
+N_STATE_F = 5
+N_STATE_I = 3
 
 ParamsLike = Union[ArmParams, Sequence[ArmParams]]
 
 
-@dataclasses.dataclass
-class ReachSolution:
+@dataclasses.dataclass(kw_only=True)
+class StaticSolution:
+    """The fields every static solution has (ReachSolution documents them; GraspSolution adds its own)."""
+
+    u: np.ndarray
+    theta: np.ndarray
+    q: np.ndarray
+    kappa: np.ndarray
+    tip: np.ndarray
+    cost: np.ndarray
+    control_cost: np.ndarray
+    distance_cost: np.ndarray
+    reach_error: np.ndarray
+    kkt_residual: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    best_start: np.ndarray
+    n_starts: int
+    nodes: int
+    start_costs: np.ndarray
+    start_converged: np.ndarray
+    s: np.ndarray
+    omega_bar: np.ndarray
+    controlled: np.ndarray
+    start_abandoned: np.ndarray = None
+    starts_abandoned: np.ndarray = None
+    start_iterations: np.ndarray = None
+
+    def __len__(self) -> int:
+        return self.cost.shape[0]
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        """Every array attribute (for arrays.npz; one row per instance)."""
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def summary(self, i: int = 0) -> dict:
+        """The CONVENTIONS section 4 result.json scalars of instance i."""
+        return solution_summary(self, i)
+
+
+@dataclasses.dataclass(kw_only=True)
+class ReachSolution(StaticSolution):
     """Best local minimizer per instance.
 
     Attributes:
@@ -95,45 +141,7 @@ class ReachSolution:
         start_iterations: Newton iterations of every start (to abandonment), (B, n_starts) int.
     """
 
-    u: np.ndarray
-    theta: np.ndarray
-    q: np.ndarray
-    kappa: np.ndarray
-    tip: np.ndarray
-    cost: np.ndarray
-    control_cost: np.ndarray
-    distance_cost: np.ndarray
-    reach_error: np.ndarray
-    kkt_residual: np.ndarray
-    converged: np.ndarray
-    iterations: np.ndarray
-    best_start: np.ndarray
-    n_starts: int
-    nodes: int
-    start_costs: np.ndarray
-    start_converged: np.ndarray
-    s: np.ndarray
-    omega_bar: np.ndarray
-    controlled: np.ndarray
     target: np.ndarray
-    start_abandoned: np.ndarray = None
-    starts_abandoned: np.ndarray = None
-    start_iterations: np.ndarray = None
-
-    def __len__(self) -> int:
-        return self.cost.shape[0]
-
-    def as_arrays(self) -> dict[str, np.ndarray]:
-        """Every array attribute (for arrays.npz; one row per instance)."""
-        out = {}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            out[f.name] = np.asarray(v)
-        return out
-
-    def summary(self, i: int = 0) -> dict:
-        """The CONVENTIONS section 4 result.json scalars of instance i."""
-        return solution_summary(self, i)
 
 
 def solution_summary(sol, i: int = 0, **extra) -> dict:
@@ -329,17 +337,26 @@ def reach_cost_and_gradient(params: ParamsLike, targets, u, tau: float = 1e-4, *
     from .kernels import statics_reach as K
 
     m = model_arrays(plist)
-    work = np.zeros((b, K.N_FIELDS, n + 1))
+    d = K.ReachData()
+    d.target = _to_wp(wp, tgt, device)
+    cost, grad, _ = cost_gradient(wp, K, m, d, tau, u, device)
+    return cost, grad
+
+
+def cost_gradient(wp, K, model: dict, data, tau: float, u: np.ndarray, device: str):
+    """The problem module K's cost, gradient and joint positions at the controls u (B, N+1)."""
+    b, n1 = u.shape
+    work = np.zeros((b, K.N_FIELDS, n1))
     work[:, int(K.U), :] = u
-    work_wp = _to_wp(wp, work, device)
     cost = wp.zeros(b, dtype=wp.float64, device=device)
-    grad = wp.zeros((b, n + 1), dtype=wp.float64, device=device)
-    wp.launch(K.reach_cost_gradient_kernel, dim=b, device=device,
-              inputs=[_to_wp(wp, m["gain"], device), _to_wp(wp, m["alpha"], device),
-                      _to_wp(wp, m["weight"], device), wp.float64(1.0 / n),
-                      _to_wp(wp, tgt, device), _to_wp(wp, np.full(b, tau), device), work_wp],
-              outputs=[cost, grad])
-    return cost.numpy(), grad.numpy()
+    grad = wp.zeros((b, n1), dtype=wp.float64, device=device)
+    q = wp.zeros((b, n1, 2), dtype=wp.float64, device=device)
+    rows = {k: _to_wp(wp, model[k], device) for k in ("gain", "alpha", "weight", "lower", "upper")}
+    wp.launch(K.KERNELS.cost_gradient, dim=b, device=device,
+              inputs=[data, _to_wp(wp, np.full(b, tau), device), model_rows(rows, 0, b), wp.float64(1.0 / (n1 - 1)),
+                      _to_wp(wp, work, device)],
+              outputs=[cost, grad, q])
+    return cost.numpy(), grad.numpy(), q.numpy()
 
 
 def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int = 4, seed: int = 0,
@@ -379,48 +396,97 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
         raise InputError("max_iterations", max_iterations, "expected an integer >= 0")
     n = plist[0].nodes
     starts = reach_starts(plist, tgt, n_starts, seed, tau)
-    threads = b * n_starts
     wp = _warp(device)
     from .kernels import statics_reach as K
 
     m = model_arrays(plist)
-    model = [_to_wp(wp, m[k], device) for k in ("gain", "alpha", "weight", "lower", "upper")]
-    tau_wp = _to_wp(wp, np.full(b, tau), device)
     tgt_wp = _to_wp(wp, tgt, device)
-    u_io = _to_wp(wp, starts.reshape(threads, n + 1), device)
+
+    def data(b0, b1):
+        d = K.ReachData()
+        d.target = tgt_wp[b0:b1]
+        return d
+
+    out = run_projected_newton(wp, K.KERNELS, m, data, np.full(b, tau), starts, tol=tol,
+                               max_iterations=max_iterations, tau_first=REACH_TAU_START,
+                               first_tol=REACH_FIRST_STAGE_TOL, abandon=abandon, n_fields=K.N_FIELDS,
+                               chunk=REACH_CHUNK, device=device)
+    return _assemble(plist, tgt, tau, tol, n_starts, *out)
+
+
+def model_rows(rows: dict, b0: int, b1: int):
+    """The ModelRows struct of instances b0..b1-1 (rows of leading dim 1 are shared, kept whole)."""
+    from .kernels.statics_common import ModelRows
+
+    mdl = ModelRows()
+    for name, arr in rows.items():
+        setattr(mdl, name, arr if arr.shape[0] == 1 else arr[b0:b1])
+    return mdl
+
+
+def launch_chunk(b: int, n_starts: int, bytes_per_thread: int, cap: int) -> int:
+    """Instances per launch group: at most ``cap`` and at most STATIC_SCRATCH_BYTES of scratch."""
+    fit = STATIC_SCRATCH_BYTES // max(1, n_starts * bytes_per_thread)
+    return int(max(1, min(b, cap, fit)))
+
+
+def run_projected_newton(wp, kernels, model: dict, data, tau: np.ndarray, starts: np.ndarray, *, tol: float,
+                         max_iterations: int, tau_first: float, first_tol: float, abandon: bool, n_fields: int,
+                         chunk: int, dense: bool = False, same_point: float = ABANDON_SAME_POINT,
+                         device: str = "cpu") -> tuple:
+    """Run the projected-Newton skeleton (kernels/statics_newton) of one problem on B instances x S starts.
+
+    ``model``: model_arrays rows (leading dim 1 or B); ``data(b0, b1)``: the problem's struct for
+    instances b0..b1-1 (rows of leading dim 1 kept whole); ``tau``: (B,); ``starts``: (B, S, N+1).
+    One launch per continuation stage (continuation_stages(tau, tau_first)), hopeless starts
+    abandoned between stages when ``abandon`` (ABANDON_RATIO, ABANDON_MARGIN and the same-point
+    distance ``same_point``, 0: no same-point rule). Instances run in groups of
+    launch_chunk(...) sharing one uninitialised scratch (the kernels write before they read; the
+    results are those of one launch over the whole batch); ``dense``: two (N, N) matrices per
+    thread (a dense Hessian and its factor). Returns the per-thread arrays u, q, cost, control
+    cost, KKT residual, iterations, status ((B S, ...) NumPy).
+    """
+    b, n_starts, n1 = starts.shape
+    n = n1 - 1
+    threads = b * n_starts
+    rows = {k: _to_wp(wp, model[k], device) for k in ("gain", "alpha", "weight", "lower", "upper")}
+    tau_wp = _to_wp(wp, tau, device)
+    u_io = _to_wp(wp, starts.reshape(threads, n1), device)
     # Outputs: written for every thread (by the final stage or at abandonment), so not zeroed.
-    outputs = [wp.empty((threads, n + 1, 2), dtype=wp.float64, device=device),
+    outputs = [wp.empty((threads, n1, 2), dtype=wp.float64, device=device),
                *(wp.empty(threads, dtype=wp.float64, device=device) for _ in range(3)),
                wp.empty(threads, dtype=wp.int32, device=device), wp.empty(threads, dtype=wp.int32, device=device)]
-    # Instances in chunks of REACH_CHUNK sharing one scratch (instances are independent: the
-    # results are those of one launch over the whole batch; the scratch stays small instead of
-    # ~N_FIELDS (N+1) doubles per thread of the batch to allocate and page in).
-    chunk = min(b, REACH_CHUNK)
-    work = wp.empty((chunk * n_starts, K.N_FIELDS, n + 1), dtype=wp.float64, device=device)
-    free_index = wp.empty((chunk * n_starts, n + 1), dtype=wp.int32, device=device)
-    state_f = wp.empty((chunk * n_starts, K.N_STATE_F), dtype=wp.float64, device=device)
-    state_i = wp.empty((chunk * n_starts, K.N_STATE_I), dtype=wp.int32, device=device)
-    stages = continuation_stages(tau)
+    nd = n if dense else 1
+    chunk = launch_chunk(b, n_starts, 8 * (n_fields * n1 + 2 * nd * nd) + 4 * n1, chunk)
+    from .kernels.statics_common import SolverOutputs, SolverScratch
+
+    scratch = SolverScratch()
+    scratch.work = wp.empty((chunk * n_starts, n_fields, n1), dtype=wp.float64, device=device)
+    scratch.free_index = wp.empty((chunk * n_starts, n1), dtype=wp.int32, device=device)
+    scratch.hess = wp.empty((chunk * n_starts if dense else 1, nd, nd), dtype=wp.float64, device=device)
+    scratch.chol = wp.empty((chunk * n_starts if dense else 1, nd, nd), dtype=wp.float64, device=device)
+    scratch.state_f = wp.empty((chunk * n_starts, N_STATE_F), dtype=wp.float64, device=device)
+    scratch.state_i = wp.empty((chunk * n_starts, N_STATE_I), dtype=wp.int32, device=device)
+    stages = continuation_stages(float(np.min(tau)), tau_first)  # enough stages for every instance
     for b0 in range(0, b, chunk):
         b1 = min(b, b0 + chunk)
         t0, t1 = b0 * n_starts, b1 * n_starts
-        state_i.zero_()  # PHASE_NEW: the first stage loads the start; nothing else is read before written
-        mdl = [a if a.shape[0] == 1 else a[b0:b1] for a in model]
-        tg, ta, uo = tgt_wp[b0:b1], tau_wp[b0:b1], u_io[t0:t1]
-        outs = [o[t0:t1] for o in outputs]
+        scratch.state_i.zero_()  # PHASE_NEW: the first stage loads the start; nothing else is read before written
+        mdl = model_rows(rows, b0, b1)
+        dt, ta = data(b0, b1), tau_wp[b0:b1]
+        out = SolverOutputs()
+        out.u, out.q, out.cost, out.control_cost, out.kkt, out.iterations, out.status = (
+            a[t0:t1] for a in (u_io, *outputs))
         for stage in range(len(stages)):
-            wp.launch(K.reach_stage_kernel, dim=t1 - t0, device=device,
-                      inputs=[*mdl, wp.float64(1.0 / n), tg, ta,
-                              int(n_starts), wp.float64(tol), int(max_iterations), wp.float64(REACH_TAU_START),
-                              wp.float64(REACH_FIRST_STAGE_TOL), work, free_index, state_f, state_i],
-                      outputs=[uo, *outs])
+            wp.launch(kernels.stage, dim=t1 - t0, device=device,
+                      inputs=[mdl, wp.float64(1.0 / n), dt, ta, int(n_starts), wp.float64(tol), int(max_iterations),
+                              wp.float64(tau_first), wp.float64(first_tol), scratch, out])
             if stage < len(stages) - 1 and n_starts > 1 and abandon:
-                wp.launch(K.reach_abandon_kernel, dim=b1 - b0, device=device,
-                          inputs=[*mdl, ta, int(n_starts), wp.float64(ABANDON_RATIO),
-                                  wp.float64(ABANDON_MARGIN), wp.float64(ABANDON_SAME_POINT), work, state_f, state_i],
-                          outputs=[uo, *outs])
+                wp.launch(kernels.abandon, dim=b1 - b0, device=device,
+                          inputs=[mdl, dt, ta, int(n_starts), wp.float64(ABANDON_RATIO), wp.float64(ABANDON_MARGIN),
+                                  wp.float64(same_point), scratch, out])
     wp.synchronize_device(device)
-    return _assemble(plist, tgt, tau, tol, n_starts, u_io.numpy(), *(a.numpy() for a in outputs))
+    return (u_io.numpy(), *(a.numpy() for a in outputs))
 
 
 def continuation_stages(tau: float, first: float = None) -> list[float]:

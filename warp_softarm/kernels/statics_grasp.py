@@ -20,41 +20,29 @@ free-set Hessian; where it is not positive definite, the Levenberg-Marquardt shi
 with memory of the reach kernel.
 """
 
-from __future__ import annotations
-
 import warp as wp
 
-from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, CS, DIR, GRAD, GT, SN, LAM_DECAY, LAM_GROW, LAM_MIN, LAM_TRIES,
-                             MAX_BACKTRACKS, N_COMMON_FIELDS, QTX, QTY,
-                             QX, QY, STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT,
-                             accept_trial, arm_shape, armijo_accepts, at_bound, block_leaving, cap_step, first_stage,
-                             gradient_step_on_free, kkt_residual, load_start, next_stage, arc_shape,
-                             stage_tolerance, store_result, turning_derivatives)
+from .statics_common import (CS, DIR, GRAD, GT, N_COMMON_FIELDS, QX, QY, SN, TP, TPP, U, F64_1D, F64_2D, F64_3D,
+                             I32_1D, I32_2D, chain_rule, no_control, turning_derivatives, wp_struct)
+from .statics_newton import projected_newton
 
 wp.set_module_options({"enable_backward": False})
 
 F64 = wp.float64
 
-# Per-thread fields after the common ones (statics_common: U ... TPP, GT = dG/dtheta, SN, CS, SNT, CST; 0..14).
-FX = wp.constant(15)  # node force f_k = dG/dq_k
-FY = wp.constant(16)
-HA = wp.constant(17)  # per-node Hessian H_k = HA n n^T + HB (I - n n^T), normal n
-HB = wp.constant(18)
-NX = wp.constant(19)
-NY = wp.constant(20)
-S0 = wp.constant(21)  # suffix sums over k > j
-S1X = wp.constant(22)
-S1Y = wp.constant(23)
-S2XX = wp.constant(24)
-S2XY = wp.constant(25)
-S2YY = wp.constant(26)
-PS = wp.constant(27)
-FSX = wp.constant(28)
-FSY = wp.constant(29)
-BLK = wp.constant(30)
-SOL = wp.constant(31)
-N_FIELDS = 32
-assert N_COMMON_FIELDS == 15
+# Per-thread fields after the common ones (statics_common: U ... TPP, GT = dG/dtheta, SN, CS, SNT, CST, BLK; 0..15).
+S0 = wp.constant(16)  # suffix sums over the contact points beyond joint j (links > j)
+S1X = wp.constant(17)
+S1Y = wp.constant(18)
+S2XX = wp.constant(19)
+S2XY = wp.constant(20)
+S2YY = wp.constant(21)
+PS = wp.constant(22)
+FSX = wp.constant(23)
+FSY = wp.constant(24)
+SOL = wp.constant(25)
+N_FIELDS = 26
+assert N_COMMON_FIELDS == 16
 
 OBJECT_CIRCLE = 0
 OBJECT_POLYGON = 1
@@ -76,11 +64,9 @@ def signed_distance(kind: int, cx: wp.float64, cy: wp.float64, radius: wp.float6
         return wp.vec4d(phi, dx / d, dy / d, phi / d)
     # polygon (counter-clockwise vertices): nearest feature + even-odd inside test
     best = F64(1.0e300)
-    px = F64(0.0)
-    py = F64(0.0)
+    foot = wp.vec2d(F64(0.0), F64(0.0))  # nearest point of the boundary
+    normal = wp.vec2d(F64(0.0), F64(0.0))  # its edge's outward normal
     vertex = int(0)
-    enx = F64(0.0)
-    eny = F64(0.0)
     inside = int(0)
     for e in range(nv):
         ax = verts[o, e, 0]
@@ -104,12 +90,10 @@ def signed_distance(kind: int, cx: wp.float64, cy: wp.float64, radius: wp.float6
         d2 = (x - cxp) * (x - cxp) + (y - cyp) * (y - cyp)
         if d2 < best:
             best = d2
-            px = cxp
-            py = cyp
+            foot = wp.vec2d(cxp, cyp)
             vertex = is_vertex
             ln = wp.sqrt(len2)
-            enx = ey / ln
-            eny = -ex / ln
+            normal = wp.vec2d(ey / ln, -ex / ln)
         if (ay > y) != (by > y):
             xc = ax + (y - ay) * ex / ey
             if x < xc:
@@ -119,46 +103,74 @@ def signed_distance(kind: int, cx: wp.float64, cy: wp.float64, radius: wp.float6
     if inside == 1:
         sign = F64(-1.0)
     if d < F64(1.0e-300):
-        return wp.vec4d(F64(0.0), enx, eny, F64(0.0))
+        return wp.vec4d(F64(0.0), normal[0], normal[1], F64(0.0))
     h = F64(0.0)
     if vertex == 1:
         h = F64(1.0)
-    return wp.vec4d(sign * d, sign * (x - px) / d, sign * (y - py) / d, h)
+    return wp.vec4d(sign * d, sign * (x - foot[0]) / d, sign * (y - foot[1]) / d, h)
+
+
+GraspData = wp_struct(
+    "GraspData", """The grasp problem's rows: the objects (obj_*, leading dim 1 or B) and the contact
+    quadrature (pt_*, leading dim 1 or B): point m < pt_count[r] of row r lies on link
+    pt_link[r, m] (ascending; 0 = the base joint q_0) at the fraction pt_frac[r, m] in (0, 1] from
+    q_{k-1} to q_k (1: the joint q_k), with the weights pt_w_in (obstacle, phi < 0) and
+    pt_w_out (grasp weight mu0, phi >= 0).""", __name__,
+    obj_kind=I32_1D, obj_circle=F64_2D, obj_verts=F64_3D, obj_nverts=I32_1D,
+    pt_link=I32_2D, pt_frac=F64_2D, pt_w_in=F64_2D, pt_w_out=F64_2D, pt_count=I32_1D)
 
 
 @wp.func
-def grasp_penalty(kind: int, cx: wp.float64, cy: wp.float64, radius: wp.float64,
-                  verts: wp.array3d(dtype=wp.float64), o: int, nv: int,
-                  w_in: wp.array2d(dtype=wp.float64), w_out: wp.array2d(dtype=wp.float64), pw: int, n: int,
-                  inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64), t: int, fqx: int, fqy: int,
-                  derivatives: int) -> wp.float64:
-    """1/(2 tau) sum_k W_k phi_k^2 (paper eq. contactfunctional); with derivatives=1 also f_k, H_k."""
+def object_distance(data: GraspData, b: int, x: wp.float64, y: wp.float64) -> wp.vec4d:
+    """signed_distance to instance b's object."""
+    o = b % data.obj_kind.shape[0]
+    return signed_distance(data.obj_kind[o], data.obj_circle[o, 0], data.obj_circle[o, 1], data.obj_circle[o, 2],
+                           data.obj_verts, o, data.obj_nverts[o], x, y)
+
+
+@wp.func
+def contact_point(work: wp.array3d(dtype=wp.float64), t: int, fqx: int, fqy: int, link: int,
+                  frac: wp.float64) -> wp.vec2d:
+    """The point at ``frac`` along link ``link`` (q_link itself, bit for bit, at frac = 1 or link 0)."""
+    x = work[t, fqx, link]
+    y = work[t, fqy, link]
+    if link > 0 and frac < F64(1.0):
+        x = (F64(1.0) - frac) * work[t, fqx, link - 1] + frac * x
+        y = (F64(1.0) - frac) * work[t, fqy, link - 1] + frac * y
+    return wp.vec2d(x, y)
+
+
+@wp.func
+def contact_weight(data: GraspData, r: int, m: int, phi: wp.float64) -> wp.float64:
+    """W_out (grasp weight) outside the object, W_in (obstacle) inside."""
+    if phi < F64(0.0):
+        return data.pt_w_in[r, m]
+    return data.pt_w_out[r, m]
+
+
+@wp.func
+def grasp_penalty(data: GraspData, b: int, n: int, inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64), t: int,
+                  fqx: int, fqy: int) -> wp.float64:
+    """1/(2 tau) sum_m W_m phi(P_m)^2 over the contact points (paper eq. contactfunctional)."""
+    r = b % data.pt_count.shape[0]
     total = F64(0.0)
-    for k in range(n + 1):
-        x = work[t, fqx, k]
-        y = work[t, fqy, k]
-        sd = signed_distance(kind, cx, cy, radius, verts, o, nv, x, y)
-        phi = sd[0]
-        wk = w_out[pw, k]
-        if phi < F64(0.0):
-            wk = w_in[pw, k]
-        total = total + F64(0.5) * inv_tau * wk * phi * phi
-        if derivatives == 1:
-            a = inv_tau * wk
-            work[t, FX, k] = a * phi * sd[1]
-            work[t, FY, k] = a * phi * sd[2]
-            work[t, HA, k] = a
-            work[t, HB, k] = a * sd[3]
-            work[t, NX, k] = sd[1]
-            work[t, NY, k] = sd[2]
+    for m in range(data.pt_count[r]):
+        pt = contact_point(work, t, fqx, fqy, data.pt_link[r, m], data.pt_frac[r, m])
+        phi = object_distance(data, b, pt[0], pt[1])[0]
+        total = total + F64(0.5) * inv_tau * contact_weight(data, r, m, phi) * phi * phi
     return total
 
 
 @wp.func
 def grasp_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
-                   weight: wp.array2d(dtype=wp.float64), p: int, n: int,
-                   work: wp.array3d(dtype=wp.float64), t: int):
-    """Suffix sums, dG/dtheta_i = Q_i - q_i x F_i and dG/du = w u + theta' dG/dtheta (f_k, H_k set)."""
+                   weight: wp.array2d(dtype=wp.float64), p: int, n: int, data: GraspData, b: int,
+                   inv_tau: wp.float64, lo: wp.float64, hi: wp.float64,
+                   work: wp.array3d(dtype=wp.float64), t: int) -> wp.vec2d:
+    """Suffix sums over the contact points (a point on link k moves with theta_i, i <= k-1, like
+    q_k), dG/dtheta_j = Q_j - q_j x F_j and dG/du = w u + theta' dG/dtheta; returns (KKT residual,
+    max |theta'|). The point forces f = dG/dP and Hessians H = a n n^T + a h (I - n n^T) are
+    formed on the fly (phi Hess(phi) = h (I - n n^T), signed_distance)."""
+    r = b % data.pt_count.shape[0]
     s0 = F64(0.0)
     s1x = F64(0.0)
     s1y = F64(0.0)
@@ -169,6 +181,7 @@ def grasp_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=w
     fsx = F64(0.0)
     fsy = F64(0.0)
     qs = F64(0.0)
+    m = data.pt_count[r] - 1
     for jj in range(n + 1):
         j = n - jj
         qx = work[t, QX, j]
@@ -183,41 +196,56 @@ def grasp_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=w
         work[t, FSX, j] = fsx
         work[t, FSY, j] = fsy
         work[t, GT, j] = qs - (qx * fsy - qy * fsx)
-        # node j joins the suffix: Ht = P^T H P = HB n n^T + HA (I - n n^T)
-        fx = work[t, FX, j]
-        fy = work[t, FY, j]
-        nx = work[t, NX, j]
-        ny = work[t, NY, j]
-        ha = work[t, HA, j]
-        hb = work[t, HB, j]
-        hxx = hb * nx * nx + ha * (F64(1.0) - nx * nx)
-        hxy = (hb - ha) * nx * ny
-        hyy = hb * ny * ny + ha * (F64(1.0) - ny * ny)
-        hqx = hxx * qx + hxy * qy
-        hqy = hxy * qx + hyy * qy
-        s0 = s0 + qx * hqx + qy * hqy
-        s1x = s1x + hqx
-        s1y = s1y + hqy
-        s2xx = s2xx + hxx
-        s2xy = s2xy + hxy
-        s2yy = s2yy + hyy
-        ps = ps + fx * qx + fy * qy
-        fsx = fsx + fx
-        fsy = fsy + fy
-        qs = qs + (qx * fy - qy * fx)
+        # the points of link j join the suffix: Ht = P^T H P = HB n n^T + HA (I - n n^T)
+        while m >= 0:
+            link = data.pt_link[r, m]
+            if link != j:
+                break
+            pt = contact_point(work, t, QX, QY, link, data.pt_frac[r, m])
+            px = pt[0]
+            py = pt[1]
+            sd = object_distance(data, b, px, py)
+            phi = sd[0]
+            a = inv_tau * contact_weight(data, r, m, phi)
+            nx = sd[1]
+            ny = sd[2]
+            fx = a * phi * nx
+            fy = a * phi * ny
+            ha = a
+            hb = a * sd[3]
+            hxx = hb * nx * nx + ha * (F64(1.0) - nx * nx)
+            hxy = (hb - ha) * nx * ny
+            hyy = hb * ny * ny + ha * (F64(1.0) - ny * ny)
+            hqx = hxx * px + hxy * py
+            hqy = hxy * px + hyy * py
+            s0 = s0 + px * hqx + py * hqy
+            s1x = s1x + hqx
+            s1y = s1y + hqy
+            s2xx = s2xx + hxx
+            s2xy = s2xy + hxy
+            s2yy = s2yy + hyy
+            ps = ps + fx * px + fy * py
+            fsx = fsx + fx
+            fsy = fsy + fy
+            qs = qs + (px * fy - py * fx)
+            m = m - 1
+    acc = wp.vec2d(F64(0.0), F64(0.0))
     for k in range(n + 1):
-        work[t, GRAD, k] = F64(0.0)
-        work[t, TP, k] = F64(0.0)
-        work[t, TPP, k] = F64(0.0)
-        if k < n:
-            w = weight[p, k]
-            if w > F64(0.0):
-                uk = work[t, U, k]
-                td = turning_derivatives(gain[p, k], alpha[p, k], uk, work[t, SN, k], work[t, CS, k])
-                tp = td[0]
-                work[t, TP, k] = tp
-                work[t, TPP, k] = td[1]
-                work[t, GRAD, k] = w * uk + tp * work[t, GT, k]
+        w = weight[p, k]
+        if k == n or w == F64(0.0):
+            no_control(work, t, k)
+        else:
+            uk = work[t, U, k]
+            td = turning_derivatives(gain[p, k], alpha[p, k], uk, work[t, SN, k], work[t, CS, k])
+            acc = chain_rule(work, t, k, w, uk, td, work[t, GT, k], lo, hi, acc)
+    return acc
+
+
+@wp.func
+def grasp_diagonal(data: GraspData, b: int, n: int, inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64), t: int,
+                   k: int) -> wp.float64:
+    """Active and near-tip joints step -g/w (the L2 gradient step)."""
+    return F64(0.0)
 
 
 @wp.func
@@ -272,15 +300,12 @@ def grasp_cholesky_solve(hess: wp.array3d(dtype=wp.float64), chol: wp.array3d(dt
 
 
 @wp.func
-def grasp_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, work: wp.array3d(dtype=wp.float64),
-                           free_index: wp.array2d(dtype=wp.int32), hess: wp.array3d(dtype=wp.float64),
-                           chol: wp.array3d(dtype=wp.float64), t: int, n_free: int,
-                           lam_mem: wp.float64) -> wp.vec2d:
-    """Dense Newton step on the free set into work[t, DIR]: the exact Hessian if it is positive
-    definite, else Levenberg-Marquardt H + lam W (W = diag(w), the L2 metric, as in statics_reach),
-    lam = max(lam_mem / 4, LAM_MIN) grown x4 until Cholesky succeeds. Returns (ok, lam to remember)."""
-    if n_free == 0:
-        return wp.vec2d(F64(1.0), lam_mem)
+def grasp_prepare(weight: wp.array2d(dtype=wp.float64), p: int, n: int, data: GraspData, b: int,
+                  inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64), free_index: wp.array2d(dtype=wp.int32),
+                  t: int, n_free: int, hess: wp.array3d(dtype=wp.float64),
+                  chol: wp.array3d(dtype=wp.float64)) -> wp.float64:
+    """The dense exact Hessian of G on the free set into hess[t] (O(n_free^2) from the suffix sums);
+    returns the mean |diagonal| (the scale of the Cholesky pivot test)."""
     scale = F64(0.0)
     for m in range(n_free):
         i = free_index[t, m]
@@ -293,183 +318,33 @@ def grasp_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, work: w
                 scale = scale + wp.abs(h)
             hess[t, m, mm] = h
             hess[t, mm, m] = h
-    scale = scale / F64(n_free)
-    if grasp_cholesky_solve(hess, chol, weight, p, work, free_index, t, n_free, F64(0.0), scale) == 1:
-        return wp.vec2d(F64(1.0), lam_mem)
-    shift = wp.max(lam_mem * LAM_DECAY, LAM_MIN)
-    for tries in range(LAM_TRIES):
-        if grasp_cholesky_solve(hess, chol, weight, p, work, free_index, t, n_free, shift, scale) == 1:
-            return wp.vec2d(F64(1.0), shift)
-        shift = shift * LAM_GROW
-    return wp.vec2d(F64(0.0), shift)
+    if n_free > 0:
+        scale = scale / F64(n_free)
+    return scale
+
+
+@wp.func
+def grasp_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int, data: GraspData, b: int,
+                    inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64), free_index: wp.array2d(dtype=wp.int32),
+                    t: int, n_free: int, exact: int, shift: wp.float64, prep: wp.float64,
+                    hess: wp.array3d(dtype=wp.float64), chol: wp.array3d(dtype=wp.float64)) -> int:
+    """Newton step -(H + shift W)^{-1} g on the free set (dense Cholesky); no Gauss-Newton model (exact = 0: 0)."""
+    if n_free == 0:
+        return 1
+    if exact == 0:
+        return 0
+    return grasp_cholesky_solve(hess, chol, weight, p, work, free_index, t, n_free, shift, prep)
+
+
+KERNELS = projected_newton(GraspData, grasp_penalty, grasp_gradient, grasp_diagonal, grasp_prepare, grasp_direction)
 
 
 @wp.kernel
-def solve_grasp_kernel(
-    # model (leading dim 1 = shared, or B)
-    gain: wp.array2d(dtype=wp.float64),
-    alpha: wp.array2d(dtype=wp.float64),
-    weight: wp.array2d(dtype=wp.float64),
-    lower: wp.array(dtype=wp.float64),
-    upper: wp.array(dtype=wp.float64),
-    link_length: wp.float64,
-    # object and grasp weights (leading dim 1 or B)
-    obj_kind: wp.array(dtype=wp.int32),
-    obj_circle: wp.array2d(dtype=wp.float64),
-    obj_verts: wp.array3d(dtype=wp.float64),
-    obj_nverts: wp.array(dtype=wp.int32),
-    w_in: wp.array2d(dtype=wp.float64),
-    w_out: wp.array2d(dtype=wp.float64),
-    tau: wp.array(dtype=wp.float64),
-    # solver settings
-    n_starts: int,
-    tol: wp.float64,
-    max_iterations: int,
-    # scratch
-    work: wp.array3d(dtype=wp.float64),
-    free_index: wp.array2d(dtype=wp.int32),
-    hess: wp.array3d(dtype=wp.float64),
-    chol: wp.array3d(dtype=wp.float64),
-    # in: starts; out: local minimizers
-    u_io: wp.array2d(dtype=wp.float64),
-    q_out: wp.array3d(dtype=wp.float64),
-    cost_out: wp.array(dtype=wp.float64),
-    control_cost_out: wp.array(dtype=wp.float64),
-    kkt_out: wp.array(dtype=wp.float64),
-    iterations_out: wp.array(dtype=wp.int32),
-    status_out: wp.array(dtype=wp.int32),
-):
-    """Projected Newton for the grasp cost G (paper eq. contactfunctional) per (instance, start)."""
+def grasp_min_distance_kernel(data: GraspData, q: wp.array3d(dtype=wp.float64),
+                              min_distance_out: wp.array(dtype=wp.float64)):
+    """min_k phi(q_k) over the joints per instance."""
     t = wp.tid()
-    b = t / n_starts
-    p = b % gain.shape[0]
-    n = gain.shape[1] - 1
-    lo = lower[b % lower.shape[0]]
-    hi = upper[b % upper.shape[0]]
-    o = b % obj_kind.shape[0]
-    kind = obj_kind[o]
-    cx = obj_circle[o, 0]
-    cy = obj_circle[o, 1]
-    radius = obj_circle[o, 2]
-    nv = obj_nverts[o]
-    pw = b % w_in.shape[0]
-    load_start(u_io, weight, p, n, lo, hi, work, t)
-    control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
-    cost = F64(0.0)
-    status = int(STATUS_MAX_ITERATIONS)
-    kkt = F64(0.0)
-    it = int(0)
-    tau_final = tau[b]
-    tau_stage = first_stage(tau_final)
-    done = int(0)
-    lam_mem = F64(0.0)
-    while done == 0:
-        final = tau_stage <= tau_final
-        stage_tol = stage_tolerance(final, tol)
-        inv_tau = F64(1.0) / tau_stage
-        cost = control + grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw, n, inv_tau,
-                                       work, t, QX, QY, 1)
-        status = int(STATUS_MAX_ITERATIONS)
-        while it <= max_iterations:
-            grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw, n, inv_tau, work, t, QX, QY, 1)
-            grasp_gradient(gain, alpha, weight, p, n, work, t)
-            kkt = kkt_residual(weight, p, n, lo, hi, work, t)
-            if kkt <= stage_tol:
-                status = int(STATUS_CONVERGED)
-                break
-            if it == max_iterations:
-                break
-            eps_active = wp.min(ACTIVE_EPS, kkt)
-            for k in range(n):
-                work[t, BLK, k] = F64(0.0)
-            n_free = int(0)
-            for rounds in range(ACTIVE_ROUNDS):
-                n_free = int(0)
-                for k in range(n):
-                    work[t, DIR, k] = F64(0.0)
-                    w = weight[p, k]
-                    if w > F64(0.0):
-                        uk = work[t, U, k]
-                        gk = work[t, GRAD, k]
-                        if at_bound(uk, gk, lo, hi, eps_active) or wp.abs(work[t, TP, k]) < F64(1.0e-10):
-                            work[t, DIR, k] = -gk / w
-                        elif work[t, BLK, k] == F64(0.0):
-                            free_index[t, n_free] = k
-                            n_free = n_free + 1
-                res = grasp_newton_direction(weight, p, work, free_index, hess, chol, t, n_free, lam_mem)
-                lam_mem = res[1]
-                if res[0] == F64(0.0):
-                    gradient_step_on_free(weight, p, work, free_index, t, n_free)
-                if block_leaving(work, free_index, t, n_free, lo, hi, BLK) == 0:
-                    break
-            cap_step(work, t, n)
-            step = F64(1.0)
-            accepted = int(0)
-            trial_cost = F64(0.0)
-            trial_control = F64(0.0)
-            for ls in range(MAX_BACKTRACKS):
-                arc = arc_shape(gain, alpha, weight, p, n, link_length, lo, hi, step, work, t)
-                decrease = arc[0]
-                trial_control = arc[1]
-                trial_cost = trial_control + grasp_penalty(kind, cx, cy, radius, obj_verts, o, nv, w_in, w_out, pw,
-                                                           n, inv_tau, work, t, QTX, QTY, 0)
-                if armijo_accepts(trial_cost, cost, decrease, ls):
-                    accepted = 1
-                    break
-                step = step * F64(0.5)
-            if accepted == 0:
-                status = int(STATUS_STALLED)
-                break
-            accept_trial(work, t, n)
-            cost = trial_cost
-            control = trial_control
-            it = it + 1
-        if final:
-            done = 1
-        else:
-            tau_stage = next_stage(tau_stage, tau_final)
-    store_result(work, t, n, cost, control, kkt, it, status, u_io, q_out, cost_out, control_cost_out, kkt_out,
-                 iterations_out, status_out)
-
-
-@wp.kernel
-def grasp_cost_gradient_kernel(
-    # model
-    gain: wp.array2d(dtype=wp.float64),
-    alpha: wp.array2d(dtype=wp.float64),
-    weight: wp.array2d(dtype=wp.float64),
-    link_length: wp.float64,
-    # object and weights
-    obj_kind: wp.array(dtype=wp.int32),
-    obj_circle: wp.array2d(dtype=wp.float64),
-    obj_verts: wp.array3d(dtype=wp.float64),
-    obj_nverts: wp.array(dtype=wp.int32),
-    w_in: wp.array2d(dtype=wp.float64),
-    w_out: wp.array2d(dtype=wp.float64),
-    tau: wp.array(dtype=wp.float64),
-    # scratch (work[:, U] holds the controls)
-    work: wp.array3d(dtype=wp.float64),
-    # out
-    cost_out: wp.array(dtype=wp.float64),
-    grad_out: wp.array2d(dtype=wp.float64),
-    min_distance_out: wp.array(dtype=wp.float64),
-):
-    """G(u), dG/du (paper eq. contactfunctional) and min_k phi(q_k) per instance."""
-    t = wp.tid()
-    p = t % gain.shape[0]
-    n = gain.shape[1] - 1
-    o = t % obj_kind.shape[0]
-    pw = t % w_in.shape[0]
-    inv_tau = F64(1.0) / tau[t]
-    control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
-    pen = grasp_penalty(obj_kind[o], obj_circle[o, 0], obj_circle[o, 1], obj_circle[o, 2], obj_verts, o,
-                        obj_nverts[o], w_in, w_out, pw, n, inv_tau, work, t, QX, QY, 1)
-    cost_out[t] = control + pen
-    grasp_gradient(gain, alpha, weight, p, n, work, t)
     dmin = F64(1.0e300)
-    for k in range(n + 1):
-        grad_out[t, k] = work[t, GRAD, k]
-        sd = signed_distance(obj_kind[o], obj_circle[o, 0], obj_circle[o, 1], obj_circle[o, 2], obj_verts, o,
-                             obj_nverts[o], work[t, QX, k], work[t, QY, k])
-        dmin = wp.min(dmin, sd[0])
+    for k in range(q.shape[1]):
+        dmin = wp.min(dmin, object_distance(data, t, q[t, k, 0], q[t, k, 1])[0])
     min_distance_out[t] = dmin

@@ -31,36 +31,65 @@ Armijo backtracking along the projection arc. It stops when the scaled projected
 the residual does not scale with N).
 """
 
-from __future__ import annotations
-
 import warp as wp
 
-from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, CS, DIR, GRAD, GT, SN, LAM_DECAY, LAM_GROW, LAM_MIN, LAM_TRIES,
-                             MAX_BACKTRACKS, N_COMMON_FIELDS, QTX, QTY, QX, QY, STATUS_CONVERGED,
-                             STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TPP, U, UT, PHASE_NEW, PHASE_RUNNING,
-                             PHASE_DONE, PHASE_ABANDONED, SF_CONTROL, SF_RX, SF_RY, SF_LAM, SF_TAU, SF_COST, SF_KKT,
-                             ST_IT, ST_STATUS, ST_PHASE, STATUS_ABANDONED, N_STATE_F, N_STATE_I, accept_trial, arm_shape,
-                             armijo_accepts, at_bound, block_leaving, cap_step, gradient_step_on_free,
-                             load_start, next_reach_stage, arc_shape, stage_tolerance, store_result)
+from .statics_common import (CS, DIR, GRAD, GT, N_COMMON_FIELDS, QX, QY, SN, TP, TPP, U, chain_rule, no_control,
+                             wp_struct)
+from .statics_newton import projected_newton
 
 wp.set_module_options({"enable_backward": False})
 
 F64 = wp.float64
 
 # Fields of the per-thread scratch array work[thread, field, joint] after the common ones
-# (statics_common: U, UT, DIR, GRAD, QX, QY, QTX, QTY, TP, TPP, GT, SN, CS, SNT, CST = 0..14).
-PIV = wp.constant(15)  # inverse LDL^T pivots of the tridiagonal T
-LL = wp.constant(16)  # LDL^T multipliers
-Z0 = wp.constant(17)  # L^{-1} b~ (forward solve)
-ZX = wp.constant(18)  # L^{-1} A~_x
-ZY = wp.constant(19)  # L^{-1} A~_y
-BLK = wp.constant(20)  # free variable held on its bound face this iteration
+# (statics_common: U, UT, DIR, GRAD, QX, QY, QTX, QTY, TP, TPP, GT, SN, CS, SNT, CST, BLK = 0..15).
+PIV = wp.constant(16)  # inverse LDL^T pivots of the tridiagonal T
+LL = wp.constant(17)  # LDL^T multipliers
+Z0 = wp.constant(18)  # L^{-1} b~ (forward solve)
+ZX = wp.constant(19)  # L^{-1} A~_x
+ZY = wp.constant(20)  # L^{-1} A~_y
 N_FIELDS = 21
-assert N_COMMON_FIELDS == 15
+assert N_COMMON_FIELDS == 16
 
-TP_REL = wp.constant(wp.float64(1.0e-3))  # free joints need theta' >= TP_REL max theta'
-LAM_FRESH_K = wp.constant(6)  # a start's first LM search enters the x4 ladder at LAM_MIN x 4^6
 COS_BY_SQRT = wp.constant(wp.float64(1.0))  # |alpha u| below this: cos(alpha u) = sqrt(1 - sin^2)
+
+
+ReachData = wp_struct("ReachData", "The reach problem's rows: the target q* of every instance, (B, 2).", __name__,
+                      target=wp.array2d(dtype=wp.float64))
+
+
+@wp.func
+def reach_residual(data: ReachData, b: int, n: int, work: wp.array3d(dtype=wp.float64), t: int, fqx: int,
+                   fqy: int) -> wp.vec2d:
+    """r = q_N - q* at the positions work[t, fqx/fqy]."""
+    return wp.vec2d(work[t, fqx, n] - data.target[b, 0], work[t, fqy, n] - data.target[b, 1])
+
+
+@wp.func
+def reach_penalty(data: ReachData, b: int, n: int, inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64), t: int,
+                  fqx: int, fqy: int) -> wp.float64:
+    """|q_N - q*|^2 / (2 tau) (paper eq. js)."""
+    r = reach_residual(data, b, n, work, t, fqx, fqy)
+    return F64(0.5) * inv_tau * (r[0] * r[0] + r[1] * r[1])
+
+
+@wp.func
+def reach_diagonal(data: ReachData, b: int, n: int, inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64), t: int,
+                   k: int) -> wp.float64:
+    """Gauss-Newton curvature of the penalty in u_k alone: theta'^2 |q_N - q_k|^2 / tau."""
+    tp = work[t, TP, k]
+    vx = work[t, QX, n] - work[t, QX, k]
+    vy = work[t, QY, n] - work[t, QY, k]
+    return tp * tp * inv_tau * (vx * vx + vy * vy)
+
+
+@wp.func
+def reach_prepare(weight: wp.array2d(dtype=wp.float64), p: int, n: int, data: ReachData, b: int,
+                  inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64), free_index: wp.array2d(dtype=wp.int32),
+                  t: int, n_free: int, hess: wp.array3d(dtype=wp.float64),
+                  chol: wp.array3d(dtype=wp.float64)) -> wp.float64:
+    """Nothing to assemble: the structured direction works from the gradient pass's fields."""
+    return F64(0.0)
 
 
 @wp.func
@@ -83,47 +112,48 @@ def reach_turning_derivatives(g: wp.float64, a: wp.float64, uk: wp.float64, sa: 
 
 @wp.func
 def reach_gradient(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
-                   weight: wp.array2d(dtype=wp.float64), p: int, n: int,
-                   rx: wp.float64, ry: wp.float64, inv_tau: wp.float64, lo: wp.float64, hi: wp.float64,
+                   weight: wp.array2d(dtype=wp.float64), p: int, n: int, data: ReachData, b: int,
+                   inv_tau: wp.float64, lo: wp.float64, hi: wp.float64,
                    work: wp.array3d(dtype=wp.float64), t: int) -> wp.vec2d:
-    """theta', theta'' and dJ/du = w u + theta' (1/tau) (q_N - q_k) x r into work[t, TP/TPP/GT/GRAD],
-    work[t, BLK] = 0; returns (KKT residual (statics_common.kkt_residual), max |theta'|), one pass."""
+    """theta', theta'' and dJ/du = w u + theta' (1/tau) (q_N - q_k) x r into work[t, TP/TPP/GT/GRAD];
+    returns (KKT residual, max |theta'|), one pass."""
+    r = reach_residual(data, b, n, work, t, QX, QY)
+    rx = r[0]
+    ry = r[1]
     qnx = work[t, QX, n]
     qny = work[t, QY, n]
-    res = F64(0.0)
-    tp_max = F64(0.0)
+    acc = wp.vec2d(F64(0.0), F64(0.0))
     for k in range(n + 1):
-        work[t, BLK, k] = F64(0.0)
-        gk = F64(0.0)
-        tp = F64(0.0)
-        tpp = F64(0.0)
-        gt = F64(0.0)
-        if k < n:
-            w = weight[p, k]
-            if w > F64(0.0):
-                uk = work[t, U, k]
-                td = reach_turning_derivatives(gain[p, k], alpha[p, k], uk, work[t, SN, k], work[t, CS, k])
-                tp = td[0]
-                tpp = td[1]
-                vx = qnx - work[t, QX, k]
-                vy = qny - work[t, QY, k]
-                gt = inv_tau * (vx * ry - vy * rx)
-                gk = w * uk + tp * gt
-                step = wp.min(wp.max(uk - gk / w, lo), hi)
-                res = wp.max(res, wp.abs(uk - step))
-                tp_max = wp.max(tp_max, wp.abs(tp))
-        work[t, TP, k] = tp
-        work[t, TPP, k] = tpp
-        work[t, GT, k] = gt
-        work[t, GRAD, k] = gk
-    return wp.vec2d(res, tp_max)
+        w = weight[p, k]
+        if k < n and w > F64(0.0):
+            uk = work[t, U, k]
+            td = reach_turning_derivatives(gain[p, k], alpha[p, k], uk, work[t, SN, k], work[t, CS, k])
+            vx = qnx - work[t, QX, k]
+            vy = qny - work[t, QY, k]
+            acc = chain_rule(work, t, k, w, uk, td, inv_tau * (vx * ry - vy * rx), lo, hi, acc)
+        else:
+            no_control(work, t, k)
+    return acc
 
 
 @wp.func
-def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
-                           rx: wp.float64, ry: wp.float64, inv_tau: wp.float64,
-                           work: wp.array3d(dtype=wp.float64), free_index: wp.array2d(dtype=wp.int32),
-                           t: int, n_free: int, exact: int, shift: wp.float64) -> int:
+def cumulative_row(weight: wp.array2d(dtype=wp.float64), p: int, work: wp.array3d(dtype=wp.float64), t: int, i: int,
+                   exact: int, shift: wp.float64) -> wp.vec2d:
+    """Joint i's diagonal (D_i + shift w_i) / theta'^2 and right-hand side -g_i / theta' in the
+    cumulative variables (D_i = w_i + theta'' dJ/dtheta for the exact Hessian, w_i for Gauss-Newton)."""
+    tp = work[t, TP, i]
+    d = weight[p, i]
+    if exact == 1:
+        d = d + work[t, TPP, i] * work[t, GT, i]
+    return wp.vec2d((d + shift * weight[p, i]) / (tp * tp), -work[t, GRAD, i] / tp)
+
+
+@wp.func
+def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int, data: ReachData, b: int,
+                           inv_tau: wp.float64, work: wp.array3d(dtype=wp.float64),
+                           free_index: wp.array2d(dtype=wp.int32), t: int, n_free: int, exact: int,
+                           shift: wp.float64, prep: wp.float64, hess: wp.array3d(dtype=wp.float64),
+                           chol: wp.array3d(dtype=wp.float64)) -> int:
     """Newton (exact=1, shift lam W) or Gauss-Newton (exact=0) step into work[t, DIR]; returns 0 if
     that Hessian is not positive definite on the free set.
 
@@ -136,17 +166,17 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
     step du = (y_m - y_{m-1}) / theta'."""
     if n_free == 0:
         return 1
+    r = reach_residual(data, b, n, work, t, QX, QY)
+    rx = r[0]
+    ry = r[1]
     sqrt_inv_tau = wp.sqrt(inv_tau)
     qnx = work[t, QX, n]
     qny = work[t, QY, n]
     # pass 1: row m needs D_m, D_{m+1}, b_m, b_{m+1}: carry the next ones
     i = free_index[t, 0]
-    tp = work[t, TP, i]
-    d = weight[p, i]
-    if exact == 1:
-        d = d + work[t, TPP, i] * work[t, GT, i]
-    d_cur = (d + shift * weight[p, i]) / (tp * tp)
-    rb_cur = -work[t, GRAD, i] / tp
+    row0 = cumulative_row(weight, p, work, t, i, exact, shift)
+    d_cur = row0[0]
+    rb_cur = row0[1]
     off_prev = F64(0.0)
     ipiv_prev = F64(1.0)
     z0_prev = F64(0.0)
@@ -171,12 +201,9 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
             j = free_index[t, m + 1]
             jx = work[t, QX, j]
             jy = work[t, QY, j]
-            tpj = work[t, TP, j]
-            dj = weight[p, j]
-            if exact == 1:
-                dj = dj + work[t, TPP, j] * work[t, GT, j]
-            d_cur = (dj + shift * weight[p, j]) / (tpj * tpj)
-            rb_cur = -work[t, GRAD, j] / tpj
+            row_j = cumulative_row(weight, p, work, t, j, exact, shift)
+            d_cur = row_j[0]
+            rb_cur = row_j[1]
             diag = diag + d_cur
             off = -d_cur
             rhs = rhs - rb_cur
@@ -254,292 +281,5 @@ def reach_newton_direction(weight: wp.array2d(dtype=wp.float64), p: int, n: int,
     return 1
 
 
-@wp.kernel
-def reach_stage_kernel(
-    # model (leading dim 1 = shared, or B)
-    gain: wp.array2d(dtype=wp.float64),
-    alpha: wp.array2d(dtype=wp.float64),
-    weight: wp.array2d(dtype=wp.float64),
-    lower: wp.array(dtype=wp.float64),
-    upper: wp.array(dtype=wp.float64),
-    link_length: wp.float64,
-    # problem, one row per instance
-    target: wp.array2d(dtype=wp.float64),
-    tau: wp.array(dtype=wp.float64),
-    # solver settings
-    n_starts: int,
-    tol: wp.float64,
-    max_iterations: int,
-    tau_first: wp.float64,  # first continuation stage (statics.REACH_TAU_START)
-    first_tol: wp.float64,  # KKT tolerance of the first stage when it is not the final one
-    # scratch and the state carried from one stage launch to the next
-    work: wp.array3d(dtype=wp.float64),
-    free_index: wp.array2d(dtype=wp.int32),
-    state_f: wp.array2d(dtype=wp.float64),
-    state_i: wp.array2d(dtype=wp.int32),
-    # in: starts; out: local minimizers (one row per instance x start)
-    u_io: wp.array2d(dtype=wp.float64),
-    q_out: wp.array3d(dtype=wp.float64),
-    cost_out: wp.array(dtype=wp.float64),
-    control_cost_out: wp.array(dtype=wp.float64),
-    kkt_out: wp.array(dtype=wp.float64),
-    iterations_out: wp.array(dtype=wp.int32),
-    status_out: wp.array(dtype=wp.int32),
-):
-    """One tau-continuation stage of projected Newton for min 1/2 sum w u^2 + |q_N - q*|^2/(2 tau)
-    (paper eq. js) per (instance, start) thread; the first launch loads the start, the final
-    stage writes the outputs. Abandoned (reach_abandon_kernel) and finished threads return."""
-    t = wp.tid()
-    phase = state_i[t, ST_PHASE]
-    if phase >= PHASE_DONE:
-        return
-    b = t / n_starts
-    p = b % gain.shape[0]
-    n = gain.shape[1] - 1
-    lo = lower[b % lower.shape[0]]
-    hi = upper[b % upper.shape[0]]
-    tx = target[b, 0]
-    ty = target[b, 1]
-    tau_final = tau[b]
-    control = F64(0.0)
-    rx = F64(0.0)
-    ry = F64(0.0)
-    it = int(0)
-    lam_mem = F64(0.0)
-    tau_stage = wp.max(tau_final, tau_first)
-    if phase == PHASE_NEW:
-        load_start(u_io, weight, p, n, lo, hi, work, t)
-        control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
-        rx = work[t, QX, n] - tx
-        ry = work[t, QY, n] - ty
-    else:
-        control = state_f[t, SF_CONTROL]
-        rx = state_f[t, SF_RX]
-        ry = state_f[t, SF_RY]
-        lam_mem = state_f[t, SF_LAM]
-        tau_stage = state_f[t, SF_TAU]
-        it = state_i[t, ST_IT]
-    # Continuation in tau keeps Newton inside its basin on the narrow valley |q_N - q*| ~ tau.
-    final = tau_stage <= tau_final
-    stage_tol = stage_tolerance(final, tol)
-    if phase == PHASE_NEW and not final:
-        stage_tol = wp.max(tol, first_tol)
-    inv_tau = F64(1.0) / tau_stage
-    cost = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
-    status = int(STATUS_MAX_ITERATIONS)
-    kkt = F64(0.0)
-    while it <= max_iterations:
-        kt = reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, lo, hi, work, t)
-        kkt = kt[0]
-        if kkt <= stage_tol:
-            status = int(STATUS_CONVERGED)
-            break
-        if it == max_iterations:
-            break
-        eps_active = wp.min(ACTIVE_EPS, kkt)
-        qnx = work[t, QX, n]
-        qny = work[t, QY, n]
-        # Joints with theta' below TP_REL of the largest (the near-tip joints, mu -> 0) take a
-        # diagonal step: in the cumulative variables their huge w/theta'^2 rows would cancel
-        # ~log10(ratio^2) digits of their neighbours' pivots (N = 800: 1e12, Newton stalls).
-        tp_max = kt[1]
-        n_free = int(0)
-        for rounds in range(ACTIVE_ROUNDS):
-            n_free = int(0)
-            for k in range(n):
-                work[t, DIR, k] = F64(0.0)
-                w = weight[p, k]
-                if w > F64(0.0):
-                    uk = work[t, U, k]
-                    gk = work[t, GRAD, k]
-                    tp = work[t, TP, k]
-                    if at_bound(uk, gk, lo, hi, eps_active) or wp.abs(tp) <= TP_REL * tp_max:
-                        vx = qnx - work[t, QX, k]
-                        vy = qny - work[t, QY, k]
-                        work[t, DIR, k] = -gk / (w + tp * tp * inv_tau * (vx * vx + vy * vy))
-                    elif work[t, BLK, k] == F64(0.0):
-                        free_index[t, n_free] = k
-                        n_free = n_free + 1
-            ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, F64(0.0))
-            if ok == 0:
-                # Not positive definite: Levenberg-Marquardt shift H + lam W (W = diag(w), the L2
-                # metric, i.e. relative to each joint's control curvature), grown x4 until the
-                # exact inertia says PD; lam is remembered across iterations (start at lam/4).
-                # The shift taken is the first PD one of the ladder base x 4^k, k = 0 ..
-                # LAM_TRIES - 1 (PD is monotone in lam). A start's first search (no memory)
-                # enters the ladder at k = LAM_FRESH_K and walks down while PD, else up: the
-                # same shift as walking up from k = 0 (x4 steps are exact), ~2-3 tries
-                # instead of ~8 (at tau = 1 the fresh shifts are k = 6..8).
-                shift = wp.max(lam_mem * LAM_DECAY, LAM_MIN)
-                k = int(0)
-                if lam_mem == F64(0.0):
-                    for kk in range(LAM_FRESH_K):
-                        shift = shift * LAM_GROW
-                    k = LAM_FRESH_K
-                ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 1, shift)
-                if ok == 1:
-                    down = int(1)
-                    while k > 0 and down == 1:
-                        down = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free,
-                                                      1, shift * LAM_DECAY)
-                        if down == 1:
-                            shift = shift * LAM_DECAY
-                            k = k - 1
-                    if down == 0:  # the last try overwrote the step: recompute it at the PD shift
-                        ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free,
-                                                    1, shift)
-                else:
-                    while ok == 0 and k < LAM_TRIES - 1:
-                        shift = shift * LAM_GROW
-                        k = k + 1
-                        ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free,
-                                                    1, shift)
-                    if ok == 0:
-                        shift = shift * LAM_GROW
-                lam_mem = shift
-            if ok == 0:
-                ok = reach_newton_direction(weight, p, n, rx, ry, inv_tau, work, free_index, t, n_free, 0, F64(0.0))
-            if ok == 0:
-                gradient_step_on_free(weight, p, work, free_index, t, n_free)
-            if block_leaving(work, free_index, t, n_free, lo, hi, BLK) == 0:
-                break
-        cap_step(work, t, n)
-        # Armijo backtracking along the projection arc u(a) = P(u + a d).
-        step = F64(1.0)
-        accepted = int(0)
-        trial_cost = F64(0.0)
-        trx = F64(0.0)
-        try_ = F64(0.0)
-        for ls in range(MAX_BACKTRACKS):
-            arc = arc_shape(gain, alpha, weight, p, n, link_length, lo, hi, step, work, t)
-            decrease = arc[0]
-            trial_control = arc[1]
-            trx = work[t, QTX, n] - tx
-            try_ = work[t, QTY, n] - ty
-            trial_cost = trial_control + F64(0.5) * inv_tau * (trx * trx + try_ * try_)
-            if armijo_accepts(trial_cost, cost, decrease, ls):
-                accepted = 1
-                control = trial_control
-                break
-            step = step * F64(0.5)
-        if accepted == 0:
-            status = int(STATUS_STALLED)
-            break
-        accept_trial(work, t, n)
-        cost = trial_cost
-        rx = trx
-        ry = try_
-        it = it + 1
-    state_f[t, SF_CONTROL] = control
-    state_f[t, SF_RX] = rx
-    state_f[t, SF_RY] = ry
-    state_f[t, SF_LAM] = lam_mem
-    state_f[t, SF_COST] = cost
-    state_f[t, SF_KKT] = kkt
-    state_i[t, ST_IT] = it
-    state_i[t, ST_STATUS] = status
-    if final:
-        state_i[t, ST_PHASE] = PHASE_DONE
-        store_result(work, t, n, cost, control, kkt, it, status, u_io, q_out, cost_out, control_cost_out, kkt_out,
-                     iterations_out, status_out)
-    else:
-        state_f[t, SF_TAU] = next_reach_stage(tau_stage, tau_final)
-        state_i[t, ST_PHASE] = PHASE_RUNNING
-
-
-@wp.kernel
-def reach_abandon_kernel(
-    gain: wp.array2d(dtype=wp.float64),
-    alpha: wp.array2d(dtype=wp.float64),
-    weight: wp.array2d(dtype=wp.float64),
-    lower: wp.array(dtype=wp.float64),
-    upper: wp.array(dtype=wp.float64),
-    tau: wp.array(dtype=wp.float64),
-    n_starts: int,
-    ratio: wp.float64,
-    margin: wp.float64,
-    same_point: wp.float64,
-    work: wp.array3d(dtype=wp.float64),
-    state_f: wp.array2d(dtype=wp.float64),
-    state_i: wp.array2d(dtype=wp.int32),
-    u_io: wp.array2d(dtype=wp.float64),
-    q_out: wp.array3d(dtype=wp.float64),
-    cost_out: wp.array(dtype=wp.float64),
-    control_cost_out: wp.array(dtype=wp.float64),
-    kkt_out: wp.array(dtype=wp.float64),
-    iterations_out: wp.array(dtype=wp.int32),
-    status_out: wp.array(dtype=wp.int32),
-):
-    """After an intermediate stage, per instance, abandon a running start (in start order) whose
-    stage cost exceeds ratio x the best stage cost of the instance's running starts + margin
-    (equal tau: comparable costs), or whose controls are within same_point (max norm) of an
-    earlier running start's (it has reached that start's stage point and would follow it). An
-    abandoned start's outputs are its point at abandonment with the cost and KKT residual of
-    the FINAL problem (tau), status STATUS_ABANDONED; the instance's best start is never
-    abandoned, so at least one start per instance always runs to the end."""
-    b = wp.tid()
-    t0 = b * n_starts
-    best = F64(1.0e300)
-    for s in range(n_starts):
-        t = t0 + s
-        if state_i[t, ST_PHASE] == PHASE_RUNNING:
-            best = wp.min(best, state_f[t, SF_COST])
-    limit = ratio * best + margin
-    p = b % gain.shape[0]
-    n = gain.shape[1] - 1
-    lo = lower[b % lower.shape[0]]
-    hi = upper[b % upper.shape[0]]
-    inv_tau = F64(1.0) / tau[b]
-    for s in range(n_starts):
-        t = t0 + s
-        if state_i[t, ST_PHASE] != PHASE_RUNNING:
-            continue
-        drop = state_f[t, SF_COST] > limit
-        for r in range(s):
-            if drop:
-                break
-            tr = t0 + r
-            if state_i[tr, ST_PHASE] == PHASE_RUNNING:
-                dist = F64(0.0)
-                for k in range(n):
-                    dist = wp.max(dist, wp.abs(work[t, U, k] - work[tr, U, k]))
-                drop = dist < same_point
-        if drop:
-            state_i[t, ST_PHASE] = PHASE_ABANDONED
-            rx = state_f[t, SF_RX]
-            ry = state_f[t, SF_RY]
-            control = state_f[t, SF_CONTROL]
-            kt = reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, lo, hi, work, t)
-            store_result(work, t, n, control + F64(0.5) * inv_tau * (rx * rx + ry * ry), control, kt[0],
-                         state_i[t, ST_IT], STATUS_ABANDONED, u_io, q_out, cost_out, control_cost_out, kkt_out,
-                         iterations_out, status_out)
-
-
-@wp.kernel
-def reach_cost_gradient_kernel(
-    # model
-    gain: wp.array2d(dtype=wp.float64),
-    alpha: wp.array2d(dtype=wp.float64),
-    weight: wp.array2d(dtype=wp.float64),
-    link_length: wp.float64,
-    # problem
-    target: wp.array2d(dtype=wp.float64),
-    tau: wp.array(dtype=wp.float64),
-    # scratch (work[:, U] holds the controls on input)
-    work: wp.array3d(dtype=wp.float64),
-    # out
-    cost_out: wp.array(dtype=wp.float64),
-    grad_out: wp.array2d(dtype=wp.float64),
-):
-    """J(u) and dJ/du of paper eq. js per instance (closed-form adjoint, CONVENTIONS section 1)."""
-    t = wp.tid()
-    p = t % gain.shape[0]
-    n = gain.shape[1] - 1
-    inv_tau = F64(1.0) / tau[t]
-    control = arm_shape(gain, alpha, weight, p, n, link_length, work, t, U, QX, QY)
-    rx = work[t, QX, n] - target[t, 0]
-    ry = work[t, QY, n] - target[t, 1]
-    cost_out[t] = control + F64(0.5) * inv_tau * (rx * rx + ry * ry)
-    reach_gradient(gain, alpha, weight, p, n, rx, ry, inv_tau, F64(-1.0e300), F64(1.0e300), work, t)
-    for k in range(n + 1):
-        grad_out[t, k] = work[t, GRAD, k]
+KERNELS = projected_newton(ReachData, reach_penalty, reach_gradient, reach_diagonal, reach_prepare,
+                           reach_newton_direction)
