@@ -35,6 +35,7 @@ def main(argv=None):
     ap.add_argument("--adjoints", nargs="+", default=["fused"], choices=["fused", "tape"])
     ap.add_argument("--converge", action="store_true", help="also time the paper's dynamic Test 2 end to end")
     ap.add_argument("--max-iterations", type=int, default=20)
+    ap.add_argument("--discretization", default=None, help="consistent or paper (default: the library's)")
     args = ap.parse_args(argv)
 
     from warp_softarm.runtime import quiet_warp
@@ -45,8 +46,8 @@ def main(argv=None):
 
     pre = get_preset("paper-dynamic-test2")
     pre["nodes"] = args.nodes
-    p = params_from_preset(pre)
-    print(f"dynamic Test 2, N = {args.nodes}, T = {args.T}, dt = 1e-3")
+    p = params_from_preset(pre, discretization=args.discretization)
+    print(f"dynamic Test 2, N = {args.nodes}, T = {args.T}, dt = 1e-3, discretization {args.discretization or 'default'}")
     print("forward = the rollout of kernels/rollout.py with per-frame observables (the tape objective's forward);\n"
           "line-search = DynamicObjective.forward of that adjoint; ratio = gradient / forward")
     print(f"{'batch':>5} {'adjoint':>7} {'substeps':>8} {'forward s':>10} {'line-search s':>13} {'gradient s':>11} "
@@ -78,7 +79,8 @@ def main(argv=None):
         from warp_softarm.control import compare_static_dynamic
 
         t0 = time.perf_counter()
-        cmp = compare_static_dynamic(params_from_preset(get_preset("paper-dynamic-test2")), pre["target"],
+        cmp = compare_static_dynamic(params_from_preset(get_preset("paper-dynamic-test2"),
+                                                        discretization=args.discretization), pre["target"],
                                      T=2.0, dt=1e-3, tau=pre["tau"], max_iterations=args.max_iterations)
         r = cmp.result
         print(f"paper dynamic Test 2 (N = 50, T = 2): {time.perf_counter() - t0:.1f} s end to end, "

@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 
-def _setup(batch, precision, nodes=50):
+def _setup(batch, precision, nodes=50, discretization=None):
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
@@ -31,7 +31,7 @@ def _setup(batch, precision, nodes=50):
     from warp_softarm.presets import get_preset, params_from_preset
     from warp_softarm.state import as_tabulated, initial_positions
 
-    p = params_from_preset(get_preset("paper-dynamic"), nodes=nodes)
+    p = params_from_preset(get_preset("paper-dynamic"), nodes=nodes, discretization=discretization)
     dt = 1e-3
     substeps = choose_substeps(dt, estimate_stable_step(p))
     model = build_model(p, precision=precision)
@@ -57,17 +57,17 @@ def _time_rollout(ro, seconds, repeats):
 
 
 def _worker(args):
-    batch, precision, seconds, repeats, barrier = args
-    ro = _setup(batch, precision)
+    batch, precision, seconds, repeats, barrier, discretization = args
+    ro = _setup(batch, precision, discretization=discretization)
     barrier.wait()
     sec = _time_rollout(ro, seconds, repeats)
     return sec, ro.substeps, ro.step
 
 
-def measure(batch, precision, *, workers=1, seconds=1.0, repeats=3):
+def measure(batch, precision, *, workers=1, seconds=1.0, repeats=3, discretization=None):
     """(arm-steps/s, arm-seconds/s, substeps, h) for ``batch`` arms split over ``workers``."""
     if workers == 1:
-        ro = _setup(batch, precision)
+        ro = _setup(batch, precision, discretization=discretization)
         sec = _time_rollout(ro, seconds, repeats)
         substeps, h = ro.substeps, ro.step
     else:
@@ -76,7 +76,7 @@ def measure(batch, precision, *, workers=1, seconds=1.0, repeats=3):
         with ctx.Manager() as mgr:
             barrier = mgr.Barrier(workers)
             with ctx.Pool(workers) as pool:
-                out = pool.map(_worker, [(shard, precision, seconds, repeats, barrier)] * workers)
+                out = pool.map(_worker, [(shard, precision, seconds, repeats, barrier, discretization)] * workers)
         sec = max(o[0] for o in out)  # the slowest shard sets the pace
         substeps, h = out[0][1], out[0][2]
         batch = shard * workers
@@ -84,14 +84,14 @@ def measure(batch, precision, *, workers=1, seconds=1.0, repeats=3):
     return steps_per_s, steps_per_s * h, substeps, h
 
 
-def paper_test2_wall(precision, batch=1024):
+def paper_test2_wall(precision, batch=1024, discretization=None):
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
     from warp_softarm.integrator import simulate
     from warp_softarm.presets import get_preset, params_from_preset
 
-    p = params_from_preset(get_preset("paper-dynamic-test2"))
+    p = params_from_preset(get_preset("paper-dynamic-test2"), discretization=discretization)
     simulate(p, 0.25, T=1e-3, dt=1e-3, precision=precision)  # compile
     t0, c0 = time.perf_counter(), time.process_time()
     tr = simulate(p, np.full((batch, p.nodes + 1), 0.25), T=2.0, dt=1e-3, precision=precision, record_every=100)
@@ -103,9 +103,11 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=1.0, help="target length of one timed run")
     ap.add_argument("--quick", action="store_true", help="one core only, no Test 2 run")
+    ap.add_argument("--discretization", default=None, help="consistent or paper (default: the library's)")
     args = ap.parse_args()
     cores = os.cpu_count() or 1
-    print(f"N = 50, paper parameters, dt = 1e-3 output interval; {cores} cores; medians of {args.repeats}")
+    print(f"N = 50, paper parameters, dt = 1e-3 output interval; {cores} cores; medians of {args.repeats}; "
+          f"discretization {args.discretization or 'default'}")
     print(f"{'precision':>9} {'B':>5} {'workers':>7} {'substeps':>8} {'h':>9} {'arm-steps/s':>12} {'arm-s/s':>9}")
     worker_counts = [1] if args.quick else sorted({1, cores})
     for precision in ("float32", "float64"):
@@ -114,11 +116,11 @@ def main():
                 if workers > batch:
                     continue
                 sps, ass, sub, h = measure(batch, precision, workers=workers, seconds=args.seconds,
-                                           repeats=args.repeats)
+                                           repeats=args.repeats, discretization=args.discretization)
                 print(f"{precision:>9} {batch:>5} {workers:>7} {sub:>8} {h:9.3g} {sps:12.4g} {ass:9.3g}", flush=True)
     if not args.quick:
         for precision in ("float32", "float64"):
-            wall, cpu, tr = paper_test2_wall(precision)
+            wall, cpu, tr = paper_test2_wall(precision, discretization=args.discretization)
             print(f"paper dynamic Test 2, T = 2, 1024 arms, {precision}, one process: {wall:.2f} s wall, "
                   f"{cpu:.2f} s CPU ({tr.substeps} substeps of {tr.internal_dt:.3g}; wall >> CPU means "
                   f"other processes share the cores)")
