@@ -7,8 +7,8 @@ import pytest
 
 from warp_softarm.equilibrium import equilibrium_shape
 from warp_softarm.errors import InputError
-from warp_softarm.grasping import (Circle, GraspWeight, Polygon, Rectangle, grasp_cost_and_gradient, object_from_spec,
-                                   solve_grasp)
+from warp_softarm.grasping import (Circle, GraspWeight, Polygon, Rectangle, contact_points, contact_quadrature,
+                                   grasp_cost_and_gradient, object_from_spec, solve_grasp)
 from warp_softarm.params import make_params
 from warp_softarm.presets import GRASP_R0, get_preset, params_from_preset
 
@@ -21,11 +21,14 @@ PENETRATION = {"paper-test5": 3e-3, "paper-test6": 3e-3, "paper-test7": 1.5e-2, 
 
 
 def grasp_cost_numpy(params, obj, weight, u, tau):
+    """NumPy reference of G(u): the shape from equilibrium.py, the contact points of
+    grasping.contact_quadrature (joints for "paper", points along the links for "consistent")."""
     q = equilibrium_shape(params, u)
     w = params.control_weights.copy()
     w[-1] = 0
-    phi = obj.signed_distance(q)
-    wn = np.where(phi < 0, params.quadrature_weights, weight.node_weights(params))
+    quad = contact_quadrature(params, weight)
+    phi = obj.signed_distance(contact_points(q, quad))
+    wn = np.where(phi < 0, quad["w_in"], quad["w_out"])
     return 0.5 * np.sum(w * u**2) + 0.5 / tau * np.sum(wn * phi**2)
 
 
@@ -57,10 +60,11 @@ def test_kernel_sdf_matches_numpy(rng):
         assert dmin[i] == pytest.approx(o.signed_distance(equilibrium_shape(p, u[i])).min(), abs=1e-13)
 
 
+@pytest.mark.parametrize("discretization", ["paper", "consistent"])
 @pytest.mark.parametrize("preset", ["paper-test5", "paper-test6", "paper-test7", "paper-test8"])
-def test_gradient_matches_central_differences(preset, rng):
+def test_gradient_matches_central_differences(preset, discretization, rng):
     pre = get_preset(preset)
-    p = params_from_preset(pre, nodes=20)
+    p = params_from_preset(pre, nodes=20, discretization=discretization)
     obj = object_from_spec(pre["object"])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -249,8 +253,46 @@ def test_grasp_chunks_and_abandoning(monkeypatch):
     assert not np.any(sol.start_abandoned[np.arange(3), sol.best_start])
     assert sol.converged.all() and full.converged.all()
     np.testing.assert_allclose(sol.cost, full.cost, rtol=1e-9)
-    # the reach rule's same-point test would lose the square's best basin here (start 3 is within
-    # 1e-2 of start 2 after the tau = 0.1 stage, then ends 4% lower): grasp runs without it
-    monkeypatch.setattr(grasping, "GRASP_ABANDON_SAME_POINT", S.ABANDON_SAME_POINT)
-    merged = solve_grasp(p, objs[1], gw, tau=1e-3)
-    assert merged.start_abandoned[0, 3] and merged.cost[0] > full.cost[1] * 1.03
+    assert grasping.GRASP_ABANDON_SAME_POINT == 0.0  # no same-point rule for grasp (docs/statics.md)
+
+
+def test_contact_quadrature_converges_for_a_smooth_shape():
+    """The "consistent" contact integral int phi^2 (chi_inside + mu0 chi_outside) ds (points along
+    the links, interval ends and point masses at their exact arclength) on a fixed smooth shape
+    (curvature 2 + 6 s) against a fine reference (2e5 cells, trapezoid on the C^1 pieces): at the
+    rule's own arclengths on the exact curve it is exact to the reference's accuracy at every N
+    (the joint rule is off by 1e-2 while point masses snap), and on the N-link arm that follows
+    the curve (links along its midpoint tangents) it converges with N."""
+    angle = lambda s: -0.5 * np.pi + 2.0 * s + 3.0 * s**2  # noqa: E731
+    obj, gw = Circle((0.25, -0.55), 0.15), GraspWeight(((0.3, 0.7),), (0.55, 0.775, 1.0))
+    m = 200_000
+    sf = np.linspace(0.0, 1.0, m + 1)
+    e = np.column_stack([np.cos(angle(sf)), np.sin(angle(sf))])
+    qf = np.vstack([[0.0, 0.0], np.cumsum(0.5 * (e[1:] + e[:-1]) / m, axis=0)])
+    pf = obj.signed_distance(qf)
+    trap = lambda g, i0, i1: np.sum(0.5 * (g[i0 + 1:i1 + 1] + g[i0:i1])) / m  # noqa: E731
+    ref = trap(np.where(pf < 0, pf**2, 0.0), 0, m) + trap(np.where(pf >= 0, pf**2, 0.0), int(0.3 * m), int(0.7 * m))
+    ref += sum(max(pf[int(round(sp * m))], 0.0) ** 2 for sp in gw.points)
+
+    def integral(quad, pts):
+        ph = obj.signed_distance(pts)
+        return np.sum(np.where(ph < 0, quad["w_in"], quad["w_out"]) * ph**2)
+
+    errors = {"consistent": [], "paper": [], "arm": []}
+    levels = (25, 50, 100, 200, 400)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the joint rule snaps the point masses
+        for n in levels:
+            for disc in ("consistent", "paper"):
+                quad = contact_quadrature(make_params(n, discretization=disc), gw)
+                s = np.where(quad["link"] == 0, 0.0, (quad["link"] - 1 + quad["frac"]) / n)
+                pts = np.column_stack([np.interp(s, sf, qf[:, 0]), np.interp(s, sf, qf[:, 1])])
+                errors[disc].append(abs(integral(quad, pts) - ref) / ref)
+            mid = angle((np.arange(n) + 0.5) / n)
+            q = np.vstack([[0.0, 0.0], np.cumsum(np.column_stack([np.cos(mid), np.sin(mid)]) / n, axis=0)])
+            quad = contact_quadrature(make_params(n, discretization="consistent"), gw)
+            errors["arm"].append(abs(integral(quad, contact_points(q, quad)) - ref) / ref)
+    assert max(errors["consistent"]) < 1e-9, errors["consistent"]
+    assert min(errors["paper"][:3]) > 1e-3  # N = 25, 50, 100: a point mass between joints snaps
+    arm = np.array(errors["arm"])
+    assert arm[-1] < 2e-5 and arm[-1] < arm[0] / 50 and np.all(arm[2:] < arm[0] / 10), arm

@@ -224,7 +224,8 @@ class GraspWeight:
         return cls(tuple(spec.get("intervals", ())), tuple(spec.get("points", ())))
 
     def node_weights(self, params: ArmParams) -> np.ndarray:
-        """Quadrature weights of int mu0 f ds on the joints, (N+1,)."""
+        """Quadrature weights of int mu0 f ds on the joints, (N+1,) (the "paper" rule; "consistent"
+        integrates along the links, contact_quadrature, and reports these lumped weights only)."""
         s, n = params.s, params.nodes
         w = np.zeros(n + 1)
         for a, b in self.intervals:
@@ -239,7 +240,7 @@ class GraspWeight:
                 w[idx] += wi
         for p in self.points:
             k = int(round(p * n))
-            if abs(k / n - p) > 1e-9:
+            if abs(k / n - p) > 1e-9 and getattr(params, "discretization", "paper") == "paper":
                 warnings.warn(f"grasp_weight.points: {p} is not a joint at N = {n}; snapped to s = {k / n:.6g}",
                               stacklevel=3)
             w[k] += 1.0
@@ -323,15 +324,65 @@ def _weight_arrays(plist, wts, b):
     return w_in, w_out
 
 
+#: Gauss-Legendre points per link (and per piece of a grasp-weight interval inside a link) of the
+#: "consistent" contact integrals (exact for polynomials of degree 5 along a link).
+CONTACT_GAUSS = 3
+
+
 def contact_quadrature(params: ArmParams, weight: "GraspWeight") -> dict:
     """The contact points of the grasp functional: link (ascending; 0 = the base joint), fraction
     along the link in (0, 1] (1 = the joint q_k), W_in and W_out per point.
 
-    The joint rule (both discretizations for now): the joints k = 0..N (link k, fraction 1) with
-    the trapezoid weights and GraspWeight.node_weights."""
+    "paper": the joints k = 0..N (link k, fraction 1) with the trapezoid weights (W_in) and
+    GraspWeight.node_weights (W_out; an off-joint point mass snaps to the nearest joint).
+    "consistent": the integrals along the links, CONTACT_GAUSS Gauss-Legendre points per link for
+    W_in (all of [0, 1]) and per piece of every grasp-weight interval cut at the link ends (W_out),
+    and every unit point mass at its exact arclength (inside a link when it is not a joint); a
+    point on link k moves with theta_i, i <= k-1, like q_k. Points of both rules at the same
+    place are merged (their weights added)."""
     n = params.nodes
-    return {"link": np.arange(n + 1, dtype=np.int32), "frac": np.ones(n + 1),
-            "w_in": params.quadrature_weights, "w_out": weight.node_weights(params)}
+    if getattr(params, "discretization", "paper") == "paper":
+        return {"link": np.arange(n + 1, dtype=np.int32), "frac": np.ones(n + 1),
+                "w_in": params.quadrature_weights, "w_out": weight.node_weights(params)}
+    l = 1.0 / n
+    x, wg = np.polynomial.legendre.leggauss(CONTACT_GAUSS)
+    tg, wg = 0.5 * (x + 1.0), 0.5 * wg
+    points = {}  # (link, frac) -> [w_in, w_out]
+
+    def add(link, frac, w_in, w_out):
+        entry = points.setdefault((int(link), float(frac)), [0.0, 0.0])
+        entry[0] += w_in
+        entry[1] += w_out
+
+    for k in range(1, n + 1):
+        for t, w in zip(tg, wg):
+            add(k, t, l * w, 0.0)
+    for a, b in weight.intervals:
+        for k in range(max(1, int(np.floor(a * n))), min(n, int(np.ceil(b * n))) + 1):
+            s0, s1 = (k - 1) * l, k * l
+            lo, hi = max(a, s0), min(b, s1)
+            if hi <= lo:
+                continue
+            full = lo == s0 and hi == s1
+            for t, w in zip(tg, wg):
+                add(k, t if full else ((lo - s0) + (hi - lo) * t) / l, 0.0, (hi - lo) * w)
+    for sp in weight.points:
+        if sp <= 0.0:
+            add(0, 1.0, 0.0, 1.0)
+            continue
+        k = min(n, max(1, int(np.ceil(sp * n - 1e-12))))
+        frac = min(1.0, max((sp - (k - 1) * l) / l, np.finfo(float).tiny))
+        add(k, 1.0 if abs(frac - 1.0) < 1e-12 else frac, 0.0, 1.0)
+    keys = sorted(points)
+    return {"link": np.array([k for k, _ in keys], dtype=np.int32), "frac": np.array([f for _, f in keys]),
+            "w_in": np.array([points[k][0] for k in keys]), "w_out": np.array([points[k][1] for k in keys])}
+
+
+def contact_points(q: np.ndarray, quad: dict) -> np.ndarray:
+    """The contact points' positions (M, 2) on the arm with joints q (N+1, 2) (NumPy reference)."""
+    link, frac = quad["link"], quad["frac"][:, None]
+    prev = q[np.maximum(link - 1, 0)]
+    return np.where(frac < 1.0, (1.0 - frac) * prev + frac * q[link], q[link])
 
 
 def _grasp_data(wp, K, plist, objs, wts, b, device):
