@@ -18,8 +18,8 @@ import numpy as np
 from warp_softarm.errors import InputError
 
 from .core import Factor, Product, Study
-from .execution import default_workers, run_study
-from .store import ShardStore, write_dataset_csv
+from .execution import run_study
+from .store import StudyStore, export_csv, read_columns
 
 PAPER_SETS = ("paper-test1", "paper-test2", "paper-test3", "paper-test4")
 REGIONS = ("disc", "square")
@@ -136,6 +136,19 @@ def reachability_study(*, grid: int = 100, nodes: int | None = None, deactivatio
     return study
 
 
+#: The store arrays the summary, the figures, the recording and ``softarm paper`` read.
+MAP_COLUMNS = ("deactivation", "target_x", "target_y", "cost", "control_cost", "reach_error", "reached",
+               "converged", "resolved_nodes")
+
+
+def map_columns(out_dir) -> dict[str, np.ndarray]:
+    """A reachability map's columns from its store (NumPy, instance order): :data:`MAP_COLUMNS`,
+    ``target`` (n, 2) and ``finished`` (rows of unfinished shards hold NaN / -1 / False)."""
+    data = read_columns(out_dir, MAP_COLUMNS)
+    data["target"] = np.stack([data["target_x"], data["target_y"]], axis=-1)
+    return data
+
+
 def summarize(data: dict[str, np.ndarray], sets: list[str], grid: int) -> dict:
     """Per-set statistics: targets, reached count and fraction, reached area, cost statistics."""
     cell_area = (2.0 / grid) ** 2
@@ -166,40 +179,23 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
                          region: str = "disc", shard_size: int = DEFAULT_SHARD_SIZE, workers: int | None = None,
                          executor: str | None = None,
                          scheduler: str | None = None, device: str = "cpu", progress: bool = True,
-                         figures: bool = True, recording: bool = True, csv: bool = True,
-                         write_arrays: bool = False, discretization: str | None = None) -> tuple[dict, dict]:
-    """Run (or resume) a reachability map into ``out_dir``; returns (result dict, dataset arrays).
+                         figures: bool = True, recording: bool = True, csv: bool = False,
+                         discretization: str | None = None) -> tuple[dict, dict]:
+    """Run (or resume) a reachability map into ``out_dir``; returns (result dict, the map's columns).
 
-    The caller writes result.json (the CLI does it; see :mod:`warp_softarm.results`), and
-    arrays.npz unless ``write_arrays``: then it is written here, on a thread while dataset.csv
-    and the recording are (its CRC and file writes release the GIL).
+    The results are the store ``out_dir/study.zarr`` (:func:`studies.open_study`); ``csv``
+    also exports dataset.csv. The caller writes result.json (the CLI does it).
     ``result["failure"]`` is set when shards failed (the others are kept; rerun to retry them).
     """
     out_dir = Path(out_dir)
     study = reachability_study(grid=grid, nodes=nodes, deactivation_sets=deactivation_sets, tau=tau,
                                tolerance=tolerance, n_starts=n_starts, seed=seed, region=region,
                                shard_size=shard_size, discretization=discretization)
-    store = ShardStore(out_dir, study)
-    report, shards = run_study(study, store, workers=workers, executor=executor, scheduler=scheduler, device=device,
-                               progress=progress)
-    data = store.assemble(shards, set(report.failed))
-    arrays_writer = None
-    if write_arrays:
-        import threading
-
-        from warp_softarm.results import write_npz
-
-        errors = []
-
-        def _write():
-            try:
-                write_npz(out_dir / "arrays.npz", data)
-            except BaseException as exc:  # re-raised in the caller's thread
-                errors.append(exc)
-
-        arrays_writer = threading.Thread(target=_write, name="softarm-arrays")
-        arrays_writer.start()
     sets = list(study.factors.parts[0].values)
+    store = StudyStore(out_dir, study)
+    report, shards = run_study(study, store, workers=workers, executor=executor, scheduler=scheduler, device=device,
+                               progress=progress, attrs={"grid": int(grid), "region": region})
+    data = map_columns(out_dir)
     result = {
         "study": study.name,
         "discretization": study.fixed["discretization"],
@@ -211,32 +207,20 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
         "targets_per_set": len(study) // len(sets),
         "execution": report.as_dict(),
         "compute_seconds": report.shard_seconds,
-        "sets": summarize(data, sets, grid),  # while arrays.npz is written
-        "files": {"dataset": "arrays.npz", "table": "dataset.csv" if csv else None, "study": "study.json",
-                  "shards": "shards/"},
+        "sets": summarize(data, sets, grid),
+        "files": {"dataset": "study.zarr", "table": "dataset.csv" if csv else None},
     }
     if report.failed:
         result["failure"] = (f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
                              "the others are kept, rerun with the same --out to retry")
-    pending = None
     if figures:
-        # Drawn in spawned processes (two at most) while the driver writes dataset.csv and the
-        # recording, unless the run was asked to stay in this process (--workers 1).
-        from .reachability_figures import start_figures
+        from .reachability_figures import write_figures
 
-        result["figures"] = []
-        n_fig = 1 if workers == 1 or device != "cpu" else min(2, workers or default_workers())
-        pending = start_figures(data, sets, grid, out_dir / "figures", processes=n_fig)
+        result["figures"] = [str(p.relative_to(out_dir)) for p in write_figures(data, sets, grid, out_dir / "figures")]
     if csv:
-        write_dataset_csv(out_dir / "dataset.csv", {k: v for k, v in data.items() if k not in ("u", "kappa")}, store)
+        export_csv(out_dir, out_dir / "dataset.csv")
     if recording:
         result["recording"] = str(record_map(data, sets, grid, out_dir / "reachability.rrd").relative_to(out_dir))
-    if pending is not None:
-        result["figures"] = [str(p.relative_to(out_dir)) for p in pending.result()]
-    if arrays_writer is not None:
-        arrays_writer.join()
-        if errors:
-            raise errors[0]
     return result, data
 
 

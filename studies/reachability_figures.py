@@ -1,4 +1,4 @@
-"""Figures of a reachability map (matplotlib, Agg; imported only when figures are asked for)."""
+"""Figures of a reachability map from its store (matplotlib, Agg; imported only when figures are asked for)."""
 
 from __future__ import annotations
 
@@ -29,66 +29,19 @@ def _decorate(ax):
     ax.set_ylabel("y")
 
 
-def write_figures(data: dict, sets: list[str], grid: int, fig_dir: Path, *, processes: int = 1) -> list[Path]:
+def write_figures(data: dict, sets: list[str], grid: int, fig_dir: Path) -> list[Path]:
     """A heat map of log10(optimal cost) per set, and a comparison of the reached regions.
 
-    ``processes`` > 1 draws the figures in that many spawned processes (the same figures, byte
-    for byte: each is drawn by the same function from the same columns); the caller can do
-    other work meanwhile with :func:`start_figures` / ``.result()``.
-    """
-    return start_figures(data, sets, grid, fig_dir, processes=processes).result()
-
-
-class _Done:
-    def __init__(self, value):
-        self._value = value
-
-    def result(self):
-        return self._value
-
-
-class _Pending:
-    def __init__(self, pool, futures):
-        self._pool, self._futures = pool, futures
-
-    def result(self) -> list[Path]:
-        try:
-            return [f.result() for f in self._futures]
-        finally:
-            self._pool.shutdown(wait=True)
-
-
-FIGURE_COLUMNS = ("deactivation", "finished", "target", "cost", "reached")
-
-
-def start_figures(data: dict, sets: list[str], grid: int, fig_dir: Path, *, processes: int = 1):
-    """Start drawing the figures; returns an object whose ``result()`` is the list of paths.
-
-    With ``processes`` <= 1 they are drawn here, now; otherwise in spawned processes (one heat
-    map or the comparison per task), so the driver can write the recording and the tables meanwhile.
+    ``data``: the map's columns from the store (:func:`studies.reachability.map_columns`).
     """
     fig_dir = Path(fig_dir)
     fig_dir.mkdir(parents=True, exist_ok=True)
     costs = [_image(data, item, grid, "cost") for item in sets]
     finite = np.concatenate([c[np.isfinite(c) & (c > 0)] for c in costs]) if costs else np.array([1.0])
     vmin, vmax = (np.log10(finite.min()), np.log10(finite.max())) if finite.size else (0, 1)
-    if processes <= 1:
-        paths = [_heatmap(data, item, grid, vmin, vmax, fig_dir) for item in sets]
-        paths.append(_comparison(data, sets, grid, fig_dir))
-        return _Done(paths)
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    slim = {k: data[k] for k in FIGURE_COLUMNS}
-    pool = ProcessPoolExecutor(max_workers=min(int(processes), len(sets) + 1),
-                               mp_context=multiprocessing.get_context("spawn"))
-    try:
-        futures = [pool.submit(_comparison, slim, sets, grid, fig_dir)]  # the largest first
-        futures += [pool.submit(_heatmap, slim, item, grid, vmin, vmax, fig_dir) for item in sets]
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    return _Pending(pool, futures[1:] + futures[:1])
+    paths = [_heatmap(data, item, grid, vmin, vmax, fig_dir) for item in sets]
+    paths.append(_comparison(data, sets, grid, fig_dir))
+    return paths
 
 
 def _pyplot():

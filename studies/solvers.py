@@ -148,7 +148,12 @@ class SolverAdapter:
         validate_row: optional check of the per-row inputs alone; with it, ``validate`` runs once
             per batch key (the first row of each group) and ``validate_row`` on every other row.
         warm: optional (device) -> None run once in each worker process before its first shard:
-            imports the solver and loads its kernels (a tiny solve), overlapping the driver's setup.
+            imports the solver and loads its kernels (a tiny solve).
+        outputs: (first row of a batch) -> the batch's output schema, ``{name: (dtype, dims)}``
+            with dtype ``f8``, ``i8``, ``bool`` or ``str`` and dims ``((name, size), ...)`` after
+            the instance axis (``xy``: a pair, stored as NAME_x / NAME_y; ``s``: per joint, N + 1).
+            The study store is created from it before any shard runs; a shard whose arrays do
+            not fit it fails.
     """
 
     name: str
@@ -159,6 +164,47 @@ class SolverAdapter:
     solve: Callable
     validate_row: Callable | None = None
     warm: Callable | None = None
+    outputs: Callable | None = None
+
+
+F8, I8, BOOL = ("f8", ()), ("i8", ()), ("bool", ())
+XY = ("f8", (("xy", 2),))
+
+
+def _joints(params) -> tuple:
+    return ("f8", (("s", params.nodes + 1),))
+
+
+def _reach_outputs(row: dict) -> dict:
+    joints = _joints(build_params({**REACH_DEFAULTS, **{k: v for k, v in row.items() if v is not None}}))
+    return {"tip": XY, "cost": F8, "control_cost": F8, "distance_cost": F8, "reach_error": F8, "kkt_residual": F8,
+            "converged": BOOL, "iterations": I8, "u": joints, "kappa": joints, "reached": BOOL, "resolved_nodes": I8}
+
+
+def _equilibrium_outputs(row: dict) -> dict:
+    joints = _joints(build_params(row))
+    return {"tip": XY, "u": joints, "kappa": joints, "reach_error": F8, "control_cost": F8, "max_abs_kappa": F8,
+            "resolved_nodes": I8}
+
+
+def _grasp_outputs(row: dict) -> dict:
+    first, preset = _grasp_inputs(row)
+    joints = _joints(build_params(first, base=preset))
+    return {"tip": XY, "cost": F8, "control_cost": F8, "distance_cost": F8, "reach_error": F8,
+            "min_signed_distance": F8, "kkt_residual": F8, "converged": BOOL, "iterations": I8, "u": joints,
+            "kappa": joints, "max_abs_kappa": F8, "resolved_nodes": I8}
+
+
+def _simulate_outputs_schema(row: dict) -> dict:
+    m = {**_simulate_defaults(), **{k: v for k, v in row.items() if v is not None}}
+    out = {"tip_final": XY, "int_Jq": F8, "int_Ju": F8, "Jv_final": F8, "total_J": F8, "max_constraint_error": F8,
+           "max_speed_final": F8, "settled": BOOL, "internal_substeps": I8}
+    k = int(m["tip_samples"])
+    if k:
+        out["tip_t"] = ("f8", (("sample", k),))
+        out["tip_trajectory"] = ("f8", (("sample", k), ("xy", 2)))
+    out.update({"failed": BOOL, "error": ("str", ()), "resolved_nodes": I8})
+    return out
 
 
 # -- reach: static optimal reachability (warp_softarm.statics) --------------------------------
@@ -573,14 +619,15 @@ def _warm_simulate(device: str) -> None:
 
 SOLVERS: dict[str, SolverAdapter] = {
     "grasp": SolverAdapter("grasp", GRASP_INPUTS, ("object", "grasp_weight"), "1", _validate_grasp,
-                           solve_grasp_shard),
+                           solve_grasp_shard, outputs=_grasp_outputs),
     "reach": SolverAdapter("reach", REACH_INPUTS, ("target",), "1", _validate_reach, solve_reach_shard,
-                           validate_row=_validate_reach_row, warm=_warm_reach),
+                           validate_row=_validate_reach_row, warm=_warm_reach, outputs=_reach_outputs),
     "equilibrium": SolverAdapter("equilibrium", EQUILIBRIUM_INPUTS, ("control", "target"), "1",
                                  _validate_equilibrium, solve_equilibrium_shard,
-                                 validate_row=_validate_equilibrium_row),
+                                 validate_row=_validate_equilibrium_row, outputs=_equilibrium_outputs),
     "simulate": SolverAdapter("simulate", SIMULATE_INPUTS, SIMULATE_PER_ROW, "1", _validate_simulate,
-                              solve_simulate_shard, validate_row=_validate_simulate_row, warm=_warm_simulate),
+                              solve_simulate_shard, validate_row=_validate_simulate_row, warm=_warm_simulate,
+                              outputs=_simulate_outputs_schema),
 }
 
 

@@ -1,15 +1,32 @@
-"""A study's output folder: provenance, finished shards, resume, and the tidy dataset.
+"""A study's results: one chunked, labelled Zarr store that the workers write into, shard by shard.
 
-Layout of ``DIR``:
-    study.json            the study spec, its inputs hash and provenance (written first)
-    instances.csv         the inputs table, one row per instance
-    shards/shard_00012.npz  outputs of one shard (rows ``instance``), written atomically
-    arrays.npz            the tidy dataset: inputs and outputs, one row per instance
-    dataset.csv           the same, scalar columns only (pairs split into _x, _y)
+Layout of ``DIR`` (Zarr format 3, zarr-python >= 3.1, written with zarr directly and read
+with xarray):
 
-A shard file counts as finished only if it is complete (it is written by rename) and carries
-the study's inputs hash, so rerunning with the same ``--out`` recomputes only what is missing,
-and a different study in the same folder is refused (exit 2) instead of mixing results.
+    DIR/study.zarr/                 the store; group attributes ``softarm_study`` (the format,
+                                    inputs hash, study spec, provenance) and ``coordinates``
+    DIR/study.zarr/instance         (slot,) int64: the instance held by each slot, -1 = padding
+    DIR/study.zarr/<factor>         (slot,) one coordinate per factor (pairs: <factor>_x, _y;
+                                    labelled factors also <factor>_label; lists/dicts as JSON)
+    DIR/study.zarr/<output>         (slot, ...) one array per solver output (pairs split into
+                                    <output>_x / _y; per-joint profiles (slot, s), padded with
+                                    NaN to the largest N)
+    DIR/study.zarr/shard_finished   (shard,) bool, one chunk per shard: written by the worker
+                                    after the shard's data
+    DIR/result.json                 summary and execution report (written by the CLI)
+    DIR/dataset.csv                 only with ``--csv``: the scalar columns, for spreadsheets
+
+**Slots.** Shard ``k`` owns the slots ``[k * C, (k + 1) * C)`` (``C``: the largest shard), which
+are exactly one chunk of every array along ``slot``. So every worker writes whole chunks that
+no other worker touches (no locks, no read-modify-write), from worker processes, threads or
+Dask workers alike, and a killed worker leaves at most a shard whose flag was never set. The
+instance order (the study's rows) is restored by :func:`open_study`, which drops the padding
+slots and sorts by ``instance``.
+
+**Resume.** A shard is finished when its ``shard_finished`` flag is set (the flag is written
+after the shard's arrays; Zarr's local store writes each chunk by rename). Rerunning a study
+with the same ``--out`` recomputes only the other shards; a store holding another study
+(another inputs hash) is refused.
 """
 
 from __future__ import annotations
@@ -17,447 +34,432 @@ from __future__ import annotations
 import json
 import platform
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
 
 from warp_softarm import __version__
 from warp_softarm.errors import InputError
-from warp_softarm.results import atomic_write_bytes, write_json, write_npz
 
-from .core import Shard, Study
+from .core import Shard, Study, _Combination
 
-HASH_KEY = "_inputs_hash"
-INSTANCE_KEY = "instance"
+STORE_NAME = "study.zarr"
+FORMAT = "softarm-study/1"
+FLAG = "shard_finished"
+INSTANCE = "instance"
+SLOT = "slot"
 
 
-def provenance(study: Study) -> dict:
-    """Versions and environment recorded next to the spec (not part of the hash)."""
-    # Warp's own version when it is imported already (a forking driver preloads it), else the
-    # installed distribution's: importing warp here would cost ~0.3 s of start-up, and
-    # importlib.metadata ~0.01 s.
-    warp_version = getattr(getattr(sys.modules.get("warp"), "config", None), "version", None)
-    if warp_version is None:
+def provenance() -> dict:
+    """Versions and environment recorded with the study (not part of the inputs hash)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    def _version(dist):
         try:
-            from importlib.metadata import version
-
-            warp_version = version("warp-lang")
-        except Exception:  # pragma: no cover - not installed as a distribution
-            warp_version = None
-    return {"package": "warp_softarm", "version": __version__, "warp": warp_version,
-            "numpy": np.__version__, "python": sys.version.split()[0], "platform": platform.platform()}
-
-
-class ShardStore:
-    """Finished shards of one study in one folder.
-
-    Args:
-        out_dir: the study's output folder.
-        study: the study; its inputs hash guards the folder.
-    """
-
-    def __init__(self, out_dir: Path, study: Study):
-        self.out_dir = Path(out_dir)
-        self.study = study
-        self.inputs_hash = study.inputs_hash()
-        self.shard_dir = self.out_dir / "shards"
-        self._written: dict[int, dict[str, np.ndarray]] = {}  # shards written by this run, kept for assemble
-        self._input_lines: list[str] | None = None  # instances.csv rows, reused by dataset.csv
-        self._text: dict[int, tuple] = {}  # shard -> (output column names, CSV lines) formatted by its worker
-        self._blocks: dict[int, tuple] = {}  # shard -> (output column names, its dataset.csv rows as bytes)
-        self._assembled: list[tuple[int, np.ndarray]] = []  # (shard, rows) of the last assemble
-        self._finished: np.ndarray | None = None  # its ``finished`` column
-        self._live = _LiveColumns(len(study))  # numeric outputs of this run's shards, filled as they come
-
-    def prepare(self) -> None:
-        """Create the folder, or check that it holds this same study (InputError otherwise)."""
-        meta_path = self.check()
-        self.shard_dir.mkdir(parents=True, exist_ok=True)
-        if not meta_path.exists():
-            lines = self._inputs_csv_lines()  # expands and validates: a bad study leaves no study.json
-            write_json(meta_path, {"inputs_hash": self.inputs_hash, "study": self.study.spec(),
-                                   "n_instances": len(self.study), "provenance": provenance(self.study)},
-                       indent_depth=3)  # the factor values (thousands of targets) on one line each
-            atomic_write_bytes(self.out_dir / "instances.csv", _join_lines(lines))
-
-    def check(self) -> Path:
-        """InputError unless the folder is new or holds this same study; returns study.json's path."""
-        meta_path = self.out_dir / "study.json"
-        if meta_path.exists():
-            try:
-                meta = json.loads(meta_path.read_text())
-            except (OSError, json.JSONDecodeError):
-                raise InputError("--out", str(self.out_dir), "study.json is unreadable; use another folder") from None
-            if meta.get("inputs_hash") != self.inputs_hash:
-                raise InputError("--out", str(self.out_dir),
-                                 f"holds a different study (inputs hash {meta.get('inputs_hash')}, this study "
-                                 f"{self.inputs_hash}); use another folder or delete it to start over")
-        elif self.shard_dir.exists() and any(self.shard_dir.glob("shard_*.npz")):
-            raise InputError("--out", str(self.out_dir), "holds shards but no study.json; use another folder")
-        return meta_path
-
-    def _inputs_csv_lines(self) -> list[str]:
-        if self._input_lines is None:
-            self._input_lines = _csv_lines(scalar_table(self.input_columns()))
-        return self._input_lines
-
-    def path(self, shard: Shard | int) -> Path:
-        index = shard.index if isinstance(shard, Shard) else int(shard)
-        return self.shard_dir / f"shard_{index:05d}.npz"
-
-    def is_finished(self, shard: Shard) -> bool:
-        p = self.path(shard)
-        if not p.exists():
-            return False
-        try:
-            with np.load(p) as z:
-                return str(z[HASH_KEY]) == self.inputs_hash and np.array_equal(z[INSTANCE_KEY], shard.instances)
-        except Exception:  # a foreign or damaged file is recomputed
-            return False
-
-    def write(self, shard: Shard, arrays: dict[str, np.ndarray], text: tuple | None = None) -> None:
-        """Write a finished shard atomically; ``text``: its worker's :func:`shard_csv_text`."""
-        for k, v in arrays.items():
-            if np.shape(v)[:1] != (len(shard.instances),):
-                raise ValueError(f"solver output {k!r} has shape {np.shape(v)}, expected ({len(shard.instances)}, ...)")
-        # Uncompressed: solver outputs are float data zlib barely shrinks, and it would cost
-        # the driver more time than the workers spend on a small shard.
-        payload = {**arrays, INSTANCE_KEY: shard.instances, HASH_KEY: np.array(self.inputs_hash)}
-        write_npz(self.path(shard), payload, compress=False, fsync=True)
-        self._written[shard.index] = {k: np.asarray(v) for k, v in arrays.items()}
-        self._live.add(shard.index, shard.instances, self._written[shard.index])
-        if text is not None and len(text[1]) == len(shard.instances):
-            self._text[shard.index] = text
-            if self._input_lines is not None:
-                # this shard's dataset.csv rows, joined now while the workers compute, so that
-                # writing dataset.csv after the last shard is one join of the shards' bytes
-                head = self._input_lines
-                rows = [head[i + 1] + ",true," + line for i, line in zip(shard.instances.tolist(), text[1])]
-                self._blocks[shard.index] = (tuple(text[0]), _join_lines(rows))
-
-    def read(self, shard: Shard) -> dict[str, np.ndarray]:
-        if shard.index in self._written:  # written by this run: no need to load it back
-            return self._written[shard.index]
-        with np.load(self.path(shard)) as z:
-            return {k: z[k] for k in z.files if k not in (HASH_KEY, INSTANCE_KEY)}
-
-    # -- the dataset ----------------------------------------------------------------------
-    def input_columns(self) -> dict[str, np.ndarray]:
-        """Inputs as columns: numbers -> float/int, booleans, pairs -> (n, 2), others -> text."""
-        if getattr(self, "_inputs", None) is not None:
-            return dict(self._inputs)
-        rows = self.study.instances()
-        names: list[str] = []
-        for r in rows:
-            for k in r:
-                if k not in names:
-                    names.append(k)
-        cols = {INSTANCE_KEY: np.arange(len(rows), dtype=np.int64)}
-        for name in names:
-            vals = [r.get(name) for r in rows]
-            cols[name] = _column(vals)
-        self._inputs = cols
-        return dict(cols)
-
-    def assemble(self, shards: list[Shard], failed: set[int]) -> dict[str, np.ndarray]:
-        """The tidy dataset: input columns, then outputs; rows of unfinished shards are NaN / -1 / False."""
-        n = len(self.study)
-        data = self.input_columns()
-        parts: dict[str, list] = {}  # output -> [(rows, values)] in shard order
-        finished = np.zeros(n, dtype=bool)
-        assembled = []
-        live = self._live
-        use_live = all(shard.index in live.shards for shard in shards
-                       if shard.index not in failed and self.path(shard).exists())
-        for shard in shards:
-            if shard.index in failed or not self.path(shard).exists():
-                continue
-            for k, v in self.read(shard).items():
-                if not (use_live and k in live.columns):
-                    parts.setdefault(k, []).append((shard.instances, v))
-            finished[shard.instances] = True
-            assembled.append((shard.index, shard.instances))
-        outputs = {k: _gather(items, n) for k, items in parts.items()}
-        if use_live and assembled:
-            # the shards of this run, assembled as they were written: only the rows of shards
-            # not in the dataset (failed, not computed) are filled now; columns in the order
-            # they first appear in the shards, as gathered
-            outputs.update(live.finish(finished))
-            order = dict.fromkeys(k for index, _ in assembled for k in self._written[index])
-            outputs = {k: outputs[k] for k in order}
-        data["finished"] = finished
-        self._assembled, self._finished = assembled, finished
-        for k, v in outputs.items():
-            data.setdefault(k, v)
-        return data
-
-    def _dataset_csv_bytes(self, table: dict[str, np.ndarray]) -> bytes | None:
-        """dataset.csv from the rows joined as the shards were written (:meth:`write`), when the
-        last assemble finished every row with such shards, each a contiguous run of instances,
-        and their columns are the table's outputs (``finished`` first); None otherwise."""
-        names = list(table)
-        if not names or names[0] != "finished" or table["finished"] is not self._finished \
-                or not self._assembled or not self._finished.all():
+            return version(dist)
+        except PackageNotFoundError:  # pragma: no cover - not installed as a distribution
             return None
-        runs = sorted(((rows[0], rows, index) for index, rows in self._assembled if len(rows)), key=lambda t: t[0])
-        start, blocks = 0, []
-        for first, rows, index in runs:
-            block = self._blocks.get(index)
-            if block is None or block[0] != tuple(names[1:]) or first != start \
-                    or rows[-1] != start + len(rows) - 1 or (len(rows) > 2 and not (np.diff(rows) == 1).all()):
-                return None
-            blocks.append(block[1])
-            start += len(rows)
-        if start != len(self.study):
-            return None
-        header = self._input_lines[0] + "," + ",".join(names) + "\n"
-        return b"".join([header.encode(), *blocks])
 
-    def _output_lines(self, table: dict[str, np.ndarray]) -> list[str] | None:
-        """dataset.csv text of the output columns (``finished`` first) of the last assemble, from
-        the lines the workers formatted; rows they did not format (resumed, failed shards) are
-        formatted here. None when the columns are not the workers' (the caller formats all)."""
-        names = list(table)
-        if not self._text or not names or names[0] != "finished" or table["finished"] is not self._finished:
-            return None
-        n = len(self.study)
-        rows: list = [None] * n
-        covered = np.zeros(n, dtype=bool)
-        for index, instances in self._assembled:
-            text = self._text.get(index)
-            if text is None or list(text[0]) != names[1:]:
-                continue
-            for i, line in zip(instances.tolist(), text[1]):
-                rows[i] = "true," + line
-            covered[instances] = True
-        if not covered.any():
-            return None
-        rest = np.flatnonzero(~covered)
-        if rest.size:
-            for i, line in zip(rest.tolist(), _csv_lines({k: np.asarray(v)[rest] for k, v in table.items()})[1:]):
-                rows[i] = line
-        return [",".join(names)] + rows
+    return {"package": "warp_softarm", "version": __version__, "warp": _version("warp-lang"),
+            "zarr": _version("zarr"), "numpy": np.__version__, "python": sys.version.split()[0],
+            "platform": platform.platform()}
 
 
-class _LiveColumns:
-    """Numeric output columns filled as each shard is written, so that assembling the dataset
-    after the last shard is only filling the rows no shard gave (NaN / -1 / False, as
-    :func:`_gather`). A column whose shards disagree in kind, rank or trailing shape is dropped
-    from here and gathered at the end as before; profiles of several widths (several N) widen
-    to the widest, the narrower rows padded with the fill, as :func:`_gather` does."""
-
-    def __init__(self, n: int):
-        self.n = n
-        self.columns: dict[str, np.ndarray] = {}
-        self.shards: set[int] = set()
-        self._dropped: set[str] = set()
-        self._fill: dict[str, np.ndarray] = {}
-
-    def add(self, index: int, rows: np.ndarray, arrays: dict[str, np.ndarray]) -> None:
-        for k, v in arrays.items():
-            if k in self._dropped:
-                continue
-            if v.dtype.kind not in "biuf" or v.ndim < 1:
-                self._drop(k)
-                continue
-            col = self.columns.get(k)
-            if col is None:
-                fill = _empty(v[:1, :1] if v.ndim >= 2 else v[:1], 1)[0]
-                col = self.columns[k] = np.empty((self.n,) + v.shape[1:], dtype=fill.dtype)
-                self._fill[k] = fill
-            elif (col.dtype.kind == "b") != (v.dtype.kind == "b") or (col.dtype.kind == "f") != (v.dtype.kind == "f") \
-                    or col.ndim != v.ndim or col.shape[2:] != v.shape[2:]:
-                self._drop(k)
-                continue
-            if v.ndim >= 2 and v.shape[1] != col.shape[1]:
-                if v.shape[1] > col.shape[1]:  # a wider profile: widen (every row padded, then overwritten)
-                    wider = np.empty((self.n, v.shape[1]) + col.shape[2:], dtype=col.dtype)
-                    wider[:, :col.shape[1]] = col
-                    wider[:, col.shape[1]:] = self._fill[k]
-                    col = self.columns[k] = wider
-                col[rows, :v.shape[1]] = v
-                col[rows, v.shape[1]:] = self._fill[k]
-            else:
-                col[rows] = v
-        self.shards.add(index)
-
-    def _drop(self, k: str) -> None:
-        self._dropped.add(k)
-        self.columns.pop(k, None)
-
-    def finish(self, covered: np.ndarray) -> dict[str, np.ndarray]:
-        missing = ~covered
-        if missing.any():
-            for k, col in self.columns.items():
-                col[missing] = self._fill[k]
-        return dict(self.columns)
-
-
-def _gather(items: list, n: int) -> np.ndarray:
-    """One output column over all ``n`` rows from its shards' (rows, values); missing rows NaN / -1 / False.
-
-    Shards of one width fill a single uninitialised array (each row written once); mixed widths
-    (a wider profile, larger N) widen as they come, as they always did.
-    """
-    first = items[0][1]
-    if all(v.shape[1:] == first.shape[1:] for _, v in items):
-        fill = _empty(first[:1], 1)
-        dest = np.empty((n,) + first.shape[1:], dtype=fill.dtype)
-        covered = np.zeros(n, dtype=bool)
-        for rows, v in items:
-            dest[rows] = v
-            covered[rows] = True
-        if not covered.all():
-            dest[~covered] = fill[0]
-        return dest
-    if all(v.ndim == first.ndim >= 2 and v.shape[2:] == first.shape[2:] and v.dtype == first.dtype
-           for _, v in items):
-        # Profiles of several N (the paper sets: N = 50 and 48): one array at the widest, each
-        # element written once (the narrower rows padded with the fill).
-        fill = _empty(first[:1, :1], 1)
-        width = max(v.shape[1] for _, v in items)
-        dest = np.empty((n, width) + first.shape[2:], dtype=fill.dtype)
-        covered = np.zeros(n, dtype=bool)
-        for rows, v in items:
-            dest[rows, :v.shape[1]] = v
-            if v.shape[1] < width:
-                dest[rows, v.shape[1]:] = fill[0, 0]
-            covered[rows] = True
-        if not covered.all():
-            dest[~covered] = fill[0, 0]
-        return dest
-    dest = _empty(first, n)
-    for rows, v in items:
-        if v.ndim >= 2 and v.shape[1] > dest.shape[1]:  # a wider profile (larger N): widen
-            wider = _empty(v, n)
-            wider[:, :dest.shape[1]] = dest
-            dest = wider
-        if v.ndim >= 2:
-            dest[rows, :v.shape[1]] = v
-        else:
-            dest[rows] = v
-    return dest
-
-
-def _column(vals: list) -> np.ndarray:
-    """One input column: bool, int64, float64 (None -> NaN), (n, k) float for numeric lists, else text."""
+# -- input columns ---------------------------------------------------------------------------
+def _kind(vals: list):
     kinds = {type(v) for v in vals}
     if kinds == {bool}:
-        return np.asarray(vals, dtype=bool)
+        return "bool"
     if kinds == {int}:
-        return np.asarray(vals, dtype=np.int64)
+        return "int"
     if kinds <= {int, float, type(None)} and kinds != {type(None)}:
-        return np.asarray([np.nan if v is None else v for v in vals], dtype=np.float64)
-    if kinds == {list}:
-        try:
+        return "float"
+    if kinds == {list} and all(len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                   for x in v) for v in vals):
+        return "pair"
+    return "text"
+
+
+def input_columns(study: Study) -> dict[str, np.ndarray]:
+    """The study's factors as columns, one row per instance (the store's coordinates).
+
+    Numbers -> float64 / int64, booleans, pairs ``[x, y]`` -> ``NAME_x`` and ``NAME_y``, anything
+    else -> text (lists and dicts as JSON); a labelled factor also gives ``NAME_label``.
+    Fixed inputs are constants: they are in the attributes (``fixed``), not columns.
+    """
+    rows = study.instances()
+    f = study.factors
+    labels = f.labels() if isinstance(f, _Combination) else ({f.name: (f.values, f.labels)} if f.labels else {})
+    cols: dict[str, np.ndarray] = {}
+    for name in study.factors.names:
+        vals = [r.get(name) for r in rows]
+        kind = _kind(vals)
+        if kind == "bool":
+            cols[name] = np.asarray(vals, dtype=bool)
+        elif kind == "int":
+            cols[name] = np.asarray(vals, dtype=np.int64)
+        elif kind == "float":
+            cols[name] = np.asarray([np.nan if v is None else v for v in vals], dtype=np.float64)
+        elif kind == "pair":
             arr = np.asarray(vals, dtype=np.float64)
-        except (TypeError, ValueError):
-            arr = None
-        if arr is not None and arr.ndim == 2:
-            return arr
-    return np.asarray([v if isinstance(v, str) else json.dumps(v) for v in vals], dtype=str)
+            cols[f"{name}_x"], cols[f"{name}_y"] = arr[:, 0], arr[:, 1]
+        else:
+            cols[name] = np.asarray([v if isinstance(v, str) else json.dumps(v) for v in vals], dtype=object)
+        if name in labels:
+            values, names = labels[name]
+            lookup = {repr(v): lab for v, lab in zip(values, names)}  # canonical values: repr is their identity
+            cols[f"{name}_label"] = np.asarray([lookup[repr(v)] for v in vals], dtype=object)
+    return cols
 
 
-def _empty(v: np.ndarray, n: int) -> np.ndarray:
-    shape = (n,) + v.shape[1:]
-    if v.dtype == bool:
-        return np.zeros(shape, dtype=bool)
-    if np.issubdtype(v.dtype, np.integer):
-        return np.full(shape, -1, dtype=np.int64)
-    if np.issubdtype(v.dtype, np.floating):
-        return np.full(shape, np.nan, dtype=np.float64)
-    return np.full(shape, "", dtype=v.dtype)
+# -- output schema ---------------------------------------------------------------------------
+def output_arrays(schema: dict) -> dict[str, tuple]:
+    """Store arrays of a solver's output schema: name -> (dtype, dims after slot, sizes, source, part).
 
-
-def scalar_table(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Columns of a dataset fit for a CSV: 1-D arrays, pairs split into ``_x`` and ``_y``."""
+    A trailing ``xy`` dimension is split into two arrays ``NAME_x`` / ``NAME_y`` (part 0 / 1).
+    """
     out = {}
-    for k, v in data.items():
-        v = np.asarray(v)
-        if v.ndim == 1:
-            out[k] = v
-        elif v.ndim == 2 and v.shape[1] == 2:
-            out[f"{k}_x"], out[f"{k}_y"] = v[:, 0], v[:, 1]
+    for name, (dtype, dims) in schema.items():
+        dnames = tuple(d for d, _ in dims)
+        sizes = tuple(int(n) for _, n in dims)
+        if dnames and dnames[-1] == "xy":
+            for part, suffix in enumerate(("_x", "_y")):
+                out[name + suffix] = (dtype, dnames[:-1], sizes[:-1], name, part)
+        else:
+            out[name] = (dtype, dnames, sizes, name, None)
     return out
 
 
-def _csv_bytes(columns: dict[str, np.ndarray], _unused=None) -> bytes:
-    """CSV text of the scalar columns; one %-format per row (fast: no per-cell Python calls)."""
-    return _join_lines(_csv_lines(scalar_table(columns)))
+def merge_schemas(schemas: list[dict]) -> dict:
+    """One schema over the study's batches: per-joint widths (any non-``xy`` dimension) widen to
+    the largest; the dtypes must agree."""
+    merged: dict = {}
+    for schema in schemas:
+        for name, (dtype, dims) in schema.items():
+            if name not in merged:
+                merged[name] = (dtype, tuple(dims))
+                continue
+            dtype0, dims0 = merged[name]
+            if dtype0 != dtype or [d for d, _ in dims0] != [d for d, _ in dims]:
+                raise ValueError(f"solver output {name!r}: batches disagree on its type ({dtype0} {dims0} / "
+                                 f"{dtype} {dims})")
+            merged[name] = (dtype, tuple((d, max(a, b)) for (d, a), (_, b) in zip(dims0, dims)))
+    return merged
 
 
-def _join_lines(lines: list[str]) -> bytes:
-    return ("\n".join(lines) + "\n").encode() if lines else b""
+_FILL = {"f8": np.nan, "i8": -1, "bool": False, "str": ""}
+_NP = {"f8": np.float64, "i8": np.int64, "bool": bool}
 
 
-def _csv_lines(table: dict[str, np.ndarray]) -> list[str]:
-    """Header and rows of a CSV of 1-D columns."""
-    names = list(table)
-    if not names:
-        return []
-    cols, specs = [], []
-    for k in names:
-        v = np.asarray(table[k])
-        if v.dtype == bool:
-            cols.append(np.where(v, "true", "false").tolist())
-            specs.append("%s")
-        elif np.issubdtype(v.dtype, np.integer):
-            cols.append(v.tolist())
-            specs.append("%d")
-        elif np.issubdtype(v.dtype, np.floating):
-            cols.append(v.tolist())
-            specs.append("%r")  # shortest repr that round-trips
-        else:
-            quoted: dict[str, str] = {}  # text columns repeat few values (a factor's)
-            cols.append([quoted[x] if x in quoted else quoted.setdefault(x, _quote(x)) for x in v.tolist()])
-            specs.append("%s")
-    fmt = ",".join(specs)
-    return [",".join(names)] + [fmt % row for row in zip(*cols)]
+def _zarr_dtype(dtype: str):
+    return str if dtype == "str" else _NP[dtype]
 
 
-def shard_csv_text(arrays: dict[str, np.ndarray]) -> tuple | None:
-    """A shard's output columns as dataset.csv text, formatted in its worker: (column names, one
-    line per row), the same text as the driver's for the assembled rows (numbers are widened to
-    int64 / float64 as :meth:`ShardStore.assemble` does). None when a column is text (the driver
-    formats those, with the dataset's common width)."""
-    norm = {}
-    for k, v in arrays.items():
-        v = np.asarray(v)
-        if v.dtype == bool:
-            norm[k] = v
-        elif np.issubdtype(v.dtype, np.integer):
-            norm[k] = v.astype(np.int64, copy=False)
-        elif np.issubdtype(v.dtype, np.floating):
-            norm[k] = v.astype(np.float64, copy=False)
-        else:
-            return None
-    table = scalar_table(norm)
-    if not table:
-        return None
-    return tuple(table), _csv_lines(table)[1:]
+# -- the store -------------------------------------------------------------------------------
+class StudyStore:
+    """The Zarr store of one study in ``out_dir`` (see the module docstring).
 
-
-def _quote(x: str) -> str:
-    return '"' + x.replace('"', '""') + '"' if any(c in x for c in ',"\n') else x
-
-
-def write_dataset_csv(path: Path, data: dict[str, np.ndarray], store: "ShardStore | None" = None) -> None:
-    """Atomically write the scalar columns of a dataset as CSV.
-
-    With the ``store`` that assembled ``data``, the input columns' text is taken from the
-    instances.csv rows it already formatted (the same bytes), and only the outputs are formatted.
+    Args:
+        out_dir: the study's output folder (the store is ``out_dir / "study.zarr"``).
+        study: the study; its inputs hash guards the store.
     """
-    inputs = getattr(store, "_inputs", None) if store is not None else None
-    names = list(data)
-    if inputs is not None and names[:len(inputs)] == list(inputs) and all(data[k] is inputs[k] for k in inputs):
-        table = scalar_table({k: data[k] for k in names[len(inputs):]})
-        blob = store._dataset_csv_bytes(table)
-        if blob is not None:
-            atomic_write_bytes(Path(path), blob)
+
+    def __init__(self, out_dir, study: Study):
+        self.out_dir = Path(out_dir)
+        self.path = self.out_dir / STORE_NAME
+        self.study = study
+        self.inputs_hash = study.inputs_hash()
+
+    def check(self) -> None:
+        """InputError unless the folder is new or holds this same study."""
+        if (self.out_dir / "study.json").exists() or (self.out_dir / "shards").exists():
+            raise InputError("--out", str(self.out_dir), "holds a study of the older npz layout (study.json, "
+                                                          "shards/); use another folder or delete it")
+        if not self.path.exists():
             return
-        head = store._inputs_csv_lines()
-        tail = store._output_lines(table) or _csv_lines(table)
-        lines = head if not tail else [a + "," + b for a, b in zip(head, tail)]
+        meta = _study_attrs(self.path)
+        if meta is None:
+            raise InputError("--out", str(self.out_dir), f"{STORE_NAME} is not a softarm study store; "
+                                                          "use another folder")
+        if meta.get("inputs_hash") != self.inputs_hash:
+            raise InputError("--out", str(self.out_dir),
+                             f"holds a different study (inputs hash {meta.get('inputs_hash')}, this study "
+                             f"{self.inputs_hash}); use another folder or delete it to start over")
+
+    def prepare(self, shards: list[Shard], schema: dict, attrs: dict | None = None) -> None:
+        """Create the store (arrays, coordinates, unset flags), or check that it holds this study."""
+        import zarr
+
+        self.check()
+        if self.path.exists():
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        chunk = max(1, max((len(s.instances) for s in shards), default=1))
+        n_slots = chunk * len(shards)
+        slot_of = np.full(n_slots, -1, dtype=np.int64)
+        for s in shards:
+            slot_of[s.index * chunk:s.index * chunk + len(s.instances)] = s.instances
+        valid = slot_of >= 0
+        inputs = input_columns(self.study)
+        arrays = output_arrays(schema)
+        clash = sorted((set(inputs) | {INSTANCE, FLAG, "finished"}) & set(arrays))
+        if clash:
+            raise ValueError(f"solver output {clash[0]!r} has the name of an input or store array")
+        spec = self.study.spec()
+        fixed = spec["fixed"]
+        disc = ("per instance" if "discretization" in self.study.factors.names
+                else fixed.get("discretization"))
+        if disc is None:
+            from warp_softarm.params import DEFAULT_DISCRETIZATION
+
+            disc = DEFAULT_DISCRETIZATION
+        meta = {"format": FORMAT, "inputs_hash": self.inputs_hash, "study": self.study.name,
+                "solver": self.study.solver, "seed": int(self.study.seed), "shard_size": int(self.study.shard_size),
+                "discretization": disc, "package_version": __version__, "n_instances": len(self.study),
+                "n_shards": len(shards), "slots_per_shard": chunk, "inputs": spec, "fixed": fixed,
+                "provenance": provenance(), "outputs": {k: [v[0], v[3], v[4]] for k, v in arrays.items()},
+                **(attrs or {})}
+        # Created under a temporary name and renamed: a store exists only complete.
+        tmp = self.out_dir / f".{STORE_NAME}.tmp"
+        if tmp.exists():
+            import shutil
+
+            shutil.rmtree(tmp)
+        group = zarr.open_group(tmp, mode="w", zarr_format=3,
+                                attributes={"softarm_study": meta, "coordinates": [INSTANCE, *inputs]})
+
+        def create(name, dtype, dims, sizes, rows):
+            # outputs: one chunk per shard (its worker's); coordinates: written once, one chunk
+            return group.create_array(name, shape=(n_slots, *sizes), chunks=(rows, *sizes), dtype=_zarr_dtype(dtype),
+                                      fill_value=_FILL[dtype], dimension_names=[SLOT, *dims], compressors=None)
+
+        create(INSTANCE, "i8", (), (), n_slots)[:] = slot_of
+        for name, col in inputs.items():
+            dtype = {"b": "bool", "i": "i8", "f": "f8"}.get(col.dtype.kind, "str")
+            full = np.full(n_slots, _FILL[dtype], dtype=object if dtype == "str" else col.dtype)
+            full[valid] = col[slot_of[valid]]
+            create(name, dtype, (), (), n_slots)[:] = full.astype(str) if dtype == "str" else full
+        for name, (dtype, dims, sizes, _, _) in arrays.items():
+            create(name, dtype, dims, sizes, chunk)
+        group.create_array(FLAG, shape=(len(shards),), chunks=(1,), dtype=bool, fill_value=False,
+                           dimension_names=["shard"], compressors=None)
+        tmp.rename(self.path)
+
+    def has_output(self, name: str) -> bool:
+        """Whether the store has an output array ``name``."""
+        meta = _study_attrs(self.path)
+        return meta is not None and name in meta.get("outputs", {})
+
+    def finished(self) -> np.ndarray:
+        """(n_shards,) bool: the shards whose flag is set."""
+        return finished_flags(self.path)
+
+
+def _study_attrs(path: Path) -> dict | None:
+    import zarr
+
+    try:
+        group = zarr.open_group(path, mode="r")
+        meta = dict(group.attrs).get("softarm_study")
+    except Exception:
+        return None
+    return meta if isinstance(meta, dict) and meta.get("format") == FORMAT else None
+
+
+def finished_flags(path: Path) -> np.ndarray:
+    import zarr
+
+    return np.asarray(zarr.open_array(Path(path) / FLAG, mode="r")[:], dtype=bool)
+
+
+# -- writing a shard (in the worker) ---------------------------------------------------------
+class ShardWriter:
+    """Writes solved shards into a study store (one per worker process and store, cached)."""
+
+    _cache: dict = {}
+    _lock = threading.Lock()
+
+    def __init__(self, path: Path):
+        import zarr
+
+        self.path = Path(path)
+        self.group = zarr.open_group(self.path, mode="r+")
+        meta = dict(self.group.attrs)["softarm_study"]
+        self.chunk = int(meta["slots_per_shard"])
+        self.outputs = {k: tuple(v) for k, v in meta["outputs"].items()}
+        self.arrays = {k: self.group[k] for k in self.outputs}
+        self.flags = self.group[FLAG]
+
+    @classmethod
+    def get(cls, path, inputs_hash: str) -> "ShardWriter":
+        key = (str(path), inputs_hash)
+        with cls._lock:
+            writer = cls._cache.get(key)
+            if writer is None:
+                writer = cls._cache[key] = ShardWriter(path)
+            return writer
+
+    def write(self, index: int, results: dict[str, np.ndarray]) -> None:
+        """The shard's outputs (one row per instance), padded to whole chunks, then its flag."""
+        sources = {name: (src, part) for name, (_, src, part) in self.outputs.items()}
+        missing = sorted({s for s, _ in sources.values()} - set(results))
+        extra = sorted(set(results) - {s for s, _ in sources.values()})
+        if missing or extra:
+            raise ValueError(f"solver outputs {missing or extra} do not match the study's schema "
+                             f"({'missing' if missing else 'not declared'})")
+        rows = None
+        start = index * self.chunk
+        for name, arr in self.arrays.items():
+            dtype, src, part = self.outputs[name]
+            v = np.asarray(results[src])
+            if part is not None:
+                if v.shape[-1:] != (2,):
+                    raise ValueError(f"solver output {src!r} has shape {v.shape}, expected (..., 2)")
+                v = v[..., part]
+            rows = len(v) if rows is None else rows
+            if len(v) != rows or v.ndim != arr.ndim or any(a > b for a, b in zip(v.shape[1:], arr.shape[1:])):
+                raise ValueError(f"solver output {src!r} has shape {v.shape}, expected ({rows}, ...) within "
+                                 f"{arr.shape[1:]}")
+            if rows > self.chunk:
+                raise ValueError(f"shard {index} has {rows} rows, more than its {self.chunk} slots")
+            block = np.full((self.chunk, *arr.shape[1:]), _FILL[dtype], dtype=object if dtype == "str" else _NP[dtype])
+            block[(slice(0, rows), *(slice(0, n) for n in v.shape[1:]))] = v
+            arr[start:start + self.chunk] = block.astype(str) if dtype == "str" else block
+        self.flags[index] = True
+
+
+# -- reading ---------------------------------------------------------------------------------
+def _check_dir(out_dir, field: str) -> Path:
+    if isinstance(out_dir, (str, Path)):
+        out_dir = Path(out_dir)
     else:
-        lines = _csv_lines(scalar_table(data))
-    atomic_write_bytes(Path(path), _join_lines(lines))
+        raise InputError(field, out_dir, "expected a study's output folder (a path)")
+    if out_dir.name == STORE_NAME:
+        out_dir = out_dir.parent
+    if not out_dir.is_dir():
+        raise InputError(field, str(out_dir), "no such folder")
+    path = out_dir / STORE_NAME
+    if _study_attrs(path) is None:
+        raise InputError(field, str(out_dir), f"not a study: no {STORE_NAME} store written by a softarm study "
+                                               "(softarm study ... --out DIR) in it")
+    return path
+
+
+def _finished_or_raise(path: Path, field: str, allow_incomplete: bool) -> np.ndarray:
+    flags = finished_flags(path)
+    if not allow_incomplete and not flags.all():
+        raise InputError(field, str(path.parent),
+                         f"the study is not finished: {int(flags.sum())} of {flags.size} shards finished "
+                         "(still running, interrupted or failed shards); rerun it with the same --out to finish "
+                         "it, or pass allow_incomplete=True")
+    return flags
+
+
+def read_columns(out_dir, names=None, *, allow_incomplete: bool = True) -> dict[str, np.ndarray]:
+    """Arrays of a study's store in instance order, with NumPy only (no xarray): ``names``
+    (default: every array), plus ``finished`` (bool per instance). Text comes back as ``str``."""
+    import zarr
+
+    path = _check_dir(out_dir, "out_dir")
+    flags = _finished_or_raise(path, "out_dir", allow_incomplete)
+    group = zarr.open_group(path, mode="r")
+    meta = dict(group.attrs)["softarm_study"]
+    slot_of = np.asarray(group[INSTANCE][:])
+    slots = np.flatnonzero(slot_of >= 0)
+    slots = slots[np.argsort(slot_of[slots], kind="stable")]
+    if names is None:
+        names = [k for k in group.array_keys() if k not in (INSTANCE, FLAG)]
+    out = {}
+    for name in names:
+        a = np.asarray(group[name][:])[slots]
+        out[name] = a.astype(object).astype(str) if a.dtype.kind in "OT" else a
+    out["finished"] = flags[slots // int(meta["slots_per_shard"])]
+    return out
+
+
+def open_study(out_dir, *, allow_incomplete: bool = False):
+    """A study's results as an :class:`xarray.Dataset` (lazily loaded from its Zarr store).
+
+    Dimensions: ``instance`` (the study's rows, in its order), ``s`` for per-joint profiles
+    (``u``, ``kappa``: padded with NaN beyond a row's N + 1 joints; ``resolved_nodes`` gives N),
+    and a solver's own (``sample`` for a dynamic sweep's tip trajectory). Coordinates: the
+    factors along ``instance`` (pairs as ``NAME_x`` / ``NAME_y``, labelled factors also
+    ``NAME_label``). Attributes: the study's name, solver, seed, discretization, package
+    version, its full spec (``inputs``), fixed inputs, provenance and inputs hash.
+
+    ``ds.drop_dims("s").to_dataframe()`` is the tidy table, one row per instance.
+
+    Args:
+        out_dir: the study's output folder (``--out``), or its ``study.zarr``.
+        allow_incomplete: open a study whose shards are not all finished; their rows hold the
+            fill (NaN, -1, False, "") and the variable ``finished`` says which rows are real.
+
+    Raises:
+        InputError (field ``out_dir``): no such folder, not a study, or (unless
+        ``allow_incomplete``) a study not finished yet, saying how many shards are.
+    """
+    import xarray as xr
+
+    path = _check_dir(out_dir, "out_dir")
+    flags = _finished_or_raise(path, "out_dir", allow_incomplete)
+    ds = xr.open_zarr(path, consolidated=False, chunks=None, zarr_format=3)
+    meta = dict(ds.attrs["softarm_study"])
+    coords = [c for c in ds.attrs.get("coordinates", []) if c in ds.variables]
+    slot_of = np.asarray(ds[INSTANCE].values)
+    slots = np.flatnonzero(slot_of >= 0)
+    slots = slots[np.argsort(slot_of[slots], kind="stable")]
+    ds = ds.drop_vars(FLAG).isel({SLOT: slots}).set_coords(coords)
+    ds = ds.swap_dims({SLOT: INSTANCE})
+    # variable-length strings (NumPy's StringDType) -> Python str objects, as xarray and pandas use
+    text = [name for name, var in ds.variables.items() if var.dtype.kind == "T"]
+    ds = ds.assign({k: ds[k].astype(object) for k in text if k not in ds.coords})
+    ds = ds.assign_coords({k: ds[k].astype(object) for k in text if k in ds.coords})
+    # in the study's order: the factors, then the solver's outputs as the schema lists them
+    outputs = [k for k in meta.get("outputs", {}) if k in ds.data_vars]
+    ds = xr.Dataset({k: ds.variables[k] for k in outputs},
+                    coords={k: ds.variables[k] for k in [INSTANCE, *coords] if k in ds.variables})
+    if allow_incomplete:
+        ds["finished"] = (INSTANCE, flags[slots // int(meta["slots_per_shard"])])
+    meta.pop("format", None)
+    meta.pop("outputs", None)
+    meta.pop("slots_per_shard", None)
+    ds.attrs = meta
+    if "s" in ds.dims:
+        ds = ds.assign_coords(s=np.arange(ds.sizes["s"]))
+        ds["s"].attrs["long_name"] = "joint index (arc length s_j = j / N for the row's N = resolved_nodes)"
+    return ds
+
+
+def tidy_table(ds):
+    """The one-row-per-instance table (a pandas DataFrame) of a dataset from :func:`open_study`:
+    every variable along ``instance`` alone (profiles and other extra dimensions left out)."""
+    extra = [d for d in ds.dims if d != INSTANCE]
+    flat = ds.drop_dims(extra) if extra else ds
+    columns = [k for k in flat.coords if k != INSTANCE] + list(flat.data_vars)
+    return flat.to_dataframe()[columns]
+
+
+def export_csv(source, path) -> Path:
+    """Write the tidy table of a study (its folder, or a dataset from :func:`open_study`) as CSV.
+
+    For spreadsheets: one row per instance, the factors then the scalar outputs. Written to a
+    temporary file and renamed. Returns the path.
+    """
+    import os
+    import tempfile
+
+    ds = open_study(source, allow_incomplete=True) if isinstance(source, (str, Path)) else source
+    table = tidy_table(ds)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            table.to_csv(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

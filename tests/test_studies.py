@@ -1,7 +1,9 @@
-"""Studies: expansion, sharding, identical datasets across executors, resume after a kill, failures.
+"""Studies: expansion, sharding, the labelled store (open_study), the same dataset from every
+executor (serial, threads, processes, Dask LocalCluster, a Dask scheduler and workers started as
+separate processes), resume after a kill, Ctrl-C, failing shards, bad input.
 
 Every study here is tiny (N = 10, a 8 x 8 grid, shards of 8 targets) so that the whole file
-runs in well under a minute on two cores; the machinery does not depend on the size.
+runs in a few minutes on two cores; the machinery does not depend on the size.
 """
 
 import json
@@ -14,38 +16,63 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import xarray as xr
 
+from studies import open_study
 from studies.core import Factor, Product, Study, Zip
 from studies.reachability import grid_targets, run_reachability_map
+from studies.store import STORE_NAME, export_csv, finished_flags, tidy_table
 from warp_softarm.cli import main
 from warp_softarm.errors import InputError
 
 #: The small map every executor test runs: 2 sets x 52 disc targets, 14 shards.
-SMALL = dict(grid=8, nodes=10, deactivation_sets="paper-test1;paper-test2", shard_size=8, n_starts=2)
-SMALL_ARGS = ["--grid", "8", "--nodes", "10", "--deactivation-sets", "paper-test1;paper-test2",
+SETS = ("paper-test1", "paper-test2")
+SMALL = dict(grid=8, nodes=10, deactivation_sets=";".join(SETS), shard_size=8, n_starts=2)
+SMALL_ARGS = ["--grid", "8", "--nodes", "10", "--deactivation-sets", ";".join(SETS),
               "--shard-size", "8", "--n-starts", "2", "--no-figures", "--no-recording", "--no-progress"]
 #: Seconds a shard sleeps in the kill / interrupt tests, so the signal lands mid-study.
 SLOW_SHARD = "sleep=0.4"
 ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
 def _small(out, **kw):
     return run_reachability_map(out, **{**SMALL, "figures": False, "recording": False, "progress": False, **kw})
 
 
-def assert_same_dataset(a: dict, b: dict):
-    assert sorted(a) == sorted(b)
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=f"column {k}")
+def assert_same_dataset(a: xr.Dataset, b: xr.Dataset):
+    xr.testing.assert_identical(a, b)
+
+
+def assert_matches_solver(ds: xr.Dataset):
+    """Every row of a map equals statics.solve_reach called directly for that set's targets."""
+    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.statics import solve_reach
+
+    assert ds.sizes["instance"] == len(SETS) * len(grid_targets(8))
+    for name in SETS:
+        rows = ds.isel(instance=np.flatnonzero(ds.deactivation.values == name))
+        targets = np.stack([rows.target_x.values, rows.target_y.values], axis=-1)
+        params = params_from_preset(get_preset(name), nodes=10, discretization=ds.attrs["discretization"])
+        sol = solve_reach(params, targets, tau=1e-4, n_starts=2, seed=ds.attrs["seed"], tol=1e-6,
+                          max_iterations=200)
+        for key in ("cost", "control_cost", "distance_cost", "reach_error", "kkt_residual"):
+            np.testing.assert_array_equal(rows[key].values, np.asarray(getattr(sol, key)), err_msg=f"{name} {key}")
+        np.testing.assert_array_equal(rows.tip_x.values, np.asarray(sol.tip)[:, 0])
+        np.testing.assert_array_equal(rows.tip_y.values, np.asarray(sol.tip)[:, 1])
+        np.testing.assert_array_equal(rows.u.values, np.asarray(sol.u))
+        np.testing.assert_array_equal(rows.kappa.values, np.asarray(sol.kappa))
+        np.testing.assert_array_equal(rows.converged.values, np.asarray(sol.converged).astype(bool))
+        np.testing.assert_array_equal(rows.reached.values, np.asarray(sol.reach_error) <= 1e-2)
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """The small map in this process (workers=1): the dataset the other runs must reproduce."""
     out = tmp_path_factory.mktemp("reference")
-    result, data = _small(out, workers=1)
+    result, _ = _small(out, workers=1)
     assert result["execution"]["executor"] == "serial"
-    return result, data
+    return result, open_study(out).load()
 
 
 # -- expansion and sharding -------------------------------------------------------------------
@@ -85,92 +112,86 @@ def test_inputs_hash_changes_with_any_input():
     assert make().inputs_hash() != make(shard_size=3).inputs_hash()
 
 
-# -- one dataset whatever runs it ---------------------------------------------------------------
-def test_dataset_rows_inputs_and_outputs(reference):
-    result, data = reference
+# -- the labelled dataset ------------------------------------------------------------------------
+def test_open_study_is_a_labelled_dataset_equal_to_the_solver(reference):
+    result, ds = reference
     n = result["n_instances"]
-    assert n == 2 * len(grid_targets(8))
-    assert data["target"].shape == (n, 2) and data["u"].shape == (n, 11)
-    for col in ("instance", "deactivation", "cost", "control_cost", "reach_error", "reached", "converged", "tip"):
-        assert data[col].shape[0] == n, col
-    assert data["finished"].all()
-    np.testing.assert_array_equal(data["reached"], data["reach_error"] <= 1e-2)
+    assert dict(ds.sizes) == {"instance": n, "s": 11}
+    for coord in ("deactivation", "deactivation_label", "target_x", "target_y"):
+        assert coord in ds.coords and ds[coord].dims == ("instance",)
+    assert ds.u.dims == ds.kappa.dims == ("instance", "s")
+    assert set(ds.deactivation_label.values) == {"test1", "test2"}
+    for key in ("study", "solver", "seed", "discretization", "package_version", "inputs", "fixed", "provenance",
+                "inputs_hash"):
+        assert key in ds.attrs, key
+    from warp_softarm import __version__
+    from warp_softarm.params import DEFAULT_DISCRETIZATION
+
+    assert ds.attrs["package_version"] == __version__ and ds.attrs["seed"] == 0
+    assert ds.attrs["discretization"] == DEFAULT_DISCRETIZATION and ds.attrs["grid"] == 8
+    assert ds.attrs["fixed"]["nodes"] == 10 and ds.attrs["inputs"]["factors"]["product"][0]["factor"] == "deactivation"
+    assert_matches_solver(ds)
+
+    table = ds.drop_dims("s").to_dataframe()  # the tidy table: one row per instance
+    assert len(table) == n and {"deactivation", "target_x", "cost", "reached", "tip_y"} <= set(table.columns)
     assert set(result["sets"]) == {"test1", "test2"}
 
 
+def test_paper_discretization_is_recorded_in_the_attrs(tmp_path):
+    _small(tmp_path, workers=1, deactivation_sets="paper-test1", grid=4, discretization="paper")
+    ds = open_study(tmp_path)
+    assert ds.attrs["discretization"] == "paper" and ds.attrs["fixed"]["discretization"] == "paper"
+
+
+def test_csv_export_is_the_tidy_table(reference, tmp_path):
+    import pandas as pd
+
+    assert main(["study", "reachability-map", *SMALL_ARGS, "--workers", "1", "--csv", "--out", str(tmp_path)]) == 0
+    csv = pd.read_csv(tmp_path / "dataset.csv", index_col="instance")
+    table = tidy_table(reference[1])
+    assert list(csv.columns[:len(table.columns)]) == list(table.columns)
+    np.testing.assert_array_equal(csv["cost"].to_numpy(), table["cost"].to_numpy())
+    assert (csv["deactivation"] == table["deactivation"]).all()
+    assert csv["finished"].all()
+    export_csv(tmp_path, tmp_path / "again.csv")
+    assert (tmp_path / "again.csv").read_bytes() == (tmp_path / "dataset.csv").read_bytes()
+
+
+def test_open_study_bad_input_is_an_input_error(tmp_path):
+    import zarr
+
+    with pytest.raises(InputError, match="out_dir.*no such folder"):
+        open_study(tmp_path / "missing")
+    with pytest.raises(InputError, match="out_dir.*not a study"):
+        open_study(tmp_path)  # an empty folder
+    zarr.open_group(tmp_path / "other" / STORE_NAME, mode="w", attributes={"title": "not ours"})
+    with pytest.raises(InputError, match="out_dir.*not a study"):
+        open_study(tmp_path / "other")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InputError, match="out_dir"):
+        open_study(tmp_path / "file")
+
+
+# -- one dataset whatever runs it ---------------------------------------------------------------
 @pytest.mark.parametrize("executor", ["threads", "processes"])
 def test_same_dataset_on_several_workers(reference, tmp_path, executor):
-    result, data = _small(tmp_path, workers=2, executor=executor)
+    result, _ = _small(tmp_path, workers=2, executor=executor)
     assert result["execution"]["executor"] == executor and result["execution"]["workers"] == 2
-    assert_same_dataset(reference[1], data)
+    assert_same_dataset(reference[1], open_study(tmp_path))
 
 
-def test_worker_processes_from_the_cli_give_the_same_dataset(reference, tmp_path):
-    """The CLI starts the workers' fork server before it builds the study; the dataset is the
-    in-process one."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+def test_worker_processes_from_the_cli_give_the_same_dataset_and_only_json_on_stdout(reference, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
-                           "--workers", "2", "--executor", "processes", "--out", str(tmp_path)], env=env,
-                          capture_output=True, text=True)
+                           "--workers", "2", "--json", "--out", str(tmp_path)], env=ENV, capture_output=True,
+                          text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    with np.load(tmp_path / "arrays.npz") as z:
-        assert_same_dataset(reference[1], {k: z[k] for k in z.files})
+    result = json.loads(proc.stdout)  # the workers' Warp start-up messages stay off stdout
+    assert result["execution"]["executor"] == "processes" and result["execution"]["workers"] == 2
+    assert result["files"]["dataset"] == STORE_NAME
+    assert_same_dataset(reference[1], open_study(tmp_path))
 
 
-def _worker_facts():
-    from studies import execution
-
-    return (os.getppid(), sorted(execution._WARMED), "warp" in sys.modules,
-            os.environ.get("CUDA_VISIBLE_DEVICES"), os.environ.get("SOFTARM_WORKER_WARM"))
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the fork server is used on Linux")
-def test_worker_processes_are_forked_warm_from_the_server_even_where_warp_runs():
-    """Warp is initialized in this process (a fork of it would not be safe): the workers come
-    from the server, which has imported Warp and warmed up for the solver before forking them."""
-    import warp as wp
-
-    from studies.execution import _process_context, _start_pool
-
-    wp.init()
-    before = dict(os.environ)
-    assert _process_context("reach", "cpu").get_start_method() == "forkserver"
-    assert dict(os.environ) == before  # the server's variables were set for its start only
-    assert _process_context("reach", "cuda:0").get_start_method() == "spawn"
-    pool = _start_pool(2, "reach", "cpu")
-    try:
-        facts = [pool.submit(_worker_facts).result(timeout=120) for _ in range(4)]
-    finally:
-        pool.shutdown(wait=True)
-    for parent, warmed, warp_loaded, cuda_devices, warm_spec in facts:
-        assert parent != os.getpid()  # forked by the server, not by this process
-        assert ["reach", "cpu"] in [list(w) for w in warmed] and warp_loaded
-        assert cuda_devices == "" and warm_spec is None  # CPU workers; the server's variable is gone
-
-
-@pytest.mark.parametrize("argv, started", [
-    (["reachability-map", "--grid", "4"], [("reach", "cpu")]),
-    (["reachability-map", "--workers", "2", "--device", "cpu"], [("reach", "cpu")]),
-    (["reachability-map", "--workers", "1"], []),
-    (["reachability-map", "--executor", "threads"], []),
-    (["reachability-map", "--scheduler", "tcp://x:1"], []),
-    (["sweep", "--spec", "s.toml"], []),
-    ([], []),
-])
-def test_the_cli_starts_the_worker_server_early_only_for_a_map_on_worker_processes(monkeypatch, argv, started):
-    from studies import worker_server
-
-    from warp_softarm.commands import study as study_command
-
-    calls = []
-    monkeypatch.setattr(worker_server, "start_worker_server", lambda solver, device="cpu": calls.append((solver, device)))
-    study_command.early_start(argv)
-    assert calls == started
-
-
-def test_processes_are_the_default_executor_and_a_bad_one_is_refused(tmp_path, capsys):
-    result, _ = _small(tmp_path / "default", workers=2)
-    assert result["execution"]["executor"] == "processes"
+def test_a_bad_executor_is_refused(tmp_path, capsys):
     with pytest.raises(InputError, match="--executor"):
         _small(tmp_path / "bad", workers=2, executor="fibres")
     assert main(["study", "reachability-map", *SMALL_ARGS, "--executor", "fibres", "--out", str(tmp_path / "x")]) == 2
@@ -179,65 +200,138 @@ def test_processes_are_the_default_executor_and_a_bad_one_is_refused(tmp_path, c
 
 def test_same_dataset_on_a_local_dask_cluster(reference, tmp_path):
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        result, data = _small(tmp_path, scheduler=cluster.scheduler_address)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  host="127.0.0.1") as cluster:
+        result, _ = _small(tmp_path, scheduler=cluster.scheduler_address)
     assert result["execution"]["executor"] == "dask" and result["execution"]["workers"] == 2
-    assert_same_dataset(reference[1], data)
+    assert_same_dataset(reference[1], open_study(tmp_path))
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=15)
+
+
+def test_same_dataset_from_a_dask_scheduler_and_workers_in_their_own_processes(reference, tmp_path):
+    """`dask scheduler` and `dask worker` started as commands (127.0.0.1 only), as on a cluster;
+    the CLI connects with --scheduler and the workers write the shards into the store."""
+    pytest.importorskip("distributed")
+    dask = Path(sys.executable).with_name("dask")
+    if not dask.exists():
+        pytest.skip("no dask command next to this Python")
+    info = tmp_path / "scheduler.json"
+    logs = [open(tmp_path / f"{name}.log", "w") for name in ("scheduler", "worker")]
+    procs = []
+    try:
+        procs.append(subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                       "--no-dashboard", "--scheduler-file", str(info)], env=ENV,
+                                      stdout=logs[0], stderr=subprocess.STDOUT, cwd=tmp_path))
+        deadline = time.time() + 90
+        while not (info.exists() and info.stat().st_size) and time.time() < deadline:
+            assert procs[0].poll() is None, (tmp_path / "scheduler.log").read_text()[-2000:]
+            time.sleep(0.1)
+        address = json.loads(info.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        procs.append(subprocess.Popen([str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1",
+                                       "--host", "127.0.0.1", "--no-dashboard", "--local-directory",
+                                       str(tmp_path / "dask-worker")], env=ENV, stdout=logs[1],
+                                      stderr=subprocess.STDOUT, cwd=tmp_path))
+        from distributed import Client
+
+        with Client(address, timeout="30s") as client:
+            client.wait_for_workers(2, timeout=120)
+        out = tmp_path / "map"
+        code = main(["study", "reachability-map", *SMALL_ARGS, "--scheduler", address, "--out", str(out)])
+        assert code == 0
+        result = json.loads((out / "result.json").read_text())
+        assert result["execution"]["executor"] == "dask" and result["execution"]["workers"] == 2
+        ds = open_study(out)
+        assert_same_dataset(reference[1], ds)
+        assert_matches_solver(ds)
+    finally:
+        for proc in reversed(procs):
+            _stop(proc)
+        for log in logs:
+            log.close()
 
 
 # -- interruption, resume, failures -------------------------------------------------------------
 def _spawn_cli(out: Path, fault: str, workers: int = 1, executor: str = "processes"):
-    env = {**os.environ, "SOFTARM_STUDY_FAULT": fault, "PYTHONPATH": str(ROOT)}
     return subprocess.Popen([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
-                             "--workers", str(workers), "--executor", executor, "--out", str(out)], env=env,
+                             "--workers", str(workers), "--executor", executor, "--out", str(out)],
+                            env={**ENV, "SOFTARM_STUDY_FAULT": fault},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
 
 
-def _wait_for_shards(out: Path, proc, count: int, timeout: float = 60.0) -> None:
+def _wait_for_shards(out: Path, proc, count: int, timeout: float = 120.0) -> None:
     deadline = time.time() + timeout
+    store = out / STORE_NAME
     while time.time() < deadline:
-        if len(list((out / "shards").glob("shard_*.npz"))) >= count:
+        if store.exists() and finished_flags(store).sum() >= count:
             return
         if proc.poll() is not None:
             pytest.fail(f"study ended before {count} shards: {proc.communicate()[1].decode()[-2000:]}")
-        time.sleep(0.02)
-    pytest.fail("no shards appeared")
+        time.sleep(0.05)
+    pytest.fail("no shards finished in time")
+
+
+def _chunk_times(out: Path) -> dict:
+    return {p.name: p.stat().st_mtime_ns for p in (out / STORE_NAME / "cost" / "c").iterdir()}
 
 
 def test_killed_study_resumes_recomputing_only_unfinished_shards(reference, tmp_path):
     proc = _spawn_cli(tmp_path, SLOW_SHARD)
-    _wait_for_shards(tmp_path, proc, 2)
-    os.killpg(proc.pid, signal.SIGKILL)  # no chance to clean up
-    proc.wait()
-    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "shards").glob("shard_*.npz")}
-    assert 2 <= len(before) < reference[0]["execution"]["n_shards"]
+    try:
+        _wait_for_shards(tmp_path, proc, 2)
+        os.killpg(proc.pid, signal.SIGKILL)  # no chance to clean up
+    finally:
+        proc.wait(timeout=60)
+    flags = finished_flags(tmp_path / STORE_NAME)
+    assert 2 <= flags.sum() < reference[0]["execution"]["n_shards"]
     assert not (tmp_path / "result.json").exists()
+    with pytest.raises(InputError, match=rf"{flags.sum()} of {flags.size} shards finished"):
+        open_study(tmp_path)
+    partial = open_study(tmp_path, allow_incomplete=True)
+    assert partial.finished.sum() == 8 * flags.sum() and np.isnan(partial.cost.values[~partial.finished.values]).all()
+    before = _chunk_times(tmp_path)
 
-    result, data = _small(tmp_path, workers=1)
+    result, _ = _small(tmp_path, workers=1)
     ex = result["execution"]
-    assert ex["shards_resumed"] == len(before)
-    assert ex["shards_computed"] == ex["n_shards"] - len(before)
-    after = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "shards").glob("shard_*.npz")}
-    assert all(after[k] == v for k, v in before.items()), "a finished shard was rewritten"
-    assert_same_dataset(reference[1], data)
+    assert ex["shards_resumed"] == flags.sum()
+    assert ex["shards_computed"] == ex["n_shards"] - flags.sum()
+    after = _chunk_times(tmp_path)
+    kept = [str(i) for i in np.flatnonzero(flags)]
+    assert all(after[k] == before[k] for k in kept), "a finished shard was rewritten"
+    ds = open_study(tmp_path)
+    assert_same_dataset(reference[1], ds)
+    assert_matches_solver(ds)
 
 
-@pytest.mark.parametrize("workers, executor", [(1, "threads"), (2, "threads"), (2, "processes")])
+@pytest.mark.parametrize("workers, executor", [(1, "processes"), (2, "threads"), (2, "processes")])
 def test_ctrl_c_keeps_finished_shards_and_exits_130(reference, tmp_path, workers, executor):
     proc = _spawn_cli(tmp_path, SLOW_SHARD, workers, executor)
-    _wait_for_shards(tmp_path, proc, 1)
-    os.killpg(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    try:
+        _wait_for_shards(tmp_path, proc, 1)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        _stop(proc)
     assert proc.returncode == 130, err.decode()[-2000:]
-    kept = len(list((tmp_path / "shards").glob("shard_*.npz")))
+    assert "interrupted" in err.decode()
+    kept = int(finished_flags(tmp_path / STORE_NAME).sum())
     assert kept >= 1
-    result, data = _small(tmp_path, workers=1)
+    result, _ = _small(tmp_path, workers=1)
     assert result["execution"]["shards_resumed"] == kept
-    assert_same_dataset(reference[1], data)
+    assert_same_dataset(reference[1], open_study(tmp_path))
 
 
 @pytest.mark.parametrize("executor", ["threads", "processes"])
-def test_failing_shard_is_reported_and_the_others_kept(reference, tmp_path, monkeypatch, capsys, executor):
+def test_failing_shard_is_reported_and_the_others_kept(reference, tmp_path, monkeypatch, executor):
     monkeypatch.setenv("SOFTARM_STUDY_FAULT", "fail=1+3")
     code = main(["study", "reachability-map", *SMALL_ARGS, "--workers", "2", "--executor", executor,
                  "--out", str(tmp_path)])
@@ -246,16 +340,16 @@ def test_failing_shard_is_reported_and_the_others_kept(reference, tmp_path, monk
     assert result["execution"]["failed_shards"] == [1, 3]
     assert "injected failure" in result["execution"]["failures"]["1"]
     n = result["execution"]["n_shards"]
-    assert len(list((tmp_path / "shards").glob("shard_*.npz"))) == n - 2
-    with np.load(tmp_path / "arrays.npz") as z:
-        assert (~z["finished"]).sum() == 16 and np.isnan(z["cost"][~z["finished"]]).all()
+    with pytest.raises(InputError, match=f"not finished: {n - 2} of {n} shards finished"):
+        open_study(tmp_path)
+    partial = open_study(tmp_path, allow_incomplete=True)
+    assert (~partial.finished.values).sum() == 16 and np.isnan(partial.cost.values[~partial.finished.values]).all()
 
     monkeypatch.delenv("SOFTARM_STUDY_FAULT")
     assert main(["study", "reachability-map", *SMALL_ARGS, "--workers", "1", "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "result.json").read_text())
     assert result["execution"]["shards_computed"] == 2 and result["execution"]["failed_shards"] == []
-    with np.load(tmp_path / "arrays.npz") as z:
-        assert_same_dataset(reference[1], {k: z[k] for k in z.files})
+    assert_same_dataset(reference[1], open_study(tmp_path))
 
 
 # -- bad inputs: exit 2 naming the field ----------------------------------------------------------
@@ -273,6 +367,7 @@ def test_bad_study_inputs_exit_2_naming_the_field(tmp_path, capsys, extra, field
     code = main(["study", "reachability-map", *SMALL_ARGS, *extra, "--out", str(tmp_path)])
     assert code == 2
     assert field in capsys.readouterr().err
+    assert not (tmp_path / STORE_NAME).exists()
 
 
 def test_a_different_study_in_the_same_folder_is_refused(tmp_path, capsys):
@@ -281,6 +376,10 @@ def test_a_different_study_in_the_same_folder_is_refused(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "--out" in err and "different study" in err
+    old = tmp_path / "old"
+    (old / "shards").mkdir(parents=True)
+    assert main(["study", "reachability-map", *SMALL_ARGS, "--workers", "1", "--out", str(old)]) == 2
+    assert "older npz layout" in capsys.readouterr().err
 
 
 def test_sweep_from_a_spec_file(tmp_path, capsys):
@@ -291,11 +390,13 @@ def test_sweep_from_a_spec_file(tmp_path, capsys):
     path = tmp_path / "spec.json"
     path.write_text(json.dumps(spec))
     out = tmp_path / "out"
-    assert main(["study", "sweep", "--spec", str(path), "--workers", "1", "--no-progress", "--out", str(out)]) == 0
-    with np.load(out / "arrays.npz") as z:
-        assert z["tip"].shape == (10, 2) and z["u"].shape == (10, 13)
-        np.testing.assert_allclose(z["tip"][0], [0.0, -1.0], atol=1e-12)  # u = 0: the arm hangs straight
-        assert list(z["deactivation"][:5]) == ["paper-test1"] * 5
+    assert main(["study", "sweep", "--spec", str(path), "--workers", "1", "--no-progress", "--csv",
+                 "--out", str(out)]) == 0
+    ds = open_study(out)
+    assert ds.sizes["instance"] == 10 and ds.u.shape == (10, 13) and ds.attrs["solver"] == "equilibrium"
+    np.testing.assert_allclose([ds.tip_x[0], ds.tip_y[0]], [0.0, -1.0], atol=1e-12)  # u = 0: hangs straight
+    assert list(ds.deactivation.values[:5]) == ["paper-test1"] * 5
+    assert list(ds.control.values[:3]) == ["0.0", "0.3", "0.6*s"]  # a mixed factor is text
     header = (out / "dataset.csv").read_text().splitlines()[0].split(",")
     assert {"instance", "control", "target_x", "tip_y", "reach_error"} <= set(header)
 
@@ -308,7 +409,7 @@ def test_sweep_from_a_spec_file(tmp_path, capsys):
 def test_reachability_map_figures_and_recording(tmp_path):
     from warp_softarm.recording import read_recording
 
-    result, data = run_reachability_map(tmp_path, **{**SMALL, "progress": False}, workers=1)
+    result, _ = run_reachability_map(tmp_path, **{**SMALL, "progress": False}, workers=1)
     for name in result["figures"]:
         assert (tmp_path / name).stat().st_size > 5000
     assert "figures/reachability_comparison.png" in result["figures"]
@@ -320,23 +421,22 @@ def test_reachability_map_figures_and_recording(tmp_path):
 
 
 def test_grasp_sweep_over_objects(tmp_path):
-    from studies import ShardStore, run_study
+    from studies import StudyStore, run_study
 
     objects = [{"type": "circle", "center": [0.3563, -0.4423], "radius": r} for r in (0.08, 0.1, 0.12)]
     study = Study("objects", "grasp", Factor("object", objects), fixed={"nodes": 16, "n_starts": 2}, shard_size=2)
-    store = ShardStore(tmp_path, study)
-    report, shards = run_study(study, store, workers=1, progress=False)
-    data = store.assemble(shards, set(report.failed))
-    assert report.as_dict()["shards_computed"] == 2 and data["finished"].all()
-    assert data["object"].dtype.kind == "U" and '"radius": 0.1' in data["object"][1]
-    assert np.all(np.isfinite(data["cost"])) and data["min_signed_distance"].shape == (3,)
+    report, _ = run_study(study, StudyStore(tmp_path / "one", study), workers=1, progress=False)
+    assert report.as_dict()["shards_computed"] == 2 and not report.failed
+    ds = open_study(tmp_path / "one")
+    assert ds.object.dtype == object and '"radius": 0.1' in ds.object.values[1]
+    assert np.all(np.isfinite(ds.cost)) and ds.min_signed_distance.shape == (3,)
     with pytest.raises(InputError, match="study.object"):
         Study("bad", "grasp", Factor("object", [{"type": "blob"}])).instances()
-    for executor in ("threads", "processes"):  # the grasp kernels from two workers, shards in pieces
-        store = ShardStore(tmp_path / executor, study)
-        report, shards = run_study(study, store, workers=2, executor=executor, progress=False)
+    for executor in ("threads", "processes"):  # the grasp kernels from two workers
+        report, _ = run_study(study, StudyStore(tmp_path / executor, study), workers=2, executor=executor,
+                              progress=False)
         assert report.executor == executor
-        assert_same_dataset(data, store.assemble(shards, set(report.failed)))
+        assert_same_dataset(ds, open_study(tmp_path / executor))
 
 
 # -- dynamic sweeps (the simulate adapter) --------------------------------------------------------
@@ -360,8 +460,7 @@ def _dynamic_sweep(tmp_path, name, workers, spec=DYNAMIC_SPEC, executor="process
     out = tmp_path / name
     code = main(["study", "sweep", "--spec", str(path), "--workers", str(workers), "--executor", executor,
                  "--no-progress", "--out", str(out)])
-    with np.load(out / "arrays.npz") as z:
-        return code, json.loads((out / "result.json").read_text()), {k: z[k] for k in z.files}
+    return code, json.loads((out / "result.json").read_text()), open_study(out, allow_incomplete=True).load()
 
 
 def test_dynamic_sweep_same_in_one_and_two_processes_and_equal_to_direct_simulate(tmp_path):
@@ -377,9 +476,10 @@ def test_dynamic_sweep_same_in_one_and_two_processes_and_equal_to_direct_simulat
     assert_same_dataset(one, two)
     assert_same_dataset(one, three)
     n = 2 * 4 * 2
-    assert one["tip_final"].shape == (n, 2) and one["tip_trajectory"].shape == (n, 4, 2)
-    assert one["finished"].all() and not one["failed"].any()
-    np.testing.assert_allclose(one["tip_t"][0], [0.0, 0.07, 0.13, 0.2])  # frames nearest 4 even samples
+    assert one.tip_final_x.shape == (n,) and one.tip_trajectory_x.dims == ("instance", "sample")
+    assert one.tip_trajectory_y.shape == (n, 4)
+    assert one.finished.all() and not one.failed.any()
+    np.testing.assert_allclose(one.tip_t.values[0], [0.0, 0.07, 0.13, 0.2])  # frames nearest 4 even samples
 
     # every row is the direct simulate call of that instance alone (B = 1): batch independence
     study_rows = [{**DYNAMIC_SPEC["fixed"], "deactivation": d, "omega_scale": w, "control": c, "target": t}
@@ -391,17 +491,18 @@ def test_dynamic_sweep_same_in_one_and_two_processes_and_equal_to_direct_simulat
         tau = args.pop("tau")
         traj = simulate(args.pop("params"), args.pop("control"), **args)
         integ = traj.integrals(tau)
-        np.testing.assert_array_equal(one["tip_final"][i], traj.tip[-1, 0], err_msg=f"row {i}")
+        np.testing.assert_array_equal([one.tip_final_x[i], one.tip_final_y[i]], traj.tip[-1, 0], err_msg=f"row {i}")
         for k in ("int_Jq", "int_Ju", "Jv_final", "total_J"):
-            assert one[k][i] == integ[k][0], (i, k)
-        assert one["max_constraint_error"][i] == traj.link_error[:, 0].max()
+            assert one[k].values[i] == integ[k][0], (i, k)
+        assert one.max_constraint_error.values[i] == traj.link_error[:, 0].max()
         speed = np.linalg.norm(traj.qdot[-1, 0], axis=-1).max()
-        assert one["max_speed_final"][i] == speed and one["settled"][i] == (speed <= 1e-2)
-        np.testing.assert_array_equal(one["tip_trajectory"][i, -1], traj.tip[-1, 0])
+        assert one.max_speed_final.values[i] == speed and one.settled.values[i] == (speed <= 1e-2)
+        np.testing.assert_array_equal([one.tip_trajectory_x.values[i, -1], one.tip_trajectory_y.values[i, -1]],
+                                      traj.tip[-1, 0])
     # the controls act: a bent arm is not where the straight one hangs, targets only change J_q
-    assert np.all(np.abs(one["tip_final"][:, 0]) > 1e-3)
-    np.testing.assert_array_equal(one["tip_final"][0], one["tip_final"][1])
-    assert one["int_Jq"][0] != one["int_Jq"][1]
+    assert np.all(np.abs(one.tip_final_x.values) > 1e-3)
+    assert one.tip_final_x.values[0] == one.tip_final_x.values[1]
+    assert one.int_Jq.values[0] != one.int_Jq.values[1]
 
 
 def test_dynamic_sweep_reports_a_diverging_instance(tmp_path):
@@ -414,15 +515,16 @@ def test_dynamic_sweep_reports_a_diverging_instance(tmp_path):
     code, result, data = _dynamic_sweep(tmp_path, "div", 1, spec)
     assert code == 1 and "1 of 3 instances failed" in result["failure"]
     assert result["failed_instances"] == [1]
-    assert data["failed"].tolist() == [False, True, False] and data["finished"].all()
-    assert "this instance diverged" in data["error"][1] and np.isnan(data["total_J"][1])
-    assert np.isfinite(data["total_J"][[0, 2]]).all() and data["error"][0] == ""
+    assert data.failed.values.tolist() == [False, True, False] and data.finished.all()
+    assert "this instance diverged" in data.error.values[1] and np.isnan(data.total_J.values[1])
+    assert np.isfinite(data.total_J.values[[0, 2]]).all() and data.error.values[0] == ""
+    assert data.attrs["discretization"] == "paper"
     from studies.solvers import simulate_instance_inputs
     from warp_softarm.integrator import simulate
 
     args = simulate_instance_inputs({**spec["fixed"], "initial_kappa": 0.5})  # the survivors are unchanged
     tau = args.pop("tau")
-    assert data["total_J"][2] == simulate(args.pop("params"), args.pop("control"), **args).integrals(tau)["total_J"][0]
+    assert data.total_J.values[2] == simulate(args.pop("params"), args.pop("control"), **args).integrals(tau)["total_J"][0]
 
 
 def test_dynamic_sweep_bad_inputs_exit_2(tmp_path, capsys):
@@ -436,7 +538,7 @@ def test_dynamic_sweep_bad_inputs_exit_2(tmp_path, capsys):
         path.write_text(json.dumps(spec))
         assert main(["study", "sweep", "--spec", str(path), "--out", str(tmp_path / f"bad{j}")]) == 2, bad
         assert field in capsys.readouterr().err
-        assert not (tmp_path / f"bad{j}" / "study.json").exists()  # nothing written for a bad study
+        assert not (tmp_path / f"bad{j}" / STORE_NAME).exists()  # nothing written for a bad study
 
 
 def test_dynamic_example_spec_parses():
@@ -475,88 +577,3 @@ def test_kernel_factories_build_each_specialization_once_across_threads():
     [t.start() for t in threads]
     [t.join() for t in threads]
     assert builds == ["float32"] and len(got) == 4 and all(g is got[0] for g in got)
-
-
-# -- the driver's bookkeeping -------------------------------------------------------------------
-def test_dataset_csv_joined_per_shard_is_the_csv_formatted_whole(tmp_path):
-    """dataset.csv from the rows joined as each shard was written is byte for byte the CSV a
-    resumed run (every shard read back, nothing joined) and a from-scratch formatting write."""
-    from studies.execution import run_study
-    from studies.reachability import reachability_study
-    from studies.store import ShardStore, scalar_table, write_dataset_csv
-
-    study = reachability_study(**SMALL)
-    store = ShardStore(tmp_path, study)
-    report, shards = run_study(study, store, workers=1, progress=False)
-    data = store.assemble(shards, set())
-    table = {k: v for k, v in data.items() if k not in ("u", "kappa")}
-    outputs = scalar_table({k: table[k] for k in list(table)[len(store.input_columns()):]})
-    assert store._dataset_csv_bytes(outputs) is not None  # the joined rows are used
-    write_dataset_csv(tmp_path / "joined.csv", table, store)
-
-    resumed = ShardStore(tmp_path, study)  # a rerun: every shard finished, read from disk
-    data2 = resumed.assemble(shards, set())
-    table2 = {k: v for k, v in data2.items() if k not in ("u", "kappa")}
-    assert resumed._dataset_csv_bytes(scalar_table(table2)) is None
-    write_dataset_csv(tmp_path / "resumed.csv", table2, resumed)
-    write_dataset_csv(tmp_path / "whole.csv", table)  # no store: every cell formatted here
-    joined = (tmp_path / "joined.csv").read_bytes()
-    assert joined == (tmp_path / "resumed.csv").read_bytes() == (tmp_path / "whole.csv").read_bytes()
-    assert joined.count(b"\n") == len(study) + 1
-
-    # a failed shard: the blocks of the others are not enough, every row is formatted
-    store._text.clear()
-    data3 = store.assemble(shards, {shards[1].index})
-    table3 = {k: v for k, v in data3.items() if k not in ("u", "kappa")}
-    outputs3 = scalar_table({k: table3[k] for k in list(table3)[len(store.input_columns()):]})
-    assert store._dataset_csv_bytes(outputs3) is None
-    write_dataset_csv(tmp_path / "failed.csv", table3, store)
-    lines = (tmp_path / "failed.csv").read_text().splitlines()
-    header = lines[0].split(",")
-    col = header.index("finished")
-    for i in range(len(study)):
-        missing = i in set(shards[1].instances.tolist())
-        assert lines[i + 1].split(",")[col] == ("false" if missing else "true")
-        assert (lines[i + 1] == joined.decode().splitlines()[i + 1]) != missing
-
-
-def test_the_collector_is_unfrozen_after_a_run_and_a_callers_freeze_kept(tmp_path):
-    import gc
-
-    gc.unfreeze()
-    _small(tmp_path / "a", workers=1)
-    assert gc.get_freeze_count() == 0  # the run froze its rows and unfroze them
-    gc.freeze()
-    try:
-        frozen = gc.get_freeze_count()
-        _small(tmp_path / "b", workers=1)
-        # left alone: not unfrozen (0), not frozen further (more); frozen objects may be freed
-        assert frozen - 100 < gc.get_freeze_count() <= frozen
-    finally:
-        gc.unfreeze()
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="pipe capacity is a Linux setting")
-def test_worker_pool_pipes_hold_a_whole_shard_result():
-    import fcntl
-
-    from studies.execution import PIPE_BYTES, _start_pool
-
-    pool = _start_pool(2, "reach", "cpu")
-    try:
-        capacity = fcntl.fcntl(pool._result_queue._reader.fileno(), fcntl.F_GETPIPE_SZ)
-        assert capacity >= min(PIPE_BYTES, int(Path("/proc/sys/fs/pipe-max-size").read_text()))
-        assert capacity > 64 * 1024
-    finally:
-        pool.shutdown(wait=True)
-
-
-def test_json_output_of_a_study_with_worker_processes_is_only_json(tmp_path):
-    """stdout of ``--json`` holds the result alone: the workers' Warp start-up messages (LOG_INFO
-    on stdout in Warp >= 1.19, where ``config.quiet`` no longer exists) are off."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
-                           "--workers", "2", "--json", "--out", str(tmp_path)], env=env, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    result = json.loads(proc.stdout)
-    assert result["execution"]["workers"] == 2 and "Warp" not in proc.stdout

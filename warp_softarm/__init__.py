@@ -8,13 +8,4 @@ Core modules import neither matplotlib nor rerun at module level.
 __version__ = "0.1.0"
 
 from .errors import InputError, NotConverged, SimulationDiverged, SoftArmError  # noqa: F401
-
-
-def __getattr__(name: str):
-    # ArmParams and make_params load NumPy: imported on first use (PEP 562), so that the CLI
-    # starts (and can start a study's worker server) before NumPy has loaded.
-    if name in ("ArmParams", "make_params"):
-        from . import params
-
-        return getattr(params, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+from .params import ArmParams, make_params  # noqa: F401

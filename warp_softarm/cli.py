@@ -110,7 +110,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    _early_start(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
@@ -151,28 +150,6 @@ def main(argv=None) -> int:
         return 1
 
 
-def _early_start(argv: list[str]) -> None:
-    """Let the named command start background work before the parser is built.
-
-    A command module may define ``early_start(argv)``: it sees the raw arguments (they are not
-    validated yet) and may only start work that is harmless when the command then fails (the
-    study's worker server, which imports Warp in its own process while this one loads NumPy,
-    the command modules and the study).
-    """
-    if not argv or argv[0] not in COMMANDS:
-        return
-    try:
-        module = importlib.import_module(f".commands.{argv[0]}", __package__)
-    except ModuleNotFoundError:
-        return
-    hook = getattr(module, "early_start", None)
-    if hook is not None:
-        try:
-            hook(argv[1:])
-        except Exception:  # a best-effort start: the command itself starts what it needs
-            pass
-
-
 def _check_device(device: str) -> None:
     from .runtime import init_warp
 
@@ -184,17 +161,8 @@ def _check_device(device: str) -> None:
 
 
 def entry() -> int:
-    """The ``softarm`` console script: :func:`main`, then the interpreter's exit made cheap.
-
-    Every output is written and closed when main returns; freezing the collector's objects
-    skips its final pass over them at shutdown (the rows and arrays of a 40,000-instance study:
-    ~0.1 s of a 4 s command). Tests call main() directly and are not affected.
-    """
-    code = main()
-    import gc
-
-    gc.freeze()
-    return code
+    """The ``softarm`` console script."""
+    return main()
 
 
 if __name__ == "__main__":

@@ -71,10 +71,6 @@ def run(args, timer):
     discretization = args.discretization or DEFAULT_DISCRETIZATION
     parts = [(name, cmd[:2] + ["--discretization", discretization] + cmd[2:] if cmd[0] == "study" else
               cmd + ["--discretization", discretization]) for name, cmd in _parts(args)]
-    if not args.skip_map and args.workers != 1:
-        from studies.worker_server import start_worker_server
-
-        start_worker_server("reach", args.device)  # the map's workers' server warms up during Tests 1-8
     status: dict[str, dict] = {}
     t0 = time.perf_counter()
     for i, (name, cmd) in enumerate(parts, 1):
@@ -227,7 +223,9 @@ def _write_recording(out: Path, status: dict, discretization: str):
                                        energies={key: arr[f"{key}_{label}"][:, 0] for key in ("J_q", "J_u", "J_v")},
                                        target=PAPER_TARGET, stride=stride)
             if status.get("reachability-map", {}).get("exit_code") == 0:
-                _, arr = _load(out / "reachability-map")
+                from studies.reachability import map_columns
+
+                arr = map_columns(out / "reachability-map")  # the map's study.zarr store
                 for dset in sorted(set(arr["deactivation"].tolist())):
                     rows = arr["deactivation"] == dset
                     rec.log_map(f"reachability/{dset}", targets=arr["target"][rows], values=arr["cost"][rows],

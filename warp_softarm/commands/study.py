@@ -7,9 +7,12 @@ Studies:
                        example: warp_softarm/examples/dynamic_sweep.toml)
 
 Every study shards its instances across workers (default: a worker process per core,
-``--executor threads`` for threads of this process), or a Dask cluster (``--scheduler``); rerunning with the same ``--out`` resumes (only unfinished shards
-are computed; a different study in that folder is refused with exit 2); failed shards are
-listed in result.json (exit 1) and the others kept. arrays.npz holds one row per instance.
+``--executor threads`` for threads of this process), or a Dask cluster (``--scheduler``);
+the workers write each shard into the study's Zarr store, ``DIR/study.zarr`` (read it with
+``studies.open_study(DIR)``, an xarray Dataset; ``--csv`` also exports dataset.csv).
+Rerunning with the same ``--out`` resumes (only unfinished shards are computed; a different
+study in that folder is refused with exit 2); failed shards are listed in result.json
+(exit 1) and the others kept.
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     g.add_argument("--shard-size", type=int, default=None, help="instances per solver call (default: the study's)")
     g.add_argument("--seed", type=int, default=0, help="seed of the solvers' random starts")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--csv", action="store_true",
+                   help="also export the tidy table (one row per instance, scalar columns) as DIR/dataset.csv")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,26 +82,6 @@ def run(args, timer):
     return study(args, timer)
 
 
-def early_start(argv: list[str]) -> None:
-    """Before the CLI parses: a reachability map on worker processes starts their server now.
-
-    The server (studies.worker_server) imports Warp and warms up the reach solver in its own
-    process while this one loads NumPy and builds the study; the workers forked from it later
-    are ready at once. Only the execution flags are read here (unvalidated); when they are bad
-    the command fails as usual and the idle server exits with it.
-    """
-    if argv[:1] != ["reachability-map"]:
-        return
-    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    for flag in ("--workers", "--executor", "--scheduler", "--device"):
-        pre.add_argument(flag)
-    known, _ = pre.parse_known_args(argv[1:])
-    if (known.executor or "processes") == "processes" and known.workers != "1" and not known.scheduler:
-        from studies.worker_server import start_worker_server
-
-        start_worker_server("reach", known.device or "cpu")
-
-
 def _check_execution(args) -> None:
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", args.workers, "expected an integer >= 1")
@@ -120,8 +105,8 @@ def _reachability_map(args, timer):
             shard_size=args.shard_size or DEFAULT_SHARD_SIZE, workers=args.workers, executor=args.executor,
             scheduler=args.scheduler,
             device=args.device, progress=not args.no_progress, figures=not args.no_figures,
-            recording=not args.no_recording, write_arrays=True, discretization=args.discretization)
-    return result, None  # arrays.npz is written (alongside dataset.csv); main writes result.json
+            recording=not args.no_recording, csv=args.csv, discretization=args.discretization)
+    return result, None  # the results are in DIR/study.zarr; main writes result.json
 
 
 def load_spec(path: Path) -> dict:
@@ -144,7 +129,7 @@ def load_spec(path: Path) -> dict:
 def _sweep(args, timer):
     from studies.core import Study
     from studies.execution import run_study
-    from studies.store import ShardStore, write_dataset_csv
+    from studies.store import StudyStore, export_csv, read_columns
 
     spec = load_spec(args.spec)
     if args.shard_size is not None:
@@ -156,33 +141,34 @@ def _sweep(args, timer):
             raise InputError("fixed", spec.get("fixed"), "expected a table of inputs")
         spec.setdefault("fixed", {})["discretization"] = args.discretization
     study = Study.from_spec(spec)
-    store = ShardStore(args.out, study)
+    store = StudyStore(args.out, study)
     with timer:
         report, shards = run_study(study, store, workers=args.workers, executor=args.executor,
                                    scheduler=args.scheduler, device=args.device,
                                    progress=not args.no_progress)
-    data = store.assemble(shards, set(report.failed))
-    write_dataset_csv(Path(args.out) / "dataset.csv", {k: v for k, v in data.items() if v.ndim <= 2}, store)
+    if args.csv:
+        export_csv(args.out, Path(args.out) / "dataset.csv")
     from warp_softarm.params import DEFAULT_DISCRETIZATION
 
     discretization = ("per instance" if "discretization" in study.factors.names
                       else study.fixed.get("discretization", DEFAULT_DISCRETIZATION))
     result = {"study": study.name, "solver": study.solver, "discretization": discretization,
               "inputs": study.spec(), "inputs_hash": store.inputs_hash,
-              "n_instances": len(study), "execution": report.as_dict(), "compute_seconds": report.shard_seconds}
+              "n_instances": len(study), "execution": report.as_dict(), "compute_seconds": report.shard_seconds,
+              "files": {"dataset": "study.zarr", "table": "dataset.csv" if args.csv else None}}
     failures = []
     if report.failed:
         failures.append(f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
                         "the others are kept, rerun with the same --out to retry")
-    if "failed" in data:  # solvers that report instances (simulate: a diverging arm) rather than shards
+    if store.has_output("failed"):  # solvers that report instances (simulate: a diverging arm) rather than shards
         import numpy as np
 
+        data = read_columns(args.out, ["failed", "error"])
         bad = np.flatnonzero(data["failed"] & data["finished"])
         result["failed_instances"] = bad.tolist()
         if bad.size:
-            first = str(data["error"][bad[0]]) if "error" in data else ""
-            failures.append(f"{bad.size} of {len(study)} instances failed (columns failed / error; their outputs "
-                            f"are NaN), first: instance {bad[0]}: {first}")
+            failures.append(f"{bad.size} of {len(study)} instances failed (variables failed / error; their outputs "
+                            f"are NaN), first: instance {bad[0]}: {data['error'][bad[0]]}")
     if failures:
         result["failure"] = "; ".join(failures)
-    return result, data
+    return result, None
