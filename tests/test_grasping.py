@@ -164,8 +164,9 @@ def test_bad_grasp_inputs():
 # ----------------------------------------------------------------------------------------------
 # mesh continuation (issue 11): large N from the defaults lands in the coarse-to-fine basin
 
-MESH_RTOL = 1e-6  # same basin: both runs converge (KKT <= 1e-6) to the same local minimum; the
-# Test 8 basins at N = 400 differ by >= 1% (0.0708 / 0.0918 / 0.0935 "paper", docs/statics.md)
+MESH_RTOL = 1e-6  # same basin: both runs converge (KKT <= 1e-6) to the same local minimum (a KKT
+# residual r moves the cost by O(r^2)); the Test 8 basins at N = 400 differ by >= 1% (0.0708 /
+# 0.0918 / 0.0935 "paper", 0.0708 / 0.0930 / 0.0943 "consistent", docs/statics.md)
 
 
 def test_mesh_levels_and_params_at():
@@ -186,7 +187,8 @@ def test_mesh_levels_and_params_at():
 
 def test_mesh_continuation_adds_the_coarse_optimum_as_a_start():
     """N = 100 (levels 50, 100): the default solve runs the 8 default starts plus the interpolated
-    N = 50 optimum; those 8 are the mesh_continuation=False run, thread for thread."""
+    optimum of N = 50 (from 64 starts, MESH_COARSE_STARTS); those 8 are the mesh_continuation=False
+    run, thread for thread."""
     pre = get_preset("paper-test8")
     p = params_from_preset(pre, nodes=100, discretization="paper")
     with warnings.catch_warnings():
@@ -194,7 +196,7 @@ def test_mesh_continuation_adds_the_coarse_optimum_as_a_start():
         on = solve_grasp(p, pre["object"], pre["grasp_weight"], tau=pre["tau"])
         off = solve_grasp(p, pre["object"], pre["grasp_weight"], tau=pre["tau"], mesh_continuation=False)
         coarse = solve_grasp(params_from_preset(pre, nodes=50, discretization="paper"), pre["object"],
-                             pre["grasp_weight"], tau=pre["tau"])
+                             pre["grasp_weight"], tau=pre["tau"], n_starts=64)
         extra = solve_grasp(p, pre["object"], pre["grasp_weight"], tau=pre["tau"], mesh_continuation=False,
                             extra_starts=np.interp(p.s, coarse.s, coarse.u[0]))
     assert on.mesh_levels == (50, 100) and off.mesh_levels == (100,) and coarse.mesh_levels == (50,)
@@ -208,8 +210,9 @@ def test_mesh_continuation_adds_the_coarse_optimum_as_a_start():
 @pytest.mark.parametrize("discretization", ["paper", "consistent"])
 def test_test8_large_n_defaults_reach_the_continuation_basin(discretization):
     """Paper Test 8 at N = 400 from the library defaults (what `softarm grasp --preset paper-test8
-    --nodes 400` runs) reaches the cost of an explicit 50 -> 100 -> 200 -> 400 continuation (each
-    level: the 8 default starts plus the coarser optimum interpolated in s), not the cold basin."""
+    --nodes 400` runs) reaches the cost of an explicit 50 -> 100 -> 200 -> 400 continuation (N = 50
+    from 64 starts, each finer level from the 8 default starts plus the coarser optimum
+    interpolated in s), not the cold basin (the 8 default starts at N = 400: >= 25% higher)."""
     pre = get_preset("paper-test8")
     args = (pre["object"], pre["grasp_weight"])
     with warnings.catch_warnings():
@@ -220,12 +223,13 @@ def test_test8_large_n_defaults_reach_the_continuation_basin(discretization):
         for n in (50, 100, 200, 400):
             p = params_from_preset(pre, nodes=n, discretization=discretization)
             extra = None if previous is None else np.interp(p.s, np.linspace(0, 1, previous.size), previous)
-            explicit = solve_grasp(p, *args, tau=pre["tau"], mesh_continuation=False, extra_starts=extra)
+            explicit = solve_grasp(p, *args, tau=pre["tau"], mesh_continuation=False, extra_starts=extra,
+                                   n_starts=64 if previous is None else 8)
             previous = explicit.u[0]
     cold = explicit.start_costs[0, :8].min()  # the 8 default starts at N = 400: the cold solve
     assert default.mesh_levels == (50, 100, 200, 400) and default.converged[0] and explicit.converged[0]
     assert default.cost[0] == pytest.approx(explicit.cost[0], rel=MESH_RTOL)
-    assert default.cost[0] <= cold * (1 + 1e-12)
+    assert default.cost[0] < 0.8 * cold
     print(f"\nTest 8 N = 400 {discretization}: default {default.cost[0]:.8f}, explicit continuation "
           f"{explicit.cost[0]:.8f}, cold {cold:.8f}")
 

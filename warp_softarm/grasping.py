@@ -441,6 +441,9 @@ def grasp_cost_and_gradient(params, objects, weights, u, tau: float = 1e-4, *, d
 #: the coarser level's optimum interpolated in s (one basin followed in N). Large N alone lands
 #: in worse basins (paper Test 8, N = 400: 30% above the continued optimum, docs/statics.md).
 MESH_COARSEST = 50
+#: Starts of the coarsest mesh level (at least; cheap there): 8 default starts at N = 50 miss the
+#: best Test 8 basin in the consistent discretization (0.0945 vs 0.0705), 64 find it.
+MESH_COARSE_STARTS = 64
 
 
 def mesh_levels(nodes: int, coarsest: int = MESH_COARSEST) -> tuple:
@@ -536,7 +539,8 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
             between continuation stages by the same rule).
         mesh_continuation: None (default): on where :func:`mesh_levels` has more than one level
             (N >= 2 MESH_COARSEST); True: the same; False: off, one solve at N from the starts.
-            With it, each level (MESH_COARSEST ... N, doubling) adds the coarser level's optimum,
+            With it, each level (MESH_COARSEST ... N, doubling; the coarsest from
+            max(n_starts, MESH_COARSE_STARTS) starts) adds the coarser level's optimum,
             interpolated in s, to the default starts; ``mesh_levels`` of the result records the
             levels solved ((N,) when off).
         extra_starts: further starts, (K, N+1) shared or (B, K, N+1) per instance, after the
@@ -561,7 +565,8 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
     previous = None
     for level in levels[:-1]:
         coarse = [params_at(p, level) for p in plist]
-        starts = np.repeat(start_controls(level, n_starts, seed)[None], b, axis=0)
+        count = n_starts if previous is not None else max(n_starts, MESH_COARSE_STARTS)
+        starts = np.repeat(start_controls(level, count, seed)[None], b, axis=0)
         if previous is not None:
             starts = np.concatenate([starts, _interpolated(previous, level)[:, None]], axis=1)
         with warnings.catch_warnings():

@@ -12,12 +12,15 @@ vanish there); only the second derivative jumps, so Newton's method sees a piece
 and the treatment is exact, without smoothing. The kinks of phi itself (medial axis) are
 "min of smooth functions" kinks, which local minimizers generically avoid.
 
-Derivatives, with f_k = dG/dq_k and per-node Hessian H_k (O(N) gradient, O(N^2) Hessian):
-    dG/dtheta_i = sum_{k>i} (q_k - q_i) x f_k                               (suffix sums)
-    d2G/dtheta_i dtheta_j = sum_{k>j} [perp(q_k-q_i)^T H_k perp(q_k-q_j) - f_k.(q_k-q_j)], i <= j.
-The projected Newton iteration (:mod:`statics_common`) is the one of :mod:`statics_reach` with a dense Cholesky of the
-free-set Hessian; where it is not positive definite, the Levenberg-Marquardt shift H + lam W
-with memory of the reach kernel.
+The sums run over contact points P_m (grasping.contact_quadrature: the joints for "paper",
+Gauss-Legendre points along the links, interval ends and point masses at their arclength for
+"consistent"); a point on link k (q_{k-1} to q_k) moves with theta_i, i <= k-1, like q_k.
+Derivatives, with f_m = dG/dP_m and per-point Hessian H_m (O(M) gradient, O(N^2) Hessian):
+    dG/dtheta_i = sum_{link(m)>i} (P_m - q_i) x f_m                          (suffix sums)
+    d2G/dtheta_i dtheta_j = sum_{link(m)>j} [perp(P_m-q_i)^T H_m perp(P_m-q_j) - f_m.(P_m-q_j)], i <= j.
+The projected Newton iteration is the skeleton of :mod:`statics_newton` (the one reach runs) with a
+dense Cholesky of the free-set Hessian (:data:`KERNELS`); where it is not positive definite, the
+same Levenberg-Marquardt ladder H + lam W.
 """
 
 import warp as wp

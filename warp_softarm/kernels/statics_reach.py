@@ -24,11 +24,10 @@ n_neg(H) = n_neg(T) + n_pos(I + A~^T T^{-1} A~) - 2. When the exact Hessian is n
 definite the step takes a Levenberg-Marquardt shift, and falls back to Gauss-Newton (M and the
 theta'' term dropped, always positive definite because w_k > 0 on free joints).
 
-The outer method is Bertsekas' projected Newton (SIAM J. Control Optim. 20, 1982): an
-epsilon-active set, Newton on the free variables, a scaled gradient step on the active ones,
-Armijo backtracking along the projection arc. It stops when the scaled projected-gradient
-(KKT) residual max_k |u_k - P(u_k - g_k / w_k)| is below tol (g / w is the L2 gradient, so
-the residual does not scale with N).
+The outer method (Bertsekas' projected Newton with tau continuation, the LM ladder, the near-tip
+rule, abandoning, the KKT stop) is the skeleton of :mod:`statics_newton`; this module supplies the
+problem: its data (:data:`ReachData`), the penalty, the gradient pass, the diagonal step's
+curvature and the structured Newton direction (:data:`KERNELS`).
 """
 
 import warp as wp
