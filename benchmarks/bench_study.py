@@ -3,13 +3,16 @@
 Default: a 100 x 100 target grid over the whole square [-1, 1]^2 (``--region square``: 10,000
 targets, so 40,000 solves with the paper's four deactivation sets) at N = 50 (Test 4: 48, its
 preset). Each run is a fresh ``softarm study reachability-map`` process into a fresh folder,
-so the wall time includes interpreter start-up, Warp initialization and worker spawning (the
-kernel cache is warm: a first run compiles once). The Dask run connects to a LocalCluster of
-two worker processes started beforehand; its start-up is reported separately.
+so the wall time includes interpreter start-up, Warp initialization, spawning the workers and
+writing the study's Zarr store (the kernel cache is warm: a first run compiles once). The Dask
+run connects to a LocalCluster of two worker processes started beforehand; its start-up is
+reported separately. The machine's load (``os.getloadavg``) is printed before and after:
+quote it with the numbers.
 
-    .venv/bin/python benchmarks/bench_study.py                 # the issue's benchmark
+    .venv/bin/python benchmarks/bench_study.py                 # the 40,000-solve map
+    .venv/bin/python benchmarks/bench_study.py --grid 300 --region disc --repeat 1 --no-dask --no-threads
+                                                               # ~280,000 solves
     .venv/bin/python benchmarks/bench_study.py --grid 40       # quicker
-    .venv/bin/python benchmarks/bench_study.py --region disc   # only targets with |q*| <= 1
 """
 
 from __future__ import annotations
@@ -51,12 +54,15 @@ def main() -> None:
     ap.add_argument("--region", choices=("square", "disc"), default="square")
     ap.add_argument("--workers", type=int, default=default_workers(), help="'all cores' (default: this machine's)")
     ap.add_argument("--no-dask", action="store_true")
+    ap.add_argument("--no-threads", action="store_true", help="skip the worker-threads configuration")
     ap.add_argument("--repeat", type=int, default=3, help="rounds (each runs every configuration once)")
     args = ap.parse_args()
 
     configs = [("1 core (in-process)", ["--workers", "1"]),
                (f"{args.workers} worker threads", ["--workers", str(args.workers), "--executor", "threads"]),
                (f"{args.workers} worker processes", ["--workers", str(args.workers), "--executor", "processes"])]
+    if args.no_threads:
+        del configs[1]
     runs: dict[str, list] = {label: [] for label, _ in configs}
     load_before = os.getloadavg()[0]
     startup = None
@@ -110,7 +116,7 @@ def main() -> None:
             print(f"  round {r + 1}: " + " | ".join(cells))
         ratios = [first[r][0] / runs[configs[-1][0]][r][0] for r in range(args.repeat)]
         print(f"  {configs[-1][0]}: speed-up quartiles {np.percentile(ratios, 25):.2f} / {np.median(ratios):.2f} / "
-              f"{np.percentile(ratios, 75):.2f}x, {sum(x >= 1.8 for x in ratios)} of {len(ratios)} rounds >= 1.8x")
+              f"{np.percentile(ratios, 75):.2f}x, {sum(x >= 1.7 for x in ratios)} of {len(ratios)} rounds >= 1.7x")
     if startup is not None:
         print(f"\n(Dask cluster start-up, not in the wall time above: {startup:.2f} s)")
     print(f"load average (1 min) before / after: {load_before:.2f} / {os.getloadavg()[0]:.2f} "

@@ -192,9 +192,10 @@ class PoolExecutor(Executor):
                 yield futures[fut], seconds, None
 
     def close(self, cancel: bool = False) -> None:
-        # Cancelled: queued shards are dropped; running ones finish (and are stored) in their
-        # workers, which the interpreter waits for as it exits.
-        self._pool.shutdown(wait=not cancel, cancel_futures=cancel)
+        # Not waited for: after a complete run the idle workers exit while the driver reads the
+        # store and writes its summary; cancelled, queued shards are dropped and running ones
+        # finish (and are stored) in their workers. The interpreter waits for them as it exits.
+        self._pool.shutdown(wait=False, cancel_futures=cancel)
 
 
 class DaskExecutor(Executor):
