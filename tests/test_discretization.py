@@ -127,6 +127,25 @@ def test_static_costs_paper_is_first_order():
     assert abs(costs["consistent"][2] - limit) < 0.1 * abs(costs["paper"][2] - limit)
 
 
+def test_grasp_cost_converges_at_second_order():
+    """Test 6 (circle, point weights at s0 and 1), contact integrated along the links, N = 40 ... 320
+    (each level adds the coarser optimum to its starts: one basin followed in N)."""
+    from warp_softarm.grasping import solve_grasp
+
+    pre = get_preset("paper-test6")
+    costs, previous = [], None
+    for n in (40, 80, 160, 320):
+        p = params_from_preset(pre, nodes=n)
+        extra = None if previous is None else np.interp(p.s, np.linspace(0, 1, previous.size), previous)
+        sol = solve_grasp(p, pre["object"], pre["grasp_weight"], tau=pre["tau"], mesh_continuation=False,
+                          extra_starts=extra)
+        assert sol.converged[0]
+        costs.append(sol.cost[0])
+        previous = sol.u[0]
+    orders = _orders(costs)
+    assert np.all(orders >= 1.8), (costs, orders)
+
+
 def _driven_tips(discretization, nodes, *, deactivate=None, amplitude=0.6, T=0.5, dt=2e-3):
     """Tip trajectories of a smooth control u = A cos 3s sin^2(2 pi t / T), one internal step for all N."""
     finest = make_params(nodes[-1], discretization=discretization, deactivate=deactivate)
