@@ -75,9 +75,12 @@ def _kind(vals: list):
         return "int"
     if kinds <= {int, float, type(None)} and kinds != {type(None)}:
         return "float"
-    if kinds == {list} and all(len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                   for x in v) for v in vals):
-        return "pair"
+    if kinds == {list}:
+        try:
+            arr = np.asarray(vals, dtype=np.float64)  # (validated) numeric pairs: [x, y] per row
+        except (TypeError, ValueError):
+            return "text"
+        return "pair" if arr.ndim == 2 and arr.shape[1] == 2 else "text"
     return "text"
 
 
@@ -226,8 +229,7 @@ class StudyStore:
             import shutil
 
             shutil.rmtree(tmp)
-        group = zarr.open_group(tmp, mode="w", zarr_format=3,
-                                attributes={"softarm_study": meta, "coordinates": [INSTANCE, *inputs]})
+        group = zarr.open_group(tmp, mode="w", zarr_format=3)
 
         def create(name, dtype, dims, sizes, rows):
             # outputs: one chunk per shard (its worker's); coordinates: written once, one chunk
@@ -244,6 +246,9 @@ class StudyStore:
             create(name, dtype, dims, sizes, chunk)
         group.create_array(FLAG, shape=(len(shards),), chunks=(1,), dtype=bool, fill_value=False,
                            dimension_names=["shard"], compressors=None)
+        # the attributes last: the spec (every factor value) makes the group's metadata large,
+        # and zarr rereads it for each array created in the group
+        group.update_attributes({"softarm_study": meta, "coordinates": [INSTANCE, *inputs]})
         tmp.rename(self.path)
 
     def has_output(self, name: str) -> bool:
