@@ -4,16 +4,19 @@ The link-length constraints C_k = |d_k|^2 - l^2 (d_k = q_k - q_{k-1}, k = 1..N) 
 neighbouring links, so every linear system of a projection or of its adjoint is tridiagonal in k
 and is solved by the Thomas algorithm along the chain (forward sweep k = 1..N, back substitution
 k = N..1). The row-level pieces below (one Thomas row, one back-substitution row, a row of
-A = G W G^T, a row of W G^T x) are shared by the fused rollout (:mod:`.rollout`), the taped
-per-step kernels (:mod:`.taped_step`) and the hand-written adjoint (:mod:`.fused_adjoint`); the
-whole-chain functions are the fixed-iteration projections and their adjoints that the taped replay
-launches as kernels and the fused adjoint calls inline (see :mod:`.taped_step` for the equations).
+G(d) W G(r)^T, a row of W G^T x) are generic like the terms of :mod:`.physics` (one arm, or K arms
+in vector lanes by components) and shared by the one-arm rollout (:mod:`.rollout`), the vector
+lanes (:mod:`.rollout_groups`), the taped per-step kernels (:mod:`.taped_step`) and the
+hand-written adjoint (:mod:`.fused_adjoint`); the whole-chain functions are the fixed-iteration
+projections and their adjoints that the taped replay launches as kernels and the fused adjoint
+calls inline (see :mod:`.taped_step` for the equations).
 
-All functions work on one arm (rows ``[arm, k]`` of per-arm arrays).
+The whole-chain functions work on one arm (rows ``[arm, k]`` of per-arm arrays).
 """
 
 
 import types as _pytypes
+from typing import Any
 
 import warp as wp
 
@@ -25,60 +28,116 @@ from .physics import physics
 def chain_solves(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the chain solve functions."""
     P = physics(precision)
-    R, V, JointParams = P.real, P.vec2, P.JointParams
-    Vec2Rows = wp.array2d(dtype=V)
-    RealRows = wp.array2d(dtype=R)
-    JointRows = wp.array2d(dtype=JointParams)
+    R, V = P.real, P.vec2
+    Vec2Rows, RealRows, JointRows = P.Vec2Rows, P.RealRows, P.JointRows
+    times, reciprocal, dot_xy = P.times, P.reciprocal, P.dot_xy
 
     @wp.func
-    def thomas_row(lower: R, diag: R, upper: R, rhs: R, c_prev: R, d_prev: R):
-        """c_k = u_k / (b_k - l_k c_{k-1}), d_k = (r_k - l_k d_{k-1}) / (b_k - l_k c_{k-1}) (forward sweep)."""
-        denom = diag - lower * c_prev
-        return upper / denom, (rhs - lower * d_prev) / denom
+    def thomas_row(lower: Any, diag: Any, upper: Any, rhs: Any, c_prev: Any, d_prev: Any):
+        """c_k = u_k / (b_k - l_k c_{k-1}), d_k = (r_k - l_k d_{k-1}) / (b_k - l_k c_{k-1}) (forward sweep).
+
+        One reciprocal per row: the sweep is a chain of dependent divisions (latency-bound).
+        """
+        inv = reciprocal(diag - times(lower, c_prev))
+        return times(upper, inv), times(rhs - times(lower, d_prev), inv)
 
     @wp.func
-    def back_substitute(c_k: R, d_k: R, x_next: R) -> R:
+    def back_substitute(c_k: Any, d_k: Any, x_next: Any):
         """x_k = d_k - c_k x_{k+1} (Thomas back substitution)."""
-        return d_k - c_k * x_next
+        return d_k - times(c_k, x_next)
 
     @wp.func
-    def velocity_jacobian_row(w_prev: R, w_k: R, d_prev: V, d: V, d_next: V):
-        """Row k of A = G W G^T: (-w_{k-1} d_k.d_{k-1}, (w_{k-1} + w_k) |d_k|^2, -w_k d_k.d_{k+1})."""
-        return -w_prev * wp.dot(d, d_prev), (w_k + w_prev) * wp.dot(d, d), -w_k * wp.dot(d, d_next)
+    def jacobian_row_xy(w_prev: Any, w_k: Any, dx: Any, dy: Any, rpx: Any, rpy: Any, rx: Any, ry: Any,
+                        rnx: Any, rny: Any):
+        """Row k of G(d) W G(r)^T: (-w_{k-1} d_k.r_{k-1}, (w_{k-1} + w_k) d_k.r_k, -w_k d_k.r_{k+1})."""
+        return (-times(w_prev, dot_xy(dx, dy, rpx, rpy)), times(w_k + w_prev, dot_xy(dx, dy, rx, ry)),
+                -times(w_k, dot_xy(dx, dy, rnx, rny)))
 
     @wp.func
-    def constraint_impulse(w_k: R, x_k: R, d_k: V, x_next: R, d_next: V) -> V:
-        """Row k of W G^T x: w_k (x_k d_k - x_{k+1} d_{k+1})."""
-        return w_k * (x_k * d_k - x_next * d_next)
+    def jacobian_row(w_prev: R, w_k: R, d: V, r_prev: V, r: V, r_next: V):
+        """Row k of G(d) W G(r)^T of one arm (d = r: A = G W G^T of the velocity projection)."""
+        return jacobian_row_xy(w_prev, w_k, d[0], d[1], r_prev[0], r_prev[1], r[0], r[1], r_next[0], r_next[1])
+
+    @wp.func
+    def constraint_impulse(w_k: Any, x_k: Any, d_k: Any, x_next: Any, d_next: Any):
+        """Row k of W G^T x: w_k (x_k d_k - x_{k+1} d_{k+1}) (d a vec2, or one component in lanes)."""
+        return times(w_k, times(x_k, d_k) - times(x_next, d_next))
+
+    @wp.func
+    def link_or_zero(q: Vec2Rows, arm: int, k: int, n: int) -> V:
+        """d_k for k <= N, 0 beyond the tip (no constraint N+1)."""
+        if k > n:
+            return V(R(0.0), R(0.0))
+        return q[arm, k] - q[arm, k - 1]
+
+    @wp.func
+    def weighted_difference(joint: JointRows, pa: int, x: Vec2Rows, arm: int, k: int) -> V:
+        """w_k x_k - w_{k-1} x_{k-1} (G^T of a weighted row; w_0 = 0 at the clamp)."""
+        wx_prev = V(R(0.0), R(0.0))
+        if k >= 2:
+            wx_prev = joint[pa, k - 1].inv_mass * x[arm, k - 1]
+        return joint[pa, k].inv_mass * x[arm, k] - wx_prev
+
+    @wp.func
+    def position_newton_sweep(joint: JointRows, pa: int, arm: int, n: int, link_length: R, q_new: Vec2Rows,
+                              q: Vec2Rows, cp: RealRows, dp: RealRows):
+        """Forward sweep of one Newton step of the position projection: M dlambda = -C(q'), M = 2 G(q') W G(q)^T."""
+        l2 = link_length * link_length
+        cprev = R(0.0)
+        dprev = R(0.0)
+        w_prev = R(0.0)  # inverse mass of the clamp: row 1 has no lower entry
+        r_prev = V(R(0.0), R(0.0))
+        r = q[arm, 1] - q[arm, 0]
+        for k in range(1, n + 1):
+            w_k = joint[pa, k].inv_mass
+            d = q_new[arm, k] - q_new[arm, k - 1]
+            r_next = link_or_zero(q, arm, k + 1, n)
+            lower, diag, upper = jacobian_row(w_prev, w_k, d, r_prev, r, r_next)
+            cprev, dprev = thomas_row(R(2.0) * lower, R(2.0) * diag, R(2.0) * upper, l2 - wp.dot(d, d), cprev,
+                                      dprev)
+            cp[arm, k] = cprev
+            dp[arm, k] = dprev
+            w_prev = w_k
+            r_prev = r
+            r = r_next
+
+    @wp.func
+    def velocity_sweep(joint: JointRows, pa: int, arm: int, n: int, q: Vec2Rows, x: Vec2Rows, weighted: int,
+                       rhs_sign: R, cp: RealRows, dp: RealRows):
+        """Forward sweep of A y = rhs_sign G x (weighted = 0) or rhs_sign G W x (weighted = 1), A = G W G^T."""
+        cprev = R(0.0)
+        dprev = R(0.0)
+        w_prev = R(0.0)
+        d_prev = V(R(0.0), R(0.0))
+        x_prev = V(R(0.0), R(0.0))  # w_0 x_0 = 0 at the clamp
+        if weighted == 0:
+            x_prev = x[arm, 0]
+        d = q[arm, 1] - q[arm, 0]
+        for k in range(1, n + 1):
+            w_k = joint[pa, k].inv_mass
+            d_next = link_or_zero(q, arm, k + 1, n)
+            xk = x[arm, k]
+            if weighted != 0:
+                xk = w_k * xk
+            lower, diag, upper = jacobian_row(w_prev, w_k, d, d_prev, d, d_next)
+            cprev, dprev = thomas_row(lower, diag, upper, rhs_sign * wp.dot(d, xk - x_prev), cprev, dprev)
+            cp[arm, k] = cprev
+            dp[arm, k] = dprev
+            w_prev = w_k
+            d_prev = d
+            d = d_next
+            x_prev = xk
 
     @wp.func
     def project_positions(joint: JointRows, pa: int, arm: int, n: int, link_length: R, step: R, iterations: int,
                           q: Vec2Rows, qp: Vec2Rows, vh: Vec2Rows, cp: RealRows, dp: RealRows,
                           q_out: Vec2Rows, vp_out: Vec2Rows, lam_out: RealRows):
         """q' = qp + W R^T lambda, |d_k(q')| = l (fixed Newton iterations from the drift); vp = vh + (q' - qp)/h."""
-        l2 = link_length * link_length
         for k in range(n + 1):
             q_out[arm, k] = qp[arm, k]
             lam_out[arm, k] = R(0.0)
         for it in range(iterations):
-            cprev = R(0.0)
-            dprev = R(0.0)
-            w_prev = R(0.0)
-            for k in range(1, n + 1):
-                w_k = joint[pa, k].inv_mass
-                d = q_out[arm, k] - q_out[arm, k - 1]
-                res = wp.dot(d, d) - l2
-                lower = R(0.0)
-                if k >= 2:
-                    lower = R(-2.0) * w_prev * wp.dot(d, q[arm, k - 1] - q[arm, k - 2])
-                upper = R(0.0)
-                if k < n:
-                    upper = R(-2.0) * w_k * wp.dot(d, q[arm, k + 1] - q[arm, k])
-                diag = R(2.0) * (w_k + w_prev) * wp.dot(d, q[arm, k] - q[arm, k - 1])
-                cprev, dprev = thomas_row(lower, diag, upper, -res, cprev, dprev)
-                cp[arm, k] = cprev
-                dp[arm, k] = dprev
-                w_prev = w_k
+            position_newton_sweep(joint, pa, arm, n, link_length, q_out, q, cp, dp)
             lam_next = R(0.0)
             r_next = V(R(0.0), R(0.0))
             for kk in range(n):
@@ -103,29 +162,28 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         # vp = vh + (q' - qp)/h
         for k in range(1, n + 1):
             adj_vh[arm, k] = adj_vh[arm, k] + adj_vp[arm, k]
-        # forward sweep of M^T xi = R W qbar'_total (Thomas), qbar'_total = qbar' + vpbar/h
+        # forward sweep of M^T xi = R W qbar'_total (Thomas), qbar'_total = qbar' + vpbar/h;
+        # row k of M^T = 2 G(q) W G(q')^T (M = D W R^T transposed)
         cprev = R(0.0)
         dprev = R(0.0)
         w_prev = R(0.0)
         gq_prev = V(R(0.0), R(0.0))  # w_{k-1} qbar'_{k-1}
+        d_prev = V(R(0.0), R(0.0))
+        d_k = q_new[arm, 1] - q_new[arm, 0]
         for k in range(1, n + 1):
             w_k = joint[pa, k].inv_mass
             r_k = q[arm, k] - q[arm, k - 1]
-            d_k = q_new[arm, k] - q_new[arm, k - 1]
+            d_next = link_or_zero(q_new, arm, k + 1, n)
             gq = w_k * (adj_q_new[arm, k] + inv_step * adj_vp[arm, k])
-            rhs = wp.dot(r_k, gq - gq_prev)
-            lower = R(0.0)
-            if k >= 2:
-                lower = R(-2.0) * w_prev * wp.dot(q_new[arm, k - 1] - q_new[arm, k - 2], r_k)
-            upper = R(0.0)
-            if k < n:
-                upper = R(-2.0) * w_k * wp.dot(q_new[arm, k + 1] - q_new[arm, k], r_k)
-            diag = R(2.0) * (w_k + w_prev) * wp.dot(d_k, r_k)
-            cprev, dprev = thomas_row(lower, diag, upper, rhs, cprev, dprev)
+            lower, diag, upper = jacobian_row(w_prev, w_k, r_k, d_prev, d_k, d_next)
+            cprev, dprev = thomas_row(R(2.0) * lower, R(2.0) * diag, R(2.0) * upper, wp.dot(r_k, gq - gq_prev),
+                                      cprev, dprev)
             cp[arm, k] = cprev
             dp[arm, k] = dprev
             w_prev = w_k
             gq_prev = gq
+            d_prev = d_k
+            d_k = d_next
         # back substitution fused with zbar_j = qbar'_j - 2 (xi_j d'_j - xi_{j+1} d'_{j+1})
         xi_next = R(0.0)
         d_next = V(R(0.0), R(0.0))
@@ -142,10 +200,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         rbar_next = V(R(0.0), R(0.0))
         for kk in range(n):
             kb = n - kk
-            wz_prev = V(R(0.0), R(0.0))
-            if kb >= 2:
-                wz_prev = joint[pa, kb - 1].inv_mass * zbar[arm, kb - 1]
-            rbar = lam[arm, kb] * (joint[pa, kb].inv_mass * zbar[arm, kb] - wz_prev)
+            rbar = lam[arm, kb] * weighted_difference(joint, pa, zbar, arm, kb)
             adj_q[arm, kb] = adj_q[arm, kb] + rbar - rbar_next
             rbar_next = rbar
 
@@ -153,24 +208,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
     def project_velocities(joint: JointRows, pa: int, arm: int, n: int, q: Vec2Rows, vh: Vec2Rows,
                            cp: RealRows, dp: RealRows, mu_scale: R, v_out: Vec2Rows, mu_out: RealRows):
         """v' = vh + W G^T mu with A mu = -G vh, so d_k . (v'_k - v'_{k-1}) = 0; mu_out = mu_scale mu (v_out may alias vh)."""
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        d_prev = V(R(0.0), R(0.0))
-        d = q[arm, 1] - q[arm, 0]
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            d_next = V(R(0.0), R(0.0))
-            if k < n:
-                d_next = q[arm, k + 1] - q[arm, k]
-            lower, diag, upper = velocity_jacobian_row(w_prev, w_k, d_prev, d, d_next)
-            rhs = -wp.dot(d, vh[arm, k] - vh[arm, k - 1])
-            cprev, dprev = thomas_row(lower, diag, upper, rhs, cprev, dprev)
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
-            w_prev = w_k
-            d_prev = d
-            d = d_next
+        velocity_sweep(joint, pa, arm, n, q, vh, 0, R(-1.0), cp, dp)
         mu_next = R(0.0)
         d_next = V(R(0.0), R(0.0))
         for kk in range(n):
@@ -189,26 +227,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
                                    mu: RealRows, adj_v_new: Vec2Rows, cp: RealRows, dp: RealRows,
                                    ybar: Vec2Rows, adj_q: Vec2Rows, adj_vh: Vec2Rows):
         """A nu = G W vbar', ybar = vbar' - G^T nu, dbar_k = mu_k (w_k ybar_k - w_{k-1} ybar_{k-1}) - nu_k d'_k (accumulated)."""
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        d_prev = V(R(0.0), R(0.0))
-        ga_prev = V(R(0.0), R(0.0))
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            d = q[arm, k] - q[arm, k - 1]
-            d_next = V(R(0.0), R(0.0))
-            if k < n:
-                d_next = q[arm, k + 1] - q[arm, k]
-            ga = w_k * adj_v_new[arm, k]
-            lower, diag, upper = velocity_jacobian_row(w_prev, w_k, d_prev, d, d_next)
-            rhs = wp.dot(d, ga - ga_prev)
-            cprev, dprev = thomas_row(lower, diag, upper, rhs, cprev, dprev)
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
-            w_prev = w_k
-            d_prev = d
-            ga_prev = ga
+        velocity_sweep(joint, pa, arm, n, q, adj_v_new, 1, R(1.0), cp, dp)
         # back substitution; nu kept in dp, ybar_j = vbar'_j - (nu_j d_j - nu_{j+1} d_{j+1})
         nu_next = R(0.0)
         d_next = V(R(0.0), R(0.0))
@@ -226,17 +245,15 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         dbar_next = V(R(0.0), R(0.0))
         for kk in range(n):
             kb = n - kk
-            wy_prev = V(R(0.0), R(0.0))
-            if kb >= 2:
-                wy_prev = joint[pa, kb - 1].inv_mass * ybar[arm, kb - 1]
-            dbar = (mu[arm, kb] * (joint[pa, kb].inv_mass * ybar[arm, kb] - wy_prev)
+            dbar = (mu[arm, kb] * weighted_difference(joint, pa, ybar, arm, kb)
                     - dp[arm, kb] * (v_new[arm, kb] - v_new[arm, kb - 1]))
             adj_q[arm, kb] = adj_q[arm, kb] + dbar - dbar_next
             dbar_next = dbar
 
     return _pytypes.SimpleNamespace(
-        thomas_row=thomas_row, back_substitute=back_substitute, velocity_jacobian_row=velocity_jacobian_row,
-        constraint_impulse=constraint_impulse, project_positions=project_positions,
+        thomas_row=thomas_row, back_substitute=back_substitute, jacobian_row_xy=jacobian_row_xy,
+        jacobian_row=jacobian_row, constraint_impulse=constraint_impulse, link_or_zero=link_or_zero,
+        position_newton_sweep=position_newton_sweep, project_positions=project_positions,
         project_positions_adjoint=project_positions_adjoint, project_velocities=project_velocities,
         project_velocities_adjoint=project_velocities_adjoint,
     )

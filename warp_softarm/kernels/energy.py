@@ -15,7 +15,6 @@ from ..precision import as_precision
 
 from .factory import kernel_factory
 from .physics import physics
-from .rollout import rollout
 
 
 def energy(precision):
@@ -27,12 +26,9 @@ def energy(precision):
 def _energy(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the observables kernel."""
     P = physics(precision)
-    RO = rollout(precision)
-    R, V, JointParams = P.real, P.vec2, P.JointParams
-    joint_potential = P.joint_potential
-    control_target = P.control_target
-    control_segment = RO.control_segment
-    control_at = RO.control_at
+    R, V = P.real, P.vec2
+    joint_potential, control_target, kinetic_energy = P.joint_potential, P.control_target, P.kinetic_energy
+    control_segment, control_at, clamp_ghost_link = P.control_segment, P.control_at, P.clamp_ghost_link
 
     @wp.func
     def tip_target_distance(tip: V, target: V) -> R:
@@ -43,13 +39,13 @@ def _energy(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(module="unique")
     def measure_arms(
         # model
-        joint: wp.array2d(dtype=JointParams), link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # control
-        u: wp.array3d(dtype=R), u_times: wp.array(dtype=R), t: R,
+        u: P.Controls, u_times: wp.array(dtype=R), t: R,
         # task
         targets: wp.array(dtype=V),
         # state in
-        q: wp.array2d(dtype=V), qd: wp.array2d(dtype=V),
+        q: P.Vec2Rows, qd: P.Vec2Rows,
         # out
         tip_out: wp.array(dtype=V), jq_out: wp.array(dtype=R), ju_out: wp.array(dtype=R),
         jv_out: wp.array(dtype=R), energy_out: wp.array(dtype=R), link_error_out: wp.array(dtype=R),
@@ -64,12 +60,11 @@ def _energy(precision) -> _pytypes.SimpleNamespace:
         potential = R(0.0)
         control_energy = R(0.0)
         link_error = R(0.0)
-        a = V(R(0.0), -link_length)
+        a = clamp_ghost_link(link_length)
         for k in range(n + 1):
             jp = joint[pa, k]
-            v = qd[arm, k]
-            kinetic += R(0.5) * jp.mass * wp.dot(v, v)
-            uk = wp.clamp(control_at(u, ua, lo, w, k), -jp.u_bound, jp.u_bound)
+            kinetic += kinetic_energy(qd[arm, k], jp)
+            uk = wp.clamp(control_at(u, ua, lo, lo + 1, w, k), -jp.u_bound, jp.u_bound)
             control_energy += jp.u_weight * uk * uk
             if k < n:
                 b = q[arm, k + 1] - q[arm, k]

@@ -46,61 +46,39 @@ from .rollout import rollout
 @kernel_factory
 def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
     P = physics(precision)
-    R, V, JointParams = P.real, P.vec2, P.JointParams
-    joint_gradients = P.joint_gradients
-    control_target = P.control_target
-    cross2 = P.cross2
-    Vec2Rows = wp.array2d(dtype=V)
-    RealRows = wp.array2d(dtype=R)
-    JointRows = wp.array2d(dtype=JointParams)
-    Controls = wp.array3d(dtype=R)
+    R, V = P.real, P.vec2
+    Vec2Rows, RealRows, JointRows, Controls = P.Vec2Rows, P.RealRows, P.JointRows, P.Controls
     Vec2Steps = wp.array3d(dtype=V)
     RealSteps = wp.array3d(dtype=R)
+    control_at, control_target, control_target_du = P.control_at, P.control_target, P.control_target_du
+    joint_hessian_product, clamp_ghost_link = P.joint_hessian_product, P.clamp_ghost_link
+    kinetic_energy, kinetic_energy_dv = P.kinetic_energy, P.kinetic_energy_dv
     C = chain_solves(precision)
     project_positions, project_positions_adjoint = C.project_positions, C.project_positions_adjoint
     project_velocities, project_velocities_adjoint = C.project_velocities, C.project_velocities_adjoint
-    friction = rollout(precision).eval_friction_forces  # out = L x, the friction force of velocities x
-
-    @wp.func
-    def control_value(u: Controls, ua: int, lo: int, hi: int, w: R, k: int) -> R:
-        return (R(1.0) - w) * u[ua, lo, k] + w * u[ua, hi, k]
+    RO = rollout(precision)
+    friction = RO.eval_friction_forces  # out = L x, the friction force of velocities x
 
     @wp.func
     def forces(joint: JointRows, pa: int, q: Vec2Rows, arm: int, n: int, link_length: R,
-               u: Controls, ua: int, lo: int, hi: int, w: R, out: Vec2Rows):
-        """F = -dV/dq at (q, u(t)), streamed over the joints (as kernels/rollout.py)."""
-        a = V(R(0.0), -link_length)
-        carry = V(R(0.0), R(0.0))
-        pending = V(R(0.0), R(0.0))
-        for k in range(n):
-            b = q[arm, k + 1] - q[arm, k]
-            jp = joint[pa, k]
-            tgt = control_target(control_value(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
-            ga, gb = joint_gradients(a, b, jp, tgt, link_length)
-            if k >= 1:
-                g = carry + ga
-                if k >= 2:
-                    out[arm, k - 1] = pending + g
-                pending = -g
-            carry = gb
-            a = b
-        if n >= 2:
-            out[arm, n - 1] = pending + carry
-        out[arm, n] = -carry
-        out[arm, 0] = V(R(0.0), R(0.0))
+               u: Controls, ua: int, lo: int, hi: int, w: R, target_scratch: RealRows, out: Vec2Rows):
+        """F = -dV/dq at (q, u(t)): the rollout's passes (target_scratch: a row free at this point)."""
+        RO.eval_control_targets_at(joint, pa, u, ua, lo, hi, w, arm, n, target_scratch)
+        RO.eval_conservative_forces(joint, pa, q, target_scratch, arm, n, link_length, out)
 
     @wp.func
     def force_adjoint(joint: JointRows, pa: int, q: Vec2Rows, arm: int, n: int, link_length: R,
                       u: Controls, ua: int, lo: int, hi: int, w: R, fbar: Vec2Rows, dbar: Vec2Rows,
                       qbar: Vec2Rows, u_grad: Controls):
-        """qbar += (dF/dq)^T fbar, u_grad += (dF/du)^T fbar (fbar_0 ignored: F_0 = 0)."""
-        l2 = link_length * link_length
-        l3 = l2 * link_length
-        l5 = l3 * l2
-        l7 = l5 * l2
+        """qbar += (dF/dq)^T fbar, u_grad += (dF/du)^T fbar (fbar_0 ignored: F_0 = 0).
+
+        F = -Delta^T g (g_k = dV/dd_k), so with gbar = -Delta fbar per joint (abar, bbar):
+        dbar = H_d gbar (physics.joint_hessian_product), qbar += Delta^T dbar, and the target's
+        share d(grad V_k . gbar)/dtarget_k times dtarget_k/du_k.
+        """
         for k in range(n + 1):
             dbar[arm, k] = V(R(0.0), R(0.0))
-        a = V(R(0.0), -link_length)
+        a = clamp_ghost_link(link_length)
         abar = V(R(0.0), R(0.0))
         for k in range(n):
             b = q[arm, k + 1] - q[arm, k]
@@ -109,31 +87,14 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
             if k >= 1:
                 bbar = fbar[arm, k] - fbar[arm, k + 1]
             jp = joint[pa, k]
-            uk = control_value(u, ua, lo, hi, w, k)
-            uc = wp.clamp(uk, -jp.u_bound, jp.u_bound)
-            tgt = wp.sin(jp.alpha * uc)
-            c = cross2(a, b)
-            p = wp.dot(a, b)
-            phi1 = jp.eps * c / l5 - jp.mu * (tgt - c / l2) / l3
-            phi2 = (jp.eps + jp.mu) / l5
-            graw = jp.cos_alpha - p / l2
-            psi1 = R(0.0)
-            psi2 = R(0.0)
-            if graw > R(0.0):
-                psi1 = R(-2.0) * jp.nu * graw / l5
-                psi2 = R(2.0) * jp.nu / l7
-            dc = cross2(a, bbar) + cross2(abar, b)
-            dp = wp.dot(abar, b) + wp.dot(a, bbar)
-            t1 = phi2 * dc
-            t2 = psi2 * dp
-            da = t1 * V(b[1], -b[0]) + phi1 * V(bbar[1], -bbar[0]) + t2 * b + psi1 * bbar
-            db = t1 * V(-a[1], a[0]) + phi1 * V(-abar[1], abar[0]) + t2 * a + psi1 * abar
+            uk = control_at(u, ua, lo, hi, w, k)
+            da, db, dtarget = joint_hessian_product(a, b, abar, bbar, jp, control_target(uk, jp.alpha, jp.u_bound),
+                                                    link_length)
             if k >= 1:
                 dbar[arm, k] = dbar[arm, k] + da
             dbar[arm, k + 1] = dbar[arm, k + 1] + db
-            # target_k = sin(alpha clamp(u)): d(dV/dd)/dtarget = -mu/l^3 grad c
-            if jp.mu != R(0.0) and uk >= -jp.u_bound and uk < jp.u_bound:
-                ub = (-jp.mu / l3) * dc * jp.alpha * wp.cos(jp.alpha * uc)
+            ub = dtarget * control_target_du(uk, jp.alpha, jp.u_bound)
+            if ub != R(0.0):
                 u_grad[ua, lo, k] = u_grad[ua, lo, k] + (R(1.0) - w) * ub
                 u_grad[ua, hi, k] = u_grad[ua, hi, k] + w * ub
             a = b
@@ -189,7 +150,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
             vh[arm, j] = x
             qp[arm, j] = qa[arm, j] + step * x
         project_positions(joint, pa, arm, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
-        forces(joint, pa, qb, arm, n, link_length, u, ua, lo, hi, w, force)
+        forces(joint, pa, qb, arm, n, link_length, u, ua, lo, hi, w, dp, force)  # dp: free between the projections
         friction(joint, pa, v, arm, n, link_length, fric)
         for j in range(1, n + 1):
             v[arm, j] = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
@@ -228,7 +189,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         d0 = qa[arm, n] - tgt
         total = frame_weights[0] * wp.dot(d0, d0)
         worst = R(0.0)
-        forces(joint, pa, qa, arm, n, link_length, u, ua, step_lo[0], step_hi[0], step_w[0], force)
+        forces(joint, pa, qa, arm, n, link_length, u, ua, step_lo[0], step_hi[0], step_w[0], dp, force)
         for i in range(steps):
             s = i + 1
             replay_step(joint, pa, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], step, iterations,
@@ -251,7 +212,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
                 total += frame_weights[s // substeps] * wp.dot(d, d)
         kinetic = R(0.0)
         for k in range(1, n + 1):
-            kinetic += R(0.5) * joint[pa, k].mass * wp.dot(v[arm, k], v[arm, k])
+            kinetic += kinetic_energy(v[arm, k], joint[pa, k])
         jq_out[arm] = total
         kinetic_out[arm] = kinetic
         error_out[arm] = worst
@@ -294,7 +255,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         loss = R(0.0)
         d0 = qa[arm, n] - tgt
         loss += frame_weights[0] * wp.dot(d0, d0)
-        forces(joint, pa, qa, arm, n, link_length, u, ua, step_lo[n0], step_hi[n0], step_w[n0], force)
+        forces(joint, pa, qa, arm, n, link_length, u, ua, step_lo[n0], step_hi[n0], step_w[n0], dp, force)
         for i in range(steps):
             s = n0 + i + 1
             replay_step(joint, pa, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], step, iterations,
@@ -310,13 +271,13 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
                 loss += frame_weights[(i + 1) // substeps] * wp.dot(d, d)
         kinetic = R(0.0)
         for k in range(1, n + 1):
-            kinetic += R(0.5) * joint[pa, k].mass * wp.dot(v[arm, k], v[arm, k])
+            kinetic += kinetic_energy(v[arm, k], joint[pa, k])
         jq_out[arm] = loss
         kinetic_out[arm] = kinetic
         # ---------------- reverse sweep
         for k in range(n + 1):
             qbar[arm, k] = adj_q[arm, k]
-            xbar[arm, k] = adj_v[arm, k] + (kinetic_weight * joint[pa, k].mass) * v[arm, k]  # vbar of state S
+            xbar[arm, k] = adj_v[arm, k] + kinetic_energy_dv(v[arm, k], joint[pa, k], kinetic_weight)  # vbar of state S
         zero_row(fbar, arm, n)
         for ii in range(steps):
             i = steps - 1 - ii

@@ -1,10 +1,4 @@
-"""Physics terms of the discrete arm as small ``@wp.func``'s, one per term (paper Sec. 2.1).
-
-Everything here is pure (no array writes) and generic in the precision: :func:`physics` builds
-the functions once per :class:`~warp_softarm.precision.Precision` (closures over the scalar and
-vec2 aliases) and caches them. The fused rollout kernel (:mod:`.rollout`) and the per-step
-kernels of a taped rollout (:mod:`.step`) are both built from these functions, so a gradient
-of a taped rollout differentiates exactly the physics the plain rollout integrates.
+"""Physics terms of the discrete arm, each written once (paper Sec. 2.1).
 
 Notation (CONVENTIONS section 1): l = 1/N, d_k = q_k - q_{k-1}, clamp ghost d_0 = (0, -l),
 c_k = d_k x d_{k+1} (= l^2 sin theta_k on the constraint), p_k = d_k . d_{k+1}. The joint
@@ -15,11 +9,29 @@ potential of joint k (k = 0..N-1) is
 
 Joint N is left out: with the tip ghost d_{N+1} = d_N its c_N is identically 0, its p_N = |d_N|^2
 = l^2 keeps G_N inactive, and H_N = mu_N sin^2(alpha_N u_N) does not depend on q, so V_N exerts
-no force (it is only a constant in the reported energy, which we drop).
+no force (it is only a constant in the reported energy, which we drop). Friction is the Rayleigh
+function sum_k gamma_k |e_k|^2/(2 l^3) + sum_k beta_k w_k |qdot_k|^2/2, e_k = d'_{k+1} - d'_k.
+
+Every term gives what the solvers need: its value, its first and its second derivative in its
+argument (c, p; the control term also its mixed derivative in the target sin(alpha u)). The
+friction terms are quadratic: their rates are linear in the velocities, which is what lets the
+fused adjoint apply the (symmetric) friction stencil to adjoint rows.
+
+The terms are generic ``@wp.func``'s, so one definition serves every path: a value argument is
+one arm's scalar (or vec2 for the friction rates) or a ``wp.vec`` holding K arms' values, one per
+lane (the vector-lane rollout, :mod:`.rollout_groups`), and ``jp`` is a row of the JointParams
+table or its lane version (the same fields, one lane per arm). A product of two per-arm values is
+:func:`times` (``*`` on one arm, ``wp.cw_mul`` lane by lane); coefficients are read from the table
+only. The joint assembly (``joint_dc_dp``, ``joint_second_derivatives``, ``joint_dc_dtarget``)
+is the one place that lists the joint terms: the one-arm rollout, the vector lanes, the taped
+step (through Warp's autodiff), the fused adjoint (the Hessian-vector product) and the
+observables all go through it, so a new joint term is one edit here plus its tests
+(tests/test_model_terms.py).
 """
 
 
 import types as _pytypes
+from typing import Any
 
 import warp as wp
 
@@ -37,6 +49,7 @@ def _physics(precision) -> _pytypes.SimpleNamespace:
     """The physics functions and the JointParams struct for one precision (cached)."""
     T = types_of(precision)
     R, V = T.real, T.vec2
+    Lanes = wp.types.vector(length=Any, dtype=R)
 
     @wp.struct
     class JointParams:
@@ -61,6 +74,73 @@ def _physics(precision) -> _pytypes.SimpleNamespace:
         u_weight: R
         u_bound: R
 
+    # ------------------------------------------------------------ per-arm arithmetic (one arm or K lanes)
+
+    @wp.func
+    def times(a: R, x: R):
+        """a x of one arm."""
+        return a * x
+
+    @wp.func
+    def times(a: R, x: V):
+        """A coefficient of one arm times a vec2 of that arm."""
+        return a * x
+
+    @wp.func
+    def times(a: Lanes, x: Lanes):
+        """a x lane by lane (lanes never mix)."""
+        return wp.cw_mul(a, x)
+
+    @wp.func
+    def divide_by(x: R, s: R):
+        """x / s of one arm."""
+        return x / s
+
+    @wp.func
+    def divide_by(x: Lanes, s: R):
+        """x / s on lanes as a product with 1/s: s is shared, so its reciprocal is hoisted out of the loops."""
+        return x * (R(1.0) / s)
+
+    @wp.func
+    def positive_part(x: R):
+        return wp.max(x, R(0.0))
+
+    @wp.func
+    def positive_part(x: Lanes):
+        return wp.max(x, type(x)())
+
+    @wp.func
+    def is_positive(x: R):
+        """1 where x > 0: the branch Warp's autodiff of wp.max(x, 0) takes (x = 0 counts as inactive)."""
+        return wp.where(x > R(0.0), R(1.0), R(0.0))
+
+    @wp.func
+    def is_positive(x: Lanes):
+        on = type(x)()
+        for i in range(len(x)):
+            if x[i] > R(0.0):
+                on[i] = R(1.0)
+        return on
+
+    @wp.func
+    def reciprocal(x: R):
+        return R(1.0) / x
+
+    @wp.func
+    def reciprocal(x: Lanes):
+        return wp.cw_div(type(x)(R(1.0)), x)
+
+    @wp.func
+    def cross_xy(ax: Any, ay: Any, bx: Any, by: Any):
+        """a x b = a_x b_y - a_y b_x by components (one arm or lanes)."""
+        return times(ax, by) - times(ay, bx)
+
+    @wp.func
+    def dot_xy(ax: Any, ay: Any, bx: Any, by: Any):
+        return times(ax, bx) + times(ay, by)
+
+    # ------------------------------------------------------------ geometry of one arm
+
     @wp.func
     def cross2(a: V, b: V) -> R:
         """a x b = a_x b_y - a_y b_x (CONVENTIONS section 1)."""
@@ -75,8 +155,38 @@ def _physics(precision) -> _pytypes.SimpleNamespace:
     def link_vector(q: wp.array2d(dtype=V), arm: int, k: int, link_length: R) -> V:
         """d_k = q_k - q_{k-1} for k >= 1, d_0 = (0, -l) (paper Sec. 2.1 ghost joint q_{-1})."""
         if k == 0:
-            return V(R(0.0), -link_length)
+            return clamp_ghost_link(link_length)
         return q[arm, k] - q[arm, k - 1]
+
+    # ------------------------------------------------------------ control input u(s_k, t)
+
+    @wp.func
+    def control_segment(u_times: wp.array(dtype=R), t: R):
+        """Index lo and weight w with u(t) = (1-w) u[lo] + w u[lo+1] (linear in t, held outside)."""
+        m = u_times.shape[0]
+        lo = int(0)
+        w = R(0.0)
+        if m > 1:
+            if t >= u_times[m - 1]:
+                lo = m - 2
+                w = R(1.0)
+            elif t > u_times[0]:
+                hi = m - 1
+                while hi - lo > 1:
+                    mid = (lo + hi) // 2
+                    if u_times[mid] <= t:
+                        lo = mid
+                    else:
+                        hi = mid
+                w = (t - u_times[lo]) / (u_times[lo + 1] - u_times[lo])
+        return lo, w
+
+    @wp.func
+    def control_at(u: wp.array3d(dtype=R), ua: int, lo: int, hi: int, w: R, k: int) -> R:
+        """u(s_k, t) = (1-w) u[lo] + w u[hi]; a single sample is time-constant."""
+        if u.shape[1] == 1:
+            return u[ua, 0, k]
+        return (R(1.0) - w) * u[ua, lo, k] + w * u[ua, hi, k]
 
     @wp.func
     def control_target(u: R, alpha: R, u_bound: R) -> R:
@@ -84,88 +194,210 @@ def _physics(precision) -> _pytypes.SimpleNamespace:
         return wp.sin(alpha * wp.clamp(u, -u_bound, u_bound))
 
     @wp.func
-    def bending_potential(c: R, eps: R, link_length: R) -> R:
-        """B_k/(2 l^5) = eps_k (d_k x d_{k+1})^2 / (2 l^5) (paper Sec. 2.1)."""
+    def control_target_du(u: R, alpha: R, u_bound: R) -> R:
+        """d sin(alpha clip(u))/du, with the subgradient Warp's autodiff of wp.clamp takes (-b <= u < b)."""
+        if u >= -u_bound and u < u_bound:
+            return alpha * wp.cos(alpha * u)
+        return R(0.0)
+
+    # ------------------------------------------------------------ bending B_k/(2 l^5), in c
+
+    @wp.func
+    def bending_potential(c: Any, jp: Any, link_length: R):
+        """eps_k c_k^2 / (2 l^5) (paper Sec. 2.1)."""
         l2 = link_length * link_length
-        return R(0.5) * eps * c * c / (l2 * l2 * link_length)
+        return divide_by(times(times(R(0.5) * jp.eps, c), c), l2 * l2 * link_length)
 
     @wp.func
-    def bending_dc(c: R, eps: R, link_length: R) -> R:
-        """d/dc_k of B_k/(2 l^5) = eps_k c_k / l^5."""
+    def bending_dc(c: Any, jp: Any, link_length: R):
+        """eps_k c_k / l^5."""
         l2 = link_length * link_length
-        return eps * c / (l2 * l2 * link_length)
+        return divide_by(times(jp.eps, c), l2 * l2 * link_length)
 
     @wp.func
-    def control_potential(c: R, mu: R, target: R, link_length: R) -> R:
-        """H_k/(2 l) = mu_k (sin(alpha_k u_k) - c_k/l^2)^2 / (2 l) (CONVENTIONS section 1)."""
-        r = target - c / (link_length * link_length)
-        return R(0.5) * mu * r * r / link_length
-
-    @wp.func
-    def control_dc(c: R, mu: R, target: R, link_length: R) -> R:
-        """d/dc_k of H_k/(2 l) = -mu_k (sin(alpha_k u_k) - c_k/l^2) / l^3."""
+    def bending_dc2(c: Any, jp: Any, link_length: R):
+        """eps_k / l^5."""
         l2 = link_length * link_length
-        return -mu * (target - c / l2) / (l2 * link_length)
+        return divide_by(jp.eps, l2 * l2 * link_length)
+
+    # ------------------------------------------------------------ control H_k/(2 l), in c and the target
 
     @wp.func
-    def curvature_constraint_potential(p: R, nu: R, cos_alpha: R, link_length: R) -> R:
-        """G_k/l^3 = nu_k (cos alpha_k - d_k.d_{k+1}/l^2)_+^2 / l^3 (paper Sec. 2.1)."""
+    def control_potential(c: Any, target: Any, jp: Any, link_length: R):
+        """mu_k (sin(alpha_k u_k) - c_k/l^2)^2 / (2 l) (CONVENTIONS section 1)."""
+        r = target - divide_by(c, link_length * link_length)
+        return divide_by(times(times(R(0.5) * jp.mu, r), r), link_length)
+
+    @wp.func
+    def control_dc(c: Any, target: Any, jp: Any, link_length: R):
+        """-mu_k (sin(alpha_k u_k) - c_k/l^2) / l^3 = mu_k c_k/l^5 - mu_k sin(alpha_k u_k)/l^3."""
         l2 = link_length * link_length
-        g = wp.max(cos_alpha - p / l2, R(0.0))
-        return nu * g * g / (l2 * link_length)
+        # expanded: the factored form makes LLVM's SLP vectorizer split the vector-lane rollout's
+        # lanes (its force pass ran 1.8x slower in float32)
+        return divide_by(times(jp.mu, c), l2 * l2 * link_length) - divide_by(times(jp.mu, target), l2 * link_length)
 
     @wp.func
-    def curvature_constraint_dp(p: R, nu: R, cos_alpha: R, link_length: R) -> R:
-        """d/dp_k of G_k/l^3 = -2 nu_k (cos alpha_k - p_k/l^2)_+ / l^5."""
+    def control_dc2(c: Any, target: Any, jp: Any, link_length: R):
+        """mu_k / l^5."""
         l2 = link_length * link_length
-        g = wp.max(cos_alpha - p / l2, R(0.0))
-        return R(-2.0) * nu * g / (l2 * l2 * link_length)
+        return divide_by(jp.mu, l2 * l2 * link_length)
 
     @wp.func
-    def joint_potential(a: V, b: V, jp: JointParams, target: R, link_length: R) -> R:
-        """V_k(d_k = a, d_{k+1} = b) = G_k/l^3 + B_k/(2 l^5) + H_k/(2 l)."""
-        c = cross2(a, b)
-        p = wp.dot(a, b)
-        return (curvature_constraint_potential(p, jp.nu, jp.cos_alpha, link_length)
-                + bending_potential(c, jp.eps, link_length)
-                + control_potential(c, jp.mu, target, link_length))
+    def control_dc_dtarget(c: Any, target: Any, jp: Any, link_length: R):
+        """-mu_k / l^3."""
+        return divide_by(-jp.mu, link_length * link_length * link_length)
+
+    # ------------------------------------------------------------ curvature-constraint penalty G_k/l^3, in p
 
     @wp.func
-    def joint_gradients(a: V, b: V, jp: JointParams, target: R, link_length: R):
-        """(dV_k/dd_k, dV_k/dd_{k+1}) by the chain rule through c = a x b and p = a . b."""
-        c = cross2(a, b)
-        p = wp.dot(a, b)
-        dc = bending_dc(c, jp.eps, link_length) + control_dc(c, jp.mu, target, link_length)
-        dp = curvature_constraint_dp(p, jp.nu, jp.cos_alpha, link_length)
-        # d(a x b)/da = (b_y, -b_x), d(a x b)/db = (-a_y, a_x); d(a.b)/da = b, d(a.b)/db = a.
-        ga = V(dc * b[1] + dp * b[0], -dc * b[0] + dp * b[1])
-        gb = V(-dc * a[1] + dp * a[0], dc * a[0] + dp * a[1])
-        return ga, gb
+    def curvature_constraint_gap(p: Any, jp: Any, link_length: R):
+        """cos alpha_k - p_k/l^2 (the penalty acts where it is > 0, |theta_k| > alpha_k)."""
+        return jp.cos_alpha - divide_by(p, link_length * link_length)
 
     @wp.func
-    def internal_friction_rate(e: V, gamma: R, link_length: R) -> V:
-        """dR/de_k = gamma_k e_k / l^3; R = sum_k gamma_k |e_k|^2/(2 l^3), e_k = d'_{k+1} - d'_k."""
-        return e * (gamma / (link_length * link_length * link_length))
+    def curvature_constraint_potential(p: Any, jp: Any, link_length: R):
+        """nu_k (cos alpha_k - p_k/l^2)_+^2 / l^3 (paper Sec. 2.1)."""
+        g = positive_part(curvature_constraint_gap(p, jp, link_length))
+        return divide_by(times(times(jp.nu, g), g), link_length * link_length * link_length)
 
     @wp.func
-    def environmental_friction(v: V, beta_w: R) -> V:
-        """-beta_k w_k qdot_k (paper eq. sysintro, -beta q_t, trapezoid weight w_k)."""
-        return -beta_w * v
+    def curvature_constraint_dp(p: Any, jp: Any, link_length: R):
+        """-2 nu_k (cos alpha_k - p_k/l^2)_+ / l^5."""
+        l2 = link_length * link_length
+        g = positive_part(curvature_constraint_gap(p, jp, link_length))
+        return divide_by(times(R(-2.0) * jp.nu, g), l2 * l2 * link_length)
+
+    @wp.func
+    def curvature_constraint_dp2(p: Any, jp: Any, link_length: R):
+        """2 nu_k / l^7 where the penalty is active, else 0."""
+        l2 = link_length * link_length
+        on = is_positive(curvature_constraint_gap(p, jp, link_length))
+        return divide_by(times(R(2.0) * jp.nu, on), l2 * l2 * l2 * link_length)
+
+    # ------------------------------------------------------------ friction (Rayleigh terms, quadratic)
+
+    @wp.func
+    def internal_friction_dissipation(e: V, jp: Any, link_length: R):
+        """gamma_k |e_k|^2 / (2 l^3), e_k = d'_{k+1} - d'_k (one arm)."""
+        return R(0.5) * divide_by(jp.gamma, link_length * link_length * link_length) * wp.dot(e, e)
+
+    @wp.func
+    def internal_friction_rate(e: Any, jp: Any, link_length: R):
+        """gamma_k e_k / l^3 (e a vec2 of one arm, or one component in lanes); linear in e."""
+        # gamma e first: gamma/l^3 first (one value used twice on lanes) scalarized the lanes' friction pass
+        return divide_by(times(jp.gamma, e), link_length * link_length * link_length)
+
+    @wp.func
+    def environmental_dissipation(v: V, jp: Any):
+        """beta_k w_k |qdot_k|^2 / 2 (one arm)."""
+        return R(0.5) * jp.beta_w * wp.dot(v, v)
+
+    @wp.func
+    def environmental_friction(v: Any, jp: Any):
+        """-beta_k w_k qdot_k (paper eq. sysintro, -beta q_t, trapezoid weight w_k); linear in v."""
+        return -times(jp.beta_w, v)
+
+    # ------------------------------------------------------------ kinetic energy (J_v, the observables and the loss)
+
+    @wp.func
+    def kinetic_energy(v: V, jp: Any):
+        """m_k |qdot_k|^2 / 2 (one arm)."""
+        return R(0.5) * jp.mass * wp.dot(v, v)
+
+    @wp.func
+    def kinetic_energy_dv(v: V, jp: Any, weight: R):
+        """d(weight m_k |qdot_k|^2 / 2)/dqdot_k = (weight m_k) qdot_k (a loss's kinetic term)."""
+        return (weight * jp.mass) * v
 
     @wp.func
     def constraint_force(sigma_k: R, d_k: V, link_length: R) -> V:
         """Force of link k's tension on q_k: -sigma_k d_k / l (from -F_k/(2 l), paper Sec. 2.1)."""
         return -(sigma_k / link_length) * d_k
 
+    # ------------------------------------------------------------ the joint assembly: V_k = sum of the terms
+
+    @wp.func
+    def joint_potential_cp(c: Any, p: Any, jp: Any, target: Any, link_length: R):
+        """V_k(c, p) = G_k/l^3 + B_k/(2 l^5) + H_k/(2 l)."""
+        return (curvature_constraint_potential(p, jp, link_length) + bending_potential(c, jp, link_length)
+                + control_potential(c, target, jp, link_length))
+
+    @wp.func
+    def joint_dc_dp(c: Any, p: Any, jp: Any, target: Any, link_length: R):
+        """(dV_k/dc, dV_k/dp)."""
+        return (bending_dc(c, jp, link_length) + control_dc(c, target, jp, link_length),
+                curvature_constraint_dp(p, jp, link_length))
+
+    @wp.func
+    def joint_second_derivatives(c: Any, p: Any, jp: Any, target: Any, link_length: R):
+        """(d2V_k/dc2, d2V_k/dc dp, d2V_k/dp2); no term couples c and p today."""
+        v_cc = bending_dc2(c, jp, link_length) + control_dc2(c, target, jp, link_length)
+        v_pp = curvature_constraint_dp2(p, jp, link_length)
+        return v_cc, R(0.0) * v_pp, v_pp
+
+    @wp.func
+    def joint_dc_dtarget(c: Any, p: Any, jp: Any, target: Any, link_length: R):
+        """d2V_k/dc dtarget (the target sin(alpha_k u_k) enters the control term only)."""
+        return control_dc_dtarget(c, target, jp, link_length)
+
+    @wp.func
+    def joint_potential(a: V, b: V, jp: JointParams, target: R, link_length: R) -> R:
+        """V_k(d_k = a, d_{k+1} = b)."""
+        return joint_potential_cp(cross2(a, b), wp.dot(a, b), jp, target, link_length)
+
+    @wp.func
+    def joint_gradients_xy(ax: Any, ay: Any, bx: Any, by: Any, jp: Any, target: Any, link_length: R):
+        """(dV_k/dd_k, dV_k/dd_{k+1}) by components (one arm or lanes), through c = a x b and p = a . b."""
+        dc, dp = joint_dc_dp(cross_xy(ax, ay, bx, by), dot_xy(ax, ay, bx, by), jp, target, link_length)
+        # d(a x b)/da = (b_y, -b_x), d(a x b)/db = (-a_y, a_x); d(a.b)/da = b, d(a.b)/db = a.
+        return (times(dc, by) + times(dp, bx), times(dp, by) - times(dc, bx),
+                times(dp, ax) - times(dc, ay), times(dc, ax) + times(dp, ay))
+
+    @wp.func
+    def joint_gradients(a: V, b: V, jp: JointParams, target: R, link_length: R):
+        """(dV_k/dd_k, dV_k/dd_{k+1}) of one arm."""
+        gax, gay, gbx, gby = joint_gradients_xy(a[0], a[1], b[0], b[1], jp, target, link_length)
+        return V(gax, gay), V(gbx, gby)
+
+    @wp.func
+    def joint_hessian_product(a: V, b: V, abar: V, bbar: V, jp: JointParams, target: R, link_length: R):
+        """H_k (abar, bbar) = (d/dd_k, d/dd_{k+1}) of grad V_k . (abar, bbar), and d(grad V_k . (abar, bbar))/dtarget.
+
+        grad V_k = V_c grad c + V_p grad p: its derivative along (abar, bbar) is
+        dV_c grad c + V_c d(grad c) + dV_p grad p + V_p d(grad p), dc = a x bbar + abar x b,
+        dp = abar . b + a . bbar (one arm: the fused adjoint's force adjoint).
+        """
+        c = cross2(a, b)
+        p = wp.dot(a, b)
+        v_c, v_p = joint_dc_dp(c, p, jp, target, link_length)
+        v_cc, v_cp, v_pp = joint_second_derivatives(c, p, jp, target, link_length)
+        dc = cross2(a, bbar) + cross2(abar, b)
+        dp = wp.dot(abar, b) + wp.dot(a, bbar)
+        dv_c = v_cc * dc + v_cp * dp
+        dv_p = v_cp * dc + v_pp * dp
+        da = dv_c * V(b[1], -b[0]) + v_c * V(bbar[1], -bbar[0]) + dv_p * b + v_p * bbar
+        db = dv_c * V(-a[1], a[0]) + v_c * V(-abar[1], abar[0]) + dv_p * a + v_p * abar
+        return da, db, joint_dc_dtarget(c, p, jp, target, link_length) * dc
+
     return _pytypes.SimpleNamespace(
         types=T, real=R, vec2=V, JointParams=JointParams,
+        JointRows=wp.array2d(dtype=JointParams), Vec2Rows=wp.array2d(dtype=V), RealRows=wp.array2d(dtype=R),
+        Controls=wp.array3d(dtype=R),
+        times=times, divide_by=divide_by, reciprocal=reciprocal, positive_part=positive_part, is_positive=is_positive, cross_xy=cross_xy, dot_xy=dot_xy,
         cross2=cross2, clamp_ghost_link=clamp_ghost_link, link_vector=link_vector,
-        control_target=control_target,
-        bending_potential=bending_potential, bending_dc=bending_dc,
-        control_potential=control_potential, control_dc=control_dc,
+        control_segment=control_segment, control_at=control_at,
+        control_target=control_target, control_target_du=control_target_du,
+        bending_potential=bending_potential, bending_dc=bending_dc, bending_dc2=bending_dc2,
+        control_potential=control_potential, control_dc=control_dc, control_dc2=control_dc2,
+        control_dc_dtarget=control_dc_dtarget,
+        curvature_constraint_gap=curvature_constraint_gap,
         curvature_constraint_potential=curvature_constraint_potential,
-        curvature_constraint_dp=curvature_constraint_dp,
-        joint_potential=joint_potential, joint_gradients=joint_gradients,
-        internal_friction_rate=internal_friction_rate, environmental_friction=environmental_friction,
-        constraint_force=constraint_force,
+        curvature_constraint_dp=curvature_constraint_dp, curvature_constraint_dp2=curvature_constraint_dp2,
+        internal_friction_dissipation=internal_friction_dissipation, internal_friction_rate=internal_friction_rate,
+        environmental_dissipation=environmental_dissipation, environmental_friction=environmental_friction,
+        kinetic_energy=kinetic_energy, kinetic_energy_dv=kinetic_energy_dv, constraint_force=constraint_force,
+        joint_potential_cp=joint_potential_cp, joint_dc_dp=joint_dc_dp,
+        joint_second_derivatives=joint_second_derivatives, joint_dc_dtarget=joint_dc_dtarget,
+        joint_potential=joint_potential, joint_gradients_xy=joint_gradients_xy, joint_gradients=joint_gradients,
+        joint_hessian_product=joint_hessian_product,
     )

@@ -16,7 +16,8 @@ balance (see :mod:`warp_softarm.integrator` for the scheme):
     v, sigma <- project_link_velocities (one tridiagonal solve)
 
 The in-place updates make these kernels unsuitable for a tape; the taped path uses
-:mod:`.step`, built from the same physics functions.
+:mod:`.taped_step`, built from the same physics functions (:mod:`.physics`) and row solves
+(:mod:`.chain_solves`).
 """
 
 
@@ -43,60 +44,35 @@ def rollout(precision):
 def _rollout(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-arm passes and the fused kernels."""
     P = physics(precision)
-    R, V, JointParams = P.real, P.vec2, P.JointParams
-    joint_gradients = P.joint_gradients
-    control_target = P.control_target
-    internal_friction_rate = P.internal_friction_rate
-    environmental_friction = P.environmental_friction
-    Vec2Rows = wp.array2d(dtype=V)
-    RealRows = wp.array2d(dtype=R)
-    JointRows = wp.array2d(dtype=JointParams)
+    R, V = P.real, P.vec2
+    Vec2Rows, RealRows, JointRows, Controls = P.Vec2Rows, P.RealRows, P.JointRows, P.Controls
+    joint_gradients, control_target, clamp_ghost_link = P.joint_gradients, P.control_target, P.clamp_ghost_link
+    control_segment, control_at = P.control_segment, P.control_at
+    internal_friction_rate, environmental_friction = P.internal_friction_rate, P.environmental_friction
     C = chain_solves(precision)
     back_substitute, constraint_impulse = C.back_substitute, C.constraint_impulse
-    project_velocities = C.project_velocities
+    position_newton_sweep, project_velocities = C.position_newton_sweep, C.project_velocities
 
     @wp.func
-    def control_segment(u_times: wp.array(dtype=R), t: R):
-        """Index lo and weight w with u(t) = (1-w) u[lo] + w u[lo+1] (linear in t, held outside)."""
-        m = u_times.shape[0]
-        lo = int(0)
-        w = R(0.0)
-        if m > 1:
-            if t >= u_times[m - 1]:
-                lo = m - 2
-                w = R(1.0)
-            elif t > u_times[0]:
-                hi = m - 1
-                while hi - lo > 1:
-                    mid = (lo + hi) // 2
-                    if u_times[mid] <= t:
-                        lo = mid
-                    else:
-                        hi = mid
-                w = (t - u_times[lo]) / (u_times[lo + 1] - u_times[lo])
-        return lo, w
-
-    @wp.func
-    def control_at(u: wp.array3d(dtype=R), ua: int, lo: int, w: R, k: int) -> R:
-        """u(s_k, t) from its segment (lo, w); a single sample is time-constant."""
-        if u.shape[1] == 1:
-            return u[ua, 0, k]
-        return (R(1.0) - w) * u[ua, lo, k] + w * u[ua, lo + 1, k]
-
-    @wp.func
-    def eval_control_targets(joint: JointRows, pa: int, u: wp.array3d(dtype=R), u_times: wp.array(dtype=R),
-                             ua: int, t: R, arm: int, n: int, target_out: RealRows):
-        """target_k = sin(alpha_k clip(u(s_k, t))) for k = 0..N-1 (CONVENTIONS sections 1, 4)."""
-        lo, w = control_segment(u_times, t)
+    def eval_control_targets_at(joint: JointRows, pa: int, u: Controls, ua: int, lo: int, hi: int, w: R,
+                                arm: int, n: int, target_out: RealRows):
+        """target_k = sin(alpha_k clip(u(s_k, t))) for k = 0..N-1, u(t) = (1-w) u[lo] + w u[hi] (CONVENTIONS 1, 4)."""
         for k in range(n):
             jp = joint[pa, k]
-            target_out[arm, k] = control_target(control_at(u, ua, lo, w, k), jp.alpha, jp.u_bound)
+            target_out[arm, k] = control_target(control_at(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
+
+    @wp.func
+    def eval_control_targets(joint: JointRows, pa: int, u: Controls, u_times: wp.array(dtype=R),
+                             ua: int, t: R, arm: int, n: int, target_out: RealRows):
+        """The control targets at time t (u tabulated at u_times)."""
+        lo, w = control_segment(u_times, t)
+        eval_control_targets_at(joint, pa, u, ua, lo, lo + 1, w, arm, n, target_out)
 
     @wp.func
     def eval_conservative_forces(joint: JointRows, pa: int, q: Vec2Rows, target: RealRows, arm: int, n: int,
                                  link_length: R, force_out: Vec2Rows):
         """F_j = -dV/dq_j = g_{j+1} - g_j, g_i = dV/dd_i = dV_{i-1}/dd_i + dV_i/dd_i (streamed)."""
-        a = V(R(0.0), -link_length)  # d_0, the clamp ghost
+        a = clamp_ghost_link(link_length)  # d_0
         carry = V(R(0.0), R(0.0))  # dV_{k-1}/dd_k
         pending = V(R(0.0), R(0.0))  # -g_{k-1}, waiting for +g_k
         for k in range(n):
@@ -128,11 +104,11 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
                 dv = qd[arm, k + 1] - qd[arm, k]
                 if k == 0:
                     dv = qd[arm, 1]
-                r_k = internal_friction_rate(dv - dv_prev, joint[pa, k].gamma, link_length)
+                r_k = internal_friction_rate(dv - dv_prev, joint[pa, k], link_length)
                 dv_prev = dv
             if k >= 2:
                 j = k - 1
-                fric_out[arm, j] = (environmental_friction(qd[arm, j], joint[pa, j].beta_w)
+                fric_out[arm, j] = (environmental_friction(qd[arm, j], joint[pa, j])
                                     - r_km2 + R(2.0) * r_km1 - r_k)
             r_km2 = r_km1
             r_km1 = r_k
@@ -149,14 +125,15 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
     @wp.func
     def kick_and_drift(joint: JointRows, pa: int, force: Vec2Rows, fric: Vec2Rows, arm: int, n: int, step: R,
                        link_length: R, lam_scale: R, sigma: RealRows, q: Vec2Rows, qd: Vec2Rows,
-                       link_out: Vec2Rows) -> R:
-        """v_j += h/2 (F_j + F_fric_j)/m_j, then q_j += h v_j, in one pass; keeps the old links r_k.
+                       q_start_out: Vec2Rows) -> R:
+        """v_j += h/2 (F_j + F_fric_j)/m_j, then q_j += h v_j, in one pass; keeps the old positions.
 
         Warm start of the position projection in the same pass: the multipliers
         lambda_k = lam_scale sigma_k (lam_scale = -h^2/(2 l): the tension of the previous velocity
         projection, i.e. the constraint impulse of the first half kick evaluated at t_n) are applied
-        as q_j += w_j (lambda_j r_j - lambda_{j+1} r_{j+1}), v_j += (same)/h; lam_scale = 0 is the
-        cold start. Returns max_k | |d_k|^2 - l^2 | / l^2 of the new positions (computed on the fly).
+        as q_j += w_j (lambda_j r_j - lambda_{j+1} r_{j+1}), v_j += (same)/h (r_k = d_k(q_n));
+        lam_scale = 0 is the cold start. Returns max_k | |d_k|^2 - l^2 | / l^2 of the new positions
+        (computed on the fly).
         """
         half = R(0.5) * step
         inv_step = R(1.0) / step
@@ -166,6 +143,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         qk = q[arm, 1]
         lam_k = lam_scale * sigma[arm, 1]
         worst = R(0.0)
+        q_start_out[arm, 0] = q_prev_old
         for k in range(1, n + 1):
             r_k = qk - q_prev_old
             r_next = V(R(0.0), R(0.0))
@@ -179,7 +157,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
             dq = constraint_impulse(w_k, lam_k, r_k, lam_next, r_next)
             v = qd[arm, k] + (half * w_k) * (force[arm, k] + fric[arm, k]) + inv_step * dq
             qd[arm, k] = v
-            link_out[arm, k] = r_k
+            q_start_out[arm, k] = qk
             qn = qk + step * v
             q[arm, k] = qn
             d = qn - q_prev_new
@@ -188,29 +166,17 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
             q_prev_new = qn
             qk = q_next
             lam_k = lam_next
-        link_out[arm, 0] = V(R(0.0), -link_length)
         return worst / l2
 
     @wp.func
-    def drift(q: Vec2Rows, qd: Vec2Rows, arm: int, n: int, step: R, link_length: R, link_out: Vec2Rows):
-        """q_j += h v_j; keeps the links r_k = d_k(q_n) that the position projection moves along."""
-        q_prev = q[arm, 0]
-        for k in range(1, n + 1):
-            qk = q[arm, k]
-            link_out[arm, k] = qk - q_prev
-            q_prev = qk
-            q[arm, k] = qk + step * qd[arm, k]
-        link_out[arm, 0] = V(R(0.0), -link_length)
-
-    @wp.func
-    def project_link_lengths(joint: JointRows, pa: int, link: Vec2Rows, arm: int, n: int, step: R,
+    def project_link_lengths(joint: JointRows, pa: int, q_start: Vec2Rows, arm: int, n: int, step: R,
                              link_length: R, tol: R, max_newton: int, residual: R, q: Vec2Rows, qd: Vec2Rows,
                              cp: RealRows, dp: RealRows) -> R:
         """RATTLE position projection: |d_k| = l via Newton in the multipliers lambda_k.
 
-        q_j <- q_j + w_j (lambda_j r_j - lambda_{j+1} r_{j+1}) (r: links at the start of the step),
-        v_j <- v_j + (same)/h; each Newton step solves the tridiagonal Jacobian of
-        C_k = |d_k|^2 - l^2 by the Thomas algorithm (forward sweep fused with the residual).
+        q_j <- q_j + w_j (lambda_j r_j - lambda_{j+1} r_{j+1}) (r: links of q_start, the start of
+        the step), v_j <- v_j + (same)/h; each Newton step solves the tridiagonal Jacobian of
+        C_k = |d_k|^2 - l^2 by the Thomas algorithm (chain_solves.position_newton_sweep).
         ``residual`` is max_k |C_k| / l^2 of the incoming positions (kick_and_drift measures it);
         the backward sweep measures it again on the updated positions (d_{k+1} is final once q_k
         is), so the convergence test costs no extra pass. Iterates while the residual exceeds
@@ -223,26 +189,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         it = int(0)
         while worst > tol and it < max_newton:
             it += 1
-            cprev = R(0.0)
-            dprev = R(0.0)
-            w_prev = R(0.0)  # inverse mass of the clamp
-            for k in range(1, n + 1):
-                w_k = joint[pa, k].inv_mass
-                d = q[arm, k] - q[arm, k - 1]
-                res = wp.dot(d, d) - l2
-                lower = R(0.0)
-                if k >= 2:
-                    lower = R(-2.0) * w_prev * wp.dot(d, link[arm, k - 1])
-                upper = R(0.0)
-                if k < n:
-                    upper = R(-2.0) * w_k * wp.dot(d, link[arm, k + 1])
-                diag = R(2.0) * (w_k + w_prev) * wp.dot(d, link[arm, k])
-                inv_denom = R(1.0) / (diag - lower * cprev)
-                cprev = upper * inv_denom
-                dprev = (-res - lower * dprev) * inv_denom
-                cp[arm, k] = cprev
-                dp[arm, k] = dprev
-                w_prev = w_k
+            position_newton_sweep(joint, pa, arm, n, link_length, q, q_start, cp, dp)
             worst = R(0.0)
             lam_next = R(0.0)
             r_next = V(R(0.0), R(0.0))
@@ -250,7 +197,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
             for kk in range(n):
                 kb = n - kk
                 lam = back_substitute(cp[arm, kb], dp[arm, kb], lam_next)
-                r_k = link[arm, kb]
+                r_k = q_start[arm, kb] - q_start[arm, kb - 1]
                 dq = constraint_impulse(joint[pa, kb].inv_mass, lam, r_k, lam_next, r_next)
                 qk = q[arm, kb] + dq
                 q[arm, kb] = qk
@@ -280,7 +227,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         # model
         joint: JointRows, link_length: R, nodes: int,
         # control
-        u: wp.array3d(dtype=R), u_times: wp.array(dtype=R), t_start: R,
+        u: Controls, u_times: wp.array(dtype=R), t_start: R,
         # state in
         q: Vec2Rows,
         # out
@@ -298,13 +245,13 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         # model
         joint: JointRows, link_length: R, nodes: int,
         # control
-        u: wp.array3d(dtype=R), u_times: wp.array(dtype=R),
+        u: Controls, u_times: wp.array(dtype=R),
         # integration
         t_start: R, step: R, substeps: int, step_offset: int, tol: R, max_newton: int,
         # state, advanced in place (plain rollouts only)
         q: Vec2Rows, qd: Vec2Rows, force: Vec2Rows, target: RealRows,
         # scratch rows
-        fric: Vec2Rows, link: Vec2Rows, cp: RealRows, dp: RealRows,
+        fric: Vec2Rows, q_start: Vec2Rows, cp: RealRows, dp: RealRows,
         # out
         sigma_out: RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
     ):
@@ -324,8 +271,9 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         worst = constraint_error_out[arm]
         for i in range(substeps):
             eval_friction_forces(joint, pa, qd, arm, n, link_length, fric)
-            res = kick_and_drift(joint, pa, force, fric, arm, n, step, link_length, lam_scale, sigma_out, q, qd, link)
-            err = project_link_lengths(joint, pa, link, arm, n, step, link_length, tol, max_newton, res, q, qd,
+            res = kick_and_drift(joint, pa, force, fric, arm, n, step, link_length, lam_scale, sigma_out, q, qd,
+                                 q_start)
+            err = project_link_lengths(joint, pa, q_start, arm, n, step, link_length, tol, max_newton, res, q, qd,
                                        cp, dp)
             if not (err <= R(DIVERGENCE_CONSTRAINT)):
                 status_out[arm] = step_offset + i + 1
@@ -342,8 +290,9 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
 
     return _pytypes.SimpleNamespace(
         physics=P, control_segment=control_segment, control_at=control_at,
-        eval_control_targets=eval_control_targets, eval_conservative_forces=eval_conservative_forces,
-        eval_friction_forces=eval_friction_forces, kick=kick, drift=drift, kick_and_drift=kick_and_drift,
-        project_link_lengths=project_link_lengths, project_link_velocities=project_link_velocities,
-        initialize_forces=initialize_forces, advance_arms=advance_arms,
+        eval_control_targets_at=eval_control_targets_at, eval_control_targets=eval_control_targets,
+        eval_conservative_forces=eval_conservative_forces, eval_friction_forces=eval_friction_forces, kick=kick,
+        kick_and_drift=kick_and_drift, project_link_lengths=project_link_lengths,
+        project_link_velocities=project_link_velocities, initialize_forces=initialize_forces,
+        advance_arms=advance_arms,
     )

@@ -5,19 +5,20 @@ Thomas recursions are chains of dependent divisions (latency-bound). Here one th
 *group* of K arms whose per-joint values are the K components of a ``wp.vec`` (float32: K = 8,
 float64: K = 4, one AVX register): every recursion runs K independent chains at once and the
 compiler emits packed instructions for all passes. Same scheme, same passes as :mod:`.rollout`
-(see its docstring); what differs:
+(see its docstring), built from the same generic physics terms (:mod:`.physics`) and row solves
+(:mod:`.chain_solves`), called on lanes; what differs:
 
 - layout: the state lives in per-group rows ``(G, N+1)`` of K-vectors, x and y separate (the
-  kernel gathers the arms' rows at the start of a launch and scatters them back at its end);
-- per-joint constants folded on the host (:func:`group_joint_table`): (eps + mu)/l^5, mu/l^3,
-  -2 nu/l^7, l^2 cos(alpha), gamma/l^3 (round-off level differences to the single-arm kernel);
-- one reciprocal per row in both Thomas sweeps instead of two divisions;
+  kernel gathers the arms' rows at the start of a launch and scatters them back at its end); the
+  joint table is the JointParams table in lanes (:func:`lane_joint_params`: the same fields, lane
+  i holding arm g*K+i's row), so the coefficients come from model.joint only;
 - the Newton loop of the position projection runs while *any* lane exceeds the tolerance; a lane
   that has converged is masked (its update is multiplied by 0), so every arm does exactly the
   iterations the single-arm kernel would do, and an arm's trajectory does not depend on which arms
   share its group (lanes never mix; the last group is padded with copies of the last arm that
   are never written back);
-- a lane flagged as diverged is written back at that step and then masked out.
+- a lane flagged as diverged is written back at that step and then masked out;
+- the second kick evaluates the friction stencil on the fly (friction_pass), one pass fewer.
 
 The adjoint keeps the single-arm kernel (:mod:`.rollout`), whose tol = 0 map it differentiates.
 """
@@ -30,13 +31,13 @@ import warp as wp
 
 from ..precision import as_precision, types_of
 
+from .chain_solves import chain_solves
 from .factory import kernel_factory
 from .physics import physics
-from .rollout import DIVERGENCE_CONSTRAINT, rollout
+from .rollout import DIVERGENCE_CONSTRAINT
 
 #: lanes per thread: one 256-bit register (8 float32 / 4 float64).
 LANES = {"float32": 8, "float64": 4}
-FUSED_KICK = True
 
 
 def default_lanes(precision, batch: int) -> int:
@@ -55,8 +56,23 @@ def rollout_groups(precision, lanes):
     return _rollout_groups(as_precision(precision), int(lanes))
 
 
-def group_joint_table(joint_np: np.ndarray, link_length: float, batch: int, lanes: int, np_dtype) -> dict:
-    """Per-group folded joint constants as arrays of shape (G, N+1, K) (host, float64 -> np_dtype).
+@kernel_factory
+def lane_joint_params(precision, K: int):
+    """The JointParams struct with every field a K-vector (lane i: arm g*K + i); cached per (precision, K).
+
+    Built from JointParams' fields, so a field added to the table reaches the lanes unchanged.
+    """
+    P = physics(precision)
+    RL = wp.types.vector(length=K, dtype=P.real)
+    name = f"JointParamsLanes{K}_{as_precision(precision).value}"
+    cls = type(name, (), {"__annotations__": {f: RL for f in P.JointParams.vars},
+                          "__module__": __name__, "__qualname__": name,
+                          "__doc__": "JointParams of the K arms of a group, one lane per arm."})
+    return wp.struct(cls)
+
+
+def group_joint_table(joint_np: np.ndarray, batch: int, lanes: int, np_dtype) -> dict:
+    """The JointParams rows of each group's arms in lanes: field -> array (G, N+1, K) (host).
 
     ``joint_np``: the (P, N+1) structured JointParams rows; arm a uses row a % P; lanes past the
     batch copy the last arm.
@@ -64,53 +80,36 @@ def group_joint_table(joint_np: np.ndarray, link_length: float, batch: int, lane
     P, n1 = joint_np.shape
     G = -(-batch // lanes)
     arms = np.minimum(np.arange(G * lanes), batch - 1) % P
-    l = float(link_length)
-    f = {name: np.asarray(joint_np[name], dtype=np.float64)[arms] for name in joint_np.dtype.names}
-    cols = {
-        "w": f["inv_mass"],
-        "kc": (f["eps"] + f["mu"]) / l**5,
-        "mu3": f["mu"] / l**3,
-        "kn": -2.0 * f["nu"] / l**7,
-        "ca": f["cos_alpha"] * l**2,
-        "bw": f["beta_w"],
-        "gl": f["gamma"] / l**3,
-        "alpha": f["alpha"],
-        "ub": f["u_bound"],
-    }
-    return {k: np.ascontiguousarray(v.reshape(G, lanes, n1).transpose(0, 2, 1), dtype=np_dtype)
-            for k, v in cols.items()}
+    return {name: np.ascontiguousarray(np.asarray(joint_np[name])[arms].reshape(G, lanes, n1).transpose(0, 2, 1),
+                                       dtype=np_dtype)
+            for name in joint_np.dtype.names}
 
 
 @kernel_factory
 def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
     P = physics(precision)
+    C = chain_solves(precision)
     T = types_of(precision)
     R, V = P.real, P.vec2
     RL = wp.types.vector(length=K, dtype=R)
     Rows = wp.array2d(dtype=RL)
-    control_target = P.control_target
-
-    @wp.struct
-    class GroupJoint:
-        """Folded constants of joint k for the K lanes of a group (see group_joint_table)."""
-
-        w: RL
-        kc: RL
-        mu3: RL
-        kn: RL
-        ca: RL
-        bw: RL
-        gl: RL
-        alpha: RL
-        ub: RL
-
-    GJRows = wp.array2d(dtype=GroupJoint)
+    JointLanes = lane_joint_params(precision, K)
+    GJRows = wp.array2d(dtype=JointLanes)
+    times, dot_xy = P.times, P.dot_xy
+    joint_gradients_xy, control_target, control_segment, control_at = (P.joint_gradients_xy, P.control_target,
+                                                                        P.control_segment, P.control_at)
+    internal_friction_rate, environmental_friction = P.internal_friction_rate, P.environmental_friction
+    thomas_row, back_substitute, jacobian_row_xy, constraint_impulse = (C.thomas_row, C.back_substitute,
+                                                                        C.jacobian_row_xy, C.constraint_impulse)
 
     @wp.func
     def lane_arm(g: int, lane: int, batch: int) -> int:
         return wp.min(g * K + lane, batch - 1)
 
-    control_segment = rollout(precision).control_segment  # (lo, w) of u(t), as the single-arm kernel
+    @wp.func
+    def lane_residual(dx: RL, dy: RL, l2: R) -> RL:
+        """| |d_k|^2 - l^2 | per lane."""
+        return wp.abs(dot_xy(dx, dy, dx, dy) - RL(l2))
 
     @wp.func
     def eval_control_targets(gj: GJRows, g: int, batch: int, u: wp.array3d(dtype=R), u_times: wp.array(dtype=R),
@@ -122,14 +121,13 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             row = RL()
             for lane in range(wp.static(K)):
                 ua = lane_arm(g, lane, batch) % u.shape[0]
-                uk = (R(1.0) - w) * u[ua, lo, k] + w * u[ua, lo + 1, k]
-                row[lane] = control_target(uk, jp.alpha[lane], jp.ub[lane])
+                row[lane] = control_target(control_at(u, ua, lo, lo + 1, w, k), jp.alpha[lane], jp.u_bound[lane])
             tgt[g, k] = row
 
     @wp.func
     def eval_conservative_forces(gj: GJRows, g: int, qx: Rows, qy: Rows, tgt: Rows, n: int, link_length: R,
                                  fx: Rows, fy: Rows):
-        """F_j = g_{j+1} - g_j (streamed as in rollout.eval_conservative_forces), folded constants."""
+        """F_j = g_{j+1} - g_j (streamed as in rollout.eval_conservative_forces), by components."""
         zero = RL()
         ax = RL()
         ay = RL(-link_length)
@@ -140,19 +138,11 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         qkx = qx[g, 0]
         qky = qy[g, 0]
         for k in range(n):
-            jp = gj[g, k]
             q1x = qx[g, k + 1]
             q1y = qy[g, k + 1]
             bx = q1x - qkx
             by = q1y - qky
-            c = wp.cw_mul(ax, by) - wp.cw_mul(ay, bx)
-            p = wp.cw_mul(ax, bx) + wp.cw_mul(ay, by)
-            dc = wp.cw_mul(jp.kc, c) - wp.cw_mul(jp.mu3, tgt[g, k])
-            dp = wp.cw_mul(jp.kn, wp.max(jp.ca - p, zero))
-            gax = wp.cw_mul(dc, by) + wp.cw_mul(dp, bx)
-            gay = wp.cw_mul(dp, by) - wp.cw_mul(dc, bx)
-            gbx = wp.cw_mul(dp, ax) - wp.cw_mul(dc, ay)
-            gby = wp.cw_mul(dc, ax) + wp.cw_mul(dp, ay)
+            gax, gay, gbx, gby = joint_gradients_xy(ax, ay, bx, by, gj[g, k], tgt[g, k], link_length)
             if k >= 1:
                 sx = cx + gax
                 sy = cy + gay
@@ -176,8 +166,8 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         fy[g, 0] = zero
 
     @wp.func
-    def friction_pass(gj: GJRows, g: int, vx: Rows, vy: Rows, n: int, apply_kick: int, half_step: R,
-                      fx: Rows, fy: Rows, frx: Rows, fry: Rows):
+    def friction_pass(gj: GJRows, g: int, vx: Rows, vy: Rows, n: int, link_length: R, apply_kick: int,
+                      half_step: R, fx: Rows, fy: Rows, frx: Rows, fry: Rows):
         """F_fric_j = -beta_j w_j v_j - r_{j-1} + 2 r_j - r_{j+1}, r_k = gamma_k/l^3 e_k, streamed over j;
         into (frx, fry), or (apply_kick != 0) applied as v_j += h/2 w_j (F_j + F_fric_j) (v_j old in the stencil)."""
         zero = RL()
@@ -205,21 +195,20 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
                 if k == 0:
                     dvx = vnx
                     dvy = vny
-                gl = gj[g, k].gl
-                rkx = wp.cw_mul(dvx - dpx, gl)
-                rky = wp.cw_mul(dvy - dpy, gl)
+                jk = gj[g, k]
+                rkx = internal_friction_rate(dvx - dpx, jk, link_length)
+                rky = internal_friction_rate(dvy - dpy, jk, link_length)
                 dpx = dvx
                 dpy = dvy
             if k >= 2:
                 j = k - 1
                 jp = gj[g, j]
-                bw = jp.bw
-                ffx = (-wp.cw_mul(bw, vmx) - r2x) + two * r1x - rkx
-                ffy = (-wp.cw_mul(bw, vmy) - r2y) + two * r1y - rky
+                ffx = (environmental_friction(vmx, jp) - r2x) + two * r1x - rkx
+                ffy = (environmental_friction(vmy, jp) - r2y) + two * r1y - rky
                 if apply_kick != 0:
-                    hw = half_step * jp.w
-                    vx[g, j] = vmx + wp.cw_mul(hw, fx[g, j] + ffx)
-                    vy[g, j] = vmy + wp.cw_mul(hw, fy[g, j] + ffy)
+                    hw = half_step * jp.inv_mass
+                    vx[g, j] = vmx + times(hw, fx[g, j] + ffx)
+                    vy[g, j] = vmy + times(hw, fy[g, j] + ffy)
                 else:
                     frx[g, j] = ffx
                     fry[g, j] = ffy
@@ -236,32 +225,24 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             fry[g, 0] = zero
 
     @wp.func
-    def eval_friction_forces(gj: GJRows, g: int, vx: Rows, vy: Rows, n: int, frx: Rows, fry: Rows):
+    def eval_friction_forces(gj: GJRows, g: int, vx: Rows, vy: Rows, n: int, link_length: R, frx: Rows, fry: Rows):
         """F_fric(v) into (frx, fry) (friction_pass; as rollout.eval_friction_forces)."""
-        friction_pass(gj, g, vx, vy, n, 0, R(0.0), frx, fry, frx, fry)
+        friction_pass(gj, g, vx, vy, n, link_length, 0, R(0.0), frx, fry, frx, fry)
 
     @wp.func
-    def kick_with_friction(gj: GJRows, g: int, fx: Rows, fy: Rows, n: int, half_step: R, vx: Rows, vy: Rows):
-        """eval_friction_forces and kick in one pass: v_j += h/2 w_j (F_j + F_fric_j(v)) (friction_pass)."""
-        friction_pass(gj, g, vx, vy, n, 1, half_step, fx, fy, fx, fy)
-
-    @wp.func
-    def kick(gj: GJRows, g: int, fx: Rows, fy: Rows, frx: Rows, fry: Rows, n: int, half_step: R,
-             vx: Rows, vy: Rows):
-        for j in range(1, n + 1):
-            hw = half_step * gj[g, j].w
-            vx[g, j] = vx[g, j] + wp.cw_mul(hw, fx[g, j] + frx[g, j])
-            vy[g, j] = vy[g, j] + wp.cw_mul(hw, fy[g, j] + fry[g, j])
+    def kick_with_friction(gj: GJRows, g: int, fx: Rows, fy: Rows, n: int, link_length: R, half_step: R,
+                           vx: Rows, vy: Rows):
+        """v_j += h/2 w_j (F_j + F_fric_j(v)) with the friction stencil evaluated on the fly (friction_pass)."""
+        friction_pass(gj, g, vx, vy, n, link_length, 1, half_step, fx, fy, fx, fy)
 
     @wp.func
     def kick_and_drift(gj: GJRows, g: int, fx: Rows, fy: Rows, frx: Rows, fry: Rows, n: int, step: R,
                        link_length: R, lam_scale: R, sig: Rows, qx: Rows, qy: Rows, vx: Rows, vy: Rows,
                        lx: Rows, ly: Rows):
-        """rollout.kick_and_drift on K lanes; returns the per-lane relative residual."""
+        """rollout.kick_and_drift on K lanes (keeps the links r_k); returns the per-lane relative residual."""
         half = R(0.5) * step
         inv_step = R(1.0) / step
         l2 = link_length * link_length
-        l2v = RL(l2)
         pox = qx[g, 0]
         poy = qy[g, 0]
         pnx = pox
@@ -284,12 +265,12 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
                 rnx = qnx - qkx
                 rny = qny - qky
                 lam_n = lam_scale * sig[g, k + 1]
-            w = gj[g, k].w
-            dqx = wp.cw_mul(w, wp.cw_mul(lam_k, rkx) - wp.cw_mul(lam_n, rnx))
-            dqy = wp.cw_mul(w, wp.cw_mul(lam_k, rky) - wp.cw_mul(lam_n, rny))
+            w = gj[g, k].inv_mass
+            dqx = constraint_impulse(w, lam_k, rkx, lam_n, rnx)
+            dqy = constraint_impulse(w, lam_k, rky, lam_n, rny)
             hw = half * w
-            nvx = vx[g, k] + wp.cw_mul(hw, fx[g, k] + frx[g, k]) + inv_step * dqx
-            nvy = vy[g, k] + wp.cw_mul(hw, fy[g, k] + fry[g, k]) + inv_step * dqy
+            nvx = vx[g, k] + times(hw, fx[g, k] + frx[g, k]) + inv_step * dqx
+            nvy = vy[g, k] + times(hw, fy[g, k] + fry[g, k]) + inv_step * dqy
             vx[g, k] = nvx
             vy[g, k] = nvy
             lx[g, k] = rkx
@@ -298,9 +279,7 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             nqy = qky + step * nvy
             qx[g, k] = nqx
             qy[g, k] = nqy
-            dx = nqx - pnx
-            dy = nqy - pny
-            worst = wp.max(worst, wp.abs(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) - l2v))
+            worst = wp.max(worst, lane_residual(nqx - pnx, nqy - pny, l2))
             pox = qkx
             poy = qky
             pnx = nqx
@@ -309,7 +288,7 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             qky = qny
             lam_k = lam_n
         lx[g, 0] = RL()
-        ly[g, 0] = RL(-link_length)
+        ly[g, 0] = RL()  # row 1 has no lower entry (clamp: w_0 = 0)
         return worst / l2
 
     @wp.func
@@ -318,7 +297,6 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
                              cp: Rows, dp: Rows):
         """rollout.project_link_lengths on K lanes; converged (and dead) lanes are masked."""
         l2 = link_length * link_length
-        l2v = RL(l2)
         inv_step = R(1.0) / step
         one = RL(R(1.0))
         two = R(2.0)
@@ -334,6 +312,7 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             if any_active == 0:
                 break
             it += 1
+            # forward sweep of M dlambda = -C(q'), M = 2 G(q') W G(r)^T (chain_solves.position_newton_sweep)
             cprev = RL()
             dprev = RL()
             w_prev = RL()
@@ -344,26 +323,19 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             lkx = lx[g, 1]
             lky = ly[g, 1]
             for k in range(1, n + 1):
-                w_k = gj[g, k].w
+                w_k = gj[g, k].inv_mass
                 qkx = qx[g, k]
                 qky = qy[g, k]
                 dx = qkx - qpx
                 dy = qky - qpy
-                res = wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) - l2v
-                lower = RL()
-                if k >= 2:
-                    lower = -two * wp.cw_mul(w_prev, wp.cw_mul(dx, lpx) + wp.cw_mul(dy, lpy))
-                upper = RL()
                 lnx = RL()
                 lny = RL()
                 if k < n:
                     lnx = lx[g, k + 1]
                     lny = ly[g, k + 1]
-                    upper = -two * wp.cw_mul(w_k, wp.cw_mul(dx, lnx) + wp.cw_mul(dy, lny))
-                diag = two * wp.cw_mul(w_k + w_prev, wp.cw_mul(dx, lkx) + wp.cw_mul(dy, lky))
-                inv = wp.cw_div(one, diag - wp.cw_mul(lower, cprev))
-                cprev = wp.cw_mul(upper, inv)
-                dprev = wp.cw_mul(-res - wp.cw_mul(lower, dprev), inv)
+                lower, diag, upper = jacobian_row_xy(w_prev, w_k, dx, dy, lpx, lpy, lkx, lky, lnx, lny)
+                cprev, dprev = thomas_row(two * lower, two * diag, two * upper, RL(l2) - dot_xy(dx, dy, dx, dy),
+                                          cprev, dprev)
                 cp[g, k] = cprev
                 dp[g, k] = dprev
                 w_prev = w_k
@@ -381,12 +353,12 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             nxy = qy[g, n]
             for kk in range(n):
                 kb = n - kk
-                lam = dp[g, kb] - wp.cw_mul(cp[g, kb], lam_n)
+                lam = back_substitute(cp[g, kb], dp[g, kb], lam_n)
                 rkx = lx[g, kb]
                 rky = ly[g, kb]
-                w = wp.cw_mul(gj[g, kb].w, act)
-                dqx = wp.cw_mul(w, wp.cw_mul(lam, rkx) - wp.cw_mul(lam_n, rnx))
-                dqy = wp.cw_mul(w, wp.cw_mul(lam, rky) - wp.cw_mul(lam_n, rny))
+                w = times(gj[g, kb].inv_mass, act)
+                dqx = constraint_impulse(w, lam, rkx, lam_n, rnx)
+                dqy = constraint_impulse(w, lam, rky, lam_n, rny)
                 qkx = qx[g, kb] + dqx
                 qky = qy[g, kb] + dqy
                 qx[g, kb] = qkx
@@ -394,25 +366,20 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
                 vx[g, kb] = vx[g, kb] + inv_step * dqx
                 vy[g, kb] = vy[g, kb] + inv_step * dqy
                 if kb < n:
-                    dx = nxx - qkx
-                    dy = nxy - qky
-                    wnew = wp.max(wnew, wp.abs(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) - l2v))
+                    wnew = wp.max(wnew, lane_residual(nxx - qkx, nxy - qky, l2))
                 nxx = qkx
                 nxy = qky
                 lam_n = lam
                 rnx = rkx
                 rny = rky
-            dx = nxx - qx[g, 0]
-            dy = nxy - qy[g, 0]
-            wnew = wp.max(wnew, wp.abs(wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy) - l2v)) / l2
-            worst = wp.cw_mul(act, wnew) + wp.cw_mul(one - act, worst)
+            wnew = wp.max(wnew, lane_residual(nxx - qx[g, 0], nxy - qy[g, 0], l2)) / l2
+            worst = times(act, wnew) + times(one - act, worst)
         return worst
 
     @wp.func
     def project_link_velocities(gj: GJRows, g: int, qx: Rows, qy: Rows, n: int, step: R, link_length: R,
                                 vx: Rows, vy: Rows, cp: Rows, dp: Rows, sig: Rows):
-        """rollout.project_link_velocities on K lanes (one reciprocal per row)."""
-        one = RL(R(1.0))
+        """rollout.project_link_velocities on K lanes: A mu = -G v, v += W G^T mu, sigma = -2 l mu / h."""
         cprev = RL()
         dprev = RL()
         w_prev = RL()
@@ -427,7 +394,7 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         v0x = vx[g, 0]
         v0y = vy[g, 0]
         for k in range(1, n + 1):
-            w_k = gj[g, k].w
+            w_k = gj[g, k].inv_mass
             dnx = RL()
             dny = RL()
             if k < n:
@@ -437,15 +404,10 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
                 dny = q2y - q1y
                 q1x = q2x
                 q1y = q2y
-            lower = -wp.cw_mul(w_prev, wp.cw_mul(dx, dpx) + wp.cw_mul(dy, dpy))
-            upper = -wp.cw_mul(w_k, wp.cw_mul(dx, dnx) + wp.cw_mul(dy, dny))
-            diag = wp.cw_mul(w_k + w_prev, wp.cw_mul(dx, dx) + wp.cw_mul(dy, dy))
             v1x = vx[g, k]
             v1y = vy[g, k]
-            rhs = -(wp.cw_mul(dx, v1x - v0x) + wp.cw_mul(dy, v1y - v0y))
-            inv = wp.cw_div(one, diag - wp.cw_mul(lower, cprev))
-            cprev = wp.cw_mul(upper, inv)
-            dprev = wp.cw_mul(rhs - wp.cw_mul(lower, dprev), inv)
+            lower, diag, upper = jacobian_row_xy(w_prev, w_k, dx, dy, dpx, dpy, dx, dy, dnx, dny)
+            cprev, dprev = thomas_row(lower, diag, upper, -dot_xy(dx, dy, v1x - v0x, v1y - v0y), cprev, dprev)
             cp[g, k] = cprev
             dp[g, k] = dprev
             w_prev = w_k
@@ -463,14 +425,14 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         qny = qy[g, n]
         for kk in range(n):
             kb = n - kk
-            mu_k = dp[g, kb] - wp.cw_mul(cp[g, kb], mu_n)
+            mu_k = back_substitute(cp[g, kb], dp[g, kb], mu_n)
             qmx = qx[g, kb - 1]
             qmy = qy[g, kb - 1]
             dkx = qnx - qmx
             dky = qny - qmy
-            w = gj[g, kb].w
-            vx[g, kb] = vx[g, kb] + wp.cw_mul(w, wp.cw_mul(mu_k, dkx) - wp.cw_mul(mu_n, dnx))
-            vy[g, kb] = vy[g, kb] + wp.cw_mul(w, wp.cw_mul(mu_k, dky) - wp.cw_mul(mu_n, dny))
+            w = gj[g, kb].inv_mass
+            vx[g, kb] = vx[g, kb] + constraint_impulse(w, mu_k, dkx, mu_n, dnx)
+            vy[g, kb] = vy[g, kb] + constraint_impulse(w, mu_k, dky, mu_n, dny)
             sig[g, kb] = scale * mu_k
             mu_n = mu_k
             dnx = dkx
@@ -492,7 +454,7 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
 
     @wp.kernel(module="unique")
     def advance_groups(
-        # model (folded per group)
+        # model (the joint table in lanes)
         gj: GJRows, link_length: R, nodes: int, batch: int,
         # control
         u: wp.array3d(dtype=R), u_times: wp.array(dtype=R),
@@ -556,7 +518,7 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         if tol > R(0.0):
             lam_scale = -step * step / (R(2.0) * link_length)
         for i in range(substeps):
-            eval_friction_forces(gj, g, vx, vy, n, frx, fry)
+            eval_friction_forces(gj, g, vx, vy, n, link_length, frx, fry)
             res = kick_and_drift(gj, g, fx, fy, frx, fry, n, step, link_length, lam_scale, sig, qx, qy, vx, vy,
                                  lx, ly)
             err = project_link_lengths(gj, g, lx, ly, n, step, link_length, tol, max_newton, res, alive,
@@ -578,11 +540,7 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             if u.shape[1] > 1:
                 eval_control_targets(gj, g, batch, u, u_times, t_start + R(i + 1) * step, n, tgt)
             eval_conservative_forces(gj, g, qx, qy, tgt, n, link_length, fx, fy)
-            if wp.static(FUSED_KICK):
-                kick_with_friction(gj, g, fx, fy, n, half, vx, vy)
-            else:
-                eval_friction_forces(gj, g, vx, vy, n, frx, fry)
-                kick(gj, g, fx, fy, frx, fry, n, half, vx, vy)
+            kick_with_friction(gj, g, fx, fy, n, link_length, half, vx, vy)
             project_link_velocities(gj, g, qx, qy, n, step, link_length, vx, vy, cp, dp, sig)
         for lane in range(wp.static(K)):
             if alive[lane] > R(0.0):
@@ -590,7 +548,7 @@ def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
                 constraint_error_out[arm] = worst[lane]
                 store_lane(g, lane, arm, n, qx, qy, vx, vy, fx, fy, tgt, sig, q, qd, force, target, sigma)
 
-    return _pytypes.SimpleNamespace(lanes=K, real_lanes=RL, GroupJoint=GroupJoint, advance_groups=advance_groups,
+    return _pytypes.SimpleNamespace(lanes=K, real_lanes=RL, JointLanes=JointLanes, advance_groups=advance_groups,
                                     types=T)
 
 
@@ -604,11 +562,11 @@ class GroupRollout:
         self.batch = batch
         self.groups = G = -(-batch // L)
         n1 = model.nodes + 1
-        table = group_joint_table(model.joint.numpy(), model.link_length, batch, L, T.np_dtype)
-        rec = np.zeros((G, n1), dtype=K.GroupJoint.numpy_dtype())
+        table = group_joint_table(model.joint.numpy(), batch, L, T.np_dtype)
+        rec = np.zeros((G, n1), dtype=K.JointLanes.numpy_dtype())
         for name, vals in table.items():
             rec[name] = vals
-        self.joint = wp.array(rec, dtype=K.GroupJoint, device=model.device)
+        self.joint = wp.array(rec, dtype=K.JointLanes, device=model.device)
         self.rows = [wp.zeros((G, n1), dtype=K.real_lanes, device=model.device) for _ in range(14)]
 
     def launch(self, model, u_values, u_times, t_start, step, substeps, step_offset, tol, max_newton,

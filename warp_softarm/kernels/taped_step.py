@@ -47,27 +47,20 @@ from .physics import physics
 def taped_step(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-step kernels and the projection adjoints."""
     P = physics(precision)
-    R, V, JointParams = P.real, P.vec2, P.JointParams
-    joint_gradients = P.joint_gradients
-    control_target = P.control_target
-    link_vector = P.link_vector
-    internal_friction_rate = P.internal_friction_rate
-    environmental_friction = P.environmental_friction
-    Vec2Rows = wp.array2d(dtype=V)
-    RealRows = wp.array2d(dtype=R)
-    JointRows = wp.array2d(dtype=JointParams)
-    Controls = wp.array3d(dtype=R)
+    R, V = P.real, P.vec2
+    Vec2Rows, RealRows, JointRows, Controls = P.Vec2Rows, P.RealRows, P.JointRows, P.Controls
+    joint_gradients, control_target, control_at, link_vector = (P.joint_gradients, P.control_target, P.control_at,
+                                                                P.link_vector)
+    internal_friction_rate, environmental_friction = P.internal_friction_rate, P.environmental_friction
+    kinetic_energy = P.kinetic_energy
     C = chain_solves(precision)
-    C_project_positions, C_project_positions_adjoint = C.project_positions, C.project_positions_adjoint
-    C_project_velocities, C_project_velocities_adjoint = C.project_velocities, C.project_velocities_adjoint
 
     @wp.func
     def joint_control_target(joint: JointRows, pa: int, u: Controls, ua: int, lo: int, hi: int, w: R,
                              k: int) -> R:
         """sin(alpha_k clip(u(s_k, t))), u linear in t between control samples lo and hi."""
         jp = joint[pa, k]
-        uk = (R(1.0) - w) * u[ua, lo, k] + w * u[ua, hi, k]
-        return control_target(uk, jp.alpha, jp.u_bound)
+        return control_target(control_at(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
 
     @wp.func
     def link_potential_gradient(joint: JointRows, pa: int, q: Vec2Rows, arm: int, i: int, n: int,
@@ -97,13 +90,12 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
         """r_k = gamma_k (d'_{k+1} - d'_k) / l^3 for k = 0..N-1, zero beyond (physics.py)."""
         if k >= n:
             return V(R(0.0), R(0.0))
-        return internal_friction_rate(link_rate(qd, arm, k + 1) - link_rate(qd, arm, k), joint[pa, k].gamma,
-                                      link_length)
+        return internal_friction_rate(link_rate(qd, arm, k + 1) - link_rate(qd, arm, k), joint[pa, k], link_length)
 
     @wp.func
     def friction_force(joint: JointRows, pa: int, qd: Vec2Rows, arm: int, j: int, n: int, link_length: R) -> V:
         """F_fric_j = -beta_j w_j v_j - r_{j-1} + 2 r_j - r_{j+1} (j >= 1), as in the fused rollout."""
-        return (environmental_friction(qd[arm, j], joint[pa, j].beta_w)
+        return (environmental_friction(qd[arm, j], joint[pa, j])
                 - friction_rate(joint, pa, qd, arm, j - 1, n, link_length)
                 + R(2.0) * friction_rate(joint, pa, qd, arm, j, n, link_length)
                 - friction_rate(joint, pa, qd, arm, j + 1, n, link_length))
@@ -206,8 +198,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
             total += frame_weights[f] * jq[f, arm]
         kinetic = R(0.0)
         for k in range(1, nodes + 1):
-            v = qd_final[arm, k]
-            kinetic += R(0.5) * joint[pa, k].mass * wp.dot(v, v)
+            kinetic += kinetic_energy(qd_final[arm, k], joint[pa, k])
         loss_out[arm] = distance_weight * total + kinetic_weight * kinetic
 
     # ------------------------------------------------------------------ projections (custom adjoints)
@@ -227,7 +218,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     ):
         """RATTLE position projection, a fixed number of Newton iterations (as the fused rollout)."""
         arm = wp.tid()
-        C_project_positions(joint, arm % joint.shape[0], arm, nodes, link_length, step, iterations, q, qp, vh, cp, dp,
+        C.project_positions(joint, arm % joint.shape[0], arm, nodes, link_length, step, iterations, q, qp, vh, cp, dp,
                             q_out, vp_out, lam_out)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -247,7 +238,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     ):
         """Implicit-function adjoint of project_positions (module docstring)."""
         arm = wp.tid()
-        C_project_positions_adjoint(joint, arm % joint.shape[0], arm, nodes, step, q, q_new, lam, adj_q_new, adj_vp,
+        C.project_positions_adjoint(joint, arm % joint.shape[0], arm, nodes, step, q, q_new, lam, adj_q_new, adj_vp,
                                     cp, dp, zbar, adj_q, adj_qp, adj_vh)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -263,7 +254,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     ):
         """RATTLE velocity projection d_k . (v_k - v_{k-1}) = 0 (one tridiagonal solve)."""
         arm = wp.tid()
-        C_project_velocities(joint, arm % joint.shape[0], arm, nodes, q, vh, cp, dp, R(1.0), v_out, mu_out)
+        C.project_velocities(joint, arm % joint.shape[0], arm, nodes, q, vh, cp, dp, R(1.0), v_out, mu_out)
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_velocities_adjoint(
@@ -280,7 +271,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     ):
         """Implicit adjoint of project_velocities (module docstring)."""
         arm = wp.tid()
-        C_project_velocities_adjoint(joint, arm % joint.shape[0], arm, nodes, q, v_new, mu, adj_v_new, cp, dp, ybar,
+        C.project_velocities_adjoint(joint, arm % joint.shape[0], arm, nodes, q, v_new, mu, adj_v_new, cp, dp, ybar,
                                      adj_q, adj_vh)
 
     return _pytypes.SimpleNamespace(
