@@ -20,11 +20,10 @@ from typing import Any
 
 import warp as wp
 
-from .factory import kernel_factory
-from .physics import physics
+from .physics import physics, precision_factory
 
 
-@kernel_factory
+@precision_factory
 def chain_solves(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the chain solve functions."""
     P = physics(precision)
@@ -57,6 +56,16 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
     def jacobian_row(w_prev: R, w_k: R, d: V, r_prev: V, r: V, r_next: V):
         """Row k of G(d) W G(r)^T of one arm (d = r: A = G W G^T of the velocity projection)."""
         return jacobian_row_xy(w_prev, w_k, d[0], d[1], r_prev[0], r_prev[1], r[0], r[1], r_next[0], r_next[1])
+
+    @wp.func
+    def sweep_row(w_prev: R, w_k: R, d: V, r_prev: V, r: V, r_next: V, row_scale: R, rhs: R, c_prev: R, d_prev: R,
+                  cp: RealRows, dp: RealRows, arm: int, k: int):
+        """Row k of the forward sweep of (row_scale G(d) W G(r)^T) y = rhs, kept in (cp, dp) for the back substitution."""
+        lower, diag, upper = jacobian_row(w_prev, w_k, d, r_prev, r, r_next)
+        c_k, d_k = thomas_row(row_scale * lower, row_scale * diag, row_scale * upper, rhs, c_prev, d_prev)
+        cp[arm, k] = c_k
+        dp[arm, k] = d_k
+        return c_k, d_k
 
     @wp.func
     def constraint_impulse(w_k: Any, x_k: Any, d_k: Any, x_next: Any, d_next: Any):
@@ -92,11 +101,8 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
             w_k = joint[pa, k].inv_mass
             d = q_new[arm, k] - q_new[arm, k - 1]
             r_next = link_or_zero(q, arm, k + 1, n)
-            lower, diag, upper = jacobian_row(w_prev, w_k, d, r_prev, r, r_next)
-            cprev, dprev = thomas_row(R(2.0) * lower, R(2.0) * diag, R(2.0) * upper, l2 - wp.dot(d, d), cprev,
-                                      dprev)
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
+            cprev, dprev = sweep_row(w_prev, w_k, d, r_prev, r, r_next, R(2.0), l2 - wp.dot(d, d), cprev, dprev,
+                                     cp, dp, arm, k)
             w_prev = w_k
             r_prev = r
             r = r_next
@@ -119,14 +125,31 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
             xk = x[arm, k]
             if weighted != 0:
                 xk = w_k * xk
-            lower, diag, upper = jacobian_row(w_prev, w_k, d, d_prev, d, d_next)
-            cprev, dprev = thomas_row(lower, diag, upper, rhs_sign * wp.dot(d, xk - x_prev), cprev, dprev)
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
+            cprev, dprev = sweep_row(w_prev, w_k, d, d_prev, d, d_next, R(1.0), rhs_sign * wp.dot(d, xk - x_prev),
+                                     cprev, dprev, cp, dp, arm, k)
             w_prev = w_k
             d_prev = d
             d = d_next
             x_prev = xk
+
+    @wp.func
+    def apply_impulses(joint: JointRows, pa: int, arm: int, n: int, links: Vec2Rows, cp: RealRows, dp: RealRows,
+                       x_in: Vec2Rows, x_out: Vec2Rows, scale: R, accumulate: int, mult_out: RealRows):
+        """Back substitution fused with x_out = x_in + W G^T y (G: the links of ``links``); scale y into
+        mult_out (accumulate != 0: added, the Newton iterations' sum). x_out may alias x_in."""
+        y_next = R(0.0)
+        r_next = V(R(0.0), R(0.0))
+        for kk in range(n):
+            kb = n - kk
+            y = back_substitute(cp[arm, kb], dp[arm, kb], y_next)
+            r_k = links[arm, kb] - links[arm, kb - 1]
+            x_out[arm, kb] = x_in[arm, kb] + constraint_impulse(joint[pa, kb].inv_mass, y, r_k, y_next, r_next)
+            m = scale * y
+            if accumulate != 0:
+                m = m + mult_out[arm, kb]
+            mult_out[arm, kb] = m
+            y_next = y
+            r_next = r_k
 
     @wp.func
     def project_positions(joint: JointRows, pa: int, arm: int, n: int, link_length: R, step: R, iterations: int,
@@ -138,16 +161,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
             lam_out[arm, k] = R(0.0)
         for it in range(iterations):
             position_newton_sweep(joint, pa, arm, n, link_length, q_out, q, cp, dp)
-            lam_next = R(0.0)
-            r_next = V(R(0.0), R(0.0))
-            for kk in range(n):
-                kb = n - kk
-                lam = back_substitute(cp[arm, kb], dp[arm, kb], lam_next)
-                r_k = q[arm, kb] - q[arm, kb - 1]
-                q_out[arm, kb] = q_out[arm, kb] + constraint_impulse(joint[pa, kb].inv_mass, lam, r_k, lam_next, r_next)
-                lam_out[arm, kb] = lam_out[arm, kb] + lam
-                lam_next = lam
-                r_next = r_k
+            apply_impulses(joint, pa, arm, n, q, cp, dp, q_out, q_out, R(1.0), 1, lam_out)
         inv_step = R(1.0) / step
         for k in range(n + 1):
             vp_out[arm, k] = vh[arm, k] + inv_step * (q_out[arm, k] - qp[arm, k])
@@ -175,11 +189,8 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
             r_k = q[arm, k] - q[arm, k - 1]
             d_next = link_or_zero(q_new, arm, k + 1, n)
             gq = w_k * (adj_q_new[arm, k] + inv_step * adj_vp[arm, k])
-            lower, diag, upper = jacobian_row(w_prev, w_k, r_k, d_prev, d_k, d_next)
-            cprev, dprev = thomas_row(R(2.0) * lower, R(2.0) * diag, R(2.0) * upper, wp.dot(r_k, gq - gq_prev),
-                                      cprev, dprev)
-            cp[arm, k] = cprev
-            dp[arm, k] = dprev
+            cprev, dprev = sweep_row(w_prev, w_k, r_k, d_prev, d_k, d_next, R(2.0), wp.dot(r_k, gq - gq_prev),
+                                     cprev, dprev, cp, dp, arm, k)
             w_prev = w_k
             gq_prev = gq
             d_prev = d_k
@@ -209,16 +220,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
                            cp: RealRows, dp: RealRows, mu_scale: R, v_out: Vec2Rows, mu_out: RealRows):
         """v' = vh + W G^T mu with A mu = -G vh, so d_k . (v'_k - v'_{k-1}) = 0; mu_out = mu_scale mu (v_out may alias vh)."""
         velocity_sweep(joint, pa, arm, n, q, vh, 0, R(-1.0), cp, dp)
-        mu_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            mu_k = back_substitute(cp[arm, kb], dp[arm, kb], mu_next)
-            d_k = q[arm, kb] - q[arm, kb - 1]
-            v_out[arm, kb] = vh[arm, kb] + constraint_impulse(joint[pa, kb].inv_mass, mu_k, d_k, mu_next, d_next)
-            mu_out[arm, kb] = mu_scale * mu_k
-            mu_next = mu_k
-            d_next = d_k
+        apply_impulses(joint, pa, arm, n, q, cp, dp, vh, v_out, mu_scale, 0, mu_out)
         v_out[arm, 0] = V(R(0.0), R(0.0))
         mu_out[arm, 0] = R(0.0)
 

@@ -11,24 +11,14 @@ import types as _pytypes
 
 import warp as wp
 
-from ..precision import as_precision
-
-from .factory import kernel_factory
-from .physics import physics
+from .physics import physics, precision_factory
 
 
-def energy(precision):
-    """Cached per Precision (strings and enums share one build)."""
-    return _energy(as_precision(precision))
-
-
-@kernel_factory
-def _energy(precision) -> _pytypes.SimpleNamespace:
+@precision_factory
+def energy(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the observables kernel."""
     P = physics(precision)
     R, V = P.real, P.vec2
-    joint_potential, control_target, kinetic_energy = P.joint_potential, P.control_target, P.kinetic_energy
-    control_segment, control_at, clamp_ghost_link = P.control_segment, P.control_at, P.clamp_ghost_link
 
     @wp.func
     def tip_target_distance(tip: V, target: V) -> R:
@@ -55,20 +45,20 @@ def _energy(precision) -> _pytypes.SimpleNamespace:
         pa = arm % joint.shape[0]
         ua = arm % u.shape[0]
         n = nodes
-        lo, w = control_segment(u_times, t)
+        lo, w = P.control_segment(u_times, t)
         kinetic = R(0.0)
         potential = R(0.0)
         control_energy = R(0.0)
         link_error = R(0.0)
-        a = clamp_ghost_link(link_length)
+        a = P.clamp_ghost_link(link_length)
         for k in range(n + 1):
             jp = joint[pa, k]
-            kinetic += kinetic_energy(qd[arm, k], jp)
-            uk = wp.clamp(control_at(u, ua, lo, lo + 1, w, k), -jp.u_bound, jp.u_bound)
+            kinetic += P.kinetic_energy(qd[arm, k], jp)
+            uk = wp.clamp(P.control_at(u, ua, lo, lo + 1, w, k), -jp.u_bound, jp.u_bound)
             control_energy += jp.u_weight * uk * uk
             if k < n:
                 b = q[arm, k + 1] - q[arm, k]
-                potential += joint_potential(a, b, jp, control_target(uk, jp.alpha, jp.u_bound), link_length)
+                potential += P.joint_potential(a, b, jp, P.control_target(uk, jp.alpha, jp.u_bound), link_length)
                 link_error = wp.max(link_error, wp.abs(wp.length(b) - link_length) / link_length)
                 a = b
         tip = q[arm, n]

@@ -38,38 +38,31 @@ import types as _pytypes
 import warp as wp
 
 from .chain_solves import chain_solves
-from .factory import kernel_factory
-from .physics import physics
+from .physics import physics, precision_factory
 from .rollout import rollout
 
 
-@kernel_factory
+@precision_factory
 def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
     P = physics(precision)
     R, V = P.real, P.vec2
-    Vec2Rows, RealRows, JointRows, Controls = P.Vec2Rows, P.RealRows, P.JointRows, P.Controls
     Vec2Steps = wp.array3d(dtype=V)
     RealSteps = wp.array3d(dtype=R)
-    control_at, control_target, control_target_du = P.control_at, P.control_target, P.control_target_du
-    joint_hessian_product, clamp_ghost_link = P.joint_hessian_product, P.clamp_ghost_link
-    kinetic_energy, kinetic_energy_dv = P.kinetic_energy, P.kinetic_energy_dv
     C = chain_solves(precision)
-    project_positions, project_positions_adjoint = C.project_positions, C.project_positions_adjoint
-    project_velocities, project_velocities_adjoint = C.project_velocities, C.project_velocities_adjoint
     RO = rollout(precision)
     friction = RO.eval_friction_forces  # out = L x, the friction force of velocities x
 
     @wp.func
-    def forces(joint: JointRows, pa: int, q: Vec2Rows, arm: int, n: int, link_length: R,
-               u: Controls, ua: int, lo: int, hi: int, w: R, target_scratch: RealRows, out: Vec2Rows):
+    def forces(joint: P.JointRows, pa: int, q: P.Vec2Rows, arm: int, n: int, link_length: R,
+               u: P.Controls, ua: int, lo: int, hi: int, w: R, target_scratch: P.RealRows, out: P.Vec2Rows):
         """F = -dV/dq at (q, u(t)): the rollout's passes (target_scratch: a row free at this point)."""
         RO.eval_control_targets_at(joint, pa, u, ua, lo, hi, w, arm, n, target_scratch)
         RO.eval_conservative_forces(joint, pa, q, target_scratch, arm, n, link_length, out)
 
     @wp.func
-    def force_adjoint(joint: JointRows, pa: int, q: Vec2Rows, arm: int, n: int, link_length: R,
-                      u: Controls, ua: int, lo: int, hi: int, w: R, fbar: Vec2Rows, dbar: Vec2Rows,
-                      qbar: Vec2Rows, u_grad: Controls):
+    def force_adjoint(joint: P.JointRows, pa: int, q: P.Vec2Rows, arm: int, n: int, link_length: R,
+                      u: P.Controls, ua: int, lo: int, hi: int, w: R, fbar: P.Vec2Rows, dbar: P.Vec2Rows,
+                      qbar: P.Vec2Rows, u_grad: P.Controls):
         """qbar += (dF/dq)^T fbar, u_grad += (dF/du)^T fbar (fbar_0 ignored: F_0 = 0).
 
         F = -Delta^T g (g_k = dV/dd_k), so with gbar = -Delta fbar per joint (abar, bbar):
@@ -78,7 +71,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         """
         for k in range(n + 1):
             dbar[arm, k] = V(R(0.0), R(0.0))
-        a = clamp_ghost_link(link_length)
+        a = P.clamp_ghost_link(link_length)
         abar = V(R(0.0), R(0.0))
         for k in range(n):
             b = q[arm, k + 1] - q[arm, k]
@@ -87,13 +80,13 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
             if k >= 1:
                 bbar = fbar[arm, k] - fbar[arm, k + 1]
             jp = joint[pa, k]
-            uk = control_at(u, ua, lo, hi, w, k)
-            da, db, dtarget = joint_hessian_product(a, b, abar, bbar, jp, control_target(uk, jp.alpha, jp.u_bound),
+            uk = P.control_at(u, ua, lo, hi, w, k)
+            da, db, dtarget = P.joint_hessian_product(a, b, abar, bbar, jp, P.control_target(uk, jp.alpha, jp.u_bound),
                                                     link_length)
             if k >= 1:
                 dbar[arm, k] = dbar[arm, k] + da
             dbar[arm, k + 1] = dbar[arm, k + 1] + db
-            ub = dtarget * control_target_du(uk, jp.alpha, jp.u_bound)
+            ub = dtarget * P.control_target_du(uk, jp.alpha, jp.u_bound)
             if ub != R(0.0):
                 u_grad[ua, lo, k] = u_grad[ua, lo, k] + (R(1.0) - w) * ub
                 u_grad[ua, hi, k] = u_grad[ua, hi, k] + w * ub
@@ -106,8 +99,8 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
             qbar[arm, j] = qbar[arm, j] + dbar[arm, j] - nxt
 
     @wp.func
-    def kick_adjoint(joint: JointRows, pa: int, xbar: Vec2Rows, arm: int, n: int, link_length: R, step: R,
-                     tmp: Vec2Rows, fric: Vec2Rows, vbar_out: Vec2Rows, fbar: Vec2Rows):
+    def kick_adjoint(joint: P.JointRows, pa: int, xbar: P.Vec2Rows, arm: int, n: int, link_length: R, step: R,
+                     tmp: P.Vec2Rows, fric: P.Vec2Rows, vbar_out: P.Vec2Rows, fbar: P.Vec2Rows):
         """x = v + h/2 W (F + L v): vbar_out = xbar + L (h/2 W xbar) (set), fbar += h/2 W xbar."""
         half = R(0.5) * step
         tmp[arm, 0] = V(R(0.0), R(0.0))
@@ -120,25 +113,26 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
         vbar_out[arm, 0] = V(R(0.0), R(0.0))
 
     @wp.func
-    def load(src: Vec2Steps, i: int, arm: int, n: int, dst: Vec2Rows):
+    def load(src: Vec2Steps, i: int, arm: int, n: int, dst: P.Vec2Rows):
         for k in range(n + 1):
             dst[arm, k] = src[arm, i, k]
 
     @wp.func
-    def load_real(src: RealSteps, i: int, arm: int, n: int, dst: RealRows):
+    def load_real(src: RealSteps, i: int, arm: int, n: int, dst: P.RealRows):
         for k in range(n + 1):
             dst[arm, k] = src[arm, i, k]
 
     @wp.func
-    def zero_row(x: Vec2Rows, arm: int, n: int):
+    def zero_row(x: P.Vec2Rows, arm: int, n: int):
         for k in range(n + 1):
             x[arm, k] = V(R(0.0), R(0.0))
 
     @wp.func
-    def replay_step(joint: JointRows, pa: int, arm: int, n: int, link_length: R, u: Controls, ua: int,
-                    lo: int, hi: int, w: R, step: R, iterations: int, qa: Vec2Rows, qb: Vec2Rows, v: Vec2Rows,
-                    vh: Vec2Rows, qp: Vec2Rows, force: Vec2Rows, fric: Vec2Rows, lam: RealRows, mu: RealRows,
-                    cp: RealRows, dp: RealRows):
+    def replay_step(joint: P.JointRows, pa: int, arm: int, n: int, link_length: R, u: P.Controls, ua: int,
+                    lo: int, hi: int, w: R, step: R, iterations: int, qa: P.Vec2Rows, qb: P.Vec2Rows, v: P.Vec2Rows,
+                    vh: P.Vec2Rows, qp: P.Vec2Rows, force: P.Vec2Rows, fric: P.Vec2Rows, lam: P.RealRows,
+                    mu: P.RealRows,
+                    cp: P.RealRows, dp: P.RealRows):
         """One step of the taped replay: (qa, v, force = F(qa)) -> (qb, v, force = F(qb, u(lo, hi, w))),
         with the step's multipliers in lam, mu."""
         half = R(0.5) * step
@@ -149,26 +143,27 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
             x = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
             vh[arm, j] = x
             qp[arm, j] = qa[arm, j] + step * x
-        project_positions(joint, pa, arm, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
+        C.project_positions(joint, pa, arm, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
         forces(joint, pa, qb, arm, n, link_length, u, ua, lo, hi, w, dp, force)  # dp: free between the projections
         friction(joint, pa, v, arm, n, link_length, fric)
         for j in range(1, n + 1):
             v[arm, j] = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
-        project_velocities(joint, pa, arm, n, qb, v, cp, dp, R(1.0), v, mu)
+        C.project_velocities(joint, pa, arm, n, qb, v, cp, dp, R(1.0), v, mu)
 
     @wp.kernel(enable_backward=False, module="unique")
     def replay_forward(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # control and its interpolation weights per global internal step
-        u: Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
+        u: P.Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
         # steps (the whole horizon from rest at q0), substeps per frame, step size, Newton iterations
         steps: int, substeps: int, step: R, iterations: int, divergence: R,
         # trapezoid weights of the frames, targets, initial positions
-        frame_weights: wp.array(dtype=R), targets: wp.array(dtype=V), q0: Vec2Rows,
+        frame_weights: wp.array(dtype=R), targets: wp.array(dtype=V), q0: P.Vec2Rows,
         # per-arm scratch rows (B, N+1)
-        qa: Vec2Rows, qb: Vec2Rows, v: Vec2Rows, vh: Vec2Rows, qp: Vec2Rows, force: Vec2Rows, fric: Vec2Rows,
-        lam: RealRows, mu: RealRows, cp: RealRows, dp: RealRows,
+        qa: P.Vec2Rows, qb: P.Vec2Rows, v: P.Vec2Rows, vh: P.Vec2Rows, qp: P.Vec2Rows, force: P.Vec2Rows,
+        fric: P.Vec2Rows,
+        lam: P.RealRows, mu: P.RealRows, cp: P.RealRows, dp: P.RealRows,
         # out: sum_f c_f |q_N(t_f) - q*|^2, J_v(T), status (failing step + 1, 0 = fine), worst
         # relative link-length residual after a projection
         jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R), status_out: wp.array(dtype=int),
@@ -212,7 +207,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
                 total += frame_weights[s // substeps] * wp.dot(d, d)
         kinetic = R(0.0)
         for k in range(1, n + 1):
-            kinetic += kinetic_energy(v[arm, k], joint[pa, k])
+            kinetic += P.kinetic_energy(v[arm, k], joint[pa, k])
         jq_out[arm] = total
         kinetic_out[arm] = kinetic
         error_out[arm] = worst
@@ -220,25 +215,26 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(enable_backward=False, module="unique")
     def segment_adjoint(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # control and its interpolation weights per global internal step
-        u: Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
+        u: P.Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
         # segment: first global step, steps, substeps per frame, step size, Newton iterations
         n0: int, steps: int, substeps: int, step: R, iterations: int,
         # loss: frame weights of the segment (row 0 = its first frame), a_q, a_v (0 unless last)
         frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R, targets: wp.array(dtype=V),
         # checkpoint
-        q_cp: Vec2Rows, v_cp: Vec2Rows,
+        q_cp: P.Vec2Rows, v_cp: P.Vec2Rows,
         # per-step storage (B, steps + 1, N+1), arm-major
         Qs: Vec2Steps, Vs: Vec2Steps, LAMs: RealSteps, MUs: RealSteps,
         # per-arm scratch rows (B, N+1)
-        qa: Vec2Rows, qb: Vec2Rows, v: Vec2Rows, vh: Vec2Rows, qp: Vec2Rows, force: Vec2Rows, fric: Vec2Rows,
-        tmp: Vec2Rows, zbar: Vec2Rows, qbar: Vec2Rows, qabar: Vec2Rows, fbar: Vec2Rows, xbar: Vec2Rows,
-        ybar: Vec2Rows, lam: RealRows, mu: RealRows, cp: RealRows, dp: RealRows,
+        qa: P.Vec2Rows, qb: P.Vec2Rows, v: P.Vec2Rows, vh: P.Vec2Rows, qp: P.Vec2Rows, force: P.Vec2Rows,
+        fric: P.Vec2Rows,
+        tmp: P.Vec2Rows, zbar: P.Vec2Rows, qbar: P.Vec2Rows, qabar: P.Vec2Rows, fbar: P.Vec2Rows, xbar: P.Vec2Rows,
+        ybar: P.Vec2Rows, lam: P.RealRows, mu: P.RealRows, cp: P.RealRows, dp: P.RealRows,
         # adjoint of the last state in, of the first state out
-        adj_q: Vec2Rows, adj_v: Vec2Rows,
+        adj_q: P.Vec2Rows, adj_v: P.Vec2Rows,
         # out
-        u_grad: Controls, jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R),
+        u_grad: P.Controls, jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R),
     ):
         arm = wp.tid()
         pa = arm % joint.shape[0]
@@ -271,13 +267,14 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
                 loss += frame_weights[(i + 1) // substeps] * wp.dot(d, d)
         kinetic = R(0.0)
         for k in range(1, n + 1):
-            kinetic += kinetic_energy(v[arm, k], joint[pa, k])
+            kinetic += P.kinetic_energy(v[arm, k], joint[pa, k])
         jq_out[arm] = loss
         kinetic_out[arm] = kinetic
         # ---------------- reverse sweep
         for k in range(n + 1):
             qbar[arm, k] = adj_q[arm, k]
-            xbar[arm, k] = adj_v[arm, k] + kinetic_energy_dv(v[arm, k], joint[pa, k], kinetic_weight)  # vbar of state S
+            # vbar of state S
+            xbar[arm, k] = adj_v[arm, k] + P.kinetic_energy_dv(v[arm, k], joint[pa, k], kinetic_weight)
         zero_row(fbar, arm, n)
         for ii in range(steps):
             i = steps - 1 - ii
@@ -291,7 +288,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
                 qbar[arm, n] = qbar[arm, n] + (R(2.0) * distance_weight * frame_weights[(i + 1) // substeps]) * d
             # velocity projection: xbar = vbar' -> ybar (vh2bar), qbar += ...
             zero_row(ybar, arm, n)
-            project_velocities_adjoint(joint, pa, arm, n, qb, v, mu, xbar, cp, dp, zbar, qbar, ybar)
+            C.project_velocities_adjoint(joint, pa, arm, n, qb, v, mu, xbar, cp, dp, zbar, qbar, ybar)
             # second half kick: xbar = vpbar, fbar += h/2 W vh2bar
             kick_adjoint(joint, pa, ybar, arm, n, link_length, step, tmp, fric, xbar, fbar)
             # forces at q_{i+1}
@@ -302,7 +299,7 @@ def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
             zero_row(qabar, arm, n)
             zero_row(tmp, arm, n)
             zero_row(ybar, arm, n)
-            project_positions_adjoint(joint, pa, arm, n, step, qa, qb, lam, qbar, xbar, cp, dp, zbar, qabar, tmp,
+            C.project_positions_adjoint(joint, pa, arm, n, step, qa, qb, lam, qbar, xbar, cp, dp, zbar, qabar, tmp,
                                       ybar)
             # drift qp = q + h vh
             for j in range(1, n + 1):

@@ -30,6 +30,7 @@ observables all go through it, so a new joint term is one edit here plus its tes
 """
 
 
+import functools
 import types as _pytypes
 from typing import Any
 
@@ -39,13 +40,21 @@ from ..precision import as_precision, types_of
 from .factory import kernel_factory
 
 
-def physics(precision):
-    """Cached per Precision (strings and enums share one build)."""
-    return _physics(as_precision(precision))
+def precision_factory(build):
+    """kernel_factory of a build whose first argument is a precision: strings and Precision enums
+    share one build (two builds of one precision would carry two JointParams struct types)."""
+    cached = kernel_factory(build)
+
+    @functools.wraps(build)
+    def factory(precision, *args):
+        return cached(as_precision(precision), *args)
+
+    factory.cache_clear = cached.cache_clear
+    return factory
 
 
-@kernel_factory
-def _physics(precision) -> _pytypes.SimpleNamespace:
+@precision_factory
+def physics(precision) -> _pytypes.SimpleNamespace:
     """The physics functions and the JointParams struct for one precision (cached)."""
     T = types_of(precision)
     R, V = T.real, T.vec2
@@ -383,7 +392,8 @@ def _physics(precision) -> _pytypes.SimpleNamespace:
         types=T, real=R, vec2=V, JointParams=JointParams,
         JointRows=wp.array2d(dtype=JointParams), Vec2Rows=wp.array2d(dtype=V), RealRows=wp.array2d(dtype=R),
         Controls=wp.array3d(dtype=R),
-        times=times, divide_by=divide_by, reciprocal=reciprocal, positive_part=positive_part, is_positive=is_positive, cross_xy=cross_xy, dot_xy=dot_xy,
+        times=times, divide_by=divide_by, reciprocal=reciprocal, positive_part=positive_part, is_positive=is_positive,
+        cross_xy=cross_xy, dot_xy=dot_xy,
         cross2=cross2, clamp_ghost_link=clamp_ghost_link, link_vector=link_vector,
         control_segment=control_segment, control_at=control_at,
         control_target=control_target, control_target_du=control_target_du,

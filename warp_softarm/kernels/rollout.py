@@ -25,59 +25,45 @@ import types as _pytypes
 
 import warp as wp
 
-from ..precision import as_precision
-
 from .chain_solves import chain_solves
-from .factory import kernel_factory
-from .physics import physics
+from .physics import physics, precision_factory
 
 #: status codes beyond the failing step index are not needed: status[arm] = global step + 1.
 DIVERGENCE_CONSTRAINT = wp.constant(1.0e-4)  # relative |d|^2/l^2 - 1 after projection that counts as blow-up
 
 
-def rollout(precision):
-    """Cached per Precision (strings and enums share one build)."""
-    return _rollout(as_precision(precision))
-
-
-@kernel_factory
-def _rollout(precision) -> _pytypes.SimpleNamespace:
+@precision_factory
+def rollout(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-arm passes and the fused kernels."""
     P = physics(precision)
     R, V = P.real, P.vec2
-    Vec2Rows, RealRows, JointRows, Controls = P.Vec2Rows, P.RealRows, P.JointRows, P.Controls
-    joint_gradients, control_target, clamp_ghost_link = P.joint_gradients, P.control_target, P.clamp_ghost_link
-    control_segment, control_at = P.control_segment, P.control_at
-    internal_friction_rate, environmental_friction = P.internal_friction_rate, P.environmental_friction
     C = chain_solves(precision)
-    back_substitute, constraint_impulse = C.back_substitute, C.constraint_impulse
-    position_newton_sweep, project_velocities = C.position_newton_sweep, C.project_velocities
 
     @wp.func
-    def eval_control_targets_at(joint: JointRows, pa: int, u: Controls, ua: int, lo: int, hi: int, w: R,
-                                arm: int, n: int, target_out: RealRows):
+    def eval_control_targets_at(joint: P.JointRows, pa: int, u: P.Controls, ua: int, lo: int, hi: int, w: R,
+                                arm: int, n: int, target_out: P.RealRows):
         """target_k = sin(alpha_k clip(u(s_k, t))) for k = 0..N-1, u(t) = (1-w) u[lo] + w u[hi] (CONVENTIONS 1, 4)."""
         for k in range(n):
             jp = joint[pa, k]
-            target_out[arm, k] = control_target(control_at(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
+            target_out[arm, k] = P.control_target(P.control_at(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
 
     @wp.func
-    def eval_control_targets(joint: JointRows, pa: int, u: Controls, u_times: wp.array(dtype=R),
-                             ua: int, t: R, arm: int, n: int, target_out: RealRows):
+    def eval_control_targets(joint: P.JointRows, pa: int, u: P.Controls, u_times: wp.array(dtype=R),
+                             ua: int, t: R, arm: int, n: int, target_out: P.RealRows):
         """The control targets at time t (u tabulated at u_times)."""
-        lo, w = control_segment(u_times, t)
+        lo, w = P.control_segment(u_times, t)
         eval_control_targets_at(joint, pa, u, ua, lo, lo + 1, w, arm, n, target_out)
 
     @wp.func
-    def eval_conservative_forces(joint: JointRows, pa: int, q: Vec2Rows, target: RealRows, arm: int, n: int,
-                                 link_length: R, force_out: Vec2Rows):
+    def eval_conservative_forces(joint: P.JointRows, pa: int, q: P.Vec2Rows, target: P.RealRows, arm: int, n: int,
+                                 link_length: R, force_out: P.Vec2Rows):
         """F_j = -dV/dq_j = g_{j+1} - g_j, g_i = dV/dd_i = dV_{i-1}/dd_i + dV_i/dd_i (streamed)."""
-        a = clamp_ghost_link(link_length)  # d_0
+        a = P.clamp_ghost_link(link_length)  # d_0
         carry = V(R(0.0), R(0.0))  # dV_{k-1}/dd_k
         pending = V(R(0.0), R(0.0))  # -g_{k-1}, waiting for +g_k
         for k in range(n):
             b = q[arm, k + 1] - q[arm, k]
-            ga, gb = joint_gradients(a, b, joint[pa, k], target[arm, k], link_length)
+            ga, gb = P.joint_gradients(a, b, joint[pa, k], target[arm, k], link_length)
             if k >= 1:
                 g = carry + ga
                 if k >= 2:
@@ -91,8 +77,8 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         force_out[arm, 0] = V(R(0.0), R(0.0))
 
     @wp.func
-    def eval_friction_forces(joint: JointRows, pa: int, qd: Vec2Rows, arm: int, n: int, link_length: R,
-                             fric_out: Vec2Rows):
+    def eval_friction_forces(joint: P.JointRows, pa: int, qd: P.Vec2Rows, arm: int, n: int, link_length: R,
+                             fric_out: P.Vec2Rows):
         """F_j = -beta_j w_j v_j - r_{j-1} + 2 r_j - r_{j+1}, r_k = dR/de_k (r_N = r_{N+1} = 0)."""
         dv_prev = V(R(0.0), R(0.0))  # d'_0 = 0: the base tangent is clamped
         r_km2 = V(R(0.0), R(0.0))
@@ -104,11 +90,11 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
                 dv = qd[arm, k + 1] - qd[arm, k]
                 if k == 0:
                     dv = qd[arm, 1]
-                r_k = internal_friction_rate(dv - dv_prev, joint[pa, k], link_length)
+                r_k = P.internal_friction_rate(dv - dv_prev, joint[pa, k], link_length)
                 dv_prev = dv
             if k >= 2:
                 j = k - 1
-                fric_out[arm, j] = (environmental_friction(qd[arm, j], joint[pa, j])
+                fric_out[arm, j] = (P.environmental_friction(qd[arm, j], joint[pa, j])
                                     - r_km2 + R(2.0) * r_km1 - r_k)
             r_km2 = r_km1
             r_km1 = r_k
@@ -116,16 +102,16 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         fric_out[arm, 0] = V(R(0.0), R(0.0))
 
     @wp.func
-    def kick(joint: JointRows, pa: int, force: Vec2Rows, fric: Vec2Rows, arm: int, n: int, half_step: R,
-             qd: Vec2Rows):
+    def kick(joint: P.JointRows, pa: int, force: P.Vec2Rows, fric: P.Vec2Rows, arm: int, n: int, half_step: R,
+             qd: P.Vec2Rows):
         """v_j += h/2 (F_j + F_fric_j) / m_j (velocity Verlet half kick)."""
         for j in range(1, n + 1):
             qd[arm, j] = qd[arm, j] + (half_step * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
 
     @wp.func
-    def kick_and_drift(joint: JointRows, pa: int, force: Vec2Rows, fric: Vec2Rows, arm: int, n: int, step: R,
-                       link_length: R, lam_scale: R, sigma: RealRows, q: Vec2Rows, qd: Vec2Rows,
-                       q_start_out: Vec2Rows) -> R:
+    def kick_and_drift(joint: P.JointRows, pa: int, force: P.Vec2Rows, fric: P.Vec2Rows, arm: int, n: int, step: R,
+                       link_length: R, lam_scale: R, sigma: P.RealRows, q: P.Vec2Rows, qd: P.Vec2Rows,
+                       q_start_out: P.Vec2Rows) -> R:
         """v_j += h/2 (F_j + F_fric_j)/m_j, then q_j += h v_j, in one pass; keeps the old positions.
 
         Warm start of the position projection in the same pass: the multipliers
@@ -154,7 +140,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
                 r_next = q_next - qk
                 lam_next = lam_scale * sigma[arm, k + 1]
             w_k = joint[pa, k].inv_mass
-            dq = constraint_impulse(w_k, lam_k, r_k, lam_next, r_next)
+            dq = C.constraint_impulse(w_k, lam_k, r_k, lam_next, r_next)
             v = qd[arm, k] + (half * w_k) * (force[arm, k] + fric[arm, k]) + inv_step * dq
             qd[arm, k] = v
             q_start_out[arm, k] = qk
@@ -169,9 +155,9 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         return worst / l2
 
     @wp.func
-    def project_link_lengths(joint: JointRows, pa: int, q_start: Vec2Rows, arm: int, n: int, step: R,
-                             link_length: R, tol: R, max_newton: int, residual: R, q: Vec2Rows, qd: Vec2Rows,
-                             cp: RealRows, dp: RealRows) -> R:
+    def project_link_lengths(joint: P.JointRows, pa: int, q_start: P.Vec2Rows, arm: int, n: int, step: R,
+                             link_length: R, tol: R, max_newton: int, residual: R, q: P.Vec2Rows, qd: P.Vec2Rows,
+                             cp: P.RealRows, dp: P.RealRows) -> R:
         """RATTLE position projection: |d_k| = l via Newton in the multipliers lambda_k.
 
         q_j <- q_j + w_j (lambda_j r_j - lambda_{j+1} r_{j+1}) (r: links of q_start, the start of
@@ -189,16 +175,16 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         it = int(0)
         while worst > tol and it < max_newton:
             it += 1
-            position_newton_sweep(joint, pa, arm, n, link_length, q, q_start, cp, dp)
+            C.position_newton_sweep(joint, pa, arm, n, link_length, q, q_start, cp, dp)
             worst = R(0.0)
             lam_next = R(0.0)
             r_next = V(R(0.0), R(0.0))
             q_next = q[arm, n]  # updated q_{k+1} (unused at k = N)
             for kk in range(n):
                 kb = n - kk
-                lam = back_substitute(cp[arm, kb], dp[arm, kb], lam_next)
+                lam = C.back_substitute(cp[arm, kb], dp[arm, kb], lam_next)
                 r_k = q_start[arm, kb] - q_start[arm, kb - 1]
-                dq = constraint_impulse(joint[pa, kb].inv_mass, lam, r_k, lam_next, r_next)
+                dq = C.constraint_impulse(joint[pa, kb].inv_mass, lam, r_k, lam_next, r_next)
                 qk = q[arm, kb] + dq
                 q[arm, kb] = qk
                 qd[arm, kb] = qd[arm, kb] + inv_step * dq
@@ -213,25 +199,25 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         return worst
 
     @wp.func
-    def project_link_velocities(joint: JointRows, pa: int, q: Vec2Rows, arm: int, n: int, step: R,
-                                link_length: R, qd: Vec2Rows, cp: RealRows, dp: RealRows, sigma_out: RealRows):
+    def project_link_velocities(joint: P.JointRows, pa: int, q: P.Vec2Rows, arm: int, n: int, step: R,
+                                link_length: R, qd: P.Vec2Rows, cp: P.RealRows, dp: P.RealRows, sigma_out: P.RealRows):
         """RATTLE velocity projection d_k . (v_k - v_{k-1}) = 0 (one tridiagonal solve).
 
         v_j <- v_j + w_j (mu_j d_j - mu_{j+1} d_{j+1}); the tension is sigma_k = -2 l mu_k / h, the
         multiplier of the second half kick (force -sigma_k d_k/l on q_k, paper's sigma).
         """
-        project_velocities(joint, pa, arm, n, q, qd, cp, dp, R(-2.0) * link_length / step, qd, sigma_out)
+        C.project_velocities(joint, pa, arm, n, q, qd, cp, dp, R(-2.0) * link_length / step, qd, sigma_out)
 
     @wp.kernel(module="unique")
     def initialize_forces(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # control
-        u: Controls, u_times: wp.array(dtype=R), t_start: R,
+        u: P.Controls, u_times: wp.array(dtype=R), t_start: R,
         # state in
-        q: Vec2Rows,
+        q: P.Vec2Rows,
         # out
-        target_out: RealRows, force_out: Vec2Rows,
+        target_out: P.RealRows, force_out: P.Vec2Rows,
     ):
         """Conservative forces F(q, u(t_start)) that the first half kick needs."""
         arm = wp.tid()
@@ -243,17 +229,17 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(module="unique")
     def advance_arms(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # control
-        u: Controls, u_times: wp.array(dtype=R),
+        u: P.Controls, u_times: wp.array(dtype=R),
         # integration
         t_start: R, step: R, substeps: int, step_offset: int, tol: R, max_newton: int,
         # state, advanced in place (plain rollouts only)
-        q: Vec2Rows, qd: Vec2Rows, force: Vec2Rows, target: RealRows,
+        q: P.Vec2Rows, qd: P.Vec2Rows, force: P.Vec2Rows, target: P.RealRows,
         # scratch rows
-        fric: Vec2Rows, q_start: Vec2Rows, cp: RealRows, dp: RealRows,
+        fric: P.Vec2Rows, q_start: P.Vec2Rows, cp: P.RealRows, dp: P.RealRows,
         # out
-        sigma_out: RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+        sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
     ):
         """Advance every arm by ``substeps`` RATTLE steps of size h (one thread per arm)."""
         arm = wp.tid()
@@ -289,7 +275,7 @@ def _rollout(precision) -> _pytypes.SimpleNamespace:
         constraint_error_out[arm] = worst
 
     return _pytypes.SimpleNamespace(
-        physics=P, control_segment=control_segment, control_at=control_at,
+        physics=P, control_segment=P.control_segment, control_at=P.control_at,
         eval_control_targets_at=eval_control_targets_at, eval_control_targets=eval_control_targets,
         eval_conservative_forces=eval_conservative_forces, eval_friction_forces=eval_friction_forces, kick=kick,
         kick_and_drift=kick_and_drift, project_link_lengths=project_link_lengths,

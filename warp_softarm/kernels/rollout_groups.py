@@ -32,8 +32,7 @@ import warp as wp
 from ..precision import as_precision, types_of
 
 from .chain_solves import chain_solves
-from .factory import kernel_factory
-from .physics import physics
+from .physics import physics, precision_factory
 from .rollout import DIVERGENCE_CONSTRAINT
 
 #: lanes per thread: one 256-bit register (8 float32 / 4 float64).
@@ -51,12 +50,7 @@ def default_lanes(precision, batch: int) -> int:
     return k
 
 
-def rollout_groups(precision, lanes):
-    """Cached per (Precision, lanes)."""
-    return _rollout_groups(as_precision(precision), int(lanes))
-
-
-@kernel_factory
+@precision_factory
 def lane_joint_params(precision, K: int):
     """The JointParams struct with every field a K-vector (lane i: arm g*K + i); cached per (precision, K).
 
@@ -85,8 +79,9 @@ def group_joint_table(joint_np: np.ndarray, batch: int, lanes: int, np_dtype) ->
             for name in joint_np.dtype.names}
 
 
-@kernel_factory
-def _rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
+@precision_factory
+def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
+    """The kernels of groups of K arms (cached per (precision, K))."""
     P = physics(precision)
     C = chain_solves(precision)
     T = types_of(precision)
@@ -556,7 +551,7 @@ class GroupRollout:
     """Device rows of a batch in group layout and the launch of :func:`advance_groups` (see Rollout)."""
 
     def __init__(self, model, batch: int, lanes=None):
-        self.kernels = K = rollout_groups(model.precision, lanes or default_lanes(model.precision, batch))
+        self.kernels = K = rollout_groups(model.precision, int(lanes or default_lanes(model.precision, batch)))
         T = K.types
         self.lanes = L = K.lanes
         self.batch = batch

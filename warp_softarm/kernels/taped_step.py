@@ -39,69 +39,63 @@ import types as _pytypes
 import warp as wp
 
 from .chain_solves import chain_solves
-from .factory import kernel_factory
-from .physics import physics
+from .physics import physics, precision_factory
 
 
-@kernel_factory
+@precision_factory
 def taped_step(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-step kernels and the projection adjoints."""
     P = physics(precision)
     R, V = P.real, P.vec2
-    Vec2Rows, RealRows, JointRows, Controls = P.Vec2Rows, P.RealRows, P.JointRows, P.Controls
-    joint_gradients, control_target, control_at, link_vector = (P.joint_gradients, P.control_target, P.control_at,
-                                                                P.link_vector)
-    internal_friction_rate, environmental_friction = P.internal_friction_rate, P.environmental_friction
-    kinetic_energy = P.kinetic_energy
     C = chain_solves(precision)
 
     @wp.func
-    def joint_control_target(joint: JointRows, pa: int, u: Controls, ua: int, lo: int, hi: int, w: R,
+    def joint_control_target(joint: P.JointRows, pa: int, u: P.Controls, ua: int, lo: int, hi: int, w: R,
                              k: int) -> R:
         """sin(alpha_k clip(u(s_k, t))), u linear in t between control samples lo and hi."""
         jp = joint[pa, k]
-        return control_target(control_at(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
+        return P.control_target(P.control_at(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
 
     @wp.func
-    def link_potential_gradient(joint: JointRows, pa: int, q: Vec2Rows, arm: int, i: int, n: int,
-                                link_length: R, u: Controls, ua: int, lo: int, hi: int, w: R) -> V:
+    def link_potential_gradient(joint: P.JointRows, pa: int, q: P.Vec2Rows, arm: int, i: int, n: int,
+                                link_length: R, u: P.Controls, ua: int, lo: int, hi: int, w: R) -> V:
         """g_i = dV_{i-1}/dd_i + dV_i/dd_i for i = 1..N (V_N exerts no force, physics.py)."""
-        a = link_vector(q, arm, i - 1, link_length)
-        b = link_vector(q, arm, i, link_length)
-        ga, gb = joint_gradients(a, b, joint[pa, i - 1], joint_control_target(joint, pa, u, ua, lo, hi, w, i - 1),
+        a = P.link_vector(q, arm, i - 1, link_length)
+        b = P.link_vector(q, arm, i, link_length)
+        ga, gb = P.joint_gradients(a, b, joint[pa, i - 1], joint_control_target(joint, pa, u, ua, lo, hi, w, i - 1),
                                  link_length)
         g = gb
         if i < n:
-            c = link_vector(q, arm, i + 1, link_length)
-            ga2, gb2 = joint_gradients(b, c, joint[pa, i], joint_control_target(joint, pa, u, ua, lo, hi, w, i),
+            c = P.link_vector(q, arm, i + 1, link_length)
+            ga2, gb2 = P.joint_gradients(b, c, joint[pa, i], joint_control_target(joint, pa, u, ua, lo, hi, w, i),
                                        link_length)
             g = gb + ga2
         return g
 
     @wp.func
-    def link_rate(qd: Vec2Rows, arm: int, k: int) -> V:
+    def link_rate(qd: P.Vec2Rows, arm: int, k: int) -> V:
         """d'_k = v_k - v_{k-1} (k >= 1), d'_0 = 0 (clamped base tangent)."""
         if k == 0:
             return V(R(0.0), R(0.0))
         return qd[arm, k] - qd[arm, k - 1]
 
     @wp.func
-    def friction_rate(joint: JointRows, pa: int, qd: Vec2Rows, arm: int, k: int, n: int, link_length: R) -> V:
+    def friction_rate(joint: P.JointRows, pa: int, qd: P.Vec2Rows, arm: int, k: int, n: int, link_length: R) -> V:
         """r_k = gamma_k (d'_{k+1} - d'_k) / l^3 for k = 0..N-1, zero beyond (physics.py)."""
         if k >= n:
             return V(R(0.0), R(0.0))
-        return internal_friction_rate(link_rate(qd, arm, k + 1) - link_rate(qd, arm, k), joint[pa, k], link_length)
+        return P.internal_friction_rate(link_rate(qd, arm, k + 1) - link_rate(qd, arm, k), joint[pa, k], link_length)
 
     @wp.func
-    def friction_force(joint: JointRows, pa: int, qd: Vec2Rows, arm: int, j: int, n: int, link_length: R) -> V:
+    def friction_force(joint: P.JointRows, pa: int, qd: P.Vec2Rows, arm: int, j: int, n: int, link_length: R) -> V:
         """F_fric_j = -beta_j w_j v_j - r_{j-1} + 2 r_j - r_{j+1} (j >= 1), as in the fused rollout."""
-        return (environmental_friction(qd[arm, j], joint[pa, j])
+        return (P.environmental_friction(qd[arm, j], joint[pa, j])
                 - friction_rate(joint, pa, qd, arm, j - 1, n, link_length)
                 + R(2.0) * friction_rate(joint, pa, qd, arm, j, n, link_length)
                 - friction_rate(joint, pa, qd, arm, j + 1, n, link_length))
 
     @wp.func
-    def half_kick(joint: JointRows, pa: int, qd: Vec2Rows, force: Vec2Rows, arm: int, j: int, n: int,
+    def half_kick(joint: P.JointRows, pa: int, qd: P.Vec2Rows, force: P.Vec2Rows, arm: int, j: int, n: int,
                   link_length: R, step: R) -> V:
         """vh_j = v_j + h/2 w_j (F_j + F_fric_j(v)) for j >= 1, vh_0 = 0 (velocity Verlet half kick)."""
         vh = V(R(0.0), R(0.0))
@@ -113,13 +107,13 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(module="unique")
     def eval_conservative_forces(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # control: samples lo, hi and weight w of u(t)
-        u: Controls, lo: int, hi: int, w: R,
+        u: P.Controls, lo: int, hi: int, w: R,
         # state in
-        q: Vec2Rows,
+        q: P.Vec2Rows,
         # out
-        force_out: Vec2Rows,
+        force_out: P.Vec2Rows,
     ):
         """F_j = -dV/dq_j = g_{j+1} - g_j (g_{N+1} = 0, F_0 = 0) at (q, u(t)) (paper Sec. 2.1)."""
         arm, j = wp.tid()
@@ -135,13 +129,13 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(module="unique")
     def kick_drift(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # integration
         step: R,
         # state in
-        q: Vec2Rows, qd: Vec2Rows, force: Vec2Rows,
+        q: P.Vec2Rows, qd: P.Vec2Rows, force: P.Vec2Rows,
         # out
-        vh_out: Vec2Rows, qp_out: Vec2Rows,
+        vh_out: P.Vec2Rows, qp_out: P.Vec2Rows,
     ):
         """vh = v + h/2 M^-1 (F + F_fric(v)) (half kick), qp = q + h vh (drift)."""
         arm, j = wp.tid()
@@ -153,13 +147,13 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(module="unique")
     def kick(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # integration
         step: R,
         # state in
-        qd: Vec2Rows, force: Vec2Rows,
+        qd: P.Vec2Rows, force: P.Vec2Rows,
         # out
-        vh_out: Vec2Rows,
+        vh_out: P.Vec2Rows,
     ):
         """vh = v + h/2 M^-1 (F + F_fric(v)) (the second half kick)."""
         arm, j = wp.tid()
@@ -170,9 +164,9 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(module="unique")
     def tip_target_distance(
         # state in
-        q: Vec2Rows, targets: wp.array(dtype=V), nodes: int, frame: int,
+        q: P.Vec2Rows, targets: wp.array(dtype=V), nodes: int, frame: int,
         # out
-        jq_out: RealRows,
+        jq_out: P.RealRows,
     ):
         """J_q*(t) = |q(1,t) - q*|^2 of every arm, written to row ``frame`` (paper Sec. 3.2)."""
         arm = wp.tid()
@@ -182,11 +176,11 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(module="unique")
     def segment_loss(
         # model
-        joint: JointRows, nodes: int,
+        joint: P.JointRows, nodes: int,
         # weights
         frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R,
         # state in
-        jq: RealRows, qd_final: Vec2Rows,
+        jq: P.RealRows, qd_final: P.Vec2Rows,
         # out
         loss_out: wp.array(dtype=R),
     ):
@@ -198,7 +192,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
             total += frame_weights[f] * jq[f, arm]
         kinetic = R(0.0)
         for k in range(1, nodes + 1):
-            kinetic += kinetic_energy(qd_final[arm, k], joint[pa, k])
+            kinetic += P.kinetic_energy(qd_final[arm, k], joint[pa, k])
         loss_out[arm] = distance_weight * total + kinetic_weight * kinetic
 
     # ------------------------------------------------------------------ projections (custom adjoints)
@@ -206,15 +200,15 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(enable_backward=False, module="unique")
     def project_positions(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # integration
         step: R, iterations: int,
         # state in: q at the start of the step (links r), predicted positions, half-kick velocities
-        q: Vec2Rows, qp: Vec2Rows, vh: Vec2Rows,
+        q: P.Vec2Rows, qp: P.Vec2Rows, vh: P.Vec2Rows,
         # scratch
-        cp: RealRows, dp: RealRows,
+        cp: P.RealRows, dp: P.RealRows,
         # out
-        q_out: Vec2Rows, vp_out: Vec2Rows, lam_out: RealRows,
+        q_out: P.Vec2Rows, vp_out: P.Vec2Rows, lam_out: P.RealRows,
     ):
         """RATTLE position projection, a fixed number of Newton iterations (as the fused rollout)."""
         arm = wp.tid()
@@ -224,17 +218,17 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(enable_backward=False, module="unique")
     def project_positions_adjoint(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # integration
         step: R,
         # forward values
-        q: Vec2Rows, q_new: Vec2Rows, lam: RealRows,
+        q: P.Vec2Rows, q_new: P.Vec2Rows, lam: P.RealRows,
         # incoming adjoints
-        adj_q_new: Vec2Rows, adj_vp: Vec2Rows,
+        adj_q_new: P.Vec2Rows, adj_vp: P.Vec2Rows,
         # scratch
-        cp: RealRows, dp: RealRows, zbar: Vec2Rows,
+        cp: P.RealRows, dp: P.RealRows, zbar: P.Vec2Rows,
         # adjoints, accumulated
-        adj_q: Vec2Rows, adj_qp: Vec2Rows, adj_vh: Vec2Rows,
+        adj_q: P.Vec2Rows, adj_qp: P.Vec2Rows, adj_vh: P.Vec2Rows,
     ):
         """Implicit-function adjoint of project_positions (module docstring)."""
         arm = wp.tid()
@@ -244,13 +238,13 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(enable_backward=False, module="unique")
     def project_velocities(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # state in
-        q: Vec2Rows, vh: Vec2Rows,
+        q: P.Vec2Rows, vh: P.Vec2Rows,
         # scratch
-        cp: RealRows, dp: RealRows,
+        cp: P.RealRows, dp: P.RealRows,
         # out
-        v_out: Vec2Rows, mu_out: RealRows,
+        v_out: P.Vec2Rows, mu_out: P.RealRows,
     ):
         """RATTLE velocity projection d_k . (v_k - v_{k-1}) = 0 (one tridiagonal solve)."""
         arm = wp.tid()
@@ -259,15 +253,15 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(enable_backward=False, module="unique")
     def project_velocities_adjoint(
         # model
-        joint: JointRows, link_length: R, nodes: int,
+        joint: P.JointRows, link_length: R, nodes: int,
         # forward values
-        q: Vec2Rows, v_new: Vec2Rows, mu: RealRows,
+        q: P.Vec2Rows, v_new: P.Vec2Rows, mu: P.RealRows,
         # incoming adjoint
-        adj_v_new: Vec2Rows,
+        adj_v_new: P.Vec2Rows,
         # scratch
-        cp: RealRows, dp: RealRows, ybar: Vec2Rows,
+        cp: P.RealRows, dp: P.RealRows, ybar: P.Vec2Rows,
         # adjoints, accumulated
-        adj_q: Vec2Rows, adj_vh: Vec2Rows,
+        adj_q: P.Vec2Rows, adj_vh: P.Vec2Rows,
     ):
         """Implicit adjoint of project_velocities (module docstring)."""
         arm = wp.tid()
