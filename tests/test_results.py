@@ -1,14 +1,11 @@
-"""Result files: the npz writer is np.savez's archive, written without copies."""
+"""Result files: written atomically, read back as written."""
 
 from __future__ import annotations
-
-import io
-import zipfile
 
 import numpy as np
 import pytest
 
-from warp_softarm.results import read_results, savez_stored, write_npz, write_results
+from warp_softarm.results import atomic_file, read_results, write_npz, write_results
 
 
 def _arrays():
@@ -27,34 +24,30 @@ def _arrays():
     }
 
 
-def test_savez_stored_writes_the_archive_np_savez_writes():
-    arrays = _arrays()
-    ours, numpys = io.BytesIO(), io.BytesIO()
-    savez_stored(ours, arrays)
-    np.savez(numpys, **arrays)
-    a, b = zipfile.ZipFile(ours), zipfile.ZipFile(numpys)
-    assert a.testzip() is None  # every member's CRC checks
-    assert a.namelist() == b.namelist()
-    for x, y in zip(a.infolist(), b.infolist()):
-        assert (x.CRC, x.file_size, x.compress_type, x.extra) == (y.CRC, y.file_size, y.compress_type, y.extra)
-        assert a.read(x.filename) == b.read(y.filename), x.filename
-    ours.seek(0)
-    with np.load(ours, allow_pickle=True) as z:
-        for k, v in arrays.items():
-            np.testing.assert_array_equal(z[k], v, err_msg=k)
-
-
-@pytest.mark.parametrize("compress", [False, True])
-def test_write_npz_round_trips_and_leaves_no_temporary_file(tmp_path, compress):
+def test_write_npz_round_trips_and_leaves_no_temporary_file(tmp_path):
     arrays = {k: v for k, v in _arrays().items() if k != "objects"}
-    write_npz(tmp_path / "a.npz", arrays, compress=compress, fsync=True)
+    write_npz(tmp_path / "a.npz", arrays)
     assert [p.name for p in tmp_path.iterdir()] == ["a.npz"]
     with np.load(tmp_path / "a.npz") as z:
         assert sorted(z.files) == sorted(arrays)
         for k, v in arrays.items():
             np.testing.assert_array_equal(z[k], v, err_msg=k)
-    kind = {zipfile.ZIP_DEFLATED} if compress else {zipfile.ZIP_STORED}
-    assert {i.compress_type for i in zipfile.ZipFile(tmp_path / "a.npz").infolist()} == kind
+
+
+def test_interrupted_write_keeps_the_old_file(tmp_path):
+    write_npz(tmp_path / "a.npz", {"x": np.arange(3)})
+
+    class Boom:
+        def __array__(self, *args, **kwargs):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_file(tmp_path / "a.npz", suffix=".npz") as f:
+            f.write(b"partial")
+            np.asarray(Boom())
+    assert [p.name for p in tmp_path.iterdir()] == ["a.npz"]
+    with np.load(tmp_path / "a.npz") as z:
+        np.testing.assert_array_equal(z["x"], np.arange(3))
 
 
 def test_write_results_and_read_them_back(tmp_path):

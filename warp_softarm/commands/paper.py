@@ -112,12 +112,9 @@ def _finished_with(part_dir: Path, discretization: str) -> bool:
 
 
 def _load(part_dir: Path):
-    res = json.loads((part_dir / "result.json").read_text())
-    arrays = {}
-    if (part_dir / "arrays.npz").exists():
-        with np.load(part_dir / "arrays.npz") as z:
-            arrays = {k: z[k] for k in z.files}
-    return res, arrays
+    from ..results import read_results
+
+    return read_results(part_dir)
 
 
 def _row(arrays: dict, key: str):
