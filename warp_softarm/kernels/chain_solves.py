@@ -88,66 +88,72 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         return joint[pa, k].inv_mass * x[arm, k] - wx_prev
 
     @wp.func
-    def position_newton_sweep(joint: JointRows, pa: int, arm: int, n: int, link_length: R, q_new: Vec2Rows,
-                              q: Vec2Rows, cp: RealRows, dp: RealRows):
-        """Forward sweep of one Newton step of the position projection: M dlambda = -C(q'), M = 2 G(q') W G(q)^T."""
+    def constraint_sweep(joint: JointRows, pa: int, arm: int, n: int, d_pos: Vec2Rows, r_pos: Vec2Rows,
+                         row_scale: R, residual: int, link_length: R, x: Vec2Rows, rhs_scale: R, weighted: int,
+                         cp: RealRows, dp: RealRows):
+        """Forward sweep of (row_scale G(d) W G(r)^T) y = rhs, d_k and r_k the links of d_pos and r_pos.
+
+        rhs_k = l^2 - |d_k|^2 (residual != 0: a Newton step of the position projection), else
+        rhs_scale d_k . (x_k - x_{k-1}) with x (weighted = 0) or W x (weighted = 1; w_0 x_0 = 0).
+        """
         l2 = link_length * link_length
         cprev = R(0.0)
         dprev = R(0.0)
         w_prev = R(0.0)  # inverse mass of the clamp: row 1 has no lower entry
         r_prev = V(R(0.0), R(0.0))
-        r = q[arm, 1] - q[arm, 0]
+        r = r_pos[arm, 1] - r_pos[arm, 0]
+        x_prev = V(R(0.0), R(0.0))
+        if weighted == 0:
+            x_prev = x[arm, 0]
         for k in range(1, n + 1):
             w_k = joint[pa, k].inv_mass
-            d = q_new[arm, k] - q_new[arm, k - 1]
-            r_next = link_or_zero(q, arm, k + 1, n)
-            cprev, dprev = sweep_row(w_prev, w_k, d, r_prev, r, r_next, R(2.0), l2 - wp.dot(d, d), cprev, dprev,
-                                     cp, dp, arm, k)
+            d = d_pos[arm, k] - d_pos[arm, k - 1]
+            r_next = link_or_zero(r_pos, arm, k + 1, n)
+            rhs = l2 - wp.dot(d, d)
+            if residual == 0:
+                xk = x[arm, k]
+                if weighted != 0:
+                    xk = w_k * xk
+                rhs = rhs_scale * wp.dot(d, xk - x_prev)
+                x_prev = xk
+            cprev, dprev = sweep_row(w_prev, w_k, d, r_prev, r, r_next, row_scale, rhs, cprev, dprev, cp, dp, arm, k)
             w_prev = w_k
             r_prev = r
             r = r_next
 
     @wp.func
+    def position_newton_sweep(joint: JointRows, pa: int, arm: int, n: int, link_length: R, q_new: Vec2Rows,
+                              q: Vec2Rows, cp: RealRows, dp: RealRows):
+        """Forward sweep of one Newton step of the position projection: M dlambda = -C(q'), M = 2 G(q') W G(q)^T."""
+        constraint_sweep(joint, pa, arm, n, q_new, q, R(2.0), 1, link_length, q, R(0.0), 0, cp, dp)
+
+    @wp.func
     def velocity_sweep(joint: JointRows, pa: int, arm: int, n: int, q: Vec2Rows, x: Vec2Rows, weighted: int,
                        rhs_sign: R, cp: RealRows, dp: RealRows):
         """Forward sweep of A y = rhs_sign G x (weighted = 0) or rhs_sign G W x (weighted = 1), A = G W G^T."""
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        d_prev = V(R(0.0), R(0.0))
-        x_prev = V(R(0.0), R(0.0))  # w_0 x_0 = 0 at the clamp
-        if weighted == 0:
-            x_prev = x[arm, 0]
-        d = q[arm, 1] - q[arm, 0]
-        for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            d_next = link_or_zero(q, arm, k + 1, n)
-            xk = x[arm, k]
-            if weighted != 0:
-                xk = w_k * xk
-            cprev, dprev = sweep_row(w_prev, w_k, d, d_prev, d, d_next, R(1.0), rhs_sign * wp.dot(d, xk - x_prev),
-                                     cprev, dprev, cp, dp, arm, k)
-            w_prev = w_k
-            d_prev = d
-            d = d_next
-            x_prev = xk
+        constraint_sweep(joint, pa, arm, n, q, q, R(1.0), 0, R(0.0), x, rhs_sign, weighted, cp, dp)
 
     @wp.func
     def apply_impulses(joint: JointRows, pa: int, arm: int, n: int, links: Vec2Rows, cp: RealRows, dp: RealRows,
-                       x_in: Vec2Rows, x_out: Vec2Rows, scale: R, accumulate: int, mult_out: RealRows):
-        """Back substitution fused with x_out = x_in + W G^T y (G: the links of ``links``); scale y into
-        mult_out (accumulate != 0: added, the Newton iterations' sum). x_out may alias x_in."""
+                       weight: R, mass_weighted: int, x_in: Vec2Rows, x_out: Vec2Rows, scale: R, mult_mode: int,
+                       mult_out: RealRows):
+        """Back substitution fused with x_out = x_in + weight W G^T y (G: the links of ``links``; W = 1
+        unless mass_weighted); mult_out = scale y (mult_mode 0), += scale y (1: the Newton iterations'
+        sum) or nothing (2). x_out may alias x_in, mult_out may alias dp (row k is read first)."""
         y_next = R(0.0)
         r_next = V(R(0.0), R(0.0))
         for kk in range(n):
             kb = n - kk
             y = back_substitute(cp[arm, kb], dp[arm, kb], y_next)
             r_k = links[arm, kb] - links[arm, kb - 1]
-            x_out[arm, kb] = x_in[arm, kb] + constraint_impulse(joint[pa, kb].inv_mass, y, r_k, y_next, r_next)
-            m = scale * y
-            if accumulate != 0:
-                m = m + mult_out[arm, kb]
-            mult_out[arm, kb] = m
+            w = weight
+            if mass_weighted != 0:
+                w = weight * joint[pa, kb].inv_mass
+            x_out[arm, kb] = x_in[arm, kb] + constraint_impulse(w, y, r_k, y_next, r_next)
+            if mult_mode == 0:
+                mult_out[arm, kb] = scale * y
+            elif mult_mode == 1:
+                mult_out[arm, kb] = scale * y + mult_out[arm, kb]
             y_next = y
             r_next = r_k
 
@@ -161,7 +167,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
             lam_out[arm, k] = R(0.0)
         for it in range(iterations):
             position_newton_sweep(joint, pa, arm, n, link_length, q_out, q, cp, dp)
-            apply_impulses(joint, pa, arm, n, q, cp, dp, q_out, q_out, R(1.0), 1, lam_out)
+            apply_impulses(joint, pa, arm, n, q, cp, dp, R(1.0), 1, q_out, q_out, R(1.0), 1, lam_out)
         inv_step = R(1.0) / step
         for k in range(n + 1):
             vp_out[arm, k] = vh[arm, k] + inv_step * (q_out[arm, k] - qp[arm, k])
@@ -176,37 +182,15 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         # vp = vh + (q' - qp)/h
         for k in range(1, n + 1):
             adj_vh[arm, k] = adj_vh[arm, k] + adj_vp[arm, k]
-        # forward sweep of M^T xi = R W qbar'_total (Thomas), qbar'_total = qbar' + vpbar/h;
-        # row k of M^T = 2 G(q) W G(q')^T (M = D W R^T transposed)
-        cprev = R(0.0)
-        dprev = R(0.0)
-        w_prev = R(0.0)
-        gq_prev = V(R(0.0), R(0.0))  # w_{k-1} qbar'_{k-1}
-        d_prev = V(R(0.0), R(0.0))
-        d_k = q_new[arm, 1] - q_new[arm, 0]
+        # forward sweep of M^T xi = R W qbar'_total (Thomas), qbar'_total = qbar' + vpbar/h (in zbar for now);
+        # M^T = 2 G(q) W G(q')^T (M = D W R^T transposed)
+        for k in range(n + 1):
+            zbar[arm, k] = adj_q_new[arm, k] + inv_step * adj_vp[arm, k]
+        constraint_sweep(joint, pa, arm, n, q, q_new, R(2.0), 0, R(0.0), zbar, R(1.0), 1, cp, dp)
+        # back substitution fused with zbar_j = qbar'_j - 2 (xi_j d'_j - xi_{j+1} d'_{j+1}) (D^T = 2 G(q')^T)
+        apply_impulses(joint, pa, arm, n, q_new, cp, dp, R(-2.0), 0, zbar, zbar, R(1.0), 2, cp)
         for k in range(1, n + 1):
-            w_k = joint[pa, k].inv_mass
-            r_k = q[arm, k] - q[arm, k - 1]
-            d_next = link_or_zero(q_new, arm, k + 1, n)
-            gq = w_k * (adj_q_new[arm, k] + inv_step * adj_vp[arm, k])
-            cprev, dprev = sweep_row(w_prev, w_k, r_k, d_prev, d_k, d_next, R(2.0), wp.dot(r_k, gq - gq_prev),
-                                     cprev, dprev, cp, dp, arm, k)
-            w_prev = w_k
-            gq_prev = gq
-            d_prev = d_k
-            d_k = d_next
-        # back substitution fused with zbar_j = qbar'_j - 2 (xi_j d'_j - xi_{j+1} d'_{j+1})
-        xi_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            xi = back_substitute(cp[arm, kb], dp[arm, kb], xi_next)
-            d_k = q_new[arm, kb] - q_new[arm, kb - 1]
-            z = adj_q_new[arm, kb] + inv_step * adj_vp[arm, kb] - constraint_impulse(R(2.0), xi, d_k, xi_next, d_next)
-            zbar[arm, kb] = z
-            adj_qp[arm, kb] = adj_qp[arm, kb] + z - inv_step * adj_vp[arm, kb]
-            xi_next = xi
-            d_next = d_k
+            adj_qp[arm, k] = adj_qp[arm, k] + zbar[arm, k] - inv_step * adj_vp[arm, k]
         # rbar_k = lambda_k (w_k zbar_k - w_{k-1} zbar_{k-1}); qbar_k += rbar_k - rbar_{k+1}
         rbar_next = V(R(0.0), R(0.0))
         for kk in range(n):
@@ -220,7 +204,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
                            cp: RealRows, dp: RealRows, mu_scale: R, v_out: Vec2Rows, mu_out: RealRows):
         """v' = vh + W G^T mu with A mu = -G vh, so d_k . (v'_k - v'_{k-1}) = 0; mu_out = mu_scale mu (v_out may alias vh)."""
         velocity_sweep(joint, pa, arm, n, q, vh, 0, R(-1.0), cp, dp)
-        apply_impulses(joint, pa, arm, n, q, cp, dp, vh, v_out, mu_scale, 0, mu_out)
+        apply_impulses(joint, pa, arm, n, q, cp, dp, R(1.0), 1, vh, v_out, mu_scale, 0, mu_out)
         v_out[arm, 0] = V(R(0.0), R(0.0))
         mu_out[arm, 0] = R(0.0)
 
@@ -231,18 +215,9 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         """A nu = G W vbar', ybar = vbar' - G^T nu, dbar_k = mu_k (w_k ybar_k - w_{k-1} ybar_{k-1}) - nu_k d'_k (accumulated)."""
         velocity_sweep(joint, pa, arm, n, q, adj_v_new, 1, R(1.0), cp, dp)
         # back substitution; nu kept in dp, ybar_j = vbar'_j - (nu_j d_j - nu_{j+1} d_{j+1})
-        nu_next = R(0.0)
-        d_next = V(R(0.0), R(0.0))
-        for kk in range(n):
-            kb = n - kk
-            nu = back_substitute(cp[arm, kb], dp[arm, kb], nu_next)
-            d_k = q[arm, kb] - q[arm, kb - 1]
-            y = adj_v_new[arm, kb] - (nu * d_k - nu_next * d_next)
-            ybar[arm, kb] = y
-            adj_vh[arm, kb] = adj_vh[arm, kb] + y
-            dp[arm, kb] = nu
-            nu_next = nu
-            d_next = d_k
+        apply_impulses(joint, pa, arm, n, q, cp, dp, R(-1.0), 0, adj_v_new, ybar, R(1.0), 0, dp)
+        for k in range(1, n + 1):
+            adj_vh[arm, k] = adj_vh[arm, k] + ybar[arm, k]
         # dbar_k = mu_k (w_k ybar_k - w_{k-1} ybar_{k-1}) - nu_k (v'_k - v'_{k-1}); q_k += dbar_k - dbar_{k+1}
         dbar_next = V(R(0.0), R(0.0))
         for kk in range(n):

@@ -20,13 +20,20 @@ the same discrete adjoint in one launch per checkpoint segment:
        first half kick       vbar = vhbar + L (h/2 W vhbar),  Fbar = h/2 W vhbar
 
    L is the (symmetric, linear) friction operator F_fric(v) = L v, so its adjoint is the same
-   friction stencil applied to the adjoint row. H_d is the Hessian of V in the links
-   d_k: per joint V_k = phi(c_k) + psi(p_k) (c = d_k x d_{k+1}, p = d_k . d_{k+1}), so its
-   Hessian-vector product needs phi', phi'' = (eps + mu)/l^5, psi' and psi'' = 2 nu/l^7 where the
-   curvature penalty is active. Subgradients at the kinks follow Warp's autodiff (wp.max: the
-   penalty's second derivative is taken where cos(alpha) - p/l^2 > 0; wp.clamp: the control
-   passes for -bound <= u < bound), so the result equals the tape's to round-off
-   (tests/test_control.py checks it).
+   friction stencil applied to the adjoint row. H_d is the Hessian of V in the links d_k, applied
+   per joint by physics.joint_hessian_product from the terms' own first and second derivatives in
+   c = d_k x d_{k+1} and p = d_k . d_{k+1} (kernels/physics.py: a new term brings its second
+   derivatives there, nothing here changes). Subgradients at the kinks follow Warp's autodiff
+   (physics.is_positive: the penalty's second derivative is taken where cos(alpha) - p/l^2 > 0;
+   physics.control_target_du: the control passes for -bound <= u < bound), so the result equals
+   the tape's to round-off (tests/test_control.py, tests/test_model_terms.py check it).
+
+Why hand-written (the tape stays the reference): the taped replay's ~10 launches per internal
+step cost ~30-80 us each on Warp's CPU backend; measured at N = 50, T = 2, B = 1 (26,000 steps,
+docs/control.md): gradient 0.275 s fused against 9.62 s taped (32x its forward), at B = 64,
+T = 0.2: 3.28 s against 7.82 s. Warp's autodiff cannot run inside this kernel either: the
+step is a loop-carried recursion (Thomas sweeps, Newton), which Warp's reverse mode does not
+replay.
 
 The result is accumulated into ``u_grad`` (B, M, N+1); ``adj_q``/``adj_v`` carry the adjoint of
 the segment's last state in and of its first state out.

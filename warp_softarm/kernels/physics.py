@@ -203,6 +203,11 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         return wp.sin(alpha * wp.clamp(u, -u_bound, u_bound))
 
     @wp.func
+    def control_target_at(jp: Any, u: wp.array3d(dtype=R), ua: int, lo: int, hi: int, w: R, k: int) -> R:
+        """The target of joint k at u(t) = (1-w) u[lo] + w u[hi] (jp: joint k's row of one arm)."""
+        return control_target(control_at(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
+
+    @wp.func
     def control_target_du(u: R, alpha: R, u_bound: R) -> R:
         """d sin(alpha clip(u))/du, with the subgradient Warp's autodiff of wp.clamp takes (-b <= u < b)."""
         if u >= -u_bound and u < u_bound:
@@ -396,7 +401,7 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         cross_xy=cross_xy, dot_xy=dot_xy,
         cross2=cross2, clamp_ghost_link=clamp_ghost_link, link_vector=link_vector,
         control_segment=control_segment, control_at=control_at,
-        control_target=control_target, control_target_du=control_target_du,
+        control_target=control_target, control_target_at=control_target_at, control_target_du=control_target_du,
         bending_potential=bending_potential, bending_dc=bending_dc, bending_dc2=bending_dc2,
         control_potential=control_potential, control_dc=control_dc, control_dc2=control_dc2,
         control_dc_dtarget=control_dc_dtarget,

@@ -44,8 +44,7 @@ def rollout(precision) -> _pytypes.SimpleNamespace:
                                 arm: int, n: int, target_out: P.RealRows):
         """target_k = sin(alpha_k clip(u(s_k, t))) for k = 0..N-1, u(t) = (1-w) u[lo] + w u[hi] (CONVENTIONS 1, 4)."""
         for k in range(n):
-            jp = joint[pa, k]
-            target_out[arm, k] = P.control_target(P.control_at(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
+            target_out[arm, k] = P.control_target_at(joint[pa, k], u, ua, lo, hi, w, k)
 
     @wp.func
     def eval_control_targets(joint: P.JointRows, pa: int, u: P.Controls, u_times: wp.array(dtype=R),

@@ -45,16 +45,8 @@ from .physics import physics, precision_factory
 @precision_factory
 def taped_step(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-step kernels and the projection adjoints."""
-    P = physics(precision)
+    P, C = physics(precision), chain_solves(precision)  # the terms, the projections' row solves
     R, V = P.real, P.vec2
-    C = chain_solves(precision)
-
-    @wp.func
-    def joint_control_target(joint: P.JointRows, pa: int, u: P.Controls, ua: int, lo: int, hi: int, w: R,
-                             k: int) -> R:
-        """sin(alpha_k clip(u(s_k, t))), u linear in t between control samples lo and hi."""
-        jp = joint[pa, k]
-        return P.control_target(P.control_at(u, ua, lo, hi, w, k), jp.alpha, jp.u_bound)
 
     @wp.func
     def link_potential_gradient(joint: P.JointRows, pa: int, q: P.Vec2Rows, arm: int, i: int, n: int,
@@ -62,13 +54,13 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
         """g_i = dV_{i-1}/dd_i + dV_i/dd_i for i = 1..N (V_N exerts no force, physics.py)."""
         a = P.link_vector(q, arm, i - 1, link_length)
         b = P.link_vector(q, arm, i, link_length)
-        ga, gb = P.joint_gradients(a, b, joint[pa, i - 1], joint_control_target(joint, pa, u, ua, lo, hi, w, i - 1),
-                                 link_length)
+        jp = joint[pa, i - 1]
+        ga, gb = P.joint_gradients(a, b, jp, P.control_target_at(jp, u, ua, lo, hi, w, i - 1), link_length)
         g = gb
         if i < n:
             c = P.link_vector(q, arm, i + 1, link_length)
-            ga2, gb2 = P.joint_gradients(b, c, joint[pa, i], joint_control_target(joint, pa, u, ua, lo, hi, w, i),
-                                       link_length)
+            jn = joint[pa, i]
+            ga2, gb2 = P.joint_gradients(b, c, jn, P.control_target_at(jn, u, ua, lo, hi, w, i), link_length)
             g = gb + ga2
         return g
 
