@@ -58,14 +58,22 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         return jacobian_row_xy(w_prev, w_k, d[0], d[1], r_prev[0], r_prev[1], r[0], r[1], r_next[0], r_next[1])
 
     @wp.func
+    def sweep_row_xy(w_prev: Any, w_k: Any, dx: Any, dy: Any, rpx: Any, rpy: Any, rx: Any, ry: Any, rnx: Any,
+                     rny: Any, row_scale: R, rhs: Any, c_prev: Any, d_prev: Any, cp: Any, dp: Any, i: int, k: int):
+        """Row k of the forward sweep of (row_scale G(d) W G(r)^T) y = rhs, kept in row (i, k) of (cp, dp)
+        for the back substitution (by components: one arm or lanes)."""
+        lower, diag, upper = jacobian_row_xy(w_prev, w_k, dx, dy, rpx, rpy, rx, ry, rnx, rny)
+        c_k, d_k = thomas_row(row_scale * lower, row_scale * diag, row_scale * upper, rhs, c_prev, d_prev)
+        cp[i, k] = c_k
+        dp[i, k] = d_k
+        return c_k, d_k
+
+    @wp.func
     def sweep_row(w_prev: R, w_k: R, d: V, r_prev: V, r: V, r_next: V, row_scale: R, rhs: R, c_prev: R, d_prev: R,
                   cp: RealRows, dp: RealRows, arm: int, k: int):
-        """Row k of the forward sweep of (row_scale G(d) W G(r)^T) y = rhs, kept in (cp, dp) for the back substitution."""
-        lower, diag, upper = jacobian_row(w_prev, w_k, d, r_prev, r, r_next)
-        c_k, d_k = thomas_row(row_scale * lower, row_scale * diag, row_scale * upper, rhs, c_prev, d_prev)
-        cp[arm, k] = c_k
-        dp[arm, k] = d_k
-        return c_k, d_k
+        """sweep_row_xy of one arm."""
+        return sweep_row_xy(w_prev, w_k, d[0], d[1], r_prev[0], r_prev[1], r[0], r[1], r_next[0], r_next[1],
+                            row_scale, rhs, c_prev, d_prev, cp, dp, arm, k)
 
     @wp.func
     def constraint_impulse(w_k: Any, x_k: Any, d_k: Any, x_next: Any, d_next: Any):
@@ -229,7 +237,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
 
     return _pytypes.SimpleNamespace(
         thomas_row=thomas_row, back_substitute=back_substitute, jacobian_row_xy=jacobian_row_xy,
-        jacobian_row=jacobian_row, constraint_impulse=constraint_impulse, link_or_zero=link_or_zero,
+        jacobian_row=jacobian_row, sweep_row_xy=sweep_row_xy, constraint_impulse=constraint_impulse, link_or_zero=link_or_zero,
         position_newton_sweep=position_newton_sweep, project_positions=project_positions,
         project_positions_adjoint=project_positions_adjoint, project_velocities=project_velocities,
         project_velocities_adjoint=project_velocities_adjoint,

@@ -161,6 +161,15 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         fy[g, 0] = zero
 
     @wp.func
+    def lane_row(x: Rows, y: Rows, g: int, k: int, n: int, difference: int):
+        """Row k of (x, y), or its difference with row k-1 (difference != 0: a link of positions); 0 beyond N."""
+        if k > n:
+            return RL(), RL()
+        if difference != 0:
+            return x[g, k] - x[g, k - 1], y[g, k] - y[g, k - 1]
+        return x[g, k], y[g, k]
+
+    @wp.func
     def friction_pass(gj: GJRows, g: int, vx: Rows, vy: Rows, n: int, link_length: R, apply_kick: int,
                       half_step: R, fx: Rows, fy: Rows, frx: Rows, fry: Rows):
         """F_fric_j = -beta_j w_j v_j - r_{j-1} + 2 r_j - r_{j+1}, r_k = gamma_k/l^3 e_k, streamed over j;
@@ -180,11 +189,8 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         for k in range(n + 2):
             rkx = RL()
             rky = RL()
-            vnx = zero
-            vny = zero
+            vnx, vny = lane_row(vx, vy, g, k + 1, n, 0)
             if k < n:
-                vnx = vx[g, k + 1]
-                vny = vy[g, k + 1]
                 dvx = vnx - vkx
                 dvy = vny - vky
                 if k == 0:
@@ -274,9 +280,9 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             nqy = qky + step * nvy
             qx[g, k] = nqx
             qy[g, k] = nqy
-            worst = wp.max(worst, lane_residual(nqx - pnx, nqy - pny, l2))
             pox = qkx
             poy = qky
+            worst = wp.max(worst, lane_residual(nqx - pnx, nqy - pny, l2))  # |d_k|^2 - l^2 of the new q_k
             pnx = nqx
             pny = nqy
             qkx = qnx
@@ -285,6 +291,51 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         lx[g, 0] = RL()
         ly[g, 0] = RL()  # row 1 has no lower entry (clamp: w_0 = 0)
         return worst / l2
+
+    @wp.func
+    def lane_constraint_sweep(gj: GJRows, g: int, n: int, qx: Rows, qy: Rows, rx: Rows, ry: Rows, newton: int,
+                              l2: R, vx: Rows, vy: Rows, cp: Rows, dp: Rows):
+        """chain_solves.constraint_sweep on K lanes: rows of (s G(d) W G(r)^T) y = rhs, d the links of q.
+
+        newton != 0: s = 2, r the stored links (rx, ry), rhs = l^2 - |d_k|^2 (position projection);
+        else s = 1, r = d (rx, ry the positions q), rhs = -d_k . (v_k - v_{k-1}) (velocity projection).
+        """
+        cprev = RL()
+        dprev = RL()
+        w_prev = RL()
+        rpx = RL()
+        rpy = RL()
+        rkx, rky = lane_row(rx, ry, g, 1, n, 1 - newton)
+        qpx = qx[g, 0]
+        qpy = qy[g, 0]
+        v0x = vx[g, 0]
+        v0y = vy[g, 0]
+        scale = R(1.0)
+        if newton != 0:
+            scale = R(2.0)
+        for k in range(1, n + 1):
+            w_k = gj[g, k].inv_mass
+            qkx = qx[g, k]
+            qky = qy[g, k]
+            dx = qkx - qpx
+            dy = qky - qpy
+            rnx, rny = lane_row(rx, ry, g, k + 1, n, 1 - newton)
+            v1x = vx[g, k]
+            v1y = vy[g, k]
+            rhs = RL(l2) - dot_xy(dx, dy, dx, dy)
+            if newton == 0:
+                rhs = -dot_xy(dx, dy, v1x - v0x, v1y - v0y)
+            cprev, dprev = C.sweep_row_xy(w_prev, w_k, dx, dy, rpx, rpy, rkx, rky, rnx, rny, scale, rhs, cprev, dprev,
+                                          cp, dp, g, k)
+            w_prev = w_k
+            qpx = qkx
+            qpy = qky
+            rpx = rkx
+            rpy = rky
+            rkx = rnx
+            rky = rny
+            v0x = v1x
+            v0y = v1y
 
     @wp.func
     def project_link_lengths(gj: GJRows, g: int, lx: Rows, ly: Rows, n: int, step: R, link_length: R, tol: R,
@@ -307,39 +358,7 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             if any_active == 0:
                 break
             it += 1
-            # forward sweep of M dlambda = -C(q'), M = 2 G(q') W G(r)^T (chain_solves.position_newton_sweep)
-            cprev = RL()
-            dprev = RL()
-            w_prev = RL()
-            qpx = qx[g, 0]
-            qpy = qy[g, 0]
-            lpx = lx[g, 0]
-            lpy = ly[g, 0]
-            lkx = lx[g, 1]
-            lky = ly[g, 1]
-            for k in range(1, n + 1):
-                w_k = gj[g, k].inv_mass
-                qkx = qx[g, k]
-                qky = qy[g, k]
-                dx = qkx - qpx
-                dy = qky - qpy
-                lnx = RL()
-                lny = RL()
-                if k < n:
-                    lnx = lx[g, k + 1]
-                    lny = ly[g, k + 1]
-                lower, diag, upper = jacobian_row_xy(w_prev, w_k, dx, dy, lpx, lpy, lkx, lky, lnx, lny)
-                cprev, dprev = thomas_row(two * lower, two * diag, two * upper, RL(l2) - dot_xy(dx, dy, dx, dy),
-                                          cprev, dprev)
-                cp[g, k] = cprev
-                dp[g, k] = dprev
-                w_prev = w_k
-                qpx = qkx
-                qpy = qky
-                lpx = lkx
-                lpy = lky
-                lkx = lnx
-                lky = lny
+            lane_constraint_sweep(gj, g, n, qx, qy, lx, ly, 1, l2, vx, vy, cp, dp)
             wnew = RL()
             lam_n = RL()
             rnx = RL()
@@ -375,43 +394,7 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
     def project_link_velocities(gj: GJRows, g: int, qx: Rows, qy: Rows, n: int, step: R, link_length: R,
                                 vx: Rows, vy: Rows, cp: Rows, dp: Rows, sig: Rows):
         """rollout.project_link_velocities on K lanes: A mu = -G v, v += W G^T mu, sigma = -2 l mu / h."""
-        cprev = RL()
-        dprev = RL()
-        w_prev = RL()
-        dpx = RL()
-        dpy = RL()
-        q0x = qx[g, 0]
-        q0y = qy[g, 0]
-        q1x = qx[g, 1]
-        q1y = qy[g, 1]
-        dx = q1x - q0x
-        dy = q1y - q0y
-        v0x = vx[g, 0]
-        v0y = vy[g, 0]
-        for k in range(1, n + 1):
-            w_k = gj[g, k].inv_mass
-            dnx = RL()
-            dny = RL()
-            if k < n:
-                q2x = qx[g, k + 1]
-                q2y = qy[g, k + 1]
-                dnx = q2x - q1x
-                dny = q2y - q1y
-                q1x = q2x
-                q1y = q2y
-            v1x = vx[g, k]
-            v1y = vy[g, k]
-            lower, diag, upper = jacobian_row_xy(w_prev, w_k, dx, dy, dpx, dpy, dx, dy, dnx, dny)
-            cprev, dprev = thomas_row(lower, diag, upper, -dot_xy(dx, dy, v1x - v0x, v1y - v0y), cprev, dprev)
-            cp[g, k] = cprev
-            dp[g, k] = dprev
-            w_prev = w_k
-            dpx = dx
-            dpy = dy
-            dx = dnx
-            dy = dny
-            v0x = v1x
-            v0y = v1y
+        lane_constraint_sweep(gj, g, n, qx, qy, qx, qy, 0, R(0.0), vx, vy, cp, dp)
         mu_n = RL()
         dnx = RL()
         dny = RL()
@@ -423,8 +406,10 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             mu_k = back_substitute(cp[g, kb], dp[g, kb], mu_n)
             qmx = qx[g, kb - 1]
             qmy = qy[g, kb - 1]
-            dkx = qnx - qmx
+            dkx = qnx - qmx  # d_k, q_k carried from the previous row (one load per row)
             dky = qny - qmy
+            qnx = qmx
+            qny = qmy
             w = gj[g, kb].inv_mass
             vx[g, kb] = vx[g, kb] + constraint_impulse(w, mu_k, dkx, mu_n, dnx)
             vy[g, kb] = vy[g, kb] + constraint_impulse(w, mu_k, dky, mu_n, dny)
@@ -432,9 +417,25 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             mu_n = mu_k
             dnx = dkx
             dny = dky
-            qnx = qmx
-            qny = qmy
         sig[g, 0] = RL()
+
+    @wp.func
+    def gather_vec2(src: wp.array2d(dtype=V), g: int, k: int, batch: int):
+        """Row k of the group's arms as (x lanes, y lanes)."""
+        x = RL()
+        y = RL()
+        for lane in range(wp.static(K)):
+            v = src[lane_arm(g, lane, batch), k]
+            x[lane] = v[0]
+            y[lane] = v[1]
+        return x, y
+
+    @wp.func
+    def gather_real(src: wp.array2d(dtype=R), g: int, k: int, batch: int) -> RL:
+        x = RL()
+        for lane in range(wp.static(K)):
+            x[lane] = src[lane_arm(g, lane, batch), k]
+        return x
 
     @wp.func
     def store_lane(g: int, lane: int, arm: int, n: int, qx: Rows, qy: Rows, vx: Rows, vy: Rows, fx: Rows,
@@ -479,35 +480,17 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         if n_alive == 0:
             return
         for k in range(n + 1):
-            ax = RL()
-            ay = RL()
-            bx = RL()
-            by = RL()
-            cx = RL()
-            cy = RL()
-            tt = RL()
-            ss = RL()
-            for lane in range(wp.static(K)):
-                a = lane_arm(g, lane, batch)
-                qa = q[a, k]
-                va = qd[a, k]
-                fa = force[a, k]
-                ax[lane] = qa[0]
-                ay[lane] = qa[1]
-                bx[lane] = va[0]
-                by[lane] = va[1]
-                cx[lane] = fa[0]
-                cy[lane] = fa[1]
-                tt[lane] = target[a, k]
-                ss[lane] = sigma[a, k]
-            qx[g, k] = ax
-            qy[g, k] = ay
-            vx[g, k] = bx
-            vy[g, k] = by
-            fx[g, k] = cx
-            fy[g, k] = cy
-            tgt[g, k] = tt
-            sig[g, k] = ss
+            x, y = gather_vec2(q, g, k, batch)
+            qx[g, k] = x
+            qy[g, k] = y
+            x, y = gather_vec2(qd, g, k, batch)
+            vx[g, k] = x
+            vy[g, k] = y
+            x, y = gather_vec2(force, g, k, batch)
+            fx[g, k] = x
+            fy[g, k] = y
+            tgt[g, k] = gather_real(target, g, k, batch)
+            sig[g, k] = gather_real(sigma, g, k, batch)
         half = R(0.5) * step
         lam_scale = R(0.0)
         if tol > R(0.0):
