@@ -94,8 +94,7 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
     joint_gradients_xy, control_target, control_segment, control_at = (P.joint_gradients_xy, P.control_target,
                                                                         P.control_segment, P.control_at)
     internal_friction_rate, environmental_friction = P.internal_friction_rate, P.environmental_friction
-    thomas_row, back_substitute, jacobian_row_xy, constraint_impulse = (C.thomas_row, C.back_substitute,
-                                                                        C.jacobian_row_xy, C.constraint_impulse)
+    back_substitute, constraint_impulse = C.back_substitute, C.constraint_impulse
 
     @wp.func
     def lane_arm(g: int, lane: int, batch: int) -> int:
