@@ -2,7 +2,7 @@
 
 Setting: the paper's dynamic Test 2 (N = 50, T = 2, dt = 1e-3, internal step from the stability
 estimate), controls on the 1e-3 grid, u = the constant 0.5 (any control costs the same).
-"forward" is the forward simulation: the fused plain rollout of kernels/rollout.py plus the
+"forward" is the forward simulation: the fused plain rollout of dynamics/kernels/rollout.py plus the
 per-frame observables (DynamicObjective.forward of a tape objective); "line-search" is
 DynamicObjective.forward of the adjoint being timed (for "fused": its own one-launch replay);
 "gradient" is DynamicObjective.gradient (J's parts + dJ/du). Memory: the device bytes the taped backward
@@ -41,14 +41,14 @@ def main(argv=None):
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
-    from warp_softarm.adjoint import DynamicObjective
-    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.control.adjoint import DynamicObjective
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     pre = get_preset("paper-dynamic-test2")
     pre["nodes"] = args.nodes
     p = params_from_preset(pre, discretization=args.discretization)
     print(f"dynamic Test 2, N = {args.nodes}, T = {args.T}, dt = 1e-3, discretization {args.discretization or 'default'}")
-    print("forward = the rollout of kernels/rollout.py with per-frame observables (the tape objective's forward);\n"
+    print("forward = the rollout of dynamics/kernels/rollout.py with per-frame observables (the tape objective's forward);\n"
           "line-search = DynamicObjective.forward of that adjoint; ratio = gradient / forward")
     print(f"{'batch':>5} {'adjoint':>7} {'substeps':>8} {'forward s':>10} {'line-search s':>13} {'gradient s':>11} "
           f"{'ratio':>6} {'bwd MB':>8} {'peak RSS MB':>11}")
@@ -76,7 +76,7 @@ def main(argv=None):
             print(f"{B:>5} {adjoint:>7} {obj.substeps:>8} {t_fwd:>10.3f} {t_ls:>13.3f} {t_grad:>11.3f} "
                   f"{t_grad / t_fwd:>6.1f} {mem:>8.1f} {rss:>11.0f}", flush=True)
     if args.converge:
-        from warp_softarm.control import compare_static_dynamic
+        from warp_softarm.control.optimize import compare_static_dynamic
 
         t0 = time.perf_counter()
         cmp = compare_static_dynamic(params_from_preset(get_preset("paper-dynamic-test2"),

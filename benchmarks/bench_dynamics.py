@@ -26,10 +26,10 @@ def _setup(batch, precision, nodes=50, discretization=None):
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
-    from warp_softarm.integrator import Rollout
-    from warp_softarm.model import build_model, choose_substeps, estimate_stable_step
-    from warp_softarm.presets import get_preset, params_from_preset
-    from warp_softarm.state import as_tabulated, initial_positions
+    from warp_softarm.dynamics.integrator import Rollout
+    from warp_softarm.physics.table import build_model, choose_substeps, estimate_stable_step
+    from warp_softarm.model.presets import get_preset, params_from_preset
+    from warp_softarm.dynamics.state import as_tabulated, initial_positions
 
     p = params_from_preset(get_preset("paper-dynamic"), nodes=nodes, discretization=discretization)
     dt = 1e-3
@@ -88,8 +88,8 @@ def paper_test2_wall(precision, batch=1024, discretization=None):
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
-    from warp_softarm.integrator import simulate
-    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     p = params_from_preset(get_preset("paper-dynamic-test2"), discretization=discretization)
     simulate(p, 0.25, T=1e-3, dt=1e-3, precision=precision)  # compile

@@ -30,7 +30,7 @@ def grid_targets(count: int) -> np.ndarray:
 
 
 def _params(discretization=None):
-    from warp_softarm.params import make_params
+    from warp_softarm.model.params import make_params
 
     return make_params(50) if discretization is None else make_params(50, discretization=discretization)
 
@@ -40,7 +40,7 @@ def _solve_shard(args):
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
-    from warp_softarm.statics import solve_reach
+    from warp_softarm.statics.reach import solve_reach
 
     p = _params(discretization)
     solve_reach(p, targets[:1], max_iterations=0, n_starts=1)  # load the kernel
@@ -70,7 +70,7 @@ def numpy_cost_grad(p, w, target, u, tau):
 def scipy_baseline(targets, n_starts, tol, tau=1e-4, discretization=None):
     from scipy.optimize import minimize
 
-    from warp_softarm.statics import model_arrays, reach_starts
+    from warp_softarm.statics.reach import model_arrays, reach_starts
 
     p = _params(discretization)
     w = model_arrays([p])["weight"][0]

@@ -29,8 +29,8 @@ def main() -> None:
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
-    from warp_softarm.grasping import solve_grasp
-    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.statics.grasp import solve_grasp
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     levels = [40]
     while levels[-1] * 2 <= args.finest:

@@ -3,7 +3,7 @@
 For every target of a G x G grid over the square [-1, 1]^2 (cell centres; by default only the
 cells inside the disc of radius 1 around the base, which holds every tip position of an arm
 of length 1) and every deactivation set (default: the paper's Tests 1-4), the study solves
-the static optimal reach problem (paper eq. js, :func:`warp_softarm.statics.solve_reach`) and
+the static optimal reach problem (paper eq. js, :func:`warp_softarm.statics.reach.solve_reach`) and
 records the optimal cost J, the control energy 1/2 int u^2, the reach error |q(1) - q*| and
 whether the target is reached within ``tolerance``. The per-set summary counts the reached
 area; figures show a heat map per set and where the uncontrolled regions cost reachability.
@@ -59,8 +59,8 @@ def grid_index(targets: np.ndarray, grid: int) -> tuple[np.ndarray, np.ndarray]:
 
 def parse_sets(text, field: str = "--deactivation-sets") -> list[str]:
     """``paper`` (Tests 1-4) or ``;``-separated items: reach preset names or sets like ``0.35:0.65,0.8``."""
-    from warp_softarm.params import parse_deactivation
-    from warp_softarm.presets import REACH_PRESETS
+    from warp_softarm.model.params import parse_deactivation
+    from warp_softarm.model.presets import REACH_PRESETS
 
     if isinstance(text, (list, tuple)):
         items = [str(x) for x in text]
@@ -116,7 +116,7 @@ def reachability_study(*, grid: int = 100, nodes: int | None = None, deactivatio
              "tol": _positive(tol, "--tol"), "n_starts": n_starts, "max_iterations": max_iterations}
     if nodes is not None:
         fixed["nodes"] = nodes
-    from warp_softarm.params import DEFAULT_DISCRETIZATION, check_discretization
+    from warp_softarm.model.params import DEFAULT_DISCRETIZATION, check_discretization
 
     fixed["discretization"] = check_discretization(discretization or DEFAULT_DISCRETIZATION, "--discretization")
     for key, field in (("n_starts", "--n-starts"), ("max_iterations", "--max-iterations")):
@@ -124,7 +124,7 @@ def reachability_study(*, grid: int = 100, nodes: int | None = None, deactivatio
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise InputError(field, v, "expected an integer >= 1")
     if nodes is not None:
-        from warp_softarm.params import MAX_NODES, MIN_NODES
+        from warp_softarm.model.params import MAX_NODES, MIN_NODES
 
         if isinstance(nodes, bool) or not isinstance(nodes, (int, np.integer)) or not MIN_NODES <= nodes <= 2000:
             raise InputError("--nodes", nodes, f"expected an integer in [{MIN_NODES}, 2000] (library max {MAX_NODES})")

@@ -62,8 +62,8 @@ def _validate_arm(row: dict) -> None:
 
 
 def _check_arm(row: dict) -> None:
-    from warp_softarm.params import MAX_NODES, MIN_NODES, parse_deactivation
-    from warp_softarm.presets import REACH_PRESETS
+    from warp_softarm.model.params import MAX_NODES, MIN_NODES, parse_deactivation
+    from warp_softarm.model.presets import REACH_PRESETS
 
     d = row.get("deactivation")
     if d is None:
@@ -82,7 +82,7 @@ def _check_arm(row: dict) -> None:
     if cb is not None and not isinstance(cb, bool):
         raise InputError("study.curvature_bound", cb, "expected true or false")
     if row.get("discretization") is not None:
-        from warp_softarm.params import check_discretization
+        from warp_softarm.model.params import check_discretization
 
         check_discretization(row["discretization"], "study.discretization")
 
@@ -95,7 +95,7 @@ def build_params(row: dict, base: dict | None = None):
     """
     import warnings
 
-    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     d = row.get("deactivation")
     if isinstance(d, str) and d.startswith("paper-"):
@@ -207,7 +207,7 @@ def _simulate_outputs_schema(row: dict) -> dict:
     return out
 
 
-# -- reach: static optimal reachability (warp_softarm.statics) --------------------------------
+# -- reach: static optimal reachability (warp_softarm.statics.reach) --------------------------------
 REACH_INPUTS = ARM_INPUTS + ("target", "tau", "n_starts", "tol", "max_iterations", "tolerance")
 REACH_DEFAULTS = {"tau": 1e-4, "n_starts": 4, "tol": 1e-6, "max_iterations": 200, "tolerance": 1e-2}
 
@@ -223,8 +223,8 @@ def _validate_reach(row: dict) -> None:
 
 
 def solve_reach_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, np.ndarray]:
-    """One batched :func:`warp_softarm.statics.solve_reach` call for a shard."""
-    from warp_softarm.statics import solve_reach
+    """One batched :func:`warp_softarm.statics.reach.solve_reach` call for a shard."""
+    from warp_softarm.statics.reach import solve_reach
 
     first = {**REACH_DEFAULTS, **{k: v for k, v in rows[0].items() if v is not None}}
     params = build_params(first)
@@ -241,12 +241,12 @@ def solve_reach_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, 
     return out
 
 
-# -- equilibrium: the static shape under given controls (warp_softarm.equilibrium) -------------
+# -- equilibrium: the static shape under given controls (warp_softarm.model.equilibrium) -------------
 EQUILIBRIUM_INPUTS = ARM_INPUTS + ("control", "target")
 
 
 def _validate_equilibrium(row: dict) -> None:
-    from warp_softarm.expressions import parse_expression
+    from warp_softarm.model.expressions import parse_expression
 
     _validate_arm(row)
     _validate_target(row, required=False)
@@ -260,8 +260,8 @@ def _validate_equilibrium(row: dict) -> None:
 
 def solve_equilibrium_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, np.ndarray]:
     """Equilibrium shapes of a shard's controls (NumPy reference, CONVENTIONS section 1)."""
-    from warp_softarm.equilibrium import equilibrium_shape, equilibrium_turning_angles, signed_curvature
-    from warp_softarm.expressions import parse_expression
+    from warp_softarm.model.equilibrium import equilibrium_shape, equilibrium_turning_angles, signed_curvature
+    from warp_softarm.model.expressions import parse_expression
 
     params = build_params(rows[0])
     u = np.stack([np.broadcast_to(parse_expression(r["control"], "study.control", variables=("s",))
@@ -279,13 +279,13 @@ def solve_equilibrium_shard(rows: list[dict], *, seed: int, device: str) -> dict
             "resolved_nodes": np.full(len(rows), params.nodes, dtype=np.int64)}
 
 
-# -- grasp: static optimal grasping (warp_softarm.grasping) ------------------------------------
+# -- grasp: static optimal grasping (warp_softarm.statics.grasp) ------------------------------------
 GRASP_INPUTS = ARM_INPUTS + ("preset", "object", "grasp_weight", "tau", "n_starts", "tol", "max_iterations")
 GRASP_DEFAULTS = {"preset": "paper-test5", "tau": 1e-4, "n_starts": 8, "tol": 1e-6, "max_iterations": 300}
 
 
 def _grasp_inputs(row: dict) -> tuple[dict, dict]:
-    from warp_softarm.presets import GRASP_PRESETS, get_preset
+    from warp_softarm.model.presets import GRASP_PRESETS, get_preset
 
     merged = {**GRASP_DEFAULTS, **{k: v for k, v in row.items() if v is not None}}
     if merged["preset"] not in GRASP_PRESETS:
@@ -297,7 +297,7 @@ def _grasp_inputs(row: dict) -> tuple[dict, dict]:
 
 
 def _validate_grasp(row: dict) -> None:
-    from warp_softarm.grasping import GraspWeight, object_from_spec
+    from warp_softarm.statics.grasp import GraspWeight, object_from_spec
 
     merged, _ = _grasp_inputs(row)
     _validate_arm(row)
@@ -313,10 +313,10 @@ def _validate_grasp(row: dict) -> None:
 
 
 def solve_grasp_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, np.ndarray]:
-    """One batched :func:`warp_softarm.grasping.solve_grasp` call for a shard."""
+    """One batched :func:`warp_softarm.statics.grasp.solve_grasp` call for a shard."""
     import warnings
 
-    from warp_softarm.grasping import GraspWeight, object_from_spec, solve_grasp
+    from warp_softarm.statics.grasp import GraspWeight, object_from_spec, solve_grasp
 
     first, preset = _grasp_inputs(rows[0])
     params = build_params(first, base=preset)
@@ -341,7 +341,7 @@ def solve_grasp_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, 
     return out
 
 
-# -- simulate: batched dynamics (warp_softarm.integrator.simulate) ---------------------------
+# -- simulate: batched dynamics (warp_softarm.dynamics.integrator.simulate) ---------------------------
 SIMULATE_INPUTS = ARM_INPUTS + tuple(f"{n}_scale" for n in DYNAMIC_SCALES) + ("control", "target", "initial_kappa", "T", "dt", "tau", "precision", "substeps",
                                 "record_every", "settle_tol", "tip_samples")
 SIMULATE_PER_ROW = ("control", "target", "initial_kappa")
@@ -354,7 +354,7 @@ SIMULATE_MAX_SPLITS = 4
 
 
 def _simulate_defaults() -> dict:
-    from warp_softarm.presets import PAPER_TARGET, PAPER_TAU
+    from warp_softarm.model.presets import PAPER_TARGET, PAPER_TAU
 
     return {"T": 2.0, "dt": 1e-3, "tau": PAPER_TAU, "precision": "float64", "substeps": None, "record_every": 1,
             "settle_tol": 1e-3, "tip_samples": 0, "target": list(PAPER_TARGET)}
@@ -362,7 +362,7 @@ def _simulate_defaults() -> dict:
 
 def _profile_spec(value, field: str, variables: tuple) -> None:
     """An expression (string), a number, or a list of numbers (one per joint, checked against N later)."""
-    from warp_softarm.expressions import parse_expression
+    from warp_softarm.model.expressions import parse_expression
 
     if isinstance(value, list):
         if not value or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
@@ -402,7 +402,7 @@ def _validate_simulate(row: dict) -> None:
 
 def _joint_profile(value, s: np.ndarray, field: str, times: np.ndarray | None) -> np.ndarray:
     """(M, N+1) samples of a profile: M = 1 unless it is an expression using t (then on ``times``)."""
-    from warp_softarm.expressions import parse_expression
+    from warp_softarm.model.expressions import parse_expression
 
     if isinstance(value, list):
         u = np.asarray(value, dtype=np.float64)
@@ -424,7 +424,7 @@ def simulate_instance_inputs(row: dict, params=None) -> dict:
     "T", "dt", "tau", "precision", "substeps", "record_every"}``. A control that depends on t is
     tabulated on the output grid ``t_k = k dt`` (linear in between, as ``softarm simulate`` does).
     """
-    from warp_softarm.state import TabulatedControl
+    from warp_softarm.dynamics.state import TabulatedControl
 
     m = {**_simulate_defaults(), **{k: v for k, v in row.items() if v is not None}}
     params = build_params(m) if params is None else params
@@ -467,7 +467,7 @@ def _simulate_outputs(traj, b: np.ndarray, tau: float, settle_tol: float, tip_sa
 
 
 def solve_simulate_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, np.ndarray]:
-    """Batched :func:`warp_softarm.integrator.simulate` over a shard (controls, targets, initial shapes per row).
+    """Batched :func:`warp_softarm.dynamics.integrator.simulate` over a shard (controls, targets, initial shapes per row).
 
     Rows whose control is time-constant and rows tabulated in t are run as separate calls (so are
     rows with and without ``initial_kappa``), and a large shard in chunks of at most :data:`SIMULATE_CHUNK_BYTES` of frames; an arm's result
@@ -478,8 +478,8 @@ def solve_simulate_shard(rows: list[dict], *, seed: int, device: str) -> dict[st
     import re
 
     from warp_softarm.errors import SimulationDiverged
-    from warp_softarm.integrator import simulate
-    from warp_softarm.state import TabulatedControl
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.dynamics.state import TabulatedControl
 
     first = {**_simulate_defaults(), **{k: v for k, v in rows[0].items() if v is not None}}
     params = build_params(first)
@@ -589,7 +589,7 @@ def _validate_control(c, variables: tuple) -> None:
         if key in _CONTROL_VALID:
             return
     if variables == ("s",):
-        from warp_softarm.expressions import parse_expression
+        from warp_softarm.model.expressions import parse_expression
 
         if isinstance(c, bool) or not isinstance(c, (str, int, float)):
             raise InputError("study.control", c, "expected an expression in s or a number")
@@ -601,16 +601,16 @@ def _validate_control(c, variables: tuple) -> None:
 
 
 def _warm_reach(device: str) -> None:
-    from warp_softarm.presets import get_preset, params_from_preset
-    from warp_softarm.statics import solve_reach
+    from warp_softarm.model.presets import get_preset, params_from_preset
+    from warp_softarm.statics.reach import solve_reach
 
     params = params_from_preset(get_preset("paper-test1"), nodes=8)
     solve_reach(params, np.array([[0.3, -0.4]]), n_starts=1, max_iterations=2, device=device)
 
 
 def _warm_simulate(device: str) -> None:
-    from warp_softarm.integrator import simulate
-    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     params = params_from_preset(get_preset("paper-test1"), nodes=4)
     for precision in ("float64", "float32"):

@@ -214,7 +214,7 @@ class StudyStore:
         disc = ("per instance" if "discretization" in self.study.factors.names
                 else fixed.get("discretization"))
         if disc is None:
-            from warp_softarm.params import DEFAULT_DISCRETIZATION
+            from warp_softarm.model.params import DEFAULT_DISCRETIZATION
 
             disc = DEFAULT_DISCRETIZATION
         meta = {"format": FORMAT, "inputs_hash": self.inputs_hash, "study": self.study.name,

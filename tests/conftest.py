@@ -14,7 +14,7 @@ def quiet_warp():
 
 @pytest.fixture
 def paper_params():
-    from warp_softarm.params import make_params
+    from warp_softarm.model.params import make_params
 
     return make_params(50)
 

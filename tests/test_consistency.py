@@ -8,9 +8,9 @@ of CONVENTIONS section 1.
 import numpy as np
 import pytest
 
-from warp_softarm.integrator import simulate
-from warp_softarm.presets import PAPER_TARGET, get_preset, params_from_preset
-from warp_softarm.statics import solve_reach
+from warp_softarm.dynamics.integrator import simulate
+from warp_softarm.model.presets import PAPER_TARGET, get_preset, params_from_preset
+from warp_softarm.statics.reach import solve_reach
 
 #: The issue's bar for the settled tip against the static tip (arm length 1).
 TIP_TOLERANCE = 1e-5

@@ -23,7 +23,7 @@ SAME_J_RTOL = 1e-9
 def _stiff_params(nodes=10):
     """Test 2 parameters with a small omega (alpha_k = 0.3): |u| ~ 1 then drives the joints past
     alpha, so the curvature-constraint penalty G_k is active during the run."""
-    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     pr = get_preset("paper-dynamic-test2")
     pr["nodes"] = nodes
@@ -43,7 +43,7 @@ def _turning_angles(q):
 
 @pytest.fixture(scope="module")
 def fd_problem():
-    from warp_softarm.adjoint import DynamicObjective
+    from warp_softarm.control.adjoint import DynamicObjective
 
     p = _stiff_params()
     targets = np.array([[0.3563, -0.4423], [0.2, -0.8]])
@@ -58,7 +58,7 @@ def fd_problem():
 
 
 def test_curvature_penalty_and_friction_active(fd_problem):
-    from warp_softarm.integrator import simulate
+    from warp_softarm.dynamics.integrator import simulate
 
     obj, u, _ = fd_problem
     p = obj.params[0]
@@ -88,7 +88,7 @@ def test_tape_gradient_matches_central_differences(fd_problem):
 
 def _fused_twin(obj, **kw):
     """The fused-adjoint DynamicObjective of the same problem as ``obj`` (a tape objective)."""
-    from warp_softarm.adjoint import DynamicObjective
+    from warp_softarm.control.adjoint import DynamicObjective
 
     args = dict(T=obj.T, dt=obj.dt, control_dt=obj.control_dt, segment_intervals=obj.segment_intervals,
                 substeps=obj.substeps, tau=obj.tau)
@@ -121,7 +121,7 @@ def test_fused_adjoint_matches_tape(fd_problem):
 def test_diverged_trial_is_inf_for_line_searches(adjoint):
     """A step beyond the stability limit (h = 5e-3 > 4.5e-3 estimated): the line-search forward
     gives J = inf (also with a single arm), the plain forward raises."""
-    from warp_softarm.adjoint import DynamicObjective
+    from warp_softarm.control.adjoint import DynamicObjective
     from warp_softarm.errors import SimulationDiverged
 
     obj = DynamicObjective(_stiff_params(), [0.3, -0.5], T=0.1, dt=5e-3, substeps=1, adjoint=adjoint)
@@ -134,7 +134,7 @@ def test_diverged_trial_is_inf_for_line_searches(adjoint):
 def test_fused_adjoint_matches_tape_at_bounds_and_fine_grid():
     """Controls exactly at +-1 (the clamp's subgradient), the dt control grid, 3 substeps,
     segments of one interval, one arm."""
-    from warp_softarm.adjoint import DynamicObjective
+    from warp_softarm.control.adjoint import DynamicObjective
 
     p = _stiff_params(nodes=8)
     tape = DynamicObjective(p, [0.3, -0.6], T=0.02, dt=2e-3, segment_intervals=1, substeps=3, adjoint="tape")
@@ -148,7 +148,7 @@ def test_fused_adjoint_matches_tape_at_bounds_and_fine_grid():
 
 
 def test_same_functional_everywhere(fd_problem):
-    from warp_softarm.integrator import simulate
+    from warp_softarm.dynamics.integrator import simulate
 
     obj, u, _ = fd_problem
     parts, _ = obj.gradient(u)
@@ -166,9 +166,9 @@ def test_same_functional_everywhere(fd_problem):
 @pytest.fixture(scope="module")
 def small_test2():
     """Dynamic Test 2 at N = 10, T = 0.2, control samples every 0.02, from the static optimum."""
-    from warp_softarm.adjoint import DynamicObjective
-    from warp_softarm.presets import get_preset, params_from_preset
-    from warp_softarm.statics import solve_reach
+    from warp_softarm.control.adjoint import DynamicObjective
+    from warp_softarm.model.presets import get_preset, params_from_preset
+    from warp_softarm.statics.reach import solve_reach
 
     pr = get_preset("paper-dynamic-test2")
     pr["nodes"] = 10
@@ -180,7 +180,7 @@ def small_test2():
 
 @pytest.mark.parametrize("method", ["pg", "lbfgs"])
 def test_optimizer_decreases_J_monotonically_from_static(small_test2, method):
-    from warp_softarm.control import optimize_control
+    from warp_softarm.control.optimize import optimize_control
 
     obj, static = small_test2
     res = optimize_control(obj, static.u, method=method, max_iterations=4)
@@ -236,8 +236,8 @@ def test_paper_dynamic_test2_observations():
     with the tape). Asserts what holds in our measurements (docs/control.md): J(u^d) < J(u^s)
     with monotone decrease, and the tip-target term improves; the other observations are printed
     as measured."""
-    from warp_softarm.control import compare_static_dynamic, tip_near_fraction
-    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.control.optimize import compare_static_dynamic, tip_near_fraction
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     pr = get_preset("paper-dynamic-test2")
     cmp = compare_static_dynamic(params_from_preset(pr), pr["target"], T=pr["T"], dt=pr["dt"], tau=pr["tau"],

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from warp_softarm.errors import InputError
-from warp_softarm.integrator import simulate
-from warp_softarm.model import choose_substeps, estimate_stable_step, joint_table
-from warp_softarm.params import make_params
-from warp_softarm.presets import PAPER_TARGET, get_preset, params_from_preset
-from warp_softarm.state import TabulatedControl
-from warp_softarm.statics import solve_reach
+from warp_softarm.dynamics.integrator import simulate
+from warp_softarm.physics.table import choose_substeps, estimate_stable_step, joint_table
+from warp_softarm.model.params import make_params
+from warp_softarm.model.presets import PAPER_TARGET, get_preset, params_from_preset
+from warp_softarm.dynamics.state import TabulatedControl
+from warp_softarm.statics.reach import solve_reach
 
 #: first root of cos x cosh x = -1: the clamped-free beam's omega_1 = ROOT^2 sqrt(EI / rho)
 CANTILEVER_ROOT = 1.8751040687119611
@@ -130,7 +130,7 @@ def test_static_costs_paper_is_first_order():
 def test_grasp_cost_converges_at_second_order():
     """Test 6 (circle, point weights at s0 and 1), contact integrated along the links, N = 40 ... 320
     (each level adds the coarser optimum to its starts: one basin followed in N)."""
-    from warp_softarm.grasping import solve_grasp
+    from warp_softarm.statics.grasp import solve_grasp
 
     pre = get_preset("paper-test6")
     costs, previous = [], None
@@ -185,7 +185,7 @@ def _linear_modes(params):
 
     Link angles psi_1..psi_N (psi_0 = 0, the clamp): transverse joint displacements
     w_k = l sum_{j<=k} psi_j, kinetic 1/2 sum m_k wdot_k^2, potential sum_k (eps_k + mu_k)/(2 l) theta_k^2
-    with theta_k = psi_{k+1} - psi_k (the joint table's coefficients, kernels/physics.py).
+    with theta_k = psi_{k+1} - psi_k (the joint table's coefficients, physics/terms.py).
     """
     n = params.nodes
     l = params.link_length

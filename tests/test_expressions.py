@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from warp_softarm.errors import InputError
-from warp_softarm.expressions import parse_expression
-from warp_softarm.params import PAPER_PROFILES
+from warp_softarm.model.expressions import parse_expression
+from warp_softarm.model.params import PAPER_PROFILES
 
 
 def test_paper_profiles_evaluate_like_numpy():

@@ -1,16 +1,16 @@
-"""Static optimal grasping (warp_softarm.grasping): SDFs, gradients, optimality, paper Tests 5-8."""
+"""Static optimal grasping (warp_softarm.statics.grasp): SDFs, gradients, optimality, paper Tests 5-8."""
 
 import warnings
 
 import numpy as np
 import pytest
 
-from warp_softarm.equilibrium import equilibrium_shape
+from warp_softarm.model.equilibrium import equilibrium_shape
 from warp_softarm.errors import InputError
-from warp_softarm.grasping import (Circle, GraspWeight, Polygon, Rectangle, contact_points, contact_quadrature,
+from warp_softarm.statics.grasp import (Circle, GraspWeight, Polygon, Rectangle, contact_points, contact_quadrature,
                                    grasp_cost_and_gradient, object_from_spec, solve_grasp)
-from warp_softarm.params import make_params
-from warp_softarm.presets import GRASP_R0, get_preset, params_from_preset
+from warp_softarm.model.params import make_params
+from warp_softarm.model.presets import GRASP_R0, get_preset, params_from_preset
 
 FD_STEP = 1e-6
 FD_RTOL = 1e-6  # relative to max |g|; the cost is C^1, FD across a kink of phi'' is still O(h)
@@ -21,7 +21,7 @@ PENETRATION = {"paper-test5": 3e-3, "paper-test6": 3e-3, "paper-test7": 1.5e-2, 
 
 
 def grasp_cost_numpy(params, obj, weight, u, tau):
-    """NumPy reference of G(u): the shape from equilibrium.py, the contact points of
+    """NumPy reference of G(u): the shape from model/equilibrium.py, the contact points of
     grasping.contact_quadrature (joints for "paper", points along the links for "consistent")."""
     q = equilibrium_shape(params, u)
     w = params.control_weights.copy()
@@ -170,7 +170,7 @@ MESH_RTOL = 1e-6  # same basin: both runs converge (KKT <= 1e-6) to the same loc
 
 
 def test_mesh_levels_and_params_at():
-    from warp_softarm.grasping import MESH_COARSEST, mesh_levels, params_at
+    from warp_softarm.statics.grasp import MESH_COARSEST, mesh_levels, params_at
 
     assert mesh_levels(400) == (50, 100, 200, 400)
     assert mesh_levels(99) == (99,) and mesh_levels(100) == (50, 100) and mesh_levels(301) == (75, 150, 301)
@@ -235,12 +235,12 @@ def test_test8_large_n_defaults_reach_the_continuation_basin(discretization):
 
 
 def test_grasp_chunks_and_abandoning(monkeypatch):
-    """The grasp runs the reach solver's skeleton (kernels/statics_newton): instances in launch groups
+    """The grasp runs the reach solver's skeleton (statics/kernels/newton): instances in launch groups
     bounded by STATIC_SCRATCH_BYTES (here one instance a group: the same bits as one group), and
     hopeless starts abandoned between continuation stages (abandon=False runs them all: the same
     minima)."""
-    import warp_softarm.grasping as grasping
-    import warp_softarm.statics as S
+    import warp_softarm.statics.grasp as grasping
+    import warp_softarm.statics.reach as S
 
     p = make_params(30)
     objs = [Circle((0.3, -0.4), 0.12), Rectangle((0.25, -0.45), 0.1),

@@ -6,11 +6,11 @@ Tolerances are named at the top with their reason.
 import numpy as np
 import pytest
 
-from warp_softarm.equilibrium import equilibrium_shape
+from warp_softarm.model.equilibrium import equilibrium_shape
 from warp_softarm.errors import SimulationDiverged
-from warp_softarm.integrator import TabulatedControl, simulate
-from warp_softarm.params import make_params
-from warp_softarm.trajectory import Trajectory
+from warp_softarm.dynamics.integrator import TabulatedControl, simulate
+from warp_softarm.model.params import make_params
+from warp_softarm.dynamics.trajectory import Trajectory
 
 LINK_TOL_F64 = 1e-12      # relative link-length error, float64 round-off over a whole run
 LINK_TOL_F32 = 1e-5       # float32: positions of size 1 carry ~6e-8 absolute error on links of 0.02
@@ -161,7 +161,7 @@ def test_convergence_in_nodes_of_the_paper_setting():
     Observed (docs/dynamics.md): first order in l, the order of the clamp ghost (theta_0 counts a
     full cell) that already makes the static equilibrium first order.
     """
-    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     T, dt = 0.5, 1e-3
     tips = {}
@@ -177,9 +177,9 @@ def test_convergence_in_nodes_of_the_paper_setting():
 
 def _rollout_state(params, u, *, lanes, precision="float64", intervals=40, substeps=4):
     """q, qdot, sigma after ``intervals`` output intervals of a plain Rollout (lanes = 0: one arm per thread)."""
-    from warp_softarm.integrator import Rollout
-    from warp_softarm.model import build_model
-    from warp_softarm.state import as_tabulated, initial_positions
+    from warp_softarm.dynamics.integrator import Rollout
+    from warp_softarm.physics.table import build_model
+    from warp_softarm.dynamics.state import as_tabulated, initial_positions
 
     plist = params if isinstance(params, list) else [params]
     n = plist[0].nodes

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_softarm.equilibrium import positions_from_turning_angles
-from warp_softarm.integrator import Rollout
-from warp_softarm.kernels.physics import physics
-from warp_softarm.kernels.rollout import rollout
-from warp_softarm.model import build_model, joint_table
-from warp_softarm.params import make_params
-from warp_softarm.state import as_tabulated
+from warp_softarm.model.equilibrium import positions_from_turning_angles
+from warp_softarm.dynamics.integrator import Rollout
+from warp_softarm.physics.terms import physics
+from warp_softarm.dynamics.kernels.rollout import rollout
+from warp_softarm.physics.table import build_model, joint_table
+from warp_softarm.model.params import make_params
+from warp_softarm.dynamics.state import as_tabulated
 
 FD_STEP = 1e-6          # central-difference step on positions (arm length 1)
 FORCE_RTOL = 1e-6       # relative to max |F|: FD truncation O(h^2) and round-off

@@ -6,7 +6,7 @@
     round-off, in both discretizations.
 (b) The fused adjoint's gradient equals the tape's and central differences (friction and penalty
     active, per-arm parameters).
-(c) Each term of kernels/physics.py: first derivatives against central differences of its value,
+(c) Each term of physics/terms.py: first derivatives against central differences of its value,
     second derivatives against central differences of its first derivative, the joint assembly's
     Hessian-vector product against differences of its gradients, and the lane version of every
     term equals the one-arm version lane by lane.
@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_softarm.equilibrium import positions_from_turning_angles
-from warp_softarm.kernels.physics import physics
-from warp_softarm.kernels.rollout_groups import lane_joint_params
-from warp_softarm.kernels.taped_step import taped_step
-from warp_softarm.model import build_model, choose_substeps, estimate_stable_step, joint_table
-from warp_softarm.params import make_params
-from warp_softarm.state import TabulatedControl
+from warp_softarm.model.equilibrium import positions_from_turning_angles
+from warp_softarm.physics.terms import physics
+from warp_softarm.dynamics.kernels.rollout_groups import lane_joint_params
+from warp_softarm.control.kernels.taped_step import taped_step
+from warp_softarm.physics.table import build_model, choose_substeps, estimate_stable_step, joint_table
+from warp_softarm.model.params import make_params
+from warp_softarm.dynamics.state import TabulatedControl
 
 N = 10
 ARMS = 5
@@ -69,7 +69,7 @@ def _penalty_active(plist, q):
 
 
 def _plain(model, tab, q, v, substeps_h, lanes):
-    from warp_softarm.integrator import Rollout
+    from warp_softarm.dynamics.integrator import Rollout
 
     h = substeps_h
     ro = Rollout(model, tab, q, targets=np.zeros((1, 2)), dt=h, substeps=1, max_newton=NEWTON, lanes=lanes)
@@ -82,7 +82,7 @@ def _plain(model, tab, q, v, substeps_h, lanes):
 
 
 def _control_weights(times, t):
-    """(lo, hi, w) of u(t) = (1-w) u[lo] + w u[hi] (kernels/physics.py control_segment)."""
+    """(lo, hi, w) of u(t) = (1-w) u[lo] + w u[hi] (physics/terms.py control_segment)."""
     if t >= times[-1]:
         return len(times) - 2, len(times) - 1, 1.0
     if t <= times[0]:
@@ -148,8 +148,8 @@ def test_every_dynamics_path_gives_the_same_trajectory(discretization):
 def test_fused_adjoint_equals_tape_and_central_differences_per_arm_params():
     """Two arms with their own parameters (P = B rows), friction and the curvature penalty active,
     controls near and at the bounds; both adjoints, then central differences of J."""
-    from warp_softarm.adjoint import DynamicObjective
-    from warp_softarm.presets import get_preset, params_from_preset
+    from warp_softarm.control.adjoint import DynamicObjective
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     pr = get_preset("paper-dynamic-test2")
     pr["nodes"] = 8

@@ -1,14 +1,14 @@
 import numpy as np
 import pytest
 
-from warp_softarm.equilibrium import (
+from warp_softarm.model.equilibrium import (
     equilibrium_turning_angles,
     positions_from_turning_angles,
     turning_angles_from_positions,
 )
 from warp_softarm.errors import InputError
-from warp_softarm.params import make_params, morphology_profiles, parse_deactivation
-from warp_softarm.presets import PRESETS, get_preset, params_from_preset
+from warp_softarm.model.params import make_params, morphology_profiles, parse_deactivation
+from warp_softarm.model.presets import PRESETS, get_preset, params_from_preset
 
 
 def test_deactivation_zeroes_mu_on_closed_set():

@@ -35,8 +35,8 @@ def test_null_recorder_does_nothing(tmp_path):
 
 
 def test_simulated_trajectory_loads_back(tmp_path):
-    from warp_softarm.integrator import simulate
-    from warp_softarm.params import make_params
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.model.params import make_params
 
     params = make_params(NODES, deactivate="0.35:0.65")
     targets = np.array([[0.3, -0.4], [0.2, -0.5]])
@@ -73,8 +73,8 @@ def test_stride_and_fully_controlled_arm(tmp_path):
 
 
 def test_static_solution_loads_back(tmp_path):
-    from warp_softarm.presets import get_preset, params_from_preset
-    from warp_softarm.statics import solve_reach
+    from warp_softarm.model.presets import get_preset, params_from_preset
+    from warp_softarm.statics.reach import solve_reach
 
     params = params_from_preset(get_preset("paper-test2"), nodes=12)
     sol = solve_reach(params, np.array([[0.3563, -0.4423]]), n_starts=2)

@@ -1,13 +1,13 @@
-"""Static optimal reachability (warp_softarm.statics): gradients, optimality, paper Tests 1-4."""
+"""Static optimal reachability (warp_softarm.statics.reach): gradients, optimality, paper Tests 1-4."""
 
 import numpy as np
 import pytest
 
-from warp_softarm.equilibrium import equilibrium_shape
+from warp_softarm.model.equilibrium import equilibrium_shape
 from warp_softarm.errors import InputError
-from warp_softarm.params import make_params
-from warp_softarm.presets import PAPER_TARGET, get_preset, params_from_preset
-from warp_softarm.statics import reach_cost_and_gradient, solve_reach
+from warp_softarm.model.params import make_params
+from warp_softarm.model.presets import PAPER_TARGET, get_preset, params_from_preset
+from warp_softarm.statics.reach import reach_cost_and_gradient, solve_reach
 
 FD_STEP = 1e-6  # central-difference step on u (float64; truncation ~1e-12, round-off ~1e-10 of |g|)
 FD_RTOL = 1e-6  # relative to max |g|
@@ -16,7 +16,7 @@ REACHED = 1e-3  # |tip - q*| below 0.1% of the arm length counts as reached (the
 
 
 def numpy_reach_cost(params, target, u, tau):
-    """Independent reference of paper eq. js on the discrete equilibrium (equilibrium.py)."""
+    """Independent reference of paper eq. js on the discrete equilibrium (model/equilibrium.py)."""
     q = equilibrium_shape(params, u)
     w = params.control_weights.copy()
     w[-1] = 0.0
@@ -91,7 +91,7 @@ def test_deterministic_and_batch_independent(batch_solution):
 def test_chunked_launches_give_the_same_bits(batch_solution, monkeypatch):
     """Instances are solved in groups of REACH_CHUNK sharing one scratch: any grouping (here 5
     instances, the last group partial) returns exactly the one-group result."""
-    import warp_softarm.statics as S
+    import warp_softarm.statics.reach as S
 
     params, targets, sol = batch_solution
     monkeypatch.setattr(S, "REACH_CHUNK", 5)
@@ -104,7 +104,7 @@ def test_target_aware_starts_per_instance():
     """Starts 1-3 are the best affine profiles for the instance's own target and parameters
     (curling one way, the other way, any): the same whether computed alone or in a mixed batch,
     slots 0 and 4+ are the fixed family, and each is the grid profile of least first-stage cost."""
-    import warp_softarm.statics as S
+    import warp_softarm.statics.reach as S
 
     p1, p2 = make_params(30), make_params(30, deactivate="0.35:0.65")
     targets = np.array([PAPER_TARGET, [0.1, -0.5], [-0.4, -0.3], [0.6, 0.2]])
@@ -128,7 +128,7 @@ def test_target_aware_starts_per_instance():
 
 def test_continuation_stages_end_exactly_at_tau():
     """1 * 0.1^4 is 1.0000000000000003e-4 in floating point: no extra stage before tau = 1e-4."""
-    from warp_softarm.statics import continuation_stages
+    from warp_softarm.statics.reach import continuation_stages
 
     assert continuation_stages(1e-4) == [1.0, 0.1, 0.1 * 0.1, 0.1 * 0.1 * 0.1, 1e-4]
     assert continuation_stages(2e-4)[-2:] == [0.1 * 0.1 * 0.1, 2e-4]

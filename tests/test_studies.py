@@ -46,8 +46,8 @@ def assert_same_dataset(a: xr.Dataset, b: xr.Dataset):
 
 def assert_matches_solver(ds: xr.Dataset):
     """Every row of a map equals statics.solve_reach called directly for that set's targets."""
-    from warp_softarm.presets import get_preset, params_from_preset
-    from warp_softarm.statics import solve_reach
+    from warp_softarm.model.presets import get_preset, params_from_preset
+    from warp_softarm.statics.reach import solve_reach
 
     assert ds.sizes["instance"] == len(SETS) * len(grid_targets(8))
     for name in SETS:
@@ -125,7 +125,7 @@ def test_open_study_is_a_labelled_dataset_equal_to_the_solver(reference):
                 "inputs_hash"):
         assert key in ds.attrs, key
     from warp_softarm import __version__
-    from warp_softarm.params import DEFAULT_DISCRETIZATION
+    from warp_softarm.model.params import DEFAULT_DISCRETIZATION
 
     assert ds.attrs["package_version"] == __version__ and ds.attrs["seed"] == 0
     assert ds.attrs["discretization"] == DEFAULT_DISCRETIZATION and ds.attrs["grid"] == 8
@@ -465,7 +465,7 @@ def _dynamic_sweep(tmp_path, name, workers, spec=DYNAMIC_SPEC, executor="process
 
 def test_dynamic_sweep_same_in_one_and_two_processes_and_equal_to_direct_simulate(tmp_path):
     from studies.solvers import simulate_instance_inputs
-    from warp_softarm.integrator import simulate
+    from warp_softarm.dynamics.integrator import simulate
 
     code1, res1, one = _dynamic_sweep(tmp_path, "one", 1)
     code2, res2, two = _dynamic_sweep(tmp_path, "two", 2)
@@ -520,7 +520,7 @@ def test_dynamic_sweep_reports_a_diverging_instance(tmp_path):
     assert np.isfinite(data.total_J.values[[0, 2]]).all() and data.error.values[0] == ""
     assert data.attrs["discretization"] == "paper"
     from studies.solvers import simulate_instance_inputs
-    from warp_softarm.integrator import simulate
+    from warp_softarm.dynamics.integrator import simulate
 
     args = simulate_instance_inputs({**spec["fixed"], "initial_kappa": 0.5})  # the survivors are unchanged
     tau = args.pop("tau")
@@ -557,7 +557,7 @@ def test_kernel_factories_build_each_specialization_once_across_threads():
     builds of one specialization made Warp refuse a launch: kernel and struct of different builds)."""
     import threading
 
-    from warp_softarm.kernels.factory import kernel_factory
+    from warp_softarm.physics.factory import kernel_factory
 
     builds = []
 

@@ -7,5 +7,5 @@ Core modules import neither matplotlib nor rerun at module level.
 
 __version__ = "0.1.0"
 
-from .errors import InputError, NotConverged, SimulationDiverged, SoftArmError  # noqa: F401
-from .params import ArmParams, make_params  # noqa: F401
+from warp_softarm.errors import InputError, NotConverged, SimulationDiverged, SoftArmError  # noqa: F401
+from warp_softarm.model.params import ArmParams, make_params  # noqa: F401

@@ -16,7 +16,7 @@ import time
 import traceback
 from pathlib import Path
 
-from .errors import InputError, SoftArmError
+from warp_softarm.errors import InputError, SoftArmError
 
 COMMANDS = {
     "reach": "static optimal reachability (paper Tests 1-4)",
@@ -86,7 +86,7 @@ def model_parser() -> argparse.ArgumentParser:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="softarm", description=__doc__.splitlines()[0],
                      formatter_class=HelpFormatter)
-    from . import __version__
+    from warp_softarm import __version__
 
     parser.add_argument("--version", action="version", version=f"warp_softarm {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND",
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
         result = dict(result)
         result["wall_seconds"] = time.perf_counter() - wall_start
         result.setdefault("compute_seconds", timer.compute_seconds)
-        from .results import write_results
+        from warp_softarm.results import write_results
 
         write_results(args.out, result, arrays)
         if args.json:
@@ -151,7 +151,7 @@ def main(argv=None) -> int:
 
 
 def _check_device(device: str) -> None:
-    from .runtime import init_warp
+    from warp_softarm.runtime import init_warp
 
     wp = init_warp()
     try:

@@ -2,7 +2,7 @@
 
 No physics here: this module only reads, validates and samples. Every key is checked (an
 unknown key is an :class:`InputError` naming it, exit code 2), every profile is an expression
-of the safe evaluator (:mod:`warp_softarm.expressions`), nothing is executed.
+of the safe evaluator (:mod:`warp_softarm.model.expressions`), nothing is executed.
 
 Top-level keys: ``preset``, ``nodes``, ``T``, ``dt``, ``target``, ``tau``, ``curvature_bound``,
 ``discretization`` ("consistent" default | "paper", docs/model.md),
@@ -26,11 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .expressions import parse_expression
-from .params import DEFAULT_DISCRETIZATION, PAPER_PROFILES, PROFILE_NAMES, ArmParams, check_discretization
-from .presets import PAPER_TAU, PAPER_TARGET, get_preset, params_from_preset
-from .state import TabulatedControl
+from warp_softarm.errors import InputError
+from warp_softarm.model.expressions import parse_expression
+from warp_softarm.model.params import DEFAULT_DISCRETIZATION, PAPER_PROFILES, PROFILE_NAMES, ArmParams, check_discretization
+from warp_softarm.model.presets import PAPER_TAU, PAPER_TARGET, get_preset, params_from_preset
+from warp_softarm.dynamics.state import TabulatedControl
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -50,7 +50,7 @@ DEFAULTS = {"nodes": 50, "T": 2.0, "dt": 1e-3, "tau": PAPER_TAU, "target": list(
 
 @dataclasses.dataclass
 class SimulationSetup:
-    """Everything :func:`warp_softarm.integrator.simulate` needs, built from a config.
+    """Everything :func:`warp_softarm.dynamics.integrator.simulate` needs, built from a config.
 
     Attributes:
         params: P ArmParams (P = 1 shared, or B).

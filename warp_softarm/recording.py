@@ -301,11 +301,11 @@ def read_recording(path) -> dict[str, dict]:
 def record_trajectory(recorder: Recorder, name: str, trajectory, *, params=None, target=None, outline=None,
                       stride: int = 1) -> None:
     """Log a simulated trajectory (anything with t, q, tip, J_q, J_u, J_v arrays, e.g.
-    :class:`warp_softarm.trajectory.Trajectory`): arm, tip, curvature from the joint angles,
+    :class:`warp_softarm.dynamics.trajectory.Trajectory`): arm, tip, curvature from the joint angles,
     energies J_q*, J_u, J_v; ``params`` (an ArmParams) gives the controlled joints and s."""
     if not recorder.enabled:
         return
-    from .equilibrium import turning_angles_from_positions
+    from warp_softarm.model.equilibrium import turning_angles_from_positions
 
     q = np.asarray(trajectory.q, dtype=np.float64)
     n = q.shape[-2] - 1
@@ -320,7 +320,7 @@ def record_trajectory(recorder: Recorder, name: str, trajectory, *, params=None,
 
 def record_solution(recorder: Recorder, name: str, solution, *, index: int = 0, params=None, outline=None) -> None:
     """Log instance ``index`` of a static solution (anything with q, kappa, u and target arrays
-    with a leading batch axis, e.g. :class:`warp_softarm.statics.ReachSolution`)."""
+    with a leading batch axis, e.g. :class:`warp_softarm.statics.reach.ReachSolution`)."""
     if not recorder.enabled:
         return
     pick = lambda key: None if getattr(solution, key, None) is None else np.asarray(getattr(solution, key))[index]  # noqa: E731

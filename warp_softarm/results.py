@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
+from warp_softarm import __version__
 
 
 def _jsonable(value: Any):

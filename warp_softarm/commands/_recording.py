@@ -20,7 +20,7 @@ def _stride(frames: int) -> int:
 
 def record_static(out: Path, name: str, sol, *, outline=None, application_id: str = "warp_softarm") -> Path:
     """Log the first MAX_ARMS instances of a reach/grasp solution."""
-    from ..recording import open_recorder, record_solution
+    from warp_softarm.recording import open_recorder, record_solution
 
     path = Path(out) / "recording.rrd"
     with open_recorder(path, application_id=application_id) as rec:
@@ -32,7 +32,7 @@ def record_static(out: Path, name: str, sol, *, outline=None, application_id: st
 
 def record_trajectories(out: Path, runs: dict, *, params, target=None, application_id: str = "warp_softarm") -> Path:
     """Log trajectories (name -> Trajectory-like with t, q (F, B, N+1, 2), tip, J_q, J_u, J_v)."""
-    from ..recording import open_recorder
+    from warp_softarm.recording import open_recorder
 
     path = Path(out) / "recording.rrd"
     tgt = None if target is None else np.asarray(target, dtype=np.float64).reshape(-1, 2)

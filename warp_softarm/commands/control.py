@@ -1,7 +1,7 @@
 """``softarm control``: dynamic optimal reachability, static vs dynamic control (paper Sec. 3.2).
 
-Computes the static optimal control u^s (static reach problem, warp_softarm.statics), the
-dynamic optimum u^d of J (warp_softarm.control, gradients from wp.Tape) started from u^s,
+Computes the static optimal control u^s (static reach problem, warp_softarm.statics.reach), the
+dynamic optimum u^d of J (warp_softarm.control.optimize, gradients from wp.Tape) started from u^s,
 simulates both and writes result.json (for u^d at the top level, for u^s under "static": T,
 dt, substeps, batch, tip_final, int_Jq, int_Ju, Jv_final, total_J, iterations, wall time,
 max_constraint_error, plus the paper's three observations as measured and the optimizer log),
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from warp_softarm.errors import InputError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,11 +56,11 @@ ACCURACY_FACTOR = 2
 
 
 def _setup(args):
-    from ..params import parse_deactivation
-    from ..presets import get_preset, params_from_preset
+    from warp_softarm.model.params import parse_deactivation
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     if args.config is not None:
-        from ..config import load_config, setup_from_config
+        from warp_softarm.config import load_config, setup_from_config
 
         setup = setup_from_config(load_config(args.config), discretization=args.discretization)
         if setup.initial_kappa is not None:
@@ -109,7 +109,7 @@ def _setup(args):
     if args.weights is not None:
         if not all(math.isfinite(w) and w >= 0 for w in args.weights):
             raise InputError("--weights", args.weights, "must be finite and >= 0")
-        from ..adjoint import Weights
+        from warp_softarm.control.adjoint import Weights
 
         weights = Weights(*args.weights)
     return params, targets, float(T), float(dt), float(tau), weights
@@ -121,7 +121,7 @@ def _per_arm(x):
 
 
 def _summary(traj, tau, weights, iterations, seconds, target):
-    from ..control import tip_near_fraction
+    from warp_softarm.control.optimize import tip_near_fraction
 
     integ = traj.integrals(tau)
     a = weights
@@ -145,13 +145,13 @@ def _progress(row):
 
 
 def run(args, timer):
-    from ..runtime import quiet_warp
+    from warp_softarm.runtime import quiet_warp
 
     wp = quiet_warp()
-    from ..adjoint import DynamicObjective
-    from ..control import NEAR_TARGET, compare_static_dynamic
-    from ..integrator import simulate
-    from ..statics import solve_reach
+    from warp_softarm.control.adjoint import DynamicObjective
+    from warp_softarm.control.optimize import NEAR_TARGET, compare_static_dynamic
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.statics.reach import solve_reach
 
     params, targets, T, dt, tau, weights = _setup(args)
     # compile (or load from the kernel cache) outside the timed region
@@ -162,7 +162,7 @@ def run(args, timer):
     solve_reach(p0, targets[:1], tau=tau, max_iterations=0, n_starts=1, device=args.device)
     substeps = args.substeps
     if substeps is None:
-        from ..model import choose_substeps, estimate_stable_step
+        from warp_softarm.physics.table import choose_substeps, estimate_stable_step
 
         substeps = ACCURACY_FACTOR * choose_substeps(dt, estimate_stable_step(list(params)))
     with timer:
@@ -207,13 +207,13 @@ def run(args, timer):
         for key in ("J_q", "J_u", "J_v", "tip", "q"):
             arrays[f"{key}_{tag}"] = getattr(tr, key)
     if not args.no_figures:
-        from ..figures_control import plot_control_comparison
+        from warp_softarm.figures_control import plot_control_comparison
 
         fig = plot_control_comparison(td.t, {"J_q": ts.J_q, "J_u": ts.J_u, "J_v": ts.J_v},
                                       {"J_q": td.J_q, "J_u": td.J_u, "J_v": td.J_v}, args.out)
         result["figures"] = [str(fig)]
     if not args.no_recording:
-        from ._recording import record_trajectories
+        from warp_softarm.commands._recording import record_trajectories
 
         result["recording"] = str(record_trajectories(args.out, {"static": ts, "dynamic": td}, params=p0,
                                                       target=tgt))

@@ -14,8 +14,8 @@ import warnings
 
 import numpy as np
 
-from ..errors import InputError
-from .reach import _quiet_warp, add_shared_static_arguments, static_setup
+from warp_softarm.errors import InputError
+from warp_softarm.commands.reach import _quiet_warp, add_shared_static_arguments, static_setup
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -81,7 +81,7 @@ def weight_spec(args, pre) -> dict:
 
 
 def run(args, timer):
-    from ..grasping import GraspWeight, object_from_spec, solve_grasp
+    from warp_softarm.statics.grasp import GraspWeight, object_from_spec, solve_grasp
 
     _quiet_warp()
     pre, params, tau = static_setup(args, "grasp")
@@ -107,7 +107,7 @@ def run(args, timer):
     if not sol.converged[0]:
         result["failure"] = f"not converged: KKT residual {sol.kkt_residual[0]:.3e} > tol {args.tol:g}"
     if not args.no_figures:
-        from ..figures_static import plot_curvature, plot_shape
+        from warp_softarm.figures_static import plot_curvature, plot_shape
 
         args.out.mkdir(parents=True, exist_ok=True)
         plot_shape(args.out / "shape.png", sol.q[0], sol.controlled[0], outline=obj.outline(),
@@ -115,7 +115,7 @@ def run(args, timer):
         plot_curvature(args.out / "curvature.png", sol.s, sol.kappa[0], sol.omega_bar[0], sol.controlled[0],
                        title=f"{args.preset}: kappa(s)")
     if not args.no_recording:
-        from ._recording import record_static
+        from warp_softarm.commands._recording import record_static
 
         result["recording"] = str(record_static(args.out, args.preset or "grasp", sol, outline=obj.outline()))
     arrays = sol.as_arrays()

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..presets import GRASP_R0, GRASP_S0, PAPER_TARGET
+from warp_softarm.errors import InputError
+from warp_softarm.model.presets import GRASP_R0, GRASP_S0, PAPER_TARGET
 
 REACH_TESTS = (1, 2, 3, 4)
 GRASP_TESTS = (5, 6, 7, 8)
@@ -60,13 +60,13 @@ def _parts(args) -> list[tuple[str, list[str]]]:
 
 
 def run(args, timer):
-    from ..cli import main as softarm_main
+    from warp_softarm.cli import main as softarm_main
 
     if args.grid < 2 or args.grid > 1000:
         raise InputError("--grid", args.grid, "need 2 <= grid <= 1000")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from ..params import DEFAULT_DISCRETIZATION
+    from warp_softarm.model.params import DEFAULT_DISCRETIZATION
 
     discretization = args.discretization or DEFAULT_DISCRETIZATION
     parts = [(name, cmd[:2] + ["--discretization", discretization] + cmd[2:] if cmd[0] == "study" else
@@ -112,7 +112,7 @@ def _finished_with(part_dir: Path, discretization: str) -> bool:
 
 
 def _load(part_dir: Path):
-    from ..results import read_results
+    from warp_softarm.results import read_results
 
     return read_results(part_dir)
 
@@ -189,9 +189,9 @@ def _write_recording(out: Path, status: dict, discretization: str):
     (arm, uncontrolled segments, target or object, curvature, control), the static and dynamic
     Test 2 trajectories (arm per frame on the simulation-time timeline, tip trace, J_q*, J_u,
     J_v) and the reachability map's optimal cost per target and deactivation set."""
-    from ..grasping import object_from_spec
-    from ..presets import get_preset
-    from ..recording import open_recorder
+    from warp_softarm.statics.grasp import object_from_spec
+    from warp_softarm.model.presets import get_preset
+    from warp_softarm.recording import open_recorder
 
     path = out / "paper.rrd"
     try:
@@ -209,7 +209,7 @@ def _write_recording(out: Path, status: dict, discretization: str):
             if status.get("dynamic-test2", {}).get("exit_code") == 0:
                 _, arr = _load(out / "dynamic-test2")
                 controlled = get_preset("paper-dynamic-test2")
-                from ..presets import params_from_preset
+                from warp_softarm.model.presets import params_from_preset
 
                 params = params_from_preset(controlled, discretization=discretization)
                 frames = len(arr["t"])
@@ -317,7 +317,7 @@ def write_report(out: Path, status: dict, m: dict, recording, *, wall: float, di
         lines += ["", f"Rerun recording: `{Path(recording).name}` (open with `softarm view {Path(recording).name}`)."]
     lines += ["", "Measured values in full: `result.json` (key `claims`)."]
     path = out / "report.md"
-    from ..results import atomic_write_bytes
+    from warp_softarm.results import atomic_write_bytes
 
     atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
     return path

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from warp_softarm.errors import InputError
 
 REACHED = 1e-3  # |tip - target| counted as reached in batch statistics (0.1% of the arm length)
 
@@ -66,7 +66,7 @@ def read_targets_csv(path: Path) -> np.ndarray:
 
 def discretization_of(args, config_value=None) -> str:
     """--discretization, else the config's value, else the library default."""
-    from ..params import DEFAULT_DISCRETIZATION, check_discretization
+    from warp_softarm.model.params import DEFAULT_DISCRETIZATION, check_discretization
 
     value = getattr(args, "discretization", None) or config_value or DEFAULT_DISCRETIZATION
     return check_discretization(value, "--discretization" if getattr(args, "discretization", None) else "discretization")
@@ -74,8 +74,8 @@ def discretization_of(args, config_value=None) -> str:
 
 def static_setup(args, kind: str):
     """Preset + overrides -> (preset dict, ArmParams, tau, n_starts); validates the numbers."""
-    from ..params import parse_deactivation
-    from ..presets import get_preset, params_from_preset
+    from warp_softarm.model.params import parse_deactivation
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     pre = get_preset(args.preset, "--preset")
     if pre["kind"] != kind:
@@ -101,13 +101,13 @@ def static_setup(args, kind: str):
 
 
 def _quiet_warp():
-    from ..runtime import quiet_warp
+    from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
 
 
 def run(args, timer):
-    from ..statics import solve_reach
+    from warp_softarm.statics.reach import solve_reach
 
     _quiet_warp()
     pre, params, tau = static_setup(args, "reach")
@@ -137,7 +137,7 @@ def run(args, timer):
         if not sol.converged.all():
             result["failure"] = f"{int((~sol.converged).sum())} of {len(sol)} targets not converged"
     if not args.no_figures:
-        from ..figures_static import plot_curvature, plot_shape
+        from warp_softarm.figures_static import plot_curvature, plot_shape
 
         args.out.mkdir(parents=True, exist_ok=True)
         plot_shape(args.out / "shape.png", sol.q[0], sol.controlled[0], target=sol.target[0],
@@ -145,7 +145,7 @@ def run(args, timer):
         plot_curvature(args.out / "curvature.png", sol.s, sol.kappa[0], sol.omega_bar[0], sol.controlled[0],
                        title=f"{args.preset}: kappa(s)")
     if not args.no_recording:
-        from ._recording import record_static
+        from warp_softarm.commands._recording import record_static
 
         result["recording"] = str(record_static(args.out, args.preset or "reach", sol))
     return result, sol.as_arrays()

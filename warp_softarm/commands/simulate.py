@@ -31,12 +31,12 @@ def _per_arm(x):
 
 
 def run(args, timer):
-    from ..runtime import quiet_warp
+    from warp_softarm.runtime import quiet_warp
 
     wp = quiet_warp()
-    from ..config import load_config, setup_from_config
-    from ..errors import InputError
-    from ..integrator import simulate
+    from warp_softarm.config import load_config, setup_from_config
+    from warp_softarm.errors import InputError
+    from warp_softarm.dynamics.integrator import simulate
 
     setup = setup_from_config(load_config(args.config), discretization=args.discretization)
     precision = args.precision or setup.precision
@@ -67,16 +67,16 @@ def run(args, timer):
     }
     arrays = {"s": setup.params[0].s, **traj.arrays()}
     if not args.no_figures and traj.t.size > 1:
-        from ..figures import plot_trajectory
+        from warp_softarm.figures import plot_trajectory
 
         result["figures"] = [str(p) for p in plot_trajectory(traj, args.out, target=setup.targets[0])]
     if not args.no_recording and traj.t.size > 1:
-        from ._recording import record_trajectories
+        from warp_softarm.commands._recording import record_trajectories
 
         result["recording"] = str(record_trajectories(args.out, {"simulate": traj}, params=setup.params[0],
                                                       target=setup.targets))
     if traj.interrupted:
-        from ..results import write_results
+        from warp_softarm.results import write_results
 
         write_results(args.out, {**result, "compute_seconds": timer.compute_seconds}, arrays)
         raise KeyboardInterrupt

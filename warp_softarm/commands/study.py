@@ -21,7 +21,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ..errors import InputError
+from warp_softarm.errors import InputError
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -40,7 +40,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..cli import _Parser, model_parser, shared_parser
+    from warp_softarm.cli import _Parser, model_parser, shared_parser
 
     sub = parser.add_subparsers(dest="study_name", metavar="NAME", parser_class=_Parser)
     shared = shared_parser()
@@ -148,7 +148,7 @@ def _sweep(args, timer):
                                    progress=not args.no_progress)
     if args.csv:
         export_csv(args.out, Path(args.out) / "dataset.csv")
-    from warp_softarm.params import DEFAULT_DISCRETIZATION
+    from warp_softarm.model.params import DEFAULT_DISCRETIZATION
 
     discretization = ("per instance" if "discretization" in study.factors.names
                       else study.fixed.get("discretization", DEFAULT_DISCRETIZATION))

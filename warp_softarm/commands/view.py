@@ -13,7 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ..errors import InputError, SoftArmError
+from warp_softarm.errors import InputError, SoftArmError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,7 +36,7 @@ def run(args, timer):
     path = args.file
     _check(path)
     if args.summary:
-        from ..recording import read_recording
+        from warp_softarm.recording import read_recording
 
         for entity, info in sorted(read_recording(path).items()):
             kind = "static" if info["static"] else f"{info['frames']} frames"

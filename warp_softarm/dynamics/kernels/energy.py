@@ -11,7 +11,7 @@ import types as _pytypes
 
 import warp as wp
 
-from .physics import physics, precision_factory
+from warp_softarm.physics.terms import physics, precision_factory
 
 
 @precision_factory

@@ -18,7 +18,7 @@ import enum
 import numpy as np
 import warp as wp
 
-from .errors import InputError
+from warp_softarm.errors import InputError
 
 
 class Precision(str, enum.Enum):

@@ -6,7 +6,7 @@ output interval (all its substeps) in one launch, one thread per arm, looping ov
 of its own chain: the per-arm working set (a few rows of N+1 values) stays in L1, and the
 chain's recursions (streamed force stencils, Thomas solves) are plain loops. Each pass below is
 an ``@wp.func`` over one arm named after the physics it evaluates; the step reads like the force
-balance (see :mod:`warp_softarm.integrator` for the scheme):
+balance (see :mod:`warp_softarm.dynamics.integrator` for the scheme):
 
     v      += h/2 M^-1 (F(q) + F_fric(v))           kick
     q      += h v                                    drift (+ warm start from the last tension)
@@ -25,8 +25,8 @@ import types as _pytypes
 
 import warp as wp
 
-from .chain_solves import chain_solves
-from .physics import physics, precision_factory
+from warp_softarm.dynamics.kernels.chain_solves import chain_solves
+from warp_softarm.physics.terms import physics, precision_factory
 
 #: status codes beyond the failing step index are not needed: status[arm] = global step + 1.
 DIVERGENCE_CONSTRAINT = wp.constant(1.0e-4)  # relative |d|^2/l^2 - 1 after projection that counts as blow-up

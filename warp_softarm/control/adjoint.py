@@ -5,7 +5,7 @@
 
 Quadrature: the simulation's own (Trajectory.integrals): trapezoid in t over the output frames
 t_f = f dt, trapezoid in s with ``ArmParams.control_weights`` (zero on I, so u is not charged
-where mu = 0), kinetic energy 1/2 sum m_k |v_k|^2 (m_k = rho_k w_k, model.py).
+where mu = 0), kinetic energy 1/2 sum m_k |v_k|^2 (m_k = rho_k w_k, physics/table.py).
 
 Controls: u(s_k, t) on a control time grid t_m = m * control_dt (m = 0..M-1, M = T/control_dt + 1,
 control_dt a multiple of dt, default dt), linear in t between samples (TabulatedControl). Shape
@@ -13,10 +13,10 @@ control_dt a multiple of dt, default dt), linear in t between samples (Tabulated
 (``control_mask``).
 
 Gradient: the discrete adjoint of the RATTLE rollout. The forward pass is the fused plain
-rollout (kernels/rollout.py, run with a fixed number of Newton iterations so that J is a smooth
+rollout (dynamics/kernels/rollout.py, run with a fixed number of Newton iterations so that J is a smooth
 function of u at round-off) that stores checkpoints (q, v) every ``segment_intervals`` output
 intervals. The backward pass replays segments in reverse order under a ``wp.Tape`` with one
-state per internal step (kernels/taped_step.py; the same physics ``@wp.func``'s), seeds the
+state per internal step (control/kernels/taped_step.py; the same physics ``@wp.func``'s), seeds the
 segment's final-state adjoint with the one from the later segment, runs ``tape.backward`` and
 hands the adjoint of the segment's first state on. The control part of J is a closed-form
 quadratic of u, differentiated on the host. Memory: one segment's states plus the checkpoints
@@ -24,7 +24,7 @@ quadratic of u, differentiated on the host. Memory: one segment's states plus th
 
 That is ``adjoint="tape"``, the reference the gradient tests check against central differences.
 The default ``adjoint="fused"`` computes the same discrete adjoint of the same replay in one
-kernel launch per checkpoint segment (kernels/fused_adjoint.py: recompute + hand-written reverse
+kernel launch per checkpoint segment (control/kernels/fused_adjoint.py: recompute + hand-written reverse
 sweep, one thread per arm; equal to the tape's to round-off, tested), with segments sized by
 FUSED_SEGMENT_BUDGET_BYTES, and its line-search value ``forward(u)`` is that replay's J in one
 launch. docs/control.md has the costs.
@@ -39,26 +39,26 @@ from typing import Sequence
 import numpy as np
 import warp as wp
 
-from .errors import InputError
-from .integrator import MAX_NEWTON, Rollout  # noqa: F401  (MAX_NEWTON documents the plain default)
-from .kernels.fused_adjoint import fused_adjoint
-from .kernels.rollout import DIVERGENCE_CONSTRAINT
-from .kernels.rollout import rollout as rollout_kernels
-from .kernels.taped_step import taped_step
-from .model import build_model, choose_substeps, estimate_stable_step
-from .params import ArmParams
-from .precision import as_precision, types_of
-from .presets import PAPER_TARGET
-from .state import TabulatedControl, initial_positions
+from warp_softarm.errors import InputError
+from warp_softarm.dynamics.integrator import MAX_NEWTON, Rollout  # noqa: F401  (MAX_NEWTON documents the plain default)
+from warp_softarm.control.kernels.fused_adjoint import fused_adjoint
+from warp_softarm.dynamics.kernels.rollout import DIVERGENCE_CONSTRAINT
+from warp_softarm.dynamics.kernels.rollout import rollout as rollout_kernels
+from warp_softarm.control.kernels.taped_step import taped_step
+from warp_softarm.physics.table import build_model, choose_substeps, estimate_stable_step
+from warp_softarm.model.params import ArmParams
+from warp_softarm.model.precision import as_precision, types_of
+from warp_softarm.model.presets import PAPER_TARGET
+from warp_softarm.dynamics.state import TabulatedControl, initial_positions
 
 #: Newton iterations of the position projection in the control rollouts (fixed, no early exit,
 #: so that J is smooth in u: from the drift's O(h^2) residual three reach round-off at the
 #: paper's step; two more keep the violent trial controls of a line search on the manifold).
 NEWTON_ITERATIONS = 5
 
-#: The two implementations of the same discrete adjoint: "fused" (kernels/fused_adjoint.py, one
+#: The two implementations of the same discrete adjoint: "fused" (control/kernels/fused_adjoint.py, one
 #: launch per checkpoint segment, the default) and "tape" (the wp.Tape replay of
-#: kernels/taped_step.py, ~10 launches per internal step). tests/test_control.py checks that they
+#: control/kernels/taped_step.py, ~10 launches per internal step). tests/test_control.py checks that they
 #: agree to round-off and that the tape matches central differences.
 ADJOINTS = ("fused", "tape")
 
@@ -100,7 +100,7 @@ class Parts:
 
 def _segment_weights(times: np.ndarray, t: np.ndarray):
     """lo, hi, w of linear interpolation u(t) = (1-w) u[lo] + w u[hi] (held outside the grid),
-    the rule of kernels/rollout.py control_segment."""
+    the rule of dynamics/kernels/rollout.py control_segment."""
     m = times.size
     if m == 1:
         z = np.zeros(t.shape, dtype=np.int64)
@@ -182,7 +182,7 @@ class DynamicObjective:
         self.u_weight = np.stack([p.control_weights for p in rows])
         self.u_bound = np.array([1.0 if p.curvature_bound else np.inf for p in rows])
         mask = np.stack([p.controlled for p in rows])
-        mask[:, -1] = False  # u_N has no effect (V_N exerts no force, kernels/physics.py)
+        mask[:, -1] = False  # u_N has no effect (V_N exerts no force, physics/terms.py)
         self.control_mask = mask
         # quadrature of the frames (trapezoid) and interpolation of u at frames / internal steps
         c = np.full(self.n_intervals + 1, self.dt)
@@ -258,7 +258,7 @@ class DynamicObjective:
 
         A fused objective's plain value (no checkpoints, no curves: the line searches) comes from
         the fused adjoint's own one-launch replay (``_forward_replay``), the same arithmetic its
-        gradient differentiates; everything else runs the fused rollout of kernels/rollout.py.
+        gradient differentiates; everything else runs the fused rollout of dynamics/kernels/rollout.py.
 
         Curves: dict of J_q, J_u, J_v (B, F), tip (B, F, 2), t (F,). A diverged arm raises
         SimulationDiverged, or with ``allow_divergence`` gets total_J = inf (line searches)."""
@@ -318,7 +318,7 @@ class DynamicObjective:
     def _forward_replay(self, u, allow_divergence: bool) -> Parts:
         """J of the fused adjoint's own rollout (the taped replay's step, one launch, no per-frame
         observable launches): the value the fused gradient differentiates, bit for bit."""
-        from .errors import SimulationDiverged
+        from warp_softarm.errors import SimulationDiverged
 
         pool = self._fpool or self._allocate_fused()
         T, m, kf = self.types, self.model, self._kf
@@ -516,7 +516,7 @@ class DynamicObjective:
     def _gradient_fused(self, u) -> tuple[Parts, np.ndarray]:
         """The same discrete adjoint as the tape, one kernel launch per checkpoint segment; J's
         parts come from the kernel's recompute (the taped replay's values)."""
-        from .errors import SimulationDiverged
+        from warp_softarm.errors import SimulationDiverged
 
         cps = self._checkpoints(u)
         pool = self._fpool or self._allocate_fused()

@@ -25,9 +25,9 @@ same Levenberg-Marquardt ladder H + lam W.
 
 import warp as wp
 
-from .statics_common import (CS, DIR, GRAD, GT, N_COMMON_FIELDS, QX, QY, SN, TP, TPP, U, F64_1D, F64_2D, F64_3D,
+from warp_softarm.statics.kernels.common import (CS, DIR, GRAD, GT, N_COMMON_FIELDS, QX, QY, SN, TP, TPP, U, F64_1D, F64_2D, F64_3D,
                              I32_1D, I32_2D, chain_rule, no_control, turning_derivatives, wp_struct)
-from .statics_newton import projected_newton
+from warp_softarm.statics.kernels.newton import projected_newton
 
 wp.set_module_options({"enable_backward": False})
 

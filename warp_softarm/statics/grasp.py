@@ -26,15 +26,15 @@ from typing import Sequence, Union
 
 import numpy as np
 
-from .equilibrium import signed_curvature
-from .errors import InputError
-from .params import ArmParams
-from .statics import (REACH_CHUNK, STATUS_ABANDONED, StaticSolution, _to_wp, _warp, as_params_list, best_starts, check_positive,
+from warp_softarm.model.equilibrium import signed_curvature
+from warp_softarm.errors import InputError
+from warp_softarm.model.params import ArmParams
+from warp_softarm.statics.reach import (REACH_CHUNK, STATUS_ABANDONED, StaticSolution, _to_wp, _warp, as_params_list, best_starts, check_positive,
                       cost_gradient, curvature_lengths, model_arrays, run_projected_newton, shape_fields,
                       solution_summary, start_controls)
 
 #: First tau-continuation stage of the grasp solver (then /10 per stage down to tau;
-#: kernels/statics_common.TAU_START) and the KKT tolerance of the intermediate stages (STAGE_TOL).
+#: statics/kernels/common.TAU_START) and the KKT tolerance of the intermediate stages (STAGE_TOL).
 GRASP_TAU_START = 1.0e-1
 GRASP_STAGE_TOL = 1.0e-3
 #: Abandoning (``solve_grasp(abandon=True)``): the reach rule on the stage costs (statics.ABANDON_RATIO,
@@ -253,7 +253,7 @@ class GraspWeight:
 
 @dataclasses.dataclass(kw_only=True)
 class GraspSolution(StaticSolution):
-    """Best local minimizer per instance (shapes as :class:`warp_softarm.statics.ReachSolution`).
+    """Best local minimizer per instance (shapes as :class:`warp_softarm.statics.reach.ReachSolution`).
 
     Attributes (besides u, theta, q, kappa, tip, costs, kkt_residual, converged, iterations,
     best_start, n_starts, nodes, start_costs, start_converged, s, omega_bar, controlled):
@@ -425,7 +425,7 @@ def grasp_cost_and_gradient(params, objects, weights, u, tau: float = 1e-4, *, d
     objs_b = [objs[i % len(objs)] for i in range(b)]
     wts_b = [wts[i % len(wts)] for i in range(b)]
     wp = _warp(device)
-    from .kernels import statics_grasp as K
+    from warp_softarm.statics.kernels import grasp as K
 
     data, _ = _grasp_data(wp, K, plist_b, objs_b, wts_b, b, device)
     d = data()
@@ -471,7 +471,7 @@ def params_at(params: ArmParams, nodes: int) -> ArmParams:
     become their piecewise-linear interpolants; deactivation, bound and discretization kept."""
     if nodes == params.nodes:
         return params
-    from .params import PROFILE_NAMES, make_params
+    from warp_softarm.model.params import PROFILE_NAMES, make_params
 
     discretization = getattr(params, "discretization", "paper")
     specs = getattr(params, "specs", None)
@@ -513,7 +513,7 @@ def _interpolated(u: np.ndarray, nodes: int) -> np.ndarray:
 def _solve_level(plist, objs, wts, b, starts, *, tau, tol, max_iterations, abandon, device) -> dict:
     """One batched grasp solve from per-instance starts (B, S, N+1): the per-thread outputs."""
     wp = _warp(device)
-    from .kernels import statics_grasp as K
+    from warp_softarm.statics.kernels import grasp as K
 
     data, w_out = _grasp_data(wp, K, plist, objs, wts, b, device)
     u, q, cost, control, kkt, iterations, status = run_projected_newton(
@@ -534,8 +534,8 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
         objects: one object (Circle, Polygon/Rectangle, or a spec dict) or B of them.
         weights: one GraspWeight (or spec dict) or B of them.
         tau: penalty (> 0).
-        n_starts, seed, tol, max_iterations, abandon, device: as :func:`warp_softarm.statics.solve_reach`
-            (the same projected-Newton skeleton, kernels/statics_newton; abandoning hopeless starts
+        n_starts, seed, tol, max_iterations, abandon, device: as :func:`warp_softarm.statics.reach.solve_reach`
+            (the same projected-Newton skeleton, statics/kernels/newton; abandoning hopeless starts
             between continuation stages by the same rule).
         mesh_continuation: None (default): on where :func:`mesh_levels` has more than one level
             (N >= 2 MESH_COARSEST); True: the same; False: off, one solve at N from the starts.

@@ -36,8 +36,8 @@ from typing import Any
 
 import warp as wp
 
-from ..precision import as_precision, types_of
-from .factory import kernel_factory
+from warp_softarm.model.precision import as_precision, types_of
+from warp_softarm.physics.factory import kernel_factory
 
 
 def precision_factory(build):
@@ -62,7 +62,7 @@ def physics(precision) -> _pytypes.SimpleNamespace:
 
     @wp.struct
     class JointParams:
-        """Per-joint model data of one instance (row k of a (P, N+1) array; model.py fills it).
+        """Per-joint model data of one instance (row k of a (P, N+1) array; physics/table.py fills it).
 
         inv_mass: 1/m_k (0 at the clamp k = 0); mass: m_k = rho_k w_k (trapezoid w_k);
         eps, mu, nu: bending, control and curvature-constraint penalties; alpha = l omega_k;

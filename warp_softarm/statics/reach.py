@@ -6,7 +6,7 @@ on the discrete equilibrium of CONVENTIONS section 1 (the same relation the dyna
 on at the same N). The integral is the trapezoid rule on the joints (``ArmParams.control_weights``).
 B instances (targets, deactivation sets, parameters) times ``n_starts`` starts are solved by
 one thread per (instance, start), each running a projected Newton method with an O(N)
-structured exact Hessian (see :mod:`warp_softarm.kernels.statics_reach`), one launch per
+structured exact Hessian (see :mod:`warp_softarm.statics.kernels.reach`), one launch per
 tau-continuation stage; between stages hopeless starts are abandoned per instance (ABANDON_*).
 The best local minimum of the starts that ran to the end is returned; its KKT residual and
 convergence flag are reported per instance, never hidden.
@@ -21,11 +21,11 @@ from typing import Sequence, Union
 
 import numpy as np
 
-from .equilibrium import equilibrium_turning_angles, positions_from_turning_angles, signed_curvature
-from .errors import InputError
-from .params import ArmParams
+from warp_softarm.model.equilibrium import equilibrium_turning_angles, positions_from_turning_angles, signed_curvature
+from warp_softarm.errors import InputError
+from warp_softarm.model.params import ArmParams
 
-#: status of an abandoned start (kernels/statics_common.STATUS_ABANDONED)
+#: status of an abandoned start (statics/kernels/common.STATUS_ABANDONED)
 STATUS_ABANDONED = 3
 #: Bound used for "no bound" (curvature bound dropped); u never gets near it.
 UNBOUNDED = 1.0e30
@@ -56,14 +56,14 @@ ABANDON_SAME_POINT = 1.0e-2
 #: phase (docs/statics.md, "First continuation stage").
 REACH_TAU_START = 1.0
 #: KKT tolerance of that first stage only (later intermediate stages: STAGE_TOL = 1e-3 of
-#: kernels/statics_common; the final stage: tol). Its point only warm-starts the next stage.
+#: statics/kernels/common; the final stage: tol). Its point only warm-starts the next stage.
 REACH_FIRST_STAGE_TOL = 1.0e-2
 #: Instances solved per launch group (one shared scratch of REACH_CHUNK x n_starts threads).
 REACH_CHUNK = 1024
 #: Largest scratch of one launch group of the static solvers (bytes; a group is at least one
 #: instance): bounds the memory at any batch size (the grasp's dense Hessians are 16 N^2 bytes a thread).
 STATIC_SCRATCH_BYTES = 256 * 2**20
-#: State carried per thread between stage launches (kernels/statics_common SF_*, ST_*).
+#: State carried per thread between stage launches (statics/kernels/common SF_*, ST_*).
 N_STATE_F = 5
 N_STATE_I = 3
 
@@ -292,7 +292,7 @@ def reach_starts(plist: list[ArmParams], tgt: np.ndarray, n_starts: int, seed: i
 
 
 def _warp(device: str):
-    from .runtime import init_warp
+    from warp_softarm.runtime import init_warp
 
     wp = init_warp()
     try:
@@ -334,7 +334,7 @@ def reach_cost_and_gradient(params: ParamsLike, targets, u, tau: float = 1e-4, *
     if len(plist) == 1:
         plist = plist * b  # kernel reads model rows by instance index
     wp = _warp(device)
-    from .kernels import statics_reach as K
+    from warp_softarm.statics.kernels import reach as K
 
     m = model_arrays(plist)
     d = K.ReachData()
@@ -397,7 +397,7 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
     n = plist[0].nodes
     starts = reach_starts(plist, tgt, n_starts, seed, tau)
     wp = _warp(device)
-    from .kernels import statics_reach as K
+    from warp_softarm.statics.kernels import reach as K
 
     m = model_arrays(plist)
     tgt_wp = _to_wp(wp, tgt, device)
@@ -416,7 +416,7 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
 
 def model_rows(rows: dict, b0: int, b1: int):
     """The ModelRows struct of instances b0..b1-1 (rows of leading dim 1 are shared, kept whole)."""
-    from .kernels.statics_common import ModelRows
+    from warp_softarm.statics.kernels.common import ModelRows
 
     mdl = ModelRows()
     for name, arr in rows.items():
@@ -434,7 +434,7 @@ def run_projected_newton(wp, kernels, model: dict, data, tau: np.ndarray, starts
                          max_iterations: int, tau_first: float, first_tol: float, abandon: bool, n_fields: int,
                          chunk: int, dense: bool = False, same_point: float = ABANDON_SAME_POINT,
                          device: str = "cpu") -> tuple:
-    """Run the projected-Newton skeleton (kernels/statics_newton) of one problem on B instances x S starts.
+    """Run the projected-Newton skeleton (statics/kernels/newton) of one problem on B instances x S starts.
 
     ``model``: model_arrays rows (leading dim 1 or B); ``data(b0, b1)``: the problem's struct for
     instances b0..b1-1 (rows of leading dim 1 kept whole); ``tau``: (B,); ``starts``: (B, S, N+1).
@@ -458,7 +458,7 @@ def run_projected_newton(wp, kernels, model: dict, data, tau: np.ndarray, starts
                wp.empty(threads, dtype=wp.int32, device=device), wp.empty(threads, dtype=wp.int32, device=device)]
     nd = n if dense else 1
     chunk = launch_chunk(b, n_starts, 8 * (n_fields * n1 + 2 * nd * nd) + 4 * n1, chunk)
-    from .kernels.statics_common import SolverOutputs, SolverScratch
+    from warp_softarm.statics.kernels.common import SolverOutputs, SolverScratch
 
     scratch = SolverScratch()
     scratch.work = wp.empty((chunk * n_starts, n_fields, n1), dtype=wp.float64, device=device)
@@ -491,7 +491,7 @@ def run_projected_newton(wp, kernels, model: dict, data, tau: np.ndarray, starts
 
 def continuation_stages(tau: float, first: float = None) -> list[float]:
     """The reach tau-continuation stages: first (REACH_TAU_START), first/10, ..., tau; a stage
-    within round-off (1e-9 relative) of tau is tau (kernels/statics_common.next_reach_stage)."""
+    within round-off (1e-9 relative) of tau is tau (statics/kernels/common.next_reach_stage)."""
     first = REACH_TAU_START if first is None else first
     stage = max(tau, first)
     out = [stage]

@@ -22,7 +22,7 @@ the same discrete adjoint in one launch per checkpoint segment:
    L is the (symmetric, linear) friction operator F_fric(v) = L v, so its adjoint is the same
    friction stencil applied to the adjoint row. H_d is the Hessian of V in the links d_k, applied
    per joint by physics.joint_hessian_product from the terms' own first and second derivatives in
-   c = d_k x d_{k+1} and p = d_k . d_{k+1} (kernels/physics.py: a new term brings its second
+   c = d_k x d_{k+1} and p = d_k . d_{k+1} (physics/terms.py: a new term brings its second
    derivatives there, nothing here changes). Subgradients at the kinks follow Warp's autodiff
    (physics.is_positive: the penalty's second derivative is taken where cos(alpha) - p/l^2 > 0;
    physics.control_target_du: the control passes for -bound <= u < bound), so the result equals
@@ -44,9 +44,9 @@ import types as _pytypes
 
 import warp as wp
 
-from .chain_solves import chain_solves
-from .physics import physics, precision_factory
-from .rollout import rollout
+from warp_softarm.dynamics.kernels.chain_solves import chain_solves
+from warp_softarm.physics.terms import physics, precision_factory
+from warp_softarm.dynamics.kernels.rollout import rollout
 
 
 @precision_factory

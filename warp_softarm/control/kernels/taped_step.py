@@ -1,7 +1,7 @@
-"""Per-step kernels of a taped RATTLE rollout (one state per step; used by warp_softarm.adjoint).
+"""Per-step kernels of a taped RATTLE rollout (one state per step; used by warp_softarm.control.adjoint).
 
 The fused plain rollout (:mod:`.rollout`) advances states in place, which a ``wp.Tape`` cannot
-differentiate. Here one RATTLE step (see :mod:`warp_softarm.integrator`) is five launches that
+differentiate. Here one RATTLE step (see :mod:`warp_softarm.dynamics.integrator`) is five launches that
 each read the arrays of the previous stage and write fresh ones, never overwriting an array the
 tape has read:
 
@@ -38,8 +38,8 @@ import types as _pytypes
 
 import warp as wp
 
-from .chain_solves import chain_solves
-from .physics import physics, precision_factory
+from warp_softarm.dynamics.kernels.chain_solves import chain_solves
+from warp_softarm.physics.terms import physics, precision_factory
 
 
 @precision_factory

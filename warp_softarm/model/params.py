@@ -29,8 +29,8 @@ from typing import Callable, Sequence, Union
 
 import numpy as np
 
-from .errors import InputError
-from .expressions import parse_expression
+from warp_softarm.errors import InputError
+from warp_softarm.model.expressions import parse_expression
 
 ProfileSpec = Union[str, float, int, Callable, Sequence[float], np.ndarray]
 Deactivation = tuple  # tuple of (a, b) intervals; a point is (a, a)
@@ -199,7 +199,7 @@ class ScaledProfile:
 class JointCoefficients:
     """The per-joint coefficients of the discrete energy form, shape (N+1,) each.
 
-    The dynamics' joint potential of joint k (kernels/physics.py; c = l^2 sin theta_k on the
+    The dynamics' joint potential of joint k (physics/terms.py; c = l^2 sin theta_k on the
     constraint, p = l^2 cos theta_k) is
 
         bending c^2/(2 l^5) + control_stiffness (sin(a_k u_k) - c/l^2)^2/(2 l)

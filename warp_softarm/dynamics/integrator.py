@@ -1,7 +1,7 @@
 """Batched time integration of the discrete arm: velocity Verlet with exact inextensibility.
 
 Scheme (RATTLE, second order, symplectic without friction). With M the lumped masses
-(model.py), F the conservative force -dV/dq (kernels/physics.py), F_f the friction force
+(physics/table.py), F the conservative force -dV/dq (physics/terms.py), F_f the friction force
 (environmental -beta w qdot and the internal Rayleigh term, explicit), G the Jacobian of the
 link constraints |d_k|^2 = l^2, one step of size h reads
 
@@ -15,15 +15,15 @@ multiplier reported at t_n+1. With beta = gamma = 0 the energy error is O(h^2).
 
 Step size: the user gives the output interval dt (the paper's 1e-3). The internal step
 h = dt / substeps is the largest that is at most STEP_SAFETY times the explicit stability limit
-2/omega_max of the stiffness estimate in :func:`warp_softarm.model.estimate_stable_step`
+2/omega_max of the stiffness estimate in :func:`warp_softarm.physics.table.estimate_stable_step`
 (bending, control and curvature-constraint stiffness 16 k_eff / (l^3 m) near the base, damped
 by the explicit friction); the chosen step and its reason are returned in
 ``Trajectory.stable_step``. Divergence (NaN, or a constraint residual the Newton projection
 cannot remove, the symptom of an exploding step) raises :class:`SimulationDiverged` naming the
 arm and the time.
 
-Plain rollouts run the grouped kernel of :mod:`warp_softarm.kernels.rollout_groups`: one thread per
-group of K arms in vector lanes (the passes of :mod:`warp_softarm.kernels.rollout`, whose one-arm-per-thread
+Plain rollouts run the grouped kernel of :mod:`warp_softarm.dynamics.kernels.rollout_groups`: one thread per
+group of K arms in vector lanes (the passes of :mod:`warp_softarm.dynamics.kernels.rollout`, whose one-arm-per-thread
 kernel the adjoint uses and ``Rollout(lanes=0)`` selects), every substep of ``record_every`` output
 intervals in one launch. Public API::
 
@@ -45,16 +45,16 @@ from typing import Sequence
 import numpy as np
 import warp as wp
 
-from .errors import InputError, SimulationDiverged
-from .kernels.energy import energy as energy_kernels
-from .kernels.rollout import rollout as rollout_kernels
-from .kernels.rollout_groups import GroupRollout
-from .model import Model, build_model, choose_substeps, estimate_stable_step
-from .params import ArmParams
-from .precision import as_precision, types_of
-from .presets import PAPER_TARGET
-from .state import TabulatedControl, as_tabulated, initial_positions, make_state
-from .trajectory import Trajectory
+from warp_softarm.errors import InputError, SimulationDiverged
+from warp_softarm.dynamics.kernels.energy import energy as energy_kernels
+from warp_softarm.dynamics.kernels.rollout import rollout as rollout_kernels
+from warp_softarm.dynamics.kernels.rollout_groups import GroupRollout
+from warp_softarm.physics.table import Model, build_model, choose_substeps, estimate_stable_step
+from warp_softarm.model.params import ArmParams
+from warp_softarm.model.precision import as_precision, types_of
+from warp_softarm.model.presets import PAPER_TARGET
+from warp_softarm.dynamics.state import TabulatedControl, as_tabulated, initial_positions, make_state
+from warp_softarm.dynamics.trajectory import Trajectory
 
 __all__ = ["simulate", "TabulatedControl", "Rollout"]
 

@@ -2,7 +2,7 @@
 
 A preset is a plain dict of inputs; the static solvers, the simulator and the controller read
 the keys they need. Keys: kind ("reach", "grasp", "control"), nodes, target, tau, deactivate
-(intervals/points for :func:`warp_softarm.params.parse_deactivation`), controlled_points
+(intervals/points for :func:`warp_softarm.model.params.parse_deactivation`), controlled_points
 (Test 4), curvature_bound, object (grasping: {"type": "circle"|"square"|"rectangle"|"polygon",
 ...}) and grasp_weight ({"intervals": [[a, b], ...], "points": [s, ...]}: the weight mu0 is the
 sum of interval indicators and unit point masses). Dynamic keys: T, dt, and the params of
@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import copy
 
-from .errors import InputError
-from .params import DEFAULT_DISCRETIZATION, PAPER_PROFILES
+from warp_softarm.errors import InputError
+from warp_softarm.model.params import DEFAULT_DISCRETIZATION, PAPER_PROFILES
 
 PAPER_TARGET = (0.3563, -0.4423)
 PAPER_TAU = 1e-4
@@ -65,7 +65,7 @@ def get_preset(name: str, field: str = "preset") -> dict:
 
 def params_from_preset(preset: dict, **overrides):
     """ArmParams of a preset dict (profiles, nodes, deactivation, curvature bound, discretization)."""
-    from .params import make_params
+    from warp_softarm.model.params import make_params
 
     merged = {**preset, **{k: v for k, v in overrides.items() if v is not None}}
     profiles = dict(merged.get("params", PAPER_PROFILES))

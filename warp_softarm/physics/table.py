@@ -21,10 +21,10 @@ from typing import Sequence
 import numpy as np
 import warp as wp
 
-from .errors import InputError
-from .kernels.physics import physics
-from .params import ArmParams
-from .precision import Precision, as_precision, types_of
+from warp_softarm.errors import InputError
+from warp_softarm.physics.terms import physics
+from warp_softarm.model.params import ArmParams
+from warp_softarm.model.precision import Precision, as_precision, types_of
 
 #: Velocity Verlet on an undamped oscillator is stable for h omega < 2. The estimate below counts
 #: the curvature-constraint penalty as if it were active everywhere, which makes it a lower bound
@@ -45,7 +45,7 @@ class Model:
         precision: the Precision of the arrays.
         nodes: N (links); all instances share it.
         link_length: l = 1/N (arm length 1).
-        joint: (P, N+1) array of JointParams (see kernels/physics.py).
+        joint: (P, N+1) array of JointParams (see physics/terms.py).
         device: Warp device string.
     """
 

@@ -1,6 +1,6 @@
 """Dynamic optimal reachability (paper Sec. 3.2): optimizers over u(s, t), batched over instances.
 
-    minimize J(u) (warp_softarm.adjoint)  subject to |u| <= 1 (unless the curvature bound is
+    minimize J(u) (warp_softarm.control.adjoint)  subject to |u| <= 1 (unless the curvature bound is
     dropped), u = 0 where mu = 0 (no effect, no cost) and at the tip joint.
 
 Both methods work in the L2(s, t) metric of the control (``DynamicObjective.metric``: time
@@ -34,8 +34,8 @@ import time
 
 import numpy as np
 
-from .adjoint import DynamicObjective, Parts, Weights  # noqa: F401  (re-exported)
-from .errors import InputError
+from warp_softarm.control.adjoint import DynamicObjective, Parts, Weights  # noqa: F401  (re-exported)
+from warp_softarm.errors import InputError
 
 ARMIJO_C1 = 1e-4
 MAX_BACKTRACKS = 12
@@ -292,8 +292,8 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
                            gtol: float = 1e-3, ftol: float = 1e-6, segment_intervals: int | None = None,
                            substeps: int | None = None, device: str = "cpu", callback=None) -> Comparison:
     """u^s from the static Test (solve_reach), u^d by optimize_control from u^s, both simulated."""
-    from .integrator import simulate
-    from .statics import solve_reach
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.statics.reach import solve_reach
 
     plist = [params] if not isinstance(params, (list, tuple)) else list(params)
     tgt = np.atleast_2d(np.asarray(targets, dtype=np.float64))

@@ -29,11 +29,11 @@ import types as _pytypes
 import numpy as np
 import warp as wp
 
-from ..precision import as_precision, types_of
+from warp_softarm.model.precision import as_precision, types_of
 
-from .chain_solves import chain_solves
-from .physics import physics, precision_factory
-from .rollout import DIVERGENCE_CONSTRAINT
+from warp_softarm.dynamics.kernels.chain_solves import chain_solves
+from warp_softarm.physics.terms import physics, precision_factory
+from warp_softarm.dynamics.kernels.rollout import DIVERGENCE_CONSTRAINT
 
 #: lanes per thread: one 256-bit register (8 float32 / 4 float64).
 LANES = {"float32": 8, "float64": 4}

@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import InputError
+from warp_softarm.errors import InputError
 
 _MAX_LENGTH = 2000
 _MAX_POWER = 1e6

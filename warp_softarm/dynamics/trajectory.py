@@ -76,7 +76,7 @@ class Trajectory:
 
     def save(self, path) -> Path:
         """Write an npz with every array plus the scalars as JSON under ``meta``."""
-        from .results import write_npz
+        from warp_softarm.results import write_npz
 
         meta = {name: getattr(self, name) for name in SCALAR_FIELDS}
         path = Path(path)

@@ -40,7 +40,7 @@ import types
 
 import warp as wp
 
-from .statics_common import (ACTIVE_EPS, ACTIVE_ROUNDS, BLK, DIR, GRAD, LAM_DECAY, LAM_FRESH_K, LAM_GROW, LAM_MIN,
+from warp_softarm.statics.kernels.common import (ACTIVE_EPS, ACTIVE_ROUNDS, BLK, DIR, GRAD, LAM_DECAY, LAM_FRESH_K, LAM_GROW, LAM_MIN,
                              LAM_TRIES, MAX_BACKTRACKS, PHASE_ABANDONED, PHASE_DONE, PHASE_NEW, PHASE_RUNNING, QTX,
                              QTY, QX, QY, SF_COST, SF_CONTROL, SF_LAM, SF_TAU, ST_IT, ST_PHASE, STATUS_ABANDONED,
                              STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_STALLED, TP, TP_REL, U, ModelRows, SolverOutputs,

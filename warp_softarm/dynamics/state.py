@@ -15,10 +15,10 @@ import dataclasses
 import numpy as np
 import warp as wp
 
-from .equilibrium import positions_from_turning_angles
-from .errors import InputError
-from .params import ArmParams
-from .precision import types_of
+from warp_softarm.model.equilibrium import positions_from_turning_angles
+from warp_softarm.errors import InputError
+from warp_softarm.model.params import ArmParams
+from warp_softarm.model.precision import types_of
 
 
 @dataclasses.dataclass

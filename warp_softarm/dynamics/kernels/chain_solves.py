@@ -20,7 +20,7 @@ from typing import Any
 
 import warp as wp
 
-from .physics import physics, precision_factory
+from warp_softarm.physics.terms import physics, precision_factory
 
 
 @precision_factory

@@ -32,9 +32,9 @@ curvature and the structured Newton direction (:data:`KERNELS`).
 
 import warp as wp
 
-from .statics_common import (CS, DIR, GRAD, GT, N_COMMON_FIELDS, QX, QY, SN, TP, TPP, U, chain_rule, no_control,
+from warp_softarm.statics.kernels.common import (CS, DIR, GRAD, GT, N_COMMON_FIELDS, QX, QY, SN, TP, TPP, U, chain_rule, no_control,
                              wp_struct)
-from .statics_newton import projected_newton
+from warp_softarm.statics.kernels.newton import projected_newton
 
 wp.set_module_options({"enable_backward": False})
 

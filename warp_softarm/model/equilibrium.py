@@ -9,7 +9,7 @@ joint potential over the turning angle theta_k, which gives
 and theta_k = 0 where the control does not act (uncontrolled joints are straight). theta_N = 0 always (ghost
 joint q_{N+1} = q_N + d_N). Positions follow by summing link directions from the clamp
 q_0 = (0, 0) with the base tangent (0, -1). These NumPy functions are the reference that the
-Warp kernels of :mod:`warp_softarm.statics` and the dynamics' settling tests are checked against.
+Warp kernels of :mod:`warp_softarm.statics.reach` and the dynamics' settling tests are checked against.
 Shapes: leading batch axes are allowed everywhere; the joint axis is last (before the xy axis).
 """
 
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .params import ArmParams
+from warp_softarm.model.params import ArmParams
 
 BASE_ANGLE = -0.5 * np.pi  # phi(0): the arm hangs along -y
 

@@ -1,0 +1,2 @@
+"""Dynamic optimal control: the dynamic functional, its adjoint gradients and the
+optimizers (docs/control.md)."""

@@ -1,0 +1,2 @@
+"""The arm's inputs: profiles, deactivation sets, presets, precisions, the discrete
+equilibrium (docs/model.md). Imports nothing of the other layers."""
