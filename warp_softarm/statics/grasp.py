@@ -538,7 +538,9 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
             (the same projected-Newton skeleton, statics/kernels/newton; abandoning hopeless starts
             between continuation stages by the same rule).
         mesh_continuation: None (default): on where :func:`mesh_levels` has more than one level
-            (N >= 2 MESH_COARSEST); True: the same; False: off, one solve at N from the starts.
+            (N >= 2 MESH_COARSEST), and below that the one level is solved as a coarsest level,
+            from max(n_starts, MESH_COARSE_STARTS) starts; True: the same; False: off, one solve
+            at N from the n_starts starts.
             With it, each level (MESH_COARSEST ... N, doubling; the coarsest from
             max(n_starts, MESH_COARSE_STARTS) starts) adds the coarser level's optimum,
             interpolated in s, to the default starts; ``mesh_levels`` of the result records the
@@ -557,8 +559,13 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
     if extra.shape[1] and isinstance(n_starts, (int, np.integer)) and not isinstance(n_starts, bool) and n_starts == 0:
         base, levels = np.zeros((0, n + 1)), (n,)  # the extra starts alone (nothing to continue from)
     else:
-        base = start_controls(n, n_starts, seed)  # validates n_starts
+        start_controls(n, n_starts, seed)  # validates n_starts
         levels = mesh_levels(n) if mesh_continuation is not False else (n,)
+        # with continuation on, a solve with no coarser level is itself the coarsest level: it
+        # searches MESH_COARSE_STARTS basins (consistent Test 8, N = 50: 8 starts end 34% above
+        # the best basin, 0.0945 vs 0.0705; 64 cost 0.32 s instead of 0.04 s)
+        single = len(levels) == 1 and mesh_continuation is not False
+        base = start_controls(n, max(n_starts, MESH_COARSE_STARTS) if single else n_starts, seed)
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 0:
         raise InputError("max_iterations", max_iterations, "expected an integer >= 0")
     kw = dict(tau=tau, tol=tol, max_iterations=max_iterations, abandon=bool(abandon), device=device)
