@@ -259,7 +259,7 @@ def _validate_equilibrium(row: dict) -> None:
 
 
 def solve_equilibrium_shard(rows: list[dict], *, seed: int, device: str) -> dict[str, np.ndarray]:
-    """Equilibrium shapes of a shard's controls (NumPy reference, CONVENTIONS section 1)."""
+    """Equilibrium shapes of a shard's controls (NumPy reference, docs/conventions.md section 1)."""
     from warp_softarm.model.equilibrium import equilibrium_shape, equilibrium_turning_angles, signed_curvature
     from warp_softarm.model.expressions import parse_expression
 

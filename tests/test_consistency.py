@@ -2,7 +2,7 @@
 
 A static optimal control, held constant in time, drives the damped dynamics (paper friction
 beta, gamma) to the static optimal shape at the same N: the two share the discrete equilibrium
-of CONVENTIONS section 1.
+of docs/conventions.md section 1.
 """
 
 import numpy as np

@@ -83,7 +83,7 @@ def test_gradient_matches_central_differences(preset, discretization, rng):
 def _solve_preset(preset, **kw):
     pre = get_preset(preset)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # s0 = 0.55 snaps to 0.56 at N = 50 (CONVENTIONS 3)
+        warnings.simplefilter("ignore")  # s0 = 0.55 snaps to 0.56 at N = 50 (docs/conventions.md 3)
         return solve_grasp(params_from_preset(pre), pre["object"], pre["grasp_weight"], tau=pre["tau"], **kw)
 
 

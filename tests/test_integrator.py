@@ -16,7 +16,7 @@ LINK_TOL_F64 = 1e-12      # relative link-length error, float64 round-off over a
 LINK_TOL_F32 = 1e-5       # float32: positions of size 1 carry ~6e-8 absolute error on links of 0.02
 ENERGY_ORDER = 2.0        # velocity Verlet / RATTLE
 ORDER_TOL = 0.15          # on the fitted log-log slope
-SETTLE_TOL = 1e-6         # distance to the discrete equilibrium (CONVENTIONS section 1)
+SETTLE_TOL = 1e-6         # distance to the discrete equilibrium (docs/conventions.md section 1)
 EB_BETA1 = 1.8751040687   # first root of 1 + cos b cosh b = 0 (cantilever)
 
 

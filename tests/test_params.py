@@ -60,7 +60,7 @@ def test_morphology():
 
 
 def _continuous_tip(u_fn):
-    """Tip of phi' = omega_bar u, phi(0) = -pi/2 (CONVENTIONS 1), by a fine trapezoid rule."""
+    """Tip of phi' = omega_bar u, phi(0) = -pi/2 (docs/conventions.md 1), by a fine trapezoid rule."""
     pf = make_params(40000)
     kap = pf.omega_bar * u_fn(pf.s)
     phi = -np.pi / 2 + np.concatenate([[0], np.cumsum(0.5 * (kap[1:] + kap[:-1]) * np.diff(pf.s))])

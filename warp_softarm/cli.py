@@ -1,4 +1,4 @@
-"""The ``softarm`` command line (CONVENTIONS section 4).
+"""The ``softarm`` command line (docs/conventions.md section 4).
 
 Each subcommand lives in ``warp_softarm/commands/<name>.py`` and exposes
 ``add_arguments(parser)`` and ``run(args, timer) -> (result: dict, arrays: dict)``; this module

@@ -1,4 +1,4 @@
-"""Simulation configs (TOML, CONVENTIONS section 4): preset + overrides -> params, control, batch.
+"""Simulation configs (TOML, docs/conventions.md section 4): preset + overrides -> params, control, batch.
 
 No physics here: this module only reads, validates and samples. Every key is checked (an
 unknown key is an :class:`InputError` naming it, exit code 2), every profile is an expression

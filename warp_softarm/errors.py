@@ -1,4 +1,4 @@
-"""Error types and their exit codes (CONVENTIONS section 4).
+"""Error types and their exit codes (docs/conventions.md section 4).
 
 InputError -> exit 2 (bad input; the message names the field and the value).
 SimulationDiverged, NotConverged -> exit 1 (a failure of the computation).

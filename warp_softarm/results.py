@@ -1,4 +1,4 @@
-"""Result files (CONVENTIONS section 4): DIR/result.json and DIR/arrays.npz, written atomically.
+"""Result files (docs/conventions.md section 4): DIR/result.json and DIR/arrays.npz, written atomically.
 
 Every write goes to a temporary file in the same folder followed by os.replace, so an
 interrupted command never leaves a half-written result behind.

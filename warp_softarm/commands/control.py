@@ -25,7 +25,7 @@ from warp_softarm.errors import InputError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="paper-dynamic-test2", help="control preset")
     parser.add_argument("--config", type=Path, default=None,
-                        help="TOML config (CONVENTIONS section 4; its [control] u is ignored: u^s is the start)")
+                        help="TOML config (docs/conventions.md section 4; its [control] u is ignored: u^s is the start)")
     parser.add_argument("--nodes", type=int, default=None, help="number of links N (default: the preset's)")
     parser.add_argument("--target", type=float, nargs=2, metavar=("X", "Y"), default=None, help="target q*")
     parser.add_argument("--deactivate", default=None, help='deactivation set I, e.g. "0.35:0.65,0.8"')

@@ -3,7 +3,7 @@
 The object is the preset's unless --object is given (circle: --center --radius; square:
 --center --half-side; rectangle: --center --half-width --half-height; polygon: --vertices
 "x1,y1;x2,y2;..."). The grasp weight is the preset's unless --weight-intervals "a:b,..." or
---weight-points "s1,s2" are given. Writes result.json (CONVENTIONS section 4 fields, with
+--weight-points "s1,s2" are given. Writes result.json (docs/conventions.md section 4 fields, with
 min_signed_distance), arrays.npz and shape.png / curvature.png.
 """
 

@@ -4,7 +4,7 @@ The job composes the other subcommands, each run in-process into its own sub-fol
 (test1..test8, dynamic-test2, reachability-map), so each part leaves the same result.json,
 arrays.npz and figures as when run alone. A part whose result.json is already there (from an
 earlier, interrupted run with the same --out) is reused unless --force is given: rerunning
-resumes. The report compares the measured quantities with the paper's claims (CONVENTIONS
+resumes. The report compares the measured quantities with the paper's claims (docs/conventions.md
 section 3); it states measurements, it does not check them against expected numbers.
 """
 
@@ -126,7 +126,7 @@ def _row(arrays: dict, key: str):
 
 
 def measure_claims(out: Path, status: dict) -> dict:
-    """Measure each of the paper's claims from the parts' result files (CONVENTIONS section 3)."""
+    """Measure each of the paper's claims from the parts' result files (docs/conventions.md section 3)."""
     m: dict[str, dict] = {}
     for k in REACH_TESTS:
         name = f"test{k}"

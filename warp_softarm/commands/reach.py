@@ -1,7 +1,7 @@
 """``softarm reach``: static optimal reachability (paper Sec. 3.1, Tests 1-4).
 
 One target (``--target X Y`` or the preset's q*) or a batch (``--targets FILE.csv`` with header
-``x,y``) solved in one kernel launch. Writes result.json (CONVENTIONS section 4 fields; for a
+``x,y``) solved in one kernel launch. Writes result.json (docs/conventions.md section 4 fields; for a
 batch, summary statistics), arrays.npz (one row per target: u, theta, q, kappa, tip, cost, ...)
 and, unless --no-figures, shape.png and curvature.png (first target).
 """

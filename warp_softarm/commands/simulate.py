@@ -16,7 +16,7 @@ import numpy as np
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, required=True, help="simulation config (TOML, CONVENTIONS section 4)")
+    parser.add_argument("--config", type=Path, required=True, help="simulation config (TOML, docs/conventions.md section 4)")
     parser.add_argument("--precision", choices=("float32", "float64"), default=None,
                         help="override the config's precision (default float64)")
     parser.add_argument("--substeps", type=int, default=None,

@@ -1,4 +1,4 @@
-"""``softarm study NAME``: batched parameter studies (CONVENTIONS section 4).
+"""``softarm study NAME``: batched parameter studies (docs/conventions.md section 4).
 
 Studies:
     reachability-map   static optimal reach over a grid of targets x deactivation sets

@@ -1,4 +1,4 @@
-"""The discrete equilibrium shared by the dynamics and the static solvers (CONVENTIONS section 1).
+"""The discrete equilibrium shared by the dynamics and the static solvers (docs/conventions.md section 1).
 
 Under a time-constant control u the discrete arm's equilibrium minimizes, joint by joint, the
 joint potential over the turning angle theta_k, which gives

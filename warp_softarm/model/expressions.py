@@ -1,4 +1,4 @@
-"""Safe evaluator for profile expressions in s (and t) (CONVENTIONS section 4).
+"""Safe evaluator for profile expressions in s (and t) (docs/conventions.md section 4).
 
 Grammar: numbers, the names s, t, pi, e, the operators + - * / ** (unary + -), comparisons
 (< <= > >=, giving 0/1, for use inside ``where``), and the functions exp, log, sin, cos, tan,

@@ -1,6 +1,6 @@
 """Arm parameters: the seven profiles sampled on the joints, the deactivation set, validation.
 
-Profiles (paper Tables 4 and 5, CONVENTIONS section 2) are given as expression strings in s,
+Profiles (paper Tables 4 and 5, docs/conventions.md section 2) are given as expression strings in s,
 numbers, callables of an array s, or arrays of length N+1, and sampled at the joints
 s_k = k l, l = 1/N, k = 0..N. The deactivation set I (closed intervals and points) zeroes mu
 there (paper Remark "Deactivated controls"); where mu = 0 the control has no effect and no cost.

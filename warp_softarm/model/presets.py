@@ -1,4 +1,4 @@
-"""The paper's tests as presets (CONVENTIONS sections 2 and 3).
+"""The paper's tests as presets (docs/conventions.md sections 2 and 3).
 
 A preset is a plain dict of inputs; the static solvers, the simulator and the controller read
 the keys they need. Keys: kind ("reach", "grasp", "control"), nodes, target, tau, deactivate
@@ -30,7 +30,7 @@ PRESETS: dict[str, dict] = {
     "paper-test2": {"kind": "reach", "nodes": PAPER_NODES, "deactivate": [[0.35, 0.65]], "curvature_bound": True},
     "paper-test3": {"kind": "reach", "nodes": PAPER_NODES, "deactivate": [[0.25, 0.4], [0.6, 0.75]],
                     "curvature_bound": True},
-    # Point controls sit on joints: N = 48 puts 0.25, 0.5, 0.75 on the grid (CONVENTIONS section 3).
+    # Point controls sit on joints: N = 48 puts 0.25, 0.5, 0.75 on the grid (docs/conventions.md section 3).
     "paper-test4": {"kind": "reach", "nodes": 48, "deactivate": [], "controlled_points": [0.0, 0.25, 0.5, 0.75],
                     "curvature_bound": False},
     "paper-test5": {"kind": "grasp", "nodes": PAPER_NODES, "deactivate": [], "curvature_bound": True,

@@ -1,6 +1,6 @@
 """Physics terms of the discrete arm, each written once (paper Sec. 2.1).
 
-Notation (CONVENTIONS section 1): l = 1/N, d_k = q_k - q_{k-1}, clamp ghost d_0 = (0, -l),
+Notation (docs/conventions.md section 1): l = 1/N, d_k = q_k - q_{k-1}, clamp ghost d_0 = (0, -l),
 c_k = d_k x d_{k+1} (= l^2 sin theta_k on the constraint), p_k = d_k . d_{k+1}. The joint
 potential of joint k (k = 0..N-1) is
 
@@ -152,12 +152,12 @@ def physics(precision) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def cross2(a: V, b: V) -> R:
-        """a x b = a_x b_y - a_y b_x (CONVENTIONS section 1)."""
+        """a x b = a_x b_y - a_y b_x (docs/conventions.md section 1)."""
         return a[0] * b[1] - a[1] * b[0]
 
     @wp.func
     def clamp_ghost_link(link_length: R) -> V:
-        """d_0 = q_0 - q_{-1} = (0, -l): the clamped base tangent (CONVENTIONS section 1)."""
+        """d_0 = q_0 - q_{-1} = (0, -l): the clamped base tangent (docs/conventions.md section 1)."""
         return V(R(0.0), -link_length)
 
     @wp.func
@@ -199,7 +199,7 @@ def physics(precision) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def control_target(u: R, alpha: R, u_bound: R) -> R:
-        """sin(alpha_k u_k), u clipped to [-u_bound, u_bound] (CONVENTIONS section 4)."""
+        """sin(alpha_k u_k), u clipped to [-u_bound, u_bound] (docs/conventions.md section 4)."""
         return wp.sin(alpha * wp.clamp(u, -u_bound, u_bound))
 
     @wp.func
@@ -238,7 +238,7 @@ def physics(precision) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def control_potential(c: Any, target: Any, jp: Any, link_length: R):
-        """mu_k (sin(alpha_k u_k) - c_k/l^2)^2 / (2 l) (CONVENTIONS section 1)."""
+        """mu_k (sin(alpha_k u_k) - c_k/l^2)^2 / (2 l) (docs/conventions.md section 1)."""
         r = target - divide_by(c, link_length * link_length)
         return divide_by(times(times(R(0.5) * jp.mu, r), r), link_length)
 

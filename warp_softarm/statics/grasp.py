@@ -6,7 +6,7 @@
 Objects are signed distances phi (negative inside): :class:`Circle`, :class:`Rectangle`
 (axis-aligned; a square is a rectangle with equal half sides) and :class:`Polygon` (any simple
 polygon, convex or concave). The grasp weight mu0 (:class:`GraspWeight`) is a sum of interval
-indicators (trapezoid rule on the joints) and unit point masses (no ds weight, CONVENTIONS
+indicators (trapezoid rule on the joints) and unit point masses (no ds weight, docs/conventions.md
 section 3; an off-grid point snaps to the nearest joint with a warning). The obstacle term
 chi_inside uses the trapezoid weights on every joint.
 

@@ -2,7 +2,7 @@
 
     minimize  J(u) = 1/2 int_{[0,1]\\I} u^2 ds + 1/(2 tau) |q(1) - q*|^2   subject to |u| <= 1
 
-on the discrete equilibrium of CONVENTIONS section 1 (the same relation the dynamics settles
+on the discrete equilibrium of docs/conventions.md section 1 (the same relation the dynamics settles
 on at the same N). The integral is the trapezoid rule on the joints (``ArmParams.control_weights``).
 B instances (targets, deactivation sets, parameters) times ``n_starts`` starts are solved by
 one thread per (instance, start), each running a projected Newton method with an O(N)
@@ -106,7 +106,7 @@ class StaticSolution:
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     def summary(self, i: int = 0) -> dict:
-        """The CONVENTIONS section 4 result.json scalars of instance i."""
+        """The docs/conventions.md section 4 result.json scalars of instance i."""
         return solution_summary(self, i)
 
 
@@ -211,7 +211,7 @@ def check_positive(value, field: str) -> float:
 def model_arrays(plist: list[ArmParams]) -> dict[str, np.ndarray]:
     """Per-instance model rows (leading dim 1 or B): gain, alpha, weight, lower, upper."""
     weight = np.stack([p.control_weights for p in plist])
-    weight[:, -1] = 0.0  # theta_N = 0: the tip joint's control has no effect (CONVENTIONS 1)
+    weight[:, -1] = 0.0  # theta_N = 0: the tip joint's control has no effect (docs/conventions.md 1)
     gain = np.stack([p.control_gain for p in plist])
     gain = np.where(weight > 0, gain, 0.0)
     alpha = np.stack([p.alpha for p in plist])

@@ -42,7 +42,7 @@ def rollout(precision) -> _pytypes.SimpleNamespace:
     @wp.func
     def eval_control_targets_at(joint: P.JointRows, pa: int, u: P.Controls, ua: int, lo: int, hi: int, w: R,
                                 arm: int, n: int, target_out: P.RealRows):
-        """target_k = sin(alpha_k clip(u(s_k, t))) for k = 0..N-1, u(t) = (1-w) u[lo] + w u[hi] (CONVENTIONS 1, 4)."""
+        """target_k = sin(alpha_k clip(u(s_k, t))) for k = 0..N-1, u(t) = (1-w) u[lo] + w u[hi] (docs/conventions.md 1, 4)."""
         for k in range(n):
             target_out[arm, k] = P.control_target_at(joint[pa, k], u, ua, lo, hi, w, k)
 

@@ -2,7 +2,7 @@
 
 Both run, one Warp thread per (instance, start), the one projected Newton method of
 :mod:`statics_newton` (Bertsekas, SIAM J. Control Optim. 20, 1982) with tau continuation on the
-same discrete equilibrium (CONVENTIONS section 1); they differ only in the penalty term and in how
+same discrete equilibrium (docs/conventions.md section 1); they differ only in the penalty term and in how
 the Newton direction on the free set is computed. This module holds the building blocks of that
 skeleton: the per-thread field layout of the common fields, the solver constants, the forward
 shape from the controls, the joint derivatives theta'(u), theta''(u), the start clamp, a joint's
@@ -102,7 +102,7 @@ def next_joint(work: wp.array3d(dtype=wp.float64), t: int, fqx: int, fqy: int, k
 def arm_shape(gain: wp.array2d(dtype=wp.float64), alpha: wp.array2d(dtype=wp.float64),
               weight: wp.array2d(dtype=wp.float64), p: int, n: int, link_length: wp.float64,
               work: wp.array3d(dtype=wp.float64), t: int, fu: int, fqx: int, fqy: int) -> wp.float64:
-    """Equilibrium positions from u (CONVENTIONS section 1) into work[t, fqx/fqy], sin(alpha u) and
+    """Equilibrium positions from u (docs/conventions.md section 1) into work[t, fqx/fqy], sin(alpha u) and
     cos(theta) of the controlled joints into work[t, SN/CS]; returns 1/2 sum w u^2."""
     chain = wp.vec4d(F64(0.0), F64(-1.0), F64(0.0), F64(0.0))
     work[t, fqx, 0] = F64(0.0)

@@ -1,6 +1,6 @@
 """Static optimal grasping: one Warp thread solves one (instance, start) problem.
 
-Problem (paper eq. contactfunctional, CONVENTIONS section 3) over the controls of the
+Problem (paper eq. contactfunctional, docs/conventions.md section 3) over the controls of the
 controlled joints:
 
     G(u) = 1/2 sum_k w_k u_k^2 + 1/(2 tau) sum_k phi(q_k)^2 (W_in_k [phi < 0] + W_out_k [phi >= 0])

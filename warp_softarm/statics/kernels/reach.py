@@ -1,6 +1,6 @@
 """Static optimal reachability: one Warp thread solves one (instance, start) problem.
 
-Problem (paper eq. js, CONVENTIONS sections 1 and 3), over the controls u_k of the controlled
+Problem (paper eq. js, docs/conventions.md sections 1 and 3), over the controls u_k of the controlled
 joints (weight w_k > 0, k < N):
 
     J(u) = 1/2 sum_k w_k u_k^2 + 1/(2 tau) |q_N(u) - q*|^2,    lower <= u_k <= upper,
