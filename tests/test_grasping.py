@@ -300,3 +300,14 @@ def test_contact_quadrature_converges_for_a_smooth_shape():
     assert min(errors["paper"][:3]) > 1e-3  # N = 25, 50, 100: a point mass between joints snaps
     arm = np.array(errors["arm"])
     assert arm[-1] < 2e-5 and arm[-1] < arm[0] / 50 and np.all(arm[2:] < arm[0] / 10), arm
+
+
+def test_grasp_warm_start_is_one_more_start():
+    pre = get_preset("paper-test6")
+    p = params_from_preset(pre, nodes=40)
+    cold = solve_grasp(p, pre["object"], pre["grasp_weight"], mesh_continuation=False)
+    warm = solve_grasp(p, pre["object"], pre["grasp_weight"], mesh_continuation=False, u0=cold.u[0])
+    assert warm.n_starts == cold.n_starts + 1
+    assert warm.cost[0] <= cold.cost[0] * (1 + 1e-12)
+    with pytest.raises(InputError, match="u0"):
+        solve_grasp(p, pre["object"], pre["grasp_weight"], u0=np.zeros(7))

@@ -177,3 +177,21 @@ def test_bad_inputs():
         solve_reach(p, PAPER_TARGET, n_starts=0)
     with pytest.raises(InputError, match="params.nodes"):
         solve_reach([make_params(20), make_params(30)], [PAPER_TARGET, PAPER_TARGET])
+
+
+def test_warm_start_from_a_coarser_optimum():
+    """u0 = the N = 50 optimum interpolated onto N = 100 converges to the cold solve's optimum,
+    from that start, in fewer iterations than the cold starts need."""
+    pre = get_preset("paper-test2")
+    coarse = solve_reach(params_from_preset(pre, nodes=50), np.array([PAPER_TARGET]))
+    fine = params_from_preset(pre, nodes=100)
+    u0 = np.interp(fine.s, coarse.s, coarse.u[0])
+    cold = solve_reach(fine, np.array([PAPER_TARGET]), n_starts=4)
+    warm = solve_reach(fine, np.array([PAPER_TARGET]), n_starts=4, u0=u0)
+    assert warm.n_starts == 5 and warm.converged[0]
+    assert warm.cost[0] == pytest.approx(cold.cost[0], rel=1e-9)
+    assert warm.start_iterations[0, -1] < cold.iterations[0]
+    alone = solve_reach(fine, np.array([PAPER_TARGET]), n_starts=1, u0=np.zeros(101))
+    assert alone.n_starts == 2
+    with pytest.raises(InputError, match="u0"):
+        solve_reach(fine, np.array([PAPER_TARGET]), u0=np.zeros(51))

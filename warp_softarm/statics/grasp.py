@@ -29,9 +29,10 @@ import numpy as np
 from warp_softarm.model.equilibrium import signed_curvature
 from warp_softarm.errors import InputError
 from warp_softarm.model.params import ArmParams
-from warp_softarm.statics.reach import (REACH_CHUNK, STATUS_ABANDONED, StaticSolution, _to_wp, _warp, as_params_list, best_starts, check_positive,
-                      cost_gradient, curvature_lengths, model_arrays, run_projected_newton, shape_fields,
-                      solution_summary, start_controls)
+from warp_softarm.statics.reach import (REACH_CHUNK, STATUS_ABANDONED, StaticSolution, _to_wp, _warp,
+                                        as_params_list, best_starts, check_positive, cost_gradient,
+                                        curvature_lengths, model_arrays, run_projected_newton, shape_fields,
+                                        solution_summary, start_controls, warm_start)
 
 #: First tau-continuation stage of the grasp solver (then /10 per stage down to tau;
 #: statics/kernels/common.TAU_START) and the KKT tolerance of the intermediate stages (STAGE_TOL).
@@ -526,7 +527,7 @@ def _solve_level(plist, objs, wts, b, starts, *, tau, tol, max_iterations, aband
 
 def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 8, seed: int = 0,
                 tol: float = 1e-6, max_iterations: int = 300, abandon: bool = True, mesh_continuation=None,
-                extra_starts=None, device: str = "cpu") -> GraspSolution:
+                extra_starts=None, u0=None, device: str = "cpu") -> GraspSolution:
     """Static optimal grasping for B instances, n_starts starts each (one kernel launch per mesh level).
 
     Args:
@@ -548,6 +549,8 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
         extra_starts: further starts, (K, N+1) shared or (B, K, N+1) per instance, after the
             default ones (at N; with mesh continuation they join the finest level only). With
             extra starts, n_starts = 0 runs them alone (and no mesh continuation).
+        u0: a warm start, (N+1,) shared or (B, N+1) per instance, as in
+            :func:`warp_softarm.statics.reach.solve_reach`: one more start (before the extra ones).
     """
     b, plist, objs, wts = _problem(params, objects, weights)
     tau = check_positive(tau, "tau")
@@ -556,6 +559,8 @@ def solve_grasp(params, objects, weights, *, tau: float = 1e-4, n_starts: int = 
         raise InputError("mesh_continuation", mesh_continuation, "expected None (auto), True or False")
     n = plist[0].nodes
     extra = _as_extra_starts(extra_starts, b, n)
+    if u0 is not None:
+        extra = np.concatenate([warm_start(u0, b, n)[:, None], extra], axis=1)
     if extra.shape[1] and isinstance(n_starts, (int, np.integer)) and not isinstance(n_starts, bool) and n_starts == 0:
         base, levels = np.zeros((0, n + 1)), (n,)  # the extra starts alone (nothing to continue from)
     else:

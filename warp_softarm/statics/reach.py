@@ -360,7 +360,7 @@ def cost_gradient(wp, K, model: dict, data, tau: float, u: np.ndarray, device: s
 
 
 def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int = 4, seed: int = 0,
-                tol: float = 1e-6, max_iterations: int = 200, abandon: bool = True,
+                tol: float = 1e-6, max_iterations: int = 200, abandon: bool = True, u0=None,
                 device: str = "cpu") -> ReachSolution:
     """Static optimal reachability for B instances, n_starts starts each, one kernel launch per
     continuation stage (one thread per instance x start), hopeless starts abandoned between stages.
@@ -379,6 +379,9 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
             ABANDON_RATIO x the instance's best + ABANDON_MARGIN, or the stage point of an earlier
             start within ABANDON_SAME_POINT); decided per instance from its own starts only.
             False runs every start to the end.
+        u0: a warm start, (N+1,) shared or (B, N+1) per instance (e.g. an earlier optimum, or a
+            coarser N's interpolated in s): solved as one more start after the n_starts default
+            ones, so the result is never worse than the default starts alone.
         device: Warp device.
 
     Returns:
@@ -396,6 +399,8 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
         raise InputError("max_iterations", max_iterations, "expected an integer >= 0")
     n = plist[0].nodes
     starts = reach_starts(plist, tgt, n_starts, seed, tau)
+    if u0 is not None:
+        starts = np.concatenate([starts, warm_start(u0, b, n)[:, None]], axis=1)
     wp = _warp(device)
     from warp_softarm.statics.kernels import reach as K
 
@@ -411,7 +416,20 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
                                max_iterations=max_iterations, tau_first=REACH_TAU_START,
                                first_tol=REACH_FIRST_STAGE_TOL, abandon=abandon, n_fields=K.N_FIELDS,
                                chunk=REACH_CHUNK, device=device)
-    return _assemble(plist, tgt, tau, tol, n_starts, *out)
+    return _assemble(plist, tgt, tau, tol, starts.shape[1], *out)
+
+
+def warm_start(u0, b: int, n: int) -> np.ndarray:
+    """A warm start ``u0`` as (B, N+1) controls (InputError naming ``u0``)."""
+    try:
+        arr = np.asarray(u0, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("u0", type(u0).__name__, "expected an array of controls") from None
+    if arr.ndim == 1:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[0] not in (1, b) or arr.shape[1] != n + 1 or not np.all(np.isfinite(arr)):
+        raise InputError("u0", arr.shape, f"expected finite ({n + 1},) or (B, {n + 1}) controls with B = {b}")
+    return np.broadcast_to(arr, (b, n + 1)).copy()
 
 
 def model_rows(rows: dict, b0: int, b1: int):
