@@ -1,4 +1,5 @@
-"""Figures of a reachability map from its store (matplotlib, Agg; imported only when figures are asked for)."""
+"""Figures of a reachability map from its store: ``matplotlib.figure.Figure``s (no pyplot, no backend
+chosen; :mod:`warp_softarm.figures`), written by :func:`write_figures`."""
 
 from __future__ import annotations
 
@@ -39,28 +40,28 @@ def write_figures(data: dict, sets: list[str], grid: int, fig_dir: Path) -> list
     costs = [_image(data, item, grid, "cost") for item in sets]
     finite = np.concatenate([c[np.isfinite(c) & (c > 0)] for c in costs]) if costs else np.array([1.0])
     vmin, vmax = (np.log10(finite.min()), np.log10(finite.max())) if finite.size else (0, 1)
-    paths = [_heatmap(data, item, grid, vmin, vmax, fig_dir) for item in sets]
-    paths.append(_comparison(data, sets, grid, fig_dir))
+    from warp_softarm.figures import save_figure
+
+    from .reachability import set_label
+
+    paths = []
+    for item in sets:
+        name = f"reachability_{set_label(item).replace('=', '_').replace(':', '-').replace(',', '_')}.png"
+        paths.append(save_figure(heatmap_figure(data, item, grid, vmin, vmax), fig_dir / name))
+    paths.append(save_figure(comparison_figure(data, sets, grid), fig_dir / "reachability_comparison.png", dpi=110))
     return paths
 
 
-def _pyplot():
-    import matplotlib
+def heatmap_figure(data, item, grid, vmin, vmax):
+    """log10 of the optimal cost over the targets of one set, the reached region outlined."""
+    from warp_softarm.figures import new_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _heatmap(data, item, grid, vmin, vmax, fig_dir) -> Path:
     from .reachability import set_label
 
-    plt = _pyplot()
     extent = (-1, 1, -1, 1)
     cost = _image(data, item, grid, "cost")
     reached = _image(data, item, grid, "reached")
-    fig, ax = plt.subplots(figsize=(5.4, 4.6), constrained_layout=True)
+    fig, ax = new_figure(figsize=(5.4, 4.6), layout="constrained")
     im = ax.imshow(np.log10(np.where(cost > 0, cost, np.nan)), origin="lower", extent=extent, cmap="viridis",
                    vmin=vmin, vmax=vmax, interpolation="nearest")
     if np.nanmax(np.nan_to_num(reached, nan=0)) > 0 and np.nanmin(np.nan_to_num(reached, nan=1)) < 1:
@@ -70,22 +71,21 @@ def _heatmap(data, item, grid, vmin, vmax, fig_dir) -> Path:
     frac = np.nanmean(reached) if np.isfinite(reached).any() else float("nan")
     ax.set_title(f"{set_label(item)}: log10 optimal cost (reached {100 * frac:.1f}% of targets)", fontsize=9)
     fig.colorbar(im, ax=ax, label="log10 J")
-    p = fig_dir / f"reachability_{set_label(item).replace('=', '_').replace(':', '-').replace(',', '_')}.png"
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    return p
+    return fig
 
 
-def _comparison(data, sets, grid, fig_dir) -> Path:
+def comparison_figure(data, sets, grid):
+    """The reached region of each set against the first set's, and the reached fractions."""
     from matplotlib.colors import ListedColormap
+
+    from warp_softarm.figures import new_figure
 
     from .reachability import set_label
 
-    plt = _pyplot()
     extent = (-1, 1, -1, 1)
     base = np.nan_to_num(_image(data, sets[0], grid, "reached"), nan=0.0) > 0.5
     n = len(sets)
-    fig, axes = plt.subplots(1, n + 1, figsize=(3.2 * (n + 1), 3.4), constrained_layout=True, squeeze=False)
+    fig, axes = new_figure(1, n + 1, figsize=(3.2 * (n + 1), 3.4), layout="constrained", squeeze=False)
     cmap = ListedColormap(["#f0f0f0", "#2c7fb8", "#d7301f"])
     fractions = []
     for ax, item in zip(axes[0], sets):
@@ -103,7 +103,4 @@ def _comparison(data, sets, grid, fig_dir) -> Path:
     ax.set_xticks(range(n), [set_label(s) for s in sets], rotation=30, fontsize=8)
     ax.set_ylabel("targets reached (%)")
     ax.set_title("reached fraction", fontsize=9)
-    p = fig_dir / "reachability_comparison.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return fig

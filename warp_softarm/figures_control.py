@@ -1,23 +1,17 @@
 """The paper's Sec. 3.2 figure: J_q*(t), J_u(t), J_v(t) for the static (top) and dynamic
-(bottom) optimal control. matplotlib is imported lazily (Agg backend)."""
+(bottom) optimal control, as a ``matplotlib.figure.Figure`` (no pyplot; see :mod:`warp_softarm.figures`)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
+from warp_softarm.figures import new_figure
 
-def plot_control_comparison(t, static: dict, dynamic: dict, out_dir, *, arm: int = 0,
-                            name: str = "energies_static_vs_dynamic.png") -> Path:
+
+def plot_control_comparison(t, static: dict, dynamic: dict, *, arm: int = 0):
     """Two rows (static, dynamic) of three panels; ``static``/``dynamic``: J_q, J_u, J_v (F, B)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     t = np.asarray(t)
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6), sharex=True)
+    fig, axes = new_figure(2, 3, figsize=(12, 6), sharex=True)
     titles = (r"$\mathcal{J}_{q^*}(t)=|q(1,t)-q^*|^2$", r"$\mathcal{J}_u(t)=\int u^2\,ds$",
               r"$\mathcal{J}_v(t)=\frac{1}{2}\int\rho|q_t|^2\,ds$")
     for row, (label, curves) in enumerate((("static $u^s$", static), ("dynamic $u^d$", dynamic))):
@@ -41,8 +35,4 @@ def plot_control_comparison(t, static: dict, dynamic: dict, out_dir, *, arm: int
         for row in range(2):
             axes[row, col].set_ylim(lo, hi)
     fig.tight_layout()
-    out = Path(out_dir) / name
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return fig

@@ -1,30 +1,20 @@
 """Figures of the static problems (paper Figs. stationary1-square2): shape q(s) and curvature.
 
-matplotlib is imported lazily with the Agg backend, so importing this module costs nothing.
+Both return a ``matplotlib.figure.Figure`` (no pyplot, no backend chosen; see
+:mod:`warp_softarm.figures`), which the CLI saves with ``save_figure``.
 Uncontrolled links (mu = 0 at both ends) are drawn hollow/light, as the paper draws them white.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+from warp_softarm.figures import new_figure
 
 
-def plot_shape(path: Path, q: np.ndarray, controlled: np.ndarray, *, target=None, outline=None,
-               title: str = "") -> Path:
+def plot_shape(q: np.ndarray, controlled: np.ndarray, *, target=None, outline=None, title: str = ""):
     """q(s) (N+1, 2) with controlled links dark, uncontrolled links light; target point or object."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5, 5))
+    fig, ax = new_figure(figsize=(5, 5))
     seg_on = controlled[:-1] | controlled[1:]
     for j in range(len(q) - 1):
         style = dict(color="tab:blue", lw=4, solid_capstyle="round") if seg_on[j] else \
@@ -42,16 +32,13 @@ def plot_shape(path: Path, q: np.ndarray, controlled: np.ndarray, *, target=None
     ax.set_title(title or "q(s) (gray: uncontrolled)")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return fig
 
 
-def plot_curvature(path: Path, s: np.ndarray, kappa: np.ndarray, omega_bar: np.ndarray, controlled: np.ndarray,
-                   *, title: str = "") -> Path:
+def plot_curvature(s: np.ndarray, kappa: np.ndarray, omega_bar: np.ndarray, controlled: np.ndarray, *,
+                   title: str = ""):
     """kappa(s) (bold) with the bounds +-omega_bar (thin); uncontrolled joints shaded."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = new_figure(figsize=(6, 3.5))
     ax.plot(s, omega_bar, "k-", lw=0.8, label=r"$\pm\bar\omega$")
     ax.plot(s, -omega_bar, "k-", lw=0.8)
     ax.plot(s, kappa, "-", color="tab:blue", lw=2.2, label=r"$\kappa(s)$")
@@ -65,6 +52,4 @@ def plot_curvature(path: Path, s: np.ndarray, kappa: np.ndarray, omega_bar: np.n
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return fig

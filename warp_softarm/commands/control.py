@@ -207,11 +207,12 @@ def run(args, timer):
         for key in ("J_q", "J_u", "J_v", "tip", "q"):
             arrays[f"{key}_{tag}"] = getattr(tr, key)
     if not args.no_figures:
+        from warp_softarm.figures import save_figure
         from warp_softarm.figures_control import plot_control_comparison
 
         fig = plot_control_comparison(td.t, {"J_q": ts.J_q, "J_u": ts.J_u, "J_v": ts.J_v},
-                                      {"J_q": td.J_q, "J_u": td.J_u, "J_v": td.J_v}, args.out)
-        result["figures"] = [str(fig)]
+                                      {"J_q": td.J_q, "J_u": td.J_u, "J_v": td.J_v})
+        result["figures"] = [str(save_figure(fig, args.out / "energies_static_vs_dynamic.png"))]
     if not args.no_recording:
         from warp_softarm.commands._recording import record_trajectories
 

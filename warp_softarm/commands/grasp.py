@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 
 from warp_softarm.errors import InputError
-from warp_softarm.commands.reach import _quiet_warp, add_shared_static_arguments, static_setup
+from warp_softarm.commands.reach import _quiet_warp, add_shared_static_arguments, save_static_figures, static_setup
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -103,17 +103,12 @@ def run(args, timer):
               "object": object_spec(args, pre), "grasp_weight": {"intervals": [list(x) for x in weight.intervals],
                                                                   "points": list(weight.points)},
               "deactivate": [list(x) for x in params.deactivation], "curvature_bound": params.curvature_bound,
-              "discretization": params.discretization, "penetration_depth": float(max(0.0, -sol.min_signed_distance[0])), "notes": notes}
+              "discretization": params.discretization,
+              "penetration_depth": float(max(0.0, -sol.min_signed_distance[0])), "notes": notes}
     if not sol.converged[0]:
         result["failure"] = f"not converged: KKT residual {sol.kkt_residual[0]:.3e} > tol {args.tol:g}"
     if not args.no_figures:
-        from warp_softarm.figures_static import plot_curvature, plot_shape
-
-        args.out.mkdir(parents=True, exist_ok=True)
-        plot_shape(args.out / "shape.png", sol.q[0], sol.controlled[0], outline=obj.outline(),
-                   title=f"{args.preset}: q(s), N = {sol.nodes}")
-        plot_curvature(args.out / "curvature.png", sol.s, sol.kappa[0], sol.omega_bar[0], sol.controlled[0],
-                       title=f"{args.preset}: kappa(s)")
+        result["figures"] = save_static_figures(args.out, args.preset, sol, outline=obj.outline())
     if not args.no_recording:
         from warp_softarm.commands._recording import record_static
 

@@ -72,6 +72,17 @@ def discretization_of(args, config_value=None) -> str:
     return check_discretization(value, "--discretization" if getattr(args, "discretization", None) else "discretization")
 
 
+def save_static_figures(out, preset, sol, *, target=None, outline=None) -> list[str]:
+    """shape.png and curvature.png of instance 0 of a static solution in ``out``."""
+    from warp_softarm.figures import save_figure
+    from warp_softarm.figures_static import plot_curvature, plot_shape
+
+    shape = plot_shape(sol.q[0], sol.controlled[0], target=target, outline=outline,
+                       title=f"{preset}: q(s), N = {sol.nodes}")
+    curvature = plot_curvature(sol.s, sol.kappa[0], sol.omega_bar[0], sol.controlled[0], title=f"{preset}: kappa(s)")
+    return [str(save_figure(shape, out / "shape.png")), str(save_figure(curvature, out / "curvature.png"))]
+
+
 def static_setup(args, kind: str):
     """Preset + overrides -> (preset dict, ArmParams, tau, n_starts); validates the numbers."""
     from warp_softarm.model.params import parse_deactivation
@@ -137,13 +148,7 @@ def run(args, timer):
         if not sol.converged.all():
             result["failure"] = f"{int((~sol.converged).sum())} of {len(sol)} targets not converged"
     if not args.no_figures:
-        from warp_softarm.figures_static import plot_curvature, plot_shape
-
-        args.out.mkdir(parents=True, exist_ok=True)
-        plot_shape(args.out / "shape.png", sol.q[0], sol.controlled[0], target=sol.target[0],
-                   title=f"{args.preset}: q(s), N = {sol.nodes}")
-        plot_curvature(args.out / "curvature.png", sol.s, sol.kappa[0], sol.omega_bar[0], sol.controlled[0],
-                       title=f"{args.preset}: kappa(s)")
+        result["figures"] = save_static_figures(args.out, args.preset, sol, target=sol.target[0])
     if not args.no_recording:
         from warp_softarm.commands._recording import record_static
 

@@ -67,9 +67,10 @@ def run(args, timer):
     }
     arrays = {"s": setup.params[0].s, **traj.arrays()}
     if not args.no_figures and traj.t.size > 1:
-        from warp_softarm.figures import plot_trajectory
+        from warp_softarm.figures import save_figure, trajectory_figures
 
-        result["figures"] = [str(p) for p in plot_trajectory(traj, args.out, target=setup.targets[0])]
+        figures = trajectory_figures(traj, target=setup.targets[0])
+        result["figures"] = [str(save_figure(fig, args.out / f"{name}.png")) for name, fig in figures.items()]
     if not args.no_recording and traj.t.size > 1:
         from warp_softarm.commands._recording import record_trajectories
 
