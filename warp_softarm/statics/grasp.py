@@ -29,7 +29,7 @@ import numpy as np
 from warp_softarm.model.equilibrium import signed_curvature
 from warp_softarm.errors import InputError
 from warp_softarm.model.params import ArmParams
-from warp_softarm.statics.reach import (REACH_CHUNK, STATUS_ABANDONED, StaticSolution, _to_wp, _warp,
+from warp_softarm.statics.reach import (REACH_CHUNK, STATUS_ABANDONED, StaticSolution, _to_wp, _warp, as_start_array,
                                         as_params_list, best_starts, check_positive, cost_gradient,
                                         curvature_lengths, model_arrays, run_projected_newton, shape_fields,
                                         solution_summary, start_controls, warm_start)
@@ -492,17 +492,7 @@ def _as_extra_starts(extra, b: int, n: int) -> np.ndarray:
     """Extra starts as (B, K, N+1) (a (K, N+1) or (N+1,) array is shared by every instance)."""
     if extra is None:
         return np.zeros((b, 0, n + 1))
-    try:
-        arr = np.asarray(extra, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError("extra_starts", type(extra).__name__, "expected an array of controls") from None
-    if arr.ndim == 1:
-        arr = arr[None]
-    if arr.ndim == 2:
-        arr = np.broadcast_to(arr[None], (b,) + arr.shape)
-    if arr.ndim != 3 or arr.shape[0] not in (1, b) or arr.shape[2] != n + 1 or not np.all(np.isfinite(arr)):
-        raise InputError("extra_starts", arr.shape, f"expected finite (K, {n + 1}) or (B, K, {n + 1}) controls")
-    return np.broadcast_to(arr, (b,) + arr.shape[1:])
+    return as_start_array(extra, b, n, "extra_starts")
 
 
 def _interpolated(u: np.ndarray, nodes: int) -> np.ndarray:

@@ -419,17 +419,24 @@ def solve_reach(params: ParamsLike, targets, *, tau: float = 1e-4, n_starts: int
     return _assemble(plist, tgt, tau, tol, starts.shape[1], *out)
 
 
-def warm_start(u0, b: int, n: int) -> np.ndarray:
-    """A warm start ``u0`` as (B, N+1) controls (InputError naming ``u0``)."""
+def as_start_array(value, b: int, n: int, field: str) -> np.ndarray:
+    """Starts as (B, K, N+1): (N+1,) one start, (K, N+1) K starts shared by every instance, or
+    (B, K, N+1) per instance (InputError naming ``field``)."""
     try:
-        arr = np.asarray(u0, dtype=np.float64)
+        arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError("u0", type(u0).__name__, "expected an array of controls") from None
-    if arr.ndim == 1:
-        arr = arr[None]
-    if arr.ndim != 2 or arr.shape[0] not in (1, b) or arr.shape[1] != n + 1 or not np.all(np.isfinite(arr)):
-        raise InputError("u0", arr.shape, f"expected finite ({n + 1},) or (B, {n + 1}) controls with B = {b}")
-    return np.broadcast_to(arr, (b, n + 1)).copy()
+        raise InputError(field, type(value).__name__, "expected an array of controls") from None
+    arr = arr.reshape((1,) * max(0, 3 - arr.ndim) + arr.shape)
+    if arr.ndim != 3 or arr.shape[0] not in (1, b) or arr.shape[2] != n + 1 or not np.all(np.isfinite(arr)):
+        raise InputError(field, np.shape(value), f"expected finite ({n + 1},), (K, {n + 1}) or (B, K, {n + 1}) "
+                                                 f"controls with B = {b}")
+    return np.broadcast_to(arr, (b,) + arr.shape[1:])
+
+
+def warm_start(u0, b: int, n: int) -> np.ndarray:
+    """A warm start ``u0``, (N+1,) shared or (B, N+1) per instance, as (B, N+1) controls."""
+    arr = np.asarray(u0)
+    return as_start_array(arr[:, None] if arr.ndim == 2 else u0, b, n, "u0")[:, 0].copy()
 
 
 def model_rows(rows: dict, b0: int, b1: int):
