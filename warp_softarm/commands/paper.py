@@ -69,8 +69,7 @@ def run(args, timer):
     from warp_softarm.model.params import DEFAULT_DISCRETIZATION
 
     discretization = args.discretization or DEFAULT_DISCRETIZATION
-    parts = [(name, cmd[:2] + ["--discretization", discretization] + cmd[2:] if cmd[0] == "study" else
-              cmd + ["--discretization", discretization]) for name, cmd in _parts(args)]
+    parts = [(name, cmd + ["--discretization", discretization]) for name, cmd in _parts(args)]
     status: dict[str, dict] = {}
     t0 = time.perf_counter()
     for i, (name, cmd) in enumerate(parts, 1):

@@ -106,6 +106,9 @@ class ArmParams:
         """The per-joint coefficients of the discrete model every solver reads."""
         if self.discretization == "paper":
             return _paper_coefficients(self)
+        if self.cells is None:
+            raise InputError("params.cells", None, "a consistent ArmParams needs its cell integrals: build it "
+                                                   "with make_params")
         return _consistent_coefficients(self)
 
     @property
@@ -174,6 +177,8 @@ class ArmParams:
         for name, f in factors.items():
             if name not in PROFILE_NAMES:
                 raise InputError("profile", name, f"expected one of {', '.join(PROFILE_NAMES)}")
+        if self.specs is None:
+            raise InputError("params.specs", None, "rescaled needs the profile specs: build the ArmParams with make_params")
         specs = dict(self.specs)
         specs.update({k: ScaledProfile(self.specs[k], float(f)) for k, f in factors.items()})
         return self._rebuilt(specs)
@@ -192,7 +197,7 @@ class ScaledProfile:
     factor: float
 
     def __call__(self, s):
-        return self.factor * _profile_function(self.spec, "profile", np.linspace(0.0, 1.0, 2))(s)
+        return self.factor * _profile_function(self.spec, "profile")(s)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -441,7 +446,7 @@ def check_discretization(value, field: str = "discretization") -> str:
     return value
 
 
-def _profile_function(spec: ProfileSpec, field: str, s_nodes: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+def _profile_function(spec: ProfileSpec, field: str) -> Callable[[np.ndarray], np.ndarray]:
     """f(s) of a profile spec at any s in [0, 1]; an array spec is its piecewise-linear interpolant."""
     if callable(spec) and not isinstance(spec, str):
         return lambda x: np.broadcast_to(np.asarray(spec(x), dtype=np.float64), np.shape(x))
@@ -509,7 +514,7 @@ def cell_integrals(specs: dict, nodes: int, deactivation: Deactivation, controll
     s = np.linspace(0.0, 1.0, n + 1)[:n]
     a = np.maximum(s - 0.5 * l, 0.0)
     b = s + 0.5 * l
-    functions = {name: _profile_function(specs[name], f"params.{name}", s) for name in ("eps", "mu", "omega", "nu", "gamma")}
+    functions = {name: _profile_function(specs[name], f"params.{name}") for name in ("eps", "mu", "omega", "nu", "gamma")}
     whole = _integrate_pieces(functions, [(np.arange(n), a, b)], n + 1, {
         "omega": "omega", "nu": "nu", "gamma": "gamma", "compliance": lambda v: 1.0 / v["eps"]})
     intervals = [(lo, hi) for lo, hi in deactivation if hi > lo]
