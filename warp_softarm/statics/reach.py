@@ -294,7 +294,7 @@ def reach_starts(plist: list[ArmParams], tgt: np.ndarray, n_starts: int, seed: i
 def _warp(device: str):
     from warp_softarm.runtime import init_warp
 
-    wp = init_warp()
+    wp = init_warp(device)
     try:
         wp.get_device(device)
     except Exception:
