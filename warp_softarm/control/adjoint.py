@@ -23,11 +23,14 @@ quadratic of u, differentiated on the host. Memory: one segment's states plus th
 (``memory_bytes``).
 
 That is ``adjoint="tape"``, the reference the gradient tests check against central differences.
-The default ``adjoint="fused"`` computes the same discrete adjoint of the same replay in one
-kernel launch per checkpoint segment (control/kernels/fused_adjoint.py: recompute + hand-written reverse
-sweep, one thread per arm; equal to the tape's to round-off, tested), with segments sized by
-FUSED_SEGMENT_BUDGET_BYTES, and its line-search value ``forward(u)`` is that replay's J in one
-launch. docs/control.md has the costs.
+The default ``adjoint="lanes"`` and ``adjoint="fused"`` compute the same discrete adjoint of the
+same replay in one kernel launch per checkpoint segment (control/kernels/fused_adjoint.py:
+recompute + hand-written reverse sweep; "lanes": K arms per thread in vector lanes, the group
+sizes of the vector-lane forward, 8 float32 / 4 float64; "fused": one arm per thread; both equal
+to the tape's to round-off, tested), with segments sized by FUSED_SEGMENT_BUDGET_BYTES. Their
+checkpoints come from a one-launch forward replay of the same step (``replay_forward``), and
+their line-search value ``forward(u)`` is that replay's J, so the value differentiated and the
+value the line searches see are the same arithmetic. docs/control.md has the costs.
 """
 
 from __future__ import annotations
@@ -41,7 +44,8 @@ import warp as wp
 
 from warp_softarm.errors import InputError
 from warp_softarm.dynamics.integrator import MAX_NEWTON, Rollout  # noqa: F401  (MAX_NEWTON documents the plain default)
-from warp_softarm.control.kernels.fused_adjoint import fused_adjoint
+from warp_softarm.control.kernels.fused_adjoint import adjoint_kernels
+from warp_softarm.dynamics.kernels.rollout_groups import default_lanes
 from warp_softarm.dynamics.kernels.rollout import DIVERGENCE_CONSTRAINT
 from warp_softarm.dynamics.kernels.rollout import rollout as rollout_kernels
 from warp_softarm.control.kernels.taped_step import taped_step
@@ -56,13 +60,14 @@ from warp_softarm.dynamics.state import TabulatedControl, initial_positions
 #: paper's step; two more keep the violent trial controls of a line search on the manifold).
 NEWTON_ITERATIONS = 5
 
-#: The two implementations of the same discrete adjoint: "fused" (control/kernels/fused_adjoint.py, one
-#: launch per checkpoint segment, the default) and "tape" (the wp.Tape replay of
-#: control/kernels/taped_step.py, ~10 launches per internal step). tests/test_control.py checks that they
-#: agree to round-off and that the tape matches central differences.
-ADJOINTS = ("fused", "tape")
+#: The implementations of the same discrete adjoint: "lanes" (the default: control/kernels/fused_adjoint.py
+#: with K arms per thread in vector lanes, one launch per checkpoint segment), "fused" (the same
+#: kernels, one arm per thread) and "tape" (the wp.Tape replay of control/kernels/taped_step.py,
+#: ~10 launches per internal step). tests/test_control.py and tests/test_adjoint_lanes.py check
+#: that they agree to round-off and that the tape matches central differences.
+ADJOINTS = ("lanes", "fused", "tape")
 
-#: Default memory budget of the fused adjoint's per-step storage (q, v, lambda, mu of every step
+#: Default memory budget of the fused adjoints' per-step storage (q, v, lambda, mu of every step
 #: of a segment): segments are as long as this allows, so a problem that fits is one segment and
 #: its gradient needs no separate checkpoint forward (B = 1, N = 50, T = 2: 26,000 steps, 64 MB).
 FUSED_SEGMENT_BUDGET_BYTES = 256 * 2**20
@@ -110,6 +115,19 @@ def _segment_weights(times: np.ndarray, t: np.ndarray):
     return lo, lo + 1, w
 
 
+def _device_bytes(x) -> int:
+    """Bytes of a device array, or of the arrays in a layout's row struct (x, y); 0 for the rest."""
+    if isinstance(x, wp.array):
+        return x.capacity
+    return sum(getattr(x, f).capacity for f in ("x", "y") if isinstance(getattr(x, f, None), wp.array))
+
+
+def _zero(rows):
+    """Zero a device array or a layout's row struct (x, y)."""
+    for a in ((rows,) if isinstance(rows, wp.array) else (rows.x, rows.y)):
+        a.zero_()
+
+
 class DynamicObjective:
     """J(u) and dJ/du for a batch of B instances (see the module docstring).
 
@@ -124,14 +142,15 @@ class DynamicObjective:
         segment_intervals: output intervals per checkpoint segment (default: tape ~sqrt of the
             count; fused as long as FUSED_SEGMENT_BUDGET_BYTES allows, in balanced segments).
         newton_iterations: fixed Newton iterations of the position projection.
-        adjoint: "fused" (hand-written per-arm adjoint kernel, default) or "tape" (wp.Tape replay).
+        adjoint: "lanes" (hand-written adjoint kernel on vector lanes, default), "fused" (the same,
+            one arm per thread) or "tape" (wp.Tape replay, the reference).
     """
 
     def __init__(self, params: ArmParams | Sequence[ArmParams], targets=None, *, T: float, dt: float,
                  tau: float = 1e-4, control_dt: float | None = None, weights: Weights | None = None,
                  batch: int | None = None, substeps: int | None = None, segment_intervals: int | None = None,
                  newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
-                 adjoint: str = "fused"):
+                 adjoint: str = "lanes"):
         if adjoint not in ADJOINTS:
             raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
         self.adjoint = adjoint
@@ -172,7 +191,9 @@ class DynamicObjective:
         elif adjoint == "tape":
             self.segment_intervals = max(1, round(math.sqrt(self.n_intervals)))
         else:
-            per_interval = B * self.substeps * (self.nodes + 1) * 6 * self.types.np_dtype().itemsize
+            # per-step storage of every thread's arms (the last group's padding lanes included)
+            arms = B if adjoint == "fused" else -(-B // default_lanes(self.precision, B)) * default_lanes(self.precision, B)
+            per_interval = arms * self.substeps * (self.nodes + 1) * 6 * self.types.np_dtype().itemsize
             longest = max(1, FUSED_SEGMENT_BUDGET_BYTES // per_interval)
             n_seg = -(-self.n_intervals // longest)
             self.segment_intervals = -(-self.n_intervals // n_seg)
@@ -201,7 +222,9 @@ class DynamicObjective:
         self.q0 = initial_positions(plist[0], B, None)
         self._k_plain = rollout_kernels(self.precision)
         self._k = taped_step(self.precision)
-        self._kf = fused_adjoint(self.precision)
+        #: arms per thread of the fused adjoint kernels (0: one arm per thread; None: the tape)
+        self.lanes = {"lanes": default_lanes(self.precision, B), "fused": 0}.get(adjoint)
+        self._kf = adjoint_kernels(self.precision, self.lanes) if self.lanes is not None else None
         self._pool = None
         self._fpool = None
         self.stats = {"forward_runs": 0, "gradient_runs": 0}
@@ -256,15 +279,15 @@ class DynamicObjective:
     def forward(self, u, *, checkpoints: bool = False, curves: bool = False, allow_divergence: bool = False):
         """Plain rollout: Parts (and the checkpoint list, and per-frame curves if asked).
 
-        A fused objective's plain value (no checkpoints, no curves: the line searches) comes from
-        the fused adjoint's own one-launch replay (``_forward_replay``), the same arithmetic its
-        gradient differentiates; everything else runs the fused rollout of dynamics/kernels/rollout.py.
+        A lanes or fused objective's plain value (no checkpoints, no curves: the line searches)
+        comes from the adjoint's own one-launch replay (``_forward_replay``), the same arithmetic
+        its gradient differentiates; everything else runs the fused rollout of dynamics/kernels/rollout.py.
 
         Curves: dict of J_q, J_u, J_v (B, F), tip (B, F, 2), t (F,). A diverged arm raises
         SimulationDiverged, or with ``allow_divergence`` gets total_J = inf (line searches)."""
         T = self.types
         u = self.check_control(u)
-        if self.adjoint == "fused" and not checkpoints and not curves:
+        if self._kf is not None and not checkpoints and not curves:
             return self._forward_replay(u, allow_divergence)
         m = self.model
         ro = Rollout(m, self.tabulated(u), self.q0, targets=self.targets, dt=self.dt, substeps=self.substeps,
@@ -315,26 +338,22 @@ class DynamicObjective:
             out.append({"t": self.frame_times.copy(), "J_q": jq, "J_u": ju_f, "J_v": jv, "tip": tips})
         return out[0] if len(out) == 1 else tuple(out)
 
-    def _forward_replay(self, u, allow_divergence: bool) -> Parts:
+    def _forward_replay(self, u, allow_divergence: bool, checkpoint_steps: int = 0) -> Parts:
         """J of the fused adjoint's own rollout (the taped replay's step, one launch, no per-frame
-        observable launches): the value the fused gradient differentiates, bit for bit."""
+        observable launches): the value the fused gradient differentiates, bit for bit; with
+        ``checkpoint_steps`` it also stores the gradient's checkpoints."""
         from warp_softarm.errors import SimulationDiverged
 
         pool = self._fpool or self._allocate_fused()
         T, m, kf = self.types, self.model, self._kf
-        dev, B = self.device, self.batch
-        if "q0" not in pool:
-            pool["q0"] = self._wp(self.q0, T.vec2)
-            pool["frame_weights"] = self._wp(self.frame_weights, T.real)
-            pool["status"] = wp.zeros(B, dtype=int, device=dev)
-            pool["error"] = wp.zeros(B, dtype=T.real, device=dev)
         rows = [pool[k] for k in ("qa", "qb", "v", "vh", "qp", "force", "fric", "lam", "mu", "cp", "dp")]
-        wp.launch(kf.replay_forward, dim=B,
-                  inputs=[m.joint, T.real(m.link_length), m.nodes, self._wp(u, T.real), pool["step_lo"],
-                          pool["step_hi"], pool["step_w"], self.n_intervals * self.substeps, self.substeps,
-                          T.real(self.step), self.newton_iterations, T.real(DIVERGENCE_CONSTRAINT),
-                          pool["frame_weights"], pool["targets"], pool["q0"], *rows,
-                          pool["jq"], pool["kinetic"], pool["status"], pool["error"]], device=dev)
+        wp.launch(kf.replay_forward, dim=pool["threads"],
+                  inputs=[pool["joint"], T.real(m.link_length), m.nodes, self.batch, self._wp(u, T.real),
+                          pool["step_lo"], pool["step_hi"], pool["step_w"], self.n_intervals * self.substeps,
+                          self.substeps, T.real(self.step), self.newton_iterations, T.real(DIVERGENCE_CONSTRAINT),
+                          pool["frame_weights"], pool["targets"], int(checkpoint_steps), pool["n_segments"],
+                          pool["CPq"], pool["CPv"], *rows, pool["jq"], pool["kinetic"], pool["status"],
+                          pool["error"]], device=self.device)
         status = pool["status"].numpy()
         int_jq = pool["jq"].numpy().astype(np.float64)
         jv_final = pool["kinetic"].numpy().astype(np.float64)
@@ -381,42 +400,47 @@ class DynamicObjective:
 
     def memory_bytes(self) -> dict:
         """Device bytes held by the backward: the segment pool (tape: 9 step arrays with
-        gradients; fused: q, v, lambda, mu per step and ~20 per-arm rows) and the checkpoints
-        (two state rows per segment)."""
-        seg = 0
+        gradients; fused and lanes: q, v, lambda, mu per step and ~20 per-thread rows) and the
+        checkpoints (two state rows per segment)."""
+        n_seg = -(-self.n_intervals // self.segment_intervals)
         if self.adjoint == "tape":
             pool = self._pool or self._allocate()
+            seg = 0
             for k in ("Q", "V", "F", "VH", "QP", "VP", "VH2", "LAM", "MU", "JQ"):
                 a = pool[k]
                 seg += a.capacity * (2 if a.requires_grad else 1)
+            row = self.batch * (self.nodes + 1) * 2 * self.types.np_dtype().itemsize
+            cps = 2 * n_seg * row
         else:
             pool = self._fpool or self._allocate_fused()
-            for k, a in pool.items():
-                if isinstance(a, wp.array):
-                    seg += a.capacity
-        n_seg = -(-self.n_intervals // self.segment_intervals)
-        row = self.batch * (self.nodes + 1) * 2 * self.types.np_dtype().itemsize
-        return {"segment_pool": int(seg), "checkpoints": int(2 * n_seg * row),
-                "total": int(seg + 2 * n_seg * row)}
+            sizes = {k: _device_bytes(a) for k, a in pool.items()}
+            cps = sizes["CPq"] + sizes["CPv"]
+            seg = sum(sizes.values()) - cps
+        return {"segment_pool": int(seg), "checkpoints": int(cps), "total": int(seg + cps)}
 
     def _allocate_fused(self):
         S = self.segment_intervals * self.substeps
+        n_seg = -(-self.n_intervals // self.segment_intervals)
         B, n1 = self.batch, self.nodes + 1
-        T, dev = self.types, self.device
-        pool = {"Qs": wp.zeros((B, S + 1, n1), dtype=T.vec2, device=dev),
-                "Vs": wp.zeros((B, S + 1, n1), dtype=T.vec2, device=dev),
-                "LAMs": wp.zeros((B, S, n1), dtype=T.real, device=dev),
-                "MUs": wp.zeros((B, S, n1), dtype=T.real, device=dev)}
+        T, dev, L = self.types, self.device, self._kf.layout
+        G = L.threads(B)
+        pool = {"Qs": L.vec_steps(G, S + 1, n1, dev), "Vs": L.vec_steps(G, S + 1, n1, dev),
+                "LAMs": L.real_steps(G, S, n1, dev), "MUs": L.real_steps(G, S, n1, dev),
+                # checkpoint slot 0: the initial state (rest at q0)
+                "CPq": L.vec_steps(G, n_seg, n1, dev, first=self.q0), "CPv": L.vec_steps(G, n_seg, n1, dev)}
         for name in self._FUSED_VEC_ROWS + ("adj_q", "adj_v"):
-            pool[name] = wp.zeros((B, n1), dtype=T.vec2, device=dev)
+            pool[name] = L.vec_rows(G, n1, dev)
         for name in self._FUSED_REAL_ROWS:
-            pool[name] = wp.zeros((B, n1), dtype=T.real, device=dev)
-        pool["jq"] = wp.zeros(B, dtype=T.real, device=dev)
-        pool["kinetic"] = wp.zeros(B, dtype=T.real, device=dev)
+            pool[name] = L.real_rows(G, n1, dev)
+        pool["joint"] = L.joint(self.model, B)
+        for name, dtype in (("jq", T.real), ("kinetic", T.real), ("status", int), ("error", T.real)):
+            pool[name] = wp.zeros(B, dtype=dtype, device=dev)
         pool["targets"] = self._wp(self.targets, T.vec2)
+        pool["frame_weights"] = self._wp(self.frame_weights, T.real)
         pool["step_lo"] = wp.array(self._step_lo.astype(np.int32), dtype=int, device=dev)
         pool["step_hi"] = wp.array(self._step_hi.astype(np.int32), dtype=int, device=dev)
         pool["step_w"] = self._wp(self._step_w, T.real)
+        pool["threads"], pool["n_segments"] = G, n_seg
         self._fpool = pool
         return pool
 
@@ -427,7 +451,7 @@ class DynamicObjective:
     def gradient(self, u) -> tuple[Parts, np.ndarray]:
         """(Parts, dJ/du (B, M, N+1)); entries off ``control_mask`` are zeroed."""
         u = self.check_control(u)
-        if self.adjoint == "fused":
+        if self._kf is not None:
             return self._gradient_fused(u)
         parts, cps = self.forward(u, checkpoints=True)
         pool = self._pool or self._allocate()
@@ -489,73 +513,53 @@ class DynamicObjective:
         self.stats["gradient_runs"] += 1
         return parts, grad
 
-    def _checkpoints(self, u):
-        """(q, v) at the start of every segment but the first's, from the fused plain rollout
-        (one launch per segment, fixed Newton iterations as in ``forward``); the last segment is
-        not advanced (the adjoint kernel recomputes it)."""
-        T, m = self.types, self.model
-        ro = Rollout(m, self.tabulated(u), self.q0, targets=self.targets, dt=self.dt, substeps=self.substeps,
-                     max_newton=self.newton_iterations)
-        cps = []
-        f0 = 0
-        while True:
-            cps.append((f0, wp.clone(ro.state.q), wp.clone(ro.state.qd)))
-            K = min(self.segment_intervals, self.n_intervals - f0)
-            if f0 + K >= self.n_intervals:
-                break
-            wp.launch(ro.kernels.advance_arms, dim=ro.batch,
-                      inputs=[m.joint, T.real(m.link_length), m.nodes, ro.u_values, ro.u_times,
-                              T.real(f0 * self.dt), T.real(ro.step), K * self.substeps, f0 * self.substeps,
-                              T.real(0.0), self.newton_iterations,
-                              ro.state.q, ro.state.qd, ro.force, ro.target, ro.fric, ro.link, ro.cp, ro.dp],
-                      outputs=[ro.sigma, ro.status, ro.constraint_error], device=m.device)
-            f0 += K
-        ro.check()
-        return cps
-
     def _gradient_fused(self, u) -> tuple[Parts, np.ndarray]:
-        """The same discrete adjoint as the tape, one kernel launch per checkpoint segment; J's
-        parts come from the kernel's recompute (the taped replay's values)."""
+        """The same discrete adjoint as the tape, one kernel launch per checkpoint segment (lanes
+        or one arm per thread). With several segments the checkpoints and J's parts come from one
+        replay_forward launch of the same step; with one, from the segment kernel's recompute."""
         from warp_softarm.errors import SimulationDiverged
 
-        cps = self._checkpoints(u)
         pool = self._fpool or self._allocate_fused()
         T, m, kf = self.types, self.model, self._kf
         dev, B = self.device, self.batch
+        n_seg, S = pool["n_segments"], self.segment_intervals * self.substeps
+        a = self.weights
+        parts = None
+        if n_seg > 1:
+            parts = self._forward_replay(u, False, checkpoint_steps=S)
+            self.stats["forward_runs"] -= 1
         u_wp = self._wp(u, T.real)
         u_grad = wp.zeros(u.shape, dtype=T.real, device=dev)
-        a = self.weights
-        pool["adj_q"].zero_()
-        pool["adj_v"].zero_()
-        int_jq = np.zeros(B)
-        jv_final = None
+        for name in ("adj_q", "adj_v"):
+            _zero(pool[name])
         rows = [pool[k] for k in self._FUSED_VEC_ROWS + self._FUSED_REAL_ROWS]
-        for f0, q_cp, v_cp in reversed(cps):
+        for seg in reversed(range(n_seg)):
+            f0 = seg * self.segment_intervals
             K = min(self.segment_intervals, self.n_intervals - f0)
             last = f0 + K == self.n_intervals
             fw = np.zeros(K + 1)
             fw[1:] = self.frame_weights[f0 + 1:f0 + K + 1]
             if f0 == 0:
                 fw[0] = self.frame_weights[0]
-            wp.launch(kf.segment_adjoint, dim=B,
-                      inputs=[m.joint, T.real(m.link_length), m.nodes, u_wp, pool["step_lo"], pool["step_hi"],
-                              pool["step_w"], f0 * self.substeps, K * self.substeps, self.substeps,
-                              T.real(self.step), self.newton_iterations, self._wp(fw, T.real),
-                              T.real(a.distance), T.real(a.kinetic if last else 0.0), pool["targets"], q_cp, v_cp,
-                              pool["Qs"], pool["Vs"], pool["LAMs"], pool["MUs"], *rows, pool["adj_q"], pool["adj_v"],
-                              u_grad, pool["jq"], pool["kinetic"]], device=dev)
-            int_jq += pool["jq"].numpy()
-            if last:
-                jv_final = pool["kinetic"].numpy().astype(np.float64)
+            wp.launch(kf.segment_adjoint, dim=pool["threads"],
+                      inputs=[pool["joint"], T.real(m.link_length), m.nodes, B, u_wp, pool["step_lo"],
+                              pool["step_hi"], pool["step_w"], seg, f0 * self.substeps, K * self.substeps,
+                              self.substeps, T.real(self.step), self.newton_iterations, self._wp(fw, T.real),
+                              T.real(a.distance), T.real(a.kinetic if last else 0.0), pool["targets"],
+                              pool["CPq"], pool["CPv"], pool["Qs"], pool["Vs"], pool["LAMs"], pool["MUs"], *rows,
+                              pool["adj_q"], pool["adj_v"], u_grad, pool["jq"], pool["kinetic"]], device=dev)
         grad = u_grad.numpy().astype(np.float64)
-        if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(int_jq)) and np.all(np.isfinite(jv_final))):
-            raise SimulationDiverged("the adjoint's recompute of the rollout is not finite")
         _, int_ju, grad_u = self.control_energy(u)
+        if parts is None:
+            int_jq = pool["jq"].numpy().astype(np.float64)
+            jv_final = pool["kinetic"].numpy().astype(np.float64)
+            parts = Parts(int_jq, int_ju, jv_final, a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final)
+        if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(parts.total_J))):
+            raise SimulationDiverged("the adjoint's recompute of the rollout is not finite")
         grad = (grad + a.control * grad_u) * self.control_mask[:, None, :]
-        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final
-        self.taped_state_part = a.distance * int_jq + a.kinetic * jv_final
+        self.taped_state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final
         self.stats["gradient_runs"] += 1
-        return Parts(int_jq, int_ju, jv_final, total), grad
+        return parts, grad
 
     def _taped_step(self, tape, pool, i, n_next, u_wp, l_real, h):
         """One RATTLE step under the tape: state i -> state i+1 (internal step index n_next)."""

@@ -132,6 +132,25 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         return on
 
     @wp.func
+    def zero_like(x: R):
+        """0 of one arm's type."""
+        return R(0.0)
+
+    @wp.func
+    def zero_like(x: Lanes):
+        return type(x)()
+
+    @wp.func
+    def splat(x: R, s: R):
+        """The shared value s as one arm's value."""
+        return s
+
+    @wp.func
+    def splat(x: Lanes, s: R):
+        """The shared value s in every lane."""
+        return type(x)(s)
+
+    @wp.func
     def reciprocal(x: R):
         return R(1.0) / x
 
@@ -314,14 +333,25 @@ def physics(precision) -> _pytypes.SimpleNamespace:
     # ------------------------------------------------------------ kinetic energy (J_v, the observables and the loss)
 
     @wp.func
+    def kinetic_energy_xy(vx: Any, vy: Any, jp: Any):
+        """m_k |qdot_k|^2 / 2 by components (one arm or lanes)."""
+        return times(R(0.5) * jp.mass, dot_xy(vx, vy, vx, vy))
+
+    @wp.func
     def kinetic_energy(v: V, jp: Any):
         """m_k |qdot_k|^2 / 2 (one arm)."""
-        return R(0.5) * jp.mass * wp.dot(v, v)
+        return kinetic_energy_xy(v[0], v[1], jp)
+
+    @wp.func
+    def kinetic_energy_dv_xy(vx: Any, vy: Any, jp: Any, weight: R):
+        """d(weight m_k |qdot_k|^2 / 2)/dqdot_k = (weight m_k) qdot_k (a loss's kinetic term), by components."""
+        return times(weight * jp.mass, vx), times(weight * jp.mass, vy)
 
     @wp.func
     def kinetic_energy_dv(v: V, jp: Any, weight: R):
-        """d(weight m_k |qdot_k|^2 / 2)/dqdot_k = (weight m_k) qdot_k (a loss's kinetic term)."""
-        return (weight * jp.mass) * v
+        """kinetic_energy_dv_xy of one arm."""
+        x, y = kinetic_energy_dv_xy(v[0], v[1], jp, weight)
+        return V(x, y)
 
     @wp.func
     def constraint_force(sigma_k: R, d_k: V, link_length: R) -> V:
@@ -374,30 +404,43 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         return V(gax, gay), V(gbx, gby)
 
     @wp.func
-    def joint_hessian_product(a: V, b: V, abar: V, bbar: V, jp: JointParams, target: R, link_length: R):
-        """H_k (abar, bbar) = (d/dd_k, d/dd_{k+1}) of grad V_k . (abar, bbar), and d(grad V_k . (abar, bbar))/dtarget.
+    def joint_hessian_product_xy(ax: Any, ay: Any, bx: Any, by: Any, abx: Any, aby: Any, bbx: Any, bby: Any,
+                                 jp: Any, target: Any, link_length: R):
+        """H_k (abar, bbar) = (d/dd_k, d/dd_{k+1}) of grad V_k . (abar, bbar), and d(grad V_k . (abar, bbar))/dtarget,
+        by components (one arm or lanes: the fused adjoints' force adjoint).
 
         grad V_k = V_c grad c + V_p grad p: its derivative along (abar, bbar) is
         dV_c grad c + V_c d(grad c) + dV_p grad p + V_p d(grad p), dc = a x bbar + abar x b,
-        dp = abar . b + a . bbar (one arm: the fused adjoint's force adjoint).
+        dp = abar . b + a . bbar.
         """
-        c = cross2(a, b)
-        p = wp.dot(a, b)
+        c = cross_xy(ax, ay, bx, by)
+        p = dot_xy(ax, ay, bx, by)
         v_c, v_p = joint_dc_dp(c, p, jp, target, link_length)
         v_cc, v_cp, v_pp = joint_second_derivatives(c, p, jp, target, link_length)
-        dc = cross2(a, bbar) + cross2(abar, b)
-        dp = wp.dot(abar, b) + wp.dot(a, bbar)
-        dv_c = v_cc * dc + v_cp * dp
-        dv_p = v_cp * dc + v_pp * dp
-        da = dv_c * V(b[1], -b[0]) + v_c * V(bbar[1], -bbar[0]) + dv_p * b + v_p * bbar
-        db = dv_c * V(-a[1], a[0]) + v_c * V(-abar[1], abar[0]) + dv_p * a + v_p * abar
-        return da, db, joint_dc_dtarget(c, p, jp, target, link_length) * dc
+        dc = cross_xy(ax, ay, bbx, bby) + cross_xy(abx, aby, bx, by)
+        dp = dot_xy(abx, aby, bx, by) + dot_xy(ax, ay, bbx, bby)
+        dv_c = times(v_cc, dc) + times(v_cp, dp)
+        dv_p = times(v_cp, dc) + times(v_pp, dp)
+        # d(a x b)/da = (b_y, -b_x), d(a x b)/db = (-a_y, a_x); d(a.b)/da = b, d(a.b)/db = a
+        dax = times(dv_c, by) + times(v_c, bby) + times(dv_p, bx) + times(v_p, bbx)
+        day = times(dv_c, -bx) + times(v_c, -bbx) + times(dv_p, by) + times(v_p, bby)
+        dbx = times(dv_c, -ay) + times(v_c, -aby) + times(dv_p, ax) + times(v_p, abx)
+        dby = times(dv_c, ax) + times(v_c, abx) + times(dv_p, ay) + times(v_p, aby)
+        return dax, day, dbx, dby, times(joint_dc_dtarget(c, p, jp, target, link_length), dc)
+
+    @wp.func
+    def joint_hessian_product(a: V, b: V, abar: V, bbar: V, jp: JointParams, target: R, link_length: R):
+        """joint_hessian_product_xy of one arm: (H_k (abar, bbar) as two vec2, the target's share)."""
+        dax, day, dbx, dby, dt = joint_hessian_product_xy(a[0], a[1], b[0], b[1], abar[0], abar[1], bbar[0], bbar[1],
+                                                          jp, target, link_length)
+        return V(dax, day), V(dbx, dby), dt
 
     return _pytypes.SimpleNamespace(
         types=T, real=R, vec2=V, JointParams=JointParams,
         JointRows=wp.array2d(dtype=JointParams), Vec2Rows=wp.array2d(dtype=V), RealRows=wp.array2d(dtype=R),
         Controls=wp.array3d(dtype=R),
-        times=times, divide_by=divide_by, reciprocal=reciprocal, positive_part=positive_part, is_positive=is_positive,
+        times=times, zero_like=zero_like, splat=splat, divide_by=divide_by, reciprocal=reciprocal,
+        positive_part=positive_part, is_positive=is_positive,
         cross_xy=cross_xy, dot_xy=dot_xy,
         cross2=cross2, clamp_ghost_link=clamp_ghost_link, link_vector=link_vector,
         control_segment=control_segment, control_at=control_at,
@@ -410,9 +453,10 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         curvature_constraint_dp=curvature_constraint_dp, curvature_constraint_dp2=curvature_constraint_dp2,
         internal_friction_dissipation=internal_friction_dissipation, internal_friction_rate=internal_friction_rate,
         environmental_dissipation=environmental_dissipation, environmental_friction=environmental_friction,
-        kinetic_energy=kinetic_energy, kinetic_energy_dv=kinetic_energy_dv, constraint_force=constraint_force,
+        kinetic_energy=kinetic_energy, kinetic_energy_xy=kinetic_energy_xy, kinetic_energy_dv=kinetic_energy_dv,
+        kinetic_energy_dv_xy=kinetic_energy_dv_xy, constraint_force=constraint_force,
         joint_potential_cp=joint_potential_cp, joint_dc_dp=joint_dc_dp,
         joint_second_derivatives=joint_second_derivatives, joint_dc_dtarget=joint_dc_dtarget,
         joint_potential=joint_potential, joint_gradients_xy=joint_gradients_xy, joint_gradients=joint_gradients,
-        joint_hessian_product=joint_hessian_product,
+        joint_hessian_product=joint_hessian_product, joint_hessian_product_xy=joint_hessian_product_xy,
     )

@@ -1,327 +1,656 @@
-"""Hand-written fused adjoint of a checkpoint segment: one thread per arm, one launch per segment.
+"""Hand-written fused adjoint of a checkpoint segment: one launch per segment, one arm per thread
+(``adjoint="fused"``) or K arms per thread in vector lanes (``adjoint="lanes"``, the default).
 
 The taped replay (:mod:`.taped_step`, ``DynamicObjective(adjoint="tape")``) costs ~10 kernel
-launches per internal step; on Warp's CPU backend launch overhead dominates. This kernel does
+launches per internal step; on Warp's CPU backend launch overhead dominates. These kernels do
 the same discrete adjoint in one launch per checkpoint segment:
 
 1. Recompute the segment forward from its checkpoint (q, v) with exactly the step of the taped
    replay (kick + drift, fixed-iteration Newton position projection from the drift, forces at
    the new positions, kick, velocity projection), storing q_i, v_i, the accumulated position
-   multipliers lambda_i and the velocity multipliers mu_i per step in per-arm scratch; on the
-   way the segment's sum_f c_f |q_N(t_f) - q*|^2 (``jq_out``) and the kinetic energy of its last
-   state (``kinetic_out``), so a gradient needs no separate observable pass.
-2. The reverse sweep, step by step (adjoints are per-arm rows):
+   multipliers lambda_i and the velocity multipliers mu_i per step; on the way the segment's
+   sum_f c_f |q_N(t_f) - q*|^2 (``jq_out``) and the kinetic energy of its last state
+   (``kinetic_out``), so a one-segment gradient needs no separate forward.
+2. The reverse sweep, step by step:
 
-       velocity projection   implicit adjoint (as taped_step.project_velocities_adjoint)
+       velocity projection   implicit adjoint (chain_solves.project_velocities_adjoint)
        second half kick      vpbar = vh2bar + L (h/2 W vh2bar),  Fbar' += h/2 W vh2bar
        forces at q'          qbar' += Delta^T H_d (-Delta Fbar'),  ubar += (dg/dtarget)^T (...)
-       position projection   implicit adjoint (as taped_step.project_positions_adjoint)
+       position projection   implicit adjoint (chain_solves.project_positions_adjoint)
        drift                 qbar += qpbar, vhbar += h qpbar
        first half kick       vbar = vhbar + L (h/2 W vhbar),  Fbar = h/2 W vhbar
 
    L is the (symmetric, linear) friction operator F_fric(v) = L v, so its adjoint is the same
    friction stencil applied to the adjoint row. H_d is the Hessian of V in the links d_k, applied
-   per joint by physics.joint_hessian_product from the terms' own first and second derivatives in
-   c = d_k x d_{k+1} and p = d_k . d_{k+1} (physics/terms.py: a new term brings its second
+   per joint by physics.joint_hessian_product_xy from the terms' own first and second derivatives
+   in c = d_k x d_{k+1} and p = d_k . d_{k+1} (physics/terms.py: a new term brings its second
    derivatives there, nothing here changes). Subgradients at the kinks follow Warp's autodiff
    (physics.is_positive: the penalty's second derivative is taken where cos(alpha) - p/l^2 > 0;
    physics.control_target_du: the control passes for -bound <= u < bound), so the result equals
-   the tape's to round-off (tests/test_control.py, tests/test_model_terms.py check it).
+   the tape's to round-off (tests/test_control.py, tests/test_model_terms.py,
+   tests/test_adjoint_lanes.py check it).
+
+One definition, two layouts. The step, its adjoint and the kernels below are written once
+(:func:`adjoint_kernels`) against a *layout* (:func:`one_arm_layout`, :func:`lane_layout`): how a row
+of the chain is stored and which forward passes evaluate friction and forces on it. One arm per
+thread uses the per-arm rows and the passes of dynamics/kernels/rollout.py; K arms per thread
+(8 float32 / 4 float64) use the group rows and the passes of dynamics/kernels/rollout_groups.py
+(the fastest forward). The projections and their adjoints are chain_solves' whole-chain
+functions in both. Lanes never mix: an arm's gradient does not depend on which arms share its
+group (the last group is padded with copies of the last arm, which are never written back).
+
+The forward replay (``replay_forward``: the line searches' J, and the checkpoints of a gradient
+with several segments) runs the same ``replay_step`` as the segment kernel, so the checkpoints
+are states of the replay and J from the replay is the value differentiated, bit for bit.
 
 Why hand-written (the tape stays the reference): the taped replay's ~10 launches per internal
 step cost ~30-80 us each on Warp's CPU backend; measured at N = 50, T = 2, B = 1 (26,000 steps,
 docs/control.md): gradient 0.275 s fused against 9.62 s taped (32x its forward), at B = 64,
 T = 0.2: 3.28 s against 7.82 s. Warp's autodiff cannot run inside this kernel either: the
 step is a loop-carried recursion (Thomas sweeps, Newton), which Warp's reverse mode does not
-replay.
+replay. Why lanes: at B = 64, N = 50, T = 2 (float64, one core) the one-arm-per-thread adjoint
+took 36.5 s, 12x the vector-lane forward of the same batch (3.1 s); benchmarks/bench_control.py
+has the lane figures.
 
 The result is accumulated into ``u_grad`` (B, M, N+1); ``adj_q``/``adj_v`` carry the adjoint of
-the segment's last state in and of its first state out.
+the segment's last state in and of its first state out (in the layout's rows).
 """
 
 
 import types as _pytypes
+from typing import Any
 
+import numpy as np
 import warp as wp
 
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
-from warp_softarm.physics.terms import physics, precision_factory
 from warp_softarm.dynamics.kernels.rollout import rollout
+from warp_softarm.dynamics.kernels.rollout_groups import group_joint_array, rollout_groups
+from warp_softarm.physics.terms import physics, precision_factory
 
 
 @precision_factory
-def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
+def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
+    """One arm per thread: rows (B, N+1) of vec2, the passes of dynamics/kernels/rollout.py."""
     P = physics(precision)
     R, V = P.real, P.vec2
-    Vec2Steps = wp.array3d(dtype=V)
-    RealSteps = wp.array3d(dtype=R)
-    C = chain_solves(precision)
     RO = rollout(precision)
-    friction = RO.eval_friction_forces  # out = L x, the friction force of velocities x
 
     @wp.func
-    def forces(joint: P.JointRows, pa: int, q: P.Vec2Rows, arm: int, n: int, link_length: R,
-               u: P.Controls, ua: int, lo: int, hi: int, w: R, target_scratch: P.RealRows, out: P.Vec2Rows):
-        """F = -dV/dq at (q, u(t)): the rollout's passes (target_scratch: a row free at this point)."""
-        RO.eval_control_targets_at(joint, pa, u, ua, lo, hi, w, arm, n, target_scratch)
-        RO.eval_conservative_forces(joint, pa, q, target_scratch, arm, n, link_length, out)
+    def joint_row(joint: P.JointRows, i: int) -> int:
+        return i % joint.shape[0]
 
     @wp.func
-    def force_adjoint(joint: P.JointRows, pa: int, q: P.Vec2Rows, arm: int, n: int, link_length: R,
-                      u: P.Controls, ua: int, lo: int, hi: int, w: R, fbar: P.Vec2Rows, dbar: P.Vec2Rows,
-                      qbar: P.Vec2Rows, u_grad: P.Controls):
+    def friction(joint: P.JointRows, pa: int, v: P.Vec2Rows, i: int, n: int, link_length: R, out: P.Vec2Rows):
+        """out = L v, the friction force of velocities v."""
+        RO.eval_friction_forces(joint, pa, v, i, n, link_length, out)
+
+    @wp.func
+    def forces(joint: P.JointRows, pa: int, i: int, batch: int, q: P.Vec2Rows, n: int, link_length: R,
+               u: P.Controls, lo: int, hi: int, w: R, target_scratch: P.RealRows, out: P.Vec2Rows):
+        """F = -dV/dq at (q, u(t)) (target_scratch: a row free at this point)."""
+        ua = i % u.shape[0]
+        RO.eval_control_targets_at(joint, pa, u, ua, lo, hi, w, i, n, target_scratch)
+        RO.eval_conservative_forces(joint, pa, q, target_scratch, i, n, link_length, out)
+
+    @wp.func
+    def kick_with_friction(joint: P.JointRows, pa: int, i: int, force: P.Vec2Rows, fric: P.Vec2Rows, n: int,
+                           link_length: R, half: R, v: P.Vec2Rows):
+        """v_j += h/2 w_j (F_j + F_fric_j(v))."""
+        RO.eval_friction_forces(joint, pa, v, i, n, link_length, fric)
+        RO.kick(joint, pa, force, fric, i, n, half, v)
+
+    @wp.func
+    def target_xy(targets: wp.array(dtype=V), i: int, batch: int):
+        t = targets[i % targets.shape[0]]
+        return t[0], t[1]
+
+    @wp.func
+    def control_target_and_du(jp: P.JointParams, u: P.Controls, i: int, batch: int, lo: int, hi: int, w: R, k: int):
+        """sin(alpha_k clip(u_k(t))) and its derivative in u_k."""
+        uk = P.control_at(u, i % u.shape[0], lo, hi, w, k)
+        return P.control_target(uk, jp.alpha, jp.u_bound), P.control_target_du(uk, jp.alpha, jp.u_bound)
+
+    @wp.func
+    def add_control_grad(u_grad: P.Controls, i: int, batch: int, lo: int, hi: int, w: R, k: int, ub: R):
+        """ubar of u_k(t) = (1-w) u[lo] + w u[hi] onto the samples."""
+        if ub != R(0.0):
+            ua = i % u_grad.shape[0]
+            u_grad[ua, lo, k] = u_grad[ua, lo, k] + (R(1.0) - w) * ub
+            u_grad[ua, hi, k] = u_grad[ua, hi, k] + w * ub
+
+    @wp.func
+    def start(i: int, batch: int, status: wp.array(dtype=int)):
+        status[i] = 0
+
+    @wp.func
+    def record_divergence(err: R, divergence: R, i: int, batch: int, s: int, status: wp.array(dtype=int),
+                          error_out: wp.array(dtype=R)) -> int:
+        """Flag a projection residual above the divergence bound; 1 when no arm of the thread is left."""
+        if not (err <= divergence):
+            status[i] = s
+            error_out[i] = err
+            return 1
+        return 0
+
+    @wp.func
+    def write_outputs(i: int, batch: int, total: R, kinetic: R, worst: R, status: wp.array(dtype=int),
+                      jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R), error_out: wp.array(dtype=R)):
+        if status[i] == 0:
+            jq_out[i] = total
+            kinetic_out[i] = kinetic
+            error_out[i] = worst
+        else:
+            jq_out[i] = R(0.0)
+            kinetic_out[i] = R(0.0)
+
+    @wp.func
+    def write_segment(i: int, batch: int, total: R, kinetic: R, jq_out: wp.array(dtype=R),
+                      kinetic_out: wp.array(dtype=R)):
+        jq_out[i] = total
+        kinetic_out[i] = kinetic
+
+    @wp.func
+    def load_row(src: wp.array3d(dtype=V), s: int, i: int, n: int, dst: P.Vec2Rows):
+        for k in range(n + 1):
+            dst[i, k] = src[i, s, k]
+
+    @wp.func
+    def store_row(dst: wp.array3d(dtype=V), s: int, i: int, n: int, src: P.Vec2Rows):
+        for k in range(n + 1):
+            dst[i, s, k] = src[i, k]
+
+    def vec_rows(count, n1, device):
+        return wp.zeros((count, n1), dtype=V, device=device)
+
+    def vec_steps(count, steps, n1, device, first=None):
+        a = np.zeros((count, steps, n1, 2), dtype=P.types.np_dtype)
+        if first is not None:
+            a[:, 0] = first
+        return wp.array(a, dtype=V, device=device)
+
+    return _pytypes.SimpleNamespace(
+        lanes=0, Joint=P.JointRows, Rows=P.Vec2Rows, Reals=P.RealRows, Steps=wp.array3d(dtype=V),
+        RealSteps=wp.array3d(dtype=R), joint_row=joint_row, friction=friction, forces=forces,
+        kick_with_friction=kick_with_friction, target_xy=target_xy, control_target_and_du=control_target_and_du,
+        add_control_grad=add_control_grad, start=start, record_divergence=record_divergence,
+        write_outputs=write_outputs, write_segment=write_segment, load_row=load_row, store_row=store_row,
+        threads=lambda batch: batch, joint=lambda model, batch: model.joint, vec_rows=vec_rows, vec_steps=vec_steps,
+        real_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=R, device=device),
+        real_steps=lambda count, steps, n1, device: wp.zeros((count, steps, n1), dtype=R, device=device),
+        rows_numpy=lambda rows: rows.numpy(),
+    )
+
+
+def _to_lanes(a: np.ndarray, lanes: int) -> np.ndarray:
+    """(B, ...) per arm -> (G, ..., K) per group, the last group padded with the last arm."""
+    B = a.shape[0]
+    G = -(-B // lanes)
+    arms = np.minimum(np.arange(G * lanes), B - 1)
+    return np.moveaxis(a[arms].reshape(G, lanes, *a.shape[1:]), 1, -1)
+
+
+@precision_factory
+def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
+    """K arms per thread: group rows of K-vectors, the passes of dynamics/kernels/rollout_groups.py."""
+    P = physics(precision)
+    R, V = P.real, P.vec2
+    RG = rollout_groups(precision, K)
+    RL, Rows, LaneRows, LaneSteps, GJRows = RG.real_lanes, RG.Rows, RG.LaneRows, RG.LaneSteps, RG.GJRows
+
+    @wp.func
+    def joint_row(joint: GJRows, g: int) -> int:
+        return g
+
+    @wp.func
+    def friction(joint: GJRows, g: int, v: LaneRows, i: int, n: int, link_length: R, out: LaneRows):
+        RG.eval_friction_forces(joint, g, v.x, v.y, n, link_length, out.x, out.y)
+
+    @wp.func
+    def forces(joint: GJRows, g: int, i: int, batch: int, q: LaneRows, n: int, link_length: R,
+               u: P.Controls, lo: int, hi: int, w: R, target_scratch: Rows, out: LaneRows):
+        RG.eval_control_targets_at(joint, g, batch, u, lo, hi, w, n, target_scratch)
+        RG.eval_conservative_forces(joint, g, q.x, q.y, target_scratch, n, link_length, out.x, out.y)
+
+    @wp.func
+    def kick_with_friction(joint: GJRows, g: int, i: int, force: LaneRows, fric: LaneRows, n: int,
+                           link_length: R, half: R, v: LaneRows):
+        """v_j += h/2 w_j (F_j + F_fric_j(v)), the stencil on the fly (rollout_groups.kick_with_friction)."""
+        RG.kick_with_friction(joint, g, force.x, force.y, n, link_length, half, v.x, v.y)
+
+    @wp.func
+    def target_xy(targets: wp.array(dtype=V), g: int, batch: int):
+        tx = RL()
+        ty = RL()
+        for lane in range(wp.static(K)):
+            t = targets[RG.lane_arm(g, lane, batch) % targets.shape[0]]
+            tx[lane] = t[0]
+            ty[lane] = t[1]
+        return tx, ty
+
+    @wp.func
+    def control_target_and_du(jp: RG.JointLanes, u: P.Controls, g: int, batch: int, lo: int, hi: int, w: R, k: int):
+        target = RL()
+        du = RL()
+        for lane in range(wp.static(K)):
+            uk = P.control_at(u, RG.lane_arm(g, lane, batch) % u.shape[0], lo, hi, w, k)
+            target[lane] = P.control_target(uk, jp.alpha[lane], jp.u_bound[lane])
+            du[lane] = P.control_target_du(uk, jp.alpha[lane], jp.u_bound[lane])
+        return target, du
+
+    @wp.func
+    def add_control_grad(u_grad: P.Controls, g: int, batch: int, lo: int, hi: int, w: R, k: int, ub: RL):
+        for lane in range(wp.static(K)):
+            arm = g * K + lane
+            if arm < batch and ub[lane] != R(0.0):
+                ua = arm % u_grad.shape[0]
+                u_grad[ua, lo, k] = u_grad[ua, lo, k] + (R(1.0) - w) * ub[lane]
+                u_grad[ua, hi, k] = u_grad[ua, hi, k] + w * ub[lane]
+
+    @wp.func
+    def start(g: int, batch: int, status: wp.array(dtype=int)):
+        for lane in range(wp.static(K)):
+            arm = g * K + lane
+            if arm < batch:
+                status[arm] = 0
+
+    @wp.func
+    def record_divergence(err: RL, divergence: R, g: int, batch: int, s: int, status: wp.array(dtype=int),
+                          error_out: wp.array(dtype=R)) -> int:
+        """Flag the lanes whose residual first exceeds the bound (they run on, unread); 1 when none is left."""
+        alive = int(0)
+        for lane in range(wp.static(K)):
+            arm = g * K + lane
+            if arm < batch:
+                if status[arm] == 0:
+                    if not (err[lane] <= divergence):
+                        status[arm] = s
+                        error_out[arm] = err[lane]
+                    else:
+                        alive += 1
+        if alive == 0:
+            return 1
+        return 0
+
+    @wp.func
+    def write_outputs(g: int, batch: int, total: RL, kinetic: RL, worst: RL, status: wp.array(dtype=int),
+                      jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R), error_out: wp.array(dtype=R)):
+        for lane in range(wp.static(K)):
+            arm = g * K + lane
+            if arm < batch:
+                if status[arm] == 0:
+                    jq_out[arm] = total[lane]
+                    kinetic_out[arm] = kinetic[lane]
+                    error_out[arm] = worst[lane]
+                else:
+                    jq_out[arm] = R(0.0)
+                    kinetic_out[arm] = R(0.0)
+
+    @wp.func
+    def write_segment(g: int, batch: int, total: RL, kinetic: RL, jq_out: wp.array(dtype=R),
+                      kinetic_out: wp.array(dtype=R)):
+        for lane in range(wp.static(K)):
+            arm = g * K + lane
+            if arm < batch:
+                jq_out[arm] = total[lane]
+                kinetic_out[arm] = kinetic[lane]
+
+    @wp.func
+    def load_row(src: LaneSteps, s: int, g: int, n: int, dst: LaneRows):
+        for k in range(n + 1):
+            dst.x[g, k] = src.x[g, s, k]
+            dst.y[g, k] = src.y[g, s, k]
+
+    @wp.func
+    def store_row(dst: LaneSteps, s: int, g: int, n: int, src: LaneRows):
+        for k in range(n + 1):
+            dst.x[g, s, k] = src.x[g, k]
+            dst.y[g, s, k] = src.y[g, k]
+
+    def vec_rows(count, n1, device):
+        r = LaneRows()
+        r.x = wp.zeros((count, n1), dtype=RL, device=device)
+        r.y = wp.zeros((count, n1), dtype=RL, device=device)
+        return r
+
+    def vec_steps(count, steps, n1, device, first=None):
+        """(G, steps, N+1) x and y; ``first`` (B, N+1, 2) per arm into step 0."""
+        r = LaneSteps()
+        for c in range(2):
+            a = np.zeros((count, steps, n1, K), dtype=P.types.np_dtype)
+            if first is not None:
+                a[:, 0] = _to_lanes(np.asarray(first)[..., c], K)
+            setattr(r, "xy"[c], wp.array(a, dtype=RL, device=device))
+        return r
+
+    def rows_numpy(rows):
+        """(G, N+1) lane rows -> (G*K, N+1, 2) per arm (padding included)."""
+        x, y = rows.x.numpy(), rows.y.numpy()
+        G, n1 = x.shape[:2]
+        return np.stack([np.moveaxis(x, -1, 1).reshape(G * K, n1), np.moveaxis(y, -1, 1).reshape(G * K, n1)], -1)
+
+    return _pytypes.SimpleNamespace(
+        lanes=K, Joint=GJRows, Rows=LaneRows, Reals=Rows, Steps=LaneSteps, RealSteps=wp.array3d(dtype=RL),
+        joint_row=joint_row, friction=friction, forces=forces, kick_with_friction=kick_with_friction,
+        target_xy=target_xy, control_target_and_du=control_target_and_du, add_control_grad=add_control_grad,
+        start=start, record_divergence=record_divergence, write_outputs=write_outputs, write_segment=write_segment,
+        load_row=load_row, store_row=store_row,
+        threads=lambda batch: -(-batch // K), joint=lambda model, batch: group_joint_array(model, batch, K),
+        vec_rows=vec_rows, vec_steps=vec_steps,
+        real_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=RL, device=device),
+        real_steps=lambda count, steps, n1, device: wp.zeros((count, steps, n1), dtype=RL, device=device),
+        rows_numpy=rows_numpy,
+    )
+
+
+@precision_factory
+def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
+    """The replay and the segment adjoint, one arm per thread (lanes = 0) or K = lanes arms per thread."""
+    P = physics(precision)
+    R = P.real
+    C = chain_solves(precision)
+    L = one_arm_layout(precision) if lanes == 0 else lane_layout(precision, lanes)
+    get_xy, set_xy, link_xy, times, dot_xy, zero_like = C.get_xy, C.set_xy, C.link_xy, P.times, P.dot_xy, P.zero_like
+
+    @wp.func
+    def zero_row(x: Any, i: int, n: int, zero: Any):
+        for k in range(n + 1):
+            set_xy(x, i, k, zero, zero)
+
+    @wp.func
+    def copy_row(src: Any, i: int, n: int, dst: Any):
+        for k in range(n + 1):
+            x, y = get_xy(src, i, k)
+            set_xy(dst, i, k, x, y)
+
+    @wp.func
+    def copy_reals(src: Any, s: int, i: int, n: int, dst: Any):
+        for k in range(n + 1):
+            dst[i, k] = src[i, s, k]
+
+    @wp.func
+    def store_reals(dst: Any, s: int, i: int, n: int, src: Any):
+        for k in range(n + 1):
+            dst[i, s, k] = src[i, k]
+
+    @wp.func
+    def tip_distance2(q: Any, i: int, n: int, tx: Any, ty: Any):
+        """|q_N - q*|^2."""
+        x, y = get_xy(q, i, n)
+        return dot_xy(x - tx, y - ty, x - tx, y - ty)
+
+    @wp.func
+    def force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, n: int, link_length: R,
+                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, u_grad: P.Controls):
         """qbar += (dF/dq)^T fbar, u_grad += (dF/du)^T fbar (fbar_0 ignored: F_0 = 0).
 
         F = -Delta^T g (g_k = dV/dd_k), so with gbar = -Delta fbar per joint (abar, bbar):
-        dbar = H_d gbar (physics.joint_hessian_product), qbar += Delta^T dbar, and the target's
+        dbar = H_d gbar (physics.joint_hessian_product_xy), qbar += Delta^T dbar, and the target's
         share d(grad V_k . gbar)/dtarget_k times dtarget_k/du_k.
         """
-        for k in range(n + 1):
-            dbar[arm, k] = V(R(0.0), R(0.0))
-        a = P.clamp_ghost_link(link_length)
-        abar = V(R(0.0), R(0.0))
+        zero = zero_like(joint[pa, 0].inv_mass)
+        zero_row(dbar, i, n, zero)
+        ax = zero  # d_0 = (0, -l), the clamp ghost
+        ay = P.splat(zero, -link_length)
+        abx = zero
+        aby = zero
         for k in range(n):
-            b = q[arm, k + 1] - q[arm, k]
+            bx, by = link_xy(q, i, k + 1)
             # gbar_{k+1} = Fbar_k - Fbar_{k+1}, gbar = -Delta Fbar (F = -Delta^T g)
-            bbar = -fbar[arm, k + 1]
+            f1x, f1y = get_xy(fbar, i, k + 1)
+            bbx = -f1x
+            bby = -f1y
             if k >= 1:
-                bbar = fbar[arm, k] - fbar[arm, k + 1]
+                f0x, f0y = get_xy(fbar, i, k)
+                bbx = f0x - f1x
+                bby = f0y - f1y
             jp = joint[pa, k]
-            uk = P.control_at(u, ua, lo, hi, w, k)
-            da, db, dtarget = P.joint_hessian_product(a, b, abar, bbar, jp, P.control_target(uk, jp.alpha, jp.u_bound),
-                                                    link_length)
+            target, du = L.control_target_and_du(jp, u, i, batch, lo, hi, w, k)
+            dax, day, dbx, dby, dtarget = P.joint_hessian_product_xy(ax, ay, bx, by, abx, aby, bbx, bby, jp, target,
+                                                                     link_length)
             if k >= 1:
-                dbar[arm, k] = dbar[arm, k] + da
-            dbar[arm, k + 1] = dbar[arm, k + 1] + db
-            ub = dtarget * P.control_target_du(uk, jp.alpha, jp.u_bound)
-            if ub != R(0.0):
-                u_grad[ua, lo, k] = u_grad[ua, lo, k] + (R(1.0) - w) * ub
-                u_grad[ua, hi, k] = u_grad[ua, hi, k] + w * ub
-            a = b
-            abar = bbar
+                x, y = get_xy(dbar, i, k)
+                set_xy(dbar, i, k, x + dax, y + day)
+            x, y = get_xy(dbar, i, k + 1)
+            set_xy(dbar, i, k + 1, x + dbx, y + dby)
+            L.add_control_grad(u_grad, i, batch, lo, hi, w, k, times(dtarget, du))
+            ax = bx
+            ay = by
+            abx = bbx
+            aby = bby
         for j in range(1, n + 1):
-            nxt = V(R(0.0), R(0.0))
+            nx = zero
+            ny = zero
             if j < n:
-                nxt = dbar[arm, j + 1]
-            qbar[arm, j] = qbar[arm, j] + dbar[arm, j] - nxt
+                nx, ny = get_xy(dbar, i, j + 1)
+            x, y = get_xy(qbar, i, j)
+            dx, dy = get_xy(dbar, i, j)
+            set_xy(qbar, i, j, x + dx - nx, y + dy - ny)
 
     @wp.func
-    def kick_adjoint(joint: P.JointRows, pa: int, xbar: P.Vec2Rows, arm: int, n: int, link_length: R, step: R,
-                     tmp: P.Vec2Rows, fric: P.Vec2Rows, vbar_out: P.Vec2Rows, fbar: P.Vec2Rows):
+    def kick_adjoint(joint: Any, pa: int, i: int, xbar: Any, n: int, link_length: R, step: R,
+                     tmp: Any, fric: Any, vbar_out: Any, fbar: Any):
         """x = v + h/2 W (F + L v): vbar_out = xbar + L (h/2 W xbar) (set), fbar += h/2 W xbar."""
         half = R(0.5) * step
-        tmp[arm, 0] = V(R(0.0), R(0.0))
+        zero = zero_like(joint[pa, 0].inv_mass)
+        set_xy(tmp, i, 0, zero, zero)
         for j in range(1, n + 1):
-            tmp[arm, j] = (half * joint[pa, j].inv_mass) * xbar[arm, j]
-        friction(joint, pa, tmp, arm, n, link_length, fric)
+            hw = half * joint[pa, j].inv_mass
+            x, y = get_xy(xbar, i, j)
+            set_xy(tmp, i, j, times(hw, x), times(hw, y))
+        L.friction(joint, pa, tmp, i, n, link_length, fric)
         for j in range(1, n + 1):
-            vbar_out[arm, j] = xbar[arm, j] + fric[arm, j]
-            fbar[arm, j] = fbar[arm, j] + tmp[arm, j]
-        vbar_out[arm, 0] = V(R(0.0), R(0.0))
+            x, y = get_xy(xbar, i, j)
+            fx, fy = get_xy(fric, i, j)
+            set_xy(vbar_out, i, j, x + fx, y + fy)
+            bx, by = get_xy(fbar, i, j)
+            tx, ty = get_xy(tmp, i, j)
+            set_xy(fbar, i, j, bx + tx, by + ty)
+        set_xy(vbar_out, i, 0, zero, zero)
 
     @wp.func
-    def load(src: Vec2Steps, i: int, arm: int, n: int, dst: P.Vec2Rows):
-        for k in range(n + 1):
-            dst[arm, k] = src[arm, i, k]
-
-    @wp.func
-    def load_real(src: RealSteps, i: int, arm: int, n: int, dst: P.RealRows):
-        for k in range(n + 1):
-            dst[arm, k] = src[arm, i, k]
-
-    @wp.func
-    def zero_row(x: P.Vec2Rows, arm: int, n: int):
-        for k in range(n + 1):
-            x[arm, k] = V(R(0.0), R(0.0))
-
-    @wp.func
-    def replay_step(joint: P.JointRows, pa: int, arm: int, n: int, link_length: R, u: P.Controls, ua: int,
-                    lo: int, hi: int, w: R, step: R, iterations: int, qa: P.Vec2Rows, qb: P.Vec2Rows, v: P.Vec2Rows,
-                    vh: P.Vec2Rows, qp: P.Vec2Rows, force: P.Vec2Rows, fric: P.Vec2Rows, lam: P.RealRows,
-                    mu: P.RealRows,
-                    cp: P.RealRows, dp: P.RealRows):
+    def replay_step(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
+                    lo: int, hi: int, w: R, step: R, iterations: int, qa: Any, qb: Any, v: Any,
+                    vh: Any, qp: Any, force: Any, fric: Any, lam: Any, mu: Any, cp: Any, dp: Any):
         """One step of the taped replay: (qa, v, force = F(qa)) -> (qb, v, force = F(qb, u(lo, hi, w))),
         with the step's multipliers in lam, mu."""
         half = R(0.5) * step
-        friction(joint, pa, v, arm, n, link_length, fric)
-        vh[arm, 0] = V(R(0.0), R(0.0))
-        qp[arm, 0] = qa[arm, 0]
+        zero = zero_like(joint[pa, 0].inv_mass)
+        L.friction(joint, pa, v, i, n, link_length, fric)
+        set_xy(vh, i, 0, zero, zero)
+        x0, y0 = get_xy(qa, i, 0)
+        set_xy(qp, i, 0, x0, y0)
         for j in range(1, n + 1):
-            x = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
-            vh[arm, j] = x
-            qp[arm, j] = qa[arm, j] + step * x
-        C.project_positions(joint, pa, arm, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
-        forces(joint, pa, qb, arm, n, link_length, u, ua, lo, hi, w, dp, force)  # dp: free between the projections
-        friction(joint, pa, v, arm, n, link_length, fric)
-        for j in range(1, n + 1):
-            v[arm, j] = v[arm, j] + (half * joint[pa, j].inv_mass) * (force[arm, j] + fric[arm, j])
-        C.project_velocities(joint, pa, arm, n, qb, v, cp, dp, R(1.0), v, mu)
+            hw = half * joint[pa, j].inv_mass
+            vx, vy = get_xy(v, i, j)
+            fx, fy = get_xy(force, i, j)
+            rx, ry = get_xy(fric, i, j)
+            hx = vx + times(hw, fx + rx)
+            hy = vy + times(hw, fy + ry)
+            set_xy(vh, i, j, hx, hy)
+            px, py = get_xy(qa, i, j)
+            set_xy(qp, i, j, px + step * hx, py + step * hy)
+        C.project_positions(joint, pa, i, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
+        L.forces(joint, pa, i, batch, qb, n, link_length, u, lo, hi, w, dp, force)  # dp: free between the projections
+        L.kick_with_friction(joint, pa, i, force, fric, n, link_length, half, v)
+        C.project_velocities(joint, pa, i, n, qb, v, cp, dp, R(1.0), v, mu)
 
     @wp.kernel(enable_backward=False, module="unique")
     def replay_forward(
-        # model
-        joint: P.JointRows, link_length: R, nodes: int,
+        # model (layout's joint table), batch
+        joint: L.Joint, link_length: R, nodes: int, batch: int,
         # control and its interpolation weights per global internal step
         u: P.Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
-        # steps (the whole horizon from rest at q0), substeps per frame, step size, Newton iterations
+        # steps (the whole horizon), substeps per frame, step size, Newton iterations, divergence bound
         steps: int, substeps: int, step: R, iterations: int, divergence: R,
-        # trapezoid weights of the frames, targets, initial positions
-        frame_weights: wp.array(dtype=R), targets: wp.array(dtype=V), q0: P.Vec2Rows,
-        # per-arm scratch rows (B, N+1)
-        qa: P.Vec2Rows, qb: P.Vec2Rows, v: P.Vec2Rows, vh: P.Vec2Rows, qp: P.Vec2Rows, force: P.Vec2Rows,
-        fric: P.Vec2Rows,
-        lam: P.RealRows, mu: P.RealRows, cp: P.RealRows, dp: P.RealRows,
+        # trapezoid weights of the frames, targets
+        frame_weights: wp.array(dtype=R), targets: wp.array(dtype=P.vec2),
+        # checkpoints: slot 0 holds the initial state; every checkpoint_steps steps (0: none) the
+        # state goes into the next of the n_checkpoints slots
+        checkpoint_steps: int, n_checkpoints: int, CPq: L.Steps, CPv: L.Steps,
+        # scratch rows
+        qa: L.Rows, qb: L.Rows, v: L.Rows, vh: L.Rows, qp: L.Rows, force: L.Rows, fric: L.Rows,
+        lam: L.Reals, mu: L.Reals, cp: L.Reals, dp: L.Reals,
         # out: sum_f c_f |q_N(t_f) - q*|^2, J_v(T), status (failing step + 1, 0 = fine), worst
         # relative link-length residual after a projection
         jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R), status_out: wp.array(dtype=int),
         error_out: wp.array(dtype=R),
     ):
-        """J's state parts of the taped replay's rollout (what the fused adjoint differentiates),
-        with no storage: the line searches' objective."""
-        arm = wp.tid()
-        pa = arm % joint.shape[0]
-        ua = arm % u.shape[0]
+        """J's state parts of the replay the segment adjoint differentiates (the line searches'
+        objective), and the checkpoints of a gradient."""
+        i = wp.tid()
+        pa = L.joint_row(joint, i)
         n = nodes
+        L.start(i, batch, status_out)
+        zero = zero_like(joint[pa, 0].inv_mass)
         l2 = link_length * link_length
-        tgt = targets[arm % targets.shape[0]]
-        for k in range(n + 1):
-            qa[arm, k] = q0[arm, k]
-            v[arm, k] = V(R(0.0), R(0.0))
-        status_out[arm] = 0
-        d0 = qa[arm, n] - tgt
-        total = frame_weights[0] * wp.dot(d0, d0)
-        worst = R(0.0)
-        forces(joint, pa, qa, arm, n, link_length, u, ua, step_lo[0], step_hi[0], step_w[0], dp, force)
-        for i in range(steps):
-            s = i + 1
-            replay_step(joint, pa, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], step, iterations,
+        tx, ty = L.target_xy(targets, i, batch)
+        L.load_row(CPq, 0, i, n, qa)
+        L.load_row(CPv, 0, i, n, v)
+        total = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
+        worst = zero
+        L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[0], step_hi[0], step_w[0], dp, force)
+        for it in range(steps):
+            s = it + 1
+            replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
                         qa, qb, v, vh, qp, force, fric, lam, mu, cp, dp)
-            err = R(0.0)
+            err = zero
             for k in range(1, n + 1):
-                d = qb[arm, k] - qb[arm, k - 1]
-                err = wp.max(err, wp.abs(wp.dot(d, d) - l2))
-                qa[arm, k] = qb[arm, k]
-            err = err / l2
-            if not (err <= divergence):
-                status_out[arm] = i + 1
-                error_out[arm] = err
-                jq_out[arm] = R(0.0)
-                kinetic_out[arm] = R(0.0)
+                dx, dy = link_xy(qb, i, k)
+                err = wp.max(err, wp.abs(dot_xy(dx, dy, dx, dy) - P.splat(zero, l2)))
+                x, y = get_xy(qb, i, k)
+                set_xy(qa, i, k, x, y)
+            err = P.divide_by(err, l2)
+            if L.record_divergence(err, divergence, i, batch, s, status_out, error_out) != 0:
+                L.write_outputs(i, batch, total, zero, worst, status_out, jq_out, kinetic_out, error_out)
                 return
             worst = wp.max(worst, err)
+            if checkpoint_steps > 0:
+                if s % checkpoint_steps == 0 and s // checkpoint_steps < n_checkpoints:
+                    L.store_row(CPq, s // checkpoint_steps, i, n, qb)
+                    L.store_row(CPv, s // checkpoint_steps, i, n, v)
             if s % substeps == 0:
-                d = qb[arm, n] - tgt
-                total += frame_weights[s // substeps] * wp.dot(d, d)
-        kinetic = R(0.0)
+                total += frame_weights[s // substeps] * tip_distance2(qb, i, n, tx, ty)
+        kinetic = zero
         for k in range(1, n + 1):
-            kinetic += P.kinetic_energy(v[arm, k], joint[pa, k])
-        jq_out[arm] = total
-        kinetic_out[arm] = kinetic
-        error_out[arm] = worst
+            vx, vy = get_xy(v, i, k)
+            kinetic += P.kinetic_energy_xy(vx, vy, joint[pa, k])
+        L.write_outputs(i, batch, total, kinetic, worst, status_out, jq_out, kinetic_out, error_out)
 
     @wp.kernel(enable_backward=False, module="unique")
     def segment_adjoint(
-        # model
-        joint: P.JointRows, link_length: R, nodes: int,
+        # model (layout's joint table), batch
+        joint: L.Joint, link_length: R, nodes: int, batch: int,
         # control and its interpolation weights per global internal step
         u: P.Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
-        # segment: first global step, steps, substeps per frame, step size, Newton iterations
-        n0: int, steps: int, substeps: int, step: R, iterations: int,
+        # segment: its checkpoint slot, first global step, steps, substeps per frame, step size, Newton iterations
+        seg: int, n0: int, steps: int, substeps: int, step: R, iterations: int,
         # loss: frame weights of the segment (row 0 = its first frame), a_q, a_v (0 unless last)
-        frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R, targets: wp.array(dtype=V),
-        # checkpoint
-        q_cp: P.Vec2Rows, v_cp: P.Vec2Rows,
-        # per-step storage (B, steps + 1, N+1), arm-major
-        Qs: Vec2Steps, Vs: Vec2Steps, LAMs: RealSteps, MUs: RealSteps,
-        # per-arm scratch rows (B, N+1)
-        qa: P.Vec2Rows, qb: P.Vec2Rows, v: P.Vec2Rows, vh: P.Vec2Rows, qp: P.Vec2Rows, force: P.Vec2Rows,
-        fric: P.Vec2Rows,
-        tmp: P.Vec2Rows, zbar: P.Vec2Rows, qbar: P.Vec2Rows, qabar: P.Vec2Rows, fbar: P.Vec2Rows, xbar: P.Vec2Rows,
-        ybar: P.Vec2Rows, lam: P.RealRows, mu: P.RealRows, cp: P.RealRows, dp: P.RealRows,
+        frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R, targets: wp.array(dtype=P.vec2),
+        # checkpoints
+        CPq: L.Steps, CPv: L.Steps,
+        # per-step storage (threads, steps + 1, N+1)
+        Qs: L.Steps, Vs: L.Steps, LAMs: L.RealSteps, MUs: L.RealSteps,
+        # scratch rows
+        qa: L.Rows, qb: L.Rows, v: L.Rows, vh: L.Rows, qp: L.Rows, force: L.Rows, fric: L.Rows,
+        tmp: L.Rows, zbar: L.Rows, qbar: L.Rows, qabar: L.Rows, fbar: L.Rows, xbar: L.Rows, ybar: L.Rows,
+        lam: L.Reals, mu: L.Reals, cp: L.Reals, dp: L.Reals,
         # adjoint of the last state in, of the first state out
-        adj_q: P.Vec2Rows, adj_v: P.Vec2Rows,
+        adj_q: L.Rows, adj_v: L.Rows,
         # out
         u_grad: P.Controls, jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R),
     ):
-        arm = wp.tid()
-        pa = arm % joint.shape[0]
-        ua = arm % u.shape[0]
+        i = wp.tid()
+        pa = L.joint_row(joint, i)
         n = nodes
-        half = R(0.5) * step
-        tgt = targets[arm % targets.shape[0]]
+        zero = zero_like(joint[pa, 0].inv_mass)
+        tx, ty = L.target_xy(targets, i, batch)
         # ---------------- forward recompute
-        for k in range(n + 1):
-            qa[arm, k] = q_cp[arm, k]
-            v[arm, k] = v_cp[arm, k]
-            Qs[arm, 0, k] = q_cp[arm, k]
-            Vs[arm, 0, k] = v_cp[arm, k]
-        loss = R(0.0)
-        d0 = qa[arm, n] - tgt
-        loss += frame_weights[0] * wp.dot(d0, d0)
-        forces(joint, pa, qa, arm, n, link_length, u, ua, step_lo[n0], step_hi[n0], step_w[n0], dp, force)
-        for i in range(steps):
-            s = n0 + i + 1
-            replay_step(joint, pa, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], step, iterations,
+        L.load_row(CPq, seg, i, n, qa)
+        L.load_row(CPv, seg, i, n, v)
+        L.store_row(Qs, 0, i, n, qa)
+        L.store_row(Vs, 0, i, n, v)
+        loss = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
+        L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], dp, force)
+        for it in range(steps):
+            s = n0 + it + 1
+            replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
                         qa, qb, v, vh, qp, force, fric, lam, mu, cp, dp)
-            for k in range(n + 1):
-                qa[arm, k] = qb[arm, k]
-                Qs[arm, i + 1, k] = qb[arm, k]
-                Vs[arm, i + 1, k] = v[arm, k]
-                LAMs[arm, i, k] = lam[arm, k]
-                MUs[arm, i, k] = mu[arm, k]
-            if (i + 1) % substeps == 0:
-                d = qb[arm, n] - tgt
-                loss += frame_weights[(i + 1) // substeps] * wp.dot(d, d)
-        kinetic = R(0.0)
+            copy_row(qb, i, n, qa)
+            L.store_row(Qs, it + 1, i, n, qb)
+            L.store_row(Vs, it + 1, i, n, v)
+            store_reals(LAMs, it, i, n, lam)
+            store_reals(MUs, it, i, n, mu)
+            if (it + 1) % substeps == 0:
+                loss += frame_weights[(it + 1) // substeps] * tip_distance2(qb, i, n, tx, ty)
+        kinetic = zero
         for k in range(1, n + 1):
-            kinetic += P.kinetic_energy(v[arm, k], joint[pa, k])
-        jq_out[arm] = loss
-        kinetic_out[arm] = kinetic
+            vx, vy = get_xy(v, i, k)
+            kinetic += P.kinetic_energy_xy(vx, vy, joint[pa, k])
+        L.write_segment(i, batch, loss, kinetic, jq_out, kinetic_out)
         # ---------------- reverse sweep
         for k in range(n + 1):
-            qbar[arm, k] = adj_q[arm, k]
+            x, y = get_xy(adj_q, i, k)
+            set_xy(qbar, i, k, x, y)
             # vbar of state S
-            xbar[arm, k] = adj_v[arm, k] + P.kinetic_energy_dv(v[arm, k], joint[pa, k], kinetic_weight)
-        zero_row(fbar, arm, n)
+            ax, ay = get_xy(adj_v, i, k)
+            vx, vy = get_xy(v, i, k)
+            kx, ky = P.kinetic_energy_dv_xy(vx, vy, joint[pa, k], kinetic_weight)
+            set_xy(xbar, i, k, ax + kx, ay + ky)
+        zero_row(fbar, i, n, zero)
         for ii in range(steps):
-            i = steps - 1 - ii
-            load(Qs, i, arm, n, qa)
-            load(Qs, i + 1, arm, n, qb)
-            load(Vs, i + 1, arm, n, v)
-            load_real(LAMs, i, arm, n, lam)
-            load_real(MUs, i, arm, n, mu)
-            if (i + 1) % substeps == 0:
-                d = qb[arm, n] - tgt
-                qbar[arm, n] = qbar[arm, n] + (R(2.0) * distance_weight * frame_weights[(i + 1) // substeps]) * d
+            it = steps - 1 - ii
+            L.load_row(Qs, it, i, n, qa)
+            L.load_row(Qs, it + 1, i, n, qb)
+            L.load_row(Vs, it + 1, i, n, v)
+            copy_reals(LAMs, it, i, n, lam)
+            copy_reals(MUs, it, i, n, mu)
+            if (it + 1) % substeps == 0:
+                c = R(2.0) * distance_weight * frame_weights[(it + 1) // substeps]
+                x, y = get_xy(qb, i, n)
+                bx, by = get_xy(qbar, i, n)
+                set_xy(qbar, i, n, bx + c * (x - tx), by + c * (y - ty))
             # velocity projection: xbar = vbar' -> ybar (vh2bar), qbar += ...
-            zero_row(ybar, arm, n)
-            C.project_velocities_adjoint(joint, pa, arm, n, qb, v, mu, xbar, cp, dp, zbar, qbar, ybar)
+            zero_row(ybar, i, n, zero)
+            C.project_velocities_adjoint(joint, pa, i, n, qb, v, mu, xbar, cp, dp, zbar, qbar, ybar)
             # second half kick: xbar = vpbar, fbar += h/2 W vh2bar
-            kick_adjoint(joint, pa, ybar, arm, n, link_length, step, tmp, fric, xbar, fbar)
+            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar)
             # forces at q_{i+1}
-            s = n0 + i + 1
-            force_adjoint(joint, pa, qb, arm, n, link_length, u, ua, step_lo[s], step_hi[s], step_w[s], fbar, zbar,
+            s = n0 + it + 1
+            force_adjoint(joint, pa, i, batch, qb, n, link_length, u, step_lo[s], step_hi[s], step_w[s], fbar, zbar,
                           qbar, u_grad)
             # position projection: adj of q_i (qabar), qp (tmp), vh (ybar)
-            zero_row(qabar, arm, n)
-            zero_row(tmp, arm, n)
-            zero_row(ybar, arm, n)
-            C.project_positions_adjoint(joint, pa, arm, n, step, qa, qb, lam, qbar, xbar, cp, dp, zbar, qabar, tmp,
-                                      ybar)
+            zero_row(qabar, i, n, zero)
+            zero_row(tmp, i, n, zero)
+            zero_row(ybar, i, n, zero)
+            C.project_positions_adjoint(joint, pa, i, n, step, qa, qb, lam, qbar, xbar, cp, dp, zbar, qabar, tmp,
+                                        ybar)
             # drift qp = q + h vh
             for j in range(1, n + 1):
-                qabar[arm, j] = qabar[arm, j] + tmp[arm, j]
-                ybar[arm, j] = ybar[arm, j] + step * tmp[arm, j]
+                ax, ay = get_xy(qabar, i, j)
+                px, py = get_xy(tmp, i, j)
+                set_xy(qabar, i, j, ax + px, ay + py)
+                hx, hy = get_xy(ybar, i, j)
+                set_xy(ybar, i, j, hx + step * px, hy + step * py)
             # first half kick: xbar = vbar_i, fbar = h/2 W vhbar (F_i)
-            zero_row(fbar, arm, n)
-            kick_adjoint(joint, pa, ybar, arm, n, link_length, step, tmp, fric, xbar, fbar)
-            for k in range(n + 1):
-                qbar[arm, k] = qabar[arm, k]
+            zero_row(fbar, i, n, zero)
+            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar)
+            copy_row(qabar, i, n, qbar)
         # forces at the segment's first state
-        force_adjoint(joint, pa, qa, arm, n, link_length, u, ua, step_lo[n0], step_hi[n0], step_w[n0], fbar, zbar,
+        force_adjoint(joint, pa, i, batch, qa, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], fbar, zbar,
                       qbar, u_grad)
-        for k in range(n + 1):
-            adj_q[arm, k] = qbar[arm, k]
-            adj_v[arm, k] = xbar[arm, k]
+        copy_row(qbar, i, n, adj_q)
+        copy_row(xbar, i, n, adj_v)
 
-    return _pytypes.SimpleNamespace(physics=P, segment_adjoint=segment_adjoint, replay_forward=replay_forward)
+    return _pytypes.SimpleNamespace(physics=P, layout=L, lanes=lanes, segment_adjoint=segment_adjoint,
+                                    replay_forward=replay_forward)
+
+
+def fused_adjoint(precision) -> _pytypes.SimpleNamespace:
+    """One arm per thread (``adjoint="fused"``)."""
+    return adjoint_kernels(precision, 0)
+
+
+def lane_adjoint(precision, lanes: int) -> _pytypes.SimpleNamespace:
+    """K = lanes arms per thread in vector lanes (``adjoint="lanes"``)."""
+    return adjoint_kernels(precision, int(lanes))

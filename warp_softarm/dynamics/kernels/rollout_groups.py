@@ -20,7 +20,9 @@ compiler emits packed instructions for all passes. Same scheme, same passes as :
 - a lane flagged as diverged is written back at that step and then masked out;
 - the second kick evaluates the friction stencil on the fly (friction_pass), one pass fewer.
 
-The adjoint keeps the single-arm kernel (:mod:`.rollout`), whose tol = 0 map it differentiates.
+The vector-lane adjoint (:mod:`warp_softarm.control.kernels.lane_adjoint`) replays its steps with
+these lane passes (friction, forces, the second kick) and the whole-chain projections of
+:mod:`.chain_solves` on :class:`LaneRows`.
 """
 
 
@@ -106,17 +108,23 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         return wp.abs(dot_xy(dx, dy, dx, dy) - RL(l2))
 
     @wp.func
-    def eval_control_targets(gj: GJRows, g: int, batch: int, u: wp.array3d(dtype=R), u_times: wp.array(dtype=R),
-                             t: R, n: int, tgt: Rows):
-        """target_k = sin(alpha_k clip(u(s_k, t))) lane by lane (u tabulated in time)."""
-        lo, w = control_segment(u_times, t)
+    def eval_control_targets_at(gj: GJRows, g: int, batch: int, u: wp.array3d(dtype=R), lo: int, hi: int, w: R,
+                                n: int, tgt: Rows):
+        """target_k = sin(alpha_k clip(u(s_k, t))) lane by lane, u(t) = (1-w) u[lo] + w u[hi]."""
         for k in range(n):
             jp = gj[g, k]
             row = RL()
             for lane in range(wp.static(K)):
                 ua = lane_arm(g, lane, batch) % u.shape[0]
-                row[lane] = control_target(control_at(u, ua, lo, lo + 1, w, k), jp.alpha[lane], jp.u_bound[lane])
+                row[lane] = control_target(control_at(u, ua, lo, hi, w, k), jp.alpha[lane], jp.u_bound[lane])
             tgt[g, k] = row
+
+    @wp.func
+    def eval_control_targets(gj: GJRows, g: int, batch: int, u: wp.array3d(dtype=R), u_times: wp.array(dtype=R),
+                             t: R, n: int, tgt: Rows):
+        """eval_control_targets_at of u tabulated in time at t."""
+        lo, w = control_segment(u_times, t)
+        eval_control_targets_at(gj, g, batch, u, lo, lo + 1, w, n, tgt)
 
     @wp.func
     def eval_conservative_forces(gj: GJRows, g: int, qx: Rows, qy: Rows, tgt: Rows, n: int, link_length: R,
@@ -525,8 +533,36 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
                 constraint_error_out[arm] = worst[lane]
                 store_lane(g, lane, arm, n, qx, qy, vx, vy, fx, fy, tgt, sig, q, qd, force, target, sigma)
 
+    @wp.struct
+    class LaneRows:
+        """Rows of vec2's of a group's K arms: x and y (G, N+1) of K-vectors (chain_solves.get_xy reads them)."""
+
+        x: Rows
+        y: Rows
+
+    @wp.struct
+    class LaneSteps:
+        """Per-step rows of a group's arms: x and y (G, steps, N+1) of K-vectors."""
+
+        x: wp.array3d(dtype=RL)
+        y: wp.array3d(dtype=RL)
+
     return _pytypes.SimpleNamespace(lanes=K, real_lanes=RL, JointLanes=JointLanes, advance_groups=advance_groups,
-                                    types=T)
+                                    types=T, Rows=Rows, GJRows=GJRows, LaneRows=LaneRows, LaneSteps=LaneSteps,
+                                    lane_arm=lane_arm, eval_control_targets_at=eval_control_targets_at,
+                                    eval_conservative_forces=eval_conservative_forces,
+                                    eval_friction_forces=eval_friction_forces, kick_with_friction=kick_with_friction)
+
+
+def group_joint_array(model, batch: int, lanes: int):
+    """model.joint as the JointParams table in lanes of the groups of ``batch`` arms, (G, N+1) on model's device."""
+    K = rollout_groups(model.precision, lanes)
+    table = group_joint_table(model.joint.numpy(), batch, lanes, K.types.np_dtype)
+    G = -(-batch // lanes)
+    rec = np.zeros((G, model.nodes + 1), dtype=K.JointLanes.numpy_dtype())
+    for name, vals in table.items():
+        rec[name] = vals
+    return wp.array(rec, dtype=K.JointLanes, device=model.device)
 
 
 class GroupRollout:
@@ -534,16 +570,11 @@ class GroupRollout:
 
     def __init__(self, model, batch: int, lanes=None):
         self.kernels = K = rollout_groups(model.precision, int(lanes or default_lanes(model.precision, batch)))
-        T = K.types
         self.lanes = L = K.lanes
         self.batch = batch
         self.groups = G = -(-batch // L)
         n1 = model.nodes + 1
-        table = group_joint_table(model.joint.numpy(), batch, L, T.np_dtype)
-        rec = np.zeros((G, n1), dtype=K.JointLanes.numpy_dtype())
-        for name, vals in table.items():
-            rec[name] = vals
-        self.joint = wp.array(rec, dtype=K.JointLanes, device=model.device)
+        self.joint = group_joint_array(model, batch, L)
         self.rows = [wp.zeros((G, n1), dtype=K.real_lanes, device=model.device) for _ in range(14)]
 
     def launch(self, model, u_values, u_times, t_start, step, substeps, step_offset, tol, max_newton,
