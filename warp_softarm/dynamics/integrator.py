@@ -49,15 +49,19 @@ from warp_softarm.errors import InputError, SimulationDiverged
 from warp_softarm.dynamics.kernels.energy import energy as energy_kernels
 from warp_softarm.dynamics.kernels.rollout import rollout as rollout_kernels
 from warp_softarm.dynamics.kernels.rollout_groups import GroupRollout
-from warp_softarm.physics.table import Model, build_model, choose_substeps, estimate_stable_step
+from warp_softarm.physics.table import Model, build_model, estimate_accurate_step, estimate_stable_step
 from warp_softarm.model.params import ArmParams
 from warp_softarm.model.precision import as_precision, types_of
 from warp_softarm.model.presets import PAPER_TARGET
 from warp_softarm.dynamics.state import TabulatedControl, as_tabulated, initial_positions, make_state
 from warp_softarm.dynamics.trajectory import Trajectory
 
-__all__ = ["simulate", "TabulatedControl", "Rollout"]
+__all__ = ["simulate", "TabulatedControl", "Rollout", "INTEGRATORS", "DEFAULT_INTEGRATOR", "check_integrator"]
 
+#: The time integrators (docs/dynamics.md): RATTLE with the stability step, or the midpoint-force
+#: implicit RATTLE of dynamics/implicit.py with the accuracy step.
+INTEGRATORS = ("explicit", "implicit")
+DEFAULT_INTEGRATOR = "explicit"
 MAX_NEWTON = 8
 #: A link-length error above this at a frame means the run has left the constraint manifold.
 LINK_ERROR_DIVERGED = 1e-3
@@ -164,10 +168,23 @@ class Rollout:
         return out
 
 
+def check_integrator(value, field: str = "integrator") -> str:
+    """The integrator's name (InputError naming ``field`` otherwise)."""
+    if value not in INTEGRATORS:
+        raise InputError(field, value, f"expected one of {', '.join(repr(i) for i in INTEGRATORS)}")
+    return value
+
+
 def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: float, targets=None,
              initial_kappa=None, precision="float64", device: str = "cpu", substeps: int | None = None,
-             record_every: int = 1, progress: bool = False, max_newton: int = MAX_NEWTON) -> Trajectory:
-    """Simulate a batch of arms from rest; see the module docstring for arguments and scheme."""
+             record_every: int = 1, progress: bool = False, max_newton: int | None = None,
+             integrator: str = DEFAULT_INTEGRATOR) -> Trajectory:
+    """Simulate a batch of arms from rest; see the module docstring for arguments and scheme.
+
+    ``integrator``: "explicit" (RATTLE, step set by stability) or "implicit"
+    (:mod:`warp_softarm.dynamics.implicit`, step set by accuracy).
+    """
+    integrator = check_integrator(integrator)
     prec = as_precision(precision)
     plist = [params] if isinstance(params, ArmParams) else list(params)
     if not plist:
@@ -190,14 +207,28 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
     kdim = 1 if initial_kappa is None or np.ndim(initial_kappa) < 2 else np.shape(initial_kappa)[0]
     B = _batch_size(len(plist), tab.values.shape[0], tgt.shape[0], kdim,
                     fields=("params", "control", "target", "initial.kappa"))
-    estimate = estimate_stable_step(plist)
+    estimate = estimate_stable_step(plist) if integrator == "explicit" else estimate_accurate_step(plist)
     if substeps is None:
-        substeps = choose_substeps(dt, estimate)
+        substeps = max(1, int(math.ceil(dt / estimate.step - 1e-9)))
     elif isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
         raise InputError("substeps", substeps, "must be a positive integer")
     model = build_model(plist, precision=prec, device=device)
     q0 = initial_positions(plist[0], B, initial_kappa)
-    ro = Rollout(model, tab, q0, targets=tgt, dt=dt, substeps=int(substeps), max_newton=max_newton)
+    if integrator == "explicit":
+        ro = Rollout(model, tab, q0, targets=tgt, dt=dt, substeps=int(substeps),
+                     max_newton=MAX_NEWTON if max_newton is None else max_newton)
+        reason = (f"velocity Verlet limit 2/omega_max = {estimate.stable_step:.3g} (omega_max = {estimate.omega_max:.4g} "
+                  f"at joint {estimate.limiting_joint}, damping ratio {estimate.damping_ratio:.2g}); "
+                  f"h = dt/substeps = {float(dt) / int(substeps):.3g} <= {estimate.step:.3g} (safety factor)")
+    else:
+        from warp_softarm.dynamics.implicit import MAX_NEWTON as IMPLICIT_NEWTON, ImplicitRollout
+
+        ro = ImplicitRollout(model, tab, q0, targets=tgt, dt=dt, substeps=int(substeps),
+                             max_newton=IMPLICIT_NEWTON if max_newton is None else max_newton)
+        reason = (f"accuracy: (omega_3 h)^2/12 <= {estimate.phase_tol:.3g} on the cantilever's third mode "
+                  f"omega_3 <= {estimate.omega_resolved:.4g}; h = dt/substeps = {float(dt) / int(substeps):.3g} "
+                  f"<= {estimate.step:.3g}; modes up to omega_max = {estimate.stiffest_mode:.4g} are not resolved "
+                  f"(kept in amplitude, frequency lowered)")
 
     frame_intervals = list(range(0, n_intervals, record_every)) + [n_intervals]
     F = len(frame_intervals)
@@ -209,10 +240,7 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
         total_energy=np.zeros((F, B)), link_error=np.zeros((F, B)),
         dt=float(dt), substeps=int(substeps), internal_dt=float(dt) / int(substeps), record_every=int(record_every),
         precision=prec.value, nodes=nodes,
-        stable_step={**estimate.as_dict(), "reason": (
-            f"velocity Verlet limit 2/omega_max = {estimate.stable_step:.3g} (omega_max = {estimate.omega_max:.4g} "
-            f"at joint {estimate.limiting_joint}, damping ratio {estimate.damping_ratio:.2g}); "
-            f"h = dt/substeps = {float(dt) / int(substeps):.3g} <= {estimate.step:.3g} (safety factor)")},
+        stable_step={**estimate.as_dict(), "integrator": integrator, "reason": reason},
     )
 
     def record(f: int) -> None:

@@ -175,3 +175,55 @@ def choose_substeps(dt: float, estimate: StepEstimate) -> int:
 def numpy_dtype(precision) -> type:
     """The NumPy dtype of ``precision``."""
     return types_of(precision).np_dtype
+
+
+#: Roots beta_m L of 1 + cos b cosh b = 0: the clamped-free beam's modes omega_m = beta_m^2 sqrt(EI/rho).
+CANTILEVER_ROOTS = (1.8751040687, 4.6940911330, 7.8547574382)
+#: The implicit step resolves the cantilever's first RESOLVED_MODES modes ...
+RESOLVED_MODES = 3
+#: ... to this relative frequency error: the midpoint/trapezoid rule turns omega into
+#: omega (1 - (omega h)^2/12 + ...) and keeps amplitudes, so (omega_3 h)^2 / 12 <= PHASE_TOL.
+PHASE_TOL = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class AccurateStep:
+    """The implicit integrator's internal step, chosen for accuracy (not stability).
+
+    Attributes:
+        omega_resolved: frequency of the highest mode resolved (cantilever mode RESOLVED_MODES with
+            the stiffest EI and the lightest rho of the arm: an upper bound of the true one).
+        phase_tol: the relative frequency error allowed on that mode.
+        step: h = sqrt(12 phase_tol) / omega_resolved (before rounding to the output interval).
+        stiffest_mode: the explicit scheme's omega_max (what the implicit one does not resolve).
+    """
+
+    omega_resolved: float
+    phase_tol: float
+    step: float
+    stiffest_mode: float
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def estimate_accurate_step(params: ArmParams | Sequence[ArmParams], phase_tol: float = PHASE_TOL) -> AccurateStep:
+    """The accuracy rule of the implicit integrator (docs/dynamics.md): resolve the slow modes.
+
+    The continuum's mode m has omega_m = beta_m^2 sqrt(EI/rho) whatever N, so the step does not
+    shrink as l -> 0 (cost O(N) per simulated second). EI is the joint's bending + control
+    stiffness (the cell stiffness in "consistent"; its base half cell, which doubles it, is left
+    out), taken at its largest, and rho at its smallest, which overestimates omega_m. Modes above
+    omega_resolved (the stiff bending/control modes near the base, the tension waves, an active
+    curvature penalty) are not resolved: the scheme keeps their amplitude and lowers their
+    frequency to below pi/h.
+    """
+    plist = [params] if isinstance(params, ArmParams) else list(params)
+    omega = 0.0
+    for p in plist:
+        c = p.coefficients
+        ei = float(np.max((c.bending + c.control_stiffness)[1:]))
+        rho = float(np.min(p.rho))
+        omega = max(omega, CANTILEVER_ROOTS[RESOLVED_MODES - 1] ** 2 * math.sqrt(max(ei, 1e-300) / rho))
+    h = math.sqrt(12.0 * phase_tol) / omega
+    return AccurateStep(omega, float(phase_tol), h, estimate_stable_step(plist).omega_max)

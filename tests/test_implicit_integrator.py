@@ -1,0 +1,162 @@
+"""The implicit integrator (issue 14): order, agreement with RATTLE, equilibrium, cantilever,
+energy without friction, exact inextensibility, divergence, selection.
+
+Tolerances are named at the top with their reason.
+"""
+
+import numpy as np
+import pytest
+
+from warp_softarm.dynamics.integrator import TabulatedControl, simulate
+from warp_softarm.errors import InputError, SimulationDiverged
+from warp_softarm.model.equilibrium import equilibrium_shape
+from warp_softarm.model.params import make_params
+
+ORDER = 2.0               # midpoint-force RATTLE (symmetric, second order)
+ORDER_TOL = 0.25          # on the observed order between successive halvings
+LINK_TOL = 1e-12          # relative link-length error, float64 round-off (Newton to 1e-13 on |d|^2/l^2)
+SETTLE_TOL = 1e-6         # distance to the discrete equilibrium (docs/model.md)
+EB_BETA1 = 1.8751040687   # first root of 1 + cos b cosh b = 0 (cantilever)
+EB_TOL = 1e-4             # the issue asks 1e-3; the consistent model is -2.1e-5 off at N = 200, the step ~1e-6
+ENERGY_TOL = 1e-5         # relative energy error at h = 1e-3 without friction (measured 1.3e-6 at kappa0 = 1)
+DRIFT_FRACTION = 0.2      # a drift over T = 20 must stay below this fraction of the oscillation
+
+
+def _ramp_control(p, T=0.5, amplitude=0.6):
+    """u = amplitude cos 3s sin^2(2 pi t / T): switched on smoothly, so the error is the scheme's."""
+    ts = np.linspace(0.0, T, 101)
+    return TabulatedControl(ts, amplitude * np.cos(3 * p.s)[None, :] * np.sin(2 * np.pi * ts / T)[:, None] ** 2)
+
+
+def _tip(p, u, *, dt, substeps, integrator, T=0.5):
+    return simulate(p, u, T=T, dt=dt, substeps=substeps, integrator=integrator).tip[:, 0]
+
+
+def test_tip_converges_at_second_order_in_the_step():
+    """Paper parameters (friction and the curvature penalty on), N = 20, h = 4e-3 ... 5e-4 against h = 6.25e-5.
+
+    Measured: max_t |tip_h - tip_ref| = 1.1e-2, 2.9e-3, 6.8e-4, 1.6e-4, orders 2.00, 2.08, 2.04.
+    """
+    p = make_params(20)
+    u = _ramp_control(p)
+    ref = _tip(p, u, dt=4e-3, substeps=64, integrator="implicit")
+    errs = [np.max(np.linalg.norm(_tip(p, u, dt=4e-3, substeps=s, integrator="implicit") - ref, axis=1))
+            for s in (1, 2, 4, 8)]
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(np.abs(orders - ORDER) < ORDER_TOL), f"orders {orders}, errors {errs}"
+
+
+def test_agrees_with_explicit_within_their_time_errors():
+    """Same N, same model: the implicit step h = 1e-3 and RATTLE at its stable step differ by no more than
+    the sum of their own time errors (each estimated from a run at half the step), and RATTLE's tip
+    approaches the implicit reference as its step shrinks (it is first order with friction: the
+    second friction kick uses v_n+1/2; measured 7.8e-4, 3.4e-4, 1.6e-4 against the reference).
+    """
+    p = make_params(20)
+    u = _ramp_control(p)
+    dt = 4e-3
+    ref = _tip(p, u, dt=dt, substeps=64, integrator="implicit")
+    imp, imp2 = (_tip(p, u, dt=dt, substeps=s, integrator="implicit") for s in (4, 8))
+    auto = simulate(p, u, T=0.5, dt=dt).substeps
+    exp, exp2 = (_tip(p, u, dt=dt, substeps=s, integrator="explicit") for s in (auto, 2 * auto))
+    err_imp = np.max(np.linalg.norm(imp - imp2, axis=1)) * 4 / 3          # Richardson, order 2
+    err_exp = np.max(np.linalg.norm(exp - exp2, axis=1)) * 2               # Richardson, order 1
+    gap = np.max(np.linalg.norm(imp - exp, axis=1))
+    assert gap < 1.2 * (err_imp + err_exp), (gap, err_imp, err_exp)
+    to_ref = [np.max(np.linalg.norm(x - ref, axis=1)) for x in (exp, exp2)]
+    assert to_ref[1] < 0.6 * to_ref[0], to_ref
+
+
+def test_settles_on_discrete_equilibrium():
+    """Constant control with the paper's friction -> sin(theta_k) = g_k sin(a_k u_k) (as test_integrator)."""
+    p = make_params(20, deactivate=[[0.35, 0.65]])
+    u = 0.7 * np.cos(3 * p.s)
+    tr = simulate(p, u, T=20.0, dt=1e-2, record_every=100, integrator="implicit")
+    err = np.max(np.abs(tr.q[-1, 0] - equilibrium_shape(p, u)))
+    assert err < SETTLE_TOL, err
+
+
+def _cantilever_curvature(s):
+    b = EB_BETA1
+    sig = (np.cosh(b) + np.cos(b)) / (np.sinh(b) + np.sin(b))
+    return b**2 * (np.cosh(b * s) + np.cos(b * s) - sig * (np.sinh(b * s) + np.sin(b * s)))
+
+
+def test_cantilever_first_mode_at_200_nodes():
+    """Uniform cantilever (EI = 1, rho = 1, mu = nu = beta = gamma = 0), consistent model, N = 200, h = dt = 1e-3,
+    started in the continuous first mode: omega_1 = 1.8751^2 sqrt(EI/rho). Measured -2.19e-5 (the
+    model's spatial error at N = 200 is -2.1e-5: the step adds ~(omega h)^2/12 = 1e-6)."""
+    p = make_params(200, eps="1", mu="0", rho="1", nu="0", beta="0", gamma="0", discretization="consistent")
+    tr = simulate(p, 0.0, T=4.0, dt=1e-3, initial_kappa=1e-3 * _cantilever_curvature(p.s), integrator="implicit")
+    assert tr.substeps == 1
+    x, t = tr.tip[:, 0, 0], tr.t
+    i = np.flatnonzero((x[:-1] > 0) & (x[1:] <= 0))
+    crossings = t[i] - x[i] * (t[i + 1] - t[i]) / (x[i + 1] - x[i])
+    assert crossings.size >= 2
+    rel = 2 * np.pi / np.mean(np.diff(crossings)) / (EB_BETA1**2) - 1
+    assert abs(rel) < EB_TOL, rel
+
+
+def test_energy_without_friction_neither_drifts_nor_decays():
+    """nu = beta = gamma = 0, released from kappa = 1, T = 20 (20 000 steps of h = 1e-3): the energy error
+    oscillates with no trend, and is the scheme's O(h^2) error (h/2 divides it by ~4).
+
+    Measured over T = 40: max |E - E0| / E0 = 1.35e-6, 3.5e-7, 8.6e-8 (h = 1e-3, 5e-4, 2.5e-4), means
+    over 2 s windows 4.4e-7 ... 5.9e-7 at h = 1e-3 with no trend. (From kappa = 2 the motion is
+    irregular and the window means wander within the same O(h^2) band, 0.7e-6 ... 4.2e-6.)
+    """
+    p = make_params(20, nu="0", beta="0", gamma="0")
+    maxima = []
+    for substeps in (10, 20):
+        tr = simulate(p, 0.0, T=20.0, dt=1e-2, substeps=substeps, initial_kappa=np.full(21, 1.0), integrator="implicit")
+        e = tr.total_energy[:, 0]
+        de = (e - e[0]) / e[0]
+        big = np.max(np.abs(de))
+        trend = abs(np.polyfit(tr.t, de, 1)[0]) * 20.0
+        quarter = de.size // 4
+        shift = abs(np.mean(de[-quarter:]) - np.mean(de[:quarter]))
+        assert big < ENERGY_TOL, big
+        assert trend < DRIFT_FRACTION * big and shift < DRIFT_FRACTION * big, (trend, shift, big)
+        maxima.append(big)
+    assert abs(np.log2(maxima[0] / maxima[1]) - ORDER) < 2 * ORDER_TOL, maxima
+
+
+def test_link_lengths_exact(paper_params):
+    tr = simulate(paper_params, 0.6 * np.cos(2 * paper_params.s), T=0.3, dt=1e-3, integrator="implicit")
+    assert tr.substeps == 1
+    assert tr.link_error.max() < LINK_TOL, tr.link_error.max()
+    assert tr.max_constraint_error < 1e-13
+
+
+def test_divergence_names_the_step(paper_params):
+    """A step too large for the Newton solve (h = 0.02, a full-strength control step) is an error, never garbage."""
+    with pytest.raises(SimulationDiverged, match=r"arm 1: the implicit step h = 0.02 from t = 0 did not converge"):
+        simulate(paper_params, np.stack([np.zeros(51), np.ones(51)]), T=0.2, dt=0.02, substeps=1,
+                 integrator="implicit")
+
+
+def test_batch_independence_and_tabulated_control():
+    """An arm's trajectory does not depend on the other arms of its launch; a ramp is not its end value."""
+    ps = [make_params(12), make_params(12, deactivate=[[0.3, 0.6]]), make_params(12, beta="0.5")]
+    u = np.stack([0.3 * np.ones(13), -0.5 * ps[0].s, np.sin(4 * ps[0].s)])
+    both = simulate(ps, u, T=0.05, dt=1e-3, integrator="implicit")
+    for i in range(3):
+        alone = simulate(ps[i], u[i], T=0.05, dt=1e-3, integrator="implicit")
+        np.testing.assert_array_equal(both.q[:, i], alone.q[:, 0])
+        np.testing.assert_array_equal(both.sigma[:, i], alone.sigma[:, 0])
+    ramp = simulate(ps[0], TabulatedControl([0.0, 0.05], [np.zeros(13), np.full(13, 0.3)]), T=0.05, dt=1e-3,
+                    integrator="implicit")
+    assert np.abs(ramp.tip[-1] - both.tip[-1, 0]).max() > 1e-4
+
+
+def test_step_rule_is_recorded_and_independent_of_nodes():
+    a = simulate(make_params(50), 0.2, T=2e-3, dt=1e-3, integrator="implicit")
+    b = simulate(make_params(100), 0.2, T=2e-3, dt=1e-3, integrator="implicit")
+    assert a.stable_step["integrator"] == "implicit" and "accuracy" in a.stable_step["reason"]
+    assert a.substeps == b.substeps == 1
+    assert abs(a.stable_step["step"] - b.stable_step["step"]) < 0.05 * a.stable_step["step"]
+
+
+def test_unknown_integrator_is_an_input_error():
+    with pytest.raises(InputError, match="integrator"):
+        simulate(make_params(8), 0.2, T=1e-3, dt=1e-3, integrator="rk4")

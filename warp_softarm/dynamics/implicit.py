@@ -1,0 +1,125 @@
+"""The implicit integrator: a step set by accuracy, not by the stiffest mode (issue 14).
+
+Scheme: RATTLE with the forces at the midpoint (the variational integrator of the midpoint
+discrete Lagrangian L_d = h [1/2 |x - q|_M^2 / h^2 - V((q + x)/2)] with the link constraints on
+the nodes), friction at the mean velocity vh = (q_n+1 - q_n)/h:
+
+    M (q_n+1 - q_n)/h = M v_n + h/2 (F(y) + F_f(vh)) - h/2 G(q_n)^T lambda,   |d_k(q_n+1)| = l
+    M v_n+1 = M (q_n+1 - q_n)/h + h/2 (F(y) + F_f(vh)) - h/2 G(q_n+1)^T mu,  G(q_n+1) v_n+1 = 0
+
+y = (q_n + q_n+1)/2. Second order, symmetric and symplectic without friction (energy error
+bounded, no drift); on the linearized arm it is the trapezoidal (Newmark beta = 1/4) rule:
+unconditionally stable, no numerical damping, frequencies lowered by (omega h)^2/12. Friction is
+implicit (dissipative for any h). Inextensibility is exact: Newton solves the constraint to
+round-off each step. The position step is Newton on (q_n+1, lambda): a banded system in the
+joints (:mod:`warp_softarm.dynamics.kernels.implicit_step`), O(N) per arm; the velocity step is
+the explicit integrator's tridiagonal projection.
+
+Step rule (:func:`warp_softarm.physics.table.estimate_accurate_step`): h resolves the
+cantilever's first three modes to a relative frequency error of 1e-3, independent of N; the
+output interval dt is split into ceil(dt / h) substeps (1 at the paper's dt = 1e-3 and
+parameters). A step that Newton cannot solve (too large for the nonlinearity) raises
+:class:`SimulationDiverged` naming the step size, the arm and the time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from warp_softarm.errors import SimulationDiverged
+from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, implicit_step
+from warp_softarm.physics.table import Model
+
+#: Newton iterations per step before the step counts as failed.
+MAX_NEWTON = 12
+#: The Newton iteration reuses the step's factored Jacobian (a chord iteration) while each update
+#: is below this fraction of the previous one, and refactors where it is not.
+CHORD_RATE = 0.05
+#: Convergence: the last Newton update below this times l (float64 / float32) ...
+NEWTON_TOL = {"float64": 1e-10, "float32": 1e-4}
+
+
+class ImplicitRollout:
+    """A batched implicit rollout on the device (the engine behind ``simulate(integrator="implicit")``).
+
+    Same interface as :class:`warp_softarm.dynamics.integrator.Rollout` (``advance``, ``check``,
+    ``measure``, ``state``, ``sigma``, ``constraint_error``, ``step``, ``substeps``) plus
+    ``newton_iterations`` (per arm, since the start) and ``factorizations``.
+    """
+
+    def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
+                 max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE):
+        from warp_softarm.dynamics.integrator import Rollout
+
+        # the explicit rollout owns the state, the control, the observables and their rows
+        self._base = Rollout(model, control, q0, targets=targets, dt=dt, substeps=substeps)
+        self.model, self.types = model, self._base.types
+        self.kernels = implicit_step(model.precision)
+        self.batch, self.dt, self.substeps, self.step = self._base.batch, self._base.dt, self._base.substeps, self._base.step
+        self.max_newton, self.chord_rate = int(max_newton), float(chord_rate)
+        T, dev, B, n = self.types, model.device, self.batch, model.nodes
+
+        def rows(dtype, width=n + 1):
+            return wp.zeros((B, width), dtype=dtype, device=dev)
+
+        self.lam = rows(T.real)
+        self.q_old, self.v_old, self.y, self.vh = rows(T.vec2), rows(T.vec2), rows(T.vec2), rows(T.vec2)
+        self.band = wp.zeros((B, 3 * n, BAND_WIDTH), dtype=T.real, device=dev)
+        self.rhs = rows(T.real, 3 * n)
+        self.newton = wp.zeros(B, dtype=int, device=dev)
+        self.factors = wp.zeros(B, dtype=int, device=dev)
+        self.steps_done = 0
+        self.time = 0.0
+
+    @property
+    def state(self):
+        return self._base.state
+
+    @property
+    def sigma(self):
+        return self._base.sigma
+
+    @property
+    def constraint_error(self):
+        return self._base.constraint_error
+
+    def advance(self, intervals: int = 1) -> None:
+        """Advance every arm by ``intervals`` output intervals (one launch)."""
+        T, m, b = self.types, self.model, self._base
+        steps = int(intervals) * self.substeps
+        wp.launch(self.kernels.advance_arms_implicit, dim=self.batch,
+                  inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times,
+                          T.real(self.time), T.real(self.step), steps, self.steps_done,
+                          T.real(T.constraint_tol), T.real(NEWTON_TOL[T.name]), self.max_newton, T.real(self.chord_rate),
+                          b.state.q, b.state.qd, self.lam, b.target,
+                          self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs, b.cp, b.dp],
+                  outputs=[b.sigma, b.status, b.constraint_error, self.newton, self.factors], device=m.device)
+        self.steps_done += steps
+        self.time = self.steps_done * self.step
+        b.time = self.time
+
+    def check(self) -> None:
+        """Raise SimulationDiverged if the Newton solve of a step failed for any arm."""
+        status = self._base.status.numpy()
+        bad = np.flatnonzero(status)
+        if bad.size:
+            arm = int(bad[0])
+            t_fail = (float(status[arm]) - 1.0) * self.step
+            err = float(self._base.constraint_error.numpy()[arm])
+            raise SimulationDiverged(
+                f"arm {arm}: the implicit step h = {self.step:.3g} from t = {t_fail:.6g} did not converge in "
+                f"{self.max_newton} Newton iterations (last residual/update {err:.3g}): the step is too large "
+                f"for the Newton solve; use a smaller dt or more --substeps")
+
+    def measure(self) -> dict[str, np.ndarray]:
+        """Observables of the current state (see Rollout.measure)."""
+        return self._base.measure()
+
+    @property
+    def newton_iterations(self) -> np.ndarray:
+        return self.newton.numpy().astype(np.int64)
+
+    @property
+    def factorizations(self) -> np.ndarray:
+        return self.factors.numpy().astype(np.int64)
