@@ -58,3 +58,14 @@ def test_bad_configs_name_the_field(cfg, field):
     with pytest.raises(InputError) as info:
         setup_from_config(cfg)
     assert info.value.field == field, str(info.value)
+
+
+def test_integrator_key_and_override():
+    assert setup_from_config({"nodes": 10}).integrator == "explicit"
+    s = setup_from_config({"nodes": 10, "integrator": "implicit"})
+    assert s.integrator == "implicit" and s.echo["integrator"] == "implicit"
+    assert setup_from_config({"nodes": 10, "integrator": "implicit"}, integrator="explicit").integrator == "explicit"
+    for cfg, override, field in (({"integrator": "rk4"}, None, "integrator"), ({}, "euler", "--integrator")):
+        with pytest.raises(InputError) as info:
+            setup_from_config({"nodes": 10, **cfg}, integrator=override)
+        assert info.value.field == field, str(info.value)

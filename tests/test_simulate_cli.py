@@ -87,3 +87,27 @@ def test_instability_exits_1(tmp_path, capsys):
     code = main(["simulate", "--config", str(cfg), "--out", str(tmp_path / "out"), "--substeps", "1", "--no-progress"])
     assert code == 1
     assert "diverged" in capsys.readouterr().err
+
+
+def test_simulate_implicit_integrator(tmp_path, capsys):
+    """--integrator implicit (and the config key) run the implicit step and say so in result.json."""
+    cfg = _write(tmp_path, SMALL)
+    out = tmp_path / "out"
+    assert main(["simulate", "--config", str(cfg), "--out", str(out), "--integrator", "implicit", "--no-figures",
+                 "--no-progress"]) == 0
+    result, arrays = read_results(out)
+    assert result["integrator"] == "implicit" and result["stable_step"]["integrator"] == "implicit"
+    assert result["substeps"] == 1 and result["max_link_error"] < 1e-12
+    explicit_out = tmp_path / "explicit"
+    assert main(["simulate", "--config", str(cfg), "--out", str(explicit_out), "--no-figures", "--no-progress"]) == 0
+    explicit, explicit_arrays = read_results(explicit_out)
+    assert explicit["integrator"] == "explicit"
+    # same model, two second-order-in-space schemes: tips agree to the time error (1e-3 over 0.05 s)
+    assert np.abs(arrays["tip"] - explicit_arrays["tip"]).max() < 1e-4
+    keyed = _write(tmp_path, 'integrator = "implicit"\n' + SMALL, "keyed.toml")
+    assert main(["simulate", "--config", str(keyed), "--out", str(tmp_path / "k"), "--no-figures",
+                 "--no-progress"]) == 0
+    assert read_results(tmp_path / "k")[0]["integrator"] == "implicit"
+    assert main(["simulate", "--config", str(cfg), "--out", str(tmp_path / "bad"), "--integrator", "rk4",
+                 "--no-progress"]) == 2
+    assert "invalid --integrator " in capsys.readouterr().err

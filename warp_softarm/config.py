@@ -6,8 +6,9 @@ of the safe evaluator (:mod:`warp_softarm.model.expressions`), nothing is execut
 
 Top-level keys: ``preset``, ``nodes``, ``T``, ``dt``, ``target``, ``tau``, ``curvature_bound``,
 ``discretization`` ("consistent" default | "paper", docs/model.md),
-and the run options ``precision`` ("float64" default | "float32"), ``substeps`` (internal steps
-per output interval; default from the stiffness estimate), ``record_every`` (store every k-th
+and the run options ``precision`` ("float64" default | "float32"), ``integrator`` ("explicit"
+default | "implicit", docs/dynamics.md), ``substeps`` (internal steps per output interval; default
+from the integrator's step rule), ``record_every`` (store every k-th
 output frame; default 1, raised automatically when the frames of a large batch would exceed
 ``MAX_FRAME_BYTES``). Tables: ``[params]`` (eps, mu, omega, rho, nu, beta, gamma, deactivate,
 controlled_points), ``[control]`` (``u``: expression in s and t; a t-dependent u is tabulated on
@@ -37,8 +38,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-TOP_KEYS = ("preset", "nodes", "T", "dt", "target", "tau", "curvature_bound", "discretization", "precision", "substeps",
-            "record_every", "params", "control", "initial", "batch")
+TOP_KEYS = ("preset", "nodes", "T", "dt", "target", "tau", "curvature_bound", "discretization", "precision", "integrator",
+            "substeps", "record_every", "params", "control", "initial", "batch")
 PARAM_KEYS = PROFILE_NAMES + ("deactivate", "controlled_points")
 CONTROL_KEYS = ("u",)
 INITIAL_KEYS = ("kappa",)
@@ -60,6 +61,7 @@ class SimulationSetup:
         T, dt, tau: final time, output interval, target weight of total_J.
         batch: B.
         precision, substeps, record_every: run options (substeps None = automatic).
+        integrator: "explicit" or "implicit" (docs/dynamics.md).
         echo: the merged inputs, for result.json.
     """
 
@@ -75,6 +77,7 @@ class SimulationSetup:
     substeps: int | None
     record_every: int
     echo: dict
+    integrator: str = "explicit"
 
 
 def load_config(path) -> dict:
@@ -135,8 +138,8 @@ def _control(spec, s: np.ndarray, T: float, dt: float, field: str) -> np.ndarray
     return expr.evaluate(s[None, :], times[:, None])
 
 
-def setup_from_config(cfg: dict, *, discretization: str | None = None) -> SimulationSetup:
-    """Validate a parsed config and build the batch (``discretization`` overrides the config's)."""
+def setup_from_config(cfg: dict, *, discretization: str | None = None, integrator: str | None = None) -> SimulationSetup:
+    """Validate a parsed config and build the batch (``discretization`` and ``integrator`` override the config's)."""
     _check_keys(cfg, TOP_KEYS, "")
     merged = dict(DEFAULTS)
     if "preset" in cfg:
@@ -182,6 +185,12 @@ def setup_from_config(cfg: dict, *, discretization: str | None = None) -> Simula
     precision = merged.get("precision", "float64")
     if precision not in ("float32", "float64"):
         raise InputError("precision", precision, "expected 'float32' or 'float64'")
+    from warp_softarm.dynamics.integrator import DEFAULT_INTEGRATOR, check_integrator
+
+    if integrator is not None:
+        integrator = check_integrator(integrator, "--integrator")
+    else:
+        integrator = check_integrator(cfg.get("integrator", DEFAULT_INTEGRATOR))
     substeps = merged.get("substeps")
     if substeps is not None:
         substeps = _number(substeps, "substeps", positive=True, integer=True)
@@ -257,7 +266,8 @@ def setup_from_config(cfg: dict, *, discretization: str | None = None) -> Simula
     if record_every is None:
         record_every = max(1, math.ceil(frames_bytes / MAX_FRAME_BYTES))
     echo = {k: merged[k] for k in ("nodes", "T", "dt", "tau", "target", "curvature_bound") if k in merged}
-    echo.update({"discretization": discretization, "preset": cfg.get("preset"), "params": merged["params"], "deactivate": merged.get("deactivate"),
+    echo.update({"discretization": discretization, "integrator": integrator, "preset": cfg.get("preset"), "params": merged["params"], "deactivate": merged.get("deactivate"),
                  "control": control_tab, "initial": initial_tab, "batch": batch_tab})
     return SimulationSetup(params=params, control=control, targets=targets, initial_kappa=kappa, T=T, dt=dt, tau=tau,
-                           batch=B, precision=precision, substeps=substeps, record_every=record_every, echo=echo)
+                           batch=B, precision=precision, substeps=substeps, record_every=record_every, echo=echo,
+                           integrator=integrator)

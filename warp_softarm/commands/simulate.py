@@ -1,6 +1,6 @@
 """``softarm simulate --config FILE.toml --out DIR``: simulate the dynamics of a batch.
 
-Writes result.json (T, dt, substeps, internal_dt, stable_step, batch, tip_final, int_Jq, int_Ju,
+Writes result.json (integrator, T, dt, substeps, internal_dt, stable_step, batch, tip_final, int_Jq, int_Ju,
 Jv_final, total_J, max_constraint_error, max_link_error; per-arm lists when B > 1), arrays.npz
 (s, t, q, qdot, tip, sigma, J_q, J_u, J_v, total_energy) and the figures snapshots.png and
 energies.png (first arm). Ctrl-C keeps the frames finished so far (result.json says
@@ -19,8 +19,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, required=True, help="simulation config (TOML, docs/conventions.md section 4)")
     parser.add_argument("--precision", choices=("float32", "float64"), default=None,
                         help="override the config's precision (default float64)")
+    parser.add_argument("--integrator", default=None,
+                        help="time integrator (checked against dynamics.integrator.INTEGRATORS): explicit (RATTLE, step set by stability; the default) or implicit "
+                             "(midpoint-force RATTLE, step set by accuracy; docs/dynamics.md)")
     parser.add_argument("--substeps", type=int, default=None,
-                        help="internal steps per output interval (default: from the stiffness estimate)")
+                        help="internal steps per output interval (default: from the integrator's step rule)")
     parser.add_argument("--record-every", type=int, default=None, help="store every k-th output frame")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -38,7 +41,7 @@ def run(args, timer):
     from warp_softarm.errors import InputError
     from warp_softarm.dynamics.integrator import simulate
 
-    setup = setup_from_config(load_config(args.config), discretization=args.discretization)
+    setup = setup_from_config(load_config(args.config), discretization=args.discretization, integrator=args.integrator)
     precision = args.precision or setup.precision
     substeps = args.substeps if args.substeps is not None else setup.substeps
     record_every = args.record_every if args.record_every is not None else setup.record_every
@@ -46,15 +49,16 @@ def run(args, timer):
         if v is not None and v < 1:
             raise InputError(name, v, "must be >= 1")
     kwargs = dict(T=setup.T, dt=setup.dt, targets=setup.targets, initial_kappa=setup.initial_kappa,
-                  precision=precision, device=args.device, substeps=substeps, record_every=record_every)
+                  precision=precision, device=args.device, substeps=substeps, record_every=record_every,
+                  integrator=setup.integrator)
     # compile (or load from the kernel cache) outside the timed region
     simulate(setup.params[0], np.zeros(setup.params[0].nodes + 1), T=setup.dt, dt=setup.dt, substeps=1,
-             precision=precision, device=args.device)
+             precision=precision, device=args.device, integrator=setup.integrator)
     with timer:
         traj = simulate(setup.params, setup.control, progress=not args.no_progress, **kwargs)
     integ = traj.integrals(setup.tau)
     result = {
-        "discretization": setup.params[0].discretization, "T": setup.T, "dt": setup.dt, "substeps": traj.substeps, "internal_dt": traj.internal_dt,
+        "discretization": setup.params[0].discretization, "integrator": setup.integrator, "T": setup.T, "dt": setup.dt, "substeps": traj.substeps, "internal_dt": traj.internal_dt,
         "stable_step": traj.stable_step, "batch": traj.batch, "nodes": traj.nodes, "precision": traj.precision,
         "record_every": traj.record_every, "tau": setup.tau,
         "tip_final": _per_arm(traj.tip[-1]),
