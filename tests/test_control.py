@@ -196,6 +196,54 @@ def test_optimizer_decreases_J_monotonically_from_static(small_test2, method):
         assert total == pytest.approx(row["J"][0], rel=1e-12)
 
 
+def test_optimizer_stops_on_stationarity_at_a_local_minimum():
+    """The stationarity stop: on a small problem L-BFGS reaches ||g_P||_M <= gtol * start, reports it,
+    and the returned control is a local minimum: no feasible perturbation of it lowers J by more
+    than the first-order bound that stationarity leaves (random directions). Without the final
+    kinetic energy (a_v = 0), whose dependence on u oscillates at small scales (the phases of the
+    fast modes at T; docs/control.md), L-BFGS converges in ~40 iterations here."""
+    from warp_softarm.control.adjoint import DynamicObjective, Weights
+    from warp_softarm.control.optimize import optimize_control
+    from warp_softarm.model.params import make_params
+
+    p = make_params(6, deactivate=[[0.4, 0.6]])
+    obj = DynamicObjective(p, [0.4, -0.6], T=0.1, dt=2e-3, control_dt=0.02, tau=1.0, weights=Weights(0.5, 0.5, 0.0))
+    gtol = 1e-6
+    res = optimize_control(obj, np.zeros((1, p.nodes + 1)), method="lbfgs", max_iterations=300, gtol=gtol)
+    assert res.converged[0] and res.reason[0] == "stationary", (res.reason, res.stationarity)
+    assert res.stationarity[0] <= gtol and res.log[-1]["stationarity"][0] == pytest.approx(res.stationarity[0])
+    # the reported stationarity is the projected gradient at the returned control
+    parts, g = obj.gradient(res.u)
+    M = obj.metric()
+    free = ~(((res.u <= -1) & (g > 0)) | ((res.u >= 1) & (g < 0))) & obj.control_mask[:, None, :]
+    assert np.sqrt(np.sum((g * free) ** 2 / M)) == pytest.approx(res.projected_gradient[0], rel=1e-9)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        d = rng.standard_normal(res.u.shape) * obj.control_mask[:, None, :]
+        d /= np.sqrt(np.sum(M * d * d))
+        for h in (1e-2, 1e-3):
+            trial = np.clip(res.u + h * d, -1, 1) * obj.control_mask[:, None, :]
+            bound = h * res.projected_gradient[0]  # |<g_P, d>_M| <= ||g_P||_M for a unit d
+            assert obj.forward(trial).total_J[0] >= parts.total_J[0] - bound - 1e-12
+
+
+def test_default_control_grid_is_10_ms_and_divides_T():
+    from warp_softarm.control.adjoint import CONTROL_DT, DynamicObjective, default_control_dt
+
+    assert CONTROL_DT == pytest.approx(0.01)
+    assert default_control_dt(2.0, 1e-3) == pytest.approx(0.01)
+    assert default_control_dt(0.015, 1e-3) == pytest.approx(0.005)  # 15 intervals: 5 divides, 10 does not
+    assert default_control_dt(0.1, 0.02) == pytest.approx(0.02)  # never below dt
+    obj = DynamicObjective(make_small_params(), None, T=0.05, dt=1e-3)
+    assert obj.control_dt == pytest.approx(0.01) and obj.control_times.size == 6
+
+
+def make_small_params():
+    from warp_softarm.model.params import make_params
+
+    return make_params(6)
+
+
 def test_cli_control_small(tmp_path):
     import json
 

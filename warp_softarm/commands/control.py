@@ -33,26 +33,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--T", type=float, default=None, help="horizon T (default: the preset's, 2)")
     parser.add_argument("--dt", type=float, default=None, help="output interval (default: the preset's, 1e-3)")
     parser.add_argument("--control-dt", type=float, default=None,
-                        help="spacing of the control time grid, a multiple of dt (default dt)")
+                        help="spacing of the control time grid, a multiple of dt (default: 10 ms, or the "
+                             "largest multiple of dt below it that divides T; see docs/control.md)")
     parser.add_argument("--tau", type=float, default=None, help="target penalty tau (default 1e-4)")
     parser.add_argument("--weights", type=float, nargs=3, metavar=("A_Q", "A_U", "A_V"), default=None,
                         help="weights of int J_q, int J_u, J_v(T) (default 1/(2 tau), 1/2, 1)")
     parser.add_argument("--method", choices=("pg", "lbfgs"), default="lbfgs", help="optimizer")
-    parser.add_argument("--max-iterations", type=int, default=30, help="optimizer iterations")
-    parser.add_argument("--gtol", type=float, default=1e-3, help="relative projected-gradient tolerance")
-    parser.add_argument("--ftol", type=float, default=1e-6, help="relative decrease tolerance")
+    parser.add_argument("--max-iterations", type=int, default=None,
+                        help="optimizer iterations (default: the library's, control.optimize.MAX_ITERATIONS)")
+    parser.add_argument("--gtol", type=float, default=None,
+                        help="stationarity tolerance: the projected gradient's norm relative to its start "
+                             "(default: the library's, control.optimize.GTOL)")
+    parser.add_argument("--ftol", type=float, default=None,
+                        help="also stop (as stalled, not converged) on a relative decrease of J below this")
     parser.add_argument("--segment-intervals", type=int, default=None,
                         help="output intervals per checkpoint segment of the taped backward")
     parser.add_argument("--substeps", type=int, default=None,
-                        help=f"internal steps per output interval (default: {ACCURACY_FACTOR}x the stability "
-                             "choice of simulate; see docs/control.md)")
-
-
-#: The optimizer drives the arm into regimes where the stability-limited step of `simulate`
-#: leaves J rough in u: at a 4-iteration u^d of the paper's Test 2, |dJ/du| reached 2.3e9 at
-#: 13 substeps against 1.6e5 at 26, and the line search failed. Twice the stability choice
-#: keeps J smooth enough for L-BFGS to run its 30 iterations (measured, docs/control.md).
-ACCURACY_FACTOR = 2
+                        help="internal steps per output interval (default: the stability choice of simulate)")
 
 
 def _setup(args):
@@ -100,7 +97,7 @@ def _setup(args):
         r = round(args.control_dt / dt)
         if r < 1 or abs(r * dt - args.control_dt) > 1e-9 * args.control_dt or n % r:
             raise InputError("--control-dt", args.control_dt, f"must be a multiple of dt = {dt} dividing T = {T}")
-    if args.max_iterations < 0:
+    if args.max_iterations is not None and args.max_iterations < 0:
         raise InputError("--max-iterations", args.max_iterations, "must be >= 0")
     for flag, value in (("--segment-intervals", args.segment_intervals), ("--substeps", args.substeps)):
         if value is not None and value < 1:
@@ -141,7 +138,8 @@ def _progress(row):
     import sys
 
     print(f"softarm control: iteration {row['iteration']}: J = {row['J']}, int_Jq = {row['int_Jq']}, "
-          f"int_Ju = {row['int_Ju']}, Jv(T) = {row['Jv_final']}", file=sys.stderr, flush=True)
+          f"int_Ju = {row['int_Ju']}, Jv(T) = {row['Jv_final']}, stationarity = {row['stationarity']}",
+          file=sys.stderr, flush=True)
 
 
 def run(args, timer):
@@ -149,7 +147,7 @@ def run(args, timer):
 
     wp = quiet_warp()
     from warp_softarm.control.adjoint import DynamicObjective
-    from warp_softarm.control.optimize import NEAR_TARGET, compare_static_dynamic
+    from warp_softarm.control.optimize import GTOL, MAX_ITERATIONS, NEAR_TARGET, compare_static_dynamic
     from warp_softarm.dynamics.integrator import simulate
     from warp_softarm.statics.reach import solve_reach
 
@@ -161,14 +159,12 @@ def run(args, timer):
     simulate(p0, np.zeros(p0.nodes + 1), T=dt, dt=dt, substeps=1, device=args.device)
     solve_reach(p0, targets[:1], tau=tau, max_iterations=0, n_starts=1, device=args.device)
     substeps = args.substeps
-    if substeps is None:
-        from warp_softarm.physics.table import choose_substeps, estimate_stable_step
-
-        substeps = ACCURACY_FACTOR * choose_substeps(dt, estimate_stable_step(list(params)))
+    max_iterations = MAX_ITERATIONS if args.max_iterations is None else args.max_iterations
+    gtol = GTOL if args.gtol is None else args.gtol
     with timer:
         cmp = compare_static_dynamic(params if len(params) > 1 else params[0], targets, T=T, dt=dt, tau=tau,
                                      control_dt=args.control_dt, weights=weights, method=args.method,
-                                     max_iterations=args.max_iterations, gtol=args.gtol, ftol=args.ftol,
+                                     max_iterations=max_iterations, gtol=gtol, ftol=args.ftol or 0.0,
                                      segment_intervals=args.segment_intervals, substeps=substeps,
                                      device=args.device, callback=_progress)
     obj, res = cmp.objective, cmp.result
@@ -192,13 +188,15 @@ def run(args, timer):
         "nodes": obj.nodes, "discretization": p0.discretization, "tau": tau, "target": _per_arm(tgt), "control_dt": obj.control_dt,
         "control_samples": int(obj.control_times.size), "internal_dt": obj.step,
         "weights": {"distance": obj.weights.distance, "control": obj.weights.control, "kinetic": obj.weights.kinetic},
-        "method": res.method, "converged": _per_arm(res.converged), "stop_reason": res.reason,
+        "method": res.method, "converged": _per_arm(res.converged), "stationarity": _per_arm(res.stationarity),
+        "gtol": res.gtol, "stop_reason": res.reason,
         "gradient_evaluations": res.gradients, "line_search_rollouts": res.forwards,
-        "projected_gradient_residual": _per_arm(res.residual),
+        "projected_gradient_norm": _per_arm(res.projected_gradient),
         "segment_intervals": obj.segment_intervals, "tape_memory_bytes": mem,
         "optimizer_log": res.log,
         "inputs": {"preset": None if args.config else args.preset, "config": str(args.config) if args.config else None,
-                   "T": T, "dt": dt, "tau": tau, "deactivate": args.deactivate, "max_iterations": args.max_iterations},
+                   "T": T, "dt": dt, "tau": tau, "deactivate": args.deactivate, "max_iterations": max_iterations,
+                   "gtol": gtol, "ftol": args.ftol},
     }
     ts, td = cmp.traj_static, cmp.traj_dynamic
     arrays = {"s": p0.s, "t": td.t, "control_times": obj.control_times, "u_static": cmp.static.u,

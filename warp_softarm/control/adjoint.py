@@ -60,6 +60,22 @@ from warp_softarm.dynamics.state import TabulatedControl, initial_positions
 #: paper's step; two more keep the violent trial controls of a line search on the manifold).
 NEWTON_ITERATIONS = 5
 
+#: Default spacing of the control time grid (s): u(s, t) is linear in t between samples this far
+#: apart. On the output grid (1 ms) the optimizer of the paper's dynamic Test 2 whips the arm into
+#: motions the stability-limited step does not resolve (kinetic energy up to 29 against 2.8; J =
+#: 190 at 13 internal steps per ms but 558 at 26) and its gradient is rough (|dJ/du| ~ 1e39).
+#: With 10 ms samples J changes by 0.06% when the step is halved (docs/control.md).
+CONTROL_DT = 0.01
+
+
+def default_control_dt(T: float, dt: float) -> float:
+    """The largest multiple of dt that is at most CONTROL_DT and divides T (at least dt)."""
+    n = int(round(T / dt))
+    ratio = max(1, min(n, int(CONTROL_DT / dt + 1e-9)))
+    while n % ratio:
+        ratio -= 1
+    return ratio * dt
+
 #: The implementations of the same discrete adjoint: "lanes" (the default: control/kernels/fused_adjoint.py
 #: with K arms per thread in vector lanes, one launch per checkpoint segment), "fused" (the same
 #: kernels, one arm per thread) and "tape" (the wp.Tape replay of control/kernels/taped_step.py,
@@ -136,7 +152,8 @@ class DynamicObjective:
         targets: (2,) or (B, 2) (default the paper's q*).
         T, dt: horizon and output interval (T a multiple of dt).
         tau: target penalty; sets a_q = 1/(2 tau) unless ``weights`` is given.
-        control_dt: spacing of the control time grid (a multiple of dt; default dt).
+        control_dt: spacing of the control time grid (a multiple of dt; default
+            :func:`default_control_dt`, 10 ms where dt divides it).
         batch: B (default: the largest leading dimension of params and targets).
         substeps: internal steps per output interval (default from the stability estimate).
         segment_intervals: output intervals per checkpoint segment (default: tape ~sqrt of the
@@ -161,7 +178,7 @@ class DynamicObjective:
         self.n_intervals = int(round(T / dt))
         if self.n_intervals < 1 or abs(self.n_intervals * dt - T) > 1e-9 * T:
             raise InputError("dt", dt, f"T = {T} must be a whole number of output intervals dt")
-        control_dt = dt if control_dt is None else control_dt
+        control_dt = default_control_dt(T, dt) if control_dt is None else control_dt
         ratio = int(round(control_dt / dt)) if control_dt > 0 else 0
         if ratio < 1 or abs(ratio * dt - control_dt) > 1e-9 * control_dt or self.n_intervals % ratio:
             raise InputError("control_dt", control_dt, f"must be a multiple of dt = {dt} dividing T = {T}")

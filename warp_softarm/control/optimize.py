@@ -15,15 +15,20 @@ step and the iteration counts do not depend on N or the control grid:
 
 Every instance of the batch has its own step sizes, history and stopping decision; the trial
 controls of all instances are evaluated in one batched rollout. Accepted steps satisfy Armijo,
-so J decreases monotonically. Stopping: the projected-gradient residual
-||P(u - M^-1 g) - u||_M <= gtol * (its value at the start), or a relative decrease of J below
-ftol in one iteration, or ``max_iterations``. A log of J and its three parts per iteration is
-returned.
+so J decreases monotonically.
+
+Stopping is on stationarity: the projected gradient g_P (the metric gradient M^-1 g with the
+components that push a control at a bound outward set to zero) measured in the metric,
+``stationarity = ||g_P||_M / ||g_P(u0)||_M``. An instance has converged when its stationarity
+is at most ``gtol`` (default ``GTOL``). It also stops, not converged, when the line search fails
+or after ``max_iterations``; ``ftol`` (off by default) adds a stop on a relative decrease of J
+below ftol in one iteration, which is reported as stalled, not converged. A log of J, its three
+parts and the stationarity per iteration is returned.
 
 Public API::
 
-    optimize_control(objective, u0, *, method="lbfgs", max_iterations=50, gtol=1e-3, ftol=1e-6,
-                     memory=8, callback=None) -> ControlResult
+    optimize_control(objective, u0, *, method="lbfgs", max_iterations=MAX_ITERATIONS, gtol=GTOL,
+                     ftol=0.0, memory=LBFGS_MEMORY, callback=None) -> ControlResult
 """
 
 from __future__ import annotations
@@ -39,6 +44,12 @@ from warp_softarm.errors import InputError
 
 ARMIJO_C1 = 1e-4
 MAX_BACKTRACKS = 12
+#: Stationarity tolerance: the projected gradient's metric norm relative to its start.
+GTOL = 1e-3
+MAX_ITERATIONS = 100
+#: L-BFGS pairs kept. On the paper's dynamic Test 2, 30 pairs reach J = 151.0 in 50 iterations and
+#: 146.9 in 120, where 8 pairs are at 163.1 after 140 (docs/control.md).
+LBFGS_MEMORY = 30
 
 
 class Method(str, enum.Enum):
@@ -55,10 +66,13 @@ class ControlResult:
         parts: Parts of the final control (per arm).
         initial: Parts of the initial control.
         iterations: (B,) accepted iterations per instance.
-        converged: (B,) the gradient or decrease test stopped the instance (not max_iterations).
-        reason: per instance, why it stopped.
-        residual: (B,) final projected-gradient residual (metric norm).
-        log: one dict per iteration: J, int_Jq, int_Ju, Jv_final, residual, step (each (B,) lists).
+        converged: (B,) stationarity <= gtol at the returned control.
+        reason: per instance, why it stopped: "stationary", "line search failed",
+            "max_iterations" or "relative decrease" (only with ftol > 0).
+        stationarity: (B,) final ||g_P||_M relative to its value at u0 (module docstring).
+        projected_gradient: (B,) final ||g_P||_M (absolute).
+        gtol: the stationarity tolerance used.
+        log: one dict per iteration: J, int_Jq, int_Ju, Jv_final, stationarity, step (each (B,) lists).
         gradients: number of gradient evaluations; forwards: number of extra rollouts.
         wall_seconds: time of the optimization.
         method: "pg" or "lbfgs".
@@ -70,7 +84,9 @@ class ControlResult:
     iterations: np.ndarray
     converged: np.ndarray
     reason: list
-    residual: np.ndarray
+    stationarity: np.ndarray
+    projected_gradient: np.ndarray
+    gtol: float
     log: list
     gradients: int
     forwards: int
@@ -83,8 +99,9 @@ def _dot(a, b, m):
     return np.sum(m * a * b, axis=(1, 2))
 
 
-def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_iterations: int = 50,
-                     gtol: float = 1e-3, ftol: float = 1e-6, memory: int = 8, callback=None) -> ControlResult:
+def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_iterations: int = MAX_ITERATIONS,
+                     gtol: float = GTOL, ftol: float = 0.0, memory: int = LBFGS_MEMORY,
+                     callback=None) -> ControlResult:
     """Minimize J from ``u0`` (B, M, N+1) or (B, N+1) (time-constant, e.g. the static optimum)."""
     try:
         method = Method(method.value if isinstance(method, Method) else str(method))
@@ -92,6 +109,9 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
         raise InputError("method", method, "expected 'pg' or 'lbfgs'") from None
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 0:
         raise InputError("max_iterations", max_iterations, "must be a non-negative integer")
+    for name, v in (("gtol", gtol), ("ftol", ftol)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not np.isfinite(v) or v < 0:
+            raise InputError(name, v, "must be a non-negative number")
     obj = objective
     t_start = time.perf_counter()
     u0 = np.asarray(u0, dtype=np.float64)
@@ -106,15 +126,17 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
     def project(x):
         return np.clip(x, -bound, bound) * mask
 
-    def residual(x, g):
-        r = project(x - Minv * g) - x
-        return np.sqrt(np.maximum(_dot(r, r, M), 0.0))
+    def projected_gradient(x, g):
+        # ||g_P||_M: the metric gradient without the components that push a bounded control outward
+        free = ~(((x <= -bound) & (g > 0)) | ((x >= bound) & (g < 0))) & mask
+        gp = Minv * g * free
+        return np.sqrt(np.maximum(_dot(gp, gp, M), 0.0))
 
     parts, g = obj.gradient(u)
     n_grad, n_fwd = 1, 0
     initial = parts
     J = parts.total_J.copy()
-    res0 = residual(u, g)
+    res0 = projected_gradient(u, g)
     res = res0.copy()
     active = np.ones(B, dtype=bool)
     reason = ["max_iterations"] * B
@@ -122,7 +144,7 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
     # first step: change u by at most 0.1 (sup norm); later steps start from the last accepted one
     alpha_pg = np.minimum(1.0, 0.1 / np.maximum(np.max(np.abs(Minv * g), axis=(1, 2)), 1e-300))
     S, Y = [[] for _ in range(B)], [[] for _ in range(B)]
-    log = [_log_row(0, parts, res, np.zeros(B))]
+    log = [_log_row(0, parts, res / np.maximum(res0, 1e-300), np.zeros(B))]
     if callback:
         callback(log[-1])
     zero_res = res0 <= 0
@@ -202,20 +224,22 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
         J = np.where(moved, parts_new.total_J, J)
         parts = _merge(parts, parts_new, moved)
         u, g = u_new, g_new
-        res = np.where(moved, residual(u, g), res)
+        res = np.where(moved, projected_gradient(u, g), res)
         iterations += moved
-        log.append(_log_row(it, parts, res, step))
+        log.append(_log_row(it, parts, res / np.maximum(res0, 1e-300), step))
         if callback:
             callback(log[-1])
         for b in np.flatnonzero(moved):
             if res[b] <= gtol * res0[b]:
-                active[b], reason[b] = False, "gradient"
-            elif rel[b] < ftol:
+                active[b], reason[b] = False, "stationary"
+            elif ftol > 0 and rel[b] < ftol:
                 active[b], reason[b] = False, "relative decrease"
         del J_prev
-    converged = np.array([r in ("gradient", "relative decrease", "stationary") for r in reason])
+    stationarity = np.where(res0 > 0, res / np.maximum(res0, 1e-300), 0.0)
+    converged = stationarity <= gtol
     return ControlResult(u=u, parts=parts, initial=initial, iterations=iterations, converged=converged,
-                         reason=reason, residual=res, log=log, gradients=n_grad, forwards=n_fwd,
+                         reason=reason, stationarity=stationarity, projected_gradient=res, gtol=float(gtol),
+                         log=log, gradients=n_grad, forwards=n_fwd,
                          wall_seconds=time.perf_counter() - t_start, method=method.value)
 
 
@@ -226,7 +250,7 @@ def _merge(old: Parts, new: Parts, take: np.ndarray) -> Parts:
 def _log_row(it, parts: Parts, res, step) -> dict:
     return {"iteration": it, "J": parts.total_J.tolist(), "int_Jq": parts.int_Jq.tolist(),
             "int_Ju": parts.int_Ju.tolist(), "Jv_final": parts.Jv_final.tolist(),
-            "residual": np.asarray(res).tolist(), "step": np.asarray(step).tolist()}
+            "stationarity": np.asarray(res).tolist(), "step": np.asarray(step).tolist()}
 
 
 def _two_loop(gm, S, Y, M, free):
@@ -288,8 +312,8 @@ class Comparison:
 
 
 def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, control_dt: float | None = None,
-                           weights: Weights | None = None, method="lbfgs", max_iterations: int = 30,
-                           gtol: float = 1e-3, ftol: float = 1e-6, segment_intervals: int | None = None,
+                           weights: Weights | None = None, method="lbfgs", max_iterations: int = MAX_ITERATIONS,
+                           gtol: float = GTOL, ftol: float = 0.0, segment_intervals: int | None = None,
                            substeps: int | None = None, device: str = "cpu", callback=None) -> Comparison:
     """u^s from the static Test (solve_reach), u^d by optimize_control from u^s, both simulated."""
     from warp_softarm.dynamics.integrator import simulate
