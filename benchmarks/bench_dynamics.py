@@ -9,6 +9,15 @@ paper's dynamic Test 2 setting (T = 2, I = [0.35, 0.65]) for 1024 arms through
 wall time includes waiting for a core).
 
     .venv/bin/python benchmarks/bench_dynamics.py [--repeats 3] [--seconds 1.0] [--quick]
+
+``--integrators`` instead compares the explicit (RATTLE, stability step) and the implicit
+(midpoint-force RATTLE, accuracy step) integrators, float64, paper parameters, u = 0.25 from rest,
+dt = 1e-3: simulated arm-seconds per wall second (and per CPU second) at N = 50, 100, 200, 400 and
+B = 1, 1024 (``--quick``: B = 1024 only up to N = 100), the cost growth exponent in N, and at
+N = 200 the accuracy (max tip error over T = 0.5 against the implicit integrator at h = dt/64) of
+each at its step rule and the implicit at dt/2 ... dt/16, with the cost at equal accuracy.
+
+    .venv/bin/python benchmarks/bench_dynamics.py --integrators [--quick] [--seconds 1.0]
 """
 
 from __future__ import annotations
@@ -98,13 +107,114 @@ def paper_test2_wall(precision, batch=1024, discretization=None):
     return time.perf_counter() - t0, time.process_time() - c0, tr
 
 
+def _integrator_rollout(integrator, nodes, batch, window_steps):
+    """A rollout of ``integrator`` advancing ``window_steps`` internal steps (of its rule's step) per interval."""
+    from warp_softarm.runtime import quiet_warp
+
+    quiet_warp()
+    from warp_softarm.dynamics.implicit import ImplicitRollout
+    from warp_softarm.dynamics.integrator import Rollout
+    from warp_softarm.dynamics.state import as_tabulated, initial_positions
+    from warp_softarm.model.presets import get_preset, params_from_preset
+    from warp_softarm.physics.table import build_model, estimate_accurate_step, estimate_stable_step
+
+    p = params_from_preset(get_preset("paper-dynamic"), nodes=nodes)
+    dt = 1e-3
+    rule = estimate_stable_step(p) if integrator == "explicit" else estimate_accurate_step(p)
+    h = dt / max(1, int(np.ceil(dt / rule.step - 1e-9)))
+    cls = Rollout if integrator == "explicit" else ImplicitRollout
+    ro = cls(build_model(p), as_tabulated(np.full((batch, nodes + 1), 0.25), nodes), initial_positions(p, batch),
+             targets=np.zeros((1, 2)), dt=h * window_steps, substeps=window_steps)
+    return ro, h
+
+
+def measure_integrator(integrator, nodes, batch, seconds):
+    """(simulated arm-s per wall-s, per CPU-s, h) of ``integrator`` over about ``seconds`` after a warm-up."""
+    ro, h = _integrator_rollout(integrator, nodes, batch, 1)
+    ro.advance(2)  # compile / load and leave rest
+    t0, c0 = time.perf_counter(), time.process_time()
+    ro.advance(1)
+    per = max(time.perf_counter() - t0, 1e-6)
+    steps = max(1, int(seconds / per))
+    t0, c0 = time.perf_counter(), time.process_time()
+    ro.advance(steps)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    ro.check()
+    sim = batch * steps * h
+    return sim / wall, sim / cpu, h
+
+
+def accuracy_at_equal_cost(nodes=200, T=0.5):
+    """Max tip error over T against the implicit integrator at dt/64 and the CPU seconds of each run."""
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.model.presets import get_preset, params_from_preset
+
+    p = params_from_preset(get_preset("paper-dynamic"), nodes=nodes)
+
+    def run(integrator, substeps=None):
+        simulate(p, 0.25, T=1e-3, dt=1e-3, integrator=integrator, substeps=1)  # compile
+        c0 = time.process_time()
+        tr = simulate(p, 0.25, T=T, dt=1e-3, integrator=integrator, substeps=substeps, record_every=10)
+        return tr.tip[:, 0], time.process_time() - c0, tr.internal_dt
+
+    ref = run("implicit", 64)[0]
+    rows = [("explicit",) + run("explicit")] + [("implicit",) + run("implicit", s) for s in (1, 2, 4, 8, 16)]
+    return [(name, float(np.max(np.linalg.norm(tip - ref, axis=1))), cpu, h) for name, tip, cpu, h in rows]
+
+
+def integrators_main(args):
+    nodes_list = (50, 100, 200, 400)
+    print(f"explicit vs implicit, float64, paper parameters, u = 0.25 from rest, dt = 1e-3, one process, "
+          f"{os.cpu_count()} cores (shared: wall >= CPU when other jobs run)")
+    print(f"{'integrator':>10} {'N':>4} {'B':>5} {'h':>9} {'arm-s/wall-s':>13} {'arm-s/CPU-s':>12}")
+    cost = {}
+    for batch in (1, 1024):
+        for nodes in nodes_list:
+            if args.quick and batch > 1 and nodes > 100:
+                continue
+            for integrator in ("explicit", "implicit"):
+                wall_rate, cpu_rate, h = measure_integrator(integrator, nodes, batch, args.seconds)
+                cost[integrator, nodes, batch] = 1.0 / cpu_rate
+                print(f"{integrator:>10} {nodes:>4} {batch:>5} {h:9.3g} {wall_rate:13.4g} {cpu_rate:12.4g}", flush=True)
+    for batch in (1, 1024):
+        for integrator in ("explicit", "implicit"):
+            ns = [n for n in nodes_list if (integrator, n, batch) in cost]
+            if len(ns) >= 2:
+                slope = np.polyfit(np.log(ns), np.log([cost[integrator, n, batch] for n in ns]), 1)[0]
+                print(f"cost per simulated arm-second ~ N^{slope:.2f} ({integrator}, B = {batch}, N = {ns[0]}..{ns[-1]})")
+        if ("implicit", 200, batch) in cost:
+            print(f"N = 200, B = {batch}: implicit / explicit arm-s per CPU-s = "
+                  f"{cost['explicit', 200, batch] / cost['implicit', 200, batch]:.3g}")
+    if args.quick:
+        return
+    rows = accuracy_at_equal_cost()
+    print("N = 200, B = 1, T = 0.5: max tip error against the implicit integrator at h = dt/64, CPU s of the run")
+    print(f"{'integrator':>10} {'h':>9} {'tip error':>10} {'CPU s':>7}")
+    for name, err, cpu, h in rows:
+        print(f"{name:>10} {h:9.3g} {err:10.3g} {cpu:7.3g}")
+    exp_err, exp_cpu = rows[0][1], rows[0][2]
+    imp = rows[1:]
+    match = next((r for r in imp if r[1] <= exp_err), None)
+    at_dt = imp[0]
+    print(f"at the implicit's dt = 1e-3 accuracy ({at_dt[1]:.2g}): implicit {exp_cpu / at_dt[2]:.3g}x faster "
+          f"(the explicit, at its stability step, is at {exp_err:.2g})")
+    if match is not None:
+        print(f"at the explicit's accuracy ({exp_err:.2g}): implicit h = {match[3]:.3g} ({match[1]:.2g}) "
+              f"{exp_cpu / match[2]:.3g}x faster")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=1.0, help="target length of one timed run")
     ap.add_argument("--quick", action="store_true", help="one core only, no Test 2 run")
     ap.add_argument("--discretization", default=None, help="consistent or paper (default: the library's)")
+    ap.add_argument("--integrators", action="store_true",
+                    help="compare the explicit and implicit integrators over N instead (see the docstring)")
     args = ap.parse_args()
+    if args.integrators:
+        integrators_main(args)
+        return
     cores = os.cpu_count() or 1
     print(f"N = 50, paper parameters, dt = 1e-3 output interval; {cores} cores; medians of {args.repeats}; "
           f"discretization {args.discretization or 'default'}")
