@@ -209,11 +209,11 @@ class DaskExecutor(Executor):
         try:
             from distributed import Client
         except ImportError:  # pragma: no cover - a dependency
-            raise InputError("--scheduler", address, "dask[distributed] is not installed") from None
+            raise InputError("scheduler", address, "dask[distributed] is not installed") from None
         try:
             self._client = Client(address, timeout="10s")
         except (OSError, TimeoutError, ValueError) as exc:
-            raise InputError("--scheduler", address, f"cannot connect to the Dask scheduler ({exc})") from None
+            raise InputError("scheduler", address, f"cannot connect to the Dask scheduler ({exc})") from None
         self.workers = len(self._client.scheduler_info().get("workers", {}))
         self._futures: list = []
 
@@ -311,7 +311,7 @@ def run_study(study: Study, store: StudyStore, *, workers: int | None = None, sc
 
     executor = executor or "processes"
     if executor not in EXECUTORS:
-        raise InputError("--executor", executor, f"expected one of {', '.join(EXECUTORS)}")
+        raise InputError("executor", executor, f"expected one of {', '.join(EXECUTORS)}")
     store.check()  # a folder holding another study is refused before anything runs
     n = (default_workers() if device == "cpu" else 1) if workers is None else int(workers)
     # The executor first: its workers start (and warm up) while the study is expanded and the

@@ -38,9 +38,9 @@ def grid_axis(grid: int) -> np.ndarray:
 def grid_targets(grid: int, *, region: str = "disc") -> np.ndarray:
     """Targets of the map, (n, 2), row-major over (y, x); ``disc`` keeps |target| <= 1."""
     if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or not 2 <= grid <= MAX_GRID:
-        raise InputError("--grid", grid, f"expected an integer in [2, {MAX_GRID}]")
+        raise InputError("grid", grid, f"expected an integer in [2, {MAX_GRID}]")
     if region not in REGIONS:
-        raise InputError("--region", region, f"expected one of {', '.join(REGIONS)}")
+        raise InputError("region", region, f"expected one of {', '.join(REGIONS)}")
     axis = grid_axis(grid)
     x, y = np.meshgrid(axis, axis)
     pts = np.stack([x.ravel(), y.ravel()], axis=-1)
@@ -57,7 +57,7 @@ def grid_index(targets: np.ndarray, grid: int) -> tuple[np.ndarray, np.ndarray]:
     return row, col
 
 
-def parse_sets(text, field: str = "--deactivation-sets") -> list[str]:
+def parse_sets(text, field: str = "deactivation_sets") -> list[str]:
     """``paper`` (Tests 1-4) or ``;``-separated items: reach preset names or sets like ``0.35:0.65,0.8``."""
     from warp_softarm.model.params import parse_deactivation
     from warp_softarm.model.presets import REACH_PRESETS
@@ -112,22 +112,22 @@ def reachability_study(*, grid: int = 100, nodes: int | None = None, deactivatio
     """
     targets = grid_targets(grid, region=region)
     sets = parse_sets(deactivation_sets)
-    fixed = {"tau": _positive(tau, "--tau"), "tolerance": _positive(tolerance, "--tolerance"),
-             "tol": _positive(tol, "--tol"), "n_starts": n_starts, "max_iterations": max_iterations}
+    fixed = {"tau": _positive(tau, "tau"), "tolerance": _positive(tolerance, "tolerance"),
+             "tol": _positive(tol, "tol"), "n_starts": n_starts, "max_iterations": max_iterations}
     if nodes is not None:
         fixed["nodes"] = nodes
     from warp_softarm.model.params import DEFAULT_DISCRETIZATION, check_discretization
 
-    fixed["discretization"] = check_discretization(discretization or DEFAULT_DISCRETIZATION, "--discretization")
-    for key, field in (("n_starts", "--n-starts"), ("max_iterations", "--max-iterations")):
+    fixed["discretization"] = check_discretization(discretization or DEFAULT_DISCRETIZATION, "discretization")
+    for key in ("n_starts", "max_iterations"):
         v = fixed[key]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise InputError(field, v, "expected an integer >= 1")
+            raise InputError(key, v, "expected an integer >= 1")
     if nodes is not None:
         from warp_softarm.model.params import MAX_NODES, MIN_NODES
 
         if isinstance(nodes, bool) or not isinstance(nodes, (int, np.integer)) or not MIN_NODES <= nodes <= 2000:
-            raise InputError("--nodes", nodes, f"expected an integer in [{MIN_NODES}, 2000] (library max {MAX_NODES})")
+            raise InputError("nodes", nodes, f"expected an integer in [{MIN_NODES}, 2000] (library max {MAX_NODES})")
     factors = Product(Factor("deactivation", sets, labels=[set_label(s) for s in sets]),
                       Factor("target", targets.tolist()))
     study = Study("reachability-map", "reach", factors, fixed=fixed, shard_size=shard_size, seed=seed)
@@ -212,7 +212,7 @@ def run_reachability_map(out_dir, *, grid: int = 100, nodes: int | None = None, 
     }
     if report.failed:
         result["failure"] = (f"{len(report.failed)} of {report.n_shards} shards failed: {sorted(report.failed)}; "
-                             "the others are kept, rerun with the same --out to retry")
+                             "the others are kept; run it again into the same folder to retry them")
     if figures:
         from .reachability_figures import write_figures
 

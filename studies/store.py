@@ -177,16 +177,16 @@ class StudyStore:
     def check(self) -> None:
         """InputError unless the folder is new or holds this same study."""
         if (self.out_dir / "study.json").exists() or (self.out_dir / "shards").exists():
-            raise InputError("--out", str(self.out_dir), "holds a study of the older npz layout (study.json, "
+            raise InputError("out_dir", str(self.out_dir), "holds a study of the older npz layout (study.json, "
                                                           "shards/); use another folder or delete it")
         if not self.path.exists():
             return
         meta = _study_attrs(self.path)
         if meta is None:
-            raise InputError("--out", str(self.out_dir), f"{STORE_NAME} is not a softarm study store; "
+            raise InputError("out_dir", str(self.out_dir), f"{STORE_NAME} is not a softarm study store; "
                                                           "use another folder")
         if meta.get("inputs_hash") != self.inputs_hash:
-            raise InputError("--out", str(self.out_dir),
+            raise InputError("out_dir", str(self.out_dir),
                              f"holds a different study (inputs hash {meta.get('inputs_hash')}, this study "
                              f"{self.inputs_hash}); use another folder or delete it to start over")
 
@@ -347,7 +347,7 @@ def _check_dir(out_dir, field: str) -> Path:
     path = out_dir / STORE_NAME
     if _study_attrs(path) is None:
         raise InputError(field, str(out_dir), f"not a study: no {STORE_NAME} store written by a softarm study "
-                                               "(softarm study ... --out DIR) in it")
+                                               "(studies.run_study, softarm study) in it")
     return path
 
 
@@ -356,7 +356,7 @@ def _finished_or_raise(path: Path, field: str, allow_incomplete: bool) -> np.nda
     if not allow_incomplete and not flags.all():
         raise InputError(field, str(path.parent),
                          f"the study is not finished: {int(flags.sum())} of {flags.size} shards finished "
-                         "(still running, interrupted or failed shards); rerun it with the same --out to finish "
+                         "(still running, interrupted or failed shards); run it again into the same folder to finish "
                          "it, or pass allow_incomplete=True")
     return flags
 

@@ -192,7 +192,7 @@ def test_worker_processes_from_the_cli_give_the_same_dataset_and_only_json_on_st
 
 
 def test_a_bad_executor_is_refused(tmp_path, capsys):
-    with pytest.raises(InputError, match="--executor"):
+    with pytest.raises(InputError, match="^invalid executor = 'fibres'"):  # the library names its argument
         _small(tmp_path / "bad", workers=2, executor="fibres")
     assert main(["study", "reachability-map", *SMALL_ARGS, "--executor", "fibres", "--out", str(tmp_path / "x")]) == 2
     assert "--executor" in capsys.readouterr().err
@@ -368,6 +368,16 @@ def test_bad_study_inputs_exit_2_naming_the_field(tmp_path, capsys, extra, field
     assert code == 2
     assert field in capsys.readouterr().err
     assert not (tmp_path / STORE_NAME).exists()
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"grid": 1}, "grid"), ({"deactivation_sets": "0.7:0.2"}, "deactivation_sets"), ({"tolerance": -1}, "tolerance"),
+    ({"tau": 0}, "tau"), ({"nodes": 2}, "nodes"), ({"n_starts": 0}, "n_starts"), ({"region": "moon"}, "region"),
+])
+def test_bad_library_inputs_name_the_argument_not_the_flag(tmp_path, kw, field):
+    with pytest.raises(InputError) as info:
+        _small(tmp_path, **kw)
+    assert info.value.field == field and "--" not in str(info.value)
 
 
 def test_a_different_study_in_the_same_folder_is_refused(tmp_path, capsys):

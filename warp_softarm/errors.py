@@ -42,3 +42,34 @@ class NotConverged(SoftArmError):
     """An iterative solver did not reach its tolerance."""
 
     exit_code = 1
+
+
+def cli_flag(field: str) -> str:
+    """The command-line flag of a library argument: ``n_starts`` -> ``--n-starts``."""
+    return "--" + field.replace("_", "-")
+
+
+class flag_names:  # noqa: N801 (used as a context manager, like contextlib's)
+    """Re-raise an InputError naming a library argument as naming its command-line flag.
+
+    Library calls name their Python arguments (``grid``, ``n_starts``); the CLI wraps them in
+    ``with flag_names("grid", "n_starts", out_dir="--out"):`` so that its messages name the flags
+    the user typed (``--grid``, ``--n-starts``, ``--out``). Positional names map by
+    :func:`cli_flag`, keywords give the flag; a dotted field (``deactivation_sets.interval``)
+    is translated by its first part. Other errors pass unchanged.
+    """
+
+    def __init__(self, *names: str, **flags: str):
+        self.flags = {**{name: cli_flag(name) for name in names}, **flags}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        if not isinstance(exc, InputError):
+            return False
+        head, dot, rest = exc.field.partition(".")
+        flag = self.flags.get(head)
+        if flag is None:
+            return False
+        raise InputError(flag + dot + rest, exc.value, exc.reason) from exc.__cause__

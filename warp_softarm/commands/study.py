@@ -21,7 +21,12 @@ import argparse
 import json
 from pathlib import Path
 
-from warp_softarm.errors import InputError
+from warp_softarm.errors import InputError, flag_names
+
+#: The library arguments (studies.*) that this command sets from a flag of the same name: errors
+#: raised under them are re-raised naming the flag (``grid`` -> ``--grid``).
+FLAGS = ("grid", "nodes", "deactivation_sets", "tau", "tolerance", "n_starts", "region", "seed", "shard_size",
+         "workers", "executor", "scheduler", "device", "discretization")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -79,7 +84,8 @@ def run(args, timer):
     if study is None:
         raise InputError("NAME", None, "name a study: reachability-map or sweep")
     _check_execution(args)
-    return study(args, timer)
+    with flag_names(*FLAGS, out_dir="--out"):
+        return study(args, timer)
 
 
 def _check_execution(args) -> None:
