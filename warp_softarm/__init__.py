@@ -11,6 +11,11 @@ way, model -> physics -> dynamics / statics -> control (studies and the CLI comp
 - ``warp_softarm.statics``: ``solve_reach``, ``solve_grasp``, the objects;
 - ``warp_softarm.control``: ``DynamicObjective``, ``optimize_control``, ``compare_static_dynamic``.
 
+Every result (``ReachSolution``, ``GraspSolution``, ``Trajectory``, the control results) is a
+:class:`Solution`: ``len``, ``converged``, ``to_dict()`` / ``to_dataframe()`` of the per-instance
+scalars, ``row(i)``, ``take(rows)``; arrays are batch-first, except a trajectory's time series
+(frames first, docs/conventions.md section 4).
+
 The names below are re-exported here for notebooks (``import warp_softarm as ws``). Core
 modules import neither matplotlib nor rerun at module level.
 """
@@ -19,6 +24,7 @@ __version__ = "0.1.0"
 
 from warp_softarm.errors import InputError, NotConverged, SimulationDiverged, SoftArmError  # noqa: F401
 from warp_softarm.model import ArmParams, get_preset, make_params, params_from_preset  # noqa: F401
+from warp_softarm.model.solution import Solution  # noqa: F401
 from warp_softarm.dynamics import Rollout, TabulatedControl, Trajectory, simulate  # noqa: F401
 from warp_softarm.statics import (Circle, GraspSolution, GraspWeight, Polygon, ReachSolution,  # noqa: F401
                                   Rectangle, solve_grasp, solve_reach)

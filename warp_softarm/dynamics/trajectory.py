@@ -13,6 +13,13 @@ Shapes (F frames, B arms, N links), float64 on the host whatever the simulation 
 Scalars: dt (output interval), substeps (internal steps per output interval), internal_dt,
 record_every, max_constraint_error (largest relative squared-length residual |d|^2/l^2 - 1
 left by the projection over the run), precision, nodes, interrupted (Ctrl-C kept a prefix).
+
+The one exception to the package's batch-first shapes (docs/conventions.md section 4): the time
+series lead with the frame axis F, the batch second. A trajectory is produced and consumed frame
+by frame (the integrator writes one (B, ...) frame per output interval, the figures, recordings
+and the adjoint read them by frame, and np.trapezoid(..., t, axis=0) integrates over time), so
+frame-major keeps every frame contiguous. ``batch_first(name)`` gives any of them as (B, F, ...);
+``take``, ``row`` and ``to_dict`` (the Solution interface) work along the batch axis 1.
 """
 
 from __future__ import annotations
@@ -23,14 +30,27 @@ from pathlib import Path
 
 import numpy as np
 
+from warp_softarm.model.solution import Solution
+
 ARRAY_FIELDS = ("t", "q", "qdot", "tip", "sigma", "J_q", "J_u", "J_v", "total_energy", "link_error")
 SCALAR_FIELDS = ("dt", "substeps", "internal_dt", "record_every", "max_constraint_error", "precision", "nodes",
                  "interrupted", "stable_step")
 
 
 @dataclasses.dataclass
-class Trajectory:
-    """See the module docstring for every field's meaning and shape."""
+class Trajectory(Solution):
+    """See the module docstring for every field's meaning and shape: (F, B, ...), frame-major, the
+    package's one exception to batch-first.
+
+    A :class:`warp_softarm.model.solution.Solution` along the batch axis 1: ``len`` (B),
+    ``converged`` (per arm: the run was not interrupted and every frame is finite), ``to_dict()`` /
+    ``to_dataframe()`` (tip_x, tip_y at T, int_Jq, int_Ju, Jv_final, max_link_error, converged),
+    ``row(i)``, ``take(rows)`` (every arm's time series cut on axis 1; t and the settings kept).
+    """
+
+    _shared = frozenset({"t", *SCALAR_FIELDS})
+    _batch_axis = 1
+    _batch_field = "q"
 
     t: np.ndarray
     q: np.ndarray
@@ -53,8 +73,25 @@ class Trajectory:
     stable_step: dict = dataclasses.field(default_factory=dict)
 
     @property
-    def batch(self) -> int:
-        return int(self.q.shape[1])
+    def converged(self) -> np.ndarray:
+        """(B,) bool: the run finished (not interrupted by Ctrl-C) and arm b's frames are all finite."""
+        finite = np.isfinite(self.q).all(axis=(0, 2, 3)) & np.isfinite(self.qdot).all(axis=(0, 2, 3))
+        return finite & (not self.interrupted)
+
+    def batch_first(self, name: str) -> np.ndarray:
+        """The time series ``name`` (an array field, e.g. "tip") as (B, F, ...), a view."""
+        if name not in ARRAY_FIELDS or name == "t":
+            raise KeyError(f"{name!r} is not a per-arm time series of a Trajectory "
+                           f"(one of {', '.join(n for n in ARRAY_FIELDS if n != 't')})")
+        return np.moveaxis(getattr(self, name), 1, 0)
+
+    def _derived_scalars(self) -> dict:
+        parts = self.integrals()
+        b = self.batch
+        last = self.tip[-1] if self.tip.shape[0] else np.full((b, 2), np.nan)
+        return {"tip_x": last[:, 0], "tip_y": last[:, 1], "int_Jq": parts["int_Jq"], "int_Ju": parts["int_Ju"],
+                "Jv_final": parts["Jv_final"], "max_link_error": np.max(self.link_error, axis=0, initial=0.0),
+                "converged": self.converged}
 
     def integrals(self, tau: float | None = None) -> dict:
         """int_0^T J_q dt, int_0^T J_u dt (trapezoid over the frames), J_v(T) and, given tau,

@@ -24,6 +24,7 @@ import numpy as np
 from warp_softarm.model.equilibrium import equilibrium_turning_angles, positions_from_turning_angles, signed_curvature
 from warp_softarm.errors import InputError
 from warp_softarm.model.params import ArmParams
+from warp_softarm.model.solution import Solution
 
 #: status of an abandoned start (statics/kernels/common.STATUS_ABANDONED)
 STATUS_ABANDONED = 3
@@ -71,8 +72,17 @@ ParamsLike = Union[ArmParams, Sequence[ArmParams]]
 
 
 @dataclasses.dataclass(kw_only=True)
-class StaticSolution:
-    """The fields every static solution has (ReachSolution documents them; GraspSolution adds its own)."""
+class StaticSolution(Solution):
+    """The fields every static solution has (ReachSolution documents them; GraspSolution adds its own).
+
+    A :class:`warp_softarm.model.solution.Solution`: ``len``, ``converged`` (the KKT residual <= tol
+    at the returned start), ``to_dict()`` / ``to_dataframe()`` (cost, control_cost, distance_cost,
+    reach_error, kkt_residual, converged, iterations, best_start, starts_abandoned, the tip,
+    max_abs_kappa, ...), ``row(i)``, ``take(rows)``; every array is batch-first.
+    """
+
+    _shared = frozenset({"s", "n_starts", "nodes", "mesh_levels"})
+    _batch_field = "cost"
 
     u: np.ndarray
     theta: np.ndarray
@@ -98,8 +108,13 @@ class StaticSolution:
     starts_abandoned: np.ndarray = None
     start_iterations: np.ndarray = None
 
-    def __len__(self) -> int:
-        return self.cost.shape[0]
+    def _derived_scalars(self) -> dict:
+        out = {"tip_x": self.tip[:, 0], "tip_y": self.tip[:, 1],
+               "max_abs_kappa": np.max(np.abs(self.kappa), axis=1)}
+        target = getattr(self, "target", None)
+        if target is not None:
+            out.update(target_x=target[:, 0], target_y=target[:, 1])
+        return out
 
     def as_arrays(self) -> dict[str, np.ndarray]:
         """Every array attribute (for arrays.npz; one row per instance)."""
