@@ -160,3 +160,37 @@ def test_step_rule_is_recorded_and_independent_of_nodes():
 def test_unknown_integrator_is_an_input_error():
     with pytest.raises(InputError, match="integrator"):
         simulate(make_params(8), 0.2, T=1e-3, dt=1e-3, integrator="rk4")
+
+
+GRAD_RTOL = 1e-6          # tape gradient vs central differences (float64; measured 2e-9 ... 9e-8)
+
+
+def test_taped_gradient_matches_central_differences():
+    """d loss / d u of 20 implicit steps (2 arms, u tabulated at 3 times) with the paper's friction and the
+    curvature penalty active (the initial turning angles exceed the bound on the first half of the arm)."""
+    from warp_softarm.control.kernels.implicit_taped import ImplicitTapedRollout
+    from warp_softarm.dynamics.state import initial_positions
+    from warp_softarm.physics.table import build_model, joint_table
+
+    n = 10
+    p = make_params(n)
+    kappa = np.stack([np.where(p.s < 0.5, 14.0, 2.0), np.where(p.s < 0.5, 7.0, -3.0)])
+    q0 = initial_positions(p, 2, kappa)
+    d = np.diff(np.concatenate([np.tile([[[0.0, 1.0 / n]]], (2, 1, 1)), q0], axis=1), axis=1)  # ghost d_0, d_1..d_N
+    cos_theta = np.sum(d[:, :-1] * d[:, 1:], axis=-1) * n**2
+    assert np.any(cos_theta[0] < joint_table(p)["cos_alpha"][:n] - 1e-3), "the curvature penalty is not active"
+    assert p.beta.min() > 0 and p.gamma.min() > 0
+    rng = np.random.default_rng(0)
+    times = np.array([0.0, 0.01, 0.02])
+    values = rng.uniform(-0.8, 0.8, (2, 3, n + 1))
+    ro = ImplicitTapedRollout(build_model(p), TabulatedControl(times, values), q0, targets=np.array([[0.3, -0.4]]),
+                              dt=1e-3, substeps=1, intervals=20)
+    _, grad = ro.loss_and_gradient(values)
+    eps = 1e-6
+    for idx in [(0, 0, 3), (0, 1, 5), (1, 2, 7), (1, 1, 0), (0, 2, 9), (1, 0, 2)]:
+        plus, minus = values.copy(), values.copy()
+        plus[idx] += eps
+        minus[idx] -= eps
+        fd = (ro.loss_and_gradient(plus, gradient=False)[0].sum()
+              - ro.loss_and_gradient(minus, gradient=False)[0].sum()) / (2 * eps)
+        assert abs(grad[idx] - fd) <= GRAD_RTOL * abs(fd), (idx, grad[idx], fd)

@@ -342,7 +342,7 @@ def implicit_step(precision) -> _pytypes.SimpleNamespace:
         constraint_error_out[arm] = worst_all
 
     return _pytypes.SimpleNamespace(
-        physics=P, joint_node_hessian=joint_node_hessian, assemble_jacobian=assemble_jacobian,
-        band_factor=band_factor, band_solve=band_solve, step_residual=step_residual,
+        physics=P, Band=Band, joint_node_hessian=joint_node_hessian, assemble_jacobian=assemble_jacobian,
+        band_factor=band_factor, band_solve=band_solve, midpoint_state=midpoint_state, step_residual=step_residual,
         advance_arms_implicit=advance_arms_implicit,
     )

@@ -1,0 +1,342 @@
+"""Gradient of a rollout of the implicit integrator on a ``wp.Tape`` (issue 14, its adjoint).
+
+A standalone reference: the loss a_q sum_f c_f J_q(t_f) + a_v J_v(T) (c_f the trapezoid weights of
+the output frames, J_q = |tip - q*|^2, J_v the kinetic energy) of one rollout of
+:mod:`warp_softarm.dynamics.implicit`, differentiated with respect to the tabulated control values.
+It is not wired into :class:`warp_softarm.control.adjoint.DynamicObjective` (see the report of
+issue 14 for what that needs).
+
+One step (state q, v -> x, v') on the tape:
+
+    solve      x, Lambda with Res(x, Lambda; q, v, u) = 0  (Newton, outside the tape; the residual of
+               dynamics/kernels/implicit_step.py)                        custom adjoint, below
+    velocity   v* = 2 (x - q)/h - v + w G(q)^T Lambda / h                 per-node kernel, autodiff
+    project    v' = v* + W G(x)^T mu, G(x) v' = 0                          taped_step's adjoint
+    tip        J_q(t) at output frames, the loss last                      taped_step kernels
+
+Adjoint of the solve (implicit function theorem): with J = dRes/d(x, Lambda) (the banded Jacobian
+the forward Newton factors, at the converged point) and zbar = (xbar, Lambdabar), solve
+J^T xi = zbar (the transposed banded LU), then (qbar, vbar, ubar) += -(dRes/d(q, v, u))^T xi: the
+residual is written as per-node kernels (midpoint and mean velocity, the conservative forces of
+taped_step, the friction, the residual rows) that Warp's autodiff differentiates on a second
+tape seeded with -xi. Exact for the converged solve; the forward solves to a tight tolerance so
+that the map is smooth at round-off.
+"""
+
+
+import types as _pytypes
+
+import numpy as np
+import warp as wp
+
+from warp_softarm.control.kernels.taped_step import taped_step
+from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_step
+from warp_softarm.dynamics.kernels.rollout import rollout
+from warp_softarm.physics.terms import physics, precision_factory
+
+#: Forward Newton tolerances of the taped rollout (tighter than a plain rollout's: central
+#: differences of the loss at 1e-6 relative need the solve exact to ~1e-13).
+TAPED_NEWTON_TOL = 1e-13
+TAPED_CONSTRAINT_TOL = 1e-14
+TAPED_MAX_NEWTON = 40
+
+
+@precision_factory
+def implicit_taped(precision) -> _pytypes.SimpleNamespace:
+    """Build (once per precision) the per-node residual kernels and the solve's adjoint kernels."""
+    P = physics(precision)
+    R, V = P.real, P.vec2
+    I = implicit_step(precision)
+    K = rollout(precision)
+
+    @wp.func
+    def friction_rate_at(joint: P.JointRows, pa: int, vh: P.Vec2Rows, arm: int, k: int, n: int,
+                         link_length: R) -> V:
+        """r_k = gamma_k e_k / l^3, e_k = v_k+1 - 2 v_k + v_k-1 (v_-1 = v_0 = 0), k = 0..N-1, else 0
+        (mirrors taped_step.friction_rate and rollout.eval_friction_forces)."""
+        if k < 0 or k >= n:
+            return V(R(0.0), R(0.0))
+        e = vh[arm, k + 1] - R(2.0) * vh[arm, k]
+        if k >= 1:
+            e = e + vh[arm, k - 1]
+        return P.internal_friction_rate(e, joint[pa, k], link_length)
+
+    @wp.kernel(module="unique")
+    def midpoint_rows(q: P.Vec2Rows, x: P.Vec2Rows, step: R, y_out: P.Vec2Rows, vh_out: P.Vec2Rows):
+        """y = (q + x)/2, vh = (x - q)/h."""
+        arm, j = wp.tid()
+        y_out[arm, j] = R(0.5) * (q[arm, j] + x[arm, j])
+        vh_out[arm, j] = (x[arm, j] - q[arm, j]) / step
+
+    @wp.kernel(module="unique")
+    def friction_rows(joint: P.JointRows, link_length: R, nodes: int, vh: P.Vec2Rows, fric_out: P.Vec2Rows):
+        """F_f,j = -beta_j w_j v_j - r_j-1 + 2 r_j - r_j+1 (j >= 1; F_f,0 = 0)."""
+        arm, j = wp.tid()
+        pa = arm % joint.shape[0]
+        f = V(R(0.0), R(0.0))
+        if j >= 1:
+            f = (P.environmental_friction(vh[arm, j], joint[pa, j]) - friction_rate_at(joint, pa, vh, arm, j - 1, nodes, link_length)
+                 + R(2.0) * friction_rate_at(joint, pa, vh, arm, j, nodes, link_length)
+                 - friction_rate_at(joint, pa, vh, arm, j + 1, nodes, link_length))
+        fric_out[arm, j] = f
+
+    @wp.func
+    def impulse_at(joint: P.JointRows, pa: int, q: P.Vec2Rows, lam: P.RealRows, arm: int, j: int, n: int) -> V:
+        """w_j (Lambda_j r_j - Lambda_j+1 r_j+1), r = links of q (row j of W G(q)^T Lambda)."""
+        r = q[arm, j] - q[arm, j - 1]
+        out = lam[arm, j] * r
+        if j < n:
+            out = out - lam[arm, j + 1] * (q[arm, j + 1] - q[arm, j])
+        return joint[pa, j].inv_mass * out
+
+    @wp.kernel(module="unique")
+    def residual_rows(joint: P.JointRows, link_length: R, nodes: int, step: R, q: P.Vec2Rows, v: P.Vec2Rows,
+                      x: P.Vec2Rows, lam: P.RealRows, force: P.Vec2Rows, fric: P.Vec2Rows,
+                      res_out: P.Vec2Rows, cres_out: P.RealRows):
+        """Res of the step (implicit_step.py): node rows x - q - h v - h^2/2 w (F + F_f) + w G(q)^T Lambda,
+        constraint rows (|x_j - x_j-1|^2 - l^2)/2."""
+        arm, j = wp.tid()
+        pa = arm % joint.shape[0]
+        r = V(R(0.0), R(0.0))
+        c = R(0.0)
+        if j >= 1:
+            w_j = joint[pa, j].inv_mass
+            r = (x[arm, j] - q[arm, j] - step * v[arm, j] - (R(0.5) * step * step * w_j) * (force[arm, j] + fric[arm, j])
+                 + impulse_at(joint, pa, q, lam, arm, j, nodes))
+            d = x[arm, j] - x[arm, j - 1]
+            c = R(0.5) * (wp.dot(d, d) - link_length * link_length)
+        res_out[arm, j] = r
+        cres_out[arm, j] = c
+
+    @wp.kernel(module="unique")
+    def velocity_rows(joint: P.JointRows, nodes: int, step: R, q: P.Vec2Rows, v: P.Vec2Rows, x: P.Vec2Rows,
+                      lam: P.RealRows, vs_out: P.Vec2Rows):
+        """v* = 2 (x - q)/h - v + w G(q)^T Lambda / h (before the velocity projection)."""
+        arm, j = wp.tid()
+        pa = arm % joint.shape[0]
+        out = V(R(0.0), R(0.0))
+        if j >= 1:
+            out = R(2.0) * (x[arm, j] - q[arm, j]) / step - v[arm, j] + impulse_at(joint, pa, q, lam, arm, j, nodes) / step
+        vs_out[arm, j] = out
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def copy_state(q: P.Vec2Rows, v: P.Vec2Rows, lam: P.RealRows, q_out: P.Vec2Rows, v_out: P.Vec2Rows,
+                   lam_out: P.RealRows):
+        """Start of a step's solve: x = q, v, Lambda (off the tape: the solve overwrites them)."""
+        arm, j = wp.tid()
+        q_out[arm, j] = q[arm, j]
+        v_out[arm, j] = v[arm, j]
+        lam_out[arm, j] = lam[arm, j]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def factor_step(joint: P.JointRows, link_length: R, nodes: int, u: P.Controls, u_times: wp.array(dtype=R),
+                    t_mid: R, step: R, q: P.Vec2Rows, x: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows,
+                    target: P.RealRows, band: I.Band):
+        """J = dRes/d(x, Lambda) at the converged step, factored (implicit_step.assemble_jacobian)."""
+        arm = wp.tid()
+        pa = arm % joint.shape[0]
+        I.midpoint_state(arm, nodes, step, q, x, y, vh)
+        K.eval_control_targets(joint, pa, u, u_times, arm % u.shape[0], t_mid, arm, nodes, target)
+        I.assemble_jacobian(joint, pa, arm, nodes, step, link_length, q, y, x, target, band)
+        I.band_factor(band, arm, 3 * nodes)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def solve_transposed(band: I.Band, nodes: int, adj_x: P.Vec2Rows, adj_lam: P.RealRows, work: P.RealRows,
+                         xi_x_out: P.Vec2Rows, xi_c_out: P.RealRows):
+        """xi = J^-T (xbar, Lambdabar): U^T y = b (forward), L^T xi = y (backward), J = L U banded."""
+        arm = wp.tid()
+        rows = 3 * nodes
+        for j in range(1, nodes + 1):
+            work[arm, 3 * (j - 1)] = adj_x[arm, j][0]
+            work[arm, 3 * (j - 1) + 1] = adj_x[arm, j][1]
+            work[arm, 3 * (j - 1) + 2] = adj_lam[arm, j]
+        for i in range(rows):
+            s = work[arm, i]
+            for c in range(wp.max(0, i - BAND), i):
+                s = s - band[arm, c, i - c + BAND] * work[arm, c]
+            work[arm, i] = s / band[arm, i, BAND]
+        for ii in range(rows):
+            i = rows - 1 - ii
+            s = work[arm, i]
+            for r in range(i + 1, wp.min(i + BAND, rows - 1) + 1):
+                s = s - band[arm, r, i - r + BAND] * work[arm, r]
+            work[arm, i] = s
+        xi_x_out[arm, 0] = V(R(0.0), R(0.0))
+        xi_c_out[arm, 0] = R(0.0)
+        for j in range(1, nodes + 1):
+            xi_x_out[arm, j] = -V(work[arm, 3 * (j - 1)], work[arm, 3 * (j - 1) + 1])
+            xi_c_out[arm, j] = -work[arm, 3 * (j - 1) + 2]
+
+    return _pytypes.SimpleNamespace(
+        midpoint_rows=midpoint_rows, friction_rows=friction_rows, residual_rows=residual_rows,
+        velocity_rows=velocity_rows, copy_state=copy_state, factor_step=factor_step,
+        solve_transposed=solve_transposed,
+    )
+
+
+def _segment(times: np.ndarray, t: float) -> tuple[int, int, float]:
+    """(lo, hi, w) of physics.control_segment at t, on the host (same float64 operations)."""
+    m = times.size
+    if m == 1:
+        return 0, 1, 0.0
+    if t >= times[-1]:
+        return m - 2, m - 1, 1.0
+    if t <= times[0]:
+        return 0, 1, 0.0
+    lo = int(np.searchsorted(times, t, side="right") - 1)
+    return lo, lo + 1, float((t - times[lo]) / (times[lo + 1] - times[lo]))
+
+
+class ImplicitTapedRollout:
+    """Loss and gradient (w.r.t. the control samples) of an implicit rollout from rest.
+
+    Args:
+        model: physics.table.Model (float64 for gradient checks).
+        control: TabulatedControl (its times; ``loss``/``loss_and_gradient`` take the values).
+        q0: (B, N+1, 2) initial positions (velocities zero).
+        targets: (B or 1, 2). dt, substeps, intervals: output interval, steps per interval, intervals.
+        distance_weight, kinetic_weight: a_q, a_v of the loss.
+    """
+
+    def __init__(self, model, control, q0, *, targets, dt, substeps, intervals, distance_weight=1.0,
+                 kinetic_weight=1.0):
+        from warp_softarm.model.precision import types_of
+
+        self.model, self.T = model, types_of(model.precision)
+        self.k = implicit_taped(model.precision)
+        self.ts = taped_step(model.precision)
+        self.step_kernel = implicit_step(model.precision).advance_arms_implicit
+        self.times = np.asarray(control.times, dtype=np.float64)
+        self.u_shape = control.values.shape
+        self.q0 = np.ascontiguousarray(q0, dtype=self.T.np_dtype)
+        self.batch = self.q0.shape[0]
+        self.targets = wp.array(np.ascontiguousarray(targets, dtype=self.T.np_dtype), dtype=self.T.vec2,
+                                device=model.device)
+        self.dt, self.substeps, self.intervals = float(dt), int(substeps), int(intervals)
+        self.h = self.dt / self.substeps
+        self.a_q, self.a_v = float(distance_weight), float(kinetic_weight)
+        fw = np.full(self.intervals + 1, self.dt)
+        fw[0] = fw[-1] = 0.5 * self.dt
+        self.frame_weights = wp.array(fw.astype(self.T.np_dtype), dtype=self.T.real, device=model.device)
+
+    def _rows(self, dtype, width=None, grad=False):
+        n1 = self.model.nodes + 1 if width is None else width
+        return wp.zeros((self.batch, n1), dtype=dtype, device=self.model.device, requires_grad=grad)
+
+    def loss_and_gradient(self, values: np.ndarray, *, gradient: bool = True):
+        """(loss (B,), d sum(loss) / d values, shaped like values) for control samples ``values``."""
+        T, m, k, ts = self.T, self.model, self.k, self.ts
+        dev, B, n, h = m.device, self.batch, m.nodes, self.h
+        n1 = n + 1
+        l_real, h_real = T.real(m.link_length), T.real(h)
+        u = wp.array(np.ascontiguousarray(np.broadcast_to(values, self.u_shape), dtype=T.np_dtype), dtype=T.real,
+                     device=dev, requires_grad=True)
+        u_times = wp.array(self.times.astype(T.np_dtype), dtype=T.real, device=dev)
+        steps = self.intervals * self.substeps
+        q = [wp.array(self.q0, dtype=T.vec2, device=dev, requires_grad=True)]
+        v = [self._rows(T.vec2, grad=True)]
+        lam_prev = self._rows(T.real)
+        jq = wp.zeros((self.intervals + 1, B), dtype=T.real, device=dev, requires_grad=True)
+        loss = wp.zeros(B, dtype=T.real, device=dev, requires_grad=True)
+        scratch = {name: self._rows(T.vec2) for name in ("q_old", "v_old", "y", "vh", "force", "fric", "v_tmp")}
+        scratch.update({name: self._rows(T.real) for name in ("target", "cp", "dp", "sigma")})
+        band = wp.zeros((B, 3 * n, BAND_WIDTH), dtype=T.real, device=dev)
+        rhs = self._rows(T.real, 3 * n)
+        status = wp.zeros(B, dtype=int, device=dev)
+        cerr = wp.zeros(B, dtype=T.real, device=dev)
+        counts = [wp.zeros(B, dtype=int, device=dev) for _ in range(2)]
+        tape = wp.Tape()
+        with tape:
+            wp.launch(ts.tip_target_distance, dim=B, inputs=[q[0], self.targets, n, 0], outputs=[jq], device=dev)
+            for i in range(steps):
+                x, lam = self._rows(T.vec2, grad=True), self._rows(T.real, grad=True)
+                wp.launch(k.copy_state, dim=(B, n1), inputs=[q[i], v[i], lam_prev],
+                          outputs=[x, scratch["v_tmp"], lam], device=dev, record_tape=False)
+                wp.launch(self.step_kernel, dim=B,
+                          inputs=[m.joint, l_real, n, u, u_times, T.real(i * h), h_real, 1, i,
+                                  T.real(TAPED_CONSTRAINT_TOL), T.real(TAPED_NEWTON_TOL), TAPED_MAX_NEWTON,
+                                  T.real(0.05), x, scratch["v_tmp"], lam, scratch["target"],
+                                  scratch["q_old"], scratch["v_old"], scratch["y"], scratch["vh"], scratch["force"],
+                                  scratch["fric"], band, rhs, scratch["cp"], scratch["dp"]],
+                          outputs=[scratch["sigma"], status, cerr, counts[0], counts[1]], device=dev,
+                          record_tape=False)
+                if gradient:
+                    tape.record_func(self._solve_adjoint(u, u_times, i, q[i], v[i], x, lam), [q[i], v[i], x, lam])
+                vs = self._rows(T.vec2, grad=True)
+                wp.launch(k.velocity_rows, dim=(B, n1), inputs=[m.joint, n, h_real, q[i], v[i], x, lam],
+                          outputs=[vs], device=dev)
+                v_next, mu = self._rows(T.vec2, grad=True), self._rows(T.real)
+                wp.launch(ts.project_velocities, dim=B,
+                          inputs=[m.joint, l_real, n, x, vs, scratch["cp"], scratch["dp"]], outputs=[v_next, mu],
+                          device=dev, record_tape=False)
+                if gradient:
+                    tape.record_func(self._velocity_adjoint(x, vs, v_next, mu, scratch), [x, vs, v_next])
+                q.append(x)
+                v.append(v_next)
+                lam_prev = lam
+                if (i + 1) % self.substeps == 0:
+                    wp.launch(ts.tip_target_distance, dim=B, inputs=[x, self.targets, n, (i + 1) // self.substeps],
+                              outputs=[jq], device=dev)
+            wp.launch(ts.segment_loss, dim=B,
+                      inputs=[m.joint, n, self.frame_weights, T.real(self.a_q), T.real(self.a_v), jq, v[-1]],
+                      outputs=[loss], device=dev)
+        bad = np.flatnonzero(status.numpy())
+        if bad.size:
+            from warp_softarm.errors import SimulationDiverged
+
+            raise SimulationDiverged(f"arm {int(bad[0])}: the taped implicit step h = {h:.3g} did not converge")
+        out = loss.numpy().astype(np.float64)
+        if not gradient:
+            return out, None
+        tape.backward(grads={loss: wp.array(np.ones(B, dtype=T.np_dtype), dtype=T.real, device=dev)})
+        grad = u.grad.numpy().astype(np.float64)
+        tape.reset()
+        return out, grad
+
+    def _solve_adjoint(self, u, u_times, i, q_i, v_i, x, lam):
+        """The implicit-function adjoint of step i's solve (module docstring)."""
+        T, m, k, ts = self.T, self.model, self.k, self.ts
+        dev, B, n, h = m.device, self.batch, m.nodes, self.h
+        n1 = n + 1
+        t_mid = i * h + 0.5 * h
+        lo, hi, w = _segment(self.times, t_mid)
+
+        def backward():
+            y, vh = self._rows(T.vec2), self._rows(T.vec2)
+            target = self._rows(T.real)
+            band = wp.zeros((B, 3 * n, BAND_WIDTH), dtype=T.real, device=dev)
+            wp.launch(k.factor_step, dim=B,
+                      inputs=[m.joint, T.real(m.link_length), n, u, u_times, T.real(t_mid), T.real(h), q_i, x, y, vh,
+                              target, band], device=dev)
+            xi_x, xi_c = self._rows(T.vec2), self._rows(T.real)
+            wp.launch(k.solve_transposed, dim=B, inputs=[band, n, x.grad, lam.grad, self._rows(T.real, 3 * n)],
+                      outputs=[xi_x, xi_c], device=dev)
+            # (qbar, vbar, ubar) += (dRes/d(q, v, u))^T (-xi): a second tape over the residual's kernels
+            x_c, lam_c = wp.clone(x, requires_grad=False), wp.clone(lam, requires_grad=False)
+            y2, vh2, f2, ff2 = (self._rows(T.vec2, grad=True) for _ in range(4))
+            res, cres = self._rows(T.vec2, grad=True), self._rows(T.real, grad=True)
+            inner = wp.Tape()
+            with inner:
+                wp.launch(k.midpoint_rows, dim=(B, n1), inputs=[q_i, x_c, T.real(h)], outputs=[y2, vh2], device=dev)
+                wp.launch(ts.eval_conservative_forces, dim=(B, n1),
+                          inputs=[m.joint, T.real(m.link_length), n, u, lo, hi, T.real(w), y2], outputs=[f2], device=dev)
+                wp.launch(k.friction_rows, dim=(B, n1), inputs=[m.joint, T.real(m.link_length), n, vh2],
+                          outputs=[ff2], device=dev)
+                wp.launch(k.residual_rows, dim=(B, n1),
+                          inputs=[m.joint, T.real(m.link_length), n, T.real(h), q_i, v_i, x_c, lam_c, f2, ff2],
+                          outputs=[res, cres], device=dev)
+            inner.backward(grads={res: xi_x, cres: xi_c})
+            inner.launches = []  # not reset(): that would zero the outer arrays' gradients too
+
+        return backward
+
+    def _velocity_adjoint(self, x, vs, v_next, mu, scratch):
+        m, ts, dev, B = self.model, self.ts, self.model.device, self.batch
+
+        def backward():
+            bar = self._rows(self.T.vec2)
+            wp.launch(ts.project_velocities_adjoint, dim=B,
+                      inputs=[m.joint, self.T.real(m.link_length), m.nodes, x, v_next, mu, v_next.grad, scratch["cp"],
+                              scratch["dp"], bar, x.grad, vs.grad], device=dev)
+
+        return backward
