@@ -1,20 +1,25 @@
-"""Cost of one gradient of the dynamic functional J relative to one forward simulation.
+"""Cost of one gradient of the dynamic functional J relative to the fastest forward of the same batch.
 
-Setting: the paper's dynamic Test 2 (N = 50, T = 2, dt = 1e-3, internal step from the stability
-estimate), controls on the 1e-3 grid, u = the constant 0.5 (any control costs the same).
-"forward" is the forward simulation: the fused plain rollout of dynamics/kernels/rollout.py plus the
-per-frame observables (DynamicObjective.forward of a tape objective); "line-search" is
-DynamicObjective.forward of the adjoint being timed (for "fused": its own one-launch replay);
-"gradient" is DynamicObjective.gradient (J's parts + dJ/du). Memory: the device bytes the taped backward
-holds (segment pool with gradients + checkpoints) and the process peak RSS.
-Optionally (--converge) the time of the whole `softarm control --preset paper-dynamic-test2`
-pipeline (static solve, optimization, two simulations).
+Setting: the paper's dynamic Test 2 (N = 50, dt = 1e-3, internal step from the stability estimate,
+T = 2 unless --T shortens it), controls on the 1e-3 grid, u = the constant 0.5 (any control costs
+the same), one CPU core (Warp's CPU backend runs a launch on one thread).
 
-    .venv/bin/python benchmarks/bench_control.py [--T 2] [--batches 1 64] [--segment-intervals K]
-                                                 [--adjoints fused tape] [--converge]
+- "forward" is what users run: ``integrator.simulate`` (the ``softarm simulate`` path: the
+  vector-lane rollout of dynamics/kernels/rollout_groups.py, 8 float32 / 4 float64 arms per
+  thread, with the per-frame observables), at the objective's internal step. Every ratio is
+  against it.
+- "line-search" is DynamicObjective.forward of the adjoint being timed (lanes/fused: its own
+  one-launch replay of the step it differentiates).
+- "gradient" is DynamicObjective.gradient (J's parts + dJ/du).
+- memory: DynamicObjective.memory_bytes()["total"] (segment pool + checkpoints) and the process peak RSS.
 
-"gradient" is timed for each adjoint asked for (default: the fused one, DynamicObjective's
-default; "tape" is the wp.Tape replay that the gradient tests check).
+Optionally (--converge) the paper's dynamic Test 2 optimization end to end.
+
+    .venv/bin/python benchmarks/bench_control.py [--T 2] [--batches 64 1024] [--precisions float64 float32]
+                                                 [--adjoints lanes fused tape] [--converge]
+
+Notes for the table: the hand-written JAX model's checkpointed reverse-mode gradient took 30.8 s
+at B = 64, N = 50, T = 2, float64 on this machine (issue 15).
 """
 
 from __future__ import annotations
@@ -28,11 +33,12 @@ import numpy as np
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--T", type=float, default=2.0)
+    ap.add_argument("--T", type=float, default=2.0, help="horizon (shorten for a quick run; the table says which)")
     ap.add_argument("--nodes", type=int, default=50)
-    ap.add_argument("--batches", type=int, nargs="+", default=[1, 64])
+    ap.add_argument("--batches", type=int, nargs="+", default=[64, 1024])
+    ap.add_argument("--precisions", nargs="+", default=["float64", "float32"], choices=["float64", "float32"])
     ap.add_argument("--segment-intervals", type=int, default=None)
-    ap.add_argument("--adjoints", nargs="+", default=["fused"], choices=["fused", "tape"])
+    ap.add_argument("--adjoints", nargs="+", default=["lanes"], choices=["lanes", "fused", "tape"])
     ap.add_argument("--converge", action="store_true", help="also time the paper's dynamic Test 2 end to end")
     ap.add_argument("--max-iterations", type=int, default=20)
     ap.add_argument("--discretization", default=None, help="consistent or paper (default: the library's)")
@@ -42,39 +48,49 @@ def main(argv=None):
 
     quiet_warp()
     from warp_softarm.control.adjoint import DynamicObjective
+    from warp_softarm.dynamics.integrator import simulate
     from warp_softarm.model.presets import get_preset, params_from_preset
 
     pre = get_preset("paper-dynamic-test2")
     pre["nodes"] = args.nodes
     p = params_from_preset(pre, discretization=args.discretization)
     print(f"dynamic Test 2, N = {args.nodes}, T = {args.T}, dt = 1e-3, discretization {args.discretization or 'default'}")
-    print("forward = the rollout of dynamics/kernels/rollout.py with per-frame observables (the tape objective's forward);\n"
-          "line-search = DynamicObjective.forward of that adjoint; ratio = gradient / forward")
-    print(f"{'batch':>5} {'adjoint':>7} {'substeps':>8} {'forward s':>10} {'line-search s':>13} {'gradient s':>11} "
-          f"{'ratio':>6} {'bwd MB':>8} {'peak RSS MB':>11}")
-    for B in args.batches:
-        for adjoint in args.adjoints:
-            kw = dict(T=args.T, dt=1e-3, tau=pre["tau"], batch=B, segment_intervals=args.segment_intervals)
-            obj = DynamicObjective([p] * B if B > 1 else p, pre["target"], adjoint=adjoint, **kw)
-            ref = DynamicObjective([p] * B if B > 1 else p, pre["target"], adjoint="tape", **kw)
-            u = 0.5 * obj.constant_control(np.ones((B, args.nodes + 1)))
-            small = DynamicObjective(p, pre["target"], T=1e-3, dt=1e-3, substeps=1, adjoint=adjoint)
-            us = small.constant_control(np.zeros(args.nodes + 1))
-            small.gradient(us)  # compile outside the timings
-            small.forward(us)
-            t0 = time.perf_counter()
-            ref.forward(u)
-            t_fwd = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            obj.forward(u)
-            t_ls = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            obj.gradient(u)
-            t_grad = time.perf_counter() - t0
-            mem = obj.memory_bytes()["total"] / 2**20
-            rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-            print(f"{B:>5} {adjoint:>7} {obj.substeps:>8} {t_fwd:>10.3f} {t_ls:>13.3f} {t_grad:>11.3f} "
-                  f"{t_grad / t_fwd:>6.1f} {mem:>8.1f} {rss:>11.0f}", flush=True)
+    print("forward = integrator.simulate (vector-lane rollout + per-frame observables); line-search = "
+          "DynamicObjective.forward; ratio = gradient / forward")
+    print(f"{'batch':>5} {'precision':>9} {'adjoint':>7} {'lanes':>5} {'substeps':>8} {'segments':>8} "
+          f"{'forward s':>10} {'line-search s':>13} {'gradient s':>11} {'ratio':>6} {'bwd MB':>8} {'peak RSS MB':>11}")
+    for precision in args.precisions:
+        for B in args.batches:
+            plist = [p] * B
+            for adjoint in args.adjoints:
+                kw = dict(T=args.T, dt=1e-3, tau=pre["tau"], batch=B, segment_intervals=args.segment_intervals,
+                          precision=precision)
+                obj = DynamicObjective(plist, pre["target"], adjoint=adjoint, **kw)
+                u = 0.5 * obj.constant_control(np.ones((B, args.nodes + 1)))
+                # compile outside the timings (the same kernels: precision and lanes)
+                small = DynamicObjective(plist, pre["target"], T=1e-3, dt=1e-3, substeps=1, adjoint=adjoint,
+                                         batch=B, precision=precision)
+                us = small.constant_control(np.zeros(args.nodes + 1))
+                small.gradient(us)
+                small.forward(us)
+                simulate(plist, small.tabulated(us), T=1e-3, dt=1e-3, targets=pre["target"], precision=precision,
+                         substeps=1)
+                t0 = time.perf_counter()
+                simulate(plist, obj.tabulated(u), T=args.T, dt=1e-3, targets=pre["target"], precision=precision,
+                         substeps=obj.substeps)
+                t_fwd = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                obj.forward(u)
+                t_ls = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                obj.gradient(u)
+                t_grad = time.perf_counter() - t0
+                mem = obj.memory_bytes()["total"] / 2**20
+                rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+                n_seg = -(-obj.n_intervals // obj.segment_intervals)
+                lanes = "-" if obj.lanes is None else str(obj.lanes or 1)
+                print(f"{B:>5} {precision:>9} {adjoint:>7} {lanes:>5} {obj.substeps:>8} {n_seg:>8} {t_fwd:>10.3f} "
+                      f"{t_ls:>13.3f} {t_grad:>11.3f} {t_grad / t_fwd:>6.2f} {mem:>8.1f} {rss:>11.0f}", flush=True)
     if args.converge:
         from warp_softarm.control.optimize import compare_static_dynamic
 

@@ -244,6 +244,7 @@ class DynamicObjective:
         self._kf = adjoint_kernels(self.precision, self.lanes) if self.lanes is not None else None
         self._pool = None
         self._fpool = None
+        self._replay_u = None  # the control whose states the fused checkpoints hold (None: none)
         self.stats = {"forward_runs": 0, "gradient_runs": 0}
 
     # ------------------------------------------------------------------ helpers
@@ -355,13 +356,17 @@ class DynamicObjective:
             out.append({"t": self.frame_times.copy(), "J_q": jq, "J_u": ju_f, "J_v": jv, "tip": tips})
         return out[0] if len(out) == 1 else tuple(out)
 
-    def _forward_replay(self, u, allow_divergence: bool, checkpoint_steps: int = 0) -> Parts:
+    def _forward_replay(self, u, allow_divergence: bool) -> Parts:
         """J of the fused adjoint's own rollout (the taped replay's step, one launch, no per-frame
-        observable launches): the value the fused gradient differentiates, bit for bit; with
-        ``checkpoint_steps`` it also stores the gradient's checkpoints."""
+        observable launches): the value the fused gradient differentiates, bit for bit. On the way
+        it stores the gradient's checkpoints (the state every segment_intervals intervals), so a
+        gradient at the same u right after (a line search's accepted trial) needs no replay of
+        its own."""
         from warp_softarm.errors import SimulationDiverged
 
         pool = self._fpool or self._allocate_fused()
+        self._replay_u = None
+        checkpoint_steps = self.segment_intervals * self.substeps if pool["n_segments"] > 1 else 0
         T, m, kf = self.types, self.model, self._kf
         rows = [pool[k] for k in ("qa", "qb", "v", "vh", "qp", "force", "fric", "lam", "mu", "cp", "dp")]
         wp.launch(kf.replay_forward, dim=pool["threads"],
@@ -385,7 +390,10 @@ class DynamicObjective:
         a = self.weights
         total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final
         self.stats["forward_runs"] += 1
-        return Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total))
+        parts = Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total))
+        if not diverged.any():
+            self._replay_u, self._replay_parts = u.copy(), parts  # the checkpoints now hold u's states
+        return parts
 
     def value(self, u) -> Parts:
         return self.forward(u)
@@ -539,12 +547,15 @@ class DynamicObjective:
         pool = self._fpool or self._allocate_fused()
         T, m, kf = self.types, self.model, self._kf
         dev, B = self.device, self.batch
-        n_seg, S = pool["n_segments"], self.segment_intervals * self.substeps
+        n_seg = pool["n_segments"]
         a = self.weights
         parts = None
         if n_seg > 1:
-            parts = self._forward_replay(u, False, checkpoint_steps=S)
-            self.stats["forward_runs"] -= 1
+            if self._replay_u is not None and np.array_equal(self._replay_u, u):
+                parts = self._replay_parts  # checkpoints of this u from the line search's replay
+            else:
+                parts = self._forward_replay(u, False)
+                self.stats["forward_runs"] -= 1
         u_wp = self._wp(u, T.real)
         u_grad = wp.zeros(u.shape, dtype=T.real, device=dev)
         for name in ("adj_q", "adj_v"):

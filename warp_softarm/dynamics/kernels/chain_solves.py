@@ -104,13 +104,6 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         return x1 - x0, y1 - y0
 
     @wp.func
-    def link_or_zero(q: Any, i: int, k: int, n: int, zero: Any):
-        """d_k for k <= N, 0 beyond the tip (no constraint N+1)."""
-        if k > n:
-            return zero, zero
-        return link_xy(q, i, k)
-
-    @wp.func
     def weighted_difference(joint: Any, pa: int, x: Any, i: int, k: int, zero: Any):
         """w_k x_k - w_{k-1} x_{k-1} (G^T of a weighted row; w_0 = 0 at the clamp)."""
         wpx = zero
@@ -140,15 +133,31 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         w_prev = zero  # inverse mass of the clamp: row 1 has no lower entry
         rpx = zero
         rpy = zero
-        rx, ry = link_xy(r_pos, arm, 1)
+        # rows are carried along the chain (one load of each row of d_pos, r_pos and x)
+        dqx, dqy = get_xy(d_pos, arm, 0)
+        r0x, r0y = get_xy(r_pos, arm, 0)
+        rqx, rqy = get_xy(r_pos, arm, 1)
+        rx = rqx - r0x
+        ry = rqy - r0y
         xpx = zero
         xpy = zero
         if weighted == 0:
             xpx, xpy = get_xy(x, arm, 0)
         for k in range(1, n + 1):
             w_k = joint[pa, k].inv_mass
-            dx, dy = link_xy(d_pos, arm, k)
-            rnx, rny = link_or_zero(r_pos, arm, k + 1, n, zero)
+            qx, qy = get_xy(d_pos, arm, k)
+            dx = qx - dqx
+            dy = qy - dqy
+            dqx = qx
+            dqy = qy
+            rnx = zero  # r_{k+1}: 0 beyond the tip (no constraint N+1)
+            rny = zero
+            if k < n:
+                r2x, r2y = get_xy(r_pos, arm, k + 1)
+                rnx = r2x - rqx
+                rny = r2y - rqy
+                rqx = r2x
+                rqy = r2y
             rhs = l2 - dot_xy(dx, dy, dx, dy)
             if residual == 0:
                 xkx, xky = get_xy(x, arm, k)
@@ -184,15 +193,21 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
                        mult_out: Any):
         """Back substitution fused with x_out = x_in + weight W G^T y (G: the links of ``links``; W = 1
         unless mass_weighted); mult_out = scale y (mult_mode 0), += scale y (1: the Newton iterations'
-        sum) or nothing (2). x_out may alias x_in, mult_out may alias dp (row k is read first)."""
+        sum) or nothing (2). x_out may alias x_in, mult_out may alias dp (row k is read first); links
+        must not alias x_out."""
         zero = zero_like(cp[arm, 0])
         y_next = zero
         rnx = zero
         rny = zero
+        lkx, lky = get_xy(links, arm, n)  # row kb of links, carried down the chain
         for kk in range(n):
             kb = n - kk
             y = back_substitute(cp[arm, kb], dp[arm, kb], y_next)
-            rkx, rky = link_xy(links, arm, kb)
+            lmx, lmy = get_xy(links, arm, kb - 1)
+            rkx = lkx - lmx
+            rky = lky - lmy
+            lkx = lmx
+            lky = lmy
             w = splat(zero, weight)
             if mass_weighted != 0:
                 w = weight * joint[pa, kb].inv_mass
@@ -309,7 +324,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(
         thomas_row=thomas_row, back_substitute=back_substitute, jacobian_row_xy=jacobian_row_xy,
         sweep_row_xy=sweep_row_xy, constraint_impulse=constraint_impulse, get_xy=get_xy, set_xy=set_xy,
-        link_xy=link_xy, link_or_zero=link_or_zero, weighted_difference=weighted_difference,
+        link_xy=link_xy, weighted_difference=weighted_difference,
         position_newton_sweep=position_newton_sweep, project_positions=project_positions,
         project_positions_adjoint=project_positions_adjoint, project_velocities=project_velocities,
         project_velocities_adjoint=project_velocities_adjoint,
