@@ -280,10 +280,9 @@ def test_cli_control_bad_input_exits_2(tmp_path, capsys, argv, field):
 
 @pytest.mark.slow
 def test_paper_dynamic_test2_observations():
-    """Paper Sec. 3.2 at full size (N = 50, T = 2, dt = 1e-3; ~10 s with the fused adjoint, ~10 min
-    with the tape). Asserts what holds in our measurements (docs/control.md): J(u^d) < J(u^s)
-    with monotone decrease, and the tip-target term improves; the other observations are printed
-    as measured."""
+    """Paper Sec. 3.2 at full size (N = 50, T = 2, dt = 1e-3, 10 iterations; ~10 s). Asserts what
+    holds in our measurements (docs/control.md): J(u^d) < J(u^s) with monotone decrease, and the
+    tip-target term improves; the other observations are printed as measured."""
     from warp_softarm.control.optimize import compare_static_dynamic, tip_near_fraction
     from warp_softarm.model.presets import get_preset, params_from_preset
 
@@ -302,19 +301,21 @@ def test_paper_dynamic_test2_observations():
 
 
 @pytest.mark.slow
-def test_paper_dynamic_test2_cli_defaults_robust_observations(tmp_path):
-    """`softarm control --preset paper-dynamic-test2` with its defaults (26 substeps, 30 L-BFGS
-    iterations; ~1 min). Asserted: the observations that held in every run we measured (substeps
-    24, 26, 28, 30; docs/control.md): J(u^d) < J(u^s), and the tip within 0.05 of q* for most of
-    [0, T] (0.65-0.68 of the time against 0.27 for u^s). int J_u(u^d) < int J_u(u^s) (differences
-    of +-0.01%) and J_v(T) of u^d at most that of u^s held in 3 of those 4 runs each: they depend
-    on where the unconverged optimizer stops, so they are printed, not asserted."""
+def test_paper_dynamic_test2_cli_robust_observations_and_step_converged_J(tmp_path):
+    """`softarm control --preset paper-dynamic-test2` as `softarm paper` runs it (30 L-BFGS
+    iterations, the 10 ms control grid, half the stability limit: 24 substeps; ~60 s). Asserted: the
+    observations that held in every run we measured (docs/control.md): J(u^d) < J(u^s) and the tip
+    within 0.05 of q* for most of [0, T]; result.json reports the stationarity; and J(u^d) is
+    converged in the internal step: halving it moves J by less than 0.5% (measured 0.07%; at the
+    stability limit 0.6%, and with controls on the 1 ms output grid 190 against 558)."""
     import json
 
     from warp_softarm.cli import main
+    from warp_softarm.control.adjoint import DynamicObjective
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
-    assert main(["control", "--preset", "paper-dynamic-test2", "--no-figures", "--no-recording",
-                 "--out", str(tmp_path)]) == 0
+    assert main(["control", "--preset", "paper-dynamic-test2", "--max-iterations", "30", "--no-figures",
+                 "--no-recording", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "result.json").read_text())
     obs = res["observations"]
 
@@ -323,5 +324,16 @@ def test_paper_dynamic_test2_cli_defaults_robust_observations(tmp_path):
 
     assert holds(obs["total_J_dynamic_below_static"]), (res["total_J"], res["static"]["total_J"])
     assert holds(obs["tip_near_target_most_of_time"]), res["tip_near_target_fraction"]
+    stat = np.atleast_1d(res["stationarity"])[0]
+    assert stat > 0 and res["converged"] in (stat <= res["gtol"], [stat <= res["gtol"]])
+    pr = get_preset("paper-dynamic-test2")
+    u = np.load(tmp_path / "arrays.npz")["u_dynamic"]
+    J = {}
+    for sub in (res["substeps"], 2 * res["substeps"]):
+        obj = DynamicObjective(params_from_preset(pr), pr["target"], T=pr["T"], dt=pr["dt"], tau=pr["tau"],
+                               substeps=sub)
+        J[sub] = obj.forward(u).total_J[0]
+    assert J[res["substeps"]] == pytest.approx(np.atleast_1d(res["total_J"])[0], rel=1e-6)
+    assert abs(J[2 * res["substeps"]] / J[res["substeps"]] - 1) < 5e-3, J
     print("int J_u dynamic/static:", res["int_Ju"], res["static"]["int_Ju"],
-          "J_v(T) dynamic/static:", res["Jv_final"], res["static"]["Jv_final"])
+          "J_v(T) dynamic/static:", res["Jv_final"], res["static"]["Jv_final"], "stationarity", stat)

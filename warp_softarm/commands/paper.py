@@ -43,6 +43,11 @@ def add_arguments(p) -> None:
                         "not for the paper's numbers")
 
 
+#: L-BFGS iterations of the dynamic Test 2 part: keeps `softarm paper` near a minute. The optimum
+#: is not stationary then (nor after `softarm control`'s 100); the report gives the stationarity.
+PAPER_CONTROL_ITERATIONS = 30
+
+
 def _parts(args) -> list[tuple[str, list[str]]]:
     parts = [(f"test{k}", ["reach", "--preset", f"paper-test{k}"]) for k in REACH_TESTS]
     parts += [(f"test{k}", ["grasp", "--preset", f"paper-test{k}"]) for k in GRASP_TESTS]
@@ -50,6 +55,8 @@ def _parts(args) -> list[tuple[str, list[str]]]:
         cmd = ["control", "--preset", "paper-dynamic-test2"]
         if args.quick:
             cmd += ["--T", "0.1", "--max-iterations", "2"]
+        else:
+            cmd += ["--max-iterations", str(PAPER_CONTROL_ITERATIONS)]
         parts.append(("dynamic-test2", cmd))
     if not args.skip_map:
         cmd = ["study", "reachability-map", "--grid", str(4 if args.quick else args.grid)]
@@ -170,7 +177,8 @@ def measure_claims(out: Path, status: dict) -> dict:
         res, arr = _load(out / "dynamic-test2")
         st = res.get("static", {})
         entry = {"claim": "u^d: tip near target most of [0,T]; int J_u(u^d) < int J_u(u^s); J_v(T) slightly lower",
-                 "dynamic": {k: res.get(k) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J", "iterations")},
+                 "dynamic": {k: res.get(k) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J", "iterations",
+                                                     "converged", "stationarity", "stop_reason")},
                  "static": {k: st.get(k) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J")}}
         entry["dynamic_fraction_of_time_tip_near_target"] = res.get("tip_near_target_fraction")
         entry["static_fraction_of_time_tip_near_target"] = st.get("tip_near_target_fraction")
@@ -301,10 +309,20 @@ def write_report(out: Path, status: dict, m: dict, recording, *, wall: float, di
               f"of the contact joints (distance < {CONTACT_TOLERANCE}) within {PLATEAU_BAND:.0%} of 1/r0; "
               "slightly above 10 = in (10, 13); spikes = local maxima of kappa on [s0, 1] above "
               f"{SPIKE_FACTOR}x its median; tip near target = |q(1,t) - q*| below the radius shown for more than half of [0, T].",
-              "", "The dynamic optimum is not converged (the optimizer stops on its iteration limit or a failed "
-              "line search): J(u^d) < J(u^s) and the tip-near-target fraction held at every step size measured, "
-              "while the int J_u (differences of about 0.01%) and J_v(T) comparisons depend on where it stops "
-              "(docs/control.md).", ""]
+              ""]
+    if e:
+        d = e["dynamic"]
+        conv = d.get("converged")
+        conv = conv[0] if isinstance(conv, list) else conv
+        stat = d.get("stationarity")
+        stat = stat[0] if isinstance(stat, list) else stat
+        its = d.get("iterations")
+        its = its[0] if isinstance(its, list) else its
+        lines += [f"The dynamic optimum after {_fmt(its)} L-BFGS iterations is "
+                  f"{'converged' if conv else 'not converged'}: stationarity (projected gradient relative to "
+                  f"its start) {_fmt(stat, '.2g')}, stop: {d.get('stop_reason')}. J(u^d) < J(u^s) and the "
+                  "tip-near-target fraction are robust; the int J_u comparison (differences of about 0.1%) "
+                  "and J_v(T) depend on where the optimizer stops (docs/control.md).", ""]
     lines += ["## Parts", "", "| part | command | exit |", "|---|---|---|"]
     for name, st in status.items():
         lines.append(f"| {name} | `{st['command']}` | {st['exit_code']} |")

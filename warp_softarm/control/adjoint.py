@@ -68,6 +68,20 @@ NEWTON_ITERATIONS = 5
 CONTROL_DT = 0.01
 
 
+#: Internal step of the control rollouts as a fraction of the explicit stability limit. The optimizer
+#: drives the arm where the limit itself (simulate's choice) makes J depend on the step: on the
+#: paper's dynamic Test 2 a u^d optimized at the limit (12 substeps) has J = 160.78 there and 161.81
+#: at 24 after 30 iterations (0.6%), 137.46 against 141.44 after 100 (2.9%); optimized at half the
+#: limit (24), J = 160.06 there and 160.18 at 48 (0.07%). docs/control.md.
+CONTROL_STEP_SAFETY = 0.5
+
+
+def control_substeps(dt: float, params) -> int:
+    """Internal steps per output interval of a control rollout: h <= CONTROL_STEP_SAFETY x the limit."""
+    limit = estimate_stable_step(params).stable_step
+    return max(1, int(math.ceil(dt / (CONTROL_STEP_SAFETY * limit) - 1e-9)))
+
+
 def default_control_dt(T: float, dt: float) -> float:
     """The largest multiple of dt that is at most CONTROL_DT and divides T (at least dt)."""
     n = int(round(T / dt))
@@ -155,7 +169,8 @@ class DynamicObjective:
         control_dt: spacing of the control time grid (a multiple of dt; default
             :func:`default_control_dt`, 10 ms where dt divides it).
         batch: B (default: the largest leading dimension of params and targets).
-        substeps: internal steps per output interval (default from the stability estimate).
+        substeps: internal steps per output interval (default :func:`control_substeps`: half the
+            explicit stability limit).
         segment_intervals: output intervals per checkpoint segment (default: tape ~sqrt of the
             count; fused as long as FUSED_SEGMENT_BUDGET_BYTES allows, in balanced segments).
         newton_iterations: fixed Newton iterations of the position projection.
@@ -197,7 +212,7 @@ class DynamicObjective:
         self.types = types_of(self.precision)
         self.device = device
         self.nodes = plist[0].nodes
-        self.substeps = int(substeps or choose_substeps(dt, estimate_stable_step(plist)))
+        self.substeps = int(substeps or control_substeps(dt, plist))
         self.step = self.dt / self.substeps
         self.newton_iterations = int(newton_iterations)
         self.control_dt = ratio * self.dt
