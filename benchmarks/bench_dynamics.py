@@ -116,12 +116,11 @@ def _integrator_rollout(integrator, nodes, batch, window_steps):
     from warp_softarm.dynamics.integrator import Rollout
     from warp_softarm.dynamics.state import as_tabulated, initial_positions
     from warp_softarm.model.presets import get_preset, params_from_preset
-    from warp_softarm.physics.table import build_model, estimate_accurate_step, estimate_stable_step
+    from warp_softarm.physics.table import build_model, choose_substeps, estimate_accurate_step, estimate_stable_step
 
     p = params_from_preset(get_preset("paper-dynamic"), nodes=nodes)
     dt = 1e-3
-    rule = estimate_stable_step(p) if integrator == "explicit" else estimate_accurate_step(p)
-    h = dt / max(1, int(np.ceil(dt / rule.step - 1e-9)))
+    h = dt / choose_substeps(dt, estimate_stable_step(p) if integrator == "explicit" else estimate_accurate_step(p))
     cls = Rollout if integrator == "explicit" else ImplicitRollout
     ro = cls(build_model(p), as_tabulated(np.full((batch, nodes + 1), 0.25), nodes), initial_positions(p, batch),
              targets=np.zeros((1, 2)), dt=h * window_steps, substeps=window_steps)

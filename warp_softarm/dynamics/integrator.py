@@ -49,7 +49,7 @@ from warp_softarm.errors import InputError, SimulationDiverged
 from warp_softarm.dynamics.kernels.energy import energy as energy_kernels
 from warp_softarm.dynamics.kernels.rollout import rollout as rollout_kernels
 from warp_softarm.dynamics.kernels.rollout_groups import GroupRollout
-from warp_softarm.physics.table import Model, build_model, estimate_accurate_step, estimate_stable_step
+from warp_softarm.physics.table import Model, build_model, choose_substeps, estimate_accurate_step, estimate_stable_step
 from warp_softarm.model.params import ArmParams
 from warp_softarm.model.precision import as_precision, types_of
 from warp_softarm.model.presets import PAPER_TARGET
@@ -209,7 +209,7 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
                     fields=("params", "control", "target", "initial.kappa"))
     estimate = estimate_stable_step(plist) if integrator == "explicit" else estimate_accurate_step(plist)
     if substeps is None:
-        substeps = max(1, int(math.ceil(dt / estimate.step - 1e-9)))
+        substeps = choose_substeps(dt, estimate)
     elif isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
         raise InputError("substeps", substeps, "must be a positive integer")
     model = build_model(plist, precision=prec, device=device)

@@ -167,8 +167,8 @@ def _window_max(x: np.ndarray) -> np.ndarray:
     return y
 
 
-def choose_substeps(dt: float, estimate: StepEstimate) -> int:
-    """Internal steps per output interval: ceil(dt / h_chosen)."""
+def choose_substeps(dt: float, estimate: "StepEstimate | AccurateStep") -> int:
+    """Internal steps per output interval: ceil(dt / h_chosen) (either integrator's rule)."""
     return max(1, int(math.ceil(dt / estimate.step - 1e-9)))
 
 
