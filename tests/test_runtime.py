@@ -34,6 +34,8 @@ def test_reach_command_prints_no_driver_warning(tmp_path):
 
 def test_warning_shown_when_cuda_is_asked_for():
     assert CUDA_DRIVER_WARNING not in _stderr("from warp_softarm.runtime import init_warp; init_warp(); init_warp('cpu')")
+    # quiet_warp initializes too, so that Warp's own lazy start at its first use prints nothing either
+    assert CUDA_DRIVER_WARNING not in _stderr("from warp_softarm.runtime import quiet_warp; wp = quiet_warp(); wp.zeros(3)")
     # asked for first, or after a CPU start: shown once
     assert _stderr("from warp_softarm.runtime import init_warp; init_warp('cuda')").count(CUDA_DRIVER_WARNING) == 1
     later = _stderr("from warp_softarm.runtime import init_warp; init_warp(); init_warp('cuda:0'); init_warp('cuda')")

@@ -23,7 +23,7 @@ CUDA_DRIVER_WARNING = "Warp CUDA warning: Could not find or load the NVIDIA CUDA
 _held_back: list[str] = []  # the hidden line(s), shown by init_warp("cuda...")
 
 
-def quiet_warp():
+def _quiet():
     """Import Warp with its info messages off (warnings and errors still shown); returns ``warp``."""
     import warp as wp
 
@@ -72,13 +72,13 @@ def _init_without_driver_warning(wp) -> None:
 
 
 def init_warp(device=None):
-    """:func:`quiet_warp`, then ``warp.init()``; returns ``warp``.
+    """Import Warp quietly (info messages off), then ``warp.init()``; returns ``warp``.
 
     ``device``: the device the caller will use. The "no NVIDIA CUDA driver" line of the first
     initialization is hidden unless ``device`` is a CUDA device ("cuda", "cuda:0", ...); a later
     call naming one shows it then.
     """
-    wp = quiet_warp()
+    wp = _quiet()
     if not _started():
         if _wants_cuda(device):
             wp.init()
@@ -89,3 +89,9 @@ def init_warp(device=None):
         sys.stderr.flush()
         _held_back.clear()
     return wp
+
+
+def quiet_warp(device=None):
+    """Import Warp quietly and initialize it (:func:`init_warp`): Warp would initialize itself at
+    its first use anyway, and then print the driver line; returns ``warp``."""
+    return init_warp(device)
