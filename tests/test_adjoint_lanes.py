@@ -153,7 +153,7 @@ def test_batch_independence_bit_for_bit(problem):
 def test_memory_within_budget_at_batch_1024():
     """Paper size (N = 50, T = 2) at B = 1024: the per-step storage of a segment stays within
     FUSED_SEGMENT_BUDGET_BYTES, the checkpoints are two state rows per segment, and the whole
-    backward holds < 1 GiB."""
+    backward holds < 2 GiB (docs/control.md)."""
     from warp_softarm.control.adjoint import FUSED_SEGMENT_BUDGET_BYTES, DynamicObjective
     from warp_softarm.model.presets import get_preset, params_from_preset
 
@@ -167,8 +167,8 @@ def test_memory_within_budget_at_batch_1024():
     S = obj.segment_intervals * obj.substeps
     n_seg = -(-obj.n_intervals // obj.segment_intervals)
     assert n_seg > 1
-    storage = B * ((S + 1) * n1 * 4 + S * n1 * 2) * item  # q, v per state; lambda, mu per step
+    storage = B * ((S + 1) * n1 * 5 + S * n1 * 2) * item  # q, v, targets per state; lambda, mu per step
     assert storage <= FUSED_SEGMENT_BUDGET_BYTES
     assert mem["checkpoints"] == n_seg * B * n1 * 4 * item
     assert storage <= mem["segment_pool"] <= storage + 64 * B * n1 * item  # + the per-thread rows
-    assert mem["total"] < 2**30
+    assert mem["total"] < 2 * 2**30

@@ -97,7 +97,7 @@ def default_control_dt(T: float, dt: float) -> float:
 #: that they agree to round-off and that the tape matches central differences.
 ADJOINTS = ("lanes", "fused", "tape")
 
-#: Default memory budget of the fused adjoints' per-step storage (q, v, lambda, mu of every step
+#: Default memory budget of the fused adjoints' per-step storage (q, v, targets, lambda, mu of every step
 #: of a segment): segments are as long as this allows, so a problem that fits is one segment and
 #: its gradient needs no separate checkpoint forward (B = 1, N = 50, T = 2: 26,000 steps, 64 MB).
 FUSED_SEGMENT_BUDGET_BYTES = 256 * 2**20
@@ -223,10 +223,17 @@ class DynamicObjective:
         elif adjoint == "tape":
             self.segment_intervals = max(1, round(math.sqrt(self.n_intervals)))
         else:
-            # per-step storage of every thread's arms (the last group's padding lanes included)
-            arms = B if adjoint == "fused" else -(-B // default_lanes(self.precision, B)) * default_lanes(self.precision, B)
-            per_interval = arms * self.substeps * (self.nodes + 1) * 6 * self.types.np_dtype().itemsize
+            # per-step storage of every thread's arms (the last group's padding lanes included):
+            # q, v, targets (5 reals per joint and state), lambda, mu (2 per step); a checkpoint
+            # is q, v (4 per joint)
+            lanes = 1 if adjoint == "fused" else default_lanes(self.precision, B)
+            real = (self.nodes + 1) * self.types.np_dtype().itemsize * -(-B // lanes) * lanes
+            per_interval = self.substeps * 7 * real
             longest = max(1, FUSED_SEGMENT_BUDGET_BYTES // per_interval)
+            if longest < self.n_intervals:
+                # several segments cost the same two replays whatever their length: take the length
+                # that holds the least (segment storage + checkpoints), within the budget
+                longest = min(longest, max(1, round(math.sqrt(self.n_intervals * 4 * real / per_interval))))
             n_seg = -(-self.n_intervals // longest)
             self.segment_intervals = -(-self.n_intervals // n_seg)
         n1 = self.nodes + 1
@@ -383,7 +390,7 @@ class DynamicObjective:
         self._replay_u = None
         checkpoint_steps = self.segment_intervals * self.substeps if pool["n_segments"] > 1 else 0
         T, m, kf = self.types, self.model, self._kf
-        rows = [pool[k] for k in ("qa", "qb", "v", "vh", "qp", "force", "fric", "lam", "mu", "cp", "dp")]
+        rows = [pool[k] for k in ("qa", "qb", "v", "vh", "qp", "force", "fric", "tgt", "lam", "mu", "cp", "dp")]
         wp.launch(kf.replay_forward, dim=pool["threads"],
                   inputs=[pool["joint"], T.real(m.link_length), m.nodes, self.batch, self._wp(u, T.real),
                           pool["step_lo"], pool["step_hi"], pool["step_w"], self.n_intervals * self.substeps,
@@ -440,7 +447,8 @@ class DynamicObjective:
 
     def memory_bytes(self) -> dict:
         """Device bytes held by the backward: the segment pool (tape: 9 step arrays with
-        gradients; fused and lanes: q, v, lambda, mu per step and ~20 per-thread rows) and the
+        gradients; fused and lanes: q, v, the control targets, lambda, mu per step and ~20
+        per-thread rows) and the
         checkpoints (two state rows per segment)."""
         n_seg = -(-self.n_intervals // self.segment_intervals)
         if self.adjoint == "tape":
@@ -465,7 +473,8 @@ class DynamicObjective:
         T, dev, L = self.types, self.device, self._kf.layout
         G = L.threads(B)
         pool = {"Qs": L.vec_steps(G, S + 1, n1, dev), "Vs": L.vec_steps(G, S + 1, n1, dev),
-                "LAMs": L.real_steps(G, S, n1, dev), "MUs": L.real_steps(G, S, n1, dev),
+                "TGs": L.real_steps(G, S + 1, n1, dev), "LAMs": L.real_steps(G, S, n1, dev),
+                "MUs": L.real_steps(G, S, n1, dev),
                 # checkpoint slot 0: the initial state (rest at q0)
                 "CPq": L.vec_steps(G, n_seg, n1, dev, first=self.q0), "CPv": L.vec_steps(G, n_seg, n1, dev)}
         for name in self._FUSED_VEC_ROWS + ("adj_q", "adj_v"):
@@ -486,7 +495,7 @@ class DynamicObjective:
 
     _FUSED_VEC_ROWS = ("qa", "qb", "v", "vh", "qp", "force", "fric", "tmp", "zbar", "qbar", "qabar", "fbar", "xbar",
                        "ybar")
-    _FUSED_REAL_ROWS = ("lam", "mu", "cp", "dp")
+    _FUSED_REAL_ROWS = ("tgt", "lam", "mu", "cp", "dp")
 
     def gradient(self, u) -> tuple[Parts, np.ndarray]:
         """(Parts, dJ/du (B, M, N+1)); entries off ``control_mask`` are zeroed."""
@@ -589,7 +598,8 @@ class DynamicObjective:
                               pool["step_hi"], pool["step_w"], seg, f0 * self.substeps, K * self.substeps,
                               self.substeps, T.real(self.step), self.newton_iterations, self._wp(fw, T.real),
                               T.real(a.distance), T.real(a.kinetic if last else 0.0), pool["targets"],
-                              pool["CPq"], pool["CPv"], pool["Qs"], pool["Vs"], pool["LAMs"], pool["MUs"], *rows,
+                              pool["CPq"], pool["CPv"], pool["Qs"], pool["Vs"], pool["TGs"], pool["LAMs"], pool["MUs"],
+                              *rows,
                               pool["adj_q"], pool["adj_v"], u_grad, pool["jq"], pool["kinetic"]], device=dev)
         grad = u_grad.numpy().astype(np.float64)
         _, int_ju, grad_u = self.control_energy(u)

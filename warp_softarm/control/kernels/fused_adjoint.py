@@ -7,8 +7,9 @@ the same discrete adjoint in one launch per checkpoint segment:
 
 1. Recompute the segment forward from its checkpoint (q, v) with exactly the step of the taped
    replay (kick + drift, fixed-iteration Newton position projection from the drift, forces at
-   the new positions, kick, velocity projection), storing q_i, v_i, the accumulated position
-   multipliers lambda_i and the velocity multipliers mu_i per step; on the way the segment's
+   the new positions, kick, velocity projection), storing q_i, v_i, the control targets
+   sin(alpha u) of the forces at q_i, the accumulated position multipliers lambda_i and the
+   velocity multipliers mu_i per step; on the way the segment's
    sum_f c_f |q_N(t_f) - q*|^2 (``jq_out``) and the kinetic energy of its last state
    (``kinetic_out``), so a one-segment gradient needs no separate forward.
 2. The reverse sweep, step by step:
@@ -106,10 +107,9 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
         return t[0], t[1]
 
     @wp.func
-    def control_target_and_du(jp: P.JointParams, u: P.Controls, i: int, batch: int, lo: int, hi: int, w: R, k: int):
-        """sin(alpha_k clip(u_k(t))) and its derivative in u_k."""
-        uk = P.control_at(u, i % u.shape[0], lo, hi, w, k)
-        return P.control_target(uk, jp.alpha, jp.u_bound), P.control_target_du(uk, jp.alpha, jp.u_bound)
+    def control_du(jp: P.JointParams, u: P.Controls, i: int, batch: int, lo: int, hi: int, w: R, k: int):
+        """d sin(alpha_k clip(u_k(t))) / du_k."""
+        return P.control_target_du(P.control_at(u, i % u.shape[0], lo, hi, w, k), jp.alpha, jp.u_bound)
 
     @wp.func
     def add_control_grad(u_grad: P.Controls, i: int, batch: int, lo: int, hi: int, w: R, k: int, ub: R):
@@ -172,7 +172,7 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(
         lanes=0, Joint=P.JointRows, Rows=P.Vec2Rows, Reals=P.RealRows, Steps=wp.array3d(dtype=V),
         RealSteps=wp.array3d(dtype=R), joint_row=joint_row, friction=friction, forces=forces,
-        kick_with_friction=kick_with_friction, target_xy=target_xy, control_target_and_du=control_target_and_du,
+        kick_with_friction=kick_with_friction, target_xy=target_xy, control_du=control_du,
         add_control_grad=add_control_grad, start=start, record_divergence=record_divergence,
         write_outputs=write_outputs, write_segment=write_segment, load_row=load_row, store_row=store_row,
         threads=lambda batch: batch, joint=lambda model, batch: model.joint, vec_rows=vec_rows, vec_steps=vec_steps,
@@ -229,14 +229,12 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
         return tx, ty
 
     @wp.func
-    def control_target_and_du(jp: RG.JointLanes, u: P.Controls, g: int, batch: int, lo: int, hi: int, w: R, k: int):
-        target = RL()
+    def control_du(jp: RG.JointLanes, u: P.Controls, g: int, batch: int, lo: int, hi: int, w: R, k: int):
         du = RL()
         for lane in range(wp.static(K)):
             uk = P.control_at(u, RG.lane_arm(g, lane, batch) % u.shape[0], lo, hi, w, k)
-            target[lane] = P.control_target(uk, jp.alpha[lane], jp.u_bound[lane])
             du[lane] = P.control_target_du(uk, jp.alpha[lane], jp.u_bound[lane])
-        return target, du
+        return du
 
     @wp.func
     def add_control_grad(u_grad: P.Controls, g: int, batch: int, lo: int, hi: int, w: R, k: int, ub: RL):
@@ -332,7 +330,7 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(
         lanes=K, Joint=GJRows, Rows=LaneRows, Reals=Rows, Steps=LaneSteps, RealSteps=wp.array3d(dtype=RL),
         joint_row=joint_row, friction=friction, forces=forces, kick_with_friction=kick_with_friction,
-        target_xy=target_xy, control_target_and_du=control_target_and_du, add_control_grad=add_control_grad,
+        target_xy=target_xy, control_du=control_du, add_control_grad=add_control_grad,
         start=start, record_divergence=record_divergence, write_outputs=write_outputs, write_segment=write_segment,
         load_row=load_row, store_row=store_row,
         threads=lambda batch: -(-batch // K), joint=lambda model, batch: group_joint_array(model, batch, K),
@@ -380,9 +378,10 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         return dot_xy(x - tx, y - ty, x - tx, y - ty)
 
     @wp.func
-    def force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, n: int, link_length: R,
+    def force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, target: Any, n: int, link_length: R,
                       u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, u_grad: P.Controls):
-        """qbar += (dF/dq)^T fbar, u_grad += (dF/du)^T fbar (fbar_0 ignored: F_0 = 0).
+        """qbar += (dF/dq)^T fbar, u_grad += (dF/du)^T fbar (fbar_0 ignored: F_0 = 0); ``target``: the
+        control targets the replay's forces used (stored: no second sine).
 
         F = -Delta^T g (g_k = dV/dd_k), so with gbar = -Delta fbar per joint (abar, bbar):
         dbar = H_d gbar (physics.joint_hessian_product_xy), qbar += Delta^T dbar, and the target's
@@ -405,15 +404,14 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 bbx = f0x - f1x
                 bby = f0y - f1y
             jp = joint[pa, k]
-            target, du = L.control_target_and_du(jp, u, i, batch, lo, hi, w, k)
-            dax, day, dbx, dby, dtarget = P.joint_hessian_product_xy(ax, ay, bx, by, abx, aby, bbx, bby, jp, target,
-                                                                     link_length)
+            dax, day, dbx, dby, dtarget = P.joint_hessian_product_xy(ax, ay, bx, by, abx, aby, bbx, bby, jp,
+                                                                     target[i, k], link_length)
             if k >= 1:
                 x, y = get_xy(dbar, i, k)
                 set_xy(dbar, i, k, x + dax, y + day)
             x, y = get_xy(dbar, i, k + 1)
             set_xy(dbar, i, k + 1, x + dbx, y + dby)
-            L.add_control_grad(u_grad, i, batch, lo, hi, w, k, times(dtarget, du))
+            L.add_control_grad(u_grad, i, batch, lo, hi, w, k, times(dtarget, L.control_du(jp, u, i, batch, lo, hi, w, k)))
             ax = bx
             ay = by
             abx = bbx
@@ -451,9 +449,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     @wp.func
     def replay_step(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
                     lo: int, hi: int, w: R, step: R, iterations: int, qa: Any, qb: Any, v: Any,
-                    vh: Any, qp: Any, force: Any, fric: Any, lam: Any, mu: Any, cp: Any, dp: Any):
+                    vh: Any, qp: Any, force: Any, fric: Any, tgt: Any, lam: Any, mu: Any, cp: Any, dp: Any):
         """One step of the taped replay: (qa, v, force = F(qa)) -> (qb, v, force = F(qb, u(lo, hi, w))),
-        with the step's multipliers in lam, mu."""
+        with the control targets of the new forces in tgt and the step's multipliers in lam, mu."""
         half = R(0.5) * step
         zero = zero_like(joint[pa, 0].inv_mass)
         L.friction(joint, pa, v, i, n, link_length, fric)
@@ -471,7 +469,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             px, py = get_xy(qa, i, j)
             set_xy(qp, i, j, px + step * hx, py + step * hy)
         C.project_positions(joint, pa, i, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
-        L.forces(joint, pa, i, batch, qb, n, link_length, u, lo, hi, w, dp, force)  # dp: free between the projections
+        L.forces(joint, pa, i, batch, qb, n, link_length, u, lo, hi, w, tgt, force)
         L.kick_with_friction(joint, pa, i, force, fric, n, link_length, half, v)
         C.project_velocities(joint, pa, i, n, qb, v, cp, dp, R(1.0), v, mu)
 
@@ -490,7 +488,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         checkpoint_steps: int, n_checkpoints: int, CPq: L.Steps, CPv: L.Steps,
         # scratch rows
         qa: L.Rows, qb: L.Rows, v: L.Rows, vh: L.Rows, qp: L.Rows, force: L.Rows, fric: L.Rows,
-        lam: L.Reals, mu: L.Reals, cp: L.Reals, dp: L.Reals,
+        tgt: L.Reals, lam: L.Reals, mu: L.Reals, cp: L.Reals, dp: L.Reals,
         # out: sum_f c_f |q_N(t_f) - q*|^2, J_v(T), status (failing step + 1, 0 = fine), worst
         # relative link-length residual after a projection
         jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R), status_out: wp.array(dtype=int),
@@ -509,11 +507,11 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         L.load_row(CPv, 0, i, n, v)
         total = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
         worst = zero
-        L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[0], step_hi[0], step_w[0], dp, force)
+        L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[0], step_hi[0], step_w[0], tgt, force)
         for it in range(steps):
             s = it + 1
             replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
-                        qa, qb, v, vh, qp, force, fric, lam, mu, cp, dp)
+                        qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp)
             err = zero
             for k in range(1, n + 1):
                 dx, dy = link_xy(qb, i, k)
@@ -549,12 +547,12 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R, targets: wp.array(dtype=P.vec2),
         # checkpoints
         CPq: L.Steps, CPv: L.Steps,
-        # per-step storage (threads, steps + 1, N+1)
-        Qs: L.Steps, Vs: L.Steps, LAMs: L.RealSteps, MUs: L.RealSteps,
+        # per-step storage (threads, steps + 1, N+1): states, control targets of their forces, multipliers
+        Qs: L.Steps, Vs: L.Steps, TGs: L.RealSteps, LAMs: L.RealSteps, MUs: L.RealSteps,
         # scratch rows
         qa: L.Rows, qb: L.Rows, v: L.Rows, vh: L.Rows, qp: L.Rows, force: L.Rows, fric: L.Rows,
         tmp: L.Rows, zbar: L.Rows, qbar: L.Rows, qabar: L.Rows, fbar: L.Rows, xbar: L.Rows, ybar: L.Rows,
-        lam: L.Reals, mu: L.Reals, cp: L.Reals, dp: L.Reals,
+        tgt: L.Reals, lam: L.Reals, mu: L.Reals, cp: L.Reals, dp: L.Reals,
         # adjoint of the last state in, of the first state out
         adj_q: L.Rows, adj_v: L.Rows,
         # out
@@ -571,11 +569,13 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         L.store_row(Qs, 0, i, n, qa)
         L.store_row(Vs, 0, i, n, v)
         loss = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
-        L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], dp, force)
+        L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], tgt, force)
+        store_reals(TGs, 0, i, n, tgt)
         for it in range(steps):
             s = n0 + it + 1
             replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
-                        qa, qb, v, vh, qp, force, fric, lam, mu, cp, dp)
+                        qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp)
+            store_reals(TGs, it + 1, i, n, tgt)
             copy_row(qb, i, n, qa)
             L.store_row(Qs, it + 1, i, n, qb)
             L.store_row(Vs, it + 1, i, n, v)
@@ -605,6 +605,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             L.load_row(Vs, it + 1, i, n, v)
             copy_reals(LAMs, it, i, n, lam)
             copy_reals(MUs, it, i, n, mu)
+            copy_reals(TGs, it + 1, i, n, tgt)
             if (it + 1) % substeps == 0:
                 c = R(2.0) * distance_weight * frame_weights[(it + 1) // substeps]
                 x, y = get_xy(qb, i, n)
@@ -617,8 +618,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar)
             # forces at q_{i+1}
             s = n0 + it + 1
-            force_adjoint(joint, pa, i, batch, qb, n, link_length, u, step_lo[s], step_hi[s], step_w[s], fbar, zbar,
-                          qbar, u_grad)
+            force_adjoint(joint, pa, i, batch, qb, tgt, n, link_length, u, step_lo[s], step_hi[s], step_w[s], fbar,
+                          zbar, qbar, u_grad)
             # position projection: adj of q_i (qabar), qp (tmp), vh (ybar)
             zero_row(qabar, i, n, zero)
             zero_row(tmp, i, n, zero)
@@ -637,8 +638,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar)
             copy_row(qabar, i, n, qbar)
         # forces at the segment's first state
-        force_adjoint(joint, pa, i, batch, qa, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], fbar, zbar,
-                      qbar, u_grad)
+        copy_reals(TGs, 0, i, n, tgt)
+        force_adjoint(joint, pa, i, batch, qa, tgt, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], fbar,
+                      zbar, qbar, u_grad)
         copy_row(qbar, i, n, adj_q)
         copy_row(xbar, i, n, adj_v)
 
