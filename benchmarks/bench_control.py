@@ -10,7 +10,10 @@ the same), one CPU core (Warp's CPU backend runs a launch on one thread).
   against it.
 - "line-search" is DynamicObjective.forward of the adjoint being timed (lanes/fused: its own
   one-launch replay of the step it differentiates).
-- "gradient" is DynamicObjective.gradient (J's parts + dJ/du).
+- "gradient" is DynamicObjective.gradient (J's parts + dJ/du) at a control no forward has seen
+  (cold: checkpoint replay + segments); "after line search" is the gradient at the control the
+  line-search forward just evaluated (what the optimizers pay after an accepted trial: the
+  lanes/fused objectives reuse that replay's checkpoints).
 - memory: DynamicObjective.memory_bytes()["total"] (segment pool + checkpoints) and the process peak RSS.
 
 Optionally (--converge) the paper's dynamic Test 2 optimization end to end.
@@ -58,7 +61,8 @@ def main(argv=None):
     print("forward = integrator.simulate (vector-lane rollout + per-frame observables); line-search = "
           "DynamicObjective.forward; ratio = gradient / forward")
     print(f"{'batch':>5} {'precision':>9} {'adjoint':>7} {'lanes':>5} {'substeps':>8} {'segments':>8} "
-          f"{'forward s':>10} {'line-search s':>13} {'gradient s':>11} {'ratio':>6} {'bwd MB':>8} {'peak RSS MB':>11}")
+          f"{'forward s':>10} {'line-search s':>13} {'gradient s':>11} {'ratio':>6} {'after LS s':>10} "
+          f"{'ratio':>6} {'bwd MB':>8} {'peak RSS MB':>11}")
     for precision in args.precisions:
         for B in args.batches:
             plist = [p] * B
@@ -75,22 +79,28 @@ def main(argv=None):
                 small.forward(us)
                 simulate(plist, small.tabulated(us), T=1e-3, dt=1e-3, targets=pre["target"], precision=precision,
                          substeps=1)
+                obj.memory_bytes()  # allocates the pools outside the timings
                 t0 = time.perf_counter()
                 simulate(plist, obj.tabulated(u), T=args.T, dt=1e-3, targets=pre["target"], precision=precision,
                          substeps=obj.substeps)
                 t_fwd = time.perf_counter() - t0
                 t0 = time.perf_counter()
+                obj.gradient(u)
+                t_grad = time.perf_counter() - t0
+                u = 0.5001 * obj.constant_control(np.ones((B, args.nodes + 1)))  # a control not seen yet
+                t0 = time.perf_counter()
                 obj.forward(u)
                 t_ls = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 obj.gradient(u)
-                t_grad = time.perf_counter() - t0
+                t_warm = time.perf_counter() - t0
                 mem = obj.memory_bytes()["total"] / 2**20
                 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
                 n_seg = -(-obj.n_intervals // obj.segment_intervals)
                 lanes = "-" if obj.lanes is None else str(obj.lanes or 1)
                 print(f"{B:>5} {precision:>9} {adjoint:>7} {lanes:>5} {obj.substeps:>8} {n_seg:>8} {t_fwd:>10.3f} "
-                      f"{t_ls:>13.3f} {t_grad:>11.3f} {t_grad / t_fwd:>6.2f} {mem:>8.1f} {rss:>11.0f}", flush=True)
+                      f"{t_ls:>13.3f} {t_grad:>11.3f} {t_grad / t_fwd:>6.2f} {t_warm:>10.3f} {t_warm / t_fwd:>6.2f} "
+                      f"{mem:>8.1f} {rss:>11.0f}", flush=True)
     if args.converge:
         from warp_softarm.control.optimize import compare_static_dynamic
 
