@@ -211,6 +211,8 @@ def test_optimizer_stops_on_stationarity_at_a_local_minimum():
     gtol = 1e-6
     res = optimize_control(obj, np.zeros((1, p.nodes + 1)), method="lbfgs", max_iterations=300, gtol=gtol)
     assert res.converged[0] and res.reason[0] == "stationary", (res.reason, res.stationarity)
+    table = res.to_dataframe()  # a Solution: one row per instance
+    assert len(res) == 1 and table["stationarity"][0] == res.stationarity[0] and bool(table["converged"][0])
     assert res.stationarity[0] <= gtol and res.log[-1]["stationarity"][0] == pytest.approx(res.stationarity[0])
     # the reported stationarity is the projected gradient at the returned control
     parts, g = obj.gradient(res.u)

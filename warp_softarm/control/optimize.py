@@ -41,6 +41,7 @@ import numpy as np
 
 from warp_softarm.control.adjoint import DynamicObjective, Parts, Weights  # noqa: F401  (re-exported)
 from warp_softarm.errors import InputError
+from warp_softarm.model.solution import Solution
 
 ARMIJO_C1 = 1e-4
 MAX_BACKTRACKS = 12
@@ -58,8 +59,9 @@ class Method(str, enum.Enum):
 
 
 @dataclasses.dataclass
-class ControlResult:
-    """Optimized controls of a batch.
+class ControlResult(Solution):
+    """Optimized controls of a batch (a :class:`~warp_softarm.model.solution.Solution`: ``len``,
+    ``to_dict()`` / ``to_dataframe()`` of the per-instance scalars, ``row(i)``, ``take(rows)``).
 
     Attributes:
         u: (B, M, N+1) optimal controls on ``objective.control_times``.
@@ -92,6 +94,14 @@ class ControlResult:
     forwards: int
     wall_seconds: float
     method: str
+
+    _shared = frozenset({"log", "gradients", "forwards", "wall_seconds", "method", "gtol"})
+    _batch_field = "iterations"
+
+    def _derived_scalars(self):
+        p = self.parts
+        return {"total_J": p.total_J, "int_Jq": p.int_Jq, "int_Ju": p.int_Ju, "Jv_final": p.Jv_final,
+                "initial_total_J": self.initial.total_J}
 
 
 def _dot(a, b, m):
