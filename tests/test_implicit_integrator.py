@@ -194,3 +194,10 @@ def test_taped_gradient_matches_central_differences():
         fd = (ro.loss_and_gradient(plus, gradient=False)[0].sum()
               - ro.loss_and_gradient(minus, gradient=False)[0].sum()) / (2 * eps)
         assert abs(grad[idx] - fd) <= GRAD_RTOL * abs(fd), (idx, grad[idx], fd)
+
+
+def test_converges_at_large_n():
+    """N = 800: the constraint residual's round-off floor (1.8e-13 in float64) is above the 1e-13 of
+    small N; the tolerance follows it (dynamics.implicit.constraint_tolerance), so no false divergence."""
+    tr = simulate(make_params(800), 0.25, T=5e-3, dt=1e-3, integrator="implicit")
+    assert tr.link_error.max() < 1e-12, tr.link_error.max()

@@ -32,12 +32,22 @@ from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, implicit_ste
 from warp_softarm.physics.table import Model
 
 #: Newton iterations per step before the step counts as failed.
-MAX_NEWTON = 12
+MAX_NEWTON = 20
 #: The Newton iteration reuses the step's factored Jacobian (a chord iteration) while each update
 #: is below this fraction of the previous one, and refactors where it is not.
 CHORD_RATE = 0.05
 #: Convergence: the last Newton update below this times l (float64 / float32) ...
 NEWTON_TOL = {"float64": 1e-10, "float32": 1e-4}
+#: ... and max |d_k|^2/l^2 - 1 below the precision's constraint_tol, or the round-off floor of
+#: positions of size 1 on links of l = 1/N, ROUNDOFF eps N, where that is larger (measured floor
+#: 1.8e-13 at N = 800, 3.4e-13 at N = 1600 in float64).
+ROUNDOFF = 4.0
+
+
+def constraint_tolerance(types, nodes: int, floor: float | None = None) -> float:
+    """Tolerance of the implicit step's constraint residual: max(floor, ROUNDOFF eps N)."""
+    base = types.constraint_tol if floor is None else floor
+    return max(base, ROUNDOFF * float(np.finfo(types.np_dtype).eps) * nodes)
 
 
 class ImplicitRollout:
@@ -91,7 +101,7 @@ class ImplicitRollout:
         wp.launch(self.kernels.advance_arms_implicit, dim=self.batch,
                   inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times,
                           T.real(self.time), T.real(self.step), steps, self.steps_done,
-                          T.real(T.constraint_tol), T.real(NEWTON_TOL[T.name]), self.max_newton, T.real(self.chord_rate),
+                          T.real(constraint_tolerance(T, m.nodes)), T.real(NEWTON_TOL[T.name]), self.max_newton, T.real(self.chord_rate),
                           b.state.q, b.state.qd, self.lam, b.target,
                           self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs, b.cp, b.dp],
                   outputs=[b.sigma, b.status, b.constraint_error, self.newton, self.factors], device=m.device)

@@ -30,12 +30,14 @@ import numpy as np
 import warp as wp
 
 from warp_softarm.control.kernels.taped_step import taped_step
+from warp_softarm.dynamics.implicit import constraint_tolerance
 from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_step
 from warp_softarm.dynamics.kernels.rollout import rollout
 from warp_softarm.physics.terms import physics, precision_factory
 
 #: Forward Newton tolerances of the taped rollout (tighter than a plain rollout's: central
-#: differences of the loss at 1e-6 relative need the solve exact to ~1e-13).
+#: differences of the loss at 1e-6 relative need the solve exact to ~1e-13; the constraint's
+#: is raised to the round-off floor of dynamics.implicit.constraint_tolerance at large N).
 TAPED_NEWTON_TOL = 1e-13
 TAPED_CONSTRAINT_TOL = 1e-14
 TAPED_MAX_NEWTON = 40
@@ -254,7 +256,8 @@ class ImplicitTapedRollout:
                           outputs=[x, scratch["v_tmp"], lam], device=dev, record_tape=False)
                 wp.launch(self.step_kernel, dim=B,
                           inputs=[m.joint, l_real, n, u, u_times, T.real(i * h), h_real, 1, i,
-                                  T.real(TAPED_CONSTRAINT_TOL), T.real(TAPED_NEWTON_TOL), TAPED_MAX_NEWTON,
+                                  T.real(constraint_tolerance(T, n, TAPED_CONSTRAINT_TOL)), T.real(TAPED_NEWTON_TOL),
+                                  TAPED_MAX_NEWTON,
                                   T.real(0.05), x, scratch["v_tmp"], lam, scratch["target"],
                                   scratch["q_old"], scratch["v_old"], scratch["y"], scratch["vh"], scratch["force"],
                                   scratch["fric"], band, rhs, scratch["cp"], scratch["dp"]],
@@ -284,7 +287,7 @@ class ImplicitTapedRollout:
         if bad.size:
             from warp_softarm.errors import SimulationDiverged
 
-            raise SimulationDiverged(f"arm {int(bad[0])}: the taped implicit step h = {h:.3g} did not converge")
+            raise SimulationDiverged(f"arm {int(bad[0])}: the taped implicit step h = {h:.3g} from t = {(status.numpy()[bad[0]] - 1) * h:.6g} did not converge (last residual/update {cerr.numpy()[bad[0]]:.3g})")
         out = loss.numpy().astype(np.float64)
         if not gradient:
             return out, None
