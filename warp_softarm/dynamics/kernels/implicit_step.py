@@ -77,34 +77,34 @@ def implicit_step(precision) -> _pytypes.SimpleNamespace:
         return h
 
     @wp.func
-    def link_sign(i: int, part: int) -> R:
-        """d(d_k, d_k+1)/dq_k-1+i: node k-1 enters d_k with -1, node k with (+1, -1), node k+1 d_k+1 with +1."""
-        if part == 0:
-            if i == 0:
-                return R(-1.0)
-            if i == 1:
-                return R(1.0)
-            return R(0.0)
-        if i == 1:
-            return R(-1.0)
-        if i == 2:
-            return R(1.0)
-        return R(0.0)
+    def block(h: Mat44, r0: int, c0: int) -> Mat22:
+        """The 2x2 block of h at rows r0, r0+1 and columns c0, c0+1."""
+        return Mat22(h[r0, c0], h[r0, c0 + 1], h[r0 + 1, c0], h[r0 + 1, c0 + 1])
 
     @wp.func
     def node_block(h: Mat44, i: int, j: int) -> Mat22:
-        """Node block (k-1+i, k-1+j) of E H E^T (E: node -> link map of link_sign)."""
-        out = Mat22()
-        for pa in range(2):
-            si = link_sign(i, pa)
-            if si != R(0.0):
-                for pb in range(2):
-                    sj = link_sign(j, pb)
-                    if sj != R(0.0):
-                        for r in range(2):
-                            for c in range(2):
-                                out[r, c] = out[r, c] + si * sj * h[2 * pa + r, 2 * pb + c]
-        return out
+        """Node block (k-1+i, k-1+j) of E H E^T: d_k = q_k - q_k-1, d_k+1 = q_k+1 - q_k, so node k-1 enters
+        as (-1, 0), node k as (1, -1), node k+1 as (0, 1) on (d_k, d_k+1)."""
+        haa, hab, hba, hbb = block(h, 0, 0), block(h, 0, 2), block(h, 2, 0), block(h, 2, 2)
+        ea_i = R(0.0)
+        eb_i = R(0.0)
+        ea_j = R(0.0)
+        eb_j = R(0.0)
+        if i == 0:
+            ea_i = R(-1.0)
+        elif i == 1:
+            ea_i = R(1.0)
+            eb_i = R(-1.0)
+        else:
+            eb_i = R(1.0)
+        if j == 0:
+            ea_j = R(-1.0)
+        elif j == 1:
+            ea_j = R(1.0)
+            eb_j = R(-1.0)
+        else:
+            eb_j = R(1.0)
+        return (ea_i * ea_j) * haa + (ea_i * eb_j) * hab + (eb_i * ea_j) * hba + (eb_i * eb_j) * hbb
 
     @wp.func
     def assemble_jacobian(joint: P.JointRows, pa: int, arm: int, n: int, step: R, link_length: R,
