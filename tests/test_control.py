@@ -200,8 +200,8 @@ def test_optimizer_stops_on_stationarity_at_a_local_minimum():
     """The stationarity stop: on a small problem L-BFGS reaches ||g_P||_M <= gtol * start, reports it,
     and the returned control is a local minimum: no feasible perturbation of it lowers J by more
     than the first-order bound that stationarity leaves (random directions). Without the final
-    kinetic energy (a_v = 0), whose dependence on u oscillates at small scales (the phases of the
-    fast modes at T; docs/control.md), L-BFGS converges in ~40 iterations here."""
+    kinetic energy (a_v = 0), which makes the problem badly conditioned (docs/control.md), L-BFGS
+    converges in ~40 iterations here."""
     from warp_softarm.control.adjoint import DynamicObjective, Weights
     from warp_softarm.control.optimize import optimize_control
     from warp_softarm.model.params import make_params
