@@ -28,7 +28,13 @@ kernel the adjoint uses and ``Rollout(lanes=0)`` selects), every substep of ``re
 intervals in one launch. Public API::
 
     simulate(params, control, *, T, dt, targets=None, initial_kappa=None, precision="float64",
-             device="cpu", substeps=None, record_every=1, progress=False) -> Trajectory
+             device="cpu", substeps=None, record_every=1, progress=False, integrator="explicit") -> Trajectory
+
+``integrator="implicit"`` runs :mod:`warp_softarm.dynamics.implicit` instead (midpoint-force
+RATTLE, Newton on a banded system per step, the step set by accuracy:
+:func:`warp_softarm.physics.table.estimate_accurate_step`); the default stays "explicit"
+(docs/dynamics.md: faster and more accurate at the paper's N = 50, and the scheme the control
+adjoints differentiate).
 
 ``params``: ArmParams or a list (P = 1 or B instances, same N). ``control``: number, (N+1,),
 (B, N+1) time-constant, or :class:`TabulatedControl`. ``targets``: (2,) or (B, 2) (default the
