@@ -176,13 +176,16 @@ class DynamicObjective:
         newton_iterations: fixed Newton iterations of the position projection.
         adjoint: "lanes" (hand-written adjoint kernel on vector lanes, default), "fused" (the same,
             one arm per thread) or "tape" (wp.Tape replay, the reference).
+        initial_state: (q, v), each (B, N+1, 2) or (N+1, 2), the state at t = 0 (default: rest at
+            the straight shape). Every path (forward, lanes, fused, tape) starts from it; a
+            receding-horizon plan starts from the plant's measured state (control/mpc.py).
     """
 
     def __init__(self, params: ArmParams | Sequence[ArmParams], targets=None, *, T: float, dt: float,
                  tau: float = 1e-4, control_dt: float | None = None, weights: Weights | None = None,
                  batch: int | None = None, substeps: int | None = None, segment_intervals: int | None = None,
                  newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
-                 adjoint: str = "lanes"):
+                 adjoint: str = "lanes", initial_state=None):
         if adjoint not in ADJOINTS:
             raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
         self.adjoint = adjoint
@@ -259,6 +262,13 @@ class DynamicObjective:
         self.control_time_weights = cu
         self.model = build_model(plist, precision=self.precision, device=device)
         self.q0 = initial_positions(plist[0], B, None)
+        self.v0 = np.zeros_like(self.q0)
+        if initial_state is not None:
+            for name, x in zip(("q", "v"), initial_state):
+                x = np.asarray(x, dtype=np.float64)
+                if x.shape not in ((n1, 2), (1, n1, 2), (B, n1, 2)) or not np.all(np.isfinite(x)):
+                    raise InputError(f"initial_state.{name}", x.shape, f"expected finite (B, N+1, 2) = ({B}, {n1}, 2) or (N+1, 2)")
+                setattr(self, f"{name}0", np.broadcast_to(x, (B, n1, 2)).copy())
         self._k_plain = rollout_kernels(self.precision)
         self._k = taped_step(self.precision)
         #: arms per thread of the fused adjoint kernels (0: one arm per thread; None: the tape)
@@ -332,6 +342,7 @@ class DynamicObjective:
         m = self.model
         ro = Rollout(m, self.tabulated(u), self.q0, targets=self.targets, dt=self.dt, substeps=self.substeps,
                      max_newton=self.newton_iterations)
+        wp.copy(ro.state.qd, self._wp(self.v0, T.vec2))
         F = self.n_intervals + 1
         jq = np.zeros((self.batch, F))
         jv = np.zeros((self.batch, F)) if curves else None
@@ -475,8 +486,9 @@ class DynamicObjective:
         pool = {"Qs": L.vec_steps(G, S + 1, n1, dev), "Vs": L.vec_steps(G, S + 1, n1, dev),
                 "TGs": L.real_steps(G, S + 1, n1, dev), "LAMs": L.real_steps(G, S, n1, dev),
                 "MUs": L.real_steps(G, S, n1, dev),
-                # checkpoint slot 0: the initial state (rest at q0)
-                "CPq": L.vec_steps(G, n_seg, n1, dev, first=self.q0), "CPv": L.vec_steps(G, n_seg, n1, dev)}
+                # checkpoint slot 0: the initial state (q0, v0)
+                "CPq": L.vec_steps(G, n_seg, n1, dev, first=self.q0),
+                "CPv": L.vec_steps(G, n_seg, n1, dev, first=self.v0)}
         for name in self._FUSED_VEC_ROWS + ("adj_q", "adj_v"):
             pool[name] = L.vec_rows(G, n1, dev)
         for name in self._FUSED_REAL_ROWS:
