@@ -128,6 +128,15 @@ def test_link_lengths_exact(paper_params):
     assert tr.max_constraint_error < 1e-13
 
 
+def test_float32_runs_at_its_tolerance(paper_params):
+    """float32: links to ~4e-6 (positions of size 1 on links of 0.02), the tip within ~2e-5 of float64."""
+    u = 0.6 * np.cos(2 * paper_params.s)
+    single = simulate(paper_params, u, T=0.2, dt=1e-3, integrator="implicit", precision="float32")
+    double = simulate(paper_params, u, T=0.2, dt=1e-3, integrator="implicit")
+    assert single.link_error.max() < 1e-5, single.link_error.max()
+    assert np.abs(single.tip - double.tip).max() < 1e-4
+
+
 def test_divergence_names_the_step(paper_params):
     """A step too large for the Newton solve (h = 0.02, a full-strength control step) is an error, never garbage."""
     with pytest.raises(SimulationDiverged, match=r"arm 1: the implicit step h = 0.02 from t = 0 did not converge"):
