@@ -135,7 +135,9 @@ def test_value_differentiated_is_the_line_search_value(problem):
 
 def test_batch_independence_bit_for_bit(problem):
     """An arm's gradient is the same whichever arms share its lanes: the batch permuted (other
-    groups and lanes, the padded group moved), and each arm alone (B = 1, one lane)."""
+    groups and lanes, the padded group moved), and each arm in a batch of two (two lanes, the
+    other arm's lane its only neighbour). A batch of one runs the one-arm kernel (equal to
+    round-off: the tape tests)."""
     plist, targets, q0, u, _ = problem
     base = _objective("lanes", plist, targets, q0, segment_intervals=4)
     _, g = base.gradient(u)
@@ -143,11 +145,16 @@ def test_batch_independence_bit_for_bit(problem):
     shuffled = _objective("lanes", [plist[i] for i in perm], targets[perm], q0[perm], segment_intervals=4)
     _, g_perm = shuffled.gradient(u[perm])
     assert np.array_equal(g_perm, g[perm])
-    for arm in (0, 4):
-        alone = _objective("lanes", plist[arm], targets[arm], q0[arm:arm + 1], segment_intervals=4)
-        assert alone.lanes == 1
-        _, g_alone = alone.gradient(u[arm:arm + 1])
-        assert np.array_equal(g_alone[0], g[arm]), arm
+    for arm, other in ((0, 3), (4, 1)):
+        rows = [arm, other]
+        pair = _objective("lanes", [plist[i] for i in rows], targets[rows], q0[rows], segment_intervals=4)
+        assert pair.lanes == 2
+        _, g_pair = pair.gradient(u[rows])
+        assert np.array_equal(g_pair[0], g[arm]), arm
+    alone = _objective("lanes", plist[0], targets[0], q0[:1], segment_intervals=4)
+    assert alone.lanes == 0
+    _, g_alone = alone.gradient(u[:1])
+    assert np.max(np.abs(g_alone[0] - g[0])) <= LANES_VS_TAPE_RTOL * np.max(np.abs(g[0]))
 
 
 def test_memory_within_budget_at_batch_1024():

@@ -271,8 +271,12 @@ class DynamicObjective:
                 setattr(self, f"{name}0", np.broadcast_to(x, (B, n1, 2)).copy())
         self._k_plain = rollout_kernels(self.precision)
         self._k = taped_step(self.precision)
-        #: arms per thread of the fused adjoint kernels (0: one arm per thread; None: the tape)
+        #: arms per thread of the fused adjoint kernels (0: one arm per thread; None: the tape).
+        #: A batch of one runs the one-arm kernel: one lane measured 25% slower than it (B = 1,
+        #: N = 50: the lane passes' per-lane loops cost more than they save with one lane).
         self.lanes = {"lanes": default_lanes(self.precision, B), "fused": 0}.get(adjoint)
+        if self.lanes == 1:
+            self.lanes = 0
         self._kf = adjoint_kernels(self.precision, self.lanes) if self.lanes is not None else None
         self._pool = None
         self._fpool = None
