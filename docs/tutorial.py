@@ -97,7 +97,7 @@ u0 = objective.constant_control(u_static)                 # (1, M, N + 1) on obj
 parts, grad = objective.gradient(u0)
 rng = np.random.default_rng(0)
 direction = rng.standard_normal(u0.shape) * objective.control_mask[:, None, :]
-h = 1e-5
+h = 1e-6  # the stiff curvature penalty bends J on scales of ~1e-5 in u: a larger step measures that, not the gradient
 central = (objective.forward(u0 + h * direction).total_J - objective.forward(u0 - h * direction).total_J) / (2 * h)
 adjoint = np.sum(grad * direction)
 print(f"directional derivative: adjoint {adjoint:.8e}, central difference {central[0]:.8e}")
