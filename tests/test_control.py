@@ -178,7 +178,7 @@ def small_test2():
     return obj, static
 
 
-@pytest.mark.parametrize("method", ["pg", "lbfgs"])
+@pytest.mark.parametrize("method", ["pg", "lbfgs", "newton"])
 def test_optimizer_decreases_J_monotonically_from_static(small_test2, method):
     from warp_softarm.control.optimize import optimize_control
 
@@ -227,6 +227,72 @@ def test_optimizer_stops_on_stationarity_at_a_local_minimum():
             trial = np.clip(res.u + h * d, -1, 1) * obj.control_mask[:, None, :]
             bound = h * res.projected_gradient[0]  # |<g_P, d>_M| <= ||g_P||_M for a unit d
             assert obj.forward(trial).total_J[0] >= parts.total_J[0] - bound - 1e-12
+
+
+def _kinetic_problem():
+    """The small problem with the paper's functional (final kinetic energy, a_v = 1): smooth (the
+    curvature penalty never switches: |theta_k| stays far below alpha_k) but badly conditioned
+    (Hessian eigenvalues -3.5 ... 1.4e5 in the metric at L-BFGS's iterate 300), so that L-BFGS
+    does not converge in 300 iterations (docs/control.md)."""
+    from warp_softarm.control.adjoint import DynamicObjective, Weights
+    from warp_softarm.model.params import make_params
+
+    p = make_params(6, deactivate=[[0.4, 0.6]])
+    return DynamicObjective(p, [0.4, -0.6], T=0.1, dt=2e-3, control_dt=0.02, tau=1.0,
+                            weights=Weights(0.5, 0.5, 1.0))
+
+
+#: Iteration budget of the Newton-CG test (measured: stationarity 1e-3 at iteration ~80).
+NEWTON_TEST_ITERATIONS = 150
+
+
+def test_newton_cg_converges_where_lbfgs_does_not():
+    """method="newton" (trust-region Newton-CG) takes the a_v = 1 problem to stationarity 1e-3
+    within NEWTON_TEST_ITERATIONS, with J monotone, and the result is a local minimum: no
+    feasible random perturbation lowers J beyond the first-order bound its stationarity leaves."""
+    from warp_softarm.control.optimize import optimize_control
+
+    obj = _kinetic_problem()
+    gtol = 1e-3
+    res = optimize_control(obj, np.zeros((1, obj.nodes + 1)), method="newton",
+                           max_iterations=NEWTON_TEST_ITERATIONS, gtol=gtol)
+    assert res.converged[0] and res.reason[0] == "stationary", (res.reason, res.stationarity, res.iterations)
+    J = np.array([row["J"][0] for row in res.log])
+    assert np.all(np.diff(J) <= 0), J
+    parts, g = obj.gradient(res.u)
+    M = obj.metric()
+    free = ~(((res.u <= -1) & (g > 0)) | ((res.u >= 1) & (g < 0))) & obj.control_mask[:, None, :]
+    assert np.sqrt(np.sum((g * free) ** 2 / M)) == pytest.approx(res.projected_gradient[0], rel=1e-9)
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        d = rng.standard_normal(res.u.shape) * obj.control_mask[:, None, :]
+        d /= np.sqrt(np.sum(M * d * d))
+        for h in (1e-2, 1e-3, 1e-4):
+            trial = np.clip(res.u + h * d, -1, 1) * obj.control_mask[:, None, :]
+            bound = h * res.projected_gradient[0]  # |<g_P, d>_M| <= ||g_P||_M for a unit d
+            assert obj.forward(trial).total_J[0] >= parts.total_J[0] - bound - 1e-12
+
+
+def test_hessian_vector_products_are_symmetric():
+    """H v from differences of adjoint gradients: <w, H v> = <v, H w> (central differences, to
+    1e-6 relative; measured ~1e-8), and the optimizer's one-sided product agrees with the central
+    one to 1e-4 (its truncation error is HVP_STEP x the third derivative)."""
+    from warp_softarm.control.optimize import HVP_STEP, hessian_vector_product
+
+    obj = _kinetic_problem()
+    rng = np.random.default_rng(11)
+    mask = obj.control_mask[:, None, :]
+    u = 0.3 * rng.uniform(-1, 1, size=obj.control_shape) * mask
+    v, w = (rng.standard_normal(obj.control_shape) * mask for _ in range(2))
+    _, g = obj.gradient(u)
+    Hv = hessian_vector_product(obj, u, v, g, central=True)
+    Hw = hessian_vector_product(obj, u, w, g, central=True)
+    a, b = np.sum(w * Hv), np.sum(v * Hw)
+    scale = np.sqrt(np.sum(Hv * Hv) * np.sum(w * w))  # |<w, H v>| can be small by cancellation
+    assert abs(a - b) <= 1e-6 * scale, (a, b, scale)
+    one_sided = hessian_vector_product(obj, u, v, g, step=HVP_STEP)
+    assert np.max(np.abs(one_sided - Hv)) <= 1e-4 * np.max(np.abs(Hv))
+    assert np.all(hessian_vector_product(obj, u, np.zeros_like(v), g) == 0.0)
 
 
 def test_default_control_grid_is_10_ms_and_divides_T():

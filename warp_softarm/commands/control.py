@@ -38,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tau", type=float, default=None, help="target penalty tau (default 1e-4)")
     parser.add_argument("--weights", type=float, nargs=3, metavar=("A_Q", "A_U", "A_V"), default=None,
                         help="weights of int J_q, int J_u, J_v(T) (default 1/(2 tau), 1/2, 1)")
-    parser.add_argument("--method", choices=("pg", "lbfgs"), default="lbfgs", help="optimizer")
+    parser.add_argument("--method", choices=("pg", "lbfgs", "newton"), default="lbfgs",
+                        help="optimizer: projected gradient, projected L-BFGS, or trust-region Newton-CG (docs/control.md)")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="optimizer iterations (default: the library's, control.optimize.MAX_ITERATIONS)")
     parser.add_argument("--gtol", type=float, default=None,
