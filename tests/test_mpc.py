@@ -62,3 +62,115 @@ def test_initial_state_gradient_matches_tape_and_central_differences(moving_stat
     # the velocity matters: from rest at the same q the functional is another one
     rest = DynamicObjective(p, targets, adjoint="tape", **{**kw, "initial_state": (q, np.zeros_like(v))})
     assert np.all(np.abs(rest.forward(u).total_J - parts.total_J) > 1e-3 * np.abs(parts.total_J))
+
+
+def test_plant_without_disturbance_is_simulate_bit_for_bit():
+    """The undisturbed plant is integrator.simulate of the applied control, bit for bit; across a
+    re-plan (set_control re-evaluates the forces) that hands over the same control, to round-off.
+    A scale factor rescales the plant's own parameters only."""
+    from warp_softarm.control.mpc import Plant, Scenario
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.dynamics.state import TabulatedControl
+
+    p = _params()
+    rng = np.random.default_rng(5)
+    times = np.linspace(0.0, 0.04, 5)
+    values = 0.8 * rng.uniform(-1, 1, size=(2, 5, p.nodes + 1)) * p.controlled[None, None]
+    tgt = np.array([[0.3563, -0.4423], [0.2, -0.8]])
+    tr = simulate(p, TabulatedControl(times, values), T=0.04, dt=2e-3, targets=tgt)
+    for handover in (False, True):
+        plant = Plant(p, [Scenario(), Scenario()], targets=tgt, dt=2e-3, substeps=tr.substeps)
+        plant.set_control(times, values)
+        plant.advance(8)
+        if handover:
+            plant.set_control(times, values)  # a re-plan that keeps the control
+        plant.advance(12)
+        run = plant.run()
+        for key in ("q", "tip", "J_u", "J_v"):
+            if handover:
+                np.testing.assert_allclose(getattr(run, key), getattr(tr, key), rtol=0, atol=1e-13, err_msg=key)
+            else:
+                assert np.array_equal(getattr(run, key), getattr(tr, key)), key
+        np.testing.assert_allclose(run.J_q, tr.J_q, rtol=1e-12, atol=1e-15)
+    scaled = Plant(p, [Scenario(), Scenario(eps_scale=1.5, rho_scale=0.5)], targets=tgt, dt=2e-3)
+    np.testing.assert_allclose(scaled.params[1].eps, 1.5 * p.eps, rtol=1e-14)
+    np.testing.assert_allclose(scaled.params[1].rho, 0.5 * p.rho, rtol=1e-14)
+    assert np.array_equal(scaled.params[0].eps, p.eps)
+
+
+def _kick_plant(dt, scenarios, until):
+    from warp_softarm.control.mpc import Plant
+
+    p = _params()
+    plant = Plant(p, scenarios, targets=[0.3563, -0.4423], dt=dt)
+    plant.set_control(np.zeros(1), np.zeros((1, 1, p.nodes + 1)))  # a free arm: u = 0
+    plant.advance(round(until / dt))
+    return p, plant.run()
+
+
+def test_impulse_and_load_move_the_kinetic_energy_by_the_first_order_amount():
+    """A transverse kick dv on the joints with s >= 0.5 of the straight arm at rest gives kinetic
+    energy 1/2 sum m_k dv^2 one interval later, up to an O(dt) friction loss (halving dt halves
+    the error); a load F for a window w gives 1/2 sum (F w)^2 / m_k at its end (first order in w);
+    the undisturbed arm stays at rest."""
+    from warp_softarm.control.mpc import Impulse, Load, Scenario
+    from warp_softarm.physics.table import joint_table
+
+    dv, force, t_kick, window = 0.3, 0.05, 0.01, 0.004
+    scenarios = [Scenario(), Scenario(impulse=Impulse(t_kick, (0.5, 1.0), (dv, 0.0))),
+                 Scenario(load=Load((t_kick, t_kick + window), (0.5, 1.0), (force, 0.0)))]
+    errors = []
+    for dt in (1e-3, 5e-4):
+        p, run = _kick_plant(dt, scenarios, t_kick + window)
+        mass = joint_table(p)["mass"]
+        on = p.s >= 0.5
+        f_kick = round(t_kick / dt)
+        assert np.all(run.J_v[:, 0] < 1e-25) and np.all(run.J_v[: f_kick + 1] < 1e-25)  # at rest (round-off)
+        expected = 0.5 * np.sum(mass[on]) * dv**2
+        errors.append(run.J_v[f_kick + 1, 1] / expected - 1.0)
+        load_expected = 0.5 * np.sum((force * window) ** 2 / mass[on])
+        assert abs(run.J_v[-1, 2] / load_expected - 1.0) < 0.05
+    assert -0.01 < errors[0] < 0 and -0.01 < errors[1] < 0, errors  # a friction loss, small
+    assert 1.7 < errors[0] / errors[1] < 2.3, errors  # first order in dt
+
+
+#: The closed-loop runs of tests 1 and 2: N = 10, T = 1, plans of 0.3 s every 50 ms, 5 L-BFGS
+#: iterations each; the target of the moving scenario goes 0.1 in x during [0.1, 0.4].
+MPC_RUN = dict(T=1.0, dt=1e-3, tau=1e-4)
+
+
+@pytest.fixture(scope="module")
+def hold_run():
+    from warp_softarm.control.mpc import MPCSettings, Scenario, TargetMotion, run_mpc
+
+    scenarios = [Scenario(), Scenario(target_motion=TargetMotion((0.1, 0.0), 0.1, 0.4))]
+    return run_mpc(_params(), scenarios, targets=[0.3563, -0.4423], start="hold",
+                   settings=MPCSettings(horizon=0.3, replan_interval=0.05, iterations=5), **MPC_RUN)
+
+
+def test_mpc_tracks_a_moving_target_at_least_2x_better_than_open_loop(hold_run):
+    """Under a target moving by 0.1, the closed loop's integrated tip-target distance
+    int |q(1,t) - q*(t)| dt is at least 2x lower than the open-loop optimum's (computed for the
+    initial target, same optimizer, same number of L-BFGS iterations in all); it ends on the
+    moved target, the open loop 0.1 away."""
+    r = hold_run
+    assert len(r.plans) == 20 and r.settings.open_loop_iterations == 100
+    closed, opened = r.closed.integrated_distance()[1], r.open.integrated_distance()[1]
+    assert opened >= 2.0 * closed, (closed, opened)
+    assert r.closed.tracking_error[-1, 1] < 0.03
+    assert abs(r.open.tracking_error[-1, 1] - 0.1) < 0.02
+    np.testing.assert_allclose(r.closed.target[-1, 1], [0.4563, -0.4423], atol=1e-12)
+    assert np.all(r.closed_parts.int_Jq[1] < r.open_parts.int_Jq[1])
+    assert np.all(np.isfinite(r.replan_seconds)) and r.real_time_factor > 0
+
+
+def test_mpc_without_disturbance_matches_open_loop_optimum(hold_run):
+    """No disturbance, the arm holding the target at t = 0: MPC's J is the open-loop optimum's to
+    within 5% (measured 0.1%). (From the straight rest shape the open-loop L-BFGS does not
+    converge in the same budget and single runs are not repeatable, docs/control.md; not asserted.)
+    The plant's J of the open-loop control is the optimizer's model value of it."""
+    r = hold_run
+    ratio = r.closed_parts.total_J[0] / r.open_parts.total_J[0]
+    assert abs(ratio - 1.0) <= 0.05, (r.closed_parts.total_J[0], r.open_parts.total_J[0])
+    np.testing.assert_allclose(r.open_parts.total_J[0], r.open_result.parts.total_J[0], rtol=1e-6)
+    assert np.array_equal(r.open_u[0], r.open_u[1])  # one shared open-loop optimization
