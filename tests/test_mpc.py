@@ -174,3 +174,59 @@ def test_mpc_without_disturbance_matches_open_loop_optimum(hold_run):
     assert abs(ratio - 1.0) <= 0.05, (r.closed_parts.total_J[0], r.open_parts.total_J[0])
     np.testing.assert_allclose(r.open_parts.total_J[0], r.open_result.parts.total_J[0], rtol=1e-6)
     assert np.array_equal(r.open_u[0], r.open_u[1])  # one shared open-loop optimization
+
+
+def _example_config():
+    from pathlib import Path
+
+    import warp_softarm
+
+    return Path(warp_softarm.__file__).parent / "examples" / "mpc_moving_target.toml"
+
+
+def test_cli_mpc_example_writes_results(tmp_path):
+    """`softarm mpc` on the shipped example (shortened by flags): result.json holds the closed
+    loop's and the open loop's J parts, the median re-plan time and the real-time factor;
+    arrays.npz the per-scenario curves; the figure and the recording are written."""
+    import json
+
+    from warp_softarm.cli import main
+
+    out = tmp_path / "mpc"
+    rc = main(["mpc", "--config", str(_example_config()), "--nodes", "10", "--T", "0.2", "--horizon", "0.1",
+               "--replan-interval", "0.05", "--iterations", "2", "--out", str(out)])
+    assert rc == 0
+    result = json.loads((out / "result.json").read_text())
+    for key in ("int_Jq", "int_Ju", "Jv_final", "total_J"):
+        assert len(result[key]) == 5 and len(result["open_loop"][key]) == 5
+        assert all(np.isfinite(result[key])) and all(np.isfinite(result["open_loop"][key]))
+    assert result["replan_seconds"] > 0 and result["real_time_factor"] > 0
+    assert result["plans"] == 4 and result["mpc"]["open_loop_iterations"] == 8 and result["mpc"]["start"] == "hold"
+    assert result["scenarios"][1]["impulse"]["dv"] == [0.0, 0.3]
+    with np.load(out / "arrays.npz") as z:
+        assert z["tracking_error_closed"].shape == z["tracking_error_open"].shape == (5, 201)
+        assert z["effort_closed"].shape == (5, 201) and z["u_closed"].shape == (5, 201, 11)
+        # the target moves in x from t = 0.1 on (the example's motion), 0.1 over [0.1, 0.4]
+        np.testing.assert_allclose(z["target"][0, -1] - z["target"][0, 0], [0.1 / 3, 0.0], atol=1e-12)
+    assert (out / "mpc_tracking.png").stat().st_size > 0 and (out / "recording.rrd").stat().st_size > 0
+
+
+@pytest.mark.parametrize("text, field", [
+    ("[mpc]\nhorizon = 2.0\n", "mpc.horizon"),                      # longer than T
+    ("[mpc]\nreplan_interval = 0.0505\n", "mpc.replan_interval"),   # not a multiple of dt
+    ("[mpc]\nsteps = 3\n", "mpc.steps"),
+    ("[mpc]\nstart = 'moving'\n", "mpc.start"),
+    ("[mpc]\nmethod = 'adam'\n", "mpc.method"),
+    ("[disturbance]\nwind = 1.0\n", "disturbance.wind"),            # unknown disturbance kind
+    ("[disturbance]\neps_scale = -1.0\n", "disturbance.eps_scale"),
+    ("[disturbance]\nimpulse = { t = 0.1, dv = [0.1, 0.0] }\n", "disturbance.impulse.s"),
+    ("[disturbance]\nload = { t = [0.1, 0.1005], s = [0.5, 1.0], force = [0.0, 1.0] }\n", "disturbance.load.t[1]"),
+    ("[disturbance]\ntarget_motion = [{}, { by = [0.1], t = [0.0, 0.1] }]\n", "disturbance.target_motion[1].by"),
+])
+def test_cli_mpc_bad_config_exits_2_naming_the_field(tmp_path, capsys, text, field):
+    from warp_softarm.cli import main
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('preset = "paper-dynamic-test2"\nnodes = 10\nT = 1.0\ndt = 1e-3\n' + text)
+    assert main(["mpc", "--config", str(cfg), "--out", str(tmp_path / "o"), "--no-figures", "--no-recording"]) == 2
+    assert f"invalid {field} = " in capsys.readouterr().err

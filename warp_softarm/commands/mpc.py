@@ -5,7 +5,7 @@ The config has the model keys of ``softarm control``'s config (preset, nodes, T,
 [params]; its [control] u is not used: the plans start from the static optimal control) plus
 
     [mpc]            horizon, replan_interval, iterations (per plan), control_dt,
-                     open_loop_iterations, start ("rest" | "hold")
+                     open_loop_iterations, method ("lbfgs" | "newton" | "pg"), start ("rest" | "hold")
     [disturbance]    target_motion = {by = [dx, dy], t = [t0, t1]}
                      impulse = {t = t_i, s = [s_a, s_b], dv = [vx, vy]}
                      load = {t = [t0, t1], s = [s_a, s_b], force = [fx, fy]}
@@ -34,7 +34,7 @@ import numpy as np
 
 from warp_softarm.errors import InputError
 
-MPC_KEYS = ("horizon", "replan_interval", "iterations", "control_dt", "open_loop_iterations", "start")
+MPC_KEYS = ("horizon", "replan_interval", "iterations", "control_dt", "open_loop_iterations", "method", "start")
 DISTURBANCE_KEYS = ("target_motion", "impulse", "load", "eps_scale", "mu_scale", "rho_scale")
 _SPEC_KEYS = {"target_motion": ("by", "t"), "impulse": ("t", "s", "dv"), "load": ("t", "s", "force")}
 
@@ -191,7 +191,11 @@ def _setup(args):
                  "open_loop_iterations": args.open_loop_iterations}
     values = {k: mpc_tab[k] for k in MPC_KEYS if k in mpc_tab and k != "start"}
     values.update({k: v for k, v in overrides.items() if v is not None})
+    from warp_softarm.control.mpc import STARTS
+
     start = mpc_tab.get("start", "rest")
+    if start not in STARTS:
+        raise InputError("mpc.start", start, f"expected one of {', '.join(map(repr, STARTS))}")
     settings = MPCSettings(**values)
     st = settings.resolved(setup.T, setup.dt, "mpc.")
     scenarios = scenarios_from_table(dist_tab, T=setup.T, dt=setup.dt, batch=setup.batch)
@@ -284,7 +288,8 @@ def run(args, timer):
         "real_time_factor": res.real_time_factor, "closed_loop_seconds": res.closed_loop_seconds,
         "plans": len(res.plans), "plan_iterations": [p.iterations.tolist() for p in res.plans],
         "mpc": {"horizon": st.horizon, "replan_interval": st.replan_interval, "iterations": st.iterations,
-                "control_dt": st.control_dt, "open_loop_iterations": st.open_loop_iterations, "start": start},
+                "control_dt": st.control_dt, "open_loop_iterations": st.open_loop_iterations, "method": st.method,
+                "start": start},
         "scenarios": [_describe(sc) for sc in scenarios],
         "T": setup.T, "dt": dt, "substeps": res.substeps, "batch": B, "nodes": p0.nodes,
         "discretization": p0.discretization, "tau": setup.tau, "target": _per(targets0),

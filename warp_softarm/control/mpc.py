@@ -61,12 +61,14 @@ from warp_softarm.errors import InputError
 from warp_softarm.model.params import ArmParams
 from warp_softarm.physics.table import build_model, joint_table
 
-#: Default planning horizon (s): a quarter of the paper's T = 2, long enough to contain the arm's
-#: swing to a target and back to rest at the paper's parameters (docs/control.md).
-HORIZON = 0.5
+#: Default planning horizon (s). Measured (N = 10, Test 2 parameters, the arm holding the target,
+#: docs/control.md): with 0.2 s plans the closed loop lets the hold drift (J 2.7x the open loop's),
+#: with 0.3 and 0.4 s it holds it to 0.1% in J and tracks a moving target 4-4.3x better.
+HORIZON = 0.3
 #: Default re-plan interval (s): five 10 ms control samples of each plan are applied.
 REPLAN_INTERVAL = 0.05
-#: Default L-BFGS iterations per plan (each plan is warm-started, so few are needed).
+#: Default L-BFGS iterations per plan (warm-started plans need few: 3, 5 and 8 iterations track
+#: the moving target 3.2x, 4.3x and 5.2x better than the open loop, docs/control.md).
 ITERATIONS = 10
 #: Initial states of run_mpc: at rest straight, or at rest in the static optimal shape.
 STARTS = ("rest", "hold")
@@ -99,6 +101,8 @@ class MPCSettings:
             that is at most CONTROL_DT = 10 ms and divides the re-plan interval).
         open_loop_iterations: L-BFGS iterations of the open-loop baseline (default: iterations x
             the number of plans, the closed loop's total).
+        method: the optimizer of the plans and of the open loop (``optimize_control``'s method;
+            default "lbfgs").
     """
 
     horizon: float = HORIZON
@@ -106,6 +110,7 @@ class MPCSettings:
     iterations: int = ITERATIONS
     control_dt: float | None = None
     open_loop_iterations: int | None = None
+    method: str = "lbfgs"
 
     def resolved(self, T: float, dt: float, prefix: str = "") -> "MPCSettings":
         """Checked against T and dt, with the defaults filled in (InputError names ``prefix + field``)."""
@@ -133,9 +138,13 @@ class MPCSettings:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise InputError(prefix + name, v, "must be a non-negative integer")
+        from warp_softarm.control.optimize import Method
+
+        if self.method not in [m.value for m in Method]:
+            raise InputError(prefix + "method", self.method, f"expected one of {[m.value for m in Method]}")
         plans = len(self.plan_times(T, replan))
         ol = self.iterations * plans if self.open_loop_iterations is None else self.open_loop_iterations
-        return MPCSettings(horizon, replan, int(self.iterations), control_dt, int(ol))
+        return MPCSettings(horizon, replan, int(self.iterations), control_dt, int(ol), self.method)
 
     @staticmethod
     def plan_times(T: float, replan: float) -> np.ndarray:
@@ -502,7 +511,7 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
     rest = None if q_start is None else (q_start, np.zeros_like(q_start))
     full = DynamicObjective(plist, uniq, T=T, substeps=sub, batch=len(uniq), initial_state=rest, **common)
     u_start = full.constant_control(u0)
-    open_res = optimize_control(full, u_start, max_iterations=st.open_loop_iterations)
+    open_res = optimize_control(full, u_start, method=st.method, max_iterations=st.open_loop_iterations)
     q_plant = None if q_start is None else q_start[inverse]
     plant_open = Plant(plist, scenarios, targets=tgt0, dt=dt, substeps=substeps, q0=q_plant, device=device)
     plant_open.set_control(full.control_times, open_res.u[inverse])
@@ -523,7 +532,7 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
         obj = DynamicObjective(plist, plant.target_at(t_k), T=horizon, substeps=sub, batch=B, initial_state=(q, v),
                                **common)
         warm = u_prev[:, :obj.control_times.size] if k == 0 else _shifted(u_prev, shift, obj.control_times.size)
-        res = optimize_control(obj, warm, max_iterations=st.iterations)
+        res = optimize_control(obj, warm, method=st.method, max_iterations=st.iterations)
         seconds.append(time.perf_counter() - t0)
         times = t_k + obj.control_times
         plant.set_control(times, res.u)
