@@ -23,6 +23,7 @@ COMMANDS = {
     "grasp": "static optimal grasping (paper Tests 5-8)",
     "simulate": "simulate the dynamics from a TOML config",
     "control": "dynamic optimal control with adjoint gradients (paper Sec. 3.2)",
+    "mpc": "closed-loop model predictive control against a disturbed plant",
     "study": "batched parameter studies (reachability maps, sweeps)",
     "paper": "reproduce everything the paper shows, plus a reachability map",
     "view": "open a Rerun recording in the viewer",
