@@ -16,6 +16,9 @@ the same), one CPU core (Warp's CPU backend runs a launch on one thread).
   lanes/fused objectives reuse that replay's checkpoints).
 - memory: DynamicObjective.memory_bytes()["total"] (segment pool + checkpoints) and the process peak RSS.
 
+Times are the process's CPU seconds (time.process_time): Warp's CPU backend runs a launch on one
+thread, and on a machine shared with other jobs CPU time is steadier than wall time.
+
 Optionally (--converge) the paper's dynamic Test 2 optimization end to end.
 
     .venv/bin/python benchmarks/bench_control.py [--T 2] [--batches 64 1024] [--precisions float64 float32]
@@ -80,20 +83,20 @@ def main(argv=None):
                 simulate(plist, small.tabulated(us), T=1e-3, dt=1e-3, targets=pre["target"], precision=precision,
                          substeps=1)
                 obj.memory_bytes()  # allocates the pools outside the timings
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 simulate(plist, obj.tabulated(u), T=args.T, dt=1e-3, targets=pre["target"], precision=precision,
                          substeps=obj.substeps)
-                t_fwd = time.perf_counter() - t0
-                t0 = time.perf_counter()
+                t_fwd = time.process_time() - t0
+                t0 = time.process_time()
                 obj.gradient(u)
-                t_grad = time.perf_counter() - t0
+                t_grad = time.process_time() - t0
                 u = 0.5001 * obj.constant_control(np.ones((B, args.nodes + 1)))  # a control not seen yet
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 obj.forward(u)
-                t_ls = time.perf_counter() - t0
-                t0 = time.perf_counter()
+                t_ls = time.process_time() - t0
+                t0 = time.process_time()
                 obj.gradient(u)
-                t_warm = time.perf_counter() - t0
+                t_warm = time.process_time() - t0
                 mem = obj.memory_bytes()["total"] / 2**20
                 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
                 n_seg = -(-obj.n_intervals // obj.segment_intervals)
@@ -104,12 +107,12 @@ def main(argv=None):
     if args.converge:
         from warp_softarm.control.optimize import compare_static_dynamic
 
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         cmp = compare_static_dynamic(params_from_preset(get_preset("paper-dynamic-test2"),
                                                         discretization=args.discretization), pre["target"],
                                      T=2.0, dt=1e-3, tau=pre["tau"], max_iterations=args.max_iterations)
         r = cmp.result
-        print(f"paper dynamic Test 2 (N = 50, T = 2): {time.perf_counter() - t0:.1f} s end to end, "
+        print(f"paper dynamic Test 2 (N = 50, T = 2): {time.process_time() - t0:.1f} s end to end, "
               f"{r.wall_seconds:.1f} s optimizing, {r.gradients} gradients, {r.forwards} line-search rollouts, "
               f"stop: {r.reason[0]}, J {r.initial.total_J[0]:.6g} -> {r.parts.total_J[0]:.6g}")
 
