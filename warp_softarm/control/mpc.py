@@ -277,6 +277,7 @@ class Plant:
         n1 = self.params[0].nodes + 1
         self.s = self.params[0].s
         self.inv_mass = np.stack([joint_table(p)["inv_mass"] for p in self.params])  # (B, N+1), 0 at the clamp
+        self._tabulate_disturbances()
         q0 = initial_positions(self.params[0], B, None) if q0 is None else np.broadcast_to(q0, (B, n1, 2)).copy()
         self.rollout = Rollout(self.model, TabulatedControl(np.zeros(1), np.zeros((1, 1, n1))), q0,
                                targets=self.targets0, dt=dt, substeps=self.substeps, max_newton=MAX_NEWTON)
@@ -289,6 +290,30 @@ class Plant:
         self._record(self.rollout.measure())
 
     # ---------------------------------------------------------------- control and disturbances
+    def _tabulate_disturbances(self) -> None:
+        """The scenarios as per-instance arrays (the per-frame work is then vectorized over B)."""
+        B, s, nan = self.batch, self.s, np.nan
+
+        def joints(rng):  # joints with s in [a, b] (none for None), never the clamp
+            if rng is None:
+                return np.zeros(s.size, dtype=bool)
+            return (s >= rng[0] - 1e-12) & (s <= rng[1] + 1e-12) & (np.arange(s.size) > 0)
+
+        sc = self.scenarios
+        tm = [x.target_motion for x in sc]
+        self._motion = {"by": np.array([m.by if m else (0.0, 0.0) for m in tm], dtype=np.float64).reshape(B, 2),
+                        "t0": np.array([m.t0 if m else 0.0 for m in tm]),  # none: by = 0
+                        "t1": np.array([m.t1 if m else 0.0 for m in tm])}
+        imp = [x.impulse for x in sc]
+        self._impulse = {"t": np.array([i.t if i else nan for i in imp]),
+                         "on": np.stack([joints(i.s if i else None) for i in imp]),
+                         "dv": np.array([i.dv if i else (0.0, 0.0) for i in imp], dtype=np.float64).reshape(B, 2)}
+        ld = [x.load for x in sc]
+        self._load = {"t0": np.array([x.t[0] if x else np.inf for x in ld]),
+                      "t1": np.array([x.t[1] if x else np.inf for x in ld]),
+                      "on": np.stack([joints(x.s if x else None) for x in ld]),
+                      "force": np.array([x.force if x else (0.0, 0.0) for x in ld], dtype=np.float64).reshape(B, 2)}
+
     def set_control(self, times, values) -> None:
         """Apply u (B or 1, M, N+1) sampled at absolute times (M,) from now on (linear in t, held
         outside); the forces of the current state are re-evaluated with it."""
@@ -304,23 +329,22 @@ class Plant:
 
     def target_at(self, t) -> np.ndarray:
         """q*(t) of every scenario (B, 2)."""
-        out = self.targets0.copy()
-        for b, sc in enumerate(self.scenarios):
-            if sc.target_motion is not None:
-                out[b] += sc.target_motion.offset(t)
-        return out
+        m = self._motion
+        w = np.where(m["t1"] > m["t0"], np.clip((t - m["t0"]) / np.maximum(m["t1"] - m["t0"], 1e-300), 0.0, 1.0),
+                     (t >= m["t0"]).astype(np.float64))
+        return self.targets0 + w[:, None] * m["by"]
 
     def _kick(self, t: float) -> None:
         """The velocity increments of impulses at t and loads active on [t, t + dt), then the projection."""
-        dv = np.zeros((self.batch,) + self.inv_mass.shape[1:] + (2,))
         tol = 1e-9 * self.dt
-        for b, sc in enumerate(self.scenarios):
-            if sc.impulse is not None and abs(sc.impulse.t - t) <= tol:
-                on = (self.s >= sc.impulse.s[0] - 1e-12) & (self.s <= sc.impulse.s[1] + 1e-12) & (self.inv_mass[b] > 0)
-                dv[b, on] += np.asarray(sc.impulse.dv)
-            if sc.load is not None and sc.load.t[0] - tol <= t < sc.load.t[1] - tol:
-                on = (self.s >= sc.load.s[0] - 1e-12) & (self.s <= sc.load.s[1] + 1e-12)
-                dv[b, on] += np.asarray(sc.load.force)[None] * (self.dt * self.inv_mass[b, on])[:, None]
+        imp, load = self._impulse, self._load
+        now = np.abs(imp["t"] - t) <= tol
+        active = (load["t0"] - tol <= t) & (t < load["t1"] - tol)
+        if not (now.any() or active.any()):
+            return
+        dv = (now[:, None, None] * imp["on"][..., None] * imp["dv"][:, None, :]
+              + active[:, None, None] * load["on"][..., None] * load["force"][:, None, :]
+              * (self.dt * self.inv_mass)[..., None])
         if not dv.any():
             return
         ro, T, m = self.rollout, self.rollout.types, self.model
