@@ -138,8 +138,10 @@ def test_float32_runs_at_its_tolerance(paper_params):
 
 
 def test_divergence_names_the_step(paper_params):
-    """A step too large for the Newton solve (h = 0.02, a full-strength control step) is an error, never garbage."""
-    with pytest.raises(SimulationDiverged, match=r"arm 1: the implicit step h = 0.02 from t = 0 did not converge"):
+    """A step too large for the Newton solve (h = 0.02, a full-strength control step; halved 4 times it
+    still fails at t = 0.1) is an error naming the step, never garbage."""
+    with pytest.raises(SimulationDiverged, match=r"arm 1: the implicit step h = 0.02 from t = [0-9.]+ did not converge "
+                                                 r"in \d+ Newton iterations even halved 4 times"):
         simulate(paper_params, np.stack([np.zeros(51), np.ones(51)]), T=0.2, dt=0.02, substeps=1,
                  integrator="implicit")
 
@@ -203,6 +205,29 @@ def test_taped_gradient_matches_central_differences():
         fd = (ro.loss_and_gradient(plus, gradient=False)[0].sum()
               - ro.loss_and_gradient(minus, gradient=False)[0].sum()) / (2 * eps)
         assert abs(grad[idx] - fd) <= GRAD_RTOL * abs(fd), (idx, grad[idx], fd)
+
+
+def test_halves_a_step_where_newton_fails():
+    """Paper Test 2 (I = [0.35, 0.65], u = 0.25 switched on at t = 0) at N = 100: the step in the control
+    launches bending waves faster than h = 1e-3 resolves and the Newton solve fails on a few steps; those
+    are redone as halves (the arm's own: a batch with a calm arm gives each arm its solo trajectory),
+    and the result follows the explicit integrator's to its time error."""
+    from warp_softarm.dynamics.implicit import ImplicitRollout
+    from warp_softarm.dynamics.state import as_tabulated, initial_positions
+    from warp_softarm.physics.table import build_model
+
+    p = make_params(100, deactivate=[[0.35, 0.65]])
+    u = np.stack([np.full(101, 0.25), np.zeros(101)])
+    ro = ImplicitRollout(build_model(p), as_tabulated(u, 100), initial_positions(p, 2), targets=np.zeros((1, 2)),
+                         dt=1e-3, substeps=1)
+    ro.advance(50)
+    ro.check()
+    halved = ro.halved_steps
+    assert halved[0] > 0 and halved[1] == 0, halved
+    alone = simulate(p, u[0], T=0.05, dt=1e-3, integrator="implicit")
+    np.testing.assert_array_equal(ro.state.numpy()[0][0], alone.q[-1, 0])
+    explicit = simulate(p, u[0], T=0.05, dt=1e-3)
+    assert np.abs(alone.tip - explicit.tip).max() < 5e-3, np.abs(alone.tip - explicit.tip).max()
 
 
 def test_converges_at_large_n():

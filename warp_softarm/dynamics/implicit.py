@@ -36,6 +36,8 @@ MAX_NEWTON = 20
 #: The Newton iteration reuses the step's factored Jacobian (a chord iteration) while each update
 #: is below this fraction of the previous one, and refactors where it is not.
 CHORD_RATE = 0.05
+#: A step whose Newton solve fails is redone as two halves, down to h / 2^MAX_HALVINGS.
+MAX_HALVINGS = 4
 #: Convergence: the last Newton update below this times l (float64 / float32) ...
 NEWTON_TOL = {"float64": 1e-10, "float32": 1e-4}
 #: ... and max |d_k|^2/l^2 - 1 below the precision's constraint_tol, or the round-off floor of
@@ -59,7 +61,8 @@ class ImplicitRollout:
     """
 
     def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
-                 max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE):
+                 max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE,
+                 max_halvings: int = MAX_HALVINGS):
         from warp_softarm.dynamics.integrator import Rollout
 
         # the explicit rollout owns the state, the control, the observables and their rows
@@ -67,7 +70,7 @@ class ImplicitRollout:
         self.model, self.types = model, self._base.types
         self.kernels = implicit_step(model.precision)
         self.batch, self.dt, self.substeps, self.step = self._base.batch, self._base.dt, self._base.substeps, self._base.step
-        self.max_newton, self.chord_rate = int(max_newton), float(chord_rate)
+        self.max_newton, self.chord_rate, self.max_halvings = int(max_newton), float(chord_rate), int(max_halvings)
         T, dev, B, n = self.types, model.device, self.batch, model.nodes
 
         def rows(dtype, width=n + 1):
@@ -79,6 +82,7 @@ class ImplicitRollout:
         self.rhs = rows(T.real, 3 * n)
         self.newton = wp.zeros(B, dtype=int, device=dev)
         self.factors = wp.zeros(B, dtype=int, device=dev)
+        self.halved = wp.zeros(B, dtype=int, device=dev)
         self.steps_done = 0
         self.time = 0.0
 
@@ -101,10 +105,11 @@ class ImplicitRollout:
         wp.launch(self.kernels.advance_arms_implicit, dim=self.batch,
                   inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times,
                           T.real(self.time), T.real(self.step), steps, self.steps_done,
-                          T.real(constraint_tolerance(T, m.nodes)), T.real(NEWTON_TOL[T.name]), self.max_newton, T.real(self.chord_rate),
+                          T.real(constraint_tolerance(T, m.nodes)), T.real(NEWTON_TOL[T.name]), self.max_newton, T.real(self.chord_rate), self.max_halvings,
                           b.state.q, b.state.qd, self.lam, b.target,
                           self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs, b.cp, b.dp],
-                  outputs=[b.sigma, b.status, b.constraint_error, self.newton, self.factors], device=m.device)
+                  outputs=[b.sigma, b.status, b.constraint_error, self.newton, self.factors, self.halved],
+                  device=m.device)
         self.steps_done += steps
         self.time = self.steps_done * self.step
         b.time = self.time
@@ -119,7 +124,8 @@ class ImplicitRollout:
             err = float(self._base.constraint_error.numpy()[arm])
             raise SimulationDiverged(
                 f"arm {arm}: the implicit step h = {self.step:.3g} from t = {t_fail:.6g} did not converge in "
-                f"{self.max_newton} Newton iterations (last residual/update {err:.3g}): the step is too large "
+                f"{self.max_newton} Newton iterations even halved {self.max_halvings} times (to h = "
+                f"{self.step / 2**self.max_halvings:.3g}; last residual/update {err:.3g}): the step is too large "
                 f"for the Newton solve; use a smaller dt or more --substeps")
 
     def measure(self) -> dict[str, np.ndarray]:
@@ -133,3 +139,8 @@ class ImplicitRollout:
     @property
     def factorizations(self) -> np.ndarray:
         return self.factors.numpy().astype(np.int64)
+
+    @property
+    def halved_steps(self) -> np.ndarray:
+        """Per arm, the steps redone as two halves since the start (Newton failed at their size)."""
+        return self.halved.numpy().astype(np.int64)

@@ -246,7 +246,7 @@ class ImplicitTapedRollout:
         rhs = self._rows(T.real, 3 * n)
         status = wp.zeros(B, dtype=int, device=dev)
         cerr = wp.zeros(B, dtype=T.real, device=dev)
-        counts = [wp.zeros(B, dtype=int, device=dev) for _ in range(2)]
+        counts = [wp.zeros(B, dtype=int, device=dev) for _ in range(3)]  # no halving: a fixed-step map
         tape = wp.Tape()
         with tape:
             wp.launch(ts.tip_target_distance, dim=B, inputs=[q[0], self.targets, n, 0], outputs=[jq], device=dev)
@@ -258,10 +258,10 @@ class ImplicitTapedRollout:
                           inputs=[m.joint, l_real, n, u, u_times, T.real(i * h), h_real, 1, i,
                                   T.real(constraint_tolerance(T, n, TAPED_CONSTRAINT_TOL)), T.real(TAPED_NEWTON_TOL),
                                   TAPED_MAX_NEWTON,
-                                  T.real(0.05), x, scratch["v_tmp"], lam, scratch["target"],
+                                  T.real(0.05), 0, x, scratch["v_tmp"], lam, scratch["target"],
                                   scratch["q_old"], scratch["v_old"], scratch["y"], scratch["vh"], scratch["force"],
                                   scratch["fric"], band, rhs, scratch["cp"], scratch["dp"]],
-                          outputs=[scratch["sigma"], status, cerr, counts[0], counts[1]], device=dev,
+                          outputs=[scratch["sigma"], status, cerr, counts[0], counts[1], counts[2]], device=dev,
                           record_tape=False)
                 if gradient:
                     tape.record_func(self._solve_adjoint(u, u_times, i, q[i], v[i], x, lam), [q[i], v[i], x, lam])

@@ -243,91 +243,60 @@ def implicit_step(precision) -> _pytypes.SimpleNamespace:
             worst = wp.max(worst, wp.max(wp.abs(dx[0]), wp.abs(dx[1])))
         return worst / link_length
 
-    @wp.kernel(module="unique")
-    def advance_arms_implicit(
-        # model
-        joint: P.JointRows, link_length: R, nodes: int,
-        # control
-        u: P.Controls, u_times: wp.array(dtype=R),
-        # integration
-        t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
-        chord_rate: R,
-        # state, advanced in place
-        q: P.Vec2Rows, qd: P.Vec2Rows, lam: P.RealRows, target: P.RealRows,
-        # scratch rows
-        q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
-        fric: P.Vec2Rows, band: Band, rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
-        # out
-        sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
-        newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
-    ):
-        """Advance every arm by ``steps`` implicit steps of size h (one thread per arm).
-
-        Newton: the Jacobian is assembled and factored at the first iteration of a step and reused
-        (a chord iteration) while each update is below ``chord_rate`` times the previous one, refreshed
-        at the iterate where the contraction was slower; converged when the last
-        update is below newton_tol l and max |C_k|/l^2 <= constraint_tol; a step that does not converge
-        in max_newton iterations (or meets a zero/NaN pivot) stops the arm: status = its global step + 1.
-        """
-        arm = wp.tid()
-        if status_out[arm] != 0:
-            return
-        pa = arm % joint.shape[0]
-        ua = arm % u.shape[0]
-        n = nodes
+    @wp.func
+    def implicit_substep(joint: P.JointRows, pa: int, ua: int, arm: int, n: int, u: P.Controls,
+                         u_times: wp.array(dtype=R), t_mid: R, step: R, link_length: R, constraint_tol: R,
+                         newton_tol: R, max_newton: int, chord_rate: R,
+                         q: P.Vec2Rows, qd: P.Vec2Rows, lam: P.RealRows, target: P.RealRows,
+                         q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
+                         fric: P.Vec2Rows, band: Band, rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
+                         sigma_out: P.RealRows, factor_out: wp.array(dtype=int)):
+        """One step of size h from (q, qd) in place; returns (converged, max |C|/l^2, last update / l,
+        Newton iterations). On failure q_old, v_old hold the start of the step (q_n, v_n)."""
         rows = 3 * n
         inv_step = R(1.0) / step
-        worst_all = constraint_error_out[arm]
-        if u.shape[1] == 1:
-            K.eval_control_targets(joint, pa, u, u_times, ua, t_start, arm, n, target)
-        for i in range(steps):
-            if u.shape[1] > 1:
-                K.eval_control_targets(joint, pa, u, u_times, ua, t_start + (R(i) + R(0.5)) * step, arm, n, target)
-            for k in range(n + 1):
-                # predictor: second-order extrapolation q + h v_n + h/2 (v_n - v_n-1) (v_old holds v_n-1),
-                # with the last step's multipliers as the start
-                v_k = qd[arm, k]
-                q_old[arm, k] = q[arm, k]
-                q[arm, k] = q[arm, k] + step * (R(1.5) * v_k - R(0.5) * v_old[arm, k])
-                v_old[arm, k] = v_k
-            it = int(0)
-            dx = R(1.0e30)
-            cres = R(0.0)
-            ok = int(0)
-            refresh = int(1)
-            while it <= max_newton:
-                midpoint_state(arm, n, step, q_old, q, y, vh)
-                K.eval_conservative_forces(joint, pa, y, target, arm, n, link_length, force)
-                K.eval_friction_forces(joint, pa, vh, arm, n, link_length, fric)
-                cres = step_residual(joint, pa, arm, n, step, link_length, q_old, v_old, q, lam, force, fric, rhs)
-                if dx <= newton_tol and cres <= constraint_tol:
-                    ok = 1
+        if u.shape[1] > 1:
+            K.eval_control_targets(joint, pa, u, u_times, ua, t_mid, arm, n, target)
+        for k in range(n + 1):
+            # predictor: second-order extrapolation q + h v_n + h/2 (v_n - v_n-1) (v_old holds v_n-1),
+            # with the last step's multipliers as the start
+            v_k = qd[arm, k]
+            q_old[arm, k] = q[arm, k]
+            q[arm, k] = q[arm, k] + step * (R(1.5) * v_k - R(0.5) * v_old[arm, k])
+            v_old[arm, k] = v_k
+        it = int(0)
+        dx = R(1.0e30)
+        cres = R(0.0)
+        ok = int(0)
+        refresh = int(1)
+        while it <= max_newton:
+            midpoint_state(arm, n, step, q_old, q, y, vh)
+            K.eval_conservative_forces(joint, pa, y, target, arm, n, link_length, force)
+            K.eval_friction_forces(joint, pa, vh, arm, n, link_length, fric)
+            cres = step_residual(joint, pa, arm, n, step, link_length, q_old, v_old, q, lam, force, fric, rhs)
+            if dx <= newton_tol and cres <= constraint_tol:
+                ok = 1
+                break
+            if it == max_newton or not (cres < R(1.0e3)):
+                break
+            if refresh != 0:
+                assemble_jacobian(joint, pa, arm, n, step, link_length, q_old, y, q, target, band)
+                piv = band_factor(band, arm, rows)
+                factor_out[arm] = factor_out[arm] + 1
+                refresh = 0
+                if not (piv > R(0.0)):
                     break
-                if it == max_newton or not (cres < R(1.0e3)):
-                    break
-                if refresh != 0:
-                    assemble_jacobian(joint, pa, arm, n, step, link_length, q_old, y, q, target, band)
-                    piv = band_factor(band, arm, rows)
-                    factor_out[arm] = factor_out[arm] + 1
-                    refresh = 0
-                    if not (piv > R(0.0)):
-                        break
-                band_solve(band, arm, rows, rhs)
-                dx_new = newton_update(arm, n, link_length, rhs, q, lam)
-                if not (dx_new < R(1.0e3)):
-                    dx = dx_new
-                    break
-                # chord iteration while it contracts fast; a fresh Jacobian when it slows down
-                if dx_new > chord_rate * dx:
-                    refresh = 1
+            band_solve(band, arm, rows, rhs)
+            dx_new = newton_update(arm, n, link_length, rhs, q, lam)
+            if not (dx_new < R(1.0e3)):
                 dx = dx_new
-                it += 1
-            newton_out[arm] = newton_out[arm] + it
-            if ok == 0:
-                status_out[arm] = step_offset + i + 1
-                constraint_error_out[arm] = wp.max(cres, dx)
-                return
-            worst_all = wp.max(worst_all, cres)
+                break
+            # chord iteration while it contracts fast; a fresh Jacobian when it slows down
+            if dx_new > chord_rate * dx:
+                refresh = 1
+            dx = dx_new
+            it += 1
+        if ok != 0:
             # v* = 2 vh - v_n + w G(q_n)^T Lambda / h, then G(q_n+1) v_n+1 = 0
             for j in range(1, n + 1):
                 r_j = q_old[arm, j] - q_old[arm, j - 1]
@@ -339,6 +308,76 @@ def implicit_step(precision) -> _pytypes.SimpleNamespace:
                 qd[arm, j] = (R(2.0) * vh[arm, j] - v_old[arm, j]
                               + inv_step * C.constraint_impulse(joint[pa, j].inv_mass, lam[arm, j], r_j, lam_next, r_next))
             C.project_velocities(joint, pa, arm, n, q, qd, cp, dp, R(-2.0) * link_length * inv_step, qd, sigma_out)
+        return ok, cres, dx, it
+
+    @wp.kernel(module="unique")
+    def advance_arms_implicit(
+        # model
+        joint: P.JointRows, link_length: R, nodes: int,
+        # control
+        u: P.Controls, u_times: wp.array(dtype=R),
+        # integration
+        t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
+        chord_rate: R, max_halvings: int,
+        # state, advanced in place
+        q: P.Vec2Rows, qd: P.Vec2Rows, lam: P.RealRows, target: P.RealRows,
+        # scratch rows
+        q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
+        fric: P.Vec2Rows, band: Band, rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
+        # out
+        sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+        newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int), halvings_out: wp.array(dtype=int),
+    ):
+        """Advance every arm by ``steps`` implicit steps of size h (one thread per arm).
+
+        Newton: the Jacobian is assembled and factored at the first iteration of a step and reused
+        (a chord iteration) while each update is below ``chord_rate`` times the previous one, refreshed
+        at the iterate where the contraction was slower; converged when the last update is below
+        newton_tol l and max |C_k|/l^2 <= constraint_tol. A step whose Newton solve fails (max_newton
+        iterations, a zero/NaN pivot) is redone from its start as two of half the size, down to
+        h / 2^max_halvings (halvings_out counts the redone steps), coarsening again where aligned;
+        below that the arm stops: status = its global step + 1. The halving is the arm's own, so a
+        batch integrates every arm as it would alone.
+        """
+        arm = wp.tid()
+        if status_out[arm] != 0:
+            return
+        pa = arm % joint.shape[0]
+        ua = arm % u.shape[0]
+        n = nodes
+        worst_all = constraint_error_out[arm]
+        if u.shape[1] == 1:
+            K.eval_control_targets(joint, pa, u, u_times, ua, t_start, arm, n, target)
+        ticks_per_step = int(1) << max_halvings
+        for i in range(steps):
+            t_i = t_start + R(i) * step
+            ticks = int(0)
+            level = int(0)
+            while ticks < ticks_per_step:
+                span = ticks_per_step >> level
+                h = step / R(int(1) << level)
+                t_mid = t_i + step * (R(ticks) + R(0.5) * R(span)) / R(ticks_per_step)
+                ok, cres, dx, it = implicit_substep(joint, pa, ua, arm, n, u, u_times, t_mid, h, link_length,
+                                                    constraint_tol, newton_tol, max_newton, chord_rate, q, qd, lam,
+                                                    target, q_old, v_old, y, vh, force, fric, band, rhs, cp, dp,
+                                                    sigma_out, factor_out)
+                newton_out[arm] = newton_out[arm] + it
+                if ok != 0:
+                    worst_all = wp.max(worst_all, cres)
+                    ticks += span
+                    if level > 0 and ticks % (2 * span) == 0:
+                        level -= 1
+                else:
+                    # back to the start of the failed step (q_n, v_n), half the step
+                    for k in range(n + 1):
+                        q[arm, k] = q_old[arm, k]
+                        qd[arm, k] = v_old[arm, k]
+                    halvings_out[arm] = halvings_out[arm] + 1
+                    level += 1
+                    if level > max_halvings:
+                        status_out[arm] = step_offset + i + 1
+                        constraint_error_out[arm] = wp.max(cres, dx)
+                        return
         constraint_error_out[arm] = worst_all
 
     return _pytypes.SimpleNamespace(
