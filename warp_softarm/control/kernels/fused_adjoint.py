@@ -49,9 +49,10 @@ step cost ~30-80 us each on Warp's CPU backend; measured at N = 50, T = 2, B = 1
 docs/control.md): gradient 0.275 s fused against 9.62 s taped (32x its forward), at B = 64,
 T = 0.2: 3.28 s against 7.82 s. Warp's autodiff cannot run inside this kernel either: the
 step is a loop-carried recursion (Thomas sweeps, Newton), which Warp's reverse mode does not
-replay. Why lanes: at B = 64, N = 50, T = 2 (float64, one core) the one-arm-per-thread adjoint
-took 36.5 s, 12x the vector-lane forward of the same batch (3.1 s); benchmarks/bench_control.py
-has the lane figures.
+replay. Why lanes: at B = 64, N = 50, T = 2 (float64, one core, 24 substeps; CPU seconds,
+benchmarks/bench_control.md) the one-arm-per-thread adjoint takes 60.8 s, 9.4x the vector-lane
+forward of the same batch (6.5 s); in lanes 30.4 s (4.6x; 20.6 s = 3.1x after a line search,
+whose checkpoints it reuses).
 
 The result is accumulated into ``u_grad`` (B, M, N+1); ``adj_q``/``adj_v`` carry the adjoint of
 the segment's last state in and of its first state out (in the layout's rows).
@@ -67,6 +68,7 @@ import warp as wp
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
 from warp_softarm.dynamics.kernels.rollout import rollout
 from warp_softarm.dynamics.kernels.rollout_groups import group_joint_array, rollout_groups
+from warp_softarm.physics.contact import contact
 from warp_softarm.physics.terms import physics, precision_factory
 
 
@@ -76,10 +78,21 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
     P = physics(precision)
     R, V = P.real, P.vec2
     RO = rollout(precision)
+    CT = contact(precision)
 
     @wp.func
     def joint_row(joint: P.JointRows, i: int) -> int:
         return i % joint.shape[0]
+
+    @wp.func
+    def obstacle_forces(ob: CT.Obstacle, i: int, batch: int, q: P.Vec2Rows, out: P.Vec2Rows):
+        """out += F_obs(q) (physics/contact.py)."""
+        CT.add_obstacle_forces(ob, i, q, out)
+
+    @wp.func
+    def obstacle_adjoint(ob: CT.Obstacle, i: int, batch: int, q: P.Vec2Rows, fbar: P.Vec2Rows, qbar: P.Vec2Rows):
+        """qbar += (dF_obs/dq)^T fbar (physics/contact.py's Hessian-vector product)."""
+        CT.obstacle_force_adjoint(ob, i, q, fbar, qbar)
 
     @wp.func
     def friction(joint: P.JointRows, pa: int, v: P.Vec2Rows, i: int, n: int, link_length: R, out: P.Vec2Rows):
@@ -172,6 +185,7 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(
         lanes=0, Joint=P.JointRows, Rows=P.Vec2Rows, Reals=P.RealRows, Steps=wp.array3d(dtype=V),
         RealSteps=wp.array3d(dtype=R), joint_row=joint_row, friction=friction, forces=forces,
+        obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint,
         kick_with_friction=kick_with_friction, target_xy=target_xy, control_du=control_du,
         add_control_grad=add_control_grad, start=start, record_divergence=record_divergence,
         write_outputs=write_outputs, write_segment=write_segment, load_row=load_row, store_row=store_row,
@@ -197,10 +211,22 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
     R, V = P.real, P.vec2
     RG = rollout_groups(precision, K)
     RL, Rows, LaneRows, LaneSteps, GJRows = RG.real_lanes, RG.Rows, RG.LaneRows, RG.LaneSteps, RG.GJRows
+    CT = contact(precision)
 
     @wp.func
     def joint_row(joint: GJRows, g: int) -> int:
         return g
+
+    @wp.func
+    def obstacle_forces(ob: CT.Obstacle, g: int, batch: int, q: LaneRows, out: LaneRows):
+        RG.add_obstacle_forces(ob, g, batch, q.x, q.y, out.x, out.y)
+
+    @wp.func
+    def obstacle_adjoint(ob: CT.Obstacle, g: int, batch: int, q: LaneRows, fbar: LaneRows, qbar: LaneRows):
+        """qbar += (dF_obs/dq)^T fbar lane by lane (physics/contact.py)."""
+        for lane in range(wp.static(K)):
+            CT.obstacle_force_adjoint_lane(ob, RG.lane_arm(g, lane, batch), g, lane, q.x, q.y, fbar.x, fbar.y,
+                                           qbar.x, qbar.y)
 
     @wp.func
     def friction(joint: GJRows, g: int, v: LaneRows, i: int, n: int, link_length: R, out: LaneRows):
@@ -330,7 +356,7 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(
         lanes=K, Joint=GJRows, Rows=LaneRows, Reals=Rows, Steps=LaneSteps, RealSteps=wp.array3d(dtype=RL),
         joint_row=joint_row, friction=friction, forces=forces, kick_with_friction=kick_with_friction,
-        target_xy=target_xy, control_du=control_du, add_control_grad=add_control_grad,
+        obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint, target_xy=target_xy, control_du=control_du, add_control_grad=add_control_grad,
         start=start, record_divergence=record_divergence, write_outputs=write_outputs, write_segment=write_segment,
         load_row=load_row, store_row=store_row,
         threads=lambda batch: -(-batch // K), joint=lambda model, batch: group_joint_array(model, batch, K),
@@ -348,6 +374,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     R = P.real
     C = chain_solves(precision)
     L = one_arm_layout(precision) if lanes == 0 else lane_layout(precision, lanes)
+    CT = contact(precision)
     get_xy, set_xy, link_xy, times, dot_xy, zero_like = C.get_xy, C.set_xy, C.link_xy, P.times, P.dot_xy, P.zero_like
 
     @wp.func
@@ -379,13 +406,15 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, target: Any, n: int, link_length: R,
-                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, u_grad: P.Controls):
+                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, u_grad: P.Controls,
+                      ob: CT.Obstacle):
         """qbar += (dF/dq)^T fbar, u_grad += (dF/du)^T fbar (fbar_0 ignored: F_0 = 0); ``target``: the
         control targets the replay's forces used (stored: no second sine).
 
         F = -Delta^T g (g_k = dV/dd_k), so with gbar = -Delta fbar per joint (abar, bbar):
         dbar = H_d gbar (physics.joint_hessian_product_xy), qbar += Delta^T dbar, and the target's
-        share d(grad V_k . gbar)/dtarget_k times dtarget_k/du_k.
+        share d(grad V_k . gbar)/dtarget_k times dtarget_k/du_k. An object adds its Hessian-vector
+        product (physics/contact.py: F_obs = -grad V_obs, qbar -= H_obs fbar).
         """
         zero = zero_like(joint[pa, 0].inv_mass)
         zero_row(dbar, i, n, zero)
@@ -424,6 +453,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             x, y = get_xy(qbar, i, j)
             dx, dy = get_xy(dbar, i, j)
             set_xy(qbar, i, j, x + dx - nx, y + dy - ny)
+        if ob.active != 0:
+            L.obstacle_adjoint(ob, i, batch, q, fbar, qbar)
 
     @wp.func
     def kick_adjoint(joint: Any, pa: int, i: int, xbar: Any, n: int, link_length: R, step: R,
@@ -449,7 +480,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     @wp.func
     def replay_step(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
                     lo: int, hi: int, w: R, step: R, iterations: int, qa: Any, qb: Any, v: Any,
-                    vh: Any, qp: Any, force: Any, fric: Any, tgt: Any, lam: Any, mu: Any, cp: Any, dp: Any):
+                    vh: Any, qp: Any, force: Any, fric: Any, tgt: Any, lam: Any, mu: Any, cp: Any, dp: Any,
+                    ob: CT.Obstacle):
         """One step of the taped replay: (qa, v, force = F(qa)) -> (qb, v, force = F(qb, u(lo, hi, w))),
         with the control targets of the new forces in tgt and the step's multipliers in lam, mu."""
         half = R(0.5) * step
@@ -470,6 +502,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             set_xy(qp, i, j, px + step * hx, py + step * hy)
         C.project_positions(joint, pa, i, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
         L.forces(joint, pa, i, batch, qb, n, link_length, u, lo, hi, w, tgt, force)
+        if ob.active != 0:
+            L.obstacle_forces(ob, i, batch, qb, force)
         L.kick_with_friction(joint, pa, i, force, fric, n, link_length, half, v)
         C.project_velocities(joint, pa, i, n, qb, v, cp, dp, R(1.0), v, mu)
 
@@ -493,6 +527,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         # relative link-length residual after a projection
         jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R), status_out: wp.array(dtype=int),
         error_out: wp.array(dtype=R),
+        # the object as an obstacle (active = 0: none)
+        obstacle: CT.Obstacle,
     ):
         """J's state parts of the replay the segment adjoint differentiates (the line searches'
         objective), and the checkpoints of a gradient."""
@@ -508,10 +544,12 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         total = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
         worst = zero
         L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[0], step_hi[0], step_w[0], tgt, force)
+        if obstacle.active != 0:
+            L.obstacle_forces(obstacle, i, batch, qa, force)
         for it in range(steps):
             s = it + 1
             replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
-                        qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp)
+                        qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp, obstacle)
             err = zero
             for k in range(1, n + 1):
                 dx, dy = link_xy(qb, i, k)
@@ -557,6 +595,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         adj_q: L.Rows, adj_v: L.Rows,
         # out
         u_grad: P.Controls, jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R),
+        # the object as an obstacle (active = 0: none)
+        obstacle: CT.Obstacle,
     ):
         i = wp.tid()
         pa = L.joint_row(joint, i)
@@ -570,11 +610,13 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         L.store_row(Vs, 0, i, n, v)
         loss = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
         L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], tgt, force)
+        if obstacle.active != 0:
+            L.obstacle_forces(obstacle, i, batch, qa, force)
         store_reals(TGs, 0, i, n, tgt)
         for it in range(steps):
             s = n0 + it + 1
             replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
-                        qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp)
+                        qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp, obstacle)
             store_reals(TGs, it + 1, i, n, tgt)
             copy_row(qb, i, n, qa)
             L.store_row(Qs, it + 1, i, n, qb)
@@ -619,7 +661,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             # forces at q_{i+1}
             s = n0 + it + 1
             force_adjoint(joint, pa, i, batch, qb, tgt, n, link_length, u, step_lo[s], step_hi[s], step_w[s], fbar,
-                          zbar, qbar, u_grad)
+                          zbar, qbar, u_grad, obstacle)
             # position projection: adj of q_i (qabar), qp (tmp), vh (ybar)
             zero_row(qabar, i, n, zero)
             zero_row(tmp, i, n, zero)
@@ -640,7 +682,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         # forces at the segment's first state
         copy_reals(TGs, 0, i, n, tgt)
         force_adjoint(joint, pa, i, batch, qa, tgt, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], fbar,
-                      zbar, qbar, u_grad)
+                      zbar, qbar, u_grad, obstacle)
         copy_row(qbar, i, n, adj_q)
         copy_row(xbar, i, n, adj_v)
 
