@@ -232,8 +232,8 @@ def test_optimizer_stops_on_stationarity_at_a_local_minimum():
 def _kinetic_problem():
     """The small problem with the paper's functional (final kinetic energy, a_v = 1): smooth (the
     curvature penalty never switches: |theta_k| stays far below alpha_k) but badly conditioned
-    (Hessian eigenvalues -3.5 ... 1.4e5 in the metric at L-BFGS's iterate 300), so that L-BFGS
-    does not converge in 300 iterations (docs/control.md)."""
+    (Hessian eigenvalues -3.5 ... 1.4e5 in the metric at L-BFGS's iterate 300): L-BFGS needs 837
+    iterations for stationarity 1e-3 (docs/control.md)."""
     from warp_softarm.control.adjoint import DynamicObjective, Weights
     from warp_softarm.model.params import make_params
 
@@ -246,7 +246,7 @@ def _kinetic_problem():
 NEWTON_TEST_ITERATIONS = 150
 
 
-def test_newton_cg_converges_where_lbfgs_does_not():
+def test_newton_cg_converges_with_the_final_kinetic_energy():
     """method="newton" (trust-region Newton-CG) takes the a_v = 1 problem to stationarity 1e-3
     within NEWTON_TEST_ITERATIONS, with J monotone, and the result is a local minimum: no
     feasible random perturbation lowers J beyond the first-order bound its stationarity leaves."""

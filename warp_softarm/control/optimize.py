@@ -21,10 +21,12 @@ step and the iteration counts do not depend on N or the control grid:
 Measured (docs/control.md, "What limits convergence"): on the small problem with the paper's
 final kinetic energy (N = 6, T = 0.1, a_v = 1) Newton-CG reaches stationarity 7e-5 in 81
 iterations and 861 gradients (0.9 s), where L-BFGS is at 3.8 after 300 iterations and needs 837
-(838 gradients, 1.9 s) for 9e-4: about the same gradients, ten times fewer iterations and line
-searches. On the paper's dynamic Test 2 neither converges (its J is only once continuously
-differentiable: the curvature penalty switches on and off along the trajectory), and L-BFGS
-lowers J faster per second; it stays the default.
+(838 gradients, 1.9 s) for 9e-4; batched over 4 targets, Newton-CG converges all in 213
+iterations and 2,684 batched gradients, L-BFGS in 837 and 838 (and in lower minima for two of
+them). So Newton-CG needs ~10x fewer iterations and line searches but 1-3x the gradients. On the
+paper's dynamic Test 2 neither converges (its J is only once continuously differentiable: the
+curvature penalty switches on and off along the trajectory), and L-BFGS lowers J faster per
+second. L-BFGS stays the default.
 
 Every instance of the batch has its own step sizes, history and stopping decision; the trial
 controls of all instances are evaluated in one batched rollout. Accepted steps satisfy Armijo,
@@ -78,6 +80,7 @@ UPPER_MARGIN = 1e-12
 #: actual to predicted decrease that accepts a step.
 TR_INITIAL_RMS = 0.1
 TR_ACCEPT = 1e-4
+TR_GROW = 0.75
 #: Newton-CG: CG stops at ||r|| <= eta ||g_P|| (metric norms), eta = min(CG_FORCING, sqrt(stationarity)).
 #: On the small a_v = 1 problem (tests/test_control.py) 0.01 reaches stationarity 1e-3 in ~80
 #: iterations and 860 gradients, 0.1 in ~125 and 830, 0.5 not in 100.
@@ -438,7 +441,7 @@ def _newton_cg(obj, st: _NewtonState, *, project, projected_gradient, M, lower, 
             norm = np.sqrt(np.sum(M * step * step, axis=(1, 2)))
             for b in np.flatnonzero(st.active & ~accepted):
                 if ok[b]:
-                    if ratio[b] > 0.75 and norm[b] >= 0.99 * radius[b]:
+                    if ratio[b] > TR_GROW and norm[b] >= 0.99 * radius[b]:
                         radius[b] = 2.0 * radius[b]
                     elif ratio[b] < 0.25:
                         radius[b] = 0.25 * norm[b]
@@ -464,7 +467,8 @@ def _newton_cg(obj, st: _NewtonState, *, project, projected_gradient, M, lower, 
         st.res = np.where(moved, projected_gradient(u_new, g_new), st.res)
         st.iterations += moved
         row = _log_row(it, st.parts, st.res / np.maximum(res0, 1e-300), np.where(moved, 1.0, 0.0))
-        row.update(cg_steps=cg_steps.tolist(), cg_end=end, radius=radius.tolist(), ratio=ratio.tolist())
+        row.update(cg_steps=cg_steps.tolist(), cg_end=end, radius=radius.tolist(),
+                   ratio=[float(x) if np.isfinite(x) else None for x in ratio])  # JSON-safe
         log.append(row)
         if callback:
             callback(row)
