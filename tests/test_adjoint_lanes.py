@@ -179,3 +179,23 @@ def test_memory_within_budget_at_batch_1024():
     assert mem["checkpoints"] == n_seg * B * n1 * 4 * item
     assert storage <= mem["segment_pool"] <= storage + 64 * B * n1 * item  # + the per-thread rows
     assert mem["total"] < 2 * 2**30
+
+
+def test_diverged_lanes_are_inf_and_leave_their_neighbours_alone():
+    """A step beyond the stability limit (h = 5e-3 > 4.5e-3 estimated, as in test_control): arms
+    driven at +-1 diverge and get J = inf in the line-search forward (the plain one raises); arms at
+    rest (u = 0) in the same groups keep the J they have without diverging neighbours."""
+    from warp_softarm.control.adjoint import DynamicObjective
+    from warp_softarm.errors import SimulationDiverged
+
+    kw = dict(T=0.1, dt=5e-3, substeps=1, adjoint="lanes")
+    obj = DynamicObjective(_stiff_params(), [0.3, -0.5], batch=ARMS, **kw)
+    u = np.sign(np.random.default_rng(1).normal(size=obj.control_shape)) * obj.control_mask[:, None, :]
+    calm = np.array([1, 4])
+    u[calm] = 0.0
+    J = obj.forward(u, allow_divergence=True).total_J
+    assert np.all(np.isinf(np.delete(J, calm))) and np.all(np.isfinite(J[calm]))
+    with pytest.raises(SimulationDiverged):
+        obj.forward(u)
+    quiet = DynamicObjective(_stiff_params(), [0.3, -0.5], batch=2, **kw)
+    assert np.array_equal(quiet.forward(u[calm]).total_J, J[calm])
