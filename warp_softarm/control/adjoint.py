@@ -49,6 +49,7 @@ from warp_softarm.dynamics.kernels.rollout_groups import default_lanes
 from warp_softarm.dynamics.kernels.rollout import DIVERGENCE_CONSTRAINT
 from warp_softarm.dynamics.kernels.rollout import rollout as rollout_kernels
 from warp_softarm.control.kernels.taped_step import taped_step
+from warp_softarm.physics.contact import obstacle_struct
 from warp_softarm.physics.table import build_model, choose_substeps, estimate_stable_step
 from warp_softarm.model.params import ArmParams
 from warp_softarm.model.precision import as_precision, types_of
@@ -179,13 +180,17 @@ class DynamicObjective:
         initial_state: (q, v), each (B, N+1, 2) or (N+1, 2), the state at t = 0 (default: rest at
             the straight shape). Every path (forward, lanes, fused, tape) starts from it; a
             receding-horizon plan starts from the plant's measured state (control/mpc.py).
+        obstacle: one or B statics objects (Circle, Rectangle, Polygon) as obstacles in the
+            dynamics (physics/contact.py: the inside term dist^2 chi / (2 obstacle_tau), default
+            tau the paper's 1e-4) on every path, the adjoints included. Contact damping
+            (simulate's obstacle_friction) is not in the adjoints.
     """
 
     def __init__(self, params: ArmParams | Sequence[ArmParams], targets=None, *, T: float, dt: float,
                  tau: float = 1e-4, control_dt: float | None = None, weights: Weights | None = None,
                  batch: int | None = None, substeps: int | None = None, segment_intervals: int | None = None,
                  newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
-                 adjoint: str = "lanes", initial_state=None):
+                 adjoint: str = "lanes", initial_state=None, obstacle=None, obstacle_tau: float | None = None):
         if adjoint not in ADJOINTS:
             raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
         self.adjoint = adjoint
@@ -269,6 +274,10 @@ class DynamicObjective:
                 if x.shape not in ((n1, 2), (1, n1, 2), (B, n1, 2)) or not np.all(np.isfinite(x)):
                     raise InputError(f"initial_state.{name}", x.shape, f"expected finite (B, N+1, 2) = ({B}, {n1}, 2) or (N+1, 2)")
                 setattr(self, f"{name}0", np.broadcast_to(x, (B, n1, 2)).copy())
+        from warp_softarm.model.presets import PAPER_TAU
+
+        self.obstacle = obstacle_struct(obstacle, plist, B, tau=PAPER_TAU if obstacle_tau is None else obstacle_tau,
+                                        precision=self.precision, device=device)
         self._k_plain = rollout_kernels(self.precision)
         self._k = taped_step(self.precision)
         #: arms per thread of the fused adjoint kernels (0: one arm per thread; None: the tape).
@@ -345,7 +354,7 @@ class DynamicObjective:
             return self._forward_replay(u, allow_divergence)
         m = self.model
         ro = Rollout(m, self.tabulated(u), self.q0, targets=self.targets, dt=self.dt, substeps=self.substeps,
-                     max_newton=self.newton_iterations)
+                     max_newton=self.newton_iterations, obstacle=self.obstacle)
         wp.copy(ro.state.qd, self._wp(self.v0, T.vec2))
         F = self.n_intervals + 1
         jq = np.zeros((self.batch, F))
@@ -371,7 +380,7 @@ class DynamicObjective:
                               T.real(ro.time), T.real(ro.step), ro.substeps, ro.steps_done,
                               T.real(0.0), self.newton_iterations,
                               ro.state.q, ro.state.qd, ro.force, ro.target, ro.fric, ro.link, ro.cp, ro.dp],
-                      outputs=[ro.sigma, ro.status, ro.constraint_error], device=m.device)
+                      outputs=[ro.sigma, ro.status, ro.constraint_error, ro.obstacle], device=m.device)
             ro.steps_done += ro.substeps
             ro.time = ro.steps_done * ro.step
             obs = record(f)
@@ -412,7 +421,7 @@ class DynamicObjective:
                           self.substeps, T.real(self.step), self.newton_iterations, T.real(DIVERGENCE_CONSTRAINT),
                           pool["frame_weights"], pool["targets"], int(checkpoint_steps), pool["n_segments"],
                           pool["CPq"], pool["CPv"], *rows, pool["jq"], pool["kinetic"], pool["status"],
-                          pool["error"]], device=self.device)
+                          pool["error"], self.obstacle], device=self.device)
         status = pool["status"].numpy()
         int_jq = pool["jq"].numpy().astype(np.float64)
         jv_final = pool["kinetic"].numpy().astype(np.float64)
@@ -551,6 +560,7 @@ class DynamicObjective:
                 wp.launch(k.eval_conservative_forces, dim=(B, m.nodes + 1),
                           inputs=[m.joint, l_real, m.nodes, u_wp, int(self._step_lo[n0]), int(self._step_hi[n0]),
                                   T.real(self._step_w[n0]), Q[0]], outputs=[Fo[0]], device=dev)
+                self._taped_obstacle(tape, Q[0], Fo[0])
                 if f0 == 0:
                     wp.launch(k.tip_target_distance, dim=B, inputs=[Q[0], pool["targets"], m.nodes, 0],
                               outputs=[pool["JQ"]], device=dev)
@@ -616,7 +626,8 @@ class DynamicObjective:
                               T.real(a.distance), T.real(a.kinetic if last else 0.0), pool["targets"],
                               pool["CPq"], pool["CPv"], pool["Qs"], pool["Vs"], pool["TGs"], pool["LAMs"], pool["MUs"],
                               *rows,
-                              pool["adj_q"], pool["adj_v"], u_grad, pool["jq"], pool["kinetic"]], device=dev)
+                              pool["adj_q"], pool["adj_v"], u_grad, pool["jq"], pool["kinetic"], self.obstacle],
+                      device=dev)
         grad = u_grad.numpy().astype(np.float64)
         _, int_ju, grad_u = self.control_energy(u)
         if parts is None:
@@ -652,6 +663,7 @@ class DynamicObjective:
         wp.launch(k.eval_conservative_forces, dim=(B, n1),
                   inputs=[m.joint, l_real, m.nodes, u_wp, int(self._step_lo[n_next]), int(self._step_hi[n_next]),
                           T.real(self._step_w[n_next]), Q[i + 1]], outputs=[Fo[i + 1]], device=dev)
+        self._taped_obstacle(tape, Q[i + 1], Fo[i + 1])
         wp.launch(k.kick, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, VP[i], Fo[i + 1]], outputs=[VH2[i]],
                   device=dev)
         wp.launch(k.project_velocities, dim=B,
@@ -665,3 +677,17 @@ class DynamicObjective:
                               q1.grad, vh2_i.grad], device=dev)
 
         tape.record_func(back_velocities, [q1, vh2_i, v1])
+
+    def _taped_obstacle(self, tape, q, force):
+        """force += F_obs(q) outside the tape (the polygon's nearest-feature search is a loop Warp's
+        reverse mode does not replay), with its adjoint qbar += (dF_obs/dq)^T Fbar recorded
+        (physics/contact.py's Hessian-vector product, the one the fused adjoints apply)."""
+        if self.obstacle.active == 0:
+            return
+        k, ob, dev, B = self._k, self.obstacle, self.device, self.batch
+        wp.launch(k.add_obstacle_forces, dim=B, inputs=[ob, q, force], device=dev, record_tape=False)
+
+        def back_obstacle():
+            wp.launch(k.obstacle_force_adjoint, dim=B, inputs=[ob, q, force.grad, q.grad], device=dev)
+
+        tape.record_func(back_obstacle, [q, force])

@@ -41,6 +41,12 @@ adjoints differentiate).
 paper's q*). ``initial_kappa``: curvature of the initial rest shape, (N+1,) or (B, N+1).
 The batch size B is the largest leading dimension among params, control, targets, initial_kappa
 (each 1 or B). Ctrl-C returns the frames finished so far with ``interrupted=True``.
+
+``obstacle``: one or B statics objects (Circle, Rectangle, Polygon) that the arm cannot enter:
+the grasp functional's inside term dist^2 chi / (2 obstacle_tau) as a potential
+(physics/contact.py, default tau the paper's 1e-4), with optional contact damping
+``obstacle_friction``; ``Trajectory.obstacle_energy`` holds its energy per frame (explicit
+integrator only).
 """
 
 from __future__ import annotations
@@ -55,6 +61,7 @@ from warp_softarm.errors import InputError, SimulationDiverged
 from warp_softarm.dynamics.kernels.energy import energy as energy_kernels
 from warp_softarm.dynamics.kernels.rollout import rollout as rollout_kernels
 from warp_softarm.dynamics.kernels.rollout_groups import GroupRollout
+from warp_softarm.physics.contact import contact as contact_kernels, obstacle_struct
 from warp_softarm.physics.table import Model, build_model, choose_substeps, estimate_accurate_step, estimate_stable_step
 from warp_softarm.model.params import ArmParams
 from warp_softarm.model.precision import as_precision, types_of
@@ -90,8 +97,11 @@ class Rollout:
     """
 
     def __init__(self, model: Model, control: TabulatedControl, q0: np.ndarray, *, targets: np.ndarray,
-                 dt: float, substeps: int, max_newton: int = MAX_NEWTON, lanes: int | None = None):
+                 dt: float, substeps: int, max_newton: int = MAX_NEWTON, lanes: int | None = None,
+                 obstacle=None):
         self.model = model
+        #: the Obstacle struct (physics/contact.obstacle_struct; None: no object)
+        self.obstacle = obstacle
         #: arms per thread of the grouped kernel (None: rollout_groups.default_lanes; 0: the single-arm kernel)
         self.lanes = lanes
         self._groups = None
@@ -125,6 +135,15 @@ class Rollout:
                   inputs=[model.joint, T.real(model.link_length), model.nodes, self.u_values, self.u_times,
                           T.real(0.0), self.state.q],
                   outputs=[self.target, self.force], device=dev)
+        self.contact = contact_kernels(model.precision)
+        self.obstacle_energy = wp.zeros(B, dtype=T.real, device=dev)
+        if obstacle is None:
+            self.obstacle = obstacle_struct(None, model.params, B, tau=1.0, precision=model.precision, device=dev)
+        elif self.obstacle.active != 0:
+            wp.launch(self.contact.add_obstacle_forces_kernel, dim=B, inputs=[self.obstacle, self.state.q, self.force],
+                      device=dev)
+        if float(self.obstacle.damping) > 0.0:
+            self.lanes = 0  # contact damping is in the one-arm kernel only
 
     def advance(self, intervals: int = 1) -> None:
         """Advance every arm by ``intervals`` output intervals (one launch)."""
@@ -135,7 +154,8 @@ class Rollout:
                 self._groups = GroupRollout(m, self.batch, self.lanes)
             self._groups.launch(m, self.u_values, self.u_times, self.time, self.step, steps, self.steps_done,
                                 self.types.constraint_tol, self.max_newton, self.state.q, self.state.qd,
-                                self.force, self.target, self.sigma, self.status, self.constraint_error)
+                                self.force, self.target, self.sigma, self.status, self.constraint_error,
+                                self.obstacle)
             self.steps_done += steps
             self.time = self.steps_done * self.step
             return
@@ -145,7 +165,7 @@ class Rollout:
                           T.real(self.types.constraint_tol), self.max_newton,
                           self.state.q, self.state.qd, self.force, self.target,
                           self.fric, self.link, self.cp, self.dp],
-                  outputs=[self.sigma, self.status, self.constraint_error], device=m.device)
+                  outputs=[self.sigma, self.status, self.constraint_error, self.obstacle], device=m.device)
         self.steps_done += steps
         self.time = self.steps_done * self.step
 
@@ -171,6 +191,10 @@ class Rollout:
                   outputs=[self.tip, o["J_q"], o["J_u"], o["J_v"], o["E"], o["link"]], device=m.device)
         out = {name: np.asarray(a.numpy(), dtype=np.float64) for name, a in o.items()}
         out["tip"] = np.asarray(self.tip.numpy(), dtype=np.float64)
+        if self.obstacle.active != 0:
+            wp.launch(self.contact.obstacle_energy_kernel, dim=self.batch,
+                      inputs=[self.obstacle, self.state.q], outputs=[self.obstacle_energy], device=m.device)
+            out["obstacle"] = np.asarray(self.obstacle_energy.numpy(), dtype=np.float64)
         return out
 
 
@@ -184,7 +208,8 @@ def check_integrator(value, field: str = "integrator") -> str:
 def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: float, targets=None,
              initial_kappa=None, precision="float64", device: str = "cpu", substeps: int | None = None,
              record_every: int = 1, progress: bool = False, max_newton: int | None = None,
-             integrator: str = DEFAULT_INTEGRATOR) -> Trajectory:
+             integrator: str = DEFAULT_INTEGRATOR, obstacle=None, obstacle_tau: float | None = None,
+             obstacle_friction: float = 0.0) -> Trajectory:
     """Simulate a batch of arms from rest; see the module docstring for arguments and scheme.
 
     ``integrator``: "explicit" (RATTLE, step set by stability) or "implicit"
@@ -220,9 +245,17 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
         raise InputError("substeps", substeps, "must be a positive integer")
     model = build_model(plist, precision=prec, device=device)
     q0 = initial_positions(plist[0], B, initial_kappa)
+    ob = None
+    if obstacle is not None:
+        if integrator != "explicit":
+            raise InputError("integrator", integrator, "an obstacle is in the explicit integrator only")
+        from warp_softarm.model.presets import PAPER_TAU
+
+        ob = obstacle_struct(obstacle, plist, B, tau=PAPER_TAU if obstacle_tau is None else obstacle_tau,
+                             damping=obstacle_friction, precision=prec, device=device)
     if integrator == "explicit":
         ro = Rollout(model, tab, q0, targets=tgt, dt=dt, substeps=int(substeps),
-                     max_newton=MAX_NEWTON if max_newton is None else max_newton)
+                     max_newton=MAX_NEWTON if max_newton is None else max_newton, obstacle=ob)
         reason = (f"velocity Verlet limit 2/omega_max = {estimate.stable_step:.3g} (omega_max = {estimate.omega_max:.4g} "
                   f"at joint {estimate.limiting_joint}, damping ratio {estimate.damping_ratio:.2g}); "
                   f"h = dt/substeps = {float(dt) / int(substeps):.3g} <= {estimate.step:.3g} (safety factor)")
@@ -257,12 +290,16 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
         traj.tip[f] = obs["tip"]
         traj.J_q[f], traj.J_u[f], traj.J_v[f] = obs["J_q"], obs["J_u"], obs["J_v"]
         traj.total_energy[f], traj.link_error[f] = obs["E"], obs["link"]
+        if "obstacle" in obs:
+            traj.obstacle_energy[f] = obs["obstacle"]
         bad = ~np.isfinite(obs["E"]) | (obs["link"] > LINK_ERROR_DIVERGED)
         if np.any(bad):
             arm = int(np.flatnonzero(bad)[0])
             raise SimulationDiverged(f"arm {arm} diverged by t = {traj.t[f]:.6g}: energy {obs['E'][arm]:.3g}, "
                                      f"link-length error {obs['link'][arm]:.3g}")
 
+    if ob is not None:
+        traj.obstacle_energy = np.zeros((F, B))
     bar = None
     if progress:
         from tqdm import tqdm

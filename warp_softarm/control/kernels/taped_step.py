@@ -31,6 +31,12 @@ Velocity projection adjoint (A = G W G^T, symmetric tridiagonal):
 
 Gradients are accumulated (+=) into the ``.grad`` arrays: every consumer's adjoint runs before
 its producer's in the reversed tape.
+
+An object in the dynamics (physics/contact.py) adds its force to F after eval_conservative_forces
+(``add_obstacle_forces``, launched outside the tape: the polygon's nearest-feature search is a
+loop-carried recursion too) with its adjoint qbar += (dF_obs/dq)^T Fbar recorded by
+``Tape.record_func`` (``obstacle_force_adjoint``: the Hessian-vector product of the one
+definition, which the fused adjoints apply as well).
 """
 
 
@@ -39,6 +45,7 @@ import types as _pytypes
 import warp as wp
 
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
+from warp_softarm.physics.contact import contact
 from warp_softarm.physics.terms import physics, precision_factory
 
 
@@ -46,6 +53,7 @@ from warp_softarm.physics.terms import physics, precision_factory
 def taped_step(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-step kernels and the projection adjoints."""
     P, C = physics(precision), chain_solves(precision)  # the terms, the projections' row solves
+    CT = contact(precision)  # the object as an obstacle
     R, V = P.real, P.vec2
 
     @wp.func
@@ -265,4 +273,5 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
         tip_target_distance=tip_target_distance, segment_loss=segment_loss,
         project_positions=project_positions, project_positions_adjoint=project_positions_adjoint,
         project_velocities=project_velocities, project_velocities_adjoint=project_velocities_adjoint,
+        add_obstacle_forces=CT.add_obstacle_forces_kernel, obstacle_force_adjoint=CT.obstacle_force_adjoint_kernel,
     )

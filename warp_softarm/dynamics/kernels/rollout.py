@@ -15,6 +15,9 @@ balance (see :mod:`warp_softarm.dynamics.integrator` for the scheme):
     v      += h/2 M^-1 (F + F_fric(v))               kick
     v, sigma <- project_link_velocities (one tridiagonal solve)
 
+With an object (physics/contact.py) F gains the obstacle force and F_fric the optional contact
+damping (the initial forces get theirs from contact.add_obstacle_forces_kernel).
+
 The in-place updates make these kernels unsuitable for a tape; the taped path uses
 :mod:`.taped_step`, built from the same physics functions (:mod:`.physics`) and row solves
 (:mod:`.chain_solves`).
@@ -26,6 +29,7 @@ import types as _pytypes
 import warp as wp
 
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
+from warp_softarm.physics.contact import contact
 from warp_softarm.physics.terms import physics, precision_factory
 
 #: status codes beyond the failing step index are not needed: status[arm] = global step + 1.
@@ -38,6 +42,7 @@ def rollout(precision) -> _pytypes.SimpleNamespace:
     P = physics(precision)
     R, V = P.real, P.vec2
     C = chain_solves(precision)
+    CT = contact(precision)
 
     @wp.func
     def eval_control_targets_at(joint: P.JointRows, pa: int, u: P.Controls, ua: int, lo: int, hi: int, w: R,
@@ -239,6 +244,8 @@ def rollout(precision) -> _pytypes.SimpleNamespace:
         fric: P.Vec2Rows, q_start: P.Vec2Rows, cp: P.RealRows, dp: P.RealRows,
         # out
         sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+        # the object as an obstacle (physics/contact.py; active = 0: none, no extra arithmetic)
+        obstacle: CT.Obstacle,
     ):
         """Advance every arm by ``substeps`` RATTLE steps of size h (one thread per arm)."""
         arm = wp.tid()
@@ -254,8 +261,11 @@ def rollout(precision) -> _pytypes.SimpleNamespace:
         if tol > R(0.0):
             lam_scale = -step * step / (R(2.0) * link_length)
         worst = constraint_error_out[arm]
+        damped = obstacle.active != 0 and obstacle.damping > R(0.0)
         for i in range(substeps):
             eval_friction_forces(joint, pa, qd, arm, n, link_length, fric)
+            if damped:
+                CT.add_contact_damping(obstacle, arm, q, qd, fric)
             res = kick_and_drift(joint, pa, force, fric, arm, n, step, link_length, lam_scale, sigma_out, q, qd,
                                  q_start)
             err = project_link_lengths(joint, pa, q_start, arm, n, step, link_length, tol, max_newton, res, q, qd,
@@ -268,7 +278,11 @@ def rollout(precision) -> _pytypes.SimpleNamespace:
             if u.shape[1] > 1:
                 eval_control_targets(joint, pa, u, u_times, ua, t_start + R(i + 1) * step, arm, n, target)
             eval_conservative_forces(joint, pa, q, target, arm, n, link_length, force)
+            if obstacle.active != 0:
+                CT.add_obstacle_forces(obstacle, arm, q, force)
             eval_friction_forces(joint, pa, qd, arm, n, link_length, fric)
+            if damped:
+                CT.add_contact_damping(obstacle, arm, q, qd, fric)
             kick(joint, pa, force, fric, arm, n, half, qd)
             project_link_velocities(joint, pa, q, arm, n, step, link_length, qd, cp, dp, sigma_out)
         constraint_error_out[arm] = worst

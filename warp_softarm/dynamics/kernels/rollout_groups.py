@@ -34,6 +34,7 @@ import warp as wp
 from warp_softarm.model.precision import as_precision, types_of
 
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
+from warp_softarm.physics.contact import contact
 from warp_softarm.physics.terms import physics, precision_factory
 from warp_softarm.dynamics.kernels.rollout import DIVERGENCE_CONSTRAINT
 
@@ -86,6 +87,7 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
     """The kernels of groups of K arms (cached per (precision, K))."""
     P = physics(precision)
     C = chain_solves(precision)
+    CT = contact(precision)
     T = types_of(precision)
     R, V = P.real, P.vec2
     RL = wp.types.vector(length=K, dtype=R)
@@ -166,6 +168,12 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         fy[g, n] = -cy
         fx[g, 0] = zero
         fy[g, 0] = zero
+
+    @wp.func
+    def add_obstacle_forces(ob: CT.Obstacle, g: int, batch: int, qx: Rows, qy: Rows, fx: Rows, fy: Rows):
+        """F_j += F_obs,j (physics/contact.py) lane by lane: the points of an arm's object are its own."""
+        for lane in range(wp.static(K)):
+            CT.add_obstacle_forces_lane(ob, lane_arm(g, lane, batch), g, lane, qx, qy, fx, fy)
 
     @wp.func
     def lane_row(x: Rows, y: Rows, g: int, k: int, n: int, difference: int):
@@ -470,6 +478,8 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
         # group rows (scratch)
         qx: Rows, qy: Rows, vx: Rows, vy: Rows, fx: Rows, fy: Rows, tgt: Rows, sig: Rows,
         frx: Rows, fry: Rows, lx: Rows, ly: Rows, cp: Rows, dp: Rows,
+        # the object as an obstacle (no contact damping here: Rollout runs the one-arm kernel then)
+        obstacle: CT.Obstacle,
     ):
         """advance_arms for the K arms g*K .. g*K+K-1 (one thread per group)."""
         g = wp.tid()
@@ -525,6 +535,8 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
             if u.shape[1] > 1:
                 eval_control_targets(gj, g, batch, u, u_times, t_start + R(i + 1) * step, n, tgt)
             eval_conservative_forces(gj, g, qx, qy, tgt, n, link_length, fx, fy)
+            if obstacle.active != 0:
+                add_obstacle_forces(obstacle, g, batch, qx, qy, fx, fy)
             kick_with_friction(gj, g, fx, fy, n, link_length, half, vx, vy)
             project_link_velocities(gj, g, qx, qy, n, step, link_length, vx, vy, cp, dp, sig)
         for lane in range(wp.static(K)):
@@ -551,6 +563,7 @@ def rollout_groups(precision, K: int) -> _pytypes.SimpleNamespace:
                                     types=T, Rows=Rows, GJRows=GJRows, LaneRows=LaneRows, LaneSteps=LaneSteps,
                                     lane_arm=lane_arm, eval_control_targets_at=eval_control_targets_at,
                                     eval_conservative_forces=eval_conservative_forces,
+                                    add_obstacle_forces=add_obstacle_forces,
                                     eval_friction_forces=eval_friction_forces, kick_with_friction=kick_with_friction)
 
 
@@ -578,10 +591,11 @@ class GroupRollout:
         self.rows = [wp.zeros((G, n1), dtype=K.real_lanes, device=model.device) for _ in range(14)]
 
     def launch(self, model, u_values, u_times, t_start, step, substeps, step_offset, tol, max_newton,
-               q, qd, force, target, sigma, status, constraint_error):
+               q, qd, force, target, sigma, status, constraint_error, obstacle):
         T = self.kernels.types
         wp.launch(self.kernels.advance_groups, dim=self.groups,
                   inputs=[self.joint, T.real(model.link_length), model.nodes, self.batch, u_values, u_times,
                           T.real(t_start), T.real(step), int(substeps), int(step_offset), T.real(tol),
-                          int(max_newton), q, qd, force, target, sigma, status, constraint_error, *self.rows],
+                          int(max_newton), q, qd, force, target, sigma, status, constraint_error, *self.rows,
+                          obstacle],
                   device=model.device)
