@@ -154,7 +154,7 @@ def main(argv=None) -> int:
 def _check_device(device: str) -> None:
     from warp_softarm.runtime import init_warp
 
-    wp = init_warp()
+    wp = init_warp(device)
     try:
         wp.get_device(device)
     except Exception:

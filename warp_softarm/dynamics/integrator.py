@@ -179,7 +179,7 @@ class Rollout:
             err = float(self.constraint_error.numpy()[arm])
             raise SimulationDiverged(
                 f"arm {arm} diverged at t = {t_fail:.6g} (internal step {self.step:.3g}): constraint residual "
-                f"{err:.3g} after projection (NaN or a step beyond stability; try more --substeps or a smaller dt)")
+                f"{err:.3g} after projection (NaN or a step beyond stability; try more substeps (substeps=..., --substeps) or a smaller dt)")
 
     def measure(self) -> dict[str, np.ndarray]:
         """Observables of the current state as host float64 arrays (B,) / (B, 2)."""
