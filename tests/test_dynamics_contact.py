@@ -6,8 +6,8 @@ inside and outside); (b) without friction the total energy (kinetic + internal +
 arm swinging into a circle is conserved to second order; (c) the static grasp optimum of paper
 Test 5, simulated with its object under its time-constant control, settles on the static shape
 within the static solution's penetration depth (in distance to the object, docs/dynamics.md);
-(d) the gradient of J with contact active (and the arm's friction) matches central differences,
-and the fused and lanes adjoints match the tape.
+(d) the gradient of J with contact active and friction on (the arm's and the contact damping)
+matches central differences, and the fused and lanes adjoints match the tape.
 """
 
 import warnings
@@ -162,18 +162,21 @@ def test_static_grasp_settles_on_static_shape():
 
 @pytest.mark.parametrize("obstacle", ["circle", "concave"])
 def test_gradient_with_contact(obstacle):
-    """dJ/du with the contact active (paper friction beta, gamma on): the tape within 1e-6 of central
-    differences, the fused and lanes adjoints within 1e-10 of the tape."""
+    """dJ/du with the contact active and friction on (the arm's beta, gamma and the contact damping):
+    the tape within 1e-6 of central differences, the fused and lanes adjoints within 1e-10 of the tape."""
     p = make_params(10)
     ob = OBJECTS[obstacle]
     grads = {}
     for adjoint in ("tape", "fused", "lanes"):
-        objective = DynamicObjective([p, p], T=0.02, dt=1e-3, adjoint=adjoint, obstacle=ob, obstacle_tau=1e-3)
+        objective = DynamicObjective([p, p], T=0.02, dt=1e-3, adjoint=adjoint, obstacle=ob, obstacle_tau=1e-3,
+                                     obstacle_friction=20.0)
         u = 0.3 * np.random.default_rng(1).standard_normal(objective.control_shape) * objective.control_mask[:, None]
         parts, grads[adjoint] = objective.gradient(u)
         if adjoint == "tape":
             free = DynamicObjective([p, p], T=0.02, dt=1e-3, adjoint="tape").gradient(u)[1]
-            assert np.abs(free - grads["tape"]).max() > 1e-2 * np.abs(free).max()  # contact matters
+            assert np.abs(free - grads["tape"]).max() > 1e-2 * np.abs(free).max()  # the contact matters
+            undamped = DynamicObjective([p, p], T=0.02, dt=1e-3, adjoint="tape", obstacle=ob, obstacle_tau=1e-3)
+            assert np.all(np.abs(undamped.forward(u).total_J - parts.total_J) > 1e-3)  # so does the damping
             d = np.random.default_rng(2).standard_normal(u.shape) * objective.control_mask[:, None]
             e = 1e-5
             fd = (objective.forward(u + e * d).total_J - objective.forward(u - e * d).total_J) / (2 * e)

@@ -182,15 +182,16 @@ class DynamicObjective:
             receding-horizon plan starts from the plant's measured state (control/mpc.py).
         obstacle: one or B statics objects (Circle, Rectangle, Polygon) as obstacles in the
             dynamics (physics/contact.py: the inside term dist^2 chi / (2 obstacle_tau), default
-            tau the paper's 1e-4) on every path, the adjoints included. Contact damping
-            (simulate's obstacle_friction) is not in the adjoints.
+            tau the paper's 1e-4) on every path, the adjoints included, with the optional contact
+            damping ``obstacle_friction`` (as simulate's).
     """
 
     def __init__(self, params: ArmParams | Sequence[ArmParams], targets=None, *, T: float, dt: float,
                  tau: float = 1e-4, control_dt: float | None = None, weights: Weights | None = None,
                  batch: int | None = None, substeps: int | None = None, segment_intervals: int | None = None,
                  newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
-                 adjoint: str = "lanes", initial_state=None, obstacle=None, obstacle_tau: float | None = None):
+                 adjoint: str = "lanes", initial_state=None, obstacle=None, obstacle_tau: float | None = None,
+                 obstacle_friction: float = 0.0):
         if adjoint not in ADJOINTS:
             raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
         self.adjoint = adjoint
@@ -277,7 +278,8 @@ class DynamicObjective:
         from warp_softarm.model.presets import PAPER_TAU
 
         self.obstacle = obstacle_struct(obstacle, plist, B, tau=PAPER_TAU if obstacle_tau is None else obstacle_tau,
-                                        precision=self.precision, device=device)
+                                        damping=obstacle_friction, precision=self.precision, device=device)
+        self._damped = self.obstacle.active != 0 and float(self.obstacle.damping) > 0.0
         self._k_plain = rollout_kernels(self.precision)
         self._k = taped_step(self.precision)
         #: arms per thread of the fused adjoint kernels (0: one arm per thread; None: the tape).
@@ -457,8 +459,11 @@ class DynamicObjective:
             "Q": big(S + 1), "V": big(S + 1), "F": big(S + 1), "VH": big(S), "QP": big(S), "VP": big(S),
             "VH2": big(S), "LAM": big(S, T.real, False), "MU": big(S, T.real, False),
         }
+        if self._damped:  # the kicks' forces with the contact damping (first, second kick)
+            pool["FE1"], pool["FE2"] = big(S), big(S)
         pool["views"] = {k: [pool[k][i] for i in range(pool[k].shape[0])] for k in ("Q", "V", "F", "VH", "QP", "VP",
                                                                                    "VH2", "LAM", "MU")}
+        pool["views"].update({k: [pool[k][i] for i in range(S)] for k in ("FE1", "FE2") if k in pool})
         pool["JQ"] = wp.zeros((self.segment_intervals + 1, B), dtype=T.real, device=dev, requires_grad=True)
         pool["loss"] = wp.zeros(B, dtype=T.real, device=dev, requires_grad=True)
         pool["ones"] = wp.array(np.ones(B, dtype=T.np_dtype), dtype=T.real, device=dev)
@@ -540,8 +545,9 @@ class DynamicObjective:
             S = K * self.substeps
             last = f0 + K == self.n_intervals
             views = pool["views"]
-            for name in ("Q", "V", "F", "VH", "QP", "VP", "VH2"):
-                pool[name].grad.zero_()
+            for name in ("Q", "V", "F", "VH", "QP", "VP", "VH2", "FE1", "FE2"):
+                if name in pool:
+                    pool[name].grad.zero_()
             pool["JQ"].zero_()
             pool["JQ"].grad.zero_()
             pool["loss"].grad.zero_()
@@ -647,7 +653,8 @@ class DynamicObjective:
         v = pool["views"]
         Q, Vv, Fo, VH, QP, VP, VH2, LAM, MU = (v[n] for n in ("Q", "V", "F", "VH", "QP", "VP", "VH2", "LAM", "MU"))
         n1 = m.nodes + 1
-        wp.launch(k.kick_drift, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, Q[i], Vv[i], Fo[i]],
+        f_first = self._taped_damping(tape, v["FE1"][i], Q[i], Vv[i], Fo[i]) if self._damped else Fo[i]
+        wp.launch(k.kick_drift, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, Q[i], Vv[i], f_first],
                   outputs=[VH[i], QP[i]], device=dev)
         wp.launch(k.project_positions, dim=B,
                   inputs=[m.joint, l_real, m.nodes, h, self.newton_iterations, Q[i], QP[i], VH[i], pool["cp"], pool["dp"]],
@@ -664,7 +671,8 @@ class DynamicObjective:
                   inputs=[m.joint, l_real, m.nodes, u_wp, int(self._step_lo[n_next]), int(self._step_hi[n_next]),
                           T.real(self._step_w[n_next]), Q[i + 1]], outputs=[Fo[i + 1]], device=dev)
         self._taped_obstacle(tape, Q[i + 1], Fo[i + 1])
-        wp.launch(k.kick, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, VP[i], Fo[i + 1]], outputs=[VH2[i]],
+        f_second = self._taped_damping(tape, v["FE2"][i], Q[i + 1], VP[i], Fo[i + 1]) if self._damped else Fo[i + 1]
+        wp.launch(k.kick, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, VP[i], f_second], outputs=[VH2[i]],
                   device=dev)
         wp.launch(k.project_velocities, dim=B,
                   inputs=[m.joint, l_real, m.nodes, Q[i + 1], VH2[i], pool["cp"], pool["dp"]],
@@ -691,3 +699,17 @@ class DynamicObjective:
             wp.launch(k.obstacle_force_adjoint, dim=B, inputs=[ob, q, force.grad, q.grad], device=dev)
 
         tape.record_func(back_obstacle, [q, force])
+
+    def _taped_damping(self, tape, out, q, v, force):
+        """out = force + F_cd(q, v) (the contact damping a kick adds to its force) outside the tape,
+        with its adjoint (Fbar += outbar, vbar += F_cd(q, outbar), qbar += d(outbar . F_cd)/dq)
+        recorded; returns out, the force the kick kernel reads."""
+        ct, ob, dev, B = self._k.contact, self.obstacle, self.device, self.batch
+        wp.launch(ct.add_contact_damping_kernel, dim=B, inputs=[ob, q, v, force, out], device=dev, record_tape=False)
+
+        def back_damping():
+            wp.launch(ct.contact_damping_adjoint_kernel, dim=B, inputs=[ob, q, v, out.grad, force.grad, v.grad, q.grad],
+                      device=dev)
+
+        tape.record_func(back_damping, [q, v, force, out])
+        return out

@@ -33,7 +33,9 @@ force loops skip it entirely, so a run without an object is today's arithmetic b
 
 Optional contact damping ``damping`` (c, off by default): a viscous force on a point inside,
 proportional to its depth, F_P = -c a |phi| v_P (the contact force's magnitude times c times the
-velocity of the point; continuous in q, zero at the boundary). Only :func:`simulate` uses it.
+velocity of the point; continuous in q, zero at the boundary). It is linear and symmetric in the
+velocities, so its adjoint in v is itself applied to the adjoint row (as the arm's friction);
+:func:`contact_damping_adjoint` adds its derivative in q.
 """
 
 import types as _pytypes
@@ -183,6 +185,13 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         return ob.damping * inside_stiffness(phi, weight, ob.inv_tau) * wp.abs(phi)
 
     @wp.func
+    def contact_damping_rate_gradient(ob: Obstacle, arm: int, x: R, y: R, weight: R):
+        """grad (c a |phi|) = -c a n inside (phi < 0), 0 outside."""
+        phi, nx, ny, h = object_distance(ob, arm, x, y)
+        ca = -ob.damping * inside_stiffness(phi, weight, ob.inv_tau)
+        return ca * nx, ca * ny
+
+    @wp.func
     def quadrature_row(ob: Obstacle, arm: int) -> int:
         return arm % ob.pt_count.shape[0]
 
@@ -260,6 +269,30 @@ def contact(precision) -> _pytypes.SimpleNamespace:
             if t < R(1.0) and k >= 2:
                 fric[arm, k - 1] = fric[arm, k - 1] - ((R(1.0) - t) * rate) * vp
 
+    @wp.func
+    def contact_damping_adjoint(ob: Obstacle, arm: int, q: wp.array2d(dtype=V), qd: wp.array2d(dtype=V),
+                                bar: wp.array2d(dtype=V), qbar: wp.array2d(dtype=V)):
+        """qbar += d(bar . F_cd(q, v))/dq: with bar . F_cd = -sum_P rate(P) (v_P . bar_P), per point
+        qbar_k += t g, qbar_{k-1} += (1-t) g, g = -(v_P . bar_P) grad rate(P) (bar_0 dropped as F_0)."""
+        r = quadrature_row(ob, arm)
+        for m in range(ob.pt_count[r]):
+            k = ob.pt_link[r, m]
+            t = ob.pt_frac[r, m]
+            a = q[arm, k - 1]
+            b = q[arm, k]
+            va = qd[arm, k - 1]
+            vb = qd[arm, k]
+            vp = V(blend(t, va[0], vb[0]), blend(t, va[1], vb[1]))
+            pb = t * bar[arm, k]
+            if t < R(1.0) and k >= 2:
+                pb = pb + (R(1.0) - t) * bar[arm, k - 1]
+            gx, gy = contact_damping_rate_gradient(ob, arm, blend(t, a[0], b[0]), blend(t, a[1], b[1]),
+                                                   ob.pt_w[r, m])
+            c = -wp.dot(vp, pb)
+            qbar[arm, k] = qbar[arm, k] + V(t * c * gx, t * c * gy)
+            if t < R(1.0) and k >= 2:
+                qbar[arm, k - 1] = qbar[arm, k - 1] + V((R(1.0) - t) * c * gx, (R(1.0) - t) * c * gy)
+
     # ------------------------------------------------------------ one lane of a group (rows (G, N+1) of K-vectors)
 
     @wp.func
@@ -287,6 +320,56 @@ def contact(precision) -> _pytypes.SimpleNamespace:
             if t < R(1.0) and k >= 2:
                 lane_subtract(fx, g, k - 1, lane, (R(1.0) - t) * gx)
                 lane_subtract(fy, g, k - 1, lane, (R(1.0) - t) * gy)
+
+    @wp.func
+    def lane_add(x: Any, g: int, k: int, lane: int, value: R):
+        row = x[g, k]
+        row[lane] = row[lane] + value
+        x[g, k] = row
+
+    @wp.func
+    def add_contact_damping_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any, vx: Any, vy: Any,
+                                 fx: Any, fy: Any):
+        """add_contact_damping for the arm in ``lane`` of group g."""
+        r = quadrature_row(ob, arm)
+        for m in range(ob.pt_count[r]):
+            k = ob.pt_link[r, m]
+            t = ob.pt_frac[r, m]
+            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
+            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
+            rate = contact_damping_rate(ob, arm, px, py, ob.pt_w[r, m])
+            vpx = blend(t, lane_value(vx, g, k - 1, lane), lane_value(vx, g, k, lane))
+            vpy = blend(t, lane_value(vy, g, k - 1, lane), lane_value(vy, g, k, lane))
+            lane_subtract(fx, g, k, lane, (t * rate) * vpx)
+            lane_subtract(fy, g, k, lane, (t * rate) * vpy)
+            if t < R(1.0) and k >= 2:
+                lane_subtract(fx, g, k - 1, lane, ((R(1.0) - t) * rate) * vpx)
+                lane_subtract(fy, g, k - 1, lane, ((R(1.0) - t) * rate) * vpy)
+
+    @wp.func
+    def contact_damping_adjoint_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any, vx: Any,
+                                     vy: Any, bx: Any, by: Any, qbx: Any, qby: Any):
+        """contact_damping_adjoint for the arm in ``lane`` of group g."""
+        r = quadrature_row(ob, arm)
+        for m in range(ob.pt_count[r]):
+            k = ob.pt_link[r, m]
+            t = ob.pt_frac[r, m]
+            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
+            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
+            vpx = blend(t, lane_value(vx, g, k - 1, lane), lane_value(vx, g, k, lane))
+            vpy = blend(t, lane_value(vy, g, k - 1, lane), lane_value(vy, g, k, lane))
+            pbx = t * lane_value(bx, g, k, lane)
+            pby = t * lane_value(by, g, k, lane)
+            if t < R(1.0) and k >= 2:
+                pbx = pbx + (R(1.0) - t) * lane_value(bx, g, k - 1, lane)
+                pby = pby + (R(1.0) - t) * lane_value(by, g, k - 1, lane)
+            gx, gy = contact_damping_rate_gradient(ob, arm, px, py, ob.pt_w[r, m])
+            c = -(vpx * pbx + vpy * pby)
+            lane_add(qbx, g, k, lane, t * c * gx)
+            lane_add(qby, g, k, lane, t * c * gy)
+            if t < R(1.0) and k >= 2:
+                lane_add(qbx, g, k - 1, lane, (R(1.0) - t) * c * gx)
+                lane_add(qby, g, k - 1, lane, (R(1.0) - t) * c * gy)
 
     @wp.func
     def obstacle_force_adjoint_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any, fbx: Any,
@@ -324,6 +407,27 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         obstacle_force_adjoint(ob, arm, q, fbar, qbar)
 
     @wp.kernel(enable_backward=False, module="unique")
+    def add_contact_damping_kernel(ob: Obstacle, q: wp.array2d(dtype=V), qd: wp.array2d(dtype=V),
+                                   force: wp.array2d(dtype=V), out: wp.array2d(dtype=V)):
+        """out = force + F_cd(q, v) of every arm (the taped kicks' force with the contact damping)."""
+        arm = wp.tid()
+        for k in range(force.shape[1]):
+            out[arm, k] = force[arm, k]
+        add_contact_damping(ob, arm, q, qd, out)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def contact_damping_adjoint_kernel(ob: Obstacle, q: wp.array2d(dtype=V), qd: wp.array2d(dtype=V),
+                                       out_bar: wp.array2d(dtype=V), force_bar: wp.array2d(dtype=V),
+                                       qd_bar: wp.array2d(dtype=V), q_bar: wp.array2d(dtype=V)):
+        """Adjoint of add_contact_damping_kernel: Fbar += outbar, vbar += F_cd(q, outbar) (F_cd is
+        linear and symmetric in v), qbar += d(outbar . F_cd)/dq."""
+        arm = wp.tid()
+        for k in range(force_bar.shape[1]):
+            force_bar[arm, k] = force_bar[arm, k] + out_bar[arm, k]
+        add_contact_damping(ob, arm, q, out_bar, qd_bar)
+        contact_damping_adjoint(ob, arm, q, qd, out_bar, q_bar)
+
+    @wp.kernel(enable_backward=False, module="unique")
     def obstacle_energy_kernel(ob: Obstacle, q: wp.array2d(dtype=V), out: wp.array(dtype=R)):
         """V_obs of every arm."""
         arm = wp.tid()
@@ -348,6 +452,9 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         obstacle_hessian_product=obstacle_hessian_product, contact_damping_rate=contact_damping_rate,
         add_obstacle_forces=add_obstacle_forces, obstacle_force_adjoint=obstacle_force_adjoint,
         obstacle_energy=obstacle_energy, add_contact_damping=add_contact_damping,
+        contact_damping_adjoint=contact_damping_adjoint, add_contact_damping_lane=add_contact_damping_lane,
+        contact_damping_adjoint_lane=contact_damping_adjoint_lane,
+        add_contact_damping_kernel=add_contact_damping_kernel, contact_damping_adjoint_kernel=contact_damping_adjoint_kernel,
         add_obstacle_forces_lane=add_obstacle_forces_lane, obstacle_force_adjoint_lane=obstacle_force_adjoint_lane,
         add_obstacle_forces_kernel=add_obstacle_forces_kernel,
         obstacle_force_adjoint_kernel=obstacle_force_adjoint_kernel, obstacle_energy_kernel=obstacle_energy_kernel,

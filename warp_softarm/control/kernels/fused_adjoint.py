@@ -95,6 +95,17 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
         CT.obstacle_force_adjoint(ob, i, q, fbar, qbar)
 
     @wp.func
+    def contact_damping(ob: CT.Obstacle, i: int, batch: int, q: P.Vec2Rows, v: P.Vec2Rows, out: P.Vec2Rows):
+        """out += F_cd(q, v), the contact damping (physics/contact.py)."""
+        CT.add_contact_damping(ob, i, q, v, out)
+
+    @wp.func
+    def contact_damping_adjoint(ob: CT.Obstacle, i: int, batch: int, q: P.Vec2Rows, v: P.Vec2Rows,
+                                bar: P.Vec2Rows, qbar: P.Vec2Rows):
+        """qbar += d(bar . F_cd(q, v))/dq."""
+        CT.contact_damping_adjoint(ob, i, q, v, bar, qbar)
+
+    @wp.func
     def friction(joint: P.JointRows, pa: int, v: P.Vec2Rows, i: int, n: int, link_length: R, out: P.Vec2Rows):
         """out = L v, the friction force of velocities v."""
         RO.eval_friction_forces(joint, pa, v, i, n, link_length, out)
@@ -185,7 +196,8 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(
         lanes=0, Joint=P.JointRows, Rows=P.Vec2Rows, Reals=P.RealRows, Steps=wp.array3d(dtype=V),
         RealSteps=wp.array3d(dtype=R), joint_row=joint_row, friction=friction, forces=forces,
-        obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint,
+        obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint, contact_damping=contact_damping,
+        contact_damping_adjoint=contact_damping_adjoint,
         kick_with_friction=kick_with_friction, target_xy=target_xy, control_du=control_du,
         add_control_grad=add_control_grad, start=start, record_divergence=record_divergence,
         write_outputs=write_outputs, write_segment=write_segment, load_row=load_row, store_row=store_row,
@@ -227,6 +239,18 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
         for lane in range(wp.static(K)):
             CT.obstacle_force_adjoint_lane(ob, RG.lane_arm(g, lane, batch), g, lane, q.x, q.y, fbar.x, fbar.y,
                                            qbar.x, qbar.y)
+
+    @wp.func
+    def contact_damping(ob: CT.Obstacle, g: int, batch: int, q: LaneRows, v: LaneRows, out: LaneRows):
+        for lane in range(wp.static(K)):
+            CT.add_contact_damping_lane(ob, RG.lane_arm(g, lane, batch), g, lane, q.x, q.y, v.x, v.y, out.x, out.y)
+
+    @wp.func
+    def contact_damping_adjoint(ob: CT.Obstacle, g: int, batch: int, q: LaneRows, v: LaneRows, bar: LaneRows,
+                                qbar: LaneRows):
+        for lane in range(wp.static(K)):
+            CT.contact_damping_adjoint_lane(ob, RG.lane_arm(g, lane, batch), g, lane, q.x, q.y, v.x, v.y, bar.x,
+                                            bar.y, qbar.x, qbar.y)
 
     @wp.func
     def friction(joint: GJRows, g: int, v: LaneRows, i: int, n: int, link_length: R, out: LaneRows):
@@ -356,7 +380,9 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(
         lanes=K, Joint=GJRows, Rows=LaneRows, Reals=Rows, Steps=LaneSteps, RealSteps=wp.array3d(dtype=RL),
         joint_row=joint_row, friction=friction, forces=forces, kick_with_friction=kick_with_friction,
-        obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint, target_xy=target_xy, control_du=control_du, add_control_grad=add_control_grad,
+        obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint, contact_damping=contact_damping,
+        contact_damping_adjoint=contact_damping_adjoint, target_xy=target_xy, control_du=control_du,
+        add_control_grad=add_control_grad,
         start=start, record_divergence=record_divergence, write_outputs=write_outputs, write_segment=write_segment,
         load_row=load_row, store_row=store_row,
         threads=lambda batch: -(-batch // K), joint=lambda model, batch: group_joint_array(model, batch, K),
@@ -376,6 +402,11 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     L = one_arm_layout(precision) if lanes == 0 else lane_layout(precision, lanes)
     CT = contact(precision)
     get_xy, set_xy, link_xy, times, dot_xy, zero_like = C.get_xy, C.set_xy, C.link_xy, P.times, P.dot_xy, P.zero_like
+
+    @wp.func
+    def damped(ob: CT.Obstacle) -> bool:
+        """Contact damping on (an object with obstacle_friction > 0)."""
+        return ob.active != 0 and ob.damping > R(0.0)
 
     @wp.func
     def zero_row(x: Any, i: int, n: int, zero: Any):
@@ -458,8 +489,11 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def kick_adjoint(joint: Any, pa: int, i: int, xbar: Any, n: int, link_length: R, step: R,
-                     tmp: Any, fric: Any, vbar_out: Any, fbar: Any):
-        """x = v + h/2 W (F + L v): vbar_out = xbar + L (h/2 W xbar) (set), fbar += h/2 W xbar."""
+                     tmp: Any, fric: Any, vbar_out: Any, fbar: Any, ob: CT.Obstacle, batch: int, q: Any, v: Any,
+                     qbar: Any):
+        """x = v + h/2 W (F + L v + F_cd(q, v)): vbar_out = xbar + (L + D) (h/2 W xbar) (set),
+        fbar += h/2 W xbar, and with contact damping (D = dF_cd/dv, symmetric) qbar += d(tmp . F_cd)/dq
+        at the kick's (q, v)."""
         half = R(0.5) * step
         zero = zero_like(joint[pa, 0].inv_mass)
         set_xy(tmp, i, 0, zero, zero)
@@ -468,6 +502,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             x, y = get_xy(xbar, i, j)
             set_xy(tmp, i, j, times(hw, x), times(hw, y))
         L.friction(joint, pa, tmp, i, n, link_length, fric)
+        if damped(ob):
+            L.contact_damping(ob, i, batch, q, tmp, fric)
+            L.contact_damping_adjoint(ob, i, batch, q, v, tmp, qbar)
         for j in range(1, n + 1):
             x, y = get_xy(xbar, i, j)
             fx, fy = get_xy(fric, i, j)
@@ -487,6 +524,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         half = R(0.5) * step
         zero = zero_like(joint[pa, 0].inv_mass)
         L.friction(joint, pa, v, i, n, link_length, fric)
+        if damped(ob):
+            L.contact_damping(ob, i, batch, qa, v, fric)
         set_xy(vh, i, 0, zero, zero)
         x0, y0 = get_xy(qa, i, 0)
         set_xy(qp, i, 0, x0, y0)
@@ -504,7 +543,18 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         L.forces(joint, pa, i, batch, qb, n, link_length, u, lo, hi, w, tgt, force)
         if ob.active != 0:
             L.obstacle_forces(ob, i, batch, qb, force)
-        L.kick_with_friction(joint, pa, i, force, fric, n, link_length, half, v)
+        if damped(ob):
+            # v_j += h/2 w_j (F_j + F_fric_j(v) + F_cd_j(q, v)), as rollout.advance_arms' second kick
+            L.friction(joint, pa, v, i, n, link_length, fric)
+            L.contact_damping(ob, i, batch, qb, v, fric)
+            for j in range(1, n + 1):
+                hw = half * joint[pa, j].inv_mass
+                vx, vy = get_xy(v, i, j)
+                fx, fy = get_xy(force, i, j)
+                rx, ry = get_xy(fric, i, j)
+                set_xy(v, i, j, vx + times(hw, fx + rx), vy + times(hw, fy + ry))
+        else:
+            L.kick_with_friction(joint, pa, i, force, fric, n, link_length, half, v)
         C.project_velocities(joint, pa, i, n, qb, v, cp, dp, R(1.0), v, mu)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -656,8 +706,16 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             # velocity projection: xbar = vbar' -> ybar (vh2bar), qbar += ...
             zero_row(ybar, i, n, zero)
             C.project_velocities_adjoint(joint, pa, i, n, qb, v, mu, xbar, cp, dp, zbar, qbar, ybar)
-            # second half kick: xbar = vpbar, fbar += h/2 W vh2bar
-            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar)
+            # second half kick: xbar = vpbar, fbar += h/2 W vh2bar; its velocities vp = (q_{i+1} - q_i)/h
+            # (the position projection moves q and v together) for the contact damping's q-derivative
+            if damped(obstacle):
+                inv_h = R(1.0) / step
+                for j in range(n + 1):
+                    x1, y1 = get_xy(qb, i, j)
+                    x0, y0 = get_xy(qa, i, j)
+                    set_xy(vh, i, j, inv_h * (x1 - x0), inv_h * (y1 - y0))
+            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar, obstacle, batch, qb, vh,
+                         qbar)
             # forces at q_{i+1}
             s = n0 + it + 1
             force_adjoint(joint, pa, i, batch, qb, tgt, n, link_length, u, step_lo[s], step_hi[s], step_w[s], fbar,
@@ -675,9 +733,12 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 set_xy(qabar, i, j, ax + px, ay + py)
                 hx, hy = get_xy(ybar, i, j)
                 set_xy(ybar, i, j, hx + step * px, hy + step * py)
-            # first half kick: xbar = vbar_i, fbar = h/2 W vhbar (F_i)
+            # first half kick: xbar = vbar_i, fbar = h/2 W vhbar (F_i); at (q_i, v_i)
             zero_row(fbar, i, n, zero)
-            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar)
+            if damped(obstacle):
+                L.load_row(Vs, it, i, n, qp)
+            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar, obstacle, batch, qa, qp,
+                         qabar)
             copy_row(qabar, i, n, qbar)
         # forces at the segment's first state
         copy_reals(TGs, 0, i, n, tgt)

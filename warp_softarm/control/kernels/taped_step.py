@@ -36,7 +36,9 @@ An object in the dynamics (physics/contact.py) adds its force to F after eval_co
 (``add_obstacle_forces``, launched outside the tape: the polygon's nearest-feature search is a
 loop-carried recursion too) with its adjoint qbar += (dF_obs/dq)^T Fbar recorded by
 ``Tape.record_func`` (``obstacle_force_adjoint``: the Hessian-vector product of the one
-definition, which the fused adjoints apply as well).
+definition, which the fused adjoints apply as well). Contact damping (``obstacle_friction``) enters a
+kick as force + F_cd(q, v) in a fresh array (contact.add_contact_damping_kernel, also outside the
+tape, its adjoint contact.contact_damping_adjoint_kernel recorded).
 """
 
 
@@ -274,4 +276,5 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
         project_positions=project_positions, project_positions_adjoint=project_positions_adjoint,
         project_velocities=project_velocities, project_velocities_adjoint=project_velocities_adjoint,
         add_obstacle_forces=CT.add_obstacle_forces_kernel, obstacle_force_adjoint=CT.obstacle_force_adjoint_kernel,
+        contact=CT,
     )
