@@ -27,6 +27,7 @@ import warp as wp
 
 from warp_softarm.statics.kernels.common import (CS, DIR, GRAD, GT, N_COMMON_FIELDS, QX, QY, SN, TP, TPP, U, F64_1D, F64_2D, F64_3D,
                              I32_1D, I32_2D, chain_rule, no_control, turning_derivatives, wp_struct)
+from warp_softarm.physics.contact import OBJECT_CIRCLE, OBJECT_POLYGON, contact  # noqa: F401 (the object kinds)
 from warp_softarm.statics.kernels.newton import projected_newton
 
 wp.set_module_options({"enable_backward": False})
@@ -47,8 +48,7 @@ SOL = wp.constant(25)
 N_FIELDS = 26
 assert N_COMMON_FIELDS == 16
 
-OBJECT_CIRCLE = 0
-OBJECT_POLYGON = 1
+_CONTACT = contact("float64")
 
 
 @wp.func
@@ -56,61 +56,10 @@ def signed_distance(kind: int, cx: wp.float64, cy: wp.float64, radius: wp.float6
                     verts: wp.array3d(dtype=wp.float64), o: int, nv: int,
                     x: wp.float64, y: wp.float64) -> wp.vec4d:
     """(phi, n_x, n_y, h): signed distance (< 0 inside), its gradient n, and h with
-    phi * Hess(phi) = h (I - n n^T) (circle: h = phi/|q-c|; polygon edge: 0; vertex: 1)."""
-    if kind == OBJECT_CIRCLE:
-        dx = x - cx
-        dy = y - cy
-        d = wp.sqrt(dx * dx + dy * dy)
-        if d < F64(1.0e-300):
-            return wp.vec4d(-radius, F64(1.0), F64(0.0), F64(0.0))
-        phi = d - radius
-        return wp.vec4d(phi, dx / d, dy / d, phi / d)
-    # polygon (counter-clockwise vertices): nearest feature + even-odd inside test
-    best = F64(1.0e300)
-    foot = wp.vec2d(F64(0.0), F64(0.0))  # nearest point of the boundary
-    normal = wp.vec2d(F64(0.0), F64(0.0))  # its edge's outward normal
-    vertex = int(0)
-    inside = int(0)
-    for e in range(nv):
-        ax = verts[o, e, 0]
-        ay = verts[o, e, 1]
-        e2 = (e + 1) % nv
-        bx = verts[o, e2, 0]
-        by = verts[o, e2, 1]
-        ex = bx - ax
-        ey = by - ay
-        len2 = ex * ex + ey * ey
-        s = ((x - ax) * ex + (y - ay) * ey) / len2
-        is_vertex = int(0)
-        if s <= F64(0.0):
-            s = F64(0.0)
-            is_vertex = 1
-        if s >= F64(1.0):
-            s = F64(1.0)
-            is_vertex = 1
-        cxp = ax + s * ex
-        cyp = ay + s * ey
-        d2 = (x - cxp) * (x - cxp) + (y - cyp) * (y - cyp)
-        if d2 < best:
-            best = d2
-            foot = wp.vec2d(cxp, cyp)
-            vertex = is_vertex
-            ln = wp.sqrt(len2)
-            normal = wp.vec2d(ey / ln, -ex / ln)
-        if (ay > y) != (by > y):
-            xc = ax + (y - ay) * ex / ey
-            if x < xc:
-                inside = 1 - inside
-    d = wp.sqrt(best)
-    sign = F64(1.0)
-    if inside == 1:
-        sign = F64(-1.0)
-    if d < F64(1.0e-300):
-        return wp.vec4d(F64(0.0), normal[0], normal[1], F64(0.0))
-    h = F64(0.0)
-    if vertex == 1:
-        h = F64(1.0)
-    return wp.vec4d(sign * d, sign * (x - foot[0]) / d, sign * (y - foot[1]) / d, h)
+    phi * Hess(phi) = h (I - n n^T) (circle: h = phi/|q-c|; polygon edge: 0; vertex: 1): the one
+    definition of physics/contact.py, which the dynamics' obstacle uses too."""
+    phi, nx, ny, h = _CONTACT.signed_distance(kind, cx, cy, radius, verts, o, nv, x, y)
+    return wp.vec4d(phi, nx, ny, h)
 
 
 GraspData = wp_struct(
