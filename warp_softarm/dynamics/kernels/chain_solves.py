@@ -14,7 +14,7 @@ calls inline (see :mod:`.taped_step` for the equations).
 The whole-chain functions work on one arm (rows ``[arm, k]`` of per-arm arrays of vec2) or on K
 arms in lanes (rows ``[g, k]`` of a group's x and y rows of K-vectors), through ``get_xy`` and
 ``set_xy``: the per-arm fused adjoint, the taped step, the one-arm rollout and the vector-lane
-adjoint (:mod:`warp_softarm.control.kernels.lane_adjoint`) share them.
+adjoint (:mod:`warp_softarm.control.kernels.fused_adjoint`, ``adjoint="lanes"``) share them.
 """
 
 

@@ -20,9 +20,9 @@ compiler emits packed instructions for all passes. Same scheme, same passes as :
 - a lane flagged as diverged is written back at that step and then masked out;
 - the second kick evaluates the friction stencil on the fly (friction_pass), one pass fewer.
 
-The vector-lane adjoint (:mod:`warp_softarm.control.kernels.lane_adjoint`) replays its steps with
-these lane passes (friction, forces, the second kick) and the whole-chain projections of
-:mod:`.chain_solves` on :class:`LaneRows`.
+The vector-lane adjoint (:mod:`warp_softarm.control.kernels.fused_adjoint`, ``adjoint="lanes"``)
+replays its steps with these lane passes (friction, forces, the second kick) and the whole-chain
+projections of :mod:`.chain_solves` on ``LaneRows``.
 """
 
 
