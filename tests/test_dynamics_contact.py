@@ -199,3 +199,42 @@ def test_bad_obstacle_input():
         simulate([p, p, p], 0.1, T=0.01, dt=1e-3, obstacle=[Circle((0, -0.5), 0.1)] * 2)
     with pytest.raises(InputError, match="obstacle.type"):
         simulate(p, 0.1, T=0.01, dt=1e-3, obstacle={"type": "blob"})
+
+
+def test_dynamic_grasp_functional():
+    """J = a_g int G(q(t)) dt + a_u int int u^2 + a_v J_v(T): held at paper Test 5's static optimum
+    (its shape at rest, its control; no obstacle, so the shape stays), int_Jg = T x the static
+    grasp's distance cost; with contact and damping on, the gradient (three segments) matches
+    central differences (tape) and the fused and lanes adjoints match the tape."""
+    pre = get_preset("paper-test5")
+    p = params_from_preset(pre)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sol = solve_grasp(p, pre["object"], pre["grasp_weight"], tau=pre["tau"])
+    held = DynamicObjective(p, T=0.02, dt=1e-3, tau=pre["tau"], grasp_object=pre["object"],
+                            grasp_weight=pre["grasp_weight"], initial_state=(sol.q[0], np.zeros_like(sol.q[0])))
+    assert held.weights.distance == 0.0 and held.weights.grasp == 1.0
+    parts = held.forward(held.constant_control(sol.u[0]))
+    assert parts.int_Jg[0] == pytest.approx(0.02 * sol.distance_cost[0], rel=1e-9)
+    assert parts.total_J[0] == pytest.approx(parts.int_Jg[0] + 0.5 * parts.int_Ju[0] + parts.Jv_final[0], rel=1e-12)
+
+    q = make_params(10)
+    circle = OBJECTS["circle"]
+    grads = {}
+    for adjoint in ("tape", "fused", "lanes"):
+        objective = DynamicObjective([q, q], T=0.03, dt=1e-3, tau=1e-2, adjoint=adjoint, obstacle=circle,
+                                     obstacle_tau=1e-3, obstacle_friction=5.0, grasp_object=circle,
+                                     grasp_weight={"intervals": [[0.5, 1.0]], "points": [1.0]},
+                                     segment_intervals=10)
+        u = 0.3 * np.random.default_rng(1).standard_normal(objective.control_shape) * objective.control_mask[:, None]
+        parts, grads[adjoint] = objective.gradient(u)
+        assert np.all(parts.int_Jg > 0)
+        if adjoint == "tape":
+            d = np.random.default_rng(2).standard_normal(u.shape) * objective.control_mask[:, None]
+            e = 1e-5
+            fd = (objective.forward(u + e * d).total_J - objective.forward(u - e * d).total_J) / (2 * e)
+            an = np.einsum("bmk,bmk->b", grads["tape"], d)
+            assert np.all(np.abs(fd - an) <= 1e-6 * np.abs(an)), (fd, an)
+    scale = np.abs(grads["tape"]).max()
+    for adjoint in ("fused", "lanes"):
+        assert np.abs(grads[adjoint] - grads["tape"]).max() <= 1e-10 * scale, adjoint

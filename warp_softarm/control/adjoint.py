@@ -106,11 +106,13 @@ FUSED_SEGMENT_BUDGET_BYTES = 256 * 2**20
 
 @dataclasses.dataclass(frozen=True)
 class Weights:
-    """Weights of the three terms: a_q (tip-target distance), a_u (control), a_v (final kinetic)."""
+    """Weights of the terms: a_q (tip-target distance), a_u (control), a_v (final kinetic) and a_g
+    (the grasp functional's state term integrated in time, dynamic grasping; 0 otherwise)."""
 
     distance: float
     control: float = 0.5
     kinetic: float = 1.0
+    grasp: float = 0.0
 
     @classmethod
     def paper(cls, tau: float) -> "Weights":
@@ -120,12 +122,18 @@ class Weights:
 @dataclasses.dataclass
 class Parts:
     """Per-arm values (B,): int_Jq = int |q(1,t)-q*|^2 dt, int_Ju = int int u^2 ds dt,
-    Jv_final = J_v(T); total_J = a_q int_Jq + a_u int_Ju + a_v Jv_final."""
+    Jv_final = J_v(T), int_Jg = int G(q(t)) dt (G = 1/(2 tau) int dist^2 (chi_in + mu0 chi_out) ds,
+    dynamic grasping; zeros otherwise); total_J = a_q int_Jq + a_u int_Ju + a_v Jv_final + a_g int_Jg."""
 
     int_Jq: np.ndarray
     int_Ju: np.ndarray
     Jv_final: np.ndarray
     total_J: np.ndarray
+    int_Jg: np.ndarray = None
+
+    def __post_init__(self):
+        if self.int_Jg is None:
+            self.int_Jg = np.zeros_like(np.asarray(self.total_J, dtype=np.float64))
 
     def row(self, i: int) -> dict:
         return {k: float(getattr(self, k)[i]) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J")}
@@ -184,6 +192,12 @@ class DynamicObjective:
             dynamics (physics/contact.py: the inside term dist^2 chi / (2 obstacle_tau), default
             tau the paper's 1e-4) on every path, the adjoints included, with the optional contact
             damping ``obstacle_friction`` (as simulate's).
+        grasp_object, grasp_weight: dynamic grasping: J gains a_g int_0^T G(q(t)) dt, G the static
+            grasp functional's state term 1/(2 tau) int dist^2 (chi_in + mu0 chi_out) ds (statics
+            objects and GraspWeight, one or B each; physics/contact.grasp_penalty on the static
+            grasp's contact quadrature). Without ``weights`` the default is then a_q = 0, a_g = 1
+            (the grasp functional in time + control cost + final kinetic energy). The object is
+            an obstacle in the dynamics only when also given as ``obstacle``.
     """
 
     def __init__(self, params: ArmParams | Sequence[ArmParams], targets=None, *, T: float, dt: float,
@@ -191,7 +205,7 @@ class DynamicObjective:
                  batch: int | None = None, substeps: int | None = None, segment_intervals: int | None = None,
                  newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
                  adjoint: str = "lanes", initial_state=None, obstacle=None, obstacle_tau: float | None = None,
-                 obstacle_friction: float = 0.0):
+                 obstacle_friction: float = 0.0, grasp_object=None, grasp_weight=None):
         if adjoint not in ADJOINTS:
             raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
         self.adjoint = adjoint
@@ -216,6 +230,8 @@ class DynamicObjective:
                 raise InputError(field, d, f"leading (batch) dimension must be 1 or B = {B}")
         self.params, self.batch, self.targets = plist, B, np.broadcast_to(tgt, (B, 2)).copy()
         self.T, self.dt, self.tau = float(T), float(dt), float(tau)
+        if weights is None and grasp_object is not None:
+            weights = Weights(distance=0.0, grasp=1.0)
         self.weights = weights or Weights.paper(tau)
         self.precision = as_precision(precision)
         self.types = types_of(self.precision)
@@ -280,6 +296,12 @@ class DynamicObjective:
         self.obstacle = obstacle_struct(obstacle, plist, B, tau=PAPER_TAU if obstacle_tau is None else obstacle_tau,
                                         damping=obstacle_friction, precision=self.precision, device=device)
         self._damped = self.obstacle.active != 0 and float(self.obstacle.damping) > 0.0
+        if grasp_object is None and grasp_weight is not None:
+            raise InputError("grasp_weight", grasp_weight, "needs a grasp_object")
+        self.grasp = obstacle_struct(grasp_object, plist, B, tau=self.tau, precision=self.precision, device=device,
+                                     field="grasp_object",
+                                     grasp_weight=(grasp_weight if grasp_weight is not None else {})
+                                     if grasp_object is not None else None)
         self._k_plain = rollout_kernels(self.precision)
         self._k = taped_step(self.precision)
         #: arms per thread of the fused adjoint kernels (0: one arm per thread; None: the tape).
@@ -360,6 +382,7 @@ class DynamicObjective:
         wp.copy(ro.state.qd, self._wp(self.v0, T.vec2))
         F = self.n_intervals + 1
         jq = np.zeros((self.batch, F))
+        jg = wp.zeros((F, self.batch), dtype=T.real, device=self.device)
         jv = np.zeros((self.batch, F)) if curves else None
         tips = np.zeros((self.batch, F, 2)) if curves else None
         cps = []
@@ -367,6 +390,9 @@ class DynamicObjective:
         def record(f):
             obs = ro.measure()
             jq[:, f] = obs["J_q"]
+            if self.grasp.active != 0:
+                wp.launch(self._k.contact.grasp_penalty_kernel, dim=self.batch, inputs=[self.grasp, ro.state.q, f, jg],
+                          device=self.device)
             if curves:
                 jv[:, f] = obs["J_v"]
                 tips[:, f] = obs["tip"]
@@ -392,10 +418,11 @@ class DynamicObjective:
         self.max_constraint_error = float(np.max(ro.constraint_error.numpy()))
         ju_f, int_ju, _ = self.control_energy(u)
         int_jq = jq @ self.frame_weights
+        int_jg = self.frame_weights @ jg.numpy().astype(np.float64)
         jv_final = obs["J_v"]
         a = self.weights
-        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final
-        parts = Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total))
+        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final + a.grasp * int_jg
+        parts = Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total), int_jg)
         self.stats["forward_runs"] += 1
         out = [parts]
         if checkpoints:
@@ -423,11 +450,12 @@ class DynamicObjective:
                           self.substeps, T.real(self.step), self.newton_iterations, T.real(DIVERGENCE_CONSTRAINT),
                           pool["frame_weights"], pool["targets"], int(checkpoint_steps), pool["n_segments"],
                           pool["CPq"], pool["CPv"], *rows, pool["jq"], pool["kinetic"], pool["status"],
-                          pool["error"], self.obstacle], device=self.device)
+                          pool["error"], self.obstacle, self.grasp, pool["jg"]], device=self.device)
         status = pool["status"].numpy()
         int_jq = pool["jq"].numpy().astype(np.float64)
         jv_final = pool["kinetic"].numpy().astype(np.float64)
-        diverged = (status != 0) | ~np.isfinite(int_jq) | ~np.isfinite(jv_final)
+        int_jg = pool["jg"].numpy().astype(np.float64)
+        diverged = (status != 0) | ~np.isfinite(int_jq) | ~np.isfinite(jv_final) | ~np.isfinite(int_jg)
         if diverged.any() and not allow_divergence:
             b = int(np.flatnonzero(diverged)[0])
             raise SimulationDiverged(f"arm {b} diverged at internal step {int(status[b])} "
@@ -436,9 +464,9 @@ class DynamicObjective:
         self.max_constraint_error = float(np.max(pool["error"].numpy()))
         _, int_ju, _ = self.control_energy(u)
         a = self.weights
-        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final
+        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final + a.grasp * int_jg
         self.stats["forward_runs"] += 1
-        parts = Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total))
+        parts = Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total), int_jg)
         if not diverged.any():
             self._replay_u, self._replay_parts = u.copy(), parts  # the checkpoints now hold u's states
         return parts
@@ -465,6 +493,7 @@ class DynamicObjective:
                                                                                    "VH2", "LAM", "MU")}
         pool["views"].update({k: [pool[k][i] for i in range(S)] for k in ("FE1", "FE2") if k in pool})
         pool["JQ"] = wp.zeros((self.segment_intervals + 1, B), dtype=T.real, device=dev, requires_grad=True)
+        pool["JG"] = wp.zeros((self.segment_intervals + 1, B), dtype=T.real, device=dev, requires_grad=True)
         pool["loss"] = wp.zeros(B, dtype=T.real, device=dev, requires_grad=True)
         pool["ones"] = wp.array(np.ones(B, dtype=T.np_dtype), dtype=T.real, device=dev)
         pool["cp"] = wp.zeros((B, n1), dtype=T.real, device=dev)
@@ -512,7 +541,7 @@ class DynamicObjective:
         for name in self._FUSED_REAL_ROWS:
             pool[name] = L.real_rows(G, n1, dev)
         pool["joint"] = L.joint(self.model, B)
-        for name, dtype in (("jq", T.real), ("kinetic", T.real), ("status", int), ("error", T.real)):
+        for name, dtype in (("jq", T.real), ("kinetic", T.real), ("jg", T.real), ("status", int), ("error", T.real)):
             pool[name] = wp.zeros(B, dtype=dtype, device=dev)
         pool["targets"] = self._wp(self.targets, T.vec2)
         pool["frame_weights"] = self._wp(self.frame_weights, T.real)
@@ -550,6 +579,7 @@ class DynamicObjective:
                     pool[name].grad.zero_()
             pool["JQ"].zero_()
             pool["JQ"].grad.zero_()
+            pool["JG"].zero_()
             pool["loss"].grad.zero_()
             Q, Vv, Fo = views["Q"], views["V"], views["F"]
             wp.copy(Q[0], q_cp)
@@ -570,17 +600,23 @@ class DynamicObjective:
                 if f0 == 0:
                     wp.launch(k.tip_target_distance, dim=B, inputs=[Q[0], pool["targets"], m.nodes, 0],
                               outputs=[pool["JQ"]], device=dev)
+                    self._taped_grasp(tape, pool, Q[0], 0)
                 for i in range(S):
                     self._taped_step(tape, pool, i, n0 + i + 1, u_wp, l_real, h)
                     if (i + 1) % self.substeps == 0:
                         wp.launch(k.tip_target_distance, dim=B,
                                   inputs=[Q[i + 1], pool["targets"], m.nodes, (i + 1) // self.substeps],
                                   outputs=[pool["JQ"]], device=dev)
+                        self._taped_grasp(tape, pool, Q[i + 1], (i + 1) // self.substeps)
                 wp.launch(k.segment_loss, dim=B,
                           inputs=[m.joint, m.nodes, fw_wp, T.real(a.distance), T.real(a.kinetic if last else 0.0),
                                   pool["JQ"], Vv[S]], outputs=[pool["loss"]], device=dev)
             taped_total += pool["loss"].numpy()
             seeds = {pool["loss"]: pool["ones"]}
+            if self.grasp.active != 0:
+                # a_g sum_f c_f G(q(t_f)): its adjoint seeds the frames' penalties (recorded in _taped_grasp)
+                taped_total += a.grasp * (fw @ pool["JG"].numpy().astype(np.float64))
+                seeds[pool["JG"]] = self._wp(np.repeat(a.grasp * fw[:, None], B, axis=1), T.real)
             if adj_q is not None:
                 seeds[Q[S]] = adj_q
                 seeds[Vv[S]] = adj_v
@@ -632,18 +668,20 @@ class DynamicObjective:
                               T.real(a.distance), T.real(a.kinetic if last else 0.0), pool["targets"],
                               pool["CPq"], pool["CPv"], pool["Qs"], pool["Vs"], pool["TGs"], pool["LAMs"], pool["MUs"],
                               *rows,
-                              pool["adj_q"], pool["adj_v"], u_grad, pool["jq"], pool["kinetic"], self.obstacle],
-                      device=dev)
+                              pool["adj_q"], pool["adj_v"], u_grad, pool["jq"], pool["kinetic"], self.obstacle,
+                              self.grasp, T.real(a.grasp), pool["jg"]], device=dev)
         grad = u_grad.numpy().astype(np.float64)
         _, int_ju, grad_u = self.control_energy(u)
         if parts is None:
             int_jq = pool["jq"].numpy().astype(np.float64)
             jv_final = pool["kinetic"].numpy().astype(np.float64)
-            parts = Parts(int_jq, int_ju, jv_final, a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final)
+            int_jg = pool["jg"].numpy().astype(np.float64)
+            parts = Parts(int_jq, int_ju, jv_final,
+                          a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final + a.grasp * int_jg, int_jg)
         if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(parts.total_J))):
             raise SimulationDiverged("the adjoint's recompute of the rollout is not finite")
         grad = (grad + a.control * grad_u) * self.control_mask[:, None, :]
-        self.taped_state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final
+        self.taped_state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final + a.grasp * parts.int_Jg
         self.stats["gradient_runs"] += 1
         return parts, grad
 
@@ -713,3 +751,17 @@ class DynamicObjective:
 
         tape.record_func(back_damping, [q, v, force, out])
         return out
+
+    def _taped_grasp(self, tape, pool, q, frame):
+        """JG[frame] = G(q) (the grasp functional's state term) outside the tape, its adjoint
+        qbar += JG.grad[frame] dG/dq recorded (physics/contact.py)."""
+        if self.grasp.active == 0:
+            return
+        ct, dev, B, jg = self._k.contact, self.device, self.batch, pool["JG"]
+        wp.launch(ct.grasp_penalty_kernel, dim=B, inputs=[self.grasp, q, frame, jg], device=dev, record_tape=False)
+
+        def back_grasp():
+            wp.launch(ct.grasp_penalty_adjoint_kernel, dim=B, inputs=[self.grasp, q, frame, jg.grad, q.grad],
+                      device=dev)
+
+        tape.record_func(back_grasp, [q, jg])

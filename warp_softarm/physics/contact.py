@@ -65,7 +65,8 @@ def contact(precision) -> _pytypes.SimpleNamespace:
     class Obstacle:
         """The object of every arm (rows o = arm % kind.shape[0]) and the obstacle quadrature
         (rows r = arm % pt_count.shape[0]: point m < pt_count[r] on link pt_link[r, m] >= 1 at
-        fraction pt_frac[r, m] with weight pt_w[r, m]); inv_tau = 1/tau_c; damping = c; active = 0: none."""
+        fraction pt_frac[r, m] with weight pt_w[r, m], W_in; pt_w_out[r, m], W_out (the grasp weight mu0,
+        the grasp cost only: 0 in the dynamics)); inv_tau = 1/tau_c; damping = c; active = 0: none."""
 
         kind: wp.array(dtype=int)
         circle: wp.array2d(dtype=R)
@@ -74,6 +75,7 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         pt_link: wp.array2d(dtype=int)
         pt_frac: wp.array2d(dtype=R)
         pt_w: wp.array2d(dtype=R)
+        pt_w_out: wp.array2d(dtype=R)
         pt_count: wp.array(dtype=int)
         inv_tau: R
         damping: R
@@ -83,7 +85,7 @@ def contact(precision) -> _pytypes.SimpleNamespace:
     def signed_distance(kind: int, cx: R, cy: R, radius: R, verts: wp.array3d(dtype=R), o: int, nv: int,
                         x: R, y: R):
         """(phi, n_x, n_y, h): signed distance (< 0 inside), n = grad phi, phi Hess(phi) = h (I - n n^T)
-        (the arithmetic of statics/kernels/grasp.signed_distance)."""
+        (statics/kernels/grasp.signed_distance calls this one in float64)."""
         if kind == OBJECT_CIRCLE:
             dx = x - cx
             dy = y - cy
@@ -293,6 +295,56 @@ def contact(precision) -> _pytypes.SimpleNamespace:
             if t < R(1.0) and k >= 2:
                 qbar[arm, k - 1] = qbar[arm, k - 1] + V((R(1.0) - t) * c * gx, (R(1.0) - t) * c * gy)
 
+    # ------------------------------------------------------------ the grasp functional's state term (a cost, not a force)
+
+    @wp.func
+    def grasp_point_stiffness(ob: Obstacle, r: int, m: int, phi: R) -> R:
+        """(W_in [phi < 0] + W_out [phi >= 0]) / tau: the grasp functional's weight at point m."""
+        if phi < R(0.0):
+            return ob.pt_w[r, m] * ob.inv_tau
+        return ob.pt_w_out[r, m] * ob.inv_tau
+
+    @wp.func
+    def grasp_point_penalty(ob: Obstacle, arm: int, r: int, m: int, x: R, y: R) -> R:
+        """phi^2 (W_in chi_in + W_out chi_out) / (2 tau) at the point (x, y) (paper eq. contactfunctional)."""
+        phi, nx, ny, h = object_distance(ob, arm, x, y)
+        return R(0.5) * grasp_point_stiffness(ob, r, m, phi) * phi * phi
+
+    @wp.func
+    def grasp_point_gradient(ob: Obstacle, arm: int, r: int, m: int, x: R, y: R):
+        """Its gradient a phi n (C^1 across the boundary)."""
+        phi, nx, ny, h = object_distance(ob, arm, x, y)
+        ap = grasp_point_stiffness(ob, r, m, phi) * phi
+        return ap * nx, ap * ny
+
+    @wp.func
+    def grasp_penalty(ob: Obstacle, arm: int, q: wp.array2d(dtype=V)) -> R:
+        """1/(2 tau) sum_m phi(P_m)^2 (W_in chi_in + W_out chi_out) of one arm."""
+        r = quadrature_row(ob, arm)
+        total = R(0.0)
+        for m in range(ob.pt_count[r]):
+            k = ob.pt_link[r, m]
+            t = ob.pt_frac[r, m]
+            a = q[arm, k - 1]
+            b = q[arm, k]
+            total += grasp_point_penalty(ob, arm, r, m, blend(t, a[0], b[0]), blend(t, a[1], b[1]))
+        return total
+
+    @wp.func
+    def add_grasp_penalty_gradient(ob: Obstacle, arm: int, q: wp.array2d(dtype=V), scale: R,
+                                   qbar: wp.array2d(dtype=V)):
+        """qbar += scale d(grasp_penalty)/dq (q_0 is clamped: its share is dropped)."""
+        r = quadrature_row(ob, arm)
+        for m in range(ob.pt_count[r]):
+            k = ob.pt_link[r, m]
+            t = ob.pt_frac[r, m]
+            a = q[arm, k - 1]
+            b = q[arm, k]
+            gx, gy = grasp_point_gradient(ob, arm, r, m, blend(t, a[0], b[0]), blend(t, a[1], b[1]))
+            qbar[arm, k] = qbar[arm, k] + V(scale * t * gx, scale * t * gy)
+            if t < R(1.0) and k >= 2:
+                qbar[arm, k - 1] = qbar[arm, k - 1] + V(scale * (R(1.0) - t) * gx, scale * (R(1.0) - t) * gy)
+
     # ------------------------------------------------------------ one lane of a group (rows (G, N+1) of K-vectors)
 
     @wp.func
@@ -372,6 +424,36 @@ def contact(precision) -> _pytypes.SimpleNamespace:
                 lane_add(qby, g, k - 1, lane, (R(1.0) - t) * c * gy)
 
     @wp.func
+    def grasp_penalty_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any) -> R:
+        """grasp_penalty for the arm in ``lane`` of group g."""
+        r = quadrature_row(ob, arm)
+        total = R(0.0)
+        for m in range(ob.pt_count[r]):
+            k = ob.pt_link[r, m]
+            t = ob.pt_frac[r, m]
+            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
+            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
+            total += grasp_point_penalty(ob, arm, r, m, px, py)
+        return total
+
+    @wp.func
+    def add_grasp_penalty_gradient_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any, scale: R,
+                                        qbx: Any, qby: Any):
+        """add_grasp_penalty_gradient for the arm in ``lane`` of group g."""
+        r = quadrature_row(ob, arm)
+        for m in range(ob.pt_count[r]):
+            k = ob.pt_link[r, m]
+            t = ob.pt_frac[r, m]
+            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
+            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
+            gx, gy = grasp_point_gradient(ob, arm, r, m, px, py)
+            lane_add(qbx, g, k, lane, scale * t * gx)
+            lane_add(qby, g, k, lane, scale * t * gy)
+            if t < R(1.0) and k >= 2:
+                lane_add(qbx, g, k - 1, lane, scale * (R(1.0) - t) * gx)
+                lane_add(qby, g, k - 1, lane, scale * (R(1.0) - t) * gy)
+
+    @wp.func
     def obstacle_force_adjoint_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any, fbx: Any,
                                     fby: Any, qbx: Any, qby: Any):
         """obstacle_force_adjoint for the arm in ``lane`` of group g."""
@@ -428,6 +510,19 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         contact_damping_adjoint(ob, arm, q, qd, out_bar, q_bar)
 
     @wp.kernel(enable_backward=False, module="unique")
+    def grasp_penalty_kernel(ob: Obstacle, q: wp.array2d(dtype=V), frame: int, out: wp.array2d(dtype=R)):
+        """out[frame, arm] = the grasp functional's state term of every arm."""
+        arm = wp.tid()
+        out[frame, arm] = grasp_penalty(ob, arm, q)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def grasp_penalty_adjoint_kernel(ob: Obstacle, q: wp.array2d(dtype=V), frame: int, out_bar: wp.array2d(dtype=R),
+                                     q_bar: wp.array2d(dtype=V)):
+        """q_bar += out_bar[frame, arm] d(grasp_penalty)/dq (the taped loss's recorded adjoint)."""
+        arm = wp.tid()
+        add_grasp_penalty_gradient(ob, arm, q, out_bar[frame, arm], q_bar)
+
+    @wp.kernel(enable_backward=False, module="unique")
     def obstacle_energy_kernel(ob: Obstacle, q: wp.array2d(dtype=V), out: wp.array(dtype=R)):
         """V_obs of every arm."""
         arm = wp.tid()
@@ -455,6 +550,9 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         contact_damping_adjoint=contact_damping_adjoint, add_contact_damping_lane=add_contact_damping_lane,
         contact_damping_adjoint_lane=contact_damping_adjoint_lane,
         add_contact_damping_kernel=add_contact_damping_kernel, contact_damping_adjoint_kernel=contact_damping_adjoint_kernel,
+        grasp_penalty=grasp_penalty, add_grasp_penalty_gradient=add_grasp_penalty_gradient,
+        grasp_penalty_lane=grasp_penalty_lane, add_grasp_penalty_gradient_lane=add_grasp_penalty_gradient_lane,
+        grasp_penalty_kernel=grasp_penalty_kernel, grasp_penalty_adjoint_kernel=grasp_penalty_adjoint_kernel,
         add_obstacle_forces_lane=add_obstacle_forces_lane, obstacle_force_adjoint_lane=obstacle_force_adjoint_lane,
         add_obstacle_forces_kernel=add_obstacle_forces_kernel,
         obstacle_force_adjoint_kernel=obstacle_force_adjoint_kernel, obstacle_energy_kernel=obstacle_energy_kernel,
@@ -473,9 +571,12 @@ def _objects(obstacle, batch: int, field: str) -> list:
 
 
 def obstacle_struct(obstacle, params: Sequence, batch: int, *, tau: float, damping: float = 0.0,
-                    precision="float64", device: str = "cpu", field: str = "obstacle"):
+                    precision="float64", device: str = "cpu", field: str = "obstacle", grasp_weight=None):
     """The Obstacle struct of one or B objects (None: no object, every pass a no-op) on the arms
-    ``params`` (1 or B ArmParams: their discretization picks the quadrature)."""
+    ``params`` (1 or B ArmParams: their discretization picks the quadrature).
+
+    ``grasp_weight`` (a GraspWeight or its spec, one or B): the struct of the grasp functional's state
+    term instead (grasp_penalty: W_in and W_out = mu0 on statics/grasp.contact_quadrature's points)."""
     from warp_softarm.statics.grasp import GraspWeight, _object_arrays, contact_quadrature
 
     K = contact(as_precision(precision))
@@ -498,26 +599,36 @@ def obstacle_struct(obstacle, params: Sequence, batch: int, *, tau: float, dampi
         ob.circle = arr(np.zeros((1, 3)))
         ob.verts = wp.zeros((1, 1, 2), dtype=T.real, device=device)
         ob.pt_link = arr(np.zeros((1, 1)), int)
-        ob.pt_frac, ob.pt_w = arr(np.ones((1, 1))), arr(np.zeros((1, 1)))
+        ob.pt_frac, ob.pt_w, ob.pt_w_out = arr(np.ones((1, 1))), arr(np.zeros((1, 1))), arr(np.zeros((1, 1)))
         ob.inv_tau, ob.damping, ob.active = T.real(1.0 / tau), T.real(0.0), 0
         return ob
     objs = _objects(obstacle, batch, field)
     kinds, circ, verts, nv = _object_arrays(objs)
+    if grasp_weight is None:
+        weights = [GraspWeight()]
+    else:
+        weights = grasp_weight if isinstance(grasp_weight, (list, tuple)) else [grasp_weight]
+        weights = [GraspWeight.from_spec(w) for w in weights]
+        if len(weights) not in (1, batch):
+            raise InputError("grasp_weight", len(weights), f"expected one grasp weight or B = {batch}")
     quads = []
-    for p in params:
-        qd = contact_quadrature(p, GraspWeight())
-        keep = (qd["w_in"] > 0) & (qd["link"] >= 1)  # q_0 is clamped: its points exert no force
-        quads.append({k: qd[k][keep] for k in ("link", "frac", "w_in")})
+    for i in range(max(len(params), len(weights))):
+        qd = contact_quadrature(params[i % len(params)], weights[i % len(weights)])
+        if grasp_weight is None:
+            qd["w_out"] = np.zeros_like(qd["w_out"])  # the obstacle: the inside term only
+        # q_0 is clamped: its points exert no force and add a constant to a cost
+        keep = ((qd["w_in"] > 0) | (qd["w_out"] > 0)) & (qd["link"] >= 1)
+        quads.append({k: qd[k][keep] for k in ("link", "frac", "w_in", "w_out")})
     m = max(1, max(len(q["link"]) for q in quads))
     link = np.ones((len(quads), m), dtype=np.int32)
-    frac, w = np.ones((len(quads), m)), np.zeros((len(quads), m))
+    frac, w, w_out = np.ones((len(quads), m)), np.zeros((len(quads), m)), np.zeros((len(quads), m))
     for i, q in enumerate(quads):
         c = len(q["link"])
-        link[i, :c], frac[i, :c], w[i, :c] = q["link"], q["frac"], q["w_in"]
+        link[i, :c], frac[i, :c], w[i, :c], w_out[i, :c] = q["link"], q["frac"], q["w_in"], q["w_out"]
     ob.kind, ob.nverts = arr(kinds, int), arr(nv, int)
     ob.circle = arr(circ)
     ob.verts = wp.array(np.ascontiguousarray(verts, dtype=dt), dtype=T.real, device=device)
-    ob.pt_link, ob.pt_frac, ob.pt_w = arr(link, int), arr(frac), arr(w)
+    ob.pt_link, ob.pt_frac, ob.pt_w, ob.pt_w_out = arr(link, int), arr(frac), arr(w), arr(w_out)
     ob.pt_count = arr([len(q["link"]) for q in quads], int)
     ob.inv_tau, ob.damping, ob.active = T.real(1.0 / tau), T.real(damping), 1
     return ob

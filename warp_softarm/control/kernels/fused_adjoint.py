@@ -95,6 +95,20 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
         CT.obstacle_force_adjoint(ob, i, q, fbar, qbar)
 
     @wp.func
+    def grasp_penalty(ob: CT.Obstacle, i: int, batch: int, q: P.Vec2Rows) -> R:
+        """The grasp functional's state term of the arm (physics/contact.py)."""
+        return CT.grasp_penalty(ob, i, q)
+
+    @wp.func
+    def grasp_gradient(ob: CT.Obstacle, i: int, batch: int, q: P.Vec2Rows, scale: R, qbar: P.Vec2Rows):
+        """qbar += scale d(grasp_penalty)/dq."""
+        CT.add_grasp_penalty_gradient(ob, i, q, scale, qbar)
+
+    @wp.func
+    def write_real(i: int, batch: int, value: R, out: wp.array(dtype=R)):
+        out[i] = value
+
+    @wp.func
     def contact_damping(ob: CT.Obstacle, i: int, batch: int, q: P.Vec2Rows, v: P.Vec2Rows, out: P.Vec2Rows):
         """out += F_cd(q, v), the contact damping (physics/contact.py)."""
         CT.add_contact_damping(ob, i, q, v, out)
@@ -197,7 +211,8 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
         lanes=0, Joint=P.JointRows, Rows=P.Vec2Rows, Reals=P.RealRows, Steps=wp.array3d(dtype=V),
         RealSteps=wp.array3d(dtype=R), joint_row=joint_row, friction=friction, forces=forces,
         obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint, contact_damping=contact_damping,
-        contact_damping_adjoint=contact_damping_adjoint,
+        contact_damping_adjoint=contact_damping_adjoint, grasp_penalty=grasp_penalty, grasp_gradient=grasp_gradient,
+        write_real=write_real,
         kick_with_friction=kick_with_friction, target_xy=target_xy, control_du=control_du,
         add_control_grad=add_control_grad, start=start, record_divergence=record_divergence,
         write_outputs=write_outputs, write_segment=write_segment, load_row=load_row, store_row=store_row,
@@ -239,6 +254,26 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
         for lane in range(wp.static(K)):
             CT.obstacle_force_adjoint_lane(ob, RG.lane_arm(g, lane, batch), g, lane, q.x, q.y, fbar.x, fbar.y,
                                            qbar.x, qbar.y)
+
+    @wp.func
+    def grasp_penalty(ob: CT.Obstacle, g: int, batch: int, q: LaneRows) -> RL:
+        out = RL()
+        for lane in range(wp.static(K)):
+            out[lane] = CT.grasp_penalty_lane(ob, RG.lane_arm(g, lane, batch), g, lane, q.x, q.y)
+        return out
+
+    @wp.func
+    def grasp_gradient(ob: CT.Obstacle, g: int, batch: int, q: LaneRows, scale: R, qbar: LaneRows):
+        for lane in range(wp.static(K)):
+            CT.add_grasp_penalty_gradient_lane(ob, RG.lane_arm(g, lane, batch), g, lane, q.x, q.y, scale, qbar.x,
+                                               qbar.y)
+
+    @wp.func
+    def write_real(g: int, batch: int, value: RL, out: wp.array(dtype=R)):
+        for lane in range(wp.static(K)):
+            arm = g * K + lane
+            if arm < batch:
+                out[arm] = value[lane]
 
     @wp.func
     def contact_damping(ob: CT.Obstacle, g: int, batch: int, q: LaneRows, v: LaneRows, out: LaneRows):
@@ -381,7 +416,8 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
         lanes=K, Joint=GJRows, Rows=LaneRows, Reals=Rows, Steps=LaneSteps, RealSteps=wp.array3d(dtype=RL),
         joint_row=joint_row, friction=friction, forces=forces, kick_with_friction=kick_with_friction,
         obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint, contact_damping=contact_damping,
-        contact_damping_adjoint=contact_damping_adjoint, target_xy=target_xy, control_du=control_du,
+        contact_damping_adjoint=contact_damping_adjoint, grasp_penalty=grasp_penalty, grasp_gradient=grasp_gradient,
+        write_real=write_real, target_xy=target_xy, control_du=control_du,
         add_control_grad=add_control_grad,
         start=start, record_divergence=record_divergence, write_outputs=write_outputs, write_segment=write_segment,
         load_row=load_row, store_row=store_row,
@@ -579,6 +615,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         error_out: wp.array(dtype=R),
         # the object as an obstacle (active = 0: none)
         obstacle: CT.Obstacle,
+        # the grasp functional's state term (active = 0: none) and its sum_f c_f G(q(t_f)) out
+        grasp: CT.Obstacle, jg_out: wp.array(dtype=R),
     ):
         """J's state parts of the replay the segment adjoint differentiates (the line searches'
         objective), and the checkpoints of a gradient."""
@@ -592,6 +630,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         L.load_row(CPq, 0, i, n, qa)
         L.load_row(CPv, 0, i, n, v)
         total = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
+        gtotal = zero
+        if grasp.active != 0:
+            gtotal = frame_weights[0] * L.grasp_penalty(grasp, i, batch, qa)
         worst = zero
         L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[0], step_hi[0], step_w[0], tgt, force)
         if obstacle.active != 0:
@@ -609,6 +650,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             err = P.divide_by(err, l2)
             if L.record_divergence(err, divergence, i, batch, s, status_out, error_out) != 0:
                 L.write_outputs(i, batch, total, zero, worst, status_out, jq_out, kinetic_out, error_out)
+                L.write_real(i, batch, gtotal, jg_out)
                 return
             worst = wp.max(worst, err)
             if checkpoint_steps > 0:
@@ -617,11 +659,14 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                     L.store_row(CPv, s // checkpoint_steps, i, n, v)
             if s % substeps == 0:
                 total += frame_weights[s // substeps] * tip_distance2(qb, i, n, tx, ty)
+                if grasp.active != 0:
+                    gtotal += frame_weights[s // substeps] * L.grasp_penalty(grasp, i, batch, qb)
         kinetic = zero
         for k in range(1, n + 1):
             vx, vy = get_xy(v, i, k)
             kinetic += P.kinetic_energy_xy(vx, vy, joint[pa, k])
         L.write_outputs(i, batch, total, kinetic, worst, status_out, jq_out, kinetic_out, error_out)
+        L.write_real(i, batch, gtotal, jg_out)
 
     @wp.kernel(enable_backward=False, module="unique")
     def segment_adjoint(
@@ -647,6 +692,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         u_grad: P.Controls, jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R),
         # the object as an obstacle (active = 0: none)
         obstacle: CT.Obstacle,
+        # the grasp functional's state term (active = 0: none), its weight a_g and the segment's sum_f c_f G out
+        grasp: CT.Obstacle, grasp_weight: R, jg_out: wp.array(dtype=R),
     ):
         i = wp.tid()
         pa = L.joint_row(joint, i)
@@ -659,6 +706,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         L.store_row(Qs, 0, i, n, qa)
         L.store_row(Vs, 0, i, n, v)
         loss = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
+        gloss = zero
+        if grasp.active != 0:
+            gloss = frame_weights[0] * L.grasp_penalty(grasp, i, batch, qa)
         L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], tgt, force)
         if obstacle.active != 0:
             L.obstacle_forces(obstacle, i, batch, qa, force)
@@ -675,11 +725,14 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             store_reals(MUs, it, i, n, mu)
             if (it + 1) % substeps == 0:
                 loss += frame_weights[(it + 1) // substeps] * tip_distance2(qb, i, n, tx, ty)
+                if grasp.active != 0:
+                    gloss += frame_weights[(it + 1) // substeps] * L.grasp_penalty(grasp, i, batch, qb)
         kinetic = zero
         for k in range(1, n + 1):
             vx, vy = get_xy(v, i, k)
             kinetic += P.kinetic_energy_xy(vx, vy, joint[pa, k])
         L.write_segment(i, batch, loss, kinetic, jq_out, kinetic_out)
+        L.write_real(i, batch, gloss, jg_out)
         # ---------------- reverse sweep
         for k in range(n + 1):
             x, y = get_xy(adj_q, i, k)
@@ -703,6 +756,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 x, y = get_xy(qb, i, n)
                 bx, by = get_xy(qbar, i, n)
                 set_xy(qbar, i, n, bx + c * (x - tx), by + c * (y - ty))
+                if grasp.active != 0:
+                    L.grasp_gradient(grasp, i, batch, qb, grasp_weight * frame_weights[(it + 1) // substeps], qbar)
             # velocity projection: xbar = vbar' -> ybar (vh2bar), qbar += ...
             zero_row(ybar, i, n, zero)
             C.project_velocities_adjoint(joint, pa, i, n, qb, v, mu, xbar, cp, dp, zbar, qbar, ybar)
