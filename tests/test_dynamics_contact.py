@@ -197,8 +197,23 @@ def test_bad_obstacle_input():
         simulate(p, 0.1, T=0.01, dt=1e-3, obstacle=Circle((0, -0.5), 0.1), integrator="implicit")
     with pytest.raises(InputError, match="obstacle"):
         simulate([p, p, p], 0.1, T=0.01, dt=1e-3, obstacle=[Circle((0, -0.5), 0.1)] * 2)
+    with pytest.raises(InputError, match="obstacle"):
+        simulate(p, 0.1, T=0.01, dt=1e-3, obstacle={"type": "circle", "center": [0, 0], "radius": 0.1})
     with pytest.raises(InputError, match="obstacle.type"):
-        simulate(p, 0.1, T=0.01, dt=1e-3, obstacle={"type": "blob"})
+        DynamicObjective(p, T=0.01, dt=1e-3, obstacle={"type": "blob"})
+
+
+@pytest.mark.parametrize("discretization", ["consistent", "paper"])
+def test_inside_quadrature_is_the_static_grasps(discretization):
+    """The dynamics' obstacle points are the static grasp's W_in points (bit for bit), base joint dropped."""
+    from warp_softarm.physics.contact import inside_quadrature
+    from warp_softarm.statics.grasp import GraspWeight, contact_quadrature
+
+    p = make_params(9, discretization=discretization)
+    mine, ref = inside_quadrature(p), contact_quadrature(p, GraspWeight())
+    keep = (ref["w_in"] > 0) & (ref["link"] >= 1)
+    for key in ("link", "frac", "w_in"):
+        assert np.array_equal(mine[key], ref[key][keep]), key
 
 
 def test_dynamic_grasp_functional():
@@ -238,3 +253,27 @@ def test_dynamic_grasp_functional():
     scale = np.abs(grads["tape"]).max()
     for adjoint in ("fused", "lanes"):
         assert np.abs(grads[adjoint] - grads["tape"]).max() <= 1e-10 * scale, adjoint
+
+
+def test_control_cli_grasps(tmp_path, capsys):
+    """`softarm control --preset paper-test5` runs a dynamic grasp (short horizon here) and reports
+    both controls; bad grasp flags exit 2 naming the flag."""
+    import json
+
+    from warp_softarm.cli import main
+
+    out = tmp_path / "grasp"
+    assert main(["control", "--preset", "paper-test5", "--nodes", "12", "--T", "0.05", "--max-iterations", "2",
+                 "--obstacle-friction", "1", "--no-recording", "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["mode"] == "grasp" and result["weights"]["grasp"] == 1.0 and result["weights"]["distance"] == 0.0
+    for run in (result, result["static"]):
+        assert run["total_J"] == pytest.approx(run["int_Jg"] + 0.5 * run["int_Ju"] + run["Jv_final"], rel=1e-9)
+        assert run["contact_error_final"] > 0
+    assert result["total_J"] <= result["static"]["total_J"]  # the optimizer starts at the static hold
+    assert (out / "grasp_shapes.png").exists()
+    for argv, flag in ((["--preset", "paper-dynamic-test2", "--radius", "0.1"], "--radius"),
+                       (["--preset", "paper-dynamic-test2", "--object", "circle"], "--center"),
+                       (["--preset", "paper-test5", "--obstacle-friction", "-1"], "--obstacle-friction")):
+        assert main(["control", "--nodes", "8", "--T", "0.01", *argv, "--out", str(tmp_path / "bad")]) == 2
+        assert flag in capsys.readouterr().err

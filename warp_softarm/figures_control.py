@@ -36,3 +36,21 @@ def plot_control_comparison(t, static: dict, dynamic: dict, *, arm: int = 0):
             axes[row, col].set_ylim(lo, hi)
     fig.tight_layout()
     return fig
+
+
+def plot_grasp_shapes(outline, shapes: dict, static_shape=None):
+    """The object and the arm's shapes at T (name -> (N+1, 2)); ``static_shape``: the static grasp optimum."""
+    fig, ax = new_figure(1, 1, figsize=(6, 6))
+    poly = np.asarray(outline)
+    ax.fill(poly[:, 0], poly[:, 1], color="0.85", edgecolor="0.3", lw=1.0, label="object")
+    if static_shape is not None:
+        q = np.asarray(static_shape)
+        ax.plot(q[:, 0], q[:, 1], "k--", lw=1.0, label="static optimum")
+    for i, (name, q) in enumerate(shapes.items()):
+        q = np.asarray(q)
+        ax.plot(q[:, 0], q[:, 1], lw=1.6, color=f"C{i}", label=f"{name} at T")
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -30,8 +30,10 @@ def record_static(out: Path, name: str, sol, *, outline=None, application_id: st
     return path
 
 
-def record_trajectories(out: Path, runs: dict, *, params, target=None, application_id: str = "warp_softarm") -> Path:
-    """Log trajectories (name -> Trajectory-like with t, q (F, B, N+1, 2), tip, J_q, J_u, J_v)."""
+def record_trajectories(out: Path, runs: dict, *, params, target=None, application_id: str = "warp_softarm",
+                        outline=None) -> Path:
+    """Log trajectories (name -> Trajectory-like with t, q (F, B, N+1, 2), tip, J_q, J_u, J_v); ``outline``:
+    an object's outline (M, 2) drawn in every run's scene."""
     from warp_softarm.recording import open_recorder
 
     path = Path(out) / "recording.rrd"
@@ -44,5 +46,5 @@ def record_trajectories(out: Path, runs: dict, *, params, target=None, applicati
             rec.log_trajectory(name, t=np.asarray(traj.t), q=q, tip=np.asarray(traj.tip)[:, :arms],
                                controlled=params.controlled, s=params.s, energies=energies,
                                target=None if tgt is None else tgt[:arms] if len(tgt) > 1 else tgt[0],
-                               stride=_stride(q.shape[0]))
+                               outline=outline, stride=_stride(q.shape[0]))
     return path

@@ -8,6 +8,14 @@ max_constraint_error, plus the paper's three observations as measured and the op
 arrays.npz (s, t, control_times, u_static (B, N+1), u_dynamic (B, M, N+1), and for both
 J_q, J_u, J_v (F, B), tip (F, B, 2), q (F, B, N+1, 2)) and the figure
 energies_static_vs_dynamic.png (three panels J_q*, J_u, J_v; static row, dynamic row).
+
+Dynamic grasping (a grasp preset such as ``--preset paper-test5``, or ``--object`` with the grasp
+CLI's object and weight flags): u^s is the static grasp optimum (solve_grasp), the object is an
+obstacle in the dynamics (its inside term, tau_c = tau, optional --obstacle-friction) and u^d
+minimizes the grasp functional integrated in time + the control cost + the final kinetic energy
+(DynamicObjective(grasp_object=...)); result.json reports both (int_Jg, int_Ju, Jv_final, total_J,
+contact_error_final: max |phi| at T over the joints where mu0 > 0) and the figure grasp_shapes.png
+and the recording draw the object.
 """
 
 from __future__ import annotations
@@ -20,6 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from warp_softarm.errors import InputError
+
+#: Horizon and output interval of a dynamic grasp from a (static) grasp preset: the paper's dynamic T and dt.
+GRASP_T = 2.0
+GRASP_DT = 1e-3
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -51,6 +63,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output intervals per checkpoint segment of the taped backward")
     parser.add_argument("--substeps", type=int, default=None,
                         help="internal steps per output interval (default: the stability choice of simulate)")
+    grasp = parser.add_argument_group("dynamic grasping (a grasp preset, or --object)")
+    grasp.add_argument("--object", choices=("circle", "square", "rectangle", "polygon"), default=None,
+                       help="object to grasp (default: the grasp preset's; none for a control preset)")
+    grasp.add_argument("--center", type=float, nargs=2, metavar=("X", "Y"), default=None, help="object center")
+    grasp.add_argument("--radius", type=float, default=None, help="circle radius")
+    grasp.add_argument("--half-side", type=float, default=None, help="square half side")
+    grasp.add_argument("--half-width", type=float, default=None, help="rectangle half width")
+    grasp.add_argument("--half-height", type=float, default=None, help="rectangle half height")
+    grasp.add_argument("--vertices", default=None, help='polygon vertices "x1,y1;x2,y2;..."')
+    grasp.add_argument("--weight-intervals", default=None, help='mu0 indicator intervals "a:b,c:d"')
+    grasp.add_argument("--weight-points", default=None, help='mu0 point masses "s1,s2"')
+    grasp.add_argument("--obstacle-friction", type=float, default=0.0,
+                       help="contact damping of the object in the dynamics (default 0; docs/dynamics.md)")
 
 
 def _setup(args):
@@ -68,8 +93,8 @@ def _setup(args):
             raise InputError("--config", str(args.config), "give --nodes/--deactivate/--no-curvature-bound in the config")
     else:
         pre = get_preset(args.preset, "--preset")
-        if pre["kind"] != "control":
-            raise InputError("--preset", args.preset, "not a control preset")
+        if pre["kind"] not in ("control", "grasp"):
+            raise InputError("--preset", args.preset, "not a control or grasp preset")
         if args.nodes is not None and args.nodes < 3:
             raise InputError("--nodes", args.nodes, "need N >= 3")
         overrides = {"nodes": args.nodes, "discretization": args.discretization}
@@ -79,7 +104,7 @@ def _setup(args):
             overrides["curvature_bound"] = False
         params = [params_from_preset(pre, **overrides)]
         targets = np.array([pre["target"]], dtype=float)
-        T, dt, tau = pre["T"], pre["dt"], pre["tau"]
+        T, dt, tau = pre.get("T", GRASP_T), pre.get("dt", GRASP_DT), pre["tau"]
     if args.target is not None:
         if not all(math.isfinite(v) for v in args.target):
             raise InputError("--target", args.target, "must be finite")
@@ -143,6 +168,117 @@ def _progress(row):
           file=sys.stderr, flush=True)
 
 
+def _grasp_problem(args):
+    """(object spec, GraspWeight) of a dynamic grasp, or None (reaching): a grasp preset or --object."""
+    from warp_softarm.commands.grasp import object_spec, weight_spec
+    from warp_softarm.model.presets import get_preset
+    from warp_softarm.statics.grasp import GraspWeight
+
+    pre = {} if args.config is not None else get_preset(args.preset, "--preset")
+    if args.object is None and pre.get("kind") != "grasp":
+        for flag in ("center", "radius", "half_side", "half_width", "half_height", "vertices", "weight_intervals",
+                     "weight_points"):
+            if getattr(args, flag) is not None:
+                raise InputError(f"--{flag.replace('_', '-')}", getattr(args, flag), "needs --object or a grasp preset")
+        return None
+    if pre.get("kind") != "grasp":
+        if args.center is None and args.object != "polygon":
+            raise InputError("--center", None, f"a {args.object} needs --center (no grasp preset to take it from)")
+        pre = {"object": {"center": list(args.center or (0.0, 0.0))}, "grasp_weight": {"intervals": [[0.55, 1.0]]}}
+    if not (math.isfinite(args.obstacle_friction) and args.obstacle_friction >= 0):
+        raise InputError("--obstacle-friction", args.obstacle_friction, "must be a finite number >= 0")
+    return object_spec(args, pre), GraspWeight.from_spec(weight_spec(args, pre))
+
+
+def _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights):
+    """Dynamic grasping: u^s the static grasp optimum, u^d the optimum of the dynamic grasp functional."""
+    import warnings
+
+    from warp_softarm.control.adjoint import DynamicObjective, Weights
+    from warp_softarm.control.optimize import GTOL, MAX_ITERATIONS, optimize_control
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.statics.grasp import object_from_spec, solve_grasp
+
+    if len(params) > 1:
+        raise InputError("--config", str(args.config), "dynamic grasping runs one arm")
+    p0 = params[0]
+    spec, weight = problem
+    obj = object_from_spec(spec, "--object")
+    a = weights or Weights(distance=0.0)
+    weights = Weights(distance=a.distance, control=a.control, kinetic=a.kinetic, grasp=1.0)
+    kw = dict(T=T, dt=dt, tau=tau, control_dt=args.control_dt, weights=weights, substeps=args.substeps,
+              segment_intervals=args.segment_intervals, device=args.device, obstacle=obj, obstacle_tau=tau,
+              obstacle_friction=args.obstacle_friction, grasp_object=obj, grasp_weight=weight)
+    max_iterations = MAX_ITERATIONS if args.max_iterations is None else args.max_iterations
+    gtol = GTOL if args.gtol is None else args.gtol
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # an off-grid point mass snaps to a joint (the grasp CLI notes it)
+        mu0 = weight.node_weights(p0) > 0
+        warm = DynamicObjective(p0, targets[:1], **{**kw, "T": dt, "control_dt": None, "substeps": 1})
+        warm.gradient(warm.constant_control(np.zeros(p0.nodes + 1)))
+        solve_grasp(p0, obj, weight, tau=tau, max_iterations=0, n_starts=1, device=args.device)
+        with timer:
+            t0 = time.perf_counter()
+            static = solve_grasp(p0, obj, weight, tau=tau, device=args.device)
+            static_seconds = time.perf_counter() - t0
+            objective = DynamicObjective(p0, targets[:1], **kw)
+            res = optimize_control(objective, static.u, method=args.method, max_iterations=max_iterations, gtol=gtol,
+                                   ftol=args.ftol or 0.0, callback=_progress)
+    runs = {}
+    for tag, u, iterations, seconds in (("static", objective.constant_control(static.u), static.iterations,
+                                         static_seconds), ("dynamic", res.u, res.iterations, res.wall_seconds)):
+        parts = objective.forward(u)
+        tr = simulate(p0, objective.tabulated(u), T=T, dt=dt, targets=targets[:1], substeps=objective.substeps,
+                      device=args.device, obstacle=obj, obstacle_tau=tau, obstacle_friction=args.obstacle_friction)
+        phi = obj.signed_distance(tr.q[-1, 0])
+        runs[tag] = (tr, {"T": T, "dt": dt, "substeps": tr.substeps, "tip_final": tr.tip[-1, 0].tolist(),
+                          "int_Jg": float(parts.int_Jg[0]), "int_Ju": float(parts.int_Ju[0]),
+                          "Jv_final": float(parts.Jv_final[0]), "total_J": float(parts.total_J[0]),
+                          "contact_error_final": float(np.abs(phi[mu0]).max()) if mu0.any() else None,
+                          "min_signed_distance_final": float(phi.min()),
+                          "iterations": int(np.atleast_1d(iterations)[0]), "wall_seconds": float(seconds),
+                          "max_constraint_error": tr.max_constraint_error})
+    dyn, sta = runs["dynamic"][1], runs["static"][1]
+    sta["static_cost"] = float(static.cost[0])
+    sta["static_penetration_depth"] = float(max(0.0, -static.min_signed_distance[0]))
+    result = {
+        **dyn, "mode": "grasp", "static": sta, "object": spec,
+        "grasp_weight": {"intervals": [list(x) for x in weight.intervals], "points": list(weight.points)},
+        "observations": {"total_J_dynamic_at_most_static_hold": dyn["total_J"] <= sta["total_J"],
+                         "contact_part_on_object_within_1e-2": (dyn["contact_error_final"] or 0.0) <= 1e-2},
+        "nodes": objective.nodes, "discretization": p0.discretization, "tau": tau, "obstacle_tau": tau,
+        "obstacle_friction": args.obstacle_friction, "control_dt": objective.control_dt,
+        "control_samples": int(objective.control_times.size), "internal_dt": objective.step,
+        "weights": {"distance": weights.distance, "control": weights.control, "kinetic": weights.kinetic,
+                    "grasp": weights.grasp},
+        "method": res.method, "converged": _per_arm(res.converged), "stationarity": _per_arm(res.stationarity),
+        "gtol": res.gtol, "stop_reason": res.reason, "gradient_evaluations": res.gradients,
+        "line_search_rollouts": res.forwards, "segment_intervals": objective.segment_intervals,
+        "optimizer_log": res.log,
+        "inputs": {"preset": None if args.config else args.preset, "config": str(args.config) if args.config else None,
+                   "T": T, "dt": dt, "tau": tau, "max_iterations": max_iterations, "gtol": gtol, "ftol": args.ftol},
+    }
+    ts, td = runs["static"][0], runs["dynamic"][0]
+    arrays = {"s": p0.s, "t": td.t, "control_times": objective.control_times, "u_static": static.u,
+              "u_dynamic": res.u, "object_outline": obj.outline()}
+    for tag, tr in (("static", ts), ("dynamic", td)):
+        for key in ("J_u", "J_v", "tip", "q", "obstacle_energy"):
+            arrays[f"{key}_{tag}"] = getattr(tr, key)
+    if not args.no_figures:
+        from warp_softarm.figures import save_figure
+        from warp_softarm.figures_control import plot_grasp_shapes
+
+        fig = plot_grasp_shapes(obj.outline(), {"static hold $u^s$": ts.q[-1, 0], "dynamic $u^d$": td.q[-1, 0]},
+                                static.q[0])
+        result["figures"] = [str(save_figure(fig, args.out / "grasp_shapes.png"))]
+    if not args.no_recording:
+        from warp_softarm.commands._recording import record_trajectories
+
+        result["recording"] = str(record_trajectories(args.out, {"static": ts, "dynamic": td}, params=p0,
+                                                      outline=obj.outline()))
+    return result, arrays
+
+
 def run(args, timer):
     from warp_softarm.runtime import quiet_warp
 
@@ -153,6 +289,9 @@ def run(args, timer):
     from warp_softarm.statics.reach import solve_reach
 
     params, targets, T, dt, tau, weights = _setup(args)
+    problem = _grasp_problem(args)
+    if problem is not None:
+        return _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights)
     # compile (or load from the kernel cache) outside the timed region
     p0 = params[0]
     warm = DynamicObjective(p0, targets[:1], T=dt, dt=dt, tau=tau, substeps=1)

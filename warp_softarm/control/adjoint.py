@@ -142,6 +142,29 @@ class Parts:
         return Parts(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
 
 
+def _objects(spec, field: str):
+    """None, or one or a list of statics objects (Circle, Rectangle, Polygon or their spec dicts)."""
+    from warp_softarm.statics.grasp import object_from_spec
+
+    if spec is None:
+        return None
+    if isinstance(spec, (list, tuple)):
+        return [object_from_spec(o, field) for o in spec]
+    return object_from_spec(spec, field)
+
+
+def _grasp_quadratures(plist, grasp_weight, batch: int) -> list:
+    """The grasp functional's points per row (statics/grasp.contact_quadrature: W_in and W_out = mu0)."""
+    from warp_softarm.statics.grasp import GraspWeight, contact_quadrature
+
+    weights = grasp_weight if isinstance(grasp_weight, (list, tuple)) else [grasp_weight]
+    weights = [GraspWeight.from_spec(w) for w in weights]
+    if len(weights) not in (1, batch):
+        raise InputError("grasp_weight", len(weights), f"expected one grasp weight or B = {batch}")
+    return [contact_quadrature(plist[i % len(plist)], weights[i % len(weights)])
+            for i in range(max(len(plist), len(weights)))]
+
+
 def _segment_weights(times: np.ndarray, t: np.ndarray):
     """lo, hi, w of linear interpolation u(t) = (1-w) u[lo] + w u[hi] (held outside the grid),
     the rule of dynamics/kernels/rollout.py control_segment."""
@@ -293,14 +316,15 @@ class DynamicObjective:
                 setattr(self, f"{name}0", np.broadcast_to(x, (B, n1, 2)).copy())
         from warp_softarm.model.presets import PAPER_TAU
 
-        self.obstacle = obstacle_struct(obstacle, plist, B, tau=PAPER_TAU if obstacle_tau is None else obstacle_tau,
+        self.obstacle = obstacle_struct(_objects(obstacle, "obstacle"), plist, B,
+                                        tau=PAPER_TAU if obstacle_tau is None else obstacle_tau,
                                         damping=obstacle_friction, precision=self.precision, device=device)
         self._damped = self.obstacle.active != 0 and float(self.obstacle.damping) > 0.0
         if grasp_object is None and grasp_weight is not None:
             raise InputError("grasp_weight", grasp_weight, "needs a grasp_object")
-        self.grasp = obstacle_struct(grasp_object, plist, B, tau=self.tau, precision=self.precision, device=device,
-                                     field="grasp_object",
-                                     grasp_weight=(grasp_weight if grasp_weight is not None else {})
+        self.grasp = obstacle_struct(_objects(grasp_object, "grasp_object"), plist, B, tau=self.tau,
+                                     precision=self.precision, device=device, field="grasp_object",
+                                     quadratures=_grasp_quadratures(plist, grasp_weight, B)
                                      if grasp_object is not None else None)
         self._k_plain = rollout_kernels(self.precision)
         self._k = taped_step(self.precision)

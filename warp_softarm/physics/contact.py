@@ -560,25 +560,57 @@ def contact(precision) -> _pytypes.SimpleNamespace:
     )
 
 
-def _objects(obstacle, batch: int, field: str) -> list:
-    """One or B statics objects (Circle/Polygon, or their preset dicts)."""
-    from warp_softarm.statics.grasp import Circle, Polygon, object_from_spec
+#: Gauss-Legendre points per link of the inside term in "consistent" (statics/grasp.CONTACT_GAUSS;
+#: tests/test_dynamics_contact.py checks that inside_quadrature is contact_quadrature's W_in part).
+CONTACT_GAUSS = 3
 
-    objs = [obstacle] if isinstance(obstacle, (Circle, Polygon, dict)) else list(obstacle)
-    if len(objs) not in (1, batch):
-        raise InputError(field, len(objs), f"expected one object or B = {batch}")
-    return [object_from_spec(o, field) for o in objs]
+
+def inside_quadrature(params) -> dict:
+    """The inside term's points of one arm: link k >= 1, fraction t in (0, 1], weight W_in.
+
+    "paper": the joints k = 1..N (fraction 1) with the trapezoid weights; "consistent":
+    CONTACT_GAUSS Gauss-Legendre points per link with weights l w_g: the W_in points of the static
+    grasp's statics/grasp.contact_quadrature without the base joint (q_0 is clamped)."""
+    n = params.nodes
+    if getattr(params, "discretization", "paper") == "paper":
+        return {"link": np.arange(1, n + 1, dtype=np.int32), "frac": np.ones(n),
+                "w_in": np.asarray(params.quadrature_weights, dtype=np.float64)[1:], "w_out": np.zeros(n)}
+    l = 1.0 / n
+    x, wg = np.polynomial.legendre.leggauss(CONTACT_GAUSS)
+    tg, wg = 0.5 * (x + 1.0), 0.5 * wg
+    link = np.repeat(np.arange(1, n + 1, dtype=np.int32), CONTACT_GAUSS)
+    return {"link": link, "frac": np.tile(tg, n), "w_in": np.tile(l * wg, n), "w_out": np.zeros(n * CONTACT_GAUSS)}
+
+
+def object_arrays(objects: Sequence, field: str = "obstacle"):
+    """(kind, circle (c_x, c_y, r), padded vertices, vertex count) of objects with the statics'
+    interface: a circle has ``center`` and ``radius``, a polygon ``vertices()`` (counter-clockwise)."""
+    kinds, circ, polys = [], [], []
+    for o in objects:
+        if hasattr(o, "radius") and hasattr(o, "center"):
+            kinds.append(OBJECT_CIRCLE)
+            circ.append([*o.center, o.radius])
+            polys.append(np.zeros((0, 2)))
+        elif callable(getattr(o, "vertices", None)):
+            kinds.append(OBJECT_POLYGON)
+            circ.append([0.0, 0.0, 0.0])
+            polys.append(np.asarray(o.vertices(), dtype=np.float64))
+        else:
+            raise InputError(field, type(o).__name__, "expected a Circle, Rectangle or Polygon (statics.grasp)")
+    nv = np.array([len(v) for v in polys], dtype=np.int32)
+    verts = np.zeros((len(objects), max(1, int(nv.max())), 2))
+    for i, v in enumerate(polys):
+        verts[i, : len(v)] = v
+    return np.array(kinds, dtype=np.int32), np.array(circ, dtype=np.float64), verts, nv
 
 
 def obstacle_struct(obstacle, params: Sequence, batch: int, *, tau: float, damping: float = 0.0,
-                    precision="float64", device: str = "cpu", field: str = "obstacle", grasp_weight=None):
+                    precision="float64", device: str = "cpu", field: str = "obstacle", quadratures=None):
     """The Obstacle struct of one or B objects (None: no object, every pass a no-op) on the arms
-    ``params`` (1 or B ArmParams: their discretization picks the quadrature).
+    ``params`` (1 or B ArmParams: their discretization picks the quadrature, :func:`inside_quadrature`).
 
-    ``grasp_weight`` (a GraspWeight or its spec, one or B): the struct of the grasp functional's state
-    term instead (grasp_penalty: W_in and W_out = mu0 on statics/grasp.contact_quadrature's points)."""
-    from warp_softarm.statics.grasp import GraspWeight, _object_arrays, contact_quadrature
-
+    ``quadratures`` (rows 1 or B of dicts link, frac, w_in, w_out): other points instead, e.g. the
+    grasp functional's (statics/grasp.contact_quadrature with a grasp weight; grasp_penalty)."""
     K = contact(as_precision(precision))
     T = K.types
     ob = K.Obstacle()
@@ -602,23 +634,17 @@ def obstacle_struct(obstacle, params: Sequence, batch: int, *, tau: float, dampi
         ob.pt_frac, ob.pt_w, ob.pt_w_out = arr(np.ones((1, 1))), arr(np.zeros((1, 1))), arr(np.zeros((1, 1)))
         ob.inv_tau, ob.damping, ob.active = T.real(1.0 / tau), T.real(0.0), 0
         return ob
-    objs = _objects(obstacle, batch, field)
-    kinds, circ, verts, nv = _object_arrays(objs)
-    if grasp_weight is None:
-        weights = [GraspWeight()]
-    else:
-        weights = grasp_weight if isinstance(grasp_weight, (list, tuple)) else [grasp_weight]
-        weights = [GraspWeight.from_spec(w) for w in weights]
-        if len(weights) not in (1, batch):
-            raise InputError("grasp_weight", len(weights), f"expected one grasp weight or B = {batch}")
+    objs = [obstacle] if not isinstance(obstacle, (list, tuple)) else list(obstacle)
+    if len(objs) not in (1, batch):
+        raise InputError(field, len(objs), f"expected one object or B = {batch}")
+    kinds, circ, verts, nv = object_arrays(objs, field)
+    if quadratures is None:
+        quadratures = [inside_quadrature(p) for p in params]
     quads = []
-    for i in range(max(len(params), len(weights))):
-        qd = contact_quadrature(params[i % len(params)], weights[i % len(weights)])
-        if grasp_weight is None:
-            qd["w_out"] = np.zeros_like(qd["w_out"])  # the obstacle: the inside term only
+    for qd in quadratures:
         # q_0 is clamped: its points exert no force and add a constant to a cost
         keep = ((qd["w_in"] > 0) | (qd["w_out"] > 0)) & (qd["link"] >= 1)
-        quads.append({k: qd[k][keep] for k in ("link", "frac", "w_in", "w_out")})
+        quads.append({k: np.asarray(qd[k])[keep] for k in ("link", "frac", "w_in", "w_out")})
     m = max(1, max(len(q["link"]) for q in quads))
     link = np.ones((len(quads), m), dtype=np.int32)
     frac, w, w_out = np.ones((len(quads), m)), np.zeros((len(quads), m)), np.zeros((len(quads), m))
