@@ -127,6 +127,21 @@ def test_energy_with_obstacle_conserved_to_second_order():
     assert np.all((ratios > 3.5) & (ratios < 4.6)), ratios
 
 
+def test_energy_with_concave_obstacle_converges():
+    """The same through a concave polygon (its medial-axis kinks are crossed: the force jumps there):
+    the error still falls ~h^2 overall, over 16x in the step at least 16^1.7 (measured 205x; the
+    ratio per halving is irregular, 2.1-7.4)."""
+    p = make_params(16, nu="0", beta="0", gamma="0")
+    notch = Polygon([(0.2, -0.35), (0.55, -0.35), (0.55, -0.8), (0.38, -0.5), (0.2, -0.8)])
+    errors = []
+    for substeps in (1, 16):
+        tr = simulate(p, 0.6, T=0.6, dt=1e-3, obstacle=notch, obstacle_tau=1e-3, substeps=substeps)
+        assert tr.obstacle_energy.max() > 0.1
+        E = tr.total_energy[:, 0] + tr.obstacle_energy[:, 0]
+        errors.append(np.abs(E - E[0]).max())
+    assert errors[0] / errors[1] > 16 ** 1.7, errors
+
+
 def test_contact_damping_dissipates():
     """obstacle_friction > 0 never adds energy; the undamped contact run conserves it better."""
     p = make_params(16, nu="0", beta="0", gamma="0")

@@ -21,10 +21,11 @@ Per point, with a = W_m / tau_c where phi < 0 (else 0) and phi Hess(phi) = h (I 
 V is C^1 across the boundary (phi = 0 there), piecewise C^2. Inside a polygon dist has kinks on
 the medial axis (two features equally near: the bisectors of the convex corners): there V stays
 continuous but its gradient jumps; we take the nearest feature found first in the edge order
-(strict <), i.e. the gradient and Hessian of one smooth branch, as the static grasp does; a
-trajectory crosses those kinks on a set of measure zero, so energy is still conserved to the
-integrator's order (tests/test_dynamics_contact.py). Inside is the crossing number (even-odd
-rule), so any simple polygon works, concave ones included.
+(strict <), i.e. the gradient and Hessian of one smooth branch, as the static grasp does. A
+trajectory crosses a kink at isolated instants; energy still converges about as h^2 there, but
+irregularly (tests/test_dynamics_contact.py: 205x over 16x in h through a concave polygon, against
+a clean 4x per halving on a circle). Inside is the crossing number (even-odd rule), so any
+simple polygon works, concave ones included.
 
 Objects and quadrature are uploaded per arm, batch leading (:func:`obstacle_struct`): kind,
 circle (c_x, c_y, r), a padded vertex array with its count, the points' link, fraction and weight
