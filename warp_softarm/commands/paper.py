@@ -318,10 +318,12 @@ def write_report(out: Path, status: dict, m: dict, recording, *, wall: float, di
         stat = stat[0] if isinstance(stat, list) else stat
         its = d.get("iterations")
         its = its[0] if isinstance(its, list) else its
+        stop = d.get("stop_reason")
+        stop = ", ".join(stop) if isinstance(stop, list) else stop
         lines += [f"The dynamic optimum after {_fmt(its)} L-BFGS iterations is "
                   f"{'converged' if conv else 'not converged'}: stationarity (projected gradient relative to "
-                  f"its start) {_fmt(stat, '.2g')}, stop: {d.get('stop_reason')}. J(u^d) < J(u^s) and the "
-                  "tip-near-target fraction are robust; the int J_u comparison (differences of about 0.1%) "
+                  f"its start) {_fmt(stat, '.2g')}, stop: {stop}. J(u^d) < J(u^s) and the "
+                  "tip-near-target fraction are robust; the int J_u comparison (differences of a few tenths of a percent) "
                   "and J_v(T) depend on where the optimizer stops (docs/control.md).", ""]
     lines += ["## Parts", "", "| part | command | exit |", "|---|---|---|"]
     for name, st in status.items():
