@@ -312,6 +312,22 @@ def make_small_params():
     return make_params(6)
 
 
+def test_comparison_is_a_solution_and_take_matches_the_instance():
+    """compare_static_dynamic's result is a Solution: its table has one row per instance, and take
+    keeps an instance's static and dynamic results (they are computed per instance)."""
+    from warp_softarm.control.optimize import compare_static_dynamic
+    from warp_softarm.model.params import make_params
+
+    p = make_params(8, deactivate=[[0.4, 0.6]])
+    cmp = compare_static_dynamic(p, [[0.4, -0.6], [0.3, -0.7]], T=0.04, dt=2e-3, tau=1e-2, max_iterations=2)
+    table = cmp.to_dataframe()
+    assert len(cmp) == 2 and list(table.index) == [0, 1]
+    assert np.all(table["dynamic_total_J"] <= table["static_total_J"])
+    one = cmp.take(1)
+    assert len(one) == 1 and one.result.parts.total_J[0] == cmp.result.parts.total_J[1]
+    assert np.array_equal(one.u_dynamic[0], cmp.u_dynamic[1]) and np.array_equal(one.static.u[0], cmp.static.u[1])
+
+
 def test_cli_control_small(tmp_path):
     import json
 

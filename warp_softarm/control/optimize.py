@@ -538,8 +538,10 @@ def tip_near_fraction(t, tip, target, radius: float = NEAR_TARGET) -> np.ndarray
 
 
 @dataclasses.dataclass
-class Comparison:
-    """Static vs dynamic optimal control of a batch (paper Sec. 3.2).
+class Comparison(Solution):
+    """Static vs dynamic optimal control of a batch (paper Sec. 3.2); a
+    :class:`~warp_softarm.model.solution.Solution` (``converged``: the static solve and the
+    dynamic optimization both converged; columns J of u^s and of u^d in the dynamic functional).
 
     Attributes:
         objective: the DynamicObjective (grids, weights).
@@ -558,6 +560,17 @@ class Comparison:
     u_dynamic: np.ndarray
     traj_static: object
     traj_dynamic: object
+
+    _shared = frozenset({"objective", "static_seconds"})
+    _batch_field = "u_static"
+
+    @property
+    def converged(self) -> np.ndarray:
+        return np.asarray(self.static.converged, dtype=bool) & np.asarray(self.result.converged, dtype=bool)
+
+    def _derived_scalars(self):
+        return {"static_total_J": self.result.initial.total_J, "dynamic_total_J": self.result.parts.total_J,
+                "stationarity": self.result.stationarity}
 
 
 def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, control_dt: float | None = None,
