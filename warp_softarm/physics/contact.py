@@ -205,6 +205,67 @@ def contact(precision) -> _pytypes.SimpleNamespace:
             return (R(1.0) - t) * a + t * b
         return b
 
+    # ------------------------------------------------------------ a quadrature point on link k: P = (1-t) q_{k-1} + t q_k
+    # link_point reads P from a row, link_share is a row's share at P (the transpose's input side), and
+    # spread_to_link adds a point vector back to the row (q_0 is clamped: its share is dropped).
+
+    @wp.func
+    def link_point(q: wp.array2d(dtype=V), arm: int, k: int, t: R):
+        """P = (1-t) q_{k-1} + t q_k of one arm, by components."""
+        a = q[arm, k - 1]
+        b = q[arm, k]
+        return blend(t, a[0], b[0]), blend(t, a[1], b[1])
+
+    @wp.func
+    def link_share(bar: wp.array2d(dtype=V), arm: int, k: int, t: R):
+        """t bar_k + (1-t) bar_{k-1} (bar_0 dropped) of one arm, by components."""
+        pb = t * bar[arm, k]
+        if t < R(1.0) and k >= 2:
+            pb = pb + (R(1.0) - t) * bar[arm, k - 1]
+        return pb[0], pb[1]
+
+    @wp.func
+    def spread_to_link(out: wp.array2d(dtype=V), arm: int, k: int, t: R, gx: R, gy: R):
+        """out_k += t g, out_{k-1} += (1-t) g (out_0 untouched) of one arm."""
+        out[arm, k] = out[arm, k] + V(t * gx, t * gy)
+        if t < R(1.0) and k >= 2:
+            out[arm, k - 1] = out[arm, k - 1] + V((R(1.0) - t) * gx, (R(1.0) - t) * gy)
+
+    @wp.func
+    def lane_value(x: Any, g: int, k: int, lane: int):
+        return x[g, k][lane]
+
+    @wp.func
+    def lane_add(x: Any, g: int, k: int, lane: int, value: R):
+        row = x[g, k]
+        row[lane] = row[lane] + value
+        x[g, k] = row
+
+    @wp.func
+    def link_point_lane(x: Any, y: Any, g: int, lane: int, k: int, t: R):
+        """link_point for the arm in ``lane`` of group g (rows (G, N+1) of K-vectors)."""
+        return (blend(t, lane_value(x, g, k - 1, lane), lane_value(x, g, k, lane)),
+                blend(t, lane_value(y, g, k - 1, lane), lane_value(y, g, k, lane)))
+
+    @wp.func
+    def link_share_lane(x: Any, y: Any, g: int, lane: int, k: int, t: R):
+        """link_share for the arm in ``lane`` of group g."""
+        px = t * lane_value(x, g, k, lane)
+        py = t * lane_value(y, g, k, lane)
+        if t < R(1.0) and k >= 2:
+            px = px + (R(1.0) - t) * lane_value(x, g, k - 1, lane)
+            py = py + (R(1.0) - t) * lane_value(y, g, k - 1, lane)
+        return px, py
+
+    @wp.func
+    def spread_to_link_lane(x: Any, y: Any, g: int, lane: int, k: int, t: R, gx: R, gy: R):
+        """spread_to_link for the arm in ``lane`` of group g."""
+        lane_add(x, g, k, lane, t * gx)
+        lane_add(y, g, k, lane, t * gy)
+        if t < R(1.0) and k >= 2:
+            lane_add(x, g, k - 1, lane, (R(1.0) - t) * gx)
+            lane_add(y, g, k - 1, lane, (R(1.0) - t) * gy)
+
     # ------------------------------------------------------------ per-arm passes (rows (B, N+1) of vec2)
 
     @wp.func
@@ -214,12 +275,9 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            a = q[arm, k - 1]
-            b = q[arm, k]
-            gx, gy = obstacle_gradient(ob, arm, blend(t, a[0], b[0]), blend(t, a[1], b[1]), ob.pt_w[r, m])
-            force[arm, k] = force[arm, k] - V(t * gx, t * gy)
-            if t < R(1.0) and k >= 2:
-                force[arm, k - 1] = force[arm, k - 1] - V((R(1.0) - t) * gx, (R(1.0) - t) * gy)
+            px, py = link_point(q, arm, k, t)
+            gx, gy = obstacle_gradient(ob, arm, px, py, ob.pt_w[r, m])
+            spread_to_link(force, arm, k, t, -gx, -gy)
 
     @wp.func
     def obstacle_force_adjoint(ob: Obstacle, arm: int, q: wp.array2d(dtype=V), fbar: wp.array2d(dtype=V),
@@ -230,16 +288,10 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            a = q[arm, k - 1]
-            b = q[arm, k]
-            pb = t * fbar[arm, k]
-            if t < R(1.0) and k >= 2:
-                pb = pb + (R(1.0) - t) * fbar[arm, k - 1]
-            hx, hy = obstacle_hessian_product(ob, arm, blend(t, a[0], b[0]), blend(t, a[1], b[1]), ob.pt_w[r, m],
-                                              pb[0], pb[1])
-            qbar[arm, k] = qbar[arm, k] - V(t * hx, t * hy)
-            if t < R(1.0) and k >= 2:
-                qbar[arm, k - 1] = qbar[arm, k - 1] - V((R(1.0) - t) * hx, (R(1.0) - t) * hy)
+            px, py = link_point(q, arm, k, t)
+            pbx, pby = link_share(fbar, arm, k, t)
+            hx, hy = obstacle_hessian_product(ob, arm, px, py, ob.pt_w[r, m], pbx, pby)
+            spread_to_link(qbar, arm, k, t, -hx, -hy)
 
     @wp.func
     def obstacle_energy(ob: Obstacle, arm: int, q: wp.array2d(dtype=V)) -> R:
@@ -247,11 +299,9 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         r = quadrature_row(ob, arm)
         total = R(0.0)
         for m in range(ob.pt_count[r]):
-            k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            a = q[arm, k - 1]
-            b = q[arm, k]
-            total += obstacle_potential(ob, arm, blend(t, a[0], b[0]), blend(t, a[1], b[1]), ob.pt_w[r, m])
+            px, py = link_point(q, arm, ob.pt_link[r, m], t)
+            total += obstacle_potential(ob, arm, px, py, ob.pt_w[r, m])
         return total
 
     @wp.func
@@ -262,15 +312,10 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            a = q[arm, k - 1]
-            b = q[arm, k]
-            va = qd[arm, k - 1]
-            vb = qd[arm, k]
-            rate = contact_damping_rate(ob, arm, blend(t, a[0], b[0]), blend(t, a[1], b[1]), ob.pt_w[r, m])
-            vp = V(blend(t, va[0], vb[0]), blend(t, va[1], vb[1]))
-            fric[arm, k] = fric[arm, k] - (t * rate) * vp
-            if t < R(1.0) and k >= 2:
-                fric[arm, k - 1] = fric[arm, k - 1] - ((R(1.0) - t) * rate) * vp
+            px, py = link_point(q, arm, k, t)
+            vpx, vpy = link_point(qd, arm, k, t)
+            rate = contact_damping_rate(ob, arm, px, py, ob.pt_w[r, m])
+            spread_to_link(fric, arm, k, t, -rate * vpx, -rate * vpy)
 
     @wp.func
     def contact_damping_adjoint(ob: Obstacle, arm: int, q: wp.array2d(dtype=V), qd: wp.array2d(dtype=V),
@@ -281,20 +326,12 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            a = q[arm, k - 1]
-            b = q[arm, k]
-            va = qd[arm, k - 1]
-            vb = qd[arm, k]
-            vp = V(blend(t, va[0], vb[0]), blend(t, va[1], vb[1]))
-            pb = t * bar[arm, k]
-            if t < R(1.0) and k >= 2:
-                pb = pb + (R(1.0) - t) * bar[arm, k - 1]
-            gx, gy = contact_damping_rate_gradient(ob, arm, blend(t, a[0], b[0]), blend(t, a[1], b[1]),
-                                                   ob.pt_w[r, m])
-            c = -wp.dot(vp, pb)
-            qbar[arm, k] = qbar[arm, k] + V(t * c * gx, t * c * gy)
-            if t < R(1.0) and k >= 2:
-                qbar[arm, k - 1] = qbar[arm, k - 1] + V((R(1.0) - t) * c * gx, (R(1.0) - t) * c * gy)
+            px, py = link_point(q, arm, k, t)
+            vpx, vpy = link_point(qd, arm, k, t)
+            pbx, pby = link_share(bar, arm, k, t)
+            gx, gy = contact_damping_rate_gradient(ob, arm, px, py, ob.pt_w[r, m])
+            c = -(vpx * pbx + vpy * pby)
+            spread_to_link(qbar, arm, k, t, c * gx, c * gy)
 
     # ------------------------------------------------------------ the grasp functional's state term (a cost, not a force)
 
@@ -324,11 +361,8 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         r = quadrature_row(ob, arm)
         total = R(0.0)
         for m in range(ob.pt_count[r]):
-            k = ob.pt_link[r, m]
-            t = ob.pt_frac[r, m]
-            a = q[arm, k - 1]
-            b = q[arm, k]
-            total += grasp_point_penalty(ob, arm, r, m, blend(t, a[0], b[0]), blend(t, a[1], b[1]))
+            px, py = link_point(q, arm, ob.pt_link[r, m], ob.pt_frac[r, m])
+            total += grasp_point_penalty(ob, arm, r, m, px, py)
         return total
 
     @wp.func
@@ -339,24 +373,11 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            a = q[arm, k - 1]
-            b = q[arm, k]
-            gx, gy = grasp_point_gradient(ob, arm, r, m, blend(t, a[0], b[0]), blend(t, a[1], b[1]))
-            qbar[arm, k] = qbar[arm, k] + V(scale * t * gx, scale * t * gy)
-            if t < R(1.0) and k >= 2:
-                qbar[arm, k - 1] = qbar[arm, k - 1] + V(scale * (R(1.0) - t) * gx, scale * (R(1.0) - t) * gy)
+            px, py = link_point(q, arm, k, t)
+            gx, gy = grasp_point_gradient(ob, arm, r, m, px, py)
+            spread_to_link(qbar, arm, k, t, scale * gx, scale * gy)
 
     # ------------------------------------------------------------ one lane of a group (rows (G, N+1) of K-vectors)
-
-    @wp.func
-    def lane_value(x: Any, g: int, k: int, lane: int):
-        return x[g, k][lane]
-
-    @wp.func
-    def lane_subtract(x: Any, g: int, k: int, lane: int, value: R):
-        row = x[g, k]
-        row[lane] = row[lane] - value
-        x[g, k] = row
 
     @wp.func
     def add_obstacle_forces_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any, fx: Any, fy: Any):
@@ -365,20 +386,9 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
-            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
+            px, py = link_point_lane(qx, qy, g, lane, k, t)
             gx, gy = obstacle_gradient(ob, arm, px, py, ob.pt_w[r, m])
-            lane_subtract(fx, g, k, lane, t * gx)
-            lane_subtract(fy, g, k, lane, t * gy)
-            if t < R(1.0) and k >= 2:
-                lane_subtract(fx, g, k - 1, lane, (R(1.0) - t) * gx)
-                lane_subtract(fy, g, k - 1, lane, (R(1.0) - t) * gy)
-
-    @wp.func
-    def lane_add(x: Any, g: int, k: int, lane: int, value: R):
-        row = x[g, k]
-        row[lane] = row[lane] + value
-        x[g, k] = row
+            spread_to_link_lane(fx, fy, g, lane, k, t, -gx, -gy)
 
     @wp.func
     def add_contact_damping_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any, vx: Any, vy: Any,
@@ -388,16 +398,10 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
-            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
+            px, py = link_point_lane(qx, qy, g, lane, k, t)
+            vpx, vpy = link_point_lane(vx, vy, g, lane, k, t)
             rate = contact_damping_rate(ob, arm, px, py, ob.pt_w[r, m])
-            vpx = blend(t, lane_value(vx, g, k - 1, lane), lane_value(vx, g, k, lane))
-            vpy = blend(t, lane_value(vy, g, k - 1, lane), lane_value(vy, g, k, lane))
-            lane_subtract(fx, g, k, lane, (t * rate) * vpx)
-            lane_subtract(fy, g, k, lane, (t * rate) * vpy)
-            if t < R(1.0) and k >= 2:
-                lane_subtract(fx, g, k - 1, lane, ((R(1.0) - t) * rate) * vpx)
-                lane_subtract(fy, g, k - 1, lane, ((R(1.0) - t) * rate) * vpy)
+            spread_to_link_lane(fx, fy, g, lane, k, t, -rate * vpx, -rate * vpy)
 
     @wp.func
     def contact_damping_adjoint_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any, vx: Any,
@@ -407,22 +411,12 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
-            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
-            vpx = blend(t, lane_value(vx, g, k - 1, lane), lane_value(vx, g, k, lane))
-            vpy = blend(t, lane_value(vy, g, k - 1, lane), lane_value(vy, g, k, lane))
-            pbx = t * lane_value(bx, g, k, lane)
-            pby = t * lane_value(by, g, k, lane)
-            if t < R(1.0) and k >= 2:
-                pbx = pbx + (R(1.0) - t) * lane_value(bx, g, k - 1, lane)
-                pby = pby + (R(1.0) - t) * lane_value(by, g, k - 1, lane)
+            px, py = link_point_lane(qx, qy, g, lane, k, t)
+            vpx, vpy = link_point_lane(vx, vy, g, lane, k, t)
+            pbx, pby = link_share_lane(bx, by, g, lane, k, t)
             gx, gy = contact_damping_rate_gradient(ob, arm, px, py, ob.pt_w[r, m])
             c = -(vpx * pbx + vpy * pby)
-            lane_add(qbx, g, k, lane, t * c * gx)
-            lane_add(qby, g, k, lane, t * c * gy)
-            if t < R(1.0) and k >= 2:
-                lane_add(qbx, g, k - 1, lane, (R(1.0) - t) * c * gx)
-                lane_add(qby, g, k - 1, lane, (R(1.0) - t) * c * gy)
+            spread_to_link_lane(qbx, qby, g, lane, k, t, c * gx, c * gy)
 
     @wp.func
     def grasp_penalty_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any) -> R:
@@ -430,10 +424,7 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         r = quadrature_row(ob, arm)
         total = R(0.0)
         for m in range(ob.pt_count[r]):
-            k = ob.pt_link[r, m]
-            t = ob.pt_frac[r, m]
-            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
-            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
+            px, py = link_point_lane(qx, qy, g, lane, ob.pt_link[r, m], ob.pt_frac[r, m])
             total += grasp_point_penalty(ob, arm, r, m, px, py)
         return total
 
@@ -445,14 +436,9 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
-            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
+            px, py = link_point_lane(qx, qy, g, lane, k, t)
             gx, gy = grasp_point_gradient(ob, arm, r, m, px, py)
-            lane_add(qbx, g, k, lane, scale * t * gx)
-            lane_add(qby, g, k, lane, scale * t * gy)
-            if t < R(1.0) and k >= 2:
-                lane_add(qbx, g, k - 1, lane, scale * (R(1.0) - t) * gx)
-                lane_add(qby, g, k - 1, lane, scale * (R(1.0) - t) * gy)
+            spread_to_link_lane(qbx, qby, g, lane, k, t, scale * gx, scale * gy)
 
     @wp.func
     def obstacle_force_adjoint_lane(ob: Obstacle, arm: int, g: int, lane: int, qx: Any, qy: Any, fbx: Any,
@@ -462,19 +448,10 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         for m in range(ob.pt_count[r]):
             k = ob.pt_link[r, m]
             t = ob.pt_frac[r, m]
-            px = blend(t, lane_value(qx, g, k - 1, lane), lane_value(qx, g, k, lane))
-            py = blend(t, lane_value(qy, g, k - 1, lane), lane_value(qy, g, k, lane))
-            pbx = t * lane_value(fbx, g, k, lane)
-            pby = t * lane_value(fby, g, k, lane)
-            if t < R(1.0) and k >= 2:
-                pbx = pbx + (R(1.0) - t) * lane_value(fbx, g, k - 1, lane)
-                pby = pby + (R(1.0) - t) * lane_value(fby, g, k - 1, lane)
+            px, py = link_point_lane(qx, qy, g, lane, k, t)
+            pbx, pby = link_share_lane(fbx, fby, g, lane, k, t)
             hx, hy = obstacle_hessian_product(ob, arm, px, py, ob.pt_w[r, m], pbx, pby)
-            lane_subtract(qbx, g, k, lane, t * hx)
-            lane_subtract(qby, g, k, lane, t * hy)
-            if t < R(1.0) and k >= 2:
-                lane_subtract(qbx, g, k - 1, lane, (R(1.0) - t) * hx)
-                lane_subtract(qby, g, k - 1, lane, (R(1.0) - t) * hy)
+            spread_to_link_lane(qbx, qby, g, lane, k, t, -hx, -hy)
 
     @wp.kernel(module="unique")
     def add_obstacle_forces_kernel(ob: Obstacle, q: wp.array2d(dtype=V), force: wp.array2d(dtype=V)):
