@@ -82,28 +82,21 @@ def implicit_step(precision) -> _pytypes.SimpleNamespace:
         return Mat22(h[r0, c0], h[r0, c0 + 1], h[r0 + 1, c0], h[r0 + 1, c0 + 1])
 
     @wp.func
+    def link_incidence(i: int):
+        """How node k-1+i enters (d_k, d_k+1): (-1, 0), (1, -1) or (0, 1)."""
+        if i == 0:
+            return R(-1.0), R(0.0)
+        if i == 1:
+            return R(1.0), R(-1.0)
+        return R(0.0), R(1.0)
+
+    @wp.func
     def node_block(h: Mat44, i: int, j: int) -> Mat22:
         """Node block (k-1+i, k-1+j) of E H E^T: d_k = q_k - q_k-1, d_k+1 = q_k+1 - q_k, so node k-1 enters
         as (-1, 0), node k as (1, -1), node k+1 as (0, 1) on (d_k, d_k+1)."""
         haa, hab, hba, hbb = block(h, 0, 0), block(h, 0, 2), block(h, 2, 0), block(h, 2, 2)
-        ea_i = R(0.0)
-        eb_i = R(0.0)
-        ea_j = R(0.0)
-        eb_j = R(0.0)
-        if i == 0:
-            ea_i = R(-1.0)
-        elif i == 1:
-            ea_i = R(1.0)
-            eb_i = R(-1.0)
-        else:
-            eb_i = R(1.0)
-        if j == 0:
-            ea_j = R(-1.0)
-        elif j == 1:
-            ea_j = R(1.0)
-            eb_j = R(-1.0)
-        else:
-            eb_j = R(1.0)
+        ea_i, eb_i = link_incidence(i)
+        ea_j, eb_j = link_incidence(j)
         return (ea_i * ea_j) * haa + (ea_i * eb_j) * hab + (eb_i * ea_j) * hba + (eb_i * eb_j) * hbb
 
     @wp.func
