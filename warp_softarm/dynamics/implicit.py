@@ -28,7 +28,8 @@ import numpy as np
 import warp as wp
 
 from warp_softarm.errors import SimulationDiverged
-from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, implicit_step
+from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, implicit_kernels
+from warp_softarm.dynamics.kernels.rollout_groups import default_lanes, group_joint_array
 from warp_softarm.physics.table import Model
 
 #: Newton iterations per step before the step counts as failed.
@@ -57,29 +58,49 @@ class ImplicitRollout:
 
     Same interface as :class:`warp_softarm.dynamics.integrator.Rollout` (``advance``, ``check``,
     ``measure``, ``state``, ``sigma``, ``constraint_error``, ``step``, ``substeps``) plus
-    ``newton_iterations`` (per arm, since the start) and ``factorizations``.
+    ``newton_iterations`` (per arm, since the start) and ``factorizations``. ``lanes``: arms per
+    thread (None: rollout_groups.default_lanes, 4 float64 / 8 float32 arms in vector lanes, fewer
+    for a smaller batch; 0: one arm per thread); the lanes never mix, so it changes the speed only.
     """
 
     def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
                  max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE,
-                 max_halvings: int = MAX_HALVINGS):
+                 max_halvings: int = MAX_HALVINGS, lanes: int | None = None):
         from warp_softarm.dynamics.integrator import Rollout
 
         # the explicit rollout owns the state, the control, the observables and their rows
-        self._base = Rollout(model, control, q0, targets=targets, dt=dt, substeps=substeps)
+        self._base = Rollout(model, control, q0, targets=targets, dt=dt, substeps=substeps, lanes=0)
         self.model, self.types = model, self._base.types
-        self.kernels = implicit_step(model.precision)
         self.batch, self.dt, self.substeps, self.step = self._base.batch, self._base.dt, self._base.substeps, self._base.step
         self.max_newton, self.chord_rate, self.max_halvings = int(max_newton), float(chord_rate), int(max_halvings)
+        self.lanes = default_lanes(model.precision, self.batch) if lanes is None else int(lanes)
+        self.kernels = implicit_kernels(model.precision, self.lanes)
         T, dev, B, n = self.types, model.device, self.batch, model.nodes
+        if self.lanes == 0:
+            threads, real, vec_rows = B, T.real, lambda: rows(T.vec2)
+        else:
+            threads, real = -(-B // self.lanes), self.kernels.real_lanes
+
+            def vec_rows():
+                r = self.kernels.LaneRows()
+                r.x, r.y = rows(real), rows(real)
+                return r
+
+            self.joint = group_joint_array(model, B, self.lanes)
+        self.threads = threads
 
         def rows(dtype, width=n + 1):
-            return wp.zeros((B, width), dtype=dtype, device=dev)
+            return wp.zeros((threads, width), dtype=dtype, device=dev)
 
-        self.lam = rows(T.real)
-        self.q_old, self.v_old, self.y, self.vh = rows(T.vec2), rows(T.vec2), rows(T.vec2), rows(T.vec2)
-        self.band = wp.zeros((B, 3 * n, BAND_WIDTH), dtype=T.real, device=dev)
-        self.rhs = rows(T.real, 3 * n)
+        self.lam = rows(real)
+        self.q_old, self.v_old, self.y, self.vh = vec_rows(), vec_rows(), vec_rows(), vec_rows()
+        self.band = wp.zeros((threads, 3 * n, BAND_WIDTH), dtype=real, device=dev)
+        self.rhs = rows(real, 3 * n)
+        if self.lanes != 0:
+            # the group's state, sigma and targets; a second band for arms that keep their factors
+            self.q, self.qd, self.force, self.fric = vec_rows(), vec_rows(), vec_rows(), vec_rows()
+            self.target, self.sigma_lanes, self.cp, self.dp = rows(real), rows(real), rows(real), rows(real)
+            self.work = wp.zeros((threads, 3 * n, BAND_WIDTH), dtype=real, device=dev)
         self.newton = wp.zeros(B, dtype=int, device=dev)
         self.factors = wp.zeros(B, dtype=int, device=dev)
         self.halved = wp.zeros(B, dtype=int, device=dev)
@@ -102,14 +123,24 @@ class ImplicitRollout:
         """Advance every arm by ``intervals`` output intervals (one launch)."""
         T, m, b = self.types, self.model, self._base
         steps = int(intervals) * self.substeps
-        wp.launch(self.kernels.advance_arms_implicit, dim=self.batch,
-                  inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times,
-                          T.real(self.time), T.real(self.step), steps, self.steps_done,
-                          T.real(constraint_tolerance(T, m.nodes)), T.real(NEWTON_TOL[T.name]), self.max_newton, T.real(self.chord_rate), self.max_halvings,
-                          b.state.q, b.state.qd, self.lam, b.target,
-                          self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs, b.cp, b.dp],
-                  outputs=[b.sigma, b.status, b.constraint_error, self.newton, self.factors, self.halved],
-                  device=m.device)
+        common = [T.real(self.time), T.real(self.step), steps, self.steps_done,
+                  T.real(constraint_tolerance(T, m.nodes)), T.real(NEWTON_TOL[T.name]), self.max_newton,
+                  T.real(self.chord_rate), self.max_halvings]
+        counts = [b.status, b.constraint_error, self.newton, self.factors, self.halved]
+        if self.lanes == 0:
+            wp.launch(self.kernels.advance_arms_implicit, dim=self.batch,
+                      inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times, *common,
+                              b.state.q, b.state.qd, self.lam, b.target,
+                              self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs, b.cp, b.dp],
+                      outputs=[b.sigma, *counts], device=m.device)
+        else:
+            wp.launch(self.kernels.advance_groups_implicit, dim=self.threads,
+                      inputs=[self.joint, T.real(m.link_length), m.nodes, self.batch, b.u_values, b.u_times, *common,
+                              b.state.q, b.state.qd, b.target, b.sigma,
+                              self.q, self.qd, self.lam, self.target, self.q_old, self.v_old, self.y, self.vh,
+                              self.force, self.fric, self.band, self.work, self.rhs, self.cp, self.dp,
+                              self.sigma_lanes],
+                      outputs=counts, device=m.device)
         self.steps_done += steps
         self.time = self.steps_done * self.step
         b.time = self.time

@@ -1,4 +1,5 @@
-"""The implicit (midpoint-force RATTLE) step: one thread per arm, Newton on a banded KKT system.
+"""The implicit (midpoint-force RATTLE) step: Newton on a banded KKT system, one arm per thread or
+K arms per thread in vector lanes.
 
 Scheme (see :mod:`warp_softarm.dynamics.implicit` for why): with y = (q_n + x)/2 the midpoint,
 vh = (x - q_n)/h the mean velocity, F = -dV/dq (physics/terms.py), F_f(v) = -D v the friction
@@ -13,22 +14,38 @@ explicit integrator's tridiagonal solve, chain_solves.project_velocities). Unkno
 (x_j, y_j, Lambda_j), j = 1..N: the Jacobian is banded with half bandwidth 7 (the joint term V_k
 couples nodes k-1..k+1, a link couples nodes k-1, k), factored by banded LU without pivoting
 (its leading blocks are KKT matrices of the first joints with full-rank constraints, nonsingular
-while the mass term keeps the node block positive definite). Every row of one arm stays in
-per-arm rows [arm, ...] (B, 3N, 15) / (B, 3N), so one launch advances every arm.
+while the mass term keeps the node block positive definite).
 
-Not in physics/terms.py and therefore here: the node Hessian of a joint term assembled from its
-(c, p) derivatives (``joint_node_hessian``, mirrors ``joint_gradients_xy`` / ``joint_hessian_product``),
-and the friction matrix D (mirrors ``internal_friction_rate`` / ``environmental_friction``, whose
-coefficients it reads by evaluating them at a unit rate).
+One definition, two layouts (as control/kernels/fused_adjoint.py): the step and the launch body
+are written once (:func:`implicit_kernels`) against a layout (:func:`implicit_layout`). One arm
+per thread (lanes = 0): rows [arm, ...] of per-arm arrays, (B, 3N, 15) bands, the passes of
+dynamics/kernels/rollout.py. K arms per thread (8 float32 / 4 float64, rollout_groups.LANES):
+a group's rows of K-vectors (x and y separate, rollout_groups.LaneRows), (G, 3N, 15) bands of
+K-vectors, the joint table in lanes and the force and friction passes of
+dynamics/kernels/rollout_groups.py; the band factor and solve, the residual, the Jacobian and
+the projections then run K independent arms in SIMD lanes. A per-arm value (a step size, a
+residual, a Newton count, a flag) is one scalar or one K-vector: every decision of the Newton
+solve (converged, failed, refactor the Jacobian) and of the step halving is per lane, taken
+with the masks below, and a lane that has stopped (converged, failed, waiting for its group's
+other lanes to finish a halved step, or stopped for good) keeps its rows (``select``), so an arm
+does exactly the arithmetic it does alone: a batch integrates every arm bit for bit as that arm
+alone in any group (the last group is padded with copies of the last arm, never written back).
+
+Not in physics/terms.py and therefore here: the Hessian of a joint term in its two links from its
+(c, p) derivatives (``joint_hessian_blocks``, mirrors ``joint_gradients_xy`` /
+``joint_hessian_product_xy``), and the friction matrix D (mirrors ``internal_friction_rate`` /
+``environmental_friction``, whose coefficients it reads by evaluating them at a unit rate).
 """
 
 
 import types as _pytypes
+from typing import Any
 
 import warp as wp
 
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
 from warp_softarm.dynamics.kernels.rollout import rollout
+from warp_softarm.dynamics.kernels.rollout_groups import rollout_groups
 from warp_softarm.physics.terms import physics, precision_factory
 
 #: Half bandwidth of the Jacobian in the ordering (x_j, y_j, Lambda_j): the joint term couples
@@ -38,48 +55,233 @@ BAND_WIDTH = 15
 
 
 @precision_factory
-def implicit_step(precision) -> _pytypes.SimpleNamespace:
-    """Build (once per precision) the implicit step kernels."""
+def lane_masks(precision) -> _pytypes.SimpleNamespace:
+    """Per-arm flags and choices on one arm (a scalar) or K lanes (a K-vector): 1 = on, 0 = off."""
+    P = physics(precision)
+    R = P.real
+    Lanes = wp.types.vector(length=Any, dtype=R)
+
+    @wp.func
+    def select(mask: R, a: R, b: R):
+        """a where mask is on, else b (exactly: no arithmetic on the other)."""
+        return wp.where(mask != R(0.0), a, b)
+
+    @wp.func
+    def select(mask: Lanes, a: Lanes, b: Lanes):
+        out = type(a)()
+        for k in range(len(a)):
+            out[k] = wp.where(mask[k] != R(0.0), a[k], b[k])
+        return out
+
+    @wp.func
+    def any_on(x: R) -> int:
+        """1 where x != 0 (a flag on, an entry nonzero) in any lane."""
+        if x != R(0.0):
+            return 1
+        return 0
+
+    @wp.func
+    def any_on(x: Lanes) -> int:
+        for k in range(len(x)):
+            if x[k] != R(0.0):
+                return 1
+        return 0
+
+    @wp.func
+    def at_most(x: R, bound: R):
+        """x <= bound (NaN: off)."""
+        return wp.where(x <= bound, R(1.0), R(0.0))
+
+    @wp.func
+    def at_most(x: Lanes, bound: R):
+        out = type(x)()
+        for k in range(len(x)):
+            out[k] = wp.where(x[k] <= bound, R(1.0), R(0.0))
+        return out
+
+    @wp.func
+    def below(x: R, bound: R):
+        """x < bound (NaN: off)."""
+        return wp.where(x < bound, R(1.0), R(0.0))
+
+    @wp.func
+    def below(x: Lanes, bound: R):
+        out = type(x)()
+        for k in range(len(x)):
+            out[k] = wp.where(x[k] < bound, R(1.0), R(0.0))
+        return out
+
+    @wp.func
+    def exceeds(x: R, y: R):
+        """x > y (both per arm)."""
+        return wp.where(x > y, R(1.0), R(0.0))
+
+    @wp.func
+    def exceeds(x: Lanes, y: Lanes):
+        out = type(x)()
+        for k in range(len(x)):
+            out[k] = wp.where(x[k] > y[k], R(1.0), R(0.0))
+        return out
+
+    @wp.func
+    def lane_value(x: R, k: int) -> R:
+        """Lane k's value (one arm: the value)."""
+        return x
+
+    @wp.func
+    def lane_value(x: Lanes, k: int) -> R:
+        return x[k]
+
+    @wp.func
+    def with_lane(x: R, k: int, v: R):
+        """x with lane k set to v (one arm: v)."""
+        return v
+
+    @wp.func
+    def with_lane(x: Lanes, k: int, v: R):
+        out = type(x)()
+        for m in range(len(x)):
+            out[m] = wp.where(m == k, v, x[m])
+        return out
+
+    return _pytypes.SimpleNamespace(select=select, any_on=any_on, at_most=at_most, below=below, exceeds=exceeds,
+                                    lane_value=lane_value, with_lane=with_lane)
+
+
+@precision_factory
+def implicit_layout(precision, lanes: int) -> _pytypes.SimpleNamespace:
+    """Where the implicit step's rows live and which passes evaluate forces and friction on them:
+    one arm per thread (lanes = 0, dynamics/kernels/rollout.py) or K = lanes arms per thread
+    (dynamics/kernels/rollout_groups.py)."""
+    P = physics(precision)
+    R = P.real
+    if lanes == 0:
+        RO = rollout(precision)
+
+        @wp.func
+        def arm_of(i: int, lane: int, batch: int) -> int:
+            return i
+
+        @wp.func
+        def owns(i: int, lane: int, batch: int) -> int:
+            return 1
+
+        @wp.func
+        def control_targets(joint: P.JointRows, pa: int, i: int, batch: int, u: P.Controls,
+                            u_times: wp.array(dtype=R), t: R, active: R, n: int, target: P.RealRows):
+            """target_k = sin(alpha_k clip(u(s_k, t))) (where active)."""
+            if active != R(0.0):
+                RO.eval_control_targets(joint, pa, u, u_times, i % u.shape[0], t, i, n, target)
+
+        @wp.func
+        def conservative_forces(joint: P.JointRows, pa: int, i: int, y: P.Vec2Rows, target: P.RealRows, n: int,
+                                link_length: R, out: P.Vec2Rows):
+            RO.eval_conservative_forces(joint, pa, y, target, i, n, link_length, out)
+
+        @wp.func
+        def friction_forces(joint: P.JointRows, pa: int, i: int, v: P.Vec2Rows, n: int, link_length: R,
+                            out: P.Vec2Rows):
+            RO.eval_friction_forces(joint, pa, v, i, n, link_length, out)
+
+        return _pytypes.SimpleNamespace(
+            lanes=1, Joint=P.JointRows, Rows=P.Vec2Rows, Reals=P.RealRows, Band=wp.array3d(dtype=R),
+            arm_of=arm_of, owns=owns, control_targets=control_targets, conservative_forces=conservative_forces,
+            friction_forces=friction_forces)
+
+    K = int(lanes)
+    RG = rollout_groups(precision, K)
+    RL, Rows, LaneRows, GJRows = RG.real_lanes, RG.Rows, RG.LaneRows, RG.GJRows
+
+    @wp.func
+    def arm_of(g: int, lane: int, batch: int) -> int:
+        """The arm in lane ``lane`` of group g (the padding lanes copy the last arm)."""
+        return RG.lane_arm(g, lane, batch)
+
+    @wp.func
+    def owns(g: int, lane: int, batch: int) -> int:
+        """1 where lane ``lane`` of group g is an arm of the batch (not padding)."""
+        if g * K + lane < batch:
+            return 1
+        return 0
+
+    @wp.func
+    def control_targets(gj: GJRows, g: int, i: int, batch: int, u: P.Controls, u_times: wp.array(dtype=R),
+                        t: RL, active: RL, n: int, tgt: Rows):
+        """target_k = sin(alpha_k clip(u(s_k, t))) lane by lane, each lane at its own time (where active)."""
+        for lane in range(wp.static(K)):
+            if active[lane] != R(0.0):
+                lo, w = P.control_segment(u_times, t[lane])
+                ua = RG.lane_arm(g, lane, batch) % u.shape[0]
+                for k in range(n):
+                    jp = gj[g, k]
+                    row = tgt[g, k]
+                    row[lane] = P.control_target(P.control_at(u, ua, lo, lo + 1, w, k), jp.alpha[lane],
+                                                 jp.u_bound[lane])
+                    tgt[g, k] = row
+
+    @wp.func
+    def conservative_forces(gj: GJRows, g: int, i: int, y: LaneRows, tgt: Rows, n: int, link_length: R,
+                            out: LaneRows):
+        RG.eval_conservative_forces(gj, g, y.x, y.y, tgt, n, link_length, out.x, out.y)
+
+    @wp.func
+    def friction_forces(gj: GJRows, g: int, i: int, v: LaneRows, n: int, link_length: R, out: LaneRows):
+        RG.eval_friction_forces(gj, g, v.x, v.y, n, link_length, out.x, out.y)
+
+    return _pytypes.SimpleNamespace(
+        lanes=K, Joint=GJRows, Rows=LaneRows, Reals=Rows, Band=wp.array3d(dtype=RL), real_lanes=RL,
+        arm_of=arm_of, owns=owns, control_targets=control_targets, conservative_forces=conservative_forces,
+        friction_forces=friction_forces, groups=RG)
+
+
+@precision_factory
+def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
+    """The implicit step and its launch, one arm per thread (lanes = 0) or K = lanes arms per thread."""
     P = physics(precision)
     R, V = P.real, P.vec2
     C = chain_solves(precision)
-    K = rollout(precision)
-    Band = wp.array3d(dtype=R)
-    Vec4 = wp.types.vector(length=4, dtype=R)
-    Mat44 = wp.types.matrix(shape=(4, 4), dtype=R)
-    Mat22 = wp.types.matrix(shape=(2, 2), dtype=R)
+    L = implicit_layout(precision, lanes)
+    M = lane_masks(precision)
+    KL = L.lanes
+    get_xy, set_xy, link_xy = C.get_xy, C.set_xy, C.link_xy
+    times, dot_xy, cross_xy, splat, zero_like = P.times, P.dot_xy, P.cross_xy, P.splat, P.zero_like
+    divide_by, reciprocal = P.divide_by, P.reciprocal
+    select, any_on, at_most, below, exceeds = M.select, M.any_on, M.at_most, M.below, M.exceeds
+    lane_value, with_lane = M.lane_value, M.with_lane
 
     @wp.func
-    def band_add(band: Band, arm: int, row: int, col: int, value: R):
+    def band_add(band: Any, i: int, row: int, col: int, value: Any):
         """J[row, col] += value in band storage (column offset col - row + BAND)."""
-        band[arm, row, col - row + BAND] = band[arm, row, col - row + BAND] + value
+        band[i, row, col - row + BAND] = band[i, row, col - row + BAND] + value
 
     @wp.func
-    def joint_node_hessian(a: V, b: V, jp: P.JointParams, target: R, link_length: R) -> Mat44:
-        """d2 V_k / d(d_k, d_k+1)^2 = V_cc gc gc^T + V_cp (gc gp^T + gp gc^T) + V_pp gp gp^T + V_c c'' + V_p p''
-        (gc = grad c, gp = grad p; mirrors physics.joint_hessian_product, as a matrix)."""
-        c = P.cross2(a, b)
-        p = wp.dot(a, b)
+    def hessian_entry(v_cc: Any, v_cp: Any, v_pp: Any, gc_r: Any, gp_r: Any, gc_s: Any, gp_s: Any):
+        """(V_cc gc gc^T + V_cp (gc gp^T + gp gc^T) + V_pp gp gp^T)[r, s]."""
+        return (times(v_cc, times(gc_r, gc_s)) + times(v_cp, times(gc_r, gp_s) + times(gp_r, gc_s))
+                + times(v_pp, times(gp_r, gp_s)))
+
+    @wp.func
+    def joint_hessian_blocks(ax: Any, ay: Any, bx: Any, by: Any, jp: Any, target: Any, link_length: R):
+        """d2 V_k / d(d_k = a, d_k+1 = b)^2 = V_cc gc gc^T + V_cp (gc gp^T + gp gc^T) + V_pp gp gp^T + V_c c'' + V_p p''
+        (gc = grad c, gp = grad p in (a_x, a_y, b_x, b_y)), as its 2x2 blocks:
+        aa (xx, xy, yy), ab (xx, xy, yx, yy), bb (xx, xy, yy) (aa, bb symmetric, ba = ab^T)."""
+        c = cross_xy(ax, ay, bx, by)
+        p = dot_xy(ax, ay, bx, by)
         v_c, v_p = P.joint_dc_dp(c, p, jp, target, link_length)
         v_cc, v_cp, v_pp = P.joint_second_derivatives(c, p, jp, target, link_length)
-        gc = Vec4(b[1], -b[0], -a[1], a[0])
-        gp = Vec4(b[0], b[1], a[0], a[1])
-        h = v_cc * wp.outer(gc, gc) + v_cp * (wp.outer(gc, gp) + wp.outer(gp, gc)) + v_pp * wp.outer(gp, gp)
-        # c = a_x b_y - a_y b_x and p = a . b are bilinear: constant second derivatives
-        h[0, 3] = h[0, 3] + v_c
-        h[3, 0] = h[3, 0] + v_c
-        h[1, 2] = h[1, 2] - v_c
-        h[2, 1] = h[2, 1] - v_c
-        h[0, 2] = h[0, 2] + v_p
-        h[2, 0] = h[2, 0] + v_p
-        h[1, 3] = h[1, 3] + v_p
-        h[3, 1] = h[3, 1] + v_p
-        return h
-
-    @wp.func
-    def block(h: Mat44, r0: int, c0: int) -> Mat22:
-        """The 2x2 block of h at rows r0, r0+1 and columns c0, c0+1."""
-        return Mat22(h[r0, c0], h[r0, c0 + 1], h[r0 + 1, c0], h[r0 + 1, c0 + 1])
+        # gc = (b_y, -b_x, -a_y, a_x), gp = (b_x, b_y, a_x, a_y)
+        aa_xx = hessian_entry(v_cc, v_cp, v_pp, by, bx, by, bx)
+        aa_xy = hessian_entry(v_cc, v_cp, v_pp, by, bx, -bx, by)
+        aa_yy = hessian_entry(v_cc, v_cp, v_pp, -bx, by, -bx, by)
+        # c = a_x b_y - a_y b_x and p = a . b are bilinear: constant second derivatives in the ab block
+        ab_xx = hessian_entry(v_cc, v_cp, v_pp, by, bx, -ay, ax) + v_p
+        ab_xy = hessian_entry(v_cc, v_cp, v_pp, by, bx, ax, ay) + v_c
+        ab_yx = hessian_entry(v_cc, v_cp, v_pp, -bx, by, -ay, ax) - v_c
+        ab_yy = hessian_entry(v_cc, v_cp, v_pp, -bx, by, ax, ay) + v_p
+        bb_xx = hessian_entry(v_cc, v_cp, v_pp, -ay, ax, -ay, ax)
+        bb_xy = hessian_entry(v_cc, v_cp, v_pp, -ay, ax, ax, ay)
+        bb_yy = hessian_entry(v_cc, v_cp, v_pp, ax, ay, ax, ay)
+        return aa_xx, aa_xy, aa_yy, ab_xx, ab_xy, ab_yx, ab_yy, bb_xx, bb_xy, bb_yy
 
     @wp.func
     def link_incidence(i: int):
@@ -91,237 +293,291 @@ def implicit_step(precision) -> _pytypes.SimpleNamespace:
         return R(0.0), R(1.0)
 
     @wp.func
-    def node_block(h: Mat44, i: int, j: int) -> Mat22:
-        """Node block (k-1+i, k-1+j) of E H E^T: d_k = q_k - q_k-1, d_k+1 = q_k+1 - q_k, so node k-1 enters
-        as (-1, 0), node k as (1, -1), node k+1 as (0, 1) on (d_k, d_k+1)."""
-        haa, hab, hba, hbb = block(h, 0, 0), block(h, 0, 2), block(h, 2, 0), block(h, 2, 2)
-        ea_i, eb_i = link_incidence(i)
-        ea_j, eb_j = link_incidence(j)
-        return (ea_i * ea_j) * haa + (ea_i * eb_j) * hab + (eb_i * ea_j) * hba + (eb_i * eb_j) * hbb
+    def incident(ea_i: R, eb_i: R, ea_j: R, eb_j: R, aa: Any, ab: Any, ba: Any, bb: Any):
+        """An entry of node block (i, j) of E H E^T from the same entry of H's blocks (E: link_incidence)."""
+        return (ea_i * ea_j) * aa + (ea_i * eb_j) * ab + (eb_i * ea_j) * ba + (eb_i * eb_j) * bb
 
     @wp.func
-    def assemble_jacobian(joint: P.JointRows, pa: int, arm: int, n: int, step: R, link_length: R,
-                          q_old: P.Vec2Rows, y: P.Vec2Rows, x: P.Vec2Rows, target: P.RealRows, band: Band):
+    def assemble_jacobian(joint: Any, pa: int, i: int, n: int, step: Any, link_length: R,
+                          q_old: Any, y: Any, x: Any, target: Any, band: Any):
         """J = d(residual)/d(x, Lambda): I + h^2/(4 m) H(y) + h/(2 m) D on the node rows, the link columns
         w_j r_j, -w_j r_j+1 (r: links of q_n) and the constraint rows d_k(x) . (dx_k - dx_k-1)."""
+        zero = zero_like(joint[pa, 0].inv_mass)
+        one = splat(zero, R(1.0))
         rows = 3 * n
-        for i in range(rows):
+        for r in range(rows):
             for c in range(BAND_WIDTH):
-                band[arm, i, c] = R(0.0)
-        a = P.clamp_ghost_link(link_length)
+                band[i, r, c] = zero
+        ax = zero  # d_0 = (0, -l), the clamp ghost
+        ay = splat(zero, -link_length)
         for k in range(n):
-            b = y[arm, k + 1] - y[arm, k]
+            bx, by = link_xy(y, i, k + 1)
             jp = joint[pa, k]
-            hk = joint_node_hessian(a, b, jp, target[arm, k], link_length)
+            aa_xx, aa_xy, aa_yy, ab_xx, ab_xy, ab_yx, ab_yy, bb_xx, bb_xy, bb_yy = joint_hessian_blocks(
+                ax, ay, bx, by, jp, target[i, k], link_length)
             # Rayleigh R_k = g_k |e_k|^2 / 2, e_k = v_k+1 - 2 v_k + v_k-1 (v_0 = v_-1 = 0): D += g_k s s^T
-            g_k = P.internal_friction_rate(R(1.0), jp, link_length)
-            for i in range(3):
-                ni = k - 1 + i
+            g_k = P.internal_friction_rate(one, jp, link_length)
+            for ii in range(3):
+                ni = k - 1 + ii
                 if ni >= 1:
                     w_i = joint[pa, ni].inv_mass
-                    s_h = R(0.25) * step * step * w_i
-                    s_d = R(0.5) * step * w_i
+                    s_h = times(times(R(0.25) * step, step), w_i)
+                    s_d = times(R(0.5) * step, w_i)
+                    ea_i, eb_i = link_incidence(ii)
                     si = R(1.0)
-                    if i == 1:
+                    if ii == 1:
                         si = R(-2.0)
-                    for j in range(3):
-                        nj = k - 1 + j
+                    for jj in range(3):
+                        nj = k - 1 + jj
                         if nj >= 1:
+                            ea_j, eb_j = link_incidence(jj)
                             sj = R(1.0)
-                            if j == 1:
+                            if jj == 1:
                                 sj = R(-2.0)
-                            blk = node_block(hk, i, j)
-                            fr = s_d * g_k * si * sj
-                            for r in range(2):
-                                for c in range(2):
-                                    v = s_h * blk[r, c]
-                                    if r == c:
-                                        v = v + fr
-                                    band_add(band, arm, 3 * (ni - 1) + r, 3 * (nj - 1) + c, v)
-            a = b
+                            fr = (si * sj) * times(s_d, g_k)
+                            r0 = 3 * (ni - 1)
+                            c0 = 3 * (nj - 1)
+                            band_add(band, i, r0, c0,
+                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_xx, ab_xx, ab_xx, bb_xx)) + fr)
+                            band_add(band, i, r0, c0 + 1,
+                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_xy, ab_xy, ab_yx, bb_xy)))
+                            band_add(band, i, r0 + 1, c0,
+                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_xy, ab_yx, ab_xy, bb_xy)))
+                            band_add(band, i, r0 + 1, c0 + 1,
+                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_yy, ab_yy, ab_yy, bb_yy)) + fr)
+            ax = bx
+            ay = by
         for j in range(1, n + 1):
             jp = joint[pa, j]
             w_j = jp.inv_mass
             # mass and environmental friction -F_f = beta_w v (diagonal)
-            diag = R(1.0) - R(0.5) * step * w_j * P.environmental_friction(R(1.0), jp)
-            r_j = q_old[arm, j] - q_old[arm, j - 1]
-            d_j = x[arm, j] - x[arm, j - 1]
-            for r in range(2):
-                band_add(band, arm, 3 * (j - 1) + r, 3 * (j - 1) + r, diag)
-                band_add(band, arm, 3 * (j - 1) + r, 3 * (j - 1) + 2, w_j * r_j[r])
-                band_add(band, arm, 3 * (j - 1) + 2, 3 * (j - 1) + r, d_j[r])
-                if j < n:
-                    r_next = q_old[arm, j + 1] - q_old[arm, j]
-                    band_add(band, arm, 3 * (j - 1) + r, 3 * j + 2, -w_j * r_next[r])
-                if j >= 2:
-                    band_add(band, arm, 3 * (j - 1) + 2, 3 * (j - 2) + r, -d_j[r])
+            diag = one - times(times(R(0.5) * step, w_j), P.environmental_friction(one, jp))
+            rx, ry = link_xy(q_old, i, j)
+            dx, dy = link_xy(x, i, j)
+            row = 3 * (j - 1)
+            band_add(band, i, row, row, diag)
+            band_add(band, i, row + 1, row + 1, diag)
+            band_add(band, i, row, row + 2, times(w_j, rx))
+            band_add(band, i, row + 1, row + 2, times(w_j, ry))
+            band_add(band, i, row + 2, row, dx)
+            band_add(band, i, row + 2, row + 1, dy)
+            if j < n:
+                nx, ny = link_xy(q_old, i, j + 1)
+                band_add(band, i, row, row + 5, -times(w_j, nx))
+                band_add(band, i, row + 1, row + 5, -times(w_j, ny))
+            if j >= 2:
+                band_add(band, i, row + 2, row - 3, -dx)
+                band_add(band, i, row + 2, row - 2, -dy)
 
     @wp.func
-    def band_factor(band: Band, arm: int, rows: int) -> R:
+    def band_factor(band: Any, i: int, rows: int):
         """In-place LU without pivoting of the banded J (L below the diagonal, unit diagonal implied).
-        Returns the smallest |pivot| relative to the first (a breakdown shows as 0 or NaN)."""
-        smallest = R(1.0e300)
-        for i in range(rows):
-            piv = band[arm, i, BAND]
+        Returns the smallest |pivot| (a breakdown shows as 0 or NaN)."""
+        smallest = splat(band[i, 0, BAND], R(1.0e300))
+        for r0 in range(rows):
+            piv = band[i, r0, BAND]
             smallest = wp.min(smallest, wp.abs(piv))
-            inv = R(1.0) / piv
-            last = wp.min(i + BAND, rows - 1)
-            for r in range(i + 1, last + 1):
-                f = band[arm, r, i - r + BAND] * inv
-                band[arm, r, i - r + BAND] = f
-                if f != R(0.0):
-                    for c in range(i + 1, last + 1):
-                        band[arm, r, c - r + BAND] = band[arm, r, c - r + BAND] - f * band[arm, i, c - i + BAND]
+            inv = reciprocal(piv)
+            last = wp.min(r0 + BAND, rows - 1)
+            for r in range(r0 + 1, last + 1):
+                f = times(band[i, r, r0 - r + BAND], inv)
+                band[i, r, r0 - r + BAND] = f
+                if any_on(f) != 0:  # structural zeros of the band skip the row update
+                    for c in range(r0 + 1, last + 1):
+                        band[i, r, c - r + BAND] = band[i, r, c - r + BAND] - times(f, band[i, r0, c - r0 + BAND])
         return smallest
 
     @wp.func
-    def band_solve(band: Band, arm: int, rows: int, rhs: P.RealRows):
+    def band_solve(band: Any, i: int, rows: int, rhs: Any):
         """rhs <- J^-1 rhs with the factors of band_factor (forward then back substitution)."""
-        for i in range(rows):
-            s = rhs[arm, i]
-            for c in range(wp.max(0, i - BAND), i):
-                s = s - band[arm, i, c - i + BAND] * rhs[arm, c]
-            rhs[arm, i] = s
-        for ii in range(rows):
-            i = rows - 1 - ii
-            s = rhs[arm, i]
-            for c in range(i + 1, wp.min(i + BAND, rows - 1) + 1):
-                s = s - band[arm, i, c - i + BAND] * rhs[arm, c]
-            rhs[arm, i] = s / band[arm, i, BAND]
+        for r in range(rows):
+            s = rhs[i, r]
+            for c in range(wp.max(0, r - BAND), r):
+                s = s - times(band[i, r, c - r + BAND], rhs[i, c])
+            rhs[i, r] = s
+        for rr in range(rows):
+            r = rows - 1 - rr
+            s = rhs[i, r]
+            for c in range(r + 1, wp.min(r + BAND, rows - 1) + 1):
+                s = s - times(band[i, r, c - r + BAND], rhs[i, c])
+            rhs[i, r] = times(s, reciprocal(band[i, r, BAND]))
 
     @wp.func
-    def midpoint_state(arm: int, n: int, step: R, q_old: P.Vec2Rows, x: P.Vec2Rows, y_out: P.Vec2Rows,
-                       vh_out: P.Vec2Rows):
+    def midpoint_state(i: int, n: int, step: Any, q_old: Any, x: Any, y_out: Any, vh_out: Any):
         """y = (q_n + x)/2 and vh = (x - q_n)/h."""
-        inv_step = R(1.0) / step
+        inv_step = reciprocal(step)
         for k in range(n + 1):
-            y_out[arm, k] = R(0.5) * (q_old[arm, k] + x[arm, k])
-            vh_out[arm, k] = inv_step * (x[arm, k] - q_old[arm, k])
+            ox, oy = get_xy(q_old, i, k)
+            xx, xy = get_xy(x, i, k)
+            set_xy(y_out, i, k, R(0.5) * (ox + xx), R(0.5) * (oy + xy))
+            set_xy(vh_out, i, k, times(inv_step, xx - ox), times(inv_step, xy - oy))
 
     @wp.func
-    def step_residual(joint: P.JointRows, pa: int, arm: int, n: int, step: R, link_length: R,
-                      q_old: P.Vec2Rows, v_old: P.Vec2Rows, x: P.Vec2Rows, lam: P.RealRows,
-                      force: P.Vec2Rows, fric: P.Vec2Rows, rhs_out: P.RealRows) -> R:
+    def step_residual(joint: Any, pa: int, i: int, n: int, step: Any, link_length: R, q_old: Any, v_old: Any,
+                      x: Any, lam: Any, force: Any, fric: Any, rhs_out: Any):
         """rhs = -(residual) of the step equations (module docstring); returns max_k |C_k| / l^2 at x."""
+        zero = zero_like(joint[pa, 0].inv_mass)
         l2 = link_length * link_length
-        half_h2 = R(0.5) * step * step
-        worst = R(0.0)
+        half_h2 = R(0.5) * times(step, step)
+        worst = zero
         for j in range(1, n + 1):
             w_j = joint[pa, j].inv_mass
-            r_j = q_old[arm, j] - q_old[arm, j - 1]
-            r_next = V(R(0.0), R(0.0))
-            lam_next = R(0.0)
+            rx, ry = link_xy(q_old, i, j)
+            rnx = zero
+            rny = zero
+            lam_next = zero
             if j < n:
-                r_next = q_old[arm, j + 1] - q_old[arm, j]
-                lam_next = lam[arm, j + 1]
-            res = (x[arm, j] - q_old[arm, j] - step * v_old[arm, j]
-                   - (half_h2 * w_j) * (force[arm, j] + fric[arm, j])
-                   + C.constraint_impulse(w_j, lam[arm, j], r_j, lam_next, r_next))
-            d = x[arm, j] - x[arm, j - 1]
-            cj = wp.dot(d, d) - l2
+                rnx, rny = link_xy(q_old, i, j + 1)
+                lam_next = lam[i, j + 1]
+            hw = times(half_h2, w_j)
+            xx, xy = get_xy(x, i, j)
+            ox, oy = get_xy(q_old, i, j)
+            vx, vy = get_xy(v_old, i, j)
+            fx, fy = get_xy(force, i, j)
+            ffx, ffy = get_xy(fric, i, j)
+            res_x = xx - ox - times(step, vx) - times(hw, fx + ffx) + C.constraint_impulse(w_j, lam[i, j], rx, lam_next, rnx)
+            res_y = xy - oy - times(step, vy) - times(hw, fy + ffy) + C.constraint_impulse(w_j, lam[i, j], ry, lam_next, rny)
+            dx, dy = link_xy(x, i, j)
+            cj = dot_xy(dx, dy, dx, dy) - splat(zero, l2)
             worst = wp.max(worst, wp.abs(cj))
-            rhs_out[arm, 3 * (j - 1)] = -res[0]
-            rhs_out[arm, 3 * (j - 1) + 1] = -res[1]
-            rhs_out[arm, 3 * (j - 1) + 2] = R(-0.5) * cj
-        return worst / l2
+            rhs_out[i, 3 * (j - 1)] = -res_x
+            rhs_out[i, 3 * (j - 1) + 1] = -res_y
+            rhs_out[i, 3 * (j - 1) + 2] = R(-0.5) * cj
+        return divide_by(worst, l2)
 
     @wp.func
-    def newton_update(arm: int, n: int, link_length: R, delta: P.RealRows, x: P.Vec2Rows, lam: P.RealRows) -> R:
-        """x_j += dx_j, Lambda_j += dLambda_j; returns max_j |dx_j| / l."""
-        worst = R(0.0)
+    def newton_update(going: Any, i: int, n: int, link_length: R, delta: Any, x: Any, lam: Any):
+        """x_j += dx_j, Lambda_j += dLambda_j where ``going``; returns max_j |dx_j| / l."""
+        worst = zero_like(going)
         for j in range(1, n + 1):
-            dx = V(delta[arm, 3 * (j - 1)], delta[arm, 3 * (j - 1) + 1])
-            x[arm, j] = x[arm, j] + dx
-            lam[arm, j] = lam[arm, j] + delta[arm, 3 * (j - 1) + 2]
-            worst = wp.max(worst, wp.max(wp.abs(dx[0]), wp.abs(dx[1])))
-        return worst / link_length
+            dx = delta[i, 3 * (j - 1)]
+            dy = delta[i, 3 * (j - 1) + 1]
+            xx, xy = get_xy(x, i, j)
+            set_xy(x, i, j, select(going, xx + dx, xx), select(going, xy + dy, xy))
+            lam[i, j] = select(going, lam[i, j] + delta[i, 3 * (j - 1) + 2], lam[i, j])
+            worst = wp.max(worst, wp.max(wp.abs(dx), wp.abs(dy)))
+        return divide_by(worst, link_length)
 
     @wp.func
-    def implicit_substep(joint: P.JointRows, pa: int, ua: int, arm: int, n: int, u: P.Controls,
-                         u_times: wp.array(dtype=R), t_mid: R, step: R, link_length: R, constraint_tol: R,
-                         newton_tol: R, max_newton: int, chord_rate: R,
-                         q: P.Vec2Rows, qd: P.Vec2Rows, lam: P.RealRows, target: P.RealRows,
-                         q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
-                         fric: P.Vec2Rows, band: Band, rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
-                         sigma_out: P.RealRows, factor_out: wp.array(dtype=int)):
-        """One step of size h from (q, qd) in place; returns (converged, max |C|/l^2, last update / l,
-        Newton iterations). On failure q_old, v_old hold the start of the step (q_n, v_n)."""
+    def keep_rows(mask: Any, i: int, n: int, src: Any, dst: Any):
+        """dst = src where mask (a row of vec2)."""
+        for k in range(n + 1):
+            sx, sy = get_xy(src, i, k)
+            dx, dy = get_xy(dst, i, k)
+            set_xy(dst, i, k, select(mask, sx, dx), select(mask, sy, dy))
+
+    @wp.func
+    def keep_factors(mask: Any, i: int, rows: int, src: Any, dst: Any):
+        """dst = src where mask (a band)."""
+        for r in range(rows):
+            for c in range(BAND_WIDTH):
+                dst[i, r, c] = select(mask, src[i, r, c], dst[i, r, c])
+
+    @wp.func
+    def implicit_substep(joint: Any, pa: int, i: int, batch: int, n: int, u: P.Controls,
+                         u_times: wp.array(dtype=R), t_mid: Any, step: Any, active: Any, link_length: R,
+                         constraint_tol: R, newton_tol: R, max_newton: int, chord_rate: R,
+                         q: Any, qd: Any, lam: Any, target: Any, q_old: Any, v_old: Any, y: Any, vh: Any,
+                         force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any, sigma_out: Any):
+        """One step of size h from (q, qd) in place where ``active``; returns (converged, max |C|/l^2,
+        last update / l, Newton iterations, factorizations). On failure q_old, v_old hold the start
+        of the step (q_n, v_n); an inactive arm keeps every row but the scratch."""
+        zero = zero_like(active)
+        one = splat(zero, R(1.0))
         rows = 3 * n
-        inv_step = R(1.0) / step
+        inv_step = reciprocal(step)
         if u.shape[1] > 1:
-            K.eval_control_targets(joint, pa, u, u_times, ua, t_mid, arm, n, target)
+            L.control_targets(joint, pa, i, batch, u, u_times, t_mid, active, n, target)
         for k in range(n + 1):
             # predictor: second-order extrapolation q + h v_n + h/2 (v_n - v_n-1) (v_old holds v_n-1),
             # with the last step's multipliers as the start
-            v_k = qd[arm, k]
-            q_old[arm, k] = q[arm, k]
-            q[arm, k] = q[arm, k] + step * (R(1.5) * v_k - R(0.5) * v_old[arm, k])
-            v_old[arm, k] = v_k
-        it = int(0)
-        dx = R(1.0e30)
-        cres = R(0.0)
-        ok = int(0)
-        refresh = int(1)
-        while it <= max_newton:
-            midpoint_state(arm, n, step, q_old, q, y, vh)
-            K.eval_conservative_forces(joint, pa, y, target, arm, n, link_length, force)
-            K.eval_friction_forces(joint, pa, vh, arm, n, link_length, fric)
-            cres = step_residual(joint, pa, arm, n, step, link_length, q_old, v_old, q, lam, force, fric, rhs)
-            if dx <= newton_tol and cres <= constraint_tol:
-                ok = 1
+            vx, vy = get_xy(qd, i, k)
+            ox, oy = get_xy(v_old, i, k)
+            qx, qy = get_xy(q, i, k)
+            set_xy(q_old, i, k, qx, qy)
+            set_xy(q, i, k, select(active, qx + times(step, R(1.5) * vx - R(0.5) * ox), qx),
+                   select(active, qy + times(step, R(1.5) * vy - R(0.5) * oy), qy))
+            set_xy(v_old, i, k, select(active, vx, ox), select(active, vy, oy))
+        it = zero
+        factors = zero
+        dx = splat(zero, R(1.0e30))
+        cres = zero
+        ok = zero
+        refresh = one
+        going = active
+        while any_on(going) != 0:
+            midpoint_state(i, n, step, q_old, q, y, vh)
+            L.conservative_forces(joint, pa, i, y, target, n, link_length, force)
+            L.friction_forces(joint, pa, i, vh, n, link_length, fric)
+            cres = select(going, step_residual(joint, pa, i, n, step, link_length, q_old, v_old, q, lam, force,
+                                               fric, rhs), cres)
+            converged = times(going, times(at_most(dx, newton_tol), at_most(cres, constraint_tol)))
+            ok = ok + converged
+            going = going - converged
+            # out of iterations, or a residual that has left the basin
+            going = going - times(going, wp.max(one - below(it, R(max_newton)), one - below(cres, R(1.0e3))))
+            if any_on(going) == 0:
                 break
-            if it == max_newton or not (cres < R(1.0e3)):
-                break
-            if refresh != 0:
-                assemble_jacobian(joint, pa, arm, n, step, link_length, q_old, y, q, target, band)
-                piv = band_factor(band, arm, rows)
-                factor_out[arm] = factor_out[arm] + 1
-                refresh = 0
-                if not (piv > R(0.0)):
+            need = times(going, refresh)
+            if any_on(need) != 0:
+                piv = zero
+                if any_on(going - need) == 0:
+                    # every arm still iterating refactors: in place
+                    assemble_jacobian(joint, pa, i, n, step, link_length, q_old, y, q, target, band)
+                    piv = band_factor(band, i, rows)
+                else:
+                    # the others keep their factors
+                    assemble_jacobian(joint, pa, i, n, step, link_length, q_old, y, q, target, work)
+                    piv = band_factor(work, i, rows)
+                    keep_factors(need, i, rows, work, band)
+                factors = factors + need
+                refresh = refresh - need
+                going = going - times(need, one - exceeds(piv, zero))
+                if any_on(going) == 0:
                     break
-            band_solve(band, arm, rows, rhs)
-            dx_new = newton_update(arm, n, link_length, rhs, q, lam)
-            if not (dx_new < R(1.0e3)):
-                dx = dx_new
-                break
+            band_solve(band, i, rows, rhs)
+            dx_new = newton_update(going, i, n, link_length, rhs, q, lam)
+            goes_on = going - times(going, one - below(dx_new, R(1.0e3)))
             # chord iteration while it contracts fast; a fresh Jacobian when it slows down
-            if dx_new > chord_rate * dx:
-                refresh = 1
-            dx = dx_new
-            it += 1
-        if ok != 0:
-            # v* = 2 vh - v_n + w G(q_n)^T Lambda / h, then G(q_n+1) v_n+1 = 0
+            refresh = select(goes_on, wp.max(refresh, exceeds(dx_new, chord_rate * dx)), refresh)
+            dx = select(going, dx_new, dx)
+            it = it + goes_on
+            going = goes_on
+        if any_on(ok) != 0:
+            # v* = 2 vh - v_n + w G(q_n)^T Lambda / h (into force, free now), then G(q_n+1) v_n+1 = 0
             for j in range(1, n + 1):
-                r_j = q_old[arm, j] - q_old[arm, j - 1]
-                r_next = V(R(0.0), R(0.0))
-                lam_next = R(0.0)
+                rx, ry = link_xy(q_old, i, j)
+                rnx = zero
+                rny = zero
+                lam_next = zero
                 if j < n:
-                    r_next = q_old[arm, j + 1] - q_old[arm, j]
-                    lam_next = lam[arm, j + 1]
-                qd[arm, j] = (R(2.0) * vh[arm, j] - v_old[arm, j]
-                              + inv_step * C.constraint_impulse(joint[pa, j].inv_mass, lam[arm, j], r_j, lam_next, r_next))
-            C.project_velocities(joint, pa, arm, n, q, qd, cp, dp, R(-2.0) * link_length * inv_step, qd, sigma_out)
-        return ok, cres, dx, it
+                    rnx, rny = link_xy(q_old, i, j + 1)
+                    lam_next = lam[i, j + 1]
+                w_j = joint[pa, j].inv_mass
+                hx, hy = get_xy(vh, i, j)
+                ox, oy = get_xy(v_old, i, j)
+                set_xy(force, i, j,
+                       R(2.0) * hx - ox + times(inv_step, C.constraint_impulse(w_j, lam[i, j], rx, lam_next, rnx)),
+                       R(2.0) * hy - oy + times(inv_step, C.constraint_impulse(w_j, lam[i, j], ry, lam_next, rny)))
+            # the multipliers mu into rhs (free now), sigma = -2 l mu / h
+            C.project_velocities(joint, pa, i, n, q, force, cp, dp, R(1.0), force, rhs)
+            keep_rows(ok, i, n, force, qd)
+            scale = (R(-2.0) * link_length) * inv_step
+            for k in range(n + 1):
+                sigma_out[i, k] = select(ok, times(scale, rhs[i, k]), sigma_out[i, k])
+        return ok, cres, dx, it, factors
 
-    @wp.kernel(module="unique")
-    def advance_arms_implicit(
-        # model
-        joint: P.JointRows, link_length: R, nodes: int,
-        # control
-        u: P.Controls, u_times: wp.array(dtype=R),
-        # integration
-        t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
-        chord_rate: R, max_halvings: int,
-        # state, advanced in place
-        q: P.Vec2Rows, qd: P.Vec2Rows, lam: P.RealRows, target: P.RealRows,
-        # scratch rows
-        q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
-        fric: P.Vec2Rows, band: Band, rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
-        # out
-        sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
-        newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int), halvings_out: wp.array(dtype=int),
-    ):
-        """Advance every arm by ``steps`` implicit steps of size h (one thread per arm).
+    @wp.func
+    def advance_implicit(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
+                         u_times: wp.array(dtype=R),
+                         t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R,
+                         max_newton: int, chord_rate: R, max_halvings: int,
+                         q: Any, qd: Any, lam: Any, target: Any, q_old: Any, v_old: Any, y: Any, vh: Any,
+                         force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any, sigma_out: Any,
+                         status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+                         newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
+                         halvings_out: wp.array(dtype=int)):
+        """``steps`` implicit steps of size h of the thread's arms (one, or a group's K lanes).
 
         Newton: the Jacobian is assembled and factored at the first iteration of a step and reused
         (a chord iteration) while each update is below ``chord_rate`` times the previous one, refreshed
@@ -329,52 +585,187 @@ def implicit_step(precision) -> _pytypes.SimpleNamespace:
         newton_tol l and max |C_k|/l^2 <= constraint_tol. A step whose Newton solve fails (max_newton
         iterations, a zero/NaN pivot) is redone from its start as two of half the size, down to
         h / 2^max_halvings (halvings_out counts the redone steps), coarsening again where aligned;
-        below that the arm stops: status = its global step + 1. The halving is the arm's own, so a
-        batch integrates every arm as it would alone.
+        below that the arm stops: status = its global step + 1. Iterations, factorizations and the
+        halving are each arm's own (per lane), so a batch integrates every arm as it would alone.
         """
-        arm = wp.tid()
-        if status_out[arm] != 0:
-            return
-        pa = arm % joint.shape[0]
-        ua = arm % u.shape[0]
-        n = nodes
-        worst_all = constraint_error_out[arm]
-        if u.shape[1] == 1:
-            K.eval_control_targets(joint, pa, u, u_times, ua, t_start, arm, n, target)
-        ticks_per_step = int(1) << max_halvings
-        for i in range(steps):
-            t_i = t_start + R(i) * step
-            ticks = int(0)
-            level = int(0)
-            while ticks < ticks_per_step:
-                span = ticks_per_step >> level
-                h = step / R(int(1) << level)
-                t_mid = t_i + step * (R(ticks) + R(0.5) * R(span)) / R(ticks_per_step)
-                ok, cres, dx, it = implicit_substep(joint, pa, ua, arm, n, u, u_times, t_mid, h, link_length,
-                                                    constraint_tol, newton_tol, max_newton, chord_rate, q, qd, lam,
-                                                    target, q_old, v_old, y, vh, force, fric, band, rhs, cp, dp,
-                                                    sigma_out, factor_out)
-                newton_out[arm] = newton_out[arm] + it
-                if ok != 0:
-                    worst_all = wp.max(worst_all, cres)
-                    ticks += span
-                    if level > 0 and ticks % (2 * span) == 0:
-                        level -= 1
-                else:
-                    # back to the start of the failed step (q_n, v_n), half the step
-                    for k in range(n + 1):
-                        q[arm, k] = q_old[arm, k]
-                        qd[arm, k] = v_old[arm, k]
-                    halvings_out[arm] = halvings_out[arm] + 1
-                    level += 1
-                    if level > max_halvings:
-                        status_out[arm] = step_offset + i + 1
-                        constraint_error_out[arm] = wp.max(cres, dx)
-                        return
-        constraint_error_out[arm] = worst_all
+        zero = zero_like(joint[pa, 0].inv_mass)
+        one = splat(zero, R(1.0))
+        alive = zero
+        worst = zero
+        for lane in range(wp.static(KL)):
+            arm = L.arm_of(i, lane, batch)
+            if status_out[arm] == 0:
+                alive = with_lane(alive, lane, R(1.0))
+            worst = with_lane(worst, lane, constraint_error_out[arm])
+        newton = zero
+        factors = zero
+        halvings = zero
+        if any_on(alive) != 0:
+            if u.shape[1] == 1:
+                L.control_targets(joint, pa, i, batch, u, u_times, splat(zero, t_start), alive, n, target)
+            ticks_per_step = int(1) << max_halvings
+            for s in range(steps):
+                t_i = t_start + R(s) * step
+                ticks = zero
+                level = zero
+                active = alive
+                while any_on(active) != 0:
+                    h = splat(zero, step)
+                    t_mid = zero
+                    for lane in range(wp.static(KL)):
+                        lv = int(lane_value(level, lane))
+                        span = ticks_per_step >> lv
+                        h = with_lane(h, lane, step / R(int(1) << lv))
+                        t_mid = with_lane(t_mid, lane, t_i + step * (lane_value(ticks, lane) + R(0.5) * R(span))
+                                          / R(ticks_per_step))
+                    ok, cres, dx, it, nf = implicit_substep(
+                        joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
+                        max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs,
+                        cp, dp, sigma_out)
+                    newton = newton + it
+                    factors = factors + nf
+                    failed = active - ok
+                    if any_on(failed) != 0:
+                        # back to the start of the failed step (q_n, v_n), half the step
+                        keep_rows(failed, i, n, q_old, q)
+                        keep_rows(failed, i, n, v_old, qd)
+                        halvings = halvings + failed
+                    for lane in range(wp.static(KL)):
+                        if lane_value(active, lane) != R(0.0):
+                            lv = int(lane_value(level, lane))
+                            span = ticks_per_step >> lv
+                            if lane_value(ok, lane) != R(0.0):
+                                worst = with_lane(worst, lane, wp.max(lane_value(worst, lane), lane_value(cres, lane)))
+                                tk = int(lane_value(ticks, lane)) + span
+                                ticks = with_lane(ticks, lane, R(tk))
+                                if lv > 0 and tk % (2 * span) == 0:
+                                    level = with_lane(level, lane, R(lv - 1))
+                            else:
+                                level = with_lane(level, lane, R(lv + 1))
+                                if lv + 1 > max_halvings:
+                                    alive = with_lane(alive, lane, R(0.0))
+                                    if L.owns(i, lane, batch) != 0:
+                                        arm = L.arm_of(i, lane, batch)
+                                        status_out[arm] = step_offset + s + 1
+                                        constraint_error_out[arm] = wp.max(lane_value(cres, lane), lane_value(dx, lane))
+                    active = times(alive, below(ticks, R(ticks_per_step)))
+                if any_on(alive) == 0:
+                    break
+        for lane in range(wp.static(KL)):
+            if L.owns(i, lane, batch) != 0:
+                arm = L.arm_of(i, lane, batch)
+                if lane_value(alive, lane) != R(0.0):
+                    constraint_error_out[arm] = lane_value(worst, lane)
+                newton_out[arm] = newton_out[arm] + int(lane_value(newton, lane))
+                factor_out[arm] = factor_out[arm] + int(lane_value(factors, lane))
+                halvings_out[arm] = halvings_out[arm] + int(lane_value(halvings, lane))
 
-    return _pytypes.SimpleNamespace(
-        physics=P, Band=Band, joint_node_hessian=joint_node_hessian, assemble_jacobian=assemble_jacobian,
-        band_factor=band_factor, band_solve=band_solve, midpoint_state=midpoint_state, step_residual=step_residual,
-        advance_arms_implicit=advance_arms_implicit,
-    )
+    names = dict(physics=P, layout=L, Band=L.Band, joint_hessian_blocks=joint_hessian_blocks,
+                 assemble_jacobian=assemble_jacobian, band_factor=band_factor, band_solve=band_solve,
+                 midpoint_state=midpoint_state, step_residual=step_residual, implicit_substep=implicit_substep,
+                 advance_implicit=advance_implicit)
+
+    if lanes == 0:
+        @wp.kernel(module="unique")
+        def advance_arms_implicit(
+            # model
+            joint: P.JointRows, link_length: R, nodes: int,
+            # control
+            u: P.Controls, u_times: wp.array(dtype=R),
+            # integration
+            t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
+            chord_rate: R, max_halvings: int,
+            # state, advanced in place
+            q: P.Vec2Rows, qd: P.Vec2Rows, lam: P.RealRows, target: P.RealRows,
+            # scratch rows
+            q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
+            fric: P.Vec2Rows, band: wp.array3d(dtype=R), rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
+            # out
+            sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+            newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int), halvings_out: wp.array(dtype=int),
+        ):
+            """advance_implicit of every arm, one thread per arm (one arm never needs a second band)."""
+            arm = wp.tid()
+            advance_implicit(joint, arm % joint.shape[0], arm, q.shape[0], nodes, link_length, u, u_times, t_start, step, steps,
+                             step_offset, constraint_tol, newton_tol, max_newton, chord_rate, max_halvings,
+                             q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, band, rhs, cp, dp, sigma_out,
+                             status_out, constraint_error_out, newton_out, factor_out, halvings_out)
+
+        names["advance_arms_implicit"] = advance_arms_implicit
+        return _pytypes.SimpleNamespace(**names)
+
+    K = L.lanes
+    RL = L.real_lanes
+    Rows, LaneRows = L.Reals, L.groups.LaneRows
+
+    @wp.func
+    def load_lanes(src: wp.array2d(dtype=V), g: int, batch: int, n: int, dst: LaneRows):
+        """The group's arms' rows of src (B, N+1) into lane rows."""
+        for k in range(n + 1):
+            x = RL()
+            y = RL()
+            for lane in range(wp.static(K)):
+                v = src[L.arm_of(g, lane, batch), k]
+                x[lane] = v[0]
+                y[lane] = v[1]
+            dst.x[g, k] = x
+            dst.y[g, k] = y
+
+    @wp.func
+    def store_lanes(src: LaneRows, g: int, batch: int, n: int, dst: wp.array2d(dtype=V)):
+        """Lane rows back into the arms' rows of dst (B, N+1), padding left out."""
+        for lane in range(wp.static(K)):
+            if L.owns(g, lane, batch) != 0:
+                arm = g * K + lane
+                for k in range(n + 1):
+                    dst[arm, k] = V(src.x[g, k][lane], src.y[g, k][lane])
+
+    @wp.func
+    def store_reals(src: Rows, g: int, batch: int, n: int, dst: wp.array2d(dtype=R)):
+        for lane in range(wp.static(K)):
+            if L.owns(g, lane, batch) != 0:
+                arm = g * K + lane
+                for k in range(n + 1):
+                    dst[arm, k] = src[g, k][lane]
+
+    @wp.kernel(module="unique")
+    def advance_groups_implicit(
+        # model (the joint table in lanes), batch
+        gj: L.Joint, link_length: R, nodes: int, batch: int,
+        # control
+        u: P.Controls, u_times: wp.array(dtype=R),
+        # integration
+        t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
+        chord_rate: R, max_halvings: int,
+        # the arms' state (read at the start, written at the end with sigma and the targets)
+        q_arms: wp.array2d(dtype=V), qd_arms: wp.array2d(dtype=V), target_arms: wp.array2d(dtype=R),
+        sigma_arms: wp.array2d(dtype=R),
+        # group rows: the state, the multipliers and v_n-1 (kept between launches), scratch
+        q: LaneRows, qd: LaneRows, lam: Rows, target: Rows, q_old: LaneRows, v_old: LaneRows, y: LaneRows,
+        vh: LaneRows, force: LaneRows, fric: LaneRows, band: L.Band, work: L.Band, rhs: Rows, cp: Rows, dp: Rows,
+        sigma: Rows,
+        # out
+        status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R), newton_out: wp.array(dtype=int),
+        factor_out: wp.array(dtype=int), halvings_out: wp.array(dtype=int),
+    ):
+        """advance_implicit of the K arms g*K .. g*K+K-1 (one thread per group)."""
+        g = wp.tid()
+        n = nodes
+        load_lanes(q_arms, g, batch, n, q)
+        load_lanes(qd_arms, g, batch, n, qd)
+        advance_implicit(gj, g, g, batch, n, link_length, u, u_times, t_start, step, steps, step_offset, constraint_tol, newton_tol,
+                         max_newton, chord_rate, max_halvings, q, qd, lam, target, q_old, v_old, y, vh, force, fric,
+                         band, work, rhs, cp, dp, sigma, status_out, constraint_error_out, newton_out, factor_out,
+                         halvings_out)
+        store_lanes(q, g, batch, n, q_arms)
+        store_lanes(qd, g, batch, n, qd_arms)
+        store_reals(sigma, g, batch, n, sigma_arms)
+        store_reals(target, g, batch, n, target_arms)
+
+    names.update(advance_groups_implicit=advance_groups_implicit, lanes=K, real_lanes=RL, LaneRows=LaneRows)
+    return _pytypes.SimpleNamespace(**names)
+
+
+def implicit_step(precision) -> _pytypes.SimpleNamespace:
+    """The one-arm-per-thread kernels (``advance_arms_implicit``; the taped rollout's step)."""
+    return implicit_kernels(precision, 0)
