@@ -224,8 +224,11 @@ def test_halves_a_step_where_newton_fails():
     ro.check()
     halved = ro.halved_steps
     assert halved[0] > 0 and halved[1] == 0, halved
+    assert ro.lanes == 2  # both arms in one group: the calm arm's lane-mate halves its steps
     alone = simulate(p, u[0], T=0.05, dt=1e-3, integrator="implicit")
     np.testing.assert_array_equal(ro.state.numpy()[0][0], alone.q[-1, 0])
+    calm = simulate(p, u[1], T=0.05, dt=1e-3, integrator="implicit")
+    np.testing.assert_array_equal(ro.state.numpy()[0][1], calm.q[-1, 0])
     explicit = simulate(p, u[0], T=0.05, dt=1e-3)
     assert np.abs(alone.tip - explicit.tip).max() < 5e-3, np.abs(alone.tip - explicit.tip).max()
 
@@ -235,3 +238,88 @@ def test_converges_at_large_n():
     small N; the tolerance follows it (dynamics.implicit.constraint_tolerance), so no false divergence."""
     tr = simulate(make_params(800), 0.25, T=5e-3, dt=1e-3, integrator="implicit")
     assert tr.link_error.max() < 1e-12, tr.link_error.max()
+
+
+# ---------------------------------------------------------------- vector lanes (K arms per thread)
+
+LANES_Q_TOL = 1e-12       # lanes vs one arm per thread, float64: the lanes' force/friction passes and
+                          # divide_by (a product with 1/s) change round-off only (measured <= 1.2e-15)
+HALVED_Q_TOL = 5e-10      # ... for an arm whose Newton solves fail and are redone: a retry starts from the
+                          # failed solve's multipliers, so the round-off reaches the Newton tolerance
+                          # (1e-10 l per step; measured 9.3e-11 after 20 steps, 26 of them redone)
+
+
+def _implicit_state(params, u, *, lanes, dt, intervals, precision="float64"):
+    """(q, qdot, sigma, status, halved, factorizations) of an ImplicitRollout after ``intervals`` steps."""
+    from warp_softarm.dynamics.implicit import ImplicitRollout
+    from warp_softarm.dynamics.state import as_tabulated, initial_positions
+    from warp_softarm.physics.table import build_model
+
+    plist = params if isinstance(params, list) else [params]
+    n = plist[0].nodes
+    tab = u if isinstance(u, TabulatedControl) else as_tabulated(u, n)
+    B = max(len(plist), tab.values.shape[0])
+    ro = ImplicitRollout(build_model(plist, precision=precision), tab, initial_positions(plist[0], B),
+                         targets=np.zeros((1, 2)), dt=dt, substeps=1, lanes=lanes)
+    ro.advance(intervals)
+    q, qd = ro.state.numpy()
+    return (q, qd, ro.sigma.numpy(), ro._base.status.numpy(), ro.halved_steps, ro.factorizations,
+            ro.newton_iterations, ro.lanes)
+
+
+# five arms at N = 20, h = 8e-3, constant controls 0 ... 1: arms 3 and 4 fail Newton on some steps
+# and halve them (26 and 1 redone steps, 465 and 55 factorizations against 20 for the calm arm), so
+# the lanes of one group disagree on refactoring and on the step size; groups of 4 (one padded)
+HALVING_U = (0.0, 0.3, 0.6, 1.0, -0.8)
+
+
+def test_lanes_match_one_arm_kernel_with_halving():
+    """The vector-lane kernel (4 float64 arms per thread) integrates the map of the one-arm kernel, to
+    round-off, with per-arm parameters, a control tabulated in time and per-arm step halving."""
+    p = make_params(20)
+    u = np.stack([np.full(21, a) for a in HALVING_U])
+    one = _implicit_state(p, u, lanes=0, dt=8e-3, intervals=20)
+    four = _implicit_state(p, u, lanes=4, dt=8e-3, intervals=20)
+    assert four[-1] == 4 and one[-1] == 0
+    assert one[4][3] > 0 and one[4][0] == 0, one[4]               # the schedule this test is about
+    np.testing.assert_array_equal(four[4], one[4])                # same halvings,
+    np.testing.assert_array_equal(four[5], one[5])                # same factorizations,
+    np.testing.assert_array_equal(four[6], one[6])                # same Newton iterations
+    calm = one[4] < 2
+    dq = np.abs(four[0] - one[0]).max(axis=(1, 2))
+    assert dq[calm].max() < LANES_Q_TOL and dq[~calm].max() < HALVED_Q_TOL, dq
+    dv = np.abs(four[1] - one[1]).max(axis=(1, 2))
+    assert dv[calm].max() < 1e-12 * np.abs(one[1]).max(), dv
+    rng = np.random.default_rng(3)
+    ps = [make_params(16, nu="0.3", beta=str(0.1 * i), gamma="1e-3") for i in range(7)]
+    tab = TabulatedControl([0.0, 0.02, 0.04], rng.uniform(-0.8, 0.8, (7, 3, 17)))
+    one = _implicit_state(ps, tab, lanes=0, dt=1e-3, intervals=40)
+    four = _implicit_state(ps, tab, lanes=4, dt=1e-3, intervals=40)
+    assert np.abs(four[0] - one[0]).max() < LANES_Q_TOL
+    assert np.abs(four[2] - one[2]).max() < 1e-8 * np.abs(one[2]).max()
+
+
+def test_lanes_batch_independence_with_halving_and_stops():
+    """An arm's trajectory does not depend on its lane or on its group's other arms, bit for bit: the
+    batch permuted (other lanes and groups, the padding moved), each arm alone (one lane), in
+    float64 and float32, with arms that halve steps beside calm ones, and (h = 1e-2 at N = 30) arms
+    that fail for good beside arms that go on."""
+    rng = np.random.default_rng(5)
+    perm = rng.permutation(len(HALVING_U))
+    for n, dt in ((20, 8e-3), (30, 1e-2)):
+        p = make_params(n)
+        u = np.stack([np.full(n + 1, a) for a in HALVING_U])
+        for precision in ("float64", "float32"):
+            base = _implicit_state(p, u, lanes=None, dt=dt, intervals=20, precision=precision)
+            assert base[-1] == (4 if precision == "float64" else 8)
+            shuffled = _implicit_state(p, u[perm], lanes=None, dt=dt, intervals=20, precision=precision)
+            for a, b in zip(base[:7], shuffled[:7]):
+                np.testing.assert_array_equal(b, a[perm])
+            if precision == "float64":
+                if n == 30:
+                    assert np.any(base[3] != 0) and np.any(base[3] == 0), base[3]   # some stop, some go on
+                for arm in range(len(HALVING_U)):
+                    alone = _implicit_state(p, u[arm:arm + 1], lanes=None, dt=dt, intervals=20)
+                    assert alone[-1] == 1
+                    for a, b in zip(base[:7], alone[:7]):
+                        np.testing.assert_array_equal(b[0], a[arm])
