@@ -12,8 +12,10 @@ import pytest
 
 from test_control import _stiff_params, _turning_angles
 
-#: The lane adjoint and the tape differentiate the same replay; measured 1.2e-13 relative to the
-#: largest entry (float64; the friction and force passes of the lanes sum in another order).
+#: The lane adjoint and the tape differentiate the same replay; measured 7.0e-13 relative to the
+#: largest entry with segments of 4, 3.5e-13 in one segment (float64; the friction and force passes
+#: of the lanes sum in another order, which can move a projection's Newton count by one where the
+#: residual is at the tolerance; 1.2e-13 with a fixed count).
 LANES_VS_TAPE_RTOL = 1e-12
 #: Central differences (float64, step 1e-5 on J ~ 1e2: truncation and round-off far below).
 FD_STEP = 1e-5

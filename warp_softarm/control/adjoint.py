@@ -56,9 +56,13 @@ from warp_softarm.model.precision import as_precision, types_of
 from warp_softarm.model.presets import PAPER_TARGET
 from warp_softarm.dynamics.state import TabulatedControl, initial_positions
 
-#: Newton iterations of the position projection in the control rollouts (fixed, no early exit,
-#: so that J is smooth in u: from the drift's O(h^2) residual three reach round-off at the
-#: paper's step; two more keep the violent trial controls of a line search on the manifold).
+#: Newton iterations of the position projection in the control rollouts: from the drift's O(h^2)
+#: residual three reach round-off at the paper's step; two more keep the violent trial controls of
+#: a line search on the manifold. The plain forward (checkpoints, curves) runs them all; the
+#: adjoints' replays (lanes, fused, the tape's segments) stop per arm once the residual is at the
+#: forward's tolerance (Types.constraint_tol, round-off: J moves by round-off where the count
+#: changes), which took the lanes replay from 1.26x to 1.07x the vector-lane forward (B = 64,
+#: N = 50, float64; 2-3 iterations instead of 5).
 NEWTON_ITERATIONS = 5
 
 #: Default spacing of the control time grid (s): u(s, t) is linear in t between samples this far
@@ -263,6 +267,8 @@ class DynamicObjective:
         self.substeps = int(substeps or control_substeps(dt, plist))
         self.step = self.dt / self.substeps
         self.newton_iterations = int(newton_iterations)
+        #: the replays' Newton (lanes, fused and the tape's segments) stops per arm at the forward's tolerance
+        self.newton_tol = self.types.constraint_tol
         self.control_dt = ratio * self.dt
         self.control_times = np.arange(self.n_intervals // ratio + 1) * self.control_dt
         self.frame_times = np.arange(self.n_intervals + 1) * self.dt
@@ -471,7 +477,8 @@ class DynamicObjective:
         wp.launch(kf.replay_forward, dim=pool["threads"],
                   inputs=[pool["joint"], T.real(m.link_length), m.nodes, self.batch, self._wp(u, T.real),
                           pool["step_lo"], pool["step_hi"], pool["step_w"], self.n_intervals * self.substeps,
-                          self.substeps, T.real(self.step), self.newton_iterations, T.real(DIVERGENCE_CONSTRAINT),
+                          self.substeps, T.real(self.step), self.newton_iterations, T.real(self.newton_tol),
+                          T.real(DIVERGENCE_CONSTRAINT),
                           pool["frame_weights"], pool["targets"], int(checkpoint_steps), pool["n_segments"],
                           pool["CPq"], pool["CPv"], *rows, pool["jq"], pool["kinetic"], pool["status"],
                           pool["error"], self.obstacle, self.grasp, pool["jg"]], device=self.device)
@@ -688,7 +695,8 @@ class DynamicObjective:
             wp.launch(kf.segment_adjoint, dim=pool["threads"],
                       inputs=[pool["joint"], T.real(m.link_length), m.nodes, B, u_wp, pool["step_lo"],
                               pool["step_hi"], pool["step_w"], seg, f0 * self.substeps, K * self.substeps,
-                              self.substeps, T.real(self.step), self.newton_iterations, self._wp(fw, T.real),
+                              self.substeps, T.real(self.step), self.newton_iterations, T.real(self.newton_tol),
+                              self._wp(fw, T.real),
                               T.real(a.distance), T.real(a.kinetic if last else 0.0), pool["targets"],
                               pool["CPq"], pool["CPv"], pool["Qs"], pool["Vs"], pool["TGs"], pool["LAMs"], pool["MUs"],
                               *rows,
@@ -719,7 +727,8 @@ class DynamicObjective:
         wp.launch(k.kick_drift, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, Q[i], Vv[i], f_first],
                   outputs=[VH[i], QP[i]], device=dev)
         wp.launch(k.project_positions, dim=B,
-                  inputs=[m.joint, l_real, m.nodes, h, self.newton_iterations, Q[i], QP[i], VH[i], pool["cp"], pool["dp"]],
+                  inputs=[m.joint, l_real, m.nodes, h, self.newton_iterations, T.real(self.newton_tol), Q[i], QP[i], VH[i],
+                          pool["cp"], pool["dp"]],
                   outputs=[Q[i + 1], VP[i], LAM[i]], device=dev, record_tape=False)
         q_i, qp_i, vh_i, q1, vp_i, lam_i = Q[i], QP[i], VH[i], Q[i + 1], VP[i], LAM[i]
 

@@ -6,8 +6,8 @@ launches per internal step; on Warp's CPU backend launch overhead dominates. The
 the same discrete adjoint in one launch per checkpoint segment:
 
 1. Recompute the segment forward from its checkpoint (q, v) with exactly the step of the taped
-   replay (kick + drift, fixed-iteration Newton position projection from the drift, forces at
-   the new positions, kick, velocity projection), storing q_i, v_i, the control targets
+   replay (kick + drift, Newton position projection from the drift to the forward's tolerance,
+   forces at the new positions, kick, velocity projection), storing q_i, v_i, the control targets
    sin(alpha u) of the forces at q_i, the accumulated position multipliers lambda_i and the
    velocity multipliers mu_i per step; on the way the segment's
    sum_f c_f |q_N(t_f) - q*|^2 (``jq_out``) and the kinetic energy of its last state
@@ -552,7 +552,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def replay_step(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
-                    lo: int, hi: int, w: R, step: R, iterations: int, qa: Any, qb: Any, v: Any,
+                    lo: int, hi: int, w: R, step: R, iterations: int, tol: R, qa: Any, qb: Any, v: Any,
                     vh: Any, qp: Any, force: Any, fric: Any, tgt: Any, lam: Any, mu: Any, cp: Any, dp: Any,
                     ob: CT.Obstacle):
         """One step of the taped replay: (qa, v, force = F(qa)) -> (qb, v, force = F(qb, u(lo, hi, w))),
@@ -575,7 +575,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             set_xy(vh, i, j, hx, hy)
             px, py = get_xy(qa, i, j)
             set_xy(qp, i, j, px + step * hx, py + step * hy)
-        C.project_positions(joint, pa, i, n, link_length, step, iterations, qa, qp, vh, cp, dp, qb, v, lam)
+        C.project_positions(joint, pa, i, n, link_length, step, iterations, tol, qa, qp, vh, cp, dp, qb, v, lam)
         L.forces(joint, pa, i, batch, qb, n, link_length, u, lo, hi, w, tgt, force)
         if ob.active != 0:
             L.obstacle_forces(ob, i, batch, qb, force)
@@ -599,8 +599,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         joint: L.Joint, link_length: R, nodes: int, batch: int,
         # control and its interpolation weights per global internal step
         u: P.Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
-        # steps (the whole horizon), substeps per frame, step size, Newton iterations, divergence bound
-        steps: int, substeps: int, step: R, iterations: int, divergence: R,
+        # steps (the whole horizon), substeps per frame, step size, Newton iterations (at most) and tolerance,
+        # divergence bound
+        steps: int, substeps: int, step: R, iterations: int, tol: R, divergence: R,
         # trapezoid weights of the frames, targets
         frame_weights: wp.array(dtype=R), targets: wp.array(dtype=P.vec2),
         # checkpoints: slot 0 holds the initial state; every checkpoint_steps steps (0: none) the
@@ -640,7 +641,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         for it in range(steps):
             s = it + 1
             replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
-                        qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp, obstacle)
+                        tol, qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp, obstacle)
             err = zero
             for k in range(1, n + 1):
                 dx, dy = link_xy(qb, i, k)
@@ -674,8 +675,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         joint: L.Joint, link_length: R, nodes: int, batch: int,
         # control and its interpolation weights per global internal step
         u: P.Controls, step_lo: wp.array(dtype=int), step_hi: wp.array(dtype=int), step_w: wp.array(dtype=R),
-        # segment: its checkpoint slot, first global step, steps, substeps per frame, step size, Newton iterations
-        seg: int, n0: int, steps: int, substeps: int, step: R, iterations: int,
+        # segment: its checkpoint slot, first global step, steps, substeps per frame, step size, Newton
+        # iterations (at most) and tolerance
+        seg: int, n0: int, steps: int, substeps: int, step: R, iterations: int, tol: R,
         # loss: frame weights of the segment (row 0 = its first frame), a_q, a_v (0 unless last)
         frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R, targets: wp.array(dtype=P.vec2),
         # checkpoints
@@ -716,7 +718,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         for it in range(steps):
             s = n0 + it + 1
             replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
-                        qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp, obstacle)
+                        tol, qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp, obstacle)
             store_reals(TGs, it + 1, i, n, tgt)
             copy_row(qb, i, n, qa)
             L.store_row(Qs, it + 1, i, n, qb)

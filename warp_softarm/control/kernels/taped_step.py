@@ -204,7 +204,7 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
         # model
         joint: P.JointRows, link_length: R, nodes: int,
         # integration
-        step: R, iterations: int,
+        step: R, iterations: int, tol: R,
         # state in: q at the start of the step (links r), predicted positions, half-kick velocities
         q: P.Vec2Rows, qp: P.Vec2Rows, vh: P.Vec2Rows,
         # scratch
@@ -212,10 +212,10 @@ def taped_step(precision) -> _pytypes.SimpleNamespace:
         # out
         q_out: P.Vec2Rows, vp_out: P.Vec2Rows, lam_out: P.RealRows,
     ):
-        """RATTLE position projection, a fixed number of Newton iterations (as the fused rollout)."""
+        """RATTLE position projection: Newton to tol, at most ``iterations`` (chain_solves.project_positions)."""
         arm = wp.tid()
-        C.project_positions(joint, arm % joint.shape[0], arm, nodes, link_length, step, iterations, q, qp, vh, cp, dp,
-                            q_out, vp_out, lam_out)
+        C.project_positions(joint, arm % joint.shape[0], arm, nodes, link_length, step, iterations, tol, q, qp, vh,
+                            cp, dp, q_out, vp_out, lam_out)
 
     @wp.kernel(enable_backward=False, module="unique")
     def project_positions_adjoint(

@@ -33,6 +33,8 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
     R, V = P.real, P.vec2
     Vec2Rows = P.Vec2Rows
     times, reciprocal, dot_xy, zero_like, splat = P.times, P.reciprocal, P.dot_xy, P.zero_like, P.splat
+    divide_by, is_positive = P.divide_by, P.is_positive
+    Lanes = wp.types.vector(length=Any, dtype=R)
 
     @wp.func
     def thomas_row(lower: Any, diag: Any, upper: Any, rhs: Any, c_prev: Any, d_prev: Any):
@@ -120,11 +122,13 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
     @wp.func
     def constraint_sweep(joint: Any, pa: int, arm: int, n: int, d_pos: Any, r_pos: Any,
                          row_scale: R, residual: int, link_length: R, x: Any, rhs_scale: R, weighted: int,
-                         cp: Any, dp: Any):
+                         mask: Any, cp: Any, dp: Any):
         """Forward sweep of (row_scale G(d) W G(r)^T) y = rhs, d_k and r_k the links of d_pos and r_pos.
 
-        rhs_k = l^2 - |d_k|^2 (residual != 0: a Newton step of the position projection), else
-        rhs_scale d_k . (x_k - x_{k-1}) with x (weighted = 0) or W x (weighted = 1; w_0 x_0 = 0).
+        rhs_k = mask (l^2 - |d_k|^2) (residual != 0: a Newton step of the position projection; mask
+        1 or 0 per arm/lane: a masked lane's rhs is 0, so its y, impulses and multiplier update are
+        exactly 0), else rhs_scale d_k . (x_k - x_{k-1}) with x (weighted = 0) or W x (weighted = 1;
+        w_0 x_0 = 0); mask is read in the residual mode only.
         """
         zero = zero_like(cp[arm, 0])
         l2 = splat(zero, link_length * link_length)
@@ -158,7 +162,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
                 rny = r2y - rqy
                 rqx = r2x
                 rqy = r2y
-            rhs = l2 - dot_xy(dx, dy, dx, dy)
+            rhs = times(mask, l2 - dot_xy(dx, dy, dx, dy))
             if residual == 0:
                 xkx, xky = get_xy(x, arm, k)
                 if weighted != 0:
@@ -179,13 +183,40 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
     def position_newton_sweep(joint: Any, pa: int, arm: int, n: int, link_length: R, q_new: Any,
                               q: Any, cp: Any, dp: Any):
         """Forward sweep of one Newton step of the position projection: M dlambda = -C(q'), M = 2 G(q') W G(q)^T."""
-        constraint_sweep(joint, pa, arm, n, q_new, q, R(2.0), 1, link_length, q, R(0.0), 0, cp, dp)
+        one = splat(zero_like(cp[arm, 0]), R(1.0))
+        constraint_sweep(joint, pa, arm, n, q_new, q, R(2.0), 1, link_length, q, R(0.0), 0, one, cp, dp)
 
     @wp.func
     def velocity_sweep(joint: Any, pa: int, arm: int, n: int, q: Any, x: Any, weighted: int,
                        rhs_sign: R, cp: Any, dp: Any):
         """Forward sweep of A y = rhs_sign G x (weighted = 0) or rhs_sign G W x (weighted = 1), A = G W G^T."""
-        constraint_sweep(joint, pa, arm, n, q, q, R(1.0), 0, R(0.0), x, rhs_sign, weighted, cp, dp)
+        zero = zero_like(cp[arm, 0])
+        constraint_sweep(joint, pa, arm, n, q, q, R(1.0), 0, R(0.0), x, rhs_sign, weighted, zero, cp, dp)
+
+    @wp.func
+    def any_positive(x: R) -> int:
+        """1 if the arm's x > 0."""
+        if x > R(0.0):
+            return 1
+        return 0
+
+    @wp.func
+    def any_positive(x: Lanes) -> int:
+        """1 if some lane's x > 0."""
+        for i in range(len(x)):
+            if x[i] > R(0.0):
+                return 1
+        return 0
+
+    @wp.func
+    def link_residual(q: Any, arm: int, n: int, link_length: R, zero: Any):
+        """max_k | |d_k|^2 - l^2 | / l^2 of the links of q (per arm or lane)."""
+        l2 = link_length * link_length
+        worst = zero
+        for k in range(1, n + 1):
+            dx, dy = link_xy(q, arm, k)
+            worst = wp.max(worst, wp.abs(dot_xy(dx, dy, dx, dy) - splat(zero, l2)))
+        return divide_by(worst, l2)
 
     @wp.func
     def apply_impulses(joint: Any, pa: int, arm: int, n: int, links: Any, cp: Any, dp: Any,
@@ -224,16 +255,28 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def project_positions(joint: Any, pa: int, arm: int, n: int, link_length: R, step: R, iterations: int,
-                          q: Any, qp: Any, vh: Any, cp: Any, dp: Any, q_out: Any, vp_out: Any, lam_out: Any):
-        """q' = qp + W R^T lambda, |d_k(q')| = l (fixed Newton iterations from the drift); vp = vh + (q' - qp)/h."""
+                          tol: R, q: Any, qp: Any, vh: Any, cp: Any, dp: Any, q_out: Any, vp_out: Any, lam_out: Any):
+        """q' = qp + W R^T lambda, |d_k(q')| = l (Newton from the drift); vp = vh + (q' - qp)/h.
+
+        Each arm (lane) iterates while its max_k | |d_k|^2 - l^2 | / l^2 exceeds tol, at most
+        ``iterations`` times (tol = 0: that many, the same result); a lane that has converged is
+        masked (its update is exactly 0), so an arm's iterations do not depend on its neighbours.
+        """
         zero = zero_like(cp[arm, 0])
         for k in range(n + 1):
             x, y = get_xy(qp, arm, k)
             set_xy(q_out, arm, k, x, y)
             lam_out[arm, k] = zero
+        worst = link_residual(q_out, arm, n, link_length, zero)
         for it in range(iterations):
-            position_newton_sweep(joint, pa, arm, n, link_length, q_out, q, cp, dp)
+            act = is_positive(worst - splat(zero, tol))
+            if any_positive(act) == 0:
+                break
+            # the Newton step's sweep with the converged lanes masked (dlambda = 0 there)
+            constraint_sweep(joint, pa, arm, n, q_out, q, R(2.0), 1, link_length, q, R(0.0), 0, act, cp, dp)
             apply_impulses(joint, pa, arm, n, q, cp, dp, R(1.0), 1, q_out, q_out, R(1.0), 1, lam_out)
+            if it + 1 < iterations:
+                worst = link_residual(q_out, arm, n, link_length, zero)
         inv_step = R(1.0) / step
         for k in range(n + 1):
             hx, hy = get_xy(vh, arm, k)
@@ -260,7 +303,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
             ax, ay = get_xy(adj_q_new, arm, k)
             px, py = get_xy(adj_vp, arm, k)
             set_xy(zbar, arm, k, ax + inv_step * px, ay + inv_step * py)
-        constraint_sweep(joint, pa, arm, n, q, q_new, R(2.0), 0, R(0.0), zbar, R(1.0), 1, cp, dp)
+        constraint_sweep(joint, pa, arm, n, q, q_new, R(2.0), 0, R(0.0), zbar, R(1.0), 1, zero, cp, dp)
         # back substitution fused with zbar_j = qbar'_j - 2 (xi_j d'_j - xi_{j+1} d'_{j+1}) (D^T = 2 G(q')^T)
         apply_impulses(joint, pa, arm, n, q_new, cp, dp, R(-2.0), 0, zbar, zbar, R(1.0), 2, cp)
         for k in range(1, n + 1):
@@ -324,7 +367,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(
         thomas_row=thomas_row, back_substitute=back_substitute, jacobian_row_xy=jacobian_row_xy,
         sweep_row_xy=sweep_row_xy, constraint_impulse=constraint_impulse, get_xy=get_xy, set_xy=set_xy,
-        link_xy=link_xy, weighted_difference=weighted_difference,
+        link_xy=link_xy, weighted_difference=weighted_difference, link_residual=link_residual,
         position_newton_sweep=position_newton_sweep, project_positions=project_positions,
         project_positions_adjoint=project_positions_adjoint, project_velocities=project_velocities,
         project_velocities_adjoint=project_velocities_adjoint,
