@@ -12,8 +12,9 @@ bounded, no drift); on the linearized arm it is the trapezoidal (Newmark beta = 
 unconditionally stable, no numerical damping, frequencies lowered by (omega h)^2/12. Friction is
 implicit (dissipative for any h). Inextensibility is exact: Newton solves the constraint to
 round-off each step. The position step is Newton on (q_n+1, lambda): a banded system in the
-joints (:mod:`warp_softarm.dynamics.kernels.implicit_step`), O(N) per arm; the velocity step is
-the explicit integrator's tridiagonal projection.
+joints (:mod:`warp_softarm.dynamics.kernels.implicit_step`), O(N) per arm, K arms per thread in
+vector lanes as the explicit rollout; the velocity step is the explicit integrator's tridiagonal
+projection.
 
 Step rule (:func:`warp_softarm.physics.table.estimate_accurate_step`): h resolves the
 cantilever's first three modes to a relative frequency error of 1e-3, independent of N; the
@@ -76,21 +77,19 @@ class ImplicitRollout:
         self.lanes = default_lanes(model.precision, self.batch) if lanes is None else int(lanes)
         self.kernels = implicit_kernels(model.precision, self.lanes)
         T, dev, B, n = self.types, model.device, self.batch, model.nodes
-        if self.lanes == 0:
-            threads, real, vec_rows = B, T.real, lambda: rows(T.vec2)
-        else:
-            threads, real = -(-B // self.lanes), self.kernels.real_lanes
-
-            def vec_rows():
-                r = self.kernels.LaneRows()
-                r.x, r.y = rows(real), rows(real)
-                return r
-
-            self.joint = group_joint_array(model, B, self.lanes)
-        self.threads = threads
+        # one row per thread: an arm's (vec2 / real) or a group's (x and y lanes / real lanes)
+        self.threads = threads = B if self.lanes == 0 else -(-B // self.lanes)
+        real = T.real if self.lanes == 0 else self.kernels.real_lanes
 
         def rows(dtype, width=n + 1):
             return wp.zeros((threads, width), dtype=dtype, device=dev)
+
+        def vec_rows():
+            if self.lanes == 0:
+                return rows(T.vec2)
+            r = self.kernels.LaneRows()
+            r.x, r.y = rows(real), rows(real)
+            return r
 
         self.lam = rows(real)
         self.q_old, self.v_old, self.y, self.vh = vec_rows(), vec_rows(), vec_rows(), vec_rows()
@@ -101,6 +100,7 @@ class ImplicitRollout:
             self.q, self.qd, self.force, self.fric = vec_rows(), vec_rows(), vec_rows(), vec_rows()
             self.target, self.sigma_lanes, self.cp, self.dp = rows(real), rows(real), rows(real), rows(real)
             self.work = wp.zeros((threads, 3 * n, BAND_WIDTH), dtype=real, device=dev)
+            self.joint = group_joint_array(model, B, self.lanes)
         self.newton = wp.zeros(B, dtype=int, device=dev)
         self.factors = wp.zeros(B, dtype=int, device=dev)
         self.halved = wp.zeros(B, dtype=int, device=dev)
