@@ -13,7 +13,8 @@ wall time includes waiting for a core).
 ``--integrators`` instead compares the explicit (RATTLE, stability step) and the implicit
 (midpoint-force RATTLE, accuracy step) integrators, float64, paper parameters, u = 0.25 from rest,
 dt = 1e-3: simulated arm-seconds per wall second (and per CPU second) at N = 50, 100, 200, 400 and
-B = 1, 1024 (``--quick``: B = 1024 only up to N = 100), the cost growth exponent in N, and at
+B = 1, 1024 (``--quick``: B = 1024 only up to N = 100; both integrators run 4 float64 arms per
+thread in vector lanes at B = 1024, one at B = 1), the cost growth exponent in N, and at
 N = 200 the accuracy (max tip error over T = 0.5 against the implicit integrator at h = dt/64) of
 each at its step rule and the implicit at dt/2 ... dt/16, with the cost at equal accuracy.
 
