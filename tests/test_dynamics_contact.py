@@ -292,3 +292,45 @@ def test_control_cli_grasps(tmp_path, capsys):
                        (["--preset", "paper-test5", "--obstacle-friction", "-1"], "--obstacle-friction")):
         assert main(["control", "--nodes", "8", "--T", "0.01", *argv, "--out", str(tmp_path / "bad")]) == 2
         assert flag in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_dynamic_grasp_of_test5_from_rest():
+    """Issue 13's dynamic grasp of paper Test 5's circle from rest, as `softarm control --preset
+    paper-test5` runs it: N = 50, T = 2 (the paper's dynamic horizon), the paper's tau = tau_c = 1e-4
+    and friction, frictionless contact, default weights (a_g = 1, a_u = 1/2, a_v = 1), Newton-CG
+    (GRASP_METHOD) for GRASP_MAX_ITERATIONS = 30 iterations from the static optimum u^s held.
+
+    The *contact part* is the static optimum's contact set (commands/control.contact_part): the joints
+    with mu0 > 0 whose distance to the circle in the static optimum q^s is at most the static
+    penetration depth d^s = -min_k phi(q^s_k) (here s = 0.58..0.98; the tip and s = 0.56 sit 7.5e-3
+    and 3.9e-3 off the circle in the static optimum itself). (a) At T the contact part of u^d,
+    simulated by `simulate` with the circle in the dynamics, lies on the circle within 1e-2 (max
+    |phi|), where holding u^s does not (it is still bouncing at T); (b) J(u^d) <= J(u^s held), both
+    in the same functional."""
+    from warp_softarm.commands.control import GRASP_MAX_ITERATIONS, GRASP_METHOD, GRASP_T, contact_part
+    from warp_softarm.control.optimize import optimize_control
+    from warp_softarm.statics.grasp import GraspWeight
+
+    pre = get_preset("paper-test5")
+    p = params_from_preset(pre)
+    circle, weight = object_from_spec(pre["object"]), GraspWeight.from_spec(pre["grasp_weight"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # s0 = 0.55 snaps to a joint
+        sol = solve_grasp(p, circle, weight, tau=pre["tau"])
+        mu0 = weight.node_weights(p) > 0
+    part = contact_part(circle, sol.q[0], mu0)
+    assert 0 < part.sum() < mu0.sum()
+    objective = DynamicObjective(p, T=GRASP_T, dt=1e-3, tau=pre["tau"], obstacle=circle, obstacle_tau=pre["tau"],
+                                 grasp_object=circle, grasp_weight=weight)
+    hold = objective.constant_control(sol.u)
+    res = optimize_control(objective, hold, method=GRASP_METHOD, max_iterations=GRASP_MAX_ITERATIONS)
+    errors = {}
+    for tag, u in (("hold", hold), ("dynamic", res.u)):
+        tr = simulate(p, objective.tabulated(u), T=GRASP_T, dt=1e-3, substeps=objective.substeps, obstacle=circle,
+                      obstacle_tau=pre["tau"])
+        errors[tag] = float(np.abs(circle.signed_distance(tr.q[-1, 0])[part]).max())
+    J_hold, J_dyn = objective.forward(hold).total_J[0], objective.forward(res.u).total_J[0]
+    assert errors["hold"] > 1e-2, errors  # the bar is not met by the start
+    assert errors["dynamic"] <= 1e-2, errors
+    assert J_dyn <= J_hold, (J_dyn, J_hold)

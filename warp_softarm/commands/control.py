@@ -13,9 +13,11 @@ Dynamic grasping (a grasp preset such as ``--preset paper-test5``, or ``--object
 CLI's object and weight flags): u^s is the static grasp optimum (solve_grasp), the object is an
 obstacle in the dynamics (its inside term, tau_c = tau, optional --obstacle-friction) and u^d
 minimizes the grasp functional integrated in time + the control cost + the final kinetic energy
-(DynamicObjective(grasp_object=...)); result.json reports both (int_Jg, int_Ju, Jv_final, total_J,
-contact_error_final: max |phi| at T over the joints where mu0 > 0) and the figure grasp_shapes.png
-and the recording draw the object.
+(DynamicObjective(grasp_object=...), by trust-region Newton-CG unless --method says otherwise, 30
+iterations unless --max-iterations does); result.json reports both (int_Jg, int_Ju, Jv_final,
+total_J, contact_error_final: max |phi| at T over the contact part, the static optimum's contact
+set (:func:`contact_part`); contact_error_final_mu0: over every joint where mu0 > 0) and the
+figure grasp_shapes.png and the recording draw the object.
 """
 
 from __future__ import annotations
@@ -32,6 +34,28 @@ from warp_softarm.errors import InputError
 #: Horizon and output interval of a dynamic grasp from a (static) grasp preset: the paper's dynamic T and dt.
 GRASP_T = 2.0
 GRASP_DT = 1e-3
+#: Optimizer of a dynamic grasp: trust-region Newton-CG. From rest the arm hits the object at ~2 m/s
+#: and bounces on it, so J is smooth but its linear model holds only for control changes ~1e-5 at
+#: the iterates: L-BFGS's backtracking from the unit quasi-Newton step stalls there (Test 5: 3
+#: iterations, then a failed line search), where the trust radius adapts (docs/control.md).
+GRASP_METHOD = "newton"
+#: Optimizer iterations of a dynamic grasp (Test 5, N = 50, T = 2: the contact part ends within
+#: 1e-2 of the circle after 15; docs/control.md "Dynamic grasping").
+GRASP_MAX_ITERATIONS = 30
+
+
+def contact_part(obj, q_static, mu0) -> np.ndarray:
+    """The static grasp optimum's contact set, the "contact part" of a dynamic grasp: the joints
+    with mu0 > 0 whose distance |phi| to the object in the static optimum q_static is at most d, the
+    static optimum's penetration depth -min_k phi(q_static_k) (the accuracy of contact of the
+    penalty solution), or where it does not penetrate, its closest approach min_{mu0} |phi| (so
+    the set is never empty when mu0 is not). (N+1,) bool."""
+    phi = obj.signed_distance(np.asarray(q_static))
+    mu0 = np.asarray(mu0, dtype=bool)
+    if not mu0.any():
+        return mu0
+    d = max(-float(phi.min()), float(np.abs(phi[mu0]).min()))
+    return mu0 & (np.abs(phi) <= d)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,8 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tau", type=float, default=None, help="target penalty tau (default 1e-4)")
     parser.add_argument("--weights", type=float, nargs=3, metavar=("A_Q", "A_U", "A_V"), default=None,
                         help="weights of int J_q, int J_u, J_v(T) (default 1/(2 tau), 1/2, 1)")
-    parser.add_argument("--method", choices=("pg", "lbfgs", "newton"), default="lbfgs",
-                        help="optimizer: projected gradient, projected L-BFGS, or trust-region Newton-CG (docs/control.md)")
+    parser.add_argument("--method", choices=("pg", "lbfgs", "newton"), default=None,
+                        help="optimizer: projected gradient, projected L-BFGS, or trust-region Newton-CG (default: "
+                             "lbfgs; newton for dynamic grasping, docs/control.md)")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="optimizer iterations (default: the library's, control.optimize.MAX_ITERATIONS)")
     parser.add_argument("--gtol", type=float, default=None,
@@ -195,7 +220,7 @@ def _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights):
     import warnings
 
     from warp_softarm.control.adjoint import DynamicObjective, Weights
-    from warp_softarm.control.optimize import GTOL, MAX_ITERATIONS, optimize_control
+    from warp_softarm.control.optimize import GTOL, optimize_control
     from warp_softarm.dynamics.integrator import simulate
     from warp_softarm.statics.grasp import object_from_spec, solve_grasp
 
@@ -209,8 +234,9 @@ def _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights):
     kw = dict(T=T, dt=dt, tau=tau, control_dt=args.control_dt, weights=weights, substeps=args.substeps,
               segment_intervals=args.segment_intervals, device=args.device, obstacle=obj, obstacle_tau=tau,
               obstacle_friction=args.obstacle_friction, grasp_object=obj, grasp_weight=weight)
-    max_iterations = MAX_ITERATIONS if args.max_iterations is None else args.max_iterations
+    max_iterations = GRASP_MAX_ITERATIONS if args.max_iterations is None else args.max_iterations
     gtol = GTOL if args.gtol is None else args.gtol
+    method = args.method or GRASP_METHOD
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # an off-grid point mass snaps to a joint (the grasp CLI notes it)
         mu0 = weight.node_weights(p0) > 0
@@ -222,8 +248,9 @@ def _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights):
             static = solve_grasp(p0, obj, weight, tau=tau, device=args.device)
             static_seconds = time.perf_counter() - t0
             objective = DynamicObjective(p0, targets[:1], **kw)
-            res = optimize_control(objective, static.u, method=args.method, max_iterations=max_iterations, gtol=gtol,
+            res = optimize_control(objective, static.u, method=method, max_iterations=max_iterations, gtol=gtol,
                                    ftol=args.ftol or 0.0, callback=_progress)
+    part = contact_part(obj, static.q[0], mu0)
     runs = {}
     for tag, u, iterations, seconds in (("static", objective.constant_control(static.u), static.iterations,
                                          static_seconds), ("dynamic", res.u, res.iterations, res.wall_seconds)):
@@ -234,7 +261,8 @@ def _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights):
         runs[tag] = (tr, {"T": T, "dt": dt, "substeps": tr.substeps, "tip_final": tr.tip[-1, 0].tolist(),
                           "int_Jg": float(parts.int_Jg[0]), "int_Ju": float(parts.int_Ju[0]),
                           "Jv_final": float(parts.Jv_final[0]), "total_J": float(parts.total_J[0]),
-                          "contact_error_final": float(np.abs(phi[mu0]).max()) if mu0.any() else None,
+                          "contact_error_final": float(np.abs(phi[part]).max()) if part.any() else None,
+                          "contact_error_final_mu0": float(np.abs(phi[mu0]).max()) if mu0.any() else None,
                           "min_signed_distance_final": float(phi.min()),
                           "iterations": int(np.atleast_1d(iterations)[0]), "wall_seconds": float(seconds),
                           "max_constraint_error": tr.max_constraint_error})
@@ -244,6 +272,8 @@ def _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights):
     result = {
         **dyn, "mode": "grasp", "static": sta, "object": spec,
         "grasp_weight": {"intervals": [list(x) for x in weight.intervals], "points": list(weight.points)},
+        "contact_part": {"nodes": int(part.sum()),
+                         "s": [float(p0.s[part].min()), float(p0.s[part].max())] if part.any() else None},
         "observations": {"total_J_dynamic_at_most_static_hold": dyn["total_J"] <= sta["total_J"],
                          "contact_part_on_object_within_1e-2": (dyn["contact_error_final"] or 0.0) <= 1e-2},
         "nodes": objective.nodes, "discretization": p0.discretization, "tau": tau, "obstacle_tau": tau,
@@ -256,7 +286,8 @@ def _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights):
         "line_search_rollouts": res.forwards, "segment_intervals": objective.segment_intervals,
         "optimizer_log": res.log,
         "inputs": {"preset": None if args.config else args.preset, "config": str(args.config) if args.config else None,
-                   "T": T, "dt": dt, "tau": tau, "max_iterations": max_iterations, "gtol": gtol, "ftol": args.ftol},
+                   "T": T, "dt": dt, "tau": tau, "max_iterations": max_iterations, "gtol": gtol, "ftol": args.ftol,
+                   "method": method},
     }
     ts, td = runs["static"][0], runs["dynamic"][0]
     arrays = {"s": p0.s, "t": td.t, "control_times": objective.control_times, "u_static": static.u,
@@ -303,7 +334,7 @@ def run(args, timer):
     gtol = GTOL if args.gtol is None else args.gtol
     with timer:
         cmp = compare_static_dynamic(params if len(params) > 1 else params[0], targets, T=T, dt=dt, tau=tau,
-                                     control_dt=args.control_dt, weights=weights, method=args.method,
+                                     control_dt=args.control_dt, weights=weights, method=args.method or "lbfgs",
                                      max_iterations=max_iterations, gtol=gtol, ftol=args.ftol or 0.0,
                                      segment_intervals=args.segment_intervals, substeps=substeps,
                                      device=args.device, callback=_progress)
