@@ -232,9 +232,16 @@ class DynamicObjective:
                  batch: int | None = None, substeps: int | None = None, segment_intervals: int | None = None,
                  newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
                  adjoint: str = "lanes", initial_state=None, obstacle=None, obstacle_tau: float | None = None,
-                 obstacle_friction: float = 0.0, grasp_object=None, grasp_weight=None):
+                 obstacle_friction: float = 0.0, grasp_object=None, grasp_weight=None, integrator: str = "explicit"):
         if adjoint not in ADJOINTS:
             raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
+        from warp_softarm.dynamics.integrator import INTEGRATORS
+
+        if integrator not in INTEGRATORS:
+            raise InputError("integrator", integrator, f"expected one of {INTEGRATORS}")
+        if integrator == "implicit" and (obstacle is not None or grasp_object is not None):
+            raise InputError("integrator", integrator, "an obstacle or a grasp object is in the explicit integrator only")
+        self.integrator = integrator
         self.adjoint = adjoint
         plist = [params] if isinstance(params, ArmParams) else list(params)
         for name, v in (("T", T), ("dt", dt), ("tau", tau)):
@@ -264,7 +271,12 @@ class DynamicObjective:
         self.types = types_of(self.precision)
         self.device = device
         self.nodes = plist[0].nodes
-        self.substeps = int(substeps or control_substeps(dt, plist))
+        if integrator == "implicit":
+            from warp_softarm.physics.table import estimate_accurate_step
+
+            self.substeps = int(substeps or choose_substeps(dt, estimate_accurate_step(plist)))
+        else:
+            self.substeps = int(substeps or control_substeps(dt, plist))
         self.step = self.dt / self.substeps
         self.newton_iterations = int(newton_iterations)
         #: the replays' Newton (lanes, fused and the tape's segments) stops per arm at the forward's tolerance
@@ -272,7 +284,9 @@ class DynamicObjective:
         self.control_dt = ratio * self.dt
         self.control_times = np.arange(self.n_intervals // ratio + 1) * self.control_dt
         self.frame_times = np.arange(self.n_intervals + 1) * self.dt
-        if segment_intervals:
+        if integrator == "implicit":
+            self.segment_intervals = self.n_intervals  # the implicit adjoints hold the whole horizon
+        elif segment_intervals:
             self.segment_intervals = int(segment_intervals)
         elif adjoint == "tape":
             self.segment_intervals = max(1, round(math.sqrt(self.n_intervals)))
@@ -340,6 +354,10 @@ class DynamicObjective:
         self.lanes = {"lanes": default_lanes(self.precision, B), "fused": 0}.get(adjoint)
         if self.lanes == 1:
             self.lanes = 0
+        self._implicit = None
+        if integrator == "implicit":
+            self._implicit = self._implicit_adjoint()
+            self.lanes = None
         self._kf = adjoint_kernels(self.precision, self.lanes) if self.lanes is not None else None
         self._pool = None
         self._fpool = None
@@ -404,6 +422,8 @@ class DynamicObjective:
         SimulationDiverged, or with ``allow_divergence`` gets total_J = inf (line searches)."""
         T = self.types
         u = self.check_control(u)
+        if self._implicit is not None:
+            return self._implicit_forward(u, curves=curves, allow_divergence=allow_divergence)
         if self._kf is not None and not checkpoints and not curves:
             return self._forward_replay(u, allow_divergence)
         m = self.model
@@ -590,6 +610,8 @@ class DynamicObjective:
     def gradient(self, u) -> tuple[Parts, np.ndarray]:
         """(Parts, dJ/du (B, M, N+1)); entries off ``control_mask`` are zeroed."""
         u = self.check_control(u)
+        if self._implicit is not None:
+            return self._implicit_forward(u, gradient=True)
         if self._kf is not None:
             return self._gradient_fused(u)
         parts, cps = self.forward(u, checkpoints=True)
@@ -716,6 +738,41 @@ class DynamicObjective:
         self.taped_state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final + a.grasp * parts.int_Jg
         self.stats["gradient_runs"] += 1
         return parts, grad
+
+    # ------------------------------------------------------------------ implicit integrator
+    def _implicit_adjoint(self):
+        """The implicit integrator's rollout and adjoint (integrator="implicit"): the wp.Tape
+        replay of control/kernels/implicit_taped.py, whose solves' adjoint is the implicit
+        function theorem (the transposed banded solve with the converged Newton Jacobian)."""
+        from warp_softarm.control.kernels.implicit_taped import ImplicitTapedRollout
+
+        zeros = np.zeros(self.control_shape)
+        return ImplicitTapedRollout(self.model, self.tabulated(zeros), self.q0, v0=self.v0, targets=self.targets,
+                                    dt=self.dt, substeps=self.substeps, intervals=self.n_intervals,
+                                    distance_weight=self.weights.distance, kinetic_weight=self.weights.kinetic)
+
+    def _implicit_forward(self, u, *, gradient: bool = False, curves: bool = False, allow_divergence: bool = False):
+        """Parts (and dJ/du, or the curves) of the implicit rollout: the same arithmetic for the
+        value, the gradient and the curves."""
+        ro, a = self._implicit, self.weights
+        state, grad = ro.loss_and_gradient(u, gradient=gradient, allow_divergence=allow_divergence and not gradient,
+                                           frames=curves)
+        last = ro.last
+        ju_f, int_ju, grad_u = self.control_energy(u)
+        int_jq, jv_final = last["int_jq"], last["jv_final"]
+        total = np.where(last["diverged"], np.inf, state + a.control * int_ju)
+        parts = Parts(int_jq, int_ju, jv_final, total, np.zeros(self.batch))
+        self.max_constraint_error = 0.0  # the solve holds the links to constraint_tolerance
+        if gradient:
+            self.taped_state_part = state
+            self.stats["gradient_runs"] += 1
+            return parts, (grad + a.control * grad_u) * self.control_mask[:, None, :]
+        self.stats["forward_runs"] += 1
+        if curves:
+            tip = last["tip"]
+            jq = np.sum((tip - self.targets[:, None, :]) ** 2, axis=-1)
+            return parts, {"t": self.frame_times.copy(), "J_q": jq, "J_u": ju_f, "J_v": last["jv"], "tip": tip}
+        return parts
 
     def _taped_step(self, tape, pool, i, n_next, u_wp, l_real, h):
         """One RATTLE step under the tape: state i -> state i+1 (internal step index n_next)."""

@@ -3,8 +3,8 @@
 A standalone reference: the loss a_q sum_f c_f J_q(t_f) + a_v J_v(T) (c_f the trapezoid weights of
 the output frames, J_q = |tip - q*|^2, J_v the kinetic energy) of one rollout of
 :mod:`warp_softarm.dynamics.implicit`, differentiated with respect to the tabulated control values.
-It is not wired into :class:`warp_softarm.control.adjoint.DynamicObjective` (see the report of
-issue 14 for what that needs).
+``DynamicObjective(integrator="implicit", adjoint="tape")`` runs it (with the control cost added
+on the host), and it is the reference the fused implicit adjoint is checked against.
 
 One step (state q, v -> x, v') on the tape:
 
@@ -29,6 +29,7 @@ import types as _pytypes
 import numpy as np
 import warp as wp
 
+from warp_softarm.errors import SimulationDiverged
 from warp_softarm.control.kernels.taped_step import taped_step
 from warp_softarm.dynamics.implicit import constraint_tolerance
 from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_step
@@ -195,13 +196,13 @@ class ImplicitTapedRollout:
     Args:
         model: physics.table.Model (float64 for gradient checks).
         control: TabulatedControl (its times; ``loss``/``loss_and_gradient`` take the values).
-        q0: (B, N+1, 2) initial positions (velocities zero).
+        q0: (B, N+1, 2) initial positions; v0: initial velocities (default zero).
         targets: (B or 1, 2). dt, substeps, intervals: output interval, steps per interval, intervals.
         distance_weight, kinetic_weight: a_q, a_v of the loss.
     """
 
     def __init__(self, model, control, q0, *, targets, dt, substeps, intervals, distance_weight=1.0,
-                 kinetic_weight=1.0):
+                 kinetic_weight=1.0, v0=None):
         from warp_softarm.model.precision import types_of
 
         self.model, self.T = model, types_of(model.precision)
@@ -212,6 +213,7 @@ class ImplicitTapedRollout:
         self.u_shape = control.values.shape
         self.q0 = np.ascontiguousarray(q0, dtype=self.T.np_dtype)
         self.batch = self.q0.shape[0]
+        self.v0 = np.zeros_like(self.q0) if v0 is None else np.ascontiguousarray(v0, dtype=self.T.np_dtype)
         self.targets = wp.array(np.ascontiguousarray(targets, dtype=self.T.np_dtype), dtype=self.T.vec2,
                                 device=model.device)
         self.dt, self.substeps, self.intervals = float(dt), int(substeps), int(intervals)
@@ -225,8 +227,13 @@ class ImplicitTapedRollout:
         n1 = self.model.nodes + 1 if width is None else width
         return wp.zeros((self.batch, n1), dtype=dtype, device=self.model.device, requires_grad=grad)
 
-    def loss_and_gradient(self, values: np.ndarray, *, gradient: bool = True):
-        """(loss (B,), d sum(loss) / d values, shaped like values) for control samples ``values``."""
+    def loss_and_gradient(self, values: np.ndarray, *, gradient: bool = True, allow_divergence: bool = False,
+                          frames: bool = False):
+        """(loss (B,), d sum(loss) / d values, shaped like values) for control samples ``values``.
+
+        After a call ``self.last`` holds per-arm ``int_jq`` (sum_f c_f J_q(t_f)), ``jv_final``,
+        ``diverged`` (bool; with ``allow_divergence`` such an arm's loss is inf instead of an error)
+        and, with ``frames``, ``tip`` (B, F, 2) and ``jv`` (B, F) at the output frames."""
         T, m, k, ts = self.T, self.model, self.k, self.ts
         dev, B, n, h = m.device, self.batch, m.nodes, self.h
         n1 = n + 1
@@ -236,7 +243,7 @@ class ImplicitTapedRollout:
         u_times = wp.array(self.times.astype(T.np_dtype), dtype=T.real, device=dev)
         steps = self.intervals * self.substeps
         q = [wp.array(self.q0, dtype=T.vec2, device=dev, requires_grad=True)]
-        v = [self._rows(T.vec2, grad=True)]
+        v = [wp.array(self.v0, dtype=T.vec2, device=dev, requires_grad=True)]
         lam_prev = self._rows(T.real)
         jq = wp.zeros((self.intervals + 1, B), dtype=T.real, device=dev, requires_grad=True)
         loss = wp.zeros(B, dtype=T.real, device=dev, requires_grad=True)
@@ -283,18 +290,36 @@ class ImplicitTapedRollout:
             wp.launch(ts.segment_loss, dim=B,
                       inputs=[m.joint, n, self.frame_weights, T.real(self.a_q), T.real(self.a_v), jq, v[-1]],
                       outputs=[loss], device=dev)
-        bad = np.flatnonzero(status.numpy())
-        if bad.size:
-            from warp_softarm.errors import SimulationDiverged
-
-            raise SimulationDiverged(f"arm {int(bad[0])}: the taped implicit step h = {h:.3g} from t = {(status.numpy()[bad[0]] - 1) * h:.6g} did not converge (last residual/update {cerr.numpy()[bad[0]]:.3g})")
+        status_np = status.numpy()
+        bad = np.flatnonzero(status_np)
+        jq_np = jq.numpy().astype(np.float64)
+        fw = self.frame_weights.numpy().astype(np.float64)
         out = loss.numpy().astype(np.float64)
+        self.last = {"int_jq": fw @ jq_np, "jv_final": self._kinetic(v[-1]), "diverged": status_np != 0}
+        if frames:
+            fr = [q[f * self.substeps].numpy() for f in range(self.intervals + 1)]
+            self.last["tip"] = np.stack([x[:, -1] for x in fr], axis=1).astype(np.float64)
+            self.last["jv"] = np.stack([self._kinetic(v[f * self.substeps]) for f in range(self.intervals + 1)], axis=1)
+        if bad.size and not allow_divergence:
+            raise SimulationDiverged(f"arm {int(bad[0])}: the taped implicit step h = {h:.3g} from t = {(status.numpy()[bad[0]] - 1) * h:.6g} did not converge (last residual/update {cerr.numpy()[bad[0]]:.3g})")
+        if bad.size:
+            out = np.where(status_np != 0, np.inf, out)
+            if gradient:
+                raise SimulationDiverged(f"arm {int(bad[0])}: the taped implicit step did not converge")
         if not gradient:
+            tape.reset()
             return out, None
         tape.backward(grads={loss: wp.array(np.ones(B, dtype=T.np_dtype), dtype=T.real, device=dev)})
         grad = u.grad.numpy().astype(np.float64)
         tape.reset()
         return out, grad
+
+    def _kinetic(self, v_wp) -> np.ndarray:
+        """J_v = 1/2 sum_k m_k |v_k|^2 per arm, on the host (physics.kinetic_energy's masses)."""
+        mass = self.model.joint.numpy()["mass"].astype(np.float64)
+        vv = v_wp.numpy().astype(np.float64)
+        m = mass[np.arange(self.batch) % mass.shape[0]]
+        return 0.5 * np.einsum("bk,bk->b", m[:, 1:], np.sum(vv[:, 1:] ** 2, axis=-1))
 
     def _solve_adjoint(self, u, u_times, i, q_i, v_i, x, lam):
         """The implicit-function adjoint of step i's solve (module docstring)."""

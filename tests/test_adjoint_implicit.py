@@ -1,0 +1,88 @@
+"""The implicit integrator's adjoint in the dynamic functional (issue 14):
+DynamicObjective(integrator="implicit") against central differences with friction, the curvature
+penalty and the control bounds active, and its use by the optimizer.
+
+Tolerances are named at the top with their reason.
+"""
+
+import numpy as np
+import pytest
+
+from warp_softarm.control.adjoint import DynamicObjective
+from warp_softarm.control.optimize import optimize_control
+from warp_softarm.dynamics.state import initial_positions
+from warp_softarm.errors import InputError
+from warp_softarm.model.params import make_params
+from warp_softarm.physics.table import joint_table
+from warp_softarm.statics.grasp import Circle
+
+GRAD_RTOL = 1e-6   # the issue's bar: gradient vs central differences (float64)
+FD_EPS = 1e-6      # central-difference step in u (the solve is exact to ~1e-13: error ~1e-13/eps + eps^2)
+
+N = 10
+
+
+def _problem(adjoint="tape", batch=2, **kw):
+    """Two arms started curved (the curvature penalty active on the first half of arm 0), the paper's
+    friction, u sampled every 10 ms on T = 20 ms with entries beyond the bound |u| <= 1."""
+    p = make_params(N)
+    kappa = np.stack([np.where(p.s < 0.5, 14.0, 2.0), np.where(p.s < 0.5, 7.0, -3.0)])[:batch]
+    q0 = initial_positions(p, batch, kappa)
+    obj = DynamicObjective(p, np.array([[0.3, -0.4], [0.2, -0.5]])[:batch], T=0.02, dt=1e-3, batch=batch,
+                           initial_state=(q0, np.zeros_like(q0)), integrator="implicit", adjoint=adjoint, **kw)
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-0.8, 0.8, obj.control_shape)
+    u[0, :, 2] = 1.3  # beyond the bound: clipped in the dynamics and in J_u, zero derivative
+    u[1, 1, 4] = -1.2
+    return p, q0, obj, u * obj.control_mask[:, None, :]
+
+
+def test_penalty_and_friction_are_active():
+    p, q0, obj, u = _problem()
+    d = np.diff(np.concatenate([np.tile([[[0.0, 1.0 / N]]], (2, 1, 1)), q0], axis=1), axis=1)
+    cos_theta = np.sum(d[:, :-1] * d[:, 1:], axis=-1) * N**2
+    assert np.any(cos_theta[0] < joint_table(p)["cos_alpha"][:N] - 1e-3), "the curvature penalty is not active"
+    assert p.beta.min() > 0 and p.gamma.min() > 0
+    assert p.curvature_bound and np.any(np.abs(u) > 1.0)
+
+
+def test_implicit_tape_gradient_matches_central_differences():
+    """dJ/du (target, control cost, final kinetic energy) of the implicit rollout, by the taped
+    implicit-function adjoint, within GRAD_RTOL of central differences of J."""
+    _, _, obj, u = _problem()
+    assert obj.substeps == 1 and obj.integrator == "implicit"
+    parts, grad = obj.gradient(u)
+    assert np.allclose(obj.forward(u).total_J, parts.total_J, rtol=1e-14, atol=0)
+    for idx in [(0, 0, 3), (0, 1, 5), (1, 2, 7), (1, 1, 1), (0, 2, 9), (1, 0, 2), (1, 1, 4), (0, 1, 2)]:
+        plus, minus = u.copy(), u.copy()
+        plus[idx] += FD_EPS
+        minus[idx] -= FD_EPS
+        fd = (obj.forward(plus).total_J.sum() - obj.forward(minus).total_J.sum()) / (2 * FD_EPS)
+        assert abs(grad[idx] - fd) <= GRAD_RTOL * max(abs(fd), 1e-12), (idx, grad[idx], fd)
+    assert np.all(grad[0, :, 2] == 0.0)  # clipped at every time: no effect on J (u[1, 1, 4] is clipped in part)
+
+
+def test_implicit_curves_agree_with_the_value():
+    _, _, obj, u = _problem()
+    parts, curves = obj.forward(u, curves=True)
+    c = obj.frame_weights
+    assert np.allclose(curves["J_q"] @ c, parts.int_Jq, rtol=1e-13)
+    assert np.allclose(curves["J_v"][:, -1], parts.Jv_final, rtol=1e-13)
+
+
+def test_obstacle_with_implicit_is_an_input_error():
+    p = make_params(N)
+    with pytest.raises(InputError, match="integrator"):
+        DynamicObjective(p, T=0.01, dt=1e-3, integrator="implicit", obstacle=Circle(center=(0.5, -0.5), radius=0.1))
+    with pytest.raises(InputError, match="integrator"):
+        DynamicObjective(p, T=0.01, dt=1e-3, integrator="rk4")
+
+
+def test_optimize_control_runs_the_implicit_objective():
+    """A few L-BFGS iterations on the implicit objective lower J (the optimizer sees the same J as
+    the gradient)."""
+    p = make_params(N)
+    obj = DynamicObjective(p, T=0.05, dt=1e-3, integrator="implicit")
+    u0 = obj.constant_control(np.full(N + 1, 0.3))
+    res = optimize_control(obj, u0, max_iterations=5)
+    assert res.parts.total_J[0] < obj.forward(u0).total_J[0]
