@@ -282,9 +282,10 @@ def test_control_cli_grasps(tmp_path, capsys):
                  "--obstacle-friction", "1", "--no-recording", "--out", str(out)]) == 0
     result = json.loads((out / "result.json").read_text())
     assert result["mode"] == "grasp" and result["weights"]["grasp"] == 1.0 and result["weights"]["distance"] == 0.0
+    assert result["method"] == "newton" and result["contact_part"]["nodes"] >= 1
     for run in (result, result["static"]):
         assert run["total_J"] == pytest.approx(run["int_Jg"] + 0.5 * run["int_Ju"] + run["Jv_final"], rel=1e-9)
-        assert run["contact_error_final"] > 0
+        assert 0 < run["contact_error_final"] <= run["contact_error_final_mu0"]  # the part is within mu0 > 0
     assert result["total_J"] <= result["static"]["total_J"]  # the optimizer starts at the static hold
     assert (out / "grasp_shapes.png").exists()
     for argv, flag in ((["--preset", "paper-dynamic-test2", "--radius", "0.1"], "--radius"),

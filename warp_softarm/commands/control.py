@@ -39,8 +39,8 @@ GRASP_DT = 1e-3
 #: the iterates: L-BFGS's backtracking from the unit quasi-Newton step stalls there (Test 5: 3
 #: iterations, then a failed line search), where the trust radius adapts (docs/control.md).
 GRASP_METHOD = "newton"
-#: Optimizer iterations of a dynamic grasp (Test 5, N = 50, T = 2: the contact part ends within
-#: 1e-2 of the circle after 15; docs/control.md "Dynamic grasping").
+#: Optimizer iterations of a dynamic grasp (Test 5, N = 50, T = 2: the contact part ends 4.3e-3
+#: from the circle after 15, 2.6e-3 after 30 (178 s on 2 cores); docs/control.md "Dynamic grasping").
 GRASP_MAX_ITERATIONS = 30
 
 
@@ -78,7 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="optimizer: projected gradient, projected L-BFGS, or trust-region Newton-CG (default: "
                              "lbfgs; newton for dynamic grasping, docs/control.md)")
     parser.add_argument("--max-iterations", type=int, default=None,
-                        help="optimizer iterations (default: the library's, control.optimize.MAX_ITERATIONS)")
+                        help="optimizer iterations (default: the library's, control.optimize.MAX_ITERATIONS; "
+                             "GRASP_MAX_ITERATIONS = 30 for dynamic grasping)")
     parser.add_argument("--gtol", type=float, default=None,
                         help="stationarity tolerance: the projected gradient's norm relative to its start "
                              "(default: the library's, control.optimize.GTOL)")
