@@ -17,24 +17,29 @@ from warp_softarm.physics.table import joint_table
 from warp_softarm.statics.grasp import Circle
 
 GRAD_RTOL = 1e-6   # the issue's bar: gradient vs central differences (float64)
+ROUNDOFF = 1e-12   # fused / lanes vs the tape (float64; measured 1.2e-14 / 1.5e-14)
 FD_EPS = 1e-6      # central-difference step in u (the solve is exact to ~1e-13: error ~1e-13/eps + eps^2)
 
 N = 10
 
 
-def _problem(adjoint="tape", batch=2, **kw):
-    """Two arms started curved (the curvature penalty active on the first half of arm 0), the paper's
-    friction, u sampled every 10 ms on T = 20 ms with entries beyond the bound |u| <= 1."""
+def _problem(adjoint="tape", batch=2, rows=None, **kw):
+    """Arms started curved (the curvature penalty active on the first half of arm 0), the paper's
+    friction, u sampled every 10 ms on T = 20 ms with entries beyond the bound |u| <= 1. ``rows``:
+    which of the batch's arms to take (batch independence)."""
     p = make_params(N)
-    kappa = np.stack([np.where(p.s < 0.5, 14.0, 2.0), np.where(p.s < 0.5, 7.0, -3.0)])[:batch]
-    q0 = initial_positions(p, batch, kappa)
-    obj = DynamicObjective(p, np.array([[0.3, -0.4], [0.2, -0.5]])[:batch], T=0.02, dt=1e-3, batch=batch,
-                           initial_state=(q0, np.zeros_like(q0)), integrator="implicit", adjoint=adjoint, **kw)
+    b = np.arange(batch)
+    kappa = np.stack([np.where(p.s < 0.5, 14.0 - 3 * i, 2.0 - i) * (-1) ** i for i in b])
     rng = np.random.default_rng(0)
-    u = rng.uniform(-0.8, 0.8, obj.control_shape)
+    u = rng.uniform(-0.8, 0.8, (batch, 3, N + 1))
     u[0, :, 2] = 1.3  # beyond the bound: clipped in the dynamics and in J_u, zero derivative
     u[1, 1, 4] = -1.2
-    return p, q0, obj, u * obj.control_mask[:, None, :]
+    targets = np.stack([[0.3 - 0.05 * i, -0.4 - 0.02 * i] for i in b])
+    rows = b if rows is None else np.asarray(rows)
+    q0 = initial_positions(p, batch, kappa)[rows]
+    obj = DynamicObjective(p, targets[rows], T=0.02, dt=1e-3, batch=len(rows),
+                           initial_state=(q0, np.zeros_like(q0)), integrator="implicit", adjoint=adjoint, **kw)
+    return p, q0, obj, u[rows] * obj.control_mask[:, None, :]
 
 
 def test_penalty_and_friction_are_active():
@@ -86,3 +91,47 @@ def test_optimize_control_runs_the_implicit_objective():
     u0 = obj.constant_control(np.full(N + 1, 0.3))
     res = optimize_control(obj, u0, max_iterations=5)
     assert res.parts.total_J[0] < obj.forward(u0).total_J[0]
+
+
+@pytest.mark.parametrize("adjoint, segment_intervals", [("fused", None), ("lanes", None), ("lanes", 7)])
+def test_fused_implicit_adjoint_matches_the_tape(adjoint, segment_intervals):
+    """control/kernels/implicit_adjoint.py (one arm per thread, vector lanes, three checkpoint segments)
+    against the taped implicit-function adjoint: the same discrete adjoint to round-off."""
+    _, _, tape, u = _problem("tape", batch=3)
+    pt, gt = tape.gradient(u)
+    _, _, obj, _ = _problem(adjoint, batch=3, segment_intervals=segment_intervals)
+    assert obj._ikf is not None and (obj._ikf.lanes == 0) == (adjoint == "fused")
+    assert -(-obj.n_intervals // obj.segment_intervals) == (3 if segment_intervals else 1)
+    pf, gf = obj.gradient(u)
+    assert np.allclose(pf.total_J, pt.total_J, rtol=ROUNDOFF, atol=0)
+    assert np.max(np.abs(gf - gt)) <= ROUNDOFF * np.max(np.abs(gt))
+    assert np.array_equal(obj.forward(u).total_J, pf.total_J)  # the line searches' value is the one differentiated
+
+
+def test_lanes_gradient_matches_central_differences():
+    _, _, obj, u = _problem("lanes")
+    assert obj._ikf.lanes >= 2
+    _, grad = obj.gradient(u)
+    for idx in [(0, 0, 3), (1, 2, 7), (1, 1, 4), (0, 1, 2), (1, 0, 5)]:
+        plus, minus = u.copy(), u.copy()
+        plus[idx] += FD_EPS
+        minus[idx] -= FD_EPS
+        fd = (obj.forward(plus).total_J.sum() - obj.forward(minus).total_J.sum()) / (2 * FD_EPS)
+        assert abs(grad[idx] - fd) <= GRAD_RTOL * max(abs(fd), 1e-12), (idx, grad[idx], fd)
+
+
+def test_implicit_adjoint_batch_independence():
+    """An arm's J and gradient do not depend on its lane or its group's other arms: five arms
+    (groups of 4, the last padded) and the same arms permuted agree bit for bit; an arm alone (the
+    one-arm kernel) agrees to round-off."""
+    _, _, obj, u = _problem("lanes", batch=5)
+    parts, grad = obj.gradient(u)
+    perm = np.array([3, 0, 4, 2, 1])
+    _, _, objp, up = _problem("lanes", batch=5, rows=perm)
+    partsp, gradp = objp.gradient(up)
+    assert np.array_equal(partsp.total_J, parts.total_J[perm]) and np.array_equal(gradp, grad[perm])
+    for arm in (2, 4):
+        _, _, alone, ua = _problem("lanes", batch=5, rows=[arm])
+        pa, ga = alone.gradient(ua)
+        assert np.allclose(pa.total_J, parts.total_J[arm], rtol=ROUNDOFF, atol=0)
+        assert np.max(np.abs(ga[0] - grad[arm])) <= ROUNDOFF * np.max(np.abs(grad[arm]))

@@ -284,8 +284,14 @@ class DynamicObjective:
         self.control_dt = ratio * self.dt
         self.control_times = np.arange(self.n_intervals // ratio + 1) * self.control_dt
         self.frame_times = np.arange(self.n_intervals + 1) * self.dt
-        if integrator == "implicit":
-            self.segment_intervals = self.n_intervals  # the implicit adjoints hold the whole horizon
+        if integrator == "implicit" and (adjoint == "tape" or not segment_intervals):
+            # the tape holds the whole horizon; the fused implicit adjoints as much as the budget allows:
+            # q, v, targets, Lambda, mu (7 reals per joint and step, as the explicit's)
+            lanes = 1 if adjoint in ("fused", "tape") else default_lanes(self.precision, B)
+            real = (self.nodes + 1) * self.types.np_dtype().itemsize * -(-B // lanes) * lanes
+            longest = max(1, FUSED_SEGMENT_BUDGET_BYTES // (self.substeps * 7 * real))
+            n_seg = 1 if adjoint == "tape" else -(-self.n_intervals // longest)
+            self.segment_intervals = -(-self.n_intervals // n_seg)
         elif segment_intervals:
             self.segment_intervals = int(segment_intervals)
         elif adjoint == "tape":
@@ -355,8 +361,14 @@ class DynamicObjective:
         if self.lanes == 1:
             self.lanes = 0
         self._implicit = None
+        self._ikf = None  # the fused implicit adjoint's kernels (lanes or one arm per thread)
         if integrator == "implicit":
             self._implicit = self._implicit_adjoint()
+            if self.lanes is not None:
+                from warp_softarm.control.kernels.implicit_adjoint import implicit_adjoint_kernels
+
+                self._ikf = implicit_adjoint_kernels(self.precision, self.lanes)
+            self._ipool = None
             self.lanes = None
         self._kf = adjoint_kernels(self.precision, self.lanes) if self.lanes is not None else None
         self._pool = None
@@ -422,6 +434,8 @@ class DynamicObjective:
         SimulationDiverged, or with ``allow_divergence`` gets total_J = inf (line searches)."""
         T = self.types
         u = self.check_control(u)
+        if self._ikf is not None and not curves:
+            return self._implicit_replay(u, allow_divergence)
         if self._implicit is not None:
             return self._implicit_forward(u, curves=curves, allow_divergence=allow_divergence)
         if self._kf is not None and not checkpoints and not curves:
@@ -610,6 +624,8 @@ class DynamicObjective:
     def gradient(self, u) -> tuple[Parts, np.ndarray]:
         """(Parts, dJ/du (B, M, N+1)); entries off ``control_mask`` are zeroed."""
         u = self.check_control(u)
+        if self._ikf is not None:
+            return self._implicit_gradient_fused(u)
         if self._implicit is not None:
             return self._implicit_forward(u, gradient=True)
         if self._kf is not None:
@@ -773,6 +789,145 @@ class DynamicObjective:
             jq = np.sum((tip - self.targets[:, None, :]) ** 2, axis=-1)
             return parts, {"t": self.frame_times.copy(), "J_q": jq, "J_u": ju_f, "J_v": last["jv"], "tip": tip}
         return parts
+
+    _IMPLICIT_VEC_ROWS = ("q", "qd", "q_old", "v_old", "y", "vh", "force", "fric")
+    _IMPLICIT_REAL_ROWS = ("lam", "target")
+    _IMPLICIT_SCRATCH = ("rhs", "cp", "dp", "sigma")
+    _IMPLICIT_ADJ_ROWS = ("qbar", "vbar", "vsbar", "gbar", "ybar", "dbar")
+
+    def _allocate_implicit(self):
+        """Device rows of the fused implicit adjoint (control/kernels/implicit_adjoint.py)."""
+        from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH
+
+        S = self.segment_intervals * self.substeps
+        n_seg = -(-self.n_intervals // self.segment_intervals)
+        B, n1, n = self.batch, self.nodes + 1, self.nodes
+        T, dev, L, k = self.types, self.device, self._ikf.layout, self._ikf
+        G = L.threads(B)
+        pool = {"Qs": L.vec_steps(G, S + 1, n1, dev), "Vs": L.vec_steps(G, S + 1, n1, dev),
+                "LAMs": L.real_steps(G, S, n1, dev), "MUs": L.real_steps(G, S, n1, dev),
+                "TGs": L.real_steps(G, S, n1, dev),
+                # checkpoints: q, v, the predictor's previous velocity and the multipliers (slot 0: the start)
+                "CPq": L.vec_steps(G, n_seg, n1, dev, first=self.q0), "CPv": L.vec_steps(G, n_seg, n1, dev, first=self.v0),
+                "CPo": L.vec_steps(G, n_seg, n1, dev), "CPl": L.real_steps(G, n_seg, n1, dev)}
+        for name in self._IMPLICIT_VEC_ROWS + self._IMPLICIT_ADJ_ROWS + ("adj_q", "adj_v"):
+            pool[name] = L.vec_rows(G, n1, dev)
+        for name in self._IMPLICIT_REAL_ROWS + ("cp", "dp", "sigma", "lambar", "glo", "ghi"):
+            pool[name] = L.real_rows(G, n1, dev)
+        pool["rhs"] = L.real_rows(G, 3 * n, dev)
+        real = L.real
+        pool["band"] = wp.zeros((G, 3 * n, BAND_WIDTH), dtype=real, device=dev)
+        pool["work"] = pool["band"] if k.lanes == 0 else wp.zeros((G, 3 * n, BAND_WIDTH), dtype=real, device=dev)
+        pool["joint"] = L.joint(self.model, B)
+        for name, dtype in (("jq", T.real), ("kinetic", T.real), ("status", int)):
+            pool[name] = wp.zeros(B, dtype=dtype, device=dev)
+        pool["targets"] = self._wp(self.targets, T.vec2)
+        pool["frame_weights"] = self._wp(self.frame_weights, T.real)
+        pool["u_times"] = self._wp(self.control_times, T.real)
+        pool["threads"], pool["n_segments"] = G, n_seg
+        self._ipool = pool
+        return pool
+
+    def _implicit_settings(self):
+        from warp_softarm.control.kernels.implicit_taped import TAPED_CONSTRAINT_TOL, TAPED_MAX_NEWTON, TAPED_NEWTON_TOL
+        from warp_softarm.dynamics.implicit import CHORD_RATE, constraint_tolerance
+
+        T = self.types
+        return [T.real(constraint_tolerance(T, self.nodes, TAPED_CONSTRAINT_TOL)), T.real(TAPED_NEWTON_TOL),
+                TAPED_MAX_NEWTON, T.real(CHORD_RATE)]
+
+    def _implicit_step_rows(self, pool):
+        return ([pool[k] for k in ("q", "qd", "lam", "target", "q_old", "v_old", "y", "vh", "force", "fric",
+                                   "band", "work", "rhs", "cp", "dp", "sigma")])
+
+    def _implicit_diverged(self, status, what):
+        from warp_softarm.errors import SimulationDiverged
+
+        b = int(np.flatnonzero(status)[0])
+        return SimulationDiverged(f"arm {b}: the implicit step h = {self.step:.3g} from t = {(status[b] - 1) * self.step:.6g}"
+                                  f" did not converge ({what}); use a smaller dt or more substeps")
+
+    def _implicit_replay(self, u, allow_divergence: bool) -> Parts:
+        """J of the fused implicit adjoint's own rollout (one launch) and the gradient's checkpoints."""
+        pool = self._ipool or self._allocate_implicit()
+        self._replay_u = None
+        T, m = self.types, self.model
+        n_seg = pool["n_segments"]
+        wp.launch(self._ikf.replay_forward, dim=pool["threads"],
+                  inputs=[pool["joint"], T.real(m.link_length), m.nodes, self.batch, self._wp(u, T.real), pool["u_times"],
+                          self.n_intervals * self.substeps, self.substeps, T.real(self.step), *self._implicit_settings(),
+                          pool["frame_weights"], pool["targets"],
+                          int(self.segment_intervals * self.substeps if n_seg > 1 else 0), n_seg,
+                          pool["CPq"], pool["CPv"], pool["CPo"], pool["CPl"], *self._implicit_step_rows(pool),
+                          pool["jq"], pool["kinetic"], pool["status"]], device=self.device)
+        status = pool["status"].numpy()
+        int_jq = pool["jq"].numpy().astype(np.float64)
+        jv_final = pool["kinetic"].numpy().astype(np.float64)
+        diverged = (status != 0) | ~np.isfinite(int_jq) | ~np.isfinite(jv_final)
+        if diverged.any() and not allow_divergence:
+            raise self._implicit_diverged(np.where(diverged, np.maximum(status, 1), 0), "Newton solve of the replay")
+        self.max_constraint_error = 0.0
+        _, int_ju, _ = self.control_energy(u)
+        a = self.weights
+        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final
+        self.stats["forward_runs"] += 1
+        parts = Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total), np.zeros(self.batch))
+        if not diverged.any():
+            self._replay_u, self._replay_parts = u.copy(), parts
+        return parts
+
+    def _implicit_gradient_fused(self, u) -> tuple[Parts, np.ndarray]:
+        """dJ/du of the implicit rollout by control/kernels/implicit_adjoint.py, one launch per segment."""
+        pool = self._ipool or self._allocate_implicit()
+        T, m, dev, B, a = self.types, self.model, self.device, self.batch, self.weights
+        n_seg = pool["n_segments"]
+        parts = None
+        if n_seg > 1:
+            if self._replay_u is not None and np.array_equal(self._replay_u, u):
+                parts = self._replay_parts
+            else:
+                parts = self._implicit_replay(u, False)
+                self.stats["forward_runs"] -= 1
+        u_wp = self._wp(u, T.real)
+        u_grad = wp.zeros(u.shape, dtype=T.real, device=dev)
+        for name in ("adj_q", "adj_v"):
+            _zero(pool[name])
+        pool["status"].zero_()
+        adj = [pool[k] for k in self._IMPLICIT_ADJ_ROWS + ("lambar", "glo", "ghi")]
+        for seg in reversed(range(n_seg)):
+            f0 = seg * self.segment_intervals
+            K = min(self.segment_intervals, self.n_intervals - f0)
+            last = f0 + K == self.n_intervals
+            fw = np.zeros(K + 1)
+            fw[1:] = self.frame_weights[f0 + 1:f0 + K + 1]
+            if f0 == 0:
+                fw[0] = self.frame_weights[0]
+            wp.launch(self._ikf.segment_adjoint, dim=pool["threads"],
+                      inputs=[pool["joint"], T.real(m.link_length), m.nodes, B, u_wp, pool["u_times"], seg,
+                              f0 * self.substeps, K * self.substeps, self.substeps, T.real(self.step),
+                              *self._implicit_settings(), self._wp(fw, T.real), T.real(a.distance),
+                              T.real(a.kinetic if last else 0.0), pool["targets"],
+                              pool["CPq"], pool["CPv"], pool["CPo"], pool["CPl"],
+                              pool["Qs"], pool["Vs"], pool["LAMs"], pool["MUs"], pool["TGs"],
+                              *self._implicit_step_rows(pool), *adj, pool["adj_q"], pool["adj_v"], u_grad,
+                              pool["jq"], pool["kinetic"], pool["status"], self.obstacle], device=dev)
+        status = pool["status"].numpy()
+        if status.any():
+            raise self._implicit_diverged(status, "Newton solve of the adjoint's recompute")
+        grad = u_grad.numpy().astype(np.float64)
+        _, int_ju, grad_u = self.control_energy(u)
+        if parts is None:
+            int_jq = pool["jq"].numpy().astype(np.float64)
+            jv_final = pool["kinetic"].numpy().astype(np.float64)
+            parts = Parts(int_jq, int_ju, jv_final, a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final,
+                          np.zeros(B))
+        if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(parts.total_J))):
+            from warp_softarm.errors import SimulationDiverged
+
+            raise SimulationDiverged("the implicit adjoint's recompute of the rollout is not finite")
+        self.taped_state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final
+        self.stats["gradient_runs"] += 1
+        return parts, (grad + a.control * grad_u) * self.control_mask[:, None, :]
 
     def _taped_step(self, tape, pool, i, n_next, u_wp, l_real, h):
         """One RATTLE step under the tape: state i -> state i+1 (internal step index n_next)."""

@@ -1,0 +1,537 @@
+"""Fused adjoint of the implicit (midpoint-force RATTLE) rollout: one launch per checkpoint segment,
+one arm per thread or K arms per thread in vector lanes (issue 14, its adjoint).
+
+``DynamicObjective(integrator="implicit")`` with ``adjoint="lanes"`` (default) or ``"fused"``; the
+tape (control/kernels/implicit_taped.py, ``adjoint="tape"``) is the reference it is checked
+against (tests/test_adjoint_implicit.py: round-off in float64, central differences 1e-6).
+
+Forward (``replay_forward``, and the recompute of a segment): the fixed-step map of the taped
+rollout, step by step ``implicit_step.implicit_substep`` (Newton on the banded KKT system to the
+taped tolerances, no step halving), from a checkpoint of (q, v, v_n-1, Lambda) (the predictor's
+previous velocity and the multipliers' warm start, so that a segment replays the horizon's
+iterates bit for bit). The segment stores q_i, v_i, the converged Lambda_i, the velocity
+multipliers mu_i and the control targets of the midpoint forces.
+
+Reverse sweep, per step (state q, v -> x, v'; y = (q + x)/2, vh = (x - q)/h):
+
+    velocity projection  v' = P(x) v*           chain_solves.project_velocities_adjoint: xbar, v*bar
+    velocity             v* = 2 vh - v + W G(q)^T Lambda / h
+                         xbar += 2/h v*bar, qbar = -2/h v*bar + (impulse in q), vbar = -v*bar,
+                         Lambdabar = (impulse in Lambda)
+    solve                Res(x, Lambda; q, v, u) = 0: implicit function theorem. J = dRes/d(x, Lambda)
+                         at the converged step (implicit_step.assemble_jacobian, band_factor), solve
+                         J^T xi = (xbar, Lambdabar) (the transposed banded LU), eta = -xi, then
+                         (qbar, vbar, ubar) += (dRes/d(q, v, u))^T eta:
+                           qbar += -eta + (impulse in q) + 1/2 (dF/dy)^T g - 1/h F_f(g),
+                           vbar += -h eta,  ubar += (dF/du)^T g,   g = -h^2/2 W eta
+
+where (dF/dy)^T g and its control share come from physics.joint_hessian_product_xy and
+physics.control_target_du (the terms' own second derivatives, physics/terms.py; the product
+fused_adjoint.force_adjoint applies to the explicit step) and F_f is linear and symmetric (the
+friction pass applied to g). Nothing of the physics is written here.
+
+Why hand-written (the tape stays the reference): the taped gradient costs 8.7x one vector-lane
+forward at N = 50, B = 64 and 10.7x at N = 200, B = 1 (docs/dynamics.md): it replays the one-arm
+kernel with ~10 launches and fresh arrays per step; Warp's reverse mode cannot run the Newton
+solve or the banded sweeps (loop-carried recursions) inside one kernel. Measured cost of this
+one: docs/dynamics.md and benchmarks/bench_dynamics.md.
+"""
+
+
+import types as _pytypes
+from typing import Any
+
+import numpy as np
+import warp as wp
+
+from warp_softarm.dynamics.kernels.chain_solves import chain_solves
+from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_kernels, lane_masks
+from warp_softarm.dynamics.kernels.rollout_groups import group_joint_array, rollout_groups
+from warp_softarm.physics.contact import contact
+from warp_softarm.physics.terms import physics, precision_factory
+
+
+@precision_factory
+def implicit_storage(precision, lanes: int) -> _pytypes.SimpleNamespace:
+    """Rows and per-step storage of the implicit adjoint: one arm per thread, rows (B, N+1) of vec2 and
+    steps (B, S, N+1); or K = lanes arms per thread, rollout_groups' lane rows and (G, S, N+1) lanes."""
+    P = physics(precision)
+    R, V = P.real, P.vec2
+    dtype = P.types.np_dtype
+    if lanes == 0:
+        Steps, RealSteps = wp.array3d(dtype=V), wp.array3d(dtype=R)
+
+        @wp.func
+        def load_row(src: Steps, s: int, i: int, n: int, dst: P.Vec2Rows):
+            for k in range(n + 1):
+                dst[i, k] = src[i, s, k]
+
+        @wp.func
+        def store_row(dst: Steps, s: int, i: int, n: int, src: P.Vec2Rows):
+            for k in range(n + 1):
+                dst[i, s, k] = src[i, k]
+
+        def vec_steps(count, steps, n1, device, first=None):
+            a = np.zeros((count, steps, n1, 2), dtype=dtype)
+            if first is not None:
+                a[:, 0] = first
+            return wp.array(a, dtype=V, device=device)
+
+        return _pytypes.SimpleNamespace(
+            Steps=Steps, RealSteps=RealSteps, load_row=load_row, store_row=store_row, real=R,
+            threads=lambda batch: batch, joint=lambda model, batch: model.joint, vec_steps=vec_steps,
+            vec_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=V, device=device),
+            real_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=R, device=device),
+            real_steps=lambda count, steps, n1, device: wp.zeros((count, steps, n1), dtype=R, device=device))
+    K = int(lanes)
+    RG = rollout_groups(precision, K)
+    RL, LaneRows, LaneSteps = RG.real_lanes, RG.LaneRows, RG.LaneSteps
+
+    @wp.func
+    def load_row(src: LaneSteps, s: int, g: int, n: int, dst: LaneRows):
+        for k in range(n + 1):
+            dst.x[g, k] = src.x[g, s, k]
+            dst.y[g, k] = src.y[g, s, k]
+
+    @wp.func
+    def store_row(dst: LaneSteps, s: int, g: int, n: int, src: LaneRows):
+        for k in range(n + 1):
+            dst.x[g, s, k] = src.x[g, k]
+            dst.y[g, s, k] = src.y[g, k]
+
+    def vec_rows(count, n1, device):
+        r = LaneRows()
+        r.x = wp.zeros((count, n1), dtype=RL, device=device)
+        r.y = wp.zeros((count, n1), dtype=RL, device=device)
+        return r
+
+    def vec_steps(count, steps, n1, device, first=None):
+        """(G, steps, N+1) x and y lanes; ``first`` (B, N+1, 2) per arm into step 0 (padding: the last arm)."""
+        r = LaneSteps()
+        for c in range(2):
+            a = np.zeros((count, steps, n1, K), dtype=dtype)
+            if first is not None:
+                f = np.asarray(first)[..., c]
+                arms = np.minimum(np.arange(count * K), f.shape[0] - 1)
+                a[:, 0] = np.moveaxis(f[arms].reshape(count, K, n1), 1, -1)
+            setattr(r, "xy"[c], wp.array(a, dtype=RL, device=device))
+        return r
+
+    return _pytypes.SimpleNamespace(
+        Steps=LaneSteps, RealSteps=wp.array3d(dtype=RL), load_row=load_row, store_row=store_row, real=RL,
+        threads=lambda batch: -(-batch // K), joint=lambda model, batch: group_joint_array(model, batch, K),
+        vec_steps=vec_steps, vec_rows=vec_rows,
+        real_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=RL, device=device),
+        real_steps=lambda count, steps, n1, device: wp.zeros((count, steps, n1), dtype=RL, device=device))
+
+
+@precision_factory
+def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
+    """The implicit replay and its segment adjoint, one arm per thread (lanes = 0) or K = lanes per thread."""
+    P = physics(precision)
+    R = P.real
+    C = chain_solves(precision)
+    IK = implicit_kernels(precision, lanes)
+    IL = IK.layout
+    FL = implicit_storage(precision, lanes)
+    M = lane_masks(precision)
+    CT = contact(precision)
+    KL = IL.lanes
+    get_xy, set_xy, link_xy, times, dot_xy, zero_like, splat = (C.get_xy, C.set_xy, C.link_xy, P.times, P.dot_xy,
+                                                                  P.zero_like, P.splat)
+    reciprocal = P.reciprocal
+
+    @wp.func
+    def load_reals(src: Any, s: int, i: int, n: int, dst: Any):
+        for k in range(n + 1):
+            dst[i, k] = src[i, s, k]
+
+    @wp.func
+    def store_reals(dst: Any, s: int, i: int, n: int, src: Any):
+        for k in range(n + 1):
+            dst[i, s, k] = src[i, k]
+
+    @wp.func
+    def zero_row(x: Any, i: int, n: int, zero: Any):
+        for k in range(n + 1):
+            set_xy(x, i, k, zero, zero)
+
+    @wp.func
+    def tip_distance2(q: Any, i: int, n: int, tx: Any, ty: Any):
+        x, y = get_xy(q, i, n)
+        return dot_xy(x - tx, y - ty, x - tx, y - ty)
+
+    @wp.func
+    def kinetic(joint: Any, pa: int, i: int, n: int, v: Any, zero: Any):
+        out = zero
+        for k in range(1, n + 1):
+            vx, vy = get_xy(v, i, k)
+            out += P.kinetic_energy_xy(vx, vy, joint[pa, k])
+        return out
+
+    @wp.func
+    def target_xy(targets: wp.array(dtype=P.vec2), i: int, batch: int, zero: Any):
+        """q* of the thread's arms (per lane)."""
+        tx = zero
+        ty = zero
+        for lane in range(wp.static(KL)):
+            t = targets[IL.arm_of(i, lane, batch) % targets.shape[0]]
+            tx = M.with_lane(tx, lane, t[0])
+            ty = M.with_lane(ty, lane, t[1])
+        return tx, ty
+
+    @wp.func
+    def write_real(i: int, batch: int, value: Any, out: wp.array(dtype=R)):
+        for lane in range(wp.static(KL)):
+            if IL.owns(i, lane, batch) != 0:
+                out[IL.arm_of(i, lane, batch)] = M.lane_value(value, lane)
+
+    @wp.func
+    def control_du(jp: Any, u: P.Controls, i: int, batch: int, lo: int, hi: int, w: R, k: int, zero: Any):
+        """d sin(alpha_k clip(u_k(t))) / du_k per lane (physics.control_target_du)."""
+        du = zero
+        for lane in range(wp.static(KL)):
+            uk = P.control_at(u, IL.arm_of(i, lane, batch) % u.shape[0], lo, hi, w, k)
+            du = M.with_lane(du, lane, P.control_target_du(uk, M.lane_value(jp.alpha, lane),
+                                                           M.lane_value(jp.u_bound, lane)))
+        return du
+
+    @wp.func
+    def flush_control_grad(u_grad: P.Controls, i: int, batch: int, lo: int, hi: int, n: int, glo: Any, ghi: Any,
+                           zero: Any):
+        """u_grad[lo] += glo, u_grad[hi] += ghi, then glo = ghi = 0 (nothing while lo < 0): a control
+        interval's steps are summed in these rows, as in fused_adjoint."""
+        if lo >= 0:
+            for k in range(n):
+                for lane in range(wp.static(KL)):
+                    if IL.owns(i, lane, batch) != 0:
+                        ua = IL.arm_of(i, lane, batch) % u_grad.shape[0]
+                        u_grad[ua, lo, k] = u_grad[ua, lo, k] + M.lane_value(glo[i, k], lane)
+                        u_grad[ua, hi, k] = u_grad[ua, hi, k] + M.lane_value(ghi[i, k], lane)
+                glo[i, k] = zero
+                ghi[i, k] = zero
+
+    @wp.func
+    def force_adjoint(joint: Any, pa: int, i: int, batch: int, y: Any, target: Any, n: int, link_length: R,
+                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, glo: Any, ghi: Any):
+        """qbar += (dF/dy)^T fbar and (glo, ghi) += the control samples' shares of (dF/du)^T fbar, F = -dV/dy
+        = -Delta^T g (g_k = dV/dd_k): with gbar = -Delta fbar per joint, dbar = H_d gbar from the terms'
+        own derivatives (physics.joint_hessian_product_xy), qbar += Delta^T dbar, the target's share
+        times physics.control_target_du (the product fused_adjoint.force_adjoint applies)."""
+        zero = zero_like(joint[pa, 0].inv_mass)
+        zero_row(dbar, i, n, zero)
+        ax = zero  # d_0 = (0, -l), the clamp ghost
+        ay = splat(zero, -link_length)
+        abx = zero
+        aby = zero
+        for k in range(n):
+            bx, by = link_xy(y, i, k + 1)
+            f1x, f1y = get_xy(fbar, i, k + 1)
+            bbx = -f1x
+            bby = -f1y
+            if k >= 1:
+                f0x, f0y = get_xy(fbar, i, k)
+                bbx = f0x - f1x
+                bby = f0y - f1y
+            jp = joint[pa, k]
+            dax, day, dbx, dby, dtarget = P.joint_hessian_product_xy(ax, ay, bx, by, abx, aby, bbx, bby, jp,
+                                                                     target[i, k], link_length)
+            if k >= 1:
+                x, yy = get_xy(dbar, i, k)
+                set_xy(dbar, i, k, x + dax, yy + day)
+            x, yy = get_xy(dbar, i, k + 1)
+            set_xy(dbar, i, k + 1, x + dbx, yy + dby)
+            ub = times(dtarget, control_du(jp, u, i, batch, lo, hi, w, k, zero))
+            glo[i, k] = glo[i, k] + (R(1.0) - w) * ub
+            ghi[i, k] = ghi[i, k] + w * ub
+            ax = bx
+            ay = by
+            abx = bbx
+            aby = bby
+        for j in range(1, n + 1):
+            nx = zero
+            ny = zero
+            if j < n:
+                nx, ny = get_xy(dbar, i, j + 1)
+            x, yy = get_xy(qbar, i, j)
+            dx, dy = get_xy(dbar, i, j)
+            set_xy(qbar, i, j, x + dx - nx, yy + dy - ny)
+
+    @wp.func
+    def record_failures(ok: Any, alive: Any, i: int, batch: int, s: int, status: wp.array(dtype=int)):
+        """status = s for the lanes that were alive and whose step failed."""
+        for lane in range(wp.static(KL)):
+            if M.lane_value(alive, lane) != R(0.0) and M.lane_value(ok, lane) == R(0.0):
+                if IL.owns(i, lane, batch) != 0:
+                    status[IL.arm_of(i, lane, batch)] = s
+
+    @wp.func
+    def start(i: int, batch: int, status: wp.array(dtype=int)):
+        for lane in range(wp.static(KL)):
+            if IL.owns(i, lane, batch) != 0:
+                status[IL.arm_of(i, lane, batch)] = 0
+
+    @wp.func
+    def step_forward(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
+                     u_times: wp.array(dtype=R), t_mid: R, step: R, alive: Any, constraint_tol: R, newton_tol: R,
+                     max_newton: int, chord_rate: R, q: Any, qd: Any, lam: Any, target: Any, q_old: Any, v_old: Any,
+                     y: Any, vh: Any, force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any,
+                     sigma: Any):
+        """One implicit step of size h (the taped rollout's: no halving); mu is left in rhs[0..N]."""
+        zero = zero_like(alive)
+        ok, cres, dx, it, nf = IK.implicit_substep(
+            joint, pa, i, batch, n, u, u_times, splat(zero, t_mid), splat(zero, step), alive, link_length,
+            constraint_tol, newton_tol, max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric,
+            band, work, rhs, cp, dp, sigma)
+        return ok
+
+    @wp.func
+    def impulse_adjoint(joint: Any, pa: int, i: int, n: int, q_old: Any, lam: Any, b: Any, scale: R,
+                        with_lam: int, lambar: Any, qbar: Any, zero: Any):
+        """Adjoint of scale W G(q)^T Lambda (row j: w_j (Lambda_j r_j - Lambda_j+1 r_j+1), r the links of
+        q) against the row b: b . (...) = scale sum_k Lambda_k r_k . c_k, c_k = w_k b_k - w_k-1 b_k-1, so
+        Lambdabar_k += scale r_k . c_k (with_lam) and rbar_k = scale Lambda_k c_k into qbar."""
+        for k in range(1, n + 1):
+            cx, cy = C.weighted_difference(joint, pa, b, i, k, zero)
+            rx, ry = link_xy(q_old, i, k)
+            lk = lam[i, k]
+            if with_lam != 0:
+                lambar[i, k] = lambar[i, k] + scale * dot_xy(rx, ry, cx, cy)
+            bx = scale * times(lk, cx)
+            by = scale * times(lk, cy)
+            x, y = get_xy(qbar, i, k)
+            set_xy(qbar, i, k, x + bx, y + by)
+            if k >= 2:
+                x, y = get_xy(qbar, i, k - 1)
+                set_xy(qbar, i, k - 1, x - bx, y - by)
+
+    @wp.func
+    def solve_transposed(band: Any, i: int, rows: int, rhs: Any):
+        """rhs <- J^-T rhs with J = L U from band_factor: U^T z = rhs (forward), L^T xi = z (backward)."""
+        for r in range(rows):
+            s = rhs[i, r]
+            for c in range(wp.max(0, r - BAND), r):
+                s = s - times(band[i, c, r - c + BAND], rhs[i, c])
+            rhs[i, r] = times(s, reciprocal(band[i, r, BAND]))
+        for rr in range(rows):
+            r = rows - 1 - rr
+            s = rhs[i, r]
+            for c in range(r + 1, wp.min(r + BAND, rows - 1) + 1):
+                s = s - times(band[i, c, r - c + BAND], rhs[i, c])
+            rhs[i, r] = s
+
+    @wp.func
+    def control_interval(u_times: wp.array(dtype=R), t: R):
+        """(lo, hi, w) of u(t) = (1-w) u[lo] + w u[hi] (physics.control_segment; one sample: 0, 0, 0)."""
+        lo, w = P.control_segment(u_times, t)
+        hi = lo + 1
+        if u_times.shape[0] == 1:
+            hi = lo
+            w = R(0.0)
+        return lo, hi, w
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def replay_forward(
+        # model (layout's joint table), batch
+        joint: IL.Joint, link_length: R, nodes: int, batch: int,
+        # control
+        u: P.Controls, u_times: wp.array(dtype=R),
+        # steps (the horizon), substeps per frame, step size, Newton tolerances and limits
+        steps: int, substeps: int, step: R, constraint_tol: R, newton_tol: R, max_newton: int, chord_rate: R,
+        # trapezoid weights of the frames, targets
+        frame_weights: wp.array(dtype=R), targets: wp.array(dtype=P.vec2),
+        # checkpoints (slot 0 the initial state): q, v, v_n-1, Lambda every checkpoint_steps (0: none)
+        checkpoint_steps: int, n_checkpoints: int, CPq: FL.Steps, CPv: FL.Steps, CPo: FL.Steps, CPl: FL.RealSteps,
+        # rows of the step
+        q: IL.Rows, qd: IL.Rows, lam: IL.Reals, target: IL.Reals, q_old: IL.Rows, v_old: IL.Rows, y: IL.Rows,
+        vh: IL.Rows, force: IL.Rows, fric: IL.Rows, band: IL.Band, work: IL.Band, rhs: IL.Reals, cp: IL.Reals,
+        dp: IL.Reals, sigma: IL.Reals,
+        # out: sum_f c_f |q_N(t_f) - q*|^2, J_v(T), status (failing step + 1, 0 = fine)
+        jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R), status_out: wp.array(dtype=int),
+    ):
+        """J's state parts of the rollout the segment adjoint differentiates, and its checkpoints."""
+        i = wp.tid()
+        pa = i % joint.shape[0]
+        n = nodes
+        start(i, batch, status_out)
+        zero = zero_like(joint[pa, 0].inv_mass)
+        one = splat(zero, R(1.0))
+        tx, ty = target_xy(targets, i, batch, zero)
+        FL.load_row(CPq, 0, i, n, q)
+        FL.load_row(CPv, 0, i, n, qd)
+        FL.load_row(CPo, 0, i, n, v_old)
+        load_reals(CPl, 0, i, n, lam)
+        total = frame_weights[0] * tip_distance2(q, i, n, tx, ty)
+        if u.shape[1] == 1:
+            IL.control_targets(joint, pa, i, batch, u, u_times, zero, one, n, target)
+        alive = one
+        for it in range(steps):
+            ok = step_forward(joint, pa, i, batch, n, link_length, u, u_times,
+                              R(it) * step + step * R(0.5), step, alive, constraint_tol, newton_tol, max_newton,
+                              chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs, cp,
+                              dp, sigma)
+            record_failures(ok, alive, i, batch, it + 1, status_out)
+            alive = times(alive, ok)
+            s = it + 1
+            if checkpoint_steps > 0:
+                if s % checkpoint_steps == 0 and s // checkpoint_steps < n_checkpoints:
+                    FL.store_row(CPq, s // checkpoint_steps, i, n, q)
+                    FL.store_row(CPv, s // checkpoint_steps, i, n, qd)
+                    FL.store_row(CPo, s // checkpoint_steps, i, n, v_old)
+                    store_reals(CPl, s // checkpoint_steps, i, n, lam)
+            if s % substeps == 0:
+                total += frame_weights[s // substeps] * tip_distance2(q, i, n, tx, ty)
+        write_real(i, batch, total, jq_out)
+        write_real(i, batch, kinetic(joint, pa, i, n, qd, zero), kinetic_out)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def segment_adjoint(
+        # model (layout's joint table), batch
+        joint: IL.Joint, link_length: R, nodes: int, batch: int,
+        # control
+        u: P.Controls, u_times: wp.array(dtype=R),
+        # segment: checkpoint slot, first global step, steps, substeps per frame, step size, Newton settings
+        seg: int, n0: int, steps: int, substeps: int, step: R, constraint_tol: R, newton_tol: R, max_newton: int,
+        chord_rate: R,
+        # loss: frame weights of the segment (row 0 = its first frame), a_q, a_v (0 unless last), targets
+        frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R, targets: wp.array(dtype=P.vec2),
+        # checkpoints
+        CPq: FL.Steps, CPv: FL.Steps, CPo: FL.Steps, CPl: FL.RealSteps,
+        # per-step storage: states (steps + 1), Lambda, mu, control targets (steps)
+        Qs: FL.Steps, Vs: FL.Steps, LAMs: FL.RealSteps, MUs: FL.RealSteps, TGs: FL.RealSteps,
+        # rows of the step
+        q: IL.Rows, qd: IL.Rows, lam: IL.Reals, target: IL.Reals, q_old: IL.Rows, v_old: IL.Rows, y: IL.Rows,
+        vh: IL.Rows, force: IL.Rows, fric: IL.Rows, band: IL.Band, work: IL.Band, rhs: IL.Reals, cp: IL.Reals,
+        dp: IL.Reals, sigma: IL.Reals,
+        # adjoint rows
+        qbar: IL.Rows, vbar: IL.Rows, vsbar: IL.Rows, gbar: IL.Rows, ybar: IL.Rows, dbar: IL.Rows,
+        lambar: IL.Reals, glo: IL.Reals, ghi: IL.Reals,
+        # adjoint of the last state in, of the first state out
+        adj_q: IL.Rows, adj_v: IL.Rows,
+        # out
+        u_grad: P.Controls, jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R),
+        status_out: wp.array(dtype=int), obstacle: CT.Obstacle,
+    ):
+        i = wp.tid()
+        pa = i % joint.shape[0]
+        n = nodes
+        rows = 3 * n
+        zero = zero_like(joint[pa, 0].inv_mass)
+        one = splat(zero, R(1.0))
+        tx, ty = target_xy(targets, i, batch, zero)
+        t0 = R(n0) * step
+        # ---------------- forward recompute
+        FL.load_row(CPq, seg, i, n, q)
+        FL.load_row(CPv, seg, i, n, qd)
+        FL.load_row(CPo, seg, i, n, v_old)
+        load_reals(CPl, seg, i, n, lam)
+        FL.store_row(Qs, 0, i, n, q)
+        FL.store_row(Vs, 0, i, n, qd)
+        loss = frame_weights[0] * tip_distance2(q, i, n, tx, ty)
+        if u.shape[1] == 1:
+            IL.control_targets(joint, pa, i, batch, u, u_times, zero, one, n, target)
+        alive = one
+        for it in range(steps):
+            ok = step_forward(joint, pa, i, batch, n, link_length, u, u_times,
+                              t0 + R(it) * step + step * R(0.5), step, alive, constraint_tol, newton_tol, max_newton,
+                              chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs, cp,
+                              dp, sigma)
+            record_failures(ok, alive, i, batch, n0 + it + 1, status_out)
+            alive = times(alive, ok)
+            FL.store_row(Qs, it + 1, i, n, q)
+            FL.store_row(Vs, it + 1, i, n, qd)
+            store_reals(LAMs, it, i, n, lam)
+            store_reals(MUs, it, i, n, rhs)
+            store_reals(TGs, it, i, n, target)
+            if (it + 1) % substeps == 0:
+                loss += frame_weights[(it + 1) // substeps] * tip_distance2(q, i, n, tx, ty)
+        kin = kinetic(joint, pa, i, n, qd, zero)
+        write_real(i, batch, loss, jq_out)
+        write_real(i, batch, kin, kinetic_out)
+        # ---------------- reverse sweep
+        for k in range(n + 1):
+            x, yy = get_xy(adj_q, i, k)
+            set_xy(qbar, i, k, x, yy)
+            ax, ay = get_xy(adj_v, i, k)
+            vx, vy = get_xy(qd, i, k)
+            kx, ky = P.kinetic_energy_dv_xy(vx, vy, joint[pa, k], kinetic_weight)
+            set_xy(vbar, i, k, ax + kx, ay + ky)
+        inv_h = R(1.0) / step
+        half_h2 = R(0.5) * step * step
+        cur_lo = int(-1)  # the control samples whose shares glo, ghi hold
+        cur_hi = int(-1)
+        for ii in range(steps):
+            it = steps - 1 - ii
+            FL.load_row(Qs, it, i, n, q_old)
+            FL.load_row(Qs, it + 1, i, n, q)
+            FL.load_row(Vs, it + 1, i, n, qd)
+            load_reals(LAMs, it, i, n, lam)
+            load_reals(MUs, it, i, n, sigma)
+            load_reals(TGs, it, i, n, target)
+            if (it + 1) % substeps == 0:
+                c = R(2.0) * distance_weight * frame_weights[(it + 1) // substeps]
+                x, yy = get_xy(q, i, n)
+                bx, by = get_xy(qbar, i, n)
+                set_xy(qbar, i, n, bx + c * (x - tx), by + c * (yy - ty))
+            # velocity projection v' = P(x) v*: xbar (qbar) and v*bar
+            zero_row(vsbar, i, n, zero)
+            C.project_velocities_adjoint(joint, pa, i, n, q, qd, sigma, vbar, cp, dp, dbar, qbar, vsbar)
+            # v* = 2 (x - q)/h - v + W G(q)^T Lambda / h
+            for j in range(n + 1):
+                sx, sy = get_xy(vsbar, i, j)
+                bx, by = get_xy(qbar, i, j)
+                set_xy(qbar, i, j, bx + (R(2.0) * inv_h) * sx, by + (R(2.0) * inv_h) * sy)
+                set_xy(ybar, i, j, -(R(2.0) * inv_h) * sx, -(R(2.0) * inv_h) * sy)
+                set_xy(vbar, i, j, -sx, -sy)
+                lambar[i, j] = zero
+            impulse_adjoint(joint, pa, i, n, q_old, lam, vsbar, inv_h, 1, lambar, ybar, zero)
+            # the solve: J^T xi = (xbar, Lambdabar), J at the converged step
+            IK.midpoint_state(i, n, splat(zero, step), q_old, q, y, vh)
+            IK.assemble_jacobian(joint, pa, i, n, splat(zero, step), link_length, q_old, y, q, target, band)
+            IK.band_factor(band, i, rows)
+            for j in range(1, n + 1):
+                bx, by = get_xy(qbar, i, j)
+                rhs[i, 3 * (j - 1)] = bx
+                rhs[i, 3 * (j - 1) + 1] = by
+                rhs[i, 3 * (j - 1) + 2] = lambar[i, j]
+            solve_transposed(band, i, rows, rhs)
+            # eta = -xi: qbar_n += -eta + ..., vbar_n += -h eta, g = -h^2/2 W eta (in gbar)
+            set_xy(gbar, i, 0, zero, zero)
+            set_xy(vsbar, i, 0, zero, zero)
+            for j in range(1, n + 1):
+                ex = -rhs[i, 3 * (j - 1)]
+                ey = -rhs[i, 3 * (j - 1) + 1]
+                set_xy(vsbar, i, j, ex, ey)  # eta
+                bx, by = get_xy(ybar, i, j)
+                set_xy(ybar, i, j, bx - ex, by - ey)
+                vx, vy = get_xy(vbar, i, j)
+                set_xy(vbar, i, j, vx - step * ex, vy - step * ey)
+                hw = half_h2 * joint[pa, j].inv_mass
+                set_xy(gbar, i, j, -times(hw, ex), -times(hw, ey))
+            impulse_adjoint(joint, pa, i, n, q_old, lam, vsbar, R(1.0), 0, lambar, ybar, zero)
+            # forces F(y) at t_mid: (dF/dy)^T g into force (free), 1/2 of it to q; the control's share
+            lo, hi, w = control_interval(u_times, t0 + R(it) * step + step * R(0.5))
+            if lo != cur_lo or hi != cur_hi:
+                flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
+                cur_lo = lo
+                cur_hi = hi
+            zero_row(force, i, n, zero)
+            force_adjoint(joint, pa, i, batch, y, target, n, link_length, u, lo, hi, w, gbar, dbar, force, glo, ghi)
+            # friction F_f(vh), vh = (x - q)/h: linear and symmetric, its adjoint the same pass on g
+            IL.friction_forces(joint, pa, i, gbar, n, link_length, fric)
+            for j in range(1, n + 1):
+                bx, by = get_xy(ybar, i, j)
+                fx, fy = get_xy(force, i, j)
+                rx, ry = get_xy(fric, i, j)
+                set_xy(qbar, i, j, bx + R(0.5) * fx - inv_h * rx, by + R(0.5) * fy - inv_h * ry)
+            set_xy(qbar, i, 0, zero, zero)
+            set_xy(vbar, i, 0, zero, zero)
+        flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
+        for k in range(n + 1):
+            x, yy = get_xy(qbar, i, k)
+            set_xy(adj_q, i, k, x, yy)
+            x, yy = get_xy(vbar, i, k)
+            set_xy(adj_v, i, k, x, yy)
+
+    return _pytypes.SimpleNamespace(physics=P, layout=FL, step_layout=IL, lanes=lanes, replay_forward=replay_forward,
+                                    segment_adjoint=segment_adjoint)
