@@ -19,6 +19,16 @@ N = 200 the accuracy (max tip error over T = 0.5 against the implicit integrator
 each at its step rule and the implicit at dt/2 ... dt/16, with the cost at equal accuracy.
 
     .venv/bin/python benchmarks/bench_dynamics.py --integrators [--quick] [--seconds 1.0]
+
+``--implicit-adjoint`` times the implicit integrator's gradient (DynamicObjective(integrator=
+"implicit"): the fused adjoint of control/kernels/implicit_adjoint.py, vector lanes, one arm per
+thread at B = 1) against one forward run of the same batch (ImplicitRollout, what ``simulate``
+runs: vector lanes), float64, paper parameters, from rest, u ramped from 0 to 0.25 over the
+horizon (100 steps of h = dt = 1e-3), N = 50, 200 and B = 1, 64; CPU seconds, best of
+``--repeats``, compile excluded. Also the objective's own forward (the replay the line searches
+call) and, with ``--tape``, the taped reference gradient.
+
+    .venv/bin/python benchmarks/bench_dynamics.py --implicit-adjoint [--repeats 2] [--steps 100] [--tape]
 """
 
 from __future__ import annotations
@@ -203,6 +213,60 @@ def integrators_main(args):
               f"{exp_cpu / match[2]:.3g}x faster")
 
 
+def _best_cpu(fn, repeats):
+    best = float("inf")
+    for _ in range(repeats):
+        c0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - c0)
+    return best
+
+
+def implicit_adjoint_main(args):
+    from warp_softarm.runtime import quiet_warp
+
+    quiet_warp()
+    from warp_softarm.control.adjoint import DynamicObjective
+    from warp_softarm.dynamics.implicit import ImplicitRollout
+    from warp_softarm.dynamics.state import initial_positions
+    from warp_softarm.model.presets import get_preset, params_from_preset
+
+    dt = 1e-3
+    T = args.steps * dt
+    print(f"implicit integrator: gradient vs one forward run, float64, paper parameters, from rest, u ramped "
+          f"0 -> 0.25 over T = {T:g} ({args.steps} steps of h = dt = 1e-3); CPU s, best of {args.repeats}")
+    print(f"{'N':>4} {'B':>4} {'lanes':>5} {'forward':>8} {'replay':>8} {'gradient':>9} {'grad/fwd':>9}"
+          + (f" {'tape':>8} {'tape/fwd':>9}" if args.tape else ""))
+    for nodes in (50, 200):
+        p = params_from_preset(get_preset("paper-dynamic"), nodes=nodes)
+        for batch in (1, 64):
+            obj = DynamicObjective(p, T=T, dt=dt, batch=batch, integrator="implicit")
+            u = 0.25 * (obj.control_times / T)[None, :, None] * obj.control_mask[:, None, :]
+            u = np.broadcast_to(u, obj.control_shape).copy()
+            assert obj.substeps == 1
+
+            def forward():
+                ro = ImplicitRollout(obj.model, obj.tabulated(u), initial_positions(p, batch), targets=obj.targets,
+                                     dt=dt, substeps=1)
+                ro.advance(args.steps)
+                ro.check()
+                return ro
+
+            lanes = forward().lanes  # compile / load
+            obj.gradient(u)
+            fwd = _best_cpu(forward, args.repeats)
+            rep_ = _best_cpu(lambda: obj.forward(u), args.repeats)
+            grad = _best_cpu(lambda: obj.gradient(u), args.repeats)
+            line = (f"{nodes:>4} {batch:>4} {obj._ikf.lanes:>5} {fwd:8.3g} {rep_:8.3g} {grad:9.3g} {grad / fwd:9.2f}")
+            assert lanes == (obj._ikf.lanes or 1) or batch == 1
+            if args.tape:
+                tape = DynamicObjective(p, T=T, dt=dt, batch=batch, integrator="implicit", adjoint="tape")
+                tape.gradient(u)
+                tg = _best_cpu(lambda: tape.gradient(u), 1)
+                line += f" {tg:8.3g} {tg / fwd:9.2f}"
+            print(line, flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
@@ -211,7 +275,14 @@ def main():
     ap.add_argument("--discretization", default=None, help="consistent or paper (default: the library's)")
     ap.add_argument("--integrators", action="store_true",
                     help="compare the explicit and implicit integrators over N instead (see the docstring)")
+    ap.add_argument("--implicit-adjoint", action="store_true",
+                    help="time the implicit integrator's gradient against its forward run (see the docstring)")
+    ap.add_argument("--steps", type=int, default=100, help="--implicit-adjoint: steps of the horizon")
+    ap.add_argument("--tape", action="store_true", help="--implicit-adjoint: also the taped reference gradient")
     args = ap.parse_args()
+    if args.implicit_adjoint:
+        implicit_adjoint_main(args)
+        return
     if args.integrators:
         integrators_main(args)
         return
