@@ -135,3 +135,21 @@ def test_implicit_adjoint_batch_independence():
         pa, ga = alone.gradient(ua)
         assert np.allclose(pa.total_J, parts.total_J[arm], rtol=ROUNDOFF, atol=0)
         assert np.max(np.abs(ga[0] - grad[arm])) <= ROUNDOFF * np.max(np.abs(grad[arm]))
+
+
+def test_softarm_control_integrator_flag(tmp_path):
+    """softarm control --integrator implicit optimizes with the implicit dynamics and adjoint and records
+    it in result.json; dynamic grasping (an obstacle) with it is an input error naming the flag."""
+    import json
+
+    from warp_softarm.cli import main
+
+    out = tmp_path / "imp"
+    assert main(["control", "--nodes", "10", "--T", "0.02", "--max-iterations", "2", "--integrator", "implicit",
+                 "--no-figures", "--no-recording", "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["integrator"] == "implicit" and result["substeps"] == 1
+    assert result["total_J"] <= result["static"]["total_J"]
+    code = main(["control", "--preset", "paper-test5", "--T", "0.02", "--integrator", "implicit", "--no-figures",
+                 "--no-recording", "--out", str(tmp_path / "g")])
+    assert code != 0

@@ -89,6 +89,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output intervals per checkpoint segment of the taped backward")
     parser.add_argument("--substeps", type=int, default=None,
                         help="internal steps per output interval (default: the stability choice of simulate)")
+    parser.add_argument("--integrator", choices=("explicit", "implicit"), default=None,
+                        help="time integrator of the dynamics and their adjoint: explicit (RATTLE, the default) or "
+                             "implicit (midpoint-force RATTLE, step set by accuracy; reaching only, docs/dynamics.md)")
     grasp = parser.add_argument_group("dynamic grasping (a grasp preset, or --object)")
     grasp.add_argument("--object", choices=("circle", "square", "rectangle", "polygon"), default=None,
                        help="object to grasp (default: the grasp preset's; none for a control preset)")
@@ -322,13 +325,16 @@ def run(args, timer):
 
     params, targets, T, dt, tau, weights = _setup(args)
     problem = _grasp_problem(args)
+    integrator = args.integrator or "explicit"
+    if problem is not None and integrator != "explicit":
+        raise InputError("--integrator", integrator, "dynamic grasping (an obstacle) is in the explicit integrator only")
     if problem is not None:
         return _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights)
     # compile (or load from the kernel cache) outside the timed region
     p0 = params[0]
-    warm = DynamicObjective(p0, targets[:1], T=dt, dt=dt, tau=tau, substeps=1)
+    warm = DynamicObjective(p0, targets[:1], T=dt, dt=dt, tau=tau, substeps=1, integrator=integrator)
     warm.gradient(warm.constant_control(np.zeros(p0.nodes + 1)))
-    simulate(p0, np.zeros(p0.nodes + 1), T=dt, dt=dt, substeps=1, device=args.device)
+    simulate(p0, np.zeros(p0.nodes + 1), T=dt, dt=dt, substeps=1, device=args.device, integrator=integrator)
     solve_reach(p0, targets[:1], tau=tau, max_iterations=0, n_starts=1, device=args.device)
     substeps = args.substeps
     max_iterations = MAX_ITERATIONS if args.max_iterations is None else args.max_iterations
@@ -338,7 +344,7 @@ def run(args, timer):
                                      control_dt=args.control_dt, weights=weights, method=args.method or "lbfgs",
                                      max_iterations=max_iterations, gtol=gtol, ftol=args.ftol or 0.0,
                                      segment_intervals=args.segment_intervals, substeps=substeps,
-                                     device=args.device, callback=_progress)
+                                     device=args.device, callback=_progress, integrator=integrator)
     obj, res = cmp.objective, cmp.result
     tgt = obj.targets
     dyn = _summary(cmp.traj_dynamic, tau, obj.weights, res.iterations, res.wall_seconds, tgt)
@@ -356,7 +362,7 @@ def run(args, timer):
     }
     mem = obj.memory_bytes()
     result = {
-        **dyn, "static": sta, "observations": obs,
+        **dyn, "static": sta, "observations": obs, "integrator": obj.integrator,
         "nodes": obj.nodes, "discretization": p0.discretization, "tau": tau, "target": _per_arm(tgt), "control_dt": obj.control_dt,
         "control_samples": int(obj.control_times.size), "internal_dt": obj.step,
         "weights": {"distance": obj.weights.distance, "control": obj.weights.control, "kinetic": obj.weights.kinetic},

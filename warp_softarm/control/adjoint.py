@@ -574,6 +574,13 @@ class DynamicObjective:
         per-thread rows) and the
         checkpoints (two state rows per segment)."""
         n_seg = -(-self.n_intervals // self.segment_intervals)
+        if self._ikf is not None:  # the fused implicit adjoint: per-step rows, bands and checkpoints
+            sizes = {k: _device_bytes(a) for k, a in (self._ipool or self._allocate_implicit()).items()}
+            cps = sum(sizes[k] for k in ("CPq", "CPv", "CPo", "CPl"))
+            seg = sum(sizes.values()) - cps
+            return {"segment_pool": int(seg), "checkpoints": int(cps), "total": int(seg + cps)}
+        if self._implicit is not None:  # the tape holds every step (not pooled)
+            return {"segment_pool": 0, "checkpoints": 0, "total": 0}
         if self.adjoint == "tape":
             pool = self._pool or self._allocate()
             seg = 0

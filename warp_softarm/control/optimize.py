@@ -576,8 +576,10 @@ class Comparison(Solution):
 def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, control_dt: float | None = None,
                            weights: Weights | None = None, method="lbfgs", max_iterations: int = MAX_ITERATIONS,
                            gtol: float = GTOL, ftol: float = 0.0, segment_intervals: int | None = None,
-                           substeps: int | None = None, device: str = "cpu", callback=None) -> Comparison:
-    """u^s from the static Test (solve_reach), u^d by optimize_control from u^s, both simulated."""
+                           substeps: int | None = None, device: str = "cpu", callback=None,
+                           integrator: str = "explicit") -> Comparison:
+    """u^s from the static Test (solve_reach), u^d by optimize_control from u^s, both simulated
+    (with ``integrator``'s dynamics and adjoint, DynamicObjective(integrator=...))."""
     from warp_softarm.dynamics.integrator import simulate
     from warp_softarm.statics.reach import solve_reach
 
@@ -590,12 +592,13 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
     static = solve_reach(plist if len(plist) > 1 else plist[0], tgt, tau=tau, abandon=False, device=device)
     static_seconds = time.perf_counter() - t0
     obj = DynamicObjective(plist, tgt, T=T, dt=dt, tau=tau, control_dt=control_dt, weights=weights,
-                           segment_intervals=segment_intervals, substeps=substeps, device=device)
+                           segment_intervals=segment_intervals, substeps=substeps, device=device,
+                           integrator=integrator)
     u_s = obj.constant_control(static.u)
     res = optimize_control(obj, u_s, method=method, max_iterations=max_iterations, gtol=gtol, ftol=ftol,
                            callback=callback)
     trajs = []
     for u in (u_s, res.u):
         trajs.append(simulate(plist, obj.tabulated(u), T=T, dt=dt, targets=obj.targets, substeps=obj.substeps,
-                              device=device))
+                              device=device, integrator=integrator))
     return Comparison(obj, static, static_seconds, res, u_s, res.u, trajs[0], trajs[1])
