@@ -602,12 +602,14 @@ class DynamicObjective:
         B, n1 = self.batch, self.nodes + 1
         T, dev, L = self.types, self.device, self._kf.layout
         G = L.threads(B)
-        pool = {"Qs": L.vec_steps(G, S + 1, n1, dev), "Vs": L.vec_steps(G, S + 1, n1, dev),
-                "TGs": L.real_steps(G, S + 1, n1, dev), "LAMs": L.real_steps(G, S, n1, dev),
-                "MUs": L.real_steps(G, S, n1, dev),
+        # step-major (steps, threads, N+1): the kernels work on each step's rows in place (views)
+        major = dict(step_major=True)
+        pool = {"Qs": L.vec_steps(G, S + 1, n1, dev, **major), "Vs": L.vec_steps(G, S + 1, n1, dev, **major),
+                "TGs": L.real_steps(G, S + 1, n1, dev, **major), "LAMs": L.real_steps(G, S, n1, dev, **major),
+                "MUs": L.real_steps(G, S, n1, dev, **major),
                 # checkpoint slot 0: the initial state (q0, v0)
-                "CPq": L.vec_steps(G, n_seg, n1, dev, first=self.q0),
-                "CPv": L.vec_steps(G, n_seg, n1, dev, first=self.v0)}
+                "CPq": L.vec_steps(G, n_seg, n1, dev, first=self.q0, **major),
+                "CPv": L.vec_steps(G, n_seg, n1, dev, first=self.v0, **major)}
         for name in self._FUSED_VEC_ROWS + ("adj_q", "adj_v"):
             pool[name] = L.vec_rows(G, n1, dev)
         for name in self._FUSED_REAL_ROWS:
@@ -626,7 +628,7 @@ class DynamicObjective:
 
     _FUSED_VEC_ROWS = ("qa", "qb", "v", "vh", "qp", "force", "fric", "tmp", "zbar", "qbar", "qabar", "fbar", "xbar",
                        "ybar")
-    _FUSED_REAL_ROWS = ("tgt", "lam", "mu", "cp", "dp")
+    _FUSED_REAL_ROWS = ("tgt", "lam", "mu", "cp", "dp", "glo", "ghi")
 
     def gradient(self, u) -> tuple[Parts, np.ndarray]:
         """(Parts, dJ/du (B, M, N+1)); entries off ``control_mask`` are zeroed."""

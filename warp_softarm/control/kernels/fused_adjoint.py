@@ -150,12 +150,11 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
         return P.control_target_du(P.control_at(u, i % u.shape[0], lo, hi, w, k), jp.alpha, jp.u_bound)
 
     @wp.func
-    def add_control_grad(u_grad: P.Controls, i: int, batch: int, lo: int, hi: int, w: R, k: int, ub: R):
-        """ubar of u_k(t) = (1-w) u[lo] + w u[hi] onto the samples."""
-        if ub != R(0.0):
-            ua = i % u_grad.shape[0]
-            u_grad[ua, lo, k] = u_grad[ua, lo, k] + (R(1.0) - w) * ub
-            u_grad[ua, hi, k] = u_grad[ua, hi, k] + w * ub
+    def add_control_grad(u_grad: P.Controls, i: int, batch: int, lo: int, hi: int, k: int, glo: R, ghi: R):
+        """u_grad[lo, k] += glo, u_grad[hi, k] += ghi (the shares of two control samples)."""
+        ua = i % u_grad.shape[0]
+        u_grad[ua, lo, k] = u_grad[ua, lo, k] + glo
+        u_grad[ua, hi, k] = u_grad[ua, hi, k] + ghi
 
     @wp.func
     def start(i: int, batch: int, status: wp.array(dtype=int)):
@@ -198,13 +197,19 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
         for k in range(n + 1):
             dst[i, s, k] = src[i, k]
 
+    @wp.func
+    def step_rows(src: wp.array3d(dtype=V), s: int):
+        """Step s of step-major rows (steps, B, N+1) as rows (B, N+1) (a view)."""
+        return src[s]
+
     def vec_rows(count, n1, device):
         return wp.zeros((count, n1), dtype=V, device=device)
 
-    def vec_steps(count, steps, n1, device, first=None):
-        a = np.zeros((count, steps, n1, 2), dtype=P.types.np_dtype)
+    def vec_steps(count, steps, n1, device, first=None, step_major=False):
+        """(B, steps, N+1) vec2, or (steps, B, N+1) (step_major: step_rows views); ``first`` (B, N+1, 2) into step 0."""
+        a = np.zeros((steps, count, n1, 2) if step_major else (count, steps, n1, 2), dtype=P.types.np_dtype)
         if first is not None:
-            a[:, 0] = first
+            a[(0,) if step_major else (slice(None), 0)] = first
         return wp.array(a, dtype=V, device=device)
 
     return _pytypes.SimpleNamespace(
@@ -216,9 +221,11 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
         kick_with_friction=kick_with_friction, target_xy=target_xy, control_du=control_du,
         add_control_grad=add_control_grad, start=start, record_divergence=record_divergence,
         write_outputs=write_outputs, write_segment=write_segment, load_row=load_row, store_row=store_row,
+        step_rows=step_rows,
         threads=lambda batch: batch, joint=lambda model, batch: model.joint, vec_rows=vec_rows, vec_steps=vec_steps,
         real_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=R, device=device),
-        real_steps=lambda count, steps, n1, device: wp.zeros((count, steps, n1), dtype=R, device=device),
+        real_steps=lambda count, steps, n1, device, step_major=False: wp.zeros(
+            (steps, count, n1) if step_major else (count, steps, n1), dtype=R, device=device),
         rows_numpy=lambda rows: rows.numpy(),
     )
 
@@ -322,13 +329,13 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
         return du
 
     @wp.func
-    def add_control_grad(u_grad: P.Controls, g: int, batch: int, lo: int, hi: int, w: R, k: int, ub: RL):
+    def add_control_grad(u_grad: P.Controls, g: int, batch: int, lo: int, hi: int, k: int, glo: RL, ghi: RL):
         for lane in range(wp.static(K)):
             arm = g * K + lane
-            if arm < batch and ub[lane] != R(0.0):
+            if arm < batch:
                 ua = arm % u_grad.shape[0]
-                u_grad[ua, lo, k] = u_grad[ua, lo, k] + (R(1.0) - w) * ub[lane]
-                u_grad[ua, hi, k] = u_grad[ua, hi, k] + w * ub[lane]
+                u_grad[ua, lo, k] = u_grad[ua, lo, k] + glo[lane]
+                u_grad[ua, hi, k] = u_grad[ua, hi, k] + ghi[lane]
 
     @wp.func
     def start(g: int, batch: int, status: wp.array(dtype=int)):
@@ -390,19 +397,28 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
             dst.x[g, s, k] = src.x[g, k]
             dst.y[g, s, k] = src.y[g, k]
 
+    @wp.func
+    def step_rows(src: LaneSteps, s: int):
+        """Step s of step-major rows (steps, G, N+1) as a group's rows (G, N+1) (views)."""
+        r = LaneRows()
+        r.x = src.x[s]
+        r.y = src.y[s]
+        return r
+
     def vec_rows(count, n1, device):
         r = LaneRows()
         r.x = wp.zeros((count, n1), dtype=RL, device=device)
         r.y = wp.zeros((count, n1), dtype=RL, device=device)
         return r
 
-    def vec_steps(count, steps, n1, device, first=None):
-        """(G, steps, N+1) x and y; ``first`` (B, N+1, 2) per arm into step 0."""
+    def vec_steps(count, steps, n1, device, first=None, step_major=False):
+        """(G, steps, N+1) x and y, or (steps, G, N+1) (step_major: step_rows views); ``first`` (B, N+1, 2)
+        per arm into step 0."""
         r = LaneSteps()
         for c in range(2):
-            a = np.zeros((count, steps, n1, K), dtype=P.types.np_dtype)
+            a = np.zeros((steps, count, n1, K) if step_major else (count, steps, n1, K), dtype=P.types.np_dtype)
             if first is not None:
-                a[:, 0] = _to_lanes(np.asarray(first)[..., c], K)
+                a[(0,) if step_major else (slice(None), 0)] = _to_lanes(np.asarray(first)[..., c], K)
             setattr(r, "xy"[c], wp.array(a, dtype=RL, device=device))
         return r
 
@@ -420,11 +436,12 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
         write_real=write_real, target_xy=target_xy, control_du=control_du,
         add_control_grad=add_control_grad,
         start=start, record_divergence=record_divergence, write_outputs=write_outputs, write_segment=write_segment,
-        load_row=load_row, store_row=store_row,
+        load_row=load_row, store_row=store_row, step_rows=step_rows,
         threads=lambda batch: -(-batch // K), joint=lambda model, batch: group_joint_array(model, batch, K),
         vec_rows=vec_rows, vec_steps=vec_steps,
         real_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=RL, device=device),
-        real_steps=lambda count, steps, n1, device: wp.zeros((count, steps, n1), dtype=RL, device=device),
+        real_steps=lambda count, steps, n1, device, step_major=False: wp.zeros(
+            (steps, count, n1) if step_major else (count, steps, n1), dtype=RL, device=device),
         rows_numpy=rows_numpy,
     )
 
@@ -456,16 +473,6 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             set_xy(dst, i, k, x, y)
 
     @wp.func
-    def copy_reals(src: Any, s: int, i: int, n: int, dst: Any):
-        for k in range(n + 1):
-            dst[i, k] = src[i, s, k]
-
-    @wp.func
-    def store_reals(dst: Any, s: int, i: int, n: int, src: Any):
-        for k in range(n + 1):
-            dst[i, s, k] = src[i, k]
-
-    @wp.func
     def tip_distance2(q: Any, i: int, n: int, tx: Any, ty: Any):
         """|q_N - q*|^2."""
         x, y = get_xy(q, i, n)
@@ -473,10 +480,11 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, target: Any, n: int, link_length: R,
-                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, u_grad: P.Controls,
+                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, glo: Any, ghi: Any,
                       ob: CT.Obstacle):
-        """qbar += (dF/dq)^T fbar, u_grad += (dF/du)^T fbar (fbar_0 ignored: F_0 = 0); ``target``: the
-        control targets the replay's forces used (stored: no second sine).
+        """qbar += (dF/dq)^T fbar, (glo, ghi) += the shares of u[lo], u[hi] in (dF/du)^T fbar (fbar_0
+        ignored: F_0 = 0; flush_control_grad adds them to u_grad); ``target``: the control targets
+        the replay's forces used (stored: no second sine).
 
         F = -Delta^T g (g_k = dV/dd_k), so with gbar = -Delta fbar per joint (abar, bbar):
         dbar = H_d gbar (physics.joint_hessian_product_xy), qbar += Delta^T dbar, and the target's
@@ -507,7 +515,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 set_xy(dbar, i, k, x + dax, y + day)
             x, y = get_xy(dbar, i, k + 1)
             set_xy(dbar, i, k + 1, x + dbx, y + dby)
-            L.add_control_grad(u_grad, i, batch, lo, hi, w, k, times(dtarget, L.control_du(jp, u, i, batch, lo, hi, w, k)))
+            ub = times(dtarget, L.control_du(jp, u, i, batch, lo, hi, w, k))
+            glo[i, k] = glo[i, k] + (R(1.0) - w) * ub
+            ghi[i, k] = ghi[i, k] + w * ub
             ax = bx
             ay = by
             abx = bbx
@@ -522,6 +532,22 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             set_xy(qbar, i, j, x + dx - nx, y + dy - ny)
         if ob.active != 0:
             L.obstacle_adjoint(ob, i, batch, q, fbar, qbar)
+
+    @wp.func
+    def flush_control_grad(u_grad: P.Controls, i: int, batch: int, lo: int, hi: int, n: int, glo: Any, ghi: Any,
+                           zero: Any):
+        """u_grad[lo] += glo, u_grad[hi] += ghi, then glo = ghi = 0 (nothing while lo < 0).
+
+        A reverse sweep sums the steps between the same two control samples (hundreds of internal
+        steps) in these per-thread rows and adds them to u_grad once, instead of a scattered
+        read-modify-write of u_grad per step, joint and lane (the lanes adjoint: within the noise
+        of the shared machine, 1.81-1.88 s against 1.85-1.86 s after a line search at B = 64,
+        N = 50, T = 0.2, float64; control/kernels/implicit_adjoint.py sums the same way)."""
+        if lo >= 0:
+            for k in range(n):
+                L.add_control_grad(u_grad, i, batch, lo, hi, k, glo[i, k], ghi[i, k])
+                glo[i, k] = zero
+                ghi[i, k] = zero
 
     @wp.func
     def kick_adjoint(joint: Any, pa: int, i: int, xbar: Any, n: int, link_length: R, step: R,
@@ -552,22 +578,23 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def replay_step(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
-                    lo: int, hi: int, w: R, step: R, iterations: int, tol: R, qa: Any, qb: Any, v: Any,
-                    vh: Any, qp: Any, force: Any, fric: Any, tgt: Any, lam: Any, mu: Any, cp: Any, dp: Any,
+                    lo: int, hi: int, w: R, step: R, iterations: int, tol: R, qa: Any, qb: Any, va: Any,
+                    v: Any, vh: Any, qp: Any, force: Any, fric: Any, tgt: Any, lam: Any, mu: Any, cp: Any, dp: Any,
                     ob: CT.Obstacle):
-        """One step of the taped replay: (qa, v, force = F(qa)) -> (qb, v, force = F(qb, u(lo, hi, w))),
-        with the control targets of the new forces in tgt and the step's multipliers in lam, mu."""
+        """One step of the taped replay: (qa, va, force = F(qa)) -> (qb, v, force = F(qb, u(lo, hi, w))),
+        with the control targets of the new forces in tgt and the step's multipliers in lam, mu (v may
+        alias va: va is read before v is written)."""
         half = R(0.5) * step
         zero = zero_like(joint[pa, 0].inv_mass)
-        L.friction(joint, pa, v, i, n, link_length, fric)
+        L.friction(joint, pa, va, i, n, link_length, fric)
         if damped(ob):
-            L.contact_damping(ob, i, batch, qa, v, fric)
+            L.contact_damping(ob, i, batch, qa, va, fric)
         set_xy(vh, i, 0, zero, zero)
         x0, y0 = get_xy(qa, i, 0)
         set_xy(qp, i, 0, x0, y0)
         for j in range(1, n + 1):
             hw = half * joint[pa, j].inv_mass
-            vx, vy = get_xy(v, i, j)
+            vx, vy = get_xy(va, i, j)
             fx, fy = get_xy(force, i, j)
             rx, ry = get_xy(fric, i, j)
             hx = vx + times(hw, fx + rx)
@@ -628,8 +655,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         zero = zero_like(joint[pa, 0].inv_mass)
         l2 = link_length * link_length
         tx, ty = L.target_xy(targets, i, batch)
-        L.load_row(CPq, 0, i, n, qa)
-        L.load_row(CPv, 0, i, n, v)
+        copy_row(L.step_rows(CPq, 0), i, n, qa)
+        copy_row(L.step_rows(CPv, 0), i, n, v)
         total = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
         gtotal = zero
         if grasp.active != 0:
@@ -641,7 +668,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         for it in range(steps):
             s = it + 1
             replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
-                        tol, qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp, obstacle)
+                        tol, qa, qb, v, v, vh, qp, force, fric, tgt, lam, mu, cp, dp, obstacle)
             err = zero
             for k in range(1, n + 1):
                 dx, dy = link_xy(qb, i, k)
@@ -656,8 +683,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             worst = wp.max(worst, err)
             if checkpoint_steps > 0:
                 if s % checkpoint_steps == 0 and s // checkpoint_steps < n_checkpoints:
-                    L.store_row(CPq, s // checkpoint_steps, i, n, qb)
-                    L.store_row(CPv, s // checkpoint_steps, i, n, v)
+                    copy_row(qb, i, n, L.step_rows(CPq, s // checkpoint_steps))
+                    copy_row(v, i, n, L.step_rows(CPv, s // checkpoint_steps))
             if s % substeps == 0:
                 total += frame_weights[s // substeps] * tip_distance2(qb, i, n, tx, ty)
                 if grasp.active != 0:
@@ -688,6 +715,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         qa: L.Rows, qb: L.Rows, v: L.Rows, vh: L.Rows, qp: L.Rows, force: L.Rows, fric: L.Rows,
         tmp: L.Rows, zbar: L.Rows, qbar: L.Rows, qabar: L.Rows, fbar: L.Rows, xbar: L.Rows, ybar: L.Rows,
         tgt: L.Reals, lam: L.Reals, mu: L.Reals, cp: L.Reals, dp: L.Reals,
+        # the current control interval's shares of u_grad (zero between launches: flush_control_grad)
+        glo: L.Reals, ghi: L.Reals,
         # adjoint of the last state in, of the first state out
         adj_q: L.Rows, adj_v: L.Rows,
         # out
@@ -702,36 +731,33 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         n = nodes
         zero = zero_like(joint[pa, 0].inv_mass)
         tx, ty = L.target_xy(targets, i, batch)
-        # ---------------- forward recompute
-        L.load_row(CPq, seg, i, n, qa)
-        L.load_row(CPv, seg, i, n, v)
-        L.store_row(Qs, 0, i, n, qa)
-        L.store_row(Vs, 0, i, n, v)
-        loss = frame_weights[0] * tip_distance2(qa, i, n, tx, ty)
+        # ---------------- forward recompute, every step's states, targets and multipliers written in
+        # place into the per-step rows (views: no copies)
+        q_first = L.step_rows(Qs, 0)
+        copy_row(L.step_rows(CPq, seg), i, n, q_first)
+        copy_row(L.step_rows(CPv, seg), i, n, L.step_rows(Vs, 0))
+        loss = frame_weights[0] * tip_distance2(q_first, i, n, tx, ty)
         gloss = zero
         if grasp.active != 0:
-            gloss = frame_weights[0] * L.grasp_penalty(grasp, i, batch, qa)
-        L.forces(joint, pa, i, batch, qa, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], tgt, force)
+            gloss = frame_weights[0] * L.grasp_penalty(grasp, i, batch, q_first)
+        L.forces(joint, pa, i, batch, q_first, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], TGs[0],
+                 force)
         if obstacle.active != 0:
-            L.obstacle_forces(obstacle, i, batch, qa, force)
-        store_reals(TGs, 0, i, n, tgt)
+            L.obstacle_forces(obstacle, i, batch, q_first, force)
         for it in range(steps):
             s = n0 + it + 1
+            q1 = L.step_rows(Qs, it + 1)
             replay_step(joint, pa, i, batch, n, link_length, u, step_lo[s], step_hi[s], step_w[s], step, iterations,
-                        tol, qa, qb, v, vh, qp, force, fric, tgt, lam, mu, cp, dp, obstacle)
-            store_reals(TGs, it + 1, i, n, tgt)
-            copy_row(qb, i, n, qa)
-            L.store_row(Qs, it + 1, i, n, qb)
-            L.store_row(Vs, it + 1, i, n, v)
-            store_reals(LAMs, it, i, n, lam)
-            store_reals(MUs, it, i, n, mu)
+                        tol, L.step_rows(Qs, it), q1, L.step_rows(Vs, it), L.step_rows(Vs, it + 1), vh, qp, force,
+                        fric, TGs[it + 1], LAMs[it], MUs[it], cp, dp, obstacle)
             if (it + 1) % substeps == 0:
-                loss += frame_weights[(it + 1) // substeps] * tip_distance2(qb, i, n, tx, ty)
+                loss += frame_weights[(it + 1) // substeps] * tip_distance2(q1, i, n, tx, ty)
                 if grasp.active != 0:
-                    gloss += frame_weights[(it + 1) // substeps] * L.grasp_penalty(grasp, i, batch, qb)
+                    gloss += frame_weights[(it + 1) // substeps] * L.grasp_penalty(grasp, i, batch, q1)
+        v_last = L.step_rows(Vs, steps)
         kinetic = zero
         for k in range(1, n + 1):
-            vx, vy = get_xy(v, i, k)
+            vx, vy = get_xy(v_last, i, k)
             kinetic += P.kinetic_energy_xy(vx, vy, joint[pa, k])
         L.write_segment(i, batch, loss, kinetic, jq_out, kinetic_out)
         L.write_real(i, batch, gloss, jg_out)
@@ -741,47 +767,51 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             set_xy(qbar, i, k, x, y)
             # vbar of state S
             ax, ay = get_xy(adj_v, i, k)
-            vx, vy = get_xy(v, i, k)
+            vx, vy = get_xy(v_last, i, k)
             kx, ky = P.kinetic_energy_dv_xy(vx, vy, joint[pa, k], kinetic_weight)
             set_xy(xbar, i, k, ax + kx, ay + ky)
         zero_row(fbar, i, n, zero)
+        cur_lo = int(-1)  # the control samples whose shares glo, ghi hold
+        cur_hi = int(-1)
         for ii in range(steps):
             it = steps - 1 - ii
-            L.load_row(Qs, it, i, n, qa)
-            L.load_row(Qs, it + 1, i, n, qb)
-            L.load_row(Vs, it + 1, i, n, v)
-            copy_reals(LAMs, it, i, n, lam)
-            copy_reals(MUs, it, i, n, mu)
-            copy_reals(TGs, it + 1, i, n, tgt)
+            # the step's stored rows (views)
+            q0 = L.step_rows(Qs, it)
+            q1 = L.step_rows(Qs, it + 1)
+            v1 = L.step_rows(Vs, it + 1)
             if (it + 1) % substeps == 0:
                 c = R(2.0) * distance_weight * frame_weights[(it + 1) // substeps]
-                x, y = get_xy(qb, i, n)
+                x, y = get_xy(q1, i, n)
                 bx, by = get_xy(qbar, i, n)
                 set_xy(qbar, i, n, bx + c * (x - tx), by + c * (y - ty))
                 if grasp.active != 0:
-                    L.grasp_gradient(grasp, i, batch, qb, grasp_weight * frame_weights[(it + 1) // substeps], qbar)
+                    L.grasp_gradient(grasp, i, batch, q1, grasp_weight * frame_weights[(it + 1) // substeps], qbar)
             # velocity projection: xbar = vbar' -> ybar (vh2bar), qbar += ...
             zero_row(ybar, i, n, zero)
-            C.project_velocities_adjoint(joint, pa, i, n, qb, v, mu, xbar, cp, dp, zbar, qbar, ybar)
+            C.project_velocities_adjoint(joint, pa, i, n, q1, v1, MUs[it], xbar, cp, dp, zbar, qbar, ybar)
             # second half kick: xbar = vpbar, fbar += h/2 W vh2bar; its velocities vp = (q_{i+1} - q_i)/h
             # (the position projection moves q and v together) for the contact damping's q-derivative
             if damped(obstacle):
                 inv_h = R(1.0) / step
                 for j in range(n + 1):
-                    x1, y1 = get_xy(qb, i, j)
-                    x0, y0 = get_xy(qa, i, j)
+                    x1, y1 = get_xy(q1, i, j)
+                    x0, y0 = get_xy(q0, i, j)
                     set_xy(vh, i, j, inv_h * (x1 - x0), inv_h * (y1 - y0))
-            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar, obstacle, batch, qb, vh,
+            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar, obstacle, batch, q1, vh,
                          qbar)
             # forces at q_{i+1}
             s = n0 + it + 1
-            force_adjoint(joint, pa, i, batch, qb, tgt, n, link_length, u, step_lo[s], step_hi[s], step_w[s], fbar,
-                          zbar, qbar, u_grad, obstacle)
+            if step_lo[s] != cur_lo or step_hi[s] != cur_hi:
+                flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
+                cur_lo = step_lo[s]
+                cur_hi = step_hi[s]
+            force_adjoint(joint, pa, i, batch, q1, TGs[it + 1], n, link_length, u, step_lo[s], step_hi[s], step_w[s],
+                          fbar, zbar, qbar, glo, ghi, obstacle)
             # position projection: adj of q_i (qabar), qp (tmp), vh (ybar)
             zero_row(qabar, i, n, zero)
             zero_row(tmp, i, n, zero)
             zero_row(ybar, i, n, zero)
-            C.project_positions_adjoint(joint, pa, i, n, step, qa, qb, lam, qbar, xbar, cp, dp, zbar, qabar, tmp,
+            C.project_positions_adjoint(joint, pa, i, n, step, q0, q1, LAMs[it], qbar, xbar, cp, dp, zbar, qabar, tmp,
                                         ybar)
             # drift qp = q + h vh
             for j in range(1, n + 1):
@@ -792,15 +822,17 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 set_xy(ybar, i, j, hx + step * px, hy + step * py)
             # first half kick: xbar = vbar_i, fbar = h/2 W vhbar (F_i); at (q_i, v_i)
             zero_row(fbar, i, n, zero)
-            if damped(obstacle):
-                L.load_row(Vs, it, i, n, qp)
-            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar, obstacle, batch, qa, qp,
-                         qabar)
+            kick_adjoint(joint, pa, i, ybar, n, link_length, step, tmp, fric, xbar, fbar, obstacle, batch, q0,
+                         L.step_rows(Vs, it), qabar)
             copy_row(qabar, i, n, qbar)
         # forces at the segment's first state
-        copy_reals(TGs, 0, i, n, tgt)
-        force_adjoint(joint, pa, i, batch, qa, tgt, n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0], fbar,
-                      zbar, qbar, u_grad, obstacle)
+        if step_lo[n0] != cur_lo or step_hi[n0] != cur_hi:
+            flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
+            cur_lo = step_lo[n0]
+            cur_hi = step_hi[n0]
+        force_adjoint(joint, pa, i, batch, q_first, TGs[0], n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0],
+                      fbar, zbar, qbar, glo, ghi, obstacle)
+        flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
         copy_row(qbar, i, n, adj_q)
         copy_row(xbar, i, n, adj_v)
 
