@@ -153,3 +153,22 @@ def test_softarm_control_integrator_flag(tmp_path):
     code = main(["control", "--preset", "paper-test5", "--T", "0.02", "--integrator", "implicit", "--no-figures",
                  "--no-recording", "--out", str(tmp_path / "g")])
     assert code != 0
+
+
+def test_softarm_mpc_plans_with_the_implicit_model(tmp_path):
+    """softarm mpc --integrator implicit: the plans' model (DynamicObjective and its predictions) is the
+    implicit integrator with its adjoint; the plants stay explicit; result.json says which."""
+    import json
+    from pathlib import Path
+
+    import warp_softarm
+    from warp_softarm.cli import main
+
+    cfg = Path(warp_softarm.__file__).parent / "examples" / "mpc_moving_target.toml"
+    out = tmp_path / "mpc"
+    assert main(["mpc", "--config", str(cfg), "--nodes", "10", "--T", "0.1", "--horizon", "0.05",
+                 "--replan-interval", "0.05", "--iterations", "2", "--integrator", "implicit", "--no-figures",
+                 "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["integrator"] == "implicit" and result["substeps"] == 1 and result["plans"] == 2
+    assert all(np.isfinite(result["total_J"])) and all(np.isfinite(result["open_loop"]["total_J"]))

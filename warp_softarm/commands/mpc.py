@@ -48,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--horizon", type=float, default=None, help="override mpc.horizon")
     parser.add_argument("--replan-interval", type=float, default=None, help="override mpc.replan_interval")
     parser.add_argument("--iterations", type=int, default=None, help="override mpc.iterations (L-BFGS per plan)")
+    parser.add_argument("--integrator", choices=("explicit", "implicit"), default=None,
+                        help="the plans' model: explicit (RATTLE, default) or implicit (midpoint-force RATTLE, its "
+                             "adjoint control/kernels/implicit_adjoint.py); overrides the config key; the plants "
+                             "stay explicit")
     parser.add_argument("--open-loop-iterations", type=int, default=None,
                         help="override mpc.open_loop_iterations (default: iterations x plans)")
 
@@ -182,11 +186,9 @@ def _setup(args):
         cfg["T"] = args.T
     if args.nodes is not None:
         cfg["nodes"] = args.nodes
-    setup = setup_from_config(cfg, discretization=args.discretization)
+    setup = setup_from_config(cfg, discretization=args.discretization, integrator=args.integrator)
     if setup.initial_kappa is not None:
         raise InputError("initial.kappa", "...", "softarm mpc starts from rest (mpc.start = 'rest' or 'hold')")
-    if setup.integrator != "explicit":
-        raise InputError("integrator", setup.integrator, "softarm mpc runs the explicit integrator of the planner")
     overrides = {"horizon": args.horizon, "replan_interval": args.replan_interval, "iterations": args.iterations,
                  "open_loop_iterations": args.open_loop_iterations}
     values = {k: mpc_tab[k] for k in MPC_KEYS if k in mpc_tab and k != "start"}
@@ -267,11 +269,11 @@ def run(args, timer):
     warm = [Scenario(impulse=Impulse(0.0, (1.0, 1.0), (1e-9, 0.0)))] * B
     run_mpc(model, warm, targets=targets0, T=2 * dt, dt=dt, tau=setup.tau,
             settings=MPCSettings(horizon=dt, replan_interval=dt, iterations=1, control_dt=dt, open_loop_iterations=1),
-            substeps=setup.substeps, device=args.device, start="rest")
+            substeps=setup.substeps, device=args.device, start="rest", integrator=setup.integrator)
     with timer:
         res = run_mpc(model, scenarios, targets=targets0, T=setup.T, dt=dt, tau=setup.tau, settings=settings,
                       substeps=setup.substeps, start=start, device=args.device, callback=_progress,
-                      record_plans=not args.no_recording, settings_prefix="mpc.")
+                      record_plans=not args.no_recording, settings_prefix="mpc.", integrator=setup.integrator)
     st = res.settings
     weights = Weights.paper(setup.tau)
     ol = res.open_result
@@ -291,7 +293,7 @@ def run(args, timer):
                 "control_dt": st.control_dt, "open_loop_iterations": st.open_loop_iterations, "method": st.method,
                 "start": start},
         "scenarios": [_describe(sc) for sc in scenarios],
-        "T": setup.T, "dt": dt, "substeps": res.substeps, "batch": B, "nodes": p0.nodes,
+        "T": setup.T, "dt": dt, "substeps": res.substeps, "batch": B, "nodes": p0.nodes, "integrator": setup.integrator,
         "discretization": p0.discretization, "tau": setup.tau, "target": _per(targets0),
         "weights": {"distance": weights.distance, "control": weights.control, "kinetic": weights.kinetic},
         "inputs": {"config": str(args.config), "T": args.T, "nodes": args.nodes, "horizon": args.horizon,

@@ -472,8 +472,13 @@ def _shifted(u: np.ndarray, shift: int, samples: int) -> np.ndarray:
 
 def _predict(obj: DynamicObjective, u: np.ndarray, stride: int) -> dict:
     """The model's prediction of a plan (every ``stride``-th frame): t (F,), q (F, B, N+1, 2), tip."""
-    ro = Rollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps,
-                 max_newton=obj.newton_iterations)
+    if obj.integrator == "implicit":
+        from warp_softarm.dynamics.implicit import ImplicitRollout
+
+        ro = ImplicitRollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps)
+    else:
+        ro = Rollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps,
+                     max_newton=obj.newton_iterations)
     wp.copy(ro.state.qd, obj._wp(obj.v0, ro.types.vec2))
     qs, ts = [np.array(ro.state.numpy()[0])], [0.0]
     done = 0
@@ -490,7 +495,8 @@ def _predict(obj: DynamicObjective, u: np.ndarray, stride: int) -> dict:
 def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenario], *, targets, T: float, dt: float,
             tau: float = 1e-4, weights: Weights | None = None, settings: MPCSettings = MPCSettings(),
             substeps: int | None = None, u0=None, start: str = "rest", device: str = "cpu", callback=None,
-            record_plans: bool = False, plan_stride: int = 10, settings_prefix: str = "") -> MPCResult:
+            record_plans: bool = False, plan_stride: int = 10, settings_prefix: str = "",
+            integrator: str = "explicit") -> MPCResult:
     """The closed loop and the open-loop baseline on B = len(scenarios) disturbed plants (module docstring).
 
     Args:
@@ -503,6 +509,9 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
             shape of q*_0, which u0 holds: the arm already at the target when it starts to move).
         callback: called after every plan with a dict (k, t, seconds, predicted_J, iterations).
         record_plans: keep the model's predicted trajectory of every plan (Plan.predicted).
+        integrator: the model's (the plans' DynamicObjective(integrator=...) and their predictions):
+            "explicit" or "implicit" (its step rule's substeps unless ``substeps`` is given); the
+            plants stay the explicit RATTLE simulation.
     """
     for name, v in (("T", T), ("dt", dt), ("tau", tau)):
         _positive(v, name)
@@ -513,8 +522,13 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
     B = len(scenarios)
     tgt0 = np.broadcast_to(np.asarray(targets, dtype=np.float64).reshape(-1, 2), (B, 2)).copy()
     weights = weights or Weights.paper(tau)
-    common = dict(dt=dt, tau=tau, weights=weights, control_dt=st.control_dt, device=device)
-    sub = int(substeps or control_substeps(dt, plist))
+    common = dict(dt=dt, tau=tau, weights=weights, control_dt=st.control_dt, device=device, integrator=integrator)
+    if integrator == "implicit":
+        from warp_softarm.physics.table import choose_substeps, estimate_accurate_step
+
+        sub = int(substeps or choose_substeps(dt, estimate_accurate_step(plist)))
+    else:
+        sub = int(substeps or control_substeps(dt, plist))
     # the open-loop optimum of the initial target over [0, T] from rest: it does not depend on the
     # disturbances, so scenarios that share the model and q*_0 share one optimization
     if len(plist) == 1:
