@@ -172,3 +172,14 @@ def test_softarm_mpc_plans_with_the_implicit_model(tmp_path):
     result = json.loads((out / "result.json").read_text())
     assert result["integrator"] == "implicit" and result["substeps"] == 1 and result["plans"] == 2
     assert all(np.isfinite(result["total_J"])) and all(np.isfinite(result["open_loop"]["total_J"]))
+
+
+def test_float32_implicit_gradient_follows_float64():
+    """float32 (the plain rollout's Newton tolerances: the float64 ones are below its round-off) gives
+    the float64 gradient to its precision (measured 4e-6 relative)."""
+    _, _, o64, u = _problem("lanes")
+    _, _, o32, _ = _problem("lanes", precision="float32")
+    p64, g64 = o64.gradient(u)
+    p32, g32 = o32.gradient(u)
+    assert np.allclose(p32.total_J, p64.total_J, rtol=1e-5)
+    assert np.max(np.abs(g32 - g64)) <= 1e-4 * np.max(np.abs(g64))

@@ -4,7 +4,8 @@ Computes the static optimal control u^s (static reach problem, warp_softarm.stat
 dynamic optimum u^d of J (warp_softarm.control.optimize, gradients from wp.Tape) started from u^s,
 simulates both and writes result.json (for u^d at the top level, for u^s under "static": T,
 dt, substeps, batch, tip_final, int_Jq, int_Ju, Jv_final, total_J, iterations, wall time,
-max_constraint_error, plus the paper's three observations as measured and the optimizer log),
+max_constraint_error, plus the paper's three observations as measured, the optimizer log and
+``integrator``: ``--integrator explicit|implicit`` picks the dynamics and their adjoint),
 arrays.npz (s, t, control_times, u_static (B, N+1), u_dynamic (B, M, N+1), and for both
 J_q, J_u, J_v (F, B), tip (F, B, 2), q (F, B, N+1, 2)) and the figure
 energies_static_vs_dynamic.png (three panels J_q*, J_u, J_v; static row, dynamic row).

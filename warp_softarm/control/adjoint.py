@@ -838,11 +838,11 @@ class DynamicObjective:
         return pool
 
     def _implicit_settings(self):
-        from warp_softarm.control.kernels.implicit_taped import TAPED_CONSTRAINT_TOL, TAPED_MAX_NEWTON, TAPED_NEWTON_TOL
-        from warp_softarm.dynamics.implicit import CHORD_RATE, constraint_tolerance
+        from warp_softarm.control.kernels.implicit_taped import TAPED_MAX_NEWTON, taped_tolerances
+        from warp_softarm.dynamics.implicit import CHORD_RATE
 
         T = self.types
-        return [T.real(constraint_tolerance(T, self.nodes, TAPED_CONSTRAINT_TOL)), T.real(TAPED_NEWTON_TOL),
+        return [*[T.real(x) for x in taped_tolerances(T, self.nodes)],
                 TAPED_MAX_NEWTON, T.real(CHORD_RATE)]
 
     def _implicit_step_rows(self, pool):

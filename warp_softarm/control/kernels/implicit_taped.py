@@ -44,6 +44,16 @@ TAPED_CONSTRAINT_TOL = 1e-14
 TAPED_MAX_NEWTON = 40
 
 
+def taped_tolerances(types, nodes: int) -> tuple[float, float]:
+    """(constraint, Newton update) tolerances of the differentiated rollout: the TAPED_* values in
+    float64; in float32, where those are below round-off, the plain rollout's (dynamics.implicit)."""
+    from warp_softarm.dynamics.implicit import NEWTON_TOL
+
+    if types.name == "float64":
+        return constraint_tolerance(types, nodes, TAPED_CONSTRAINT_TOL), TAPED_NEWTON_TOL
+    return constraint_tolerance(types, nodes), NEWTON_TOL[types.name]
+
+
 @precision_factory
 def implicit_taped(precision) -> _pytypes.SimpleNamespace:
     """Build (once per precision) the per-node residual kernels and the solve's adjoint kernels."""
@@ -263,7 +273,7 @@ class ImplicitTapedRollout:
                           outputs=[x, scratch["v_tmp"], lam], device=dev, record_tape=False)
                 wp.launch(self.step_kernel, dim=B,
                           inputs=[m.joint, l_real, n, u, u_times, T.real(i * h), h_real, 1, i,
-                                  T.real(constraint_tolerance(T, n, TAPED_CONSTRAINT_TOL)), T.real(TAPED_NEWTON_TOL),
+                                  *[T.real(x) for x in taped_tolerances(T, n)],
                                   TAPED_MAX_NEWTON,
                                   T.real(0.05), 0, x, scratch["v_tmp"], lam, scratch["target"],
                                   scratch["q_old"], scratch["v_old"], scratch["y"], scratch["vh"], scratch["force"],
