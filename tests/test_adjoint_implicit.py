@@ -183,3 +183,27 @@ def test_float32_implicit_gradient_follows_float64():
     p32, g32 = o32.gradient(u)
     assert np.allclose(p32.total_J, p64.total_J, rtol=1e-5)
     assert np.max(np.abs(g32 - g64)) <= 1e-4 * np.max(np.abs(g64))
+
+
+def test_implicit_gradient_from_a_moving_state():
+    """From a state in motion (a receding-horizon plan's start, control/mpc.py): lanes against the tape
+    to round-off and against central differences."""
+    from warp_softarm.dynamics.integrator import simulate
+
+    p = make_params(N)
+    tr = simulate(p, np.where(p.controlled, 0.8, 0.0), T=0.04, dt=2e-3)
+    q, v = tr.q[-1], tr.qdot[-1]
+    assert np.max(np.abs(v)) > 0.1
+    kw = dict(T=0.02, dt=1e-3, initial_state=(q, v), integrator="implicit")
+    tape, lanes = DynamicObjective(p, **kw, adjoint="tape"), DynamicObjective(p, **kw)
+    u = np.random.default_rng(1).uniform(-0.5, 0.5, lanes.control_shape) * lanes.control_mask[:, None, :]
+    pt, gt = tape.gradient(u)
+    pl, gl = lanes.gradient(u)
+    assert np.allclose(pl.total_J, pt.total_J, rtol=ROUNDOFF, atol=0)
+    assert np.max(np.abs(gl - gt)) <= ROUNDOFF * np.max(np.abs(gt))
+    for idx in [(0, 0, 3), (0, 1, 6), (0, 2, 8)]:
+        plus, minus = u.copy(), u.copy()
+        plus[idx] += FD_EPS
+        minus[idx] -= FD_EPS
+        fd = (lanes.forward(plus).total_J[0] - lanes.forward(minus).total_J[0]) / (2 * FD_EPS)
+        assert abs(gl[idx] - fd) <= GRAD_RTOL * abs(fd), (idx, gl[idx], fd)
