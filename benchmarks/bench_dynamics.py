@@ -26,7 +26,9 @@ thread at B = 1) against one forward run of the same batch (ImplicitRollout, wha
 runs: vector lanes), float64, paper parameters, from rest, u ramped from 0 to 0.25 over the
 horizon (100 steps of h = dt = 1e-3), N = 50, 200 and B = 1, 64; CPU seconds, best of
 ``--repeats``, compile excluded. Also the objective's own forward (the replay the line searches
-call) and, with ``--tape``, the taped reference gradient.
+call), the gradient right after that forward at the same u (with several checkpoint segments it
+reuses the replay's checkpoints, as after a line search) and, with ``--tape``, the taped
+reference gradient.
 
     .venv/bin/python benchmarks/bench_dynamics.py --implicit-adjoint [--repeats 2] [--steps 100] [--tape]
 """
@@ -235,8 +237,8 @@ def implicit_adjoint_main(args):
     T = args.steps * dt
     print(f"implicit integrator: gradient vs one forward run, float64, paper parameters, from rest, u ramped "
           f"0 -> 0.25 over T = {T:g} ({args.steps} steps of h = dt = 1e-3); CPU s, best of {args.repeats}")
-    print(f"{'N':>4} {'B':>4} {'lanes':>5} {'forward':>8} {'replay':>8} {'gradient':>9} {'grad/fwd':>9}"
-          + (f" {'tape':>8} {'tape/fwd':>9}" if args.tape else ""))
+    print(f"{'N':>4} {'B':>4} {'lanes':>5} {'segs':>4} {'forward':>8} {'replay':>8} {'gradient':>9} {'grad/fwd':>9}"
+          f" {'reused':>8} {'reu/fwd':>8}" + (f" {'tape':>8} {'tape/fwd':>9}" if args.tape else ""))
     for nodes in (50, 200):
         p = params_from_preset(get_preset("paper-dynamic"), nodes=nodes)
         for batch in (1, 64):
@@ -256,8 +258,17 @@ def implicit_adjoint_main(args):
             obj.gradient(u)
             fwd = _best_cpu(forward, args.repeats)
             rep_ = _best_cpu(lambda: obj.forward(u), args.repeats)
-            grad = _best_cpu(lambda: obj.gradient(u), args.repeats)
-            line = (f"{nodes:>4} {batch:>4} {obj._ikf.lanes:>5} {fwd:8.3g} {rep_:8.3g} {grad:9.3g} {grad / fwd:9.2f}")
+            n_seg = -(-obj.n_intervals // obj.segment_intervals)
+
+            def cold():
+                obj._replay_u = None  # no checkpoints from a line search: the gradient replays for them
+                obj.gradient(u)
+
+            grad = _best_cpu(cold, args.repeats)
+            obj.forward(u)  # a line search's accepted trial: its checkpoints serve the gradient
+            reused = _best_cpu(lambda: obj.gradient(u), args.repeats)
+            line = (f"{nodes:>4} {batch:>4} {obj._ikf.lanes:>5} {n_seg:>4} {fwd:8.3g} {rep_:8.3g} {grad:9.3g} "
+                    f"{grad / fwd:9.2f} {reused:8.3g} {reused / fwd:8.2f}")
             assert lanes == (obj._ikf.lanes or 1) or batch == 1
             if args.tape:
                 tape = DynamicObjective(p, T=T, dt=dt, batch=batch, integrator="implicit", adjoint="tape")

@@ -207,3 +207,23 @@ def test_implicit_gradient_from_a_moving_state():
         minus[idx] -= FD_EPS
         fd = (lanes.forward(plus).total_J[0] - lanes.forward(minus).total_J[0]) / (2 * FD_EPS)
         assert abs(gl[idx] - fd) <= GRAD_RTOL * abs(fd), (idx, gl[idx], fd)
+
+
+@pytest.mark.parametrize("segment_intervals", [None, 7])
+def test_gradient_after_the_line_search_forward_reuses_its_steps(segment_intervals):
+    """After forward(u) (a line search's accepted trial) the gradient at u reuses the replay's
+    checkpoints and its last segment's steps (no recompute there): the same bits as a cold gradient."""
+    _, _, cold, u = _problem("lanes", batch=3, segment_intervals=segment_intervals)
+    pc, gc = cold.gradient(u)
+    _, _, warm, _ = _problem("lanes", batch=3, segment_intervals=segment_intervals)
+    warm.forward(u + 0.01 * warm.control_mask[:, None, :])  # another u first: nothing stale is reused
+    warm.forward(u)
+    pw, gw = warm.gradient(u)
+    assert np.array_equal(pw.total_J, pc.total_J) and np.array_equal(gw, gc)
+    pw2, gw2 = warm.gradient(u)  # again (one segment: the storage still holds u's steps)
+    assert np.array_equal(pw2.total_J, pc.total_J) and np.array_equal(gw2, gc)
+    other = u.copy()
+    other[0, 1, 3] += 0.05
+    _, g_other = warm.gradient(other)
+    _, _, fresh, _ = _problem("lanes", batch=3, segment_intervals=segment_intervals)
+    assert np.array_equal(g_other, fresh.gradient(other)[1])

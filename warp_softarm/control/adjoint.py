@@ -369,6 +369,7 @@ class DynamicObjective:
 
                 self._ikf = implicit_adjoint_kernels(self.precision, self.lanes)
             self._ipool = None
+            self._stored_u = None  # the control whose last segment's steps the storage holds
             self.lanes = None
         self._kf = adjoint_kernels(self.precision, self.lanes) if self.lanes is not None else None
         self._pool = None
@@ -859,16 +860,18 @@ class DynamicObjective:
     def _implicit_replay(self, u, allow_divergence: bool) -> Parts:
         """J of the fused implicit adjoint's own rollout (one launch) and the gradient's checkpoints."""
         pool = self._ipool or self._allocate_implicit()
-        self._replay_u = None
+        self._replay_u = self._stored_u = None
         T, m = self.types, self.model
         n_seg = pool["n_segments"]
+        store_from = (n_seg - 1) * self.segment_intervals * self.substeps
         wp.launch(self._ikf.replay_forward, dim=pool["threads"],
                   inputs=[pool["joint"], T.real(m.link_length), m.nodes, self.batch, self._wp(u, T.real), pool["u_times"],
                           self.n_intervals * self.substeps, self.substeps, T.real(self.step), *self._implicit_settings(),
                           pool["frame_weights"], pool["targets"],
                           int(self.segment_intervals * self.substeps if n_seg > 1 else 0), n_seg,
-                          pool["CPq"], pool["CPv"], pool["CPo"], pool["CPl"], *self._implicit_step_rows(pool),
-                          pool["jq"], pool["kinetic"], pool["status"]], device=self.device)
+                          pool["CPq"], pool["CPv"], pool["CPo"], pool["CPl"], store_from, *self._implicit_storage(pool),
+                          *self._implicit_step_rows(pool), pool["jq"], pool["kinetic"], pool["status"]],
+                  device=self.device)
         status = pool["status"].numpy()
         int_jq = pool["jq"].numpy().astype(np.float64)
         jv_final = pool["kinetic"].numpy().astype(np.float64)
@@ -882,8 +885,13 @@ class DynamicObjective:
         self.stats["forward_runs"] += 1
         parts = Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total), np.zeros(self.batch))
         if not diverged.any():
+            # the checkpoints and the last segment's per-step storage now hold u's rollout
             self._replay_u, self._replay_parts = u.copy(), parts
+            self._stored_u, self._stored_parts = u.copy(), parts
         return parts
+
+    def _implicit_storage(self, pool):
+        return [pool[k] for k in ("Qs", "Vs", "LAMs", "MUs", "TGs")]
 
     def _implicit_gradient_fused(self, u) -> tuple[Parts, np.ndarray]:
         """dJ/du of the implicit rollout by control/kernels/implicit_adjoint.py, one launch per segment."""
@@ -891,12 +899,17 @@ class DynamicObjective:
         T, m, dev, B, a = self.types, self.model, self.device, self.batch, self.weights
         n_seg = pool["n_segments"]
         parts = None
-        if n_seg > 1:
-            if self._replay_u is not None and np.array_equal(self._replay_u, u):
-                parts = self._replay_parts
-            else:
-                parts = self._implicit_replay(u, False)
-                self.stats["forward_runs"] -= 1
+        replayed = self._replay_u is not None and np.array_equal(self._replay_u, u)
+        if replayed:
+            parts = self._replay_parts  # a line search's accepted trial: its checkpoints and J
+        elif n_seg > 1:
+            parts = self._implicit_replay(u, False)
+            self.stats["forward_runs"] -= 1
+        # the last segment's steps are in the storage when a replay of u (or a one-segment gradient of
+        # u) left them there: its reverse sweep then needs no recompute
+        stored = self._stored_u is not None and np.array_equal(self._stored_u, u)
+        if stored and parts is None:
+            parts = self._stored_parts
         u_wp = self._wp(u, T.real)
         u_grad = wp.zeros(u.shape, dtype=T.real, device=dev)
         for name in ("adj_q", "adj_v"):
@@ -913,13 +926,16 @@ class DynamicObjective:
                 fw[0] = self.frame_weights[0]
             wp.launch(self._ikf.segment_adjoint, dim=pool["threads"],
                       inputs=[pool["joint"], T.real(m.link_length), m.nodes, B, u_wp, pool["u_times"], seg,
-                              f0 * self.substeps, K * self.substeps, self.substeps, T.real(self.step),
+                              0 if (last and stored) else 1, f0 * self.substeps, K * self.substeps, self.substeps,
+                              T.real(self.step),
                               *self._implicit_settings(), self._wp(fw, T.real), T.real(a.distance),
                               T.real(a.kinetic if last else 0.0), pool["targets"],
                               pool["CPq"], pool["CPv"], pool["CPo"], pool["CPl"],
-                              pool["Qs"], pool["Vs"], pool["LAMs"], pool["MUs"], pool["TGs"],
-                              *self._implicit_step_rows(pool), *adj, pool["adj_q"], pool["adj_v"], u_grad,
+                              *self._implicit_storage(pool), *self._implicit_step_rows(pool), *adj, pool["adj_q"],
+                              pool["adj_v"], u_grad,
                               pool["jq"], pool["kinetic"], pool["status"], self.obstacle], device=dev)
+        # earlier segments' recomputes overwrote the storage; one segment leaves u's own steps there
+        self._stored_u = None
         status = pool["status"].numpy()
         if status.any():
             raise self._implicit_diverged(status, "Newton solve of the adjoint's recompute")
@@ -934,6 +950,8 @@ class DynamicObjective:
             from warp_softarm.errors import SimulationDiverged
 
             raise SimulationDiverged("the implicit adjoint's recompute of the rollout is not finite")
+        if n_seg == 1:
+            self._stored_u, self._stored_parts = u.copy(), parts
         self.taped_state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final
         self.stats["gradient_runs"] += 1
         return parts, (grad + a.control * grad_u) * self.control_mask[:, None, :]

@@ -286,6 +286,17 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         return ok
 
     @wp.func
+    def store_step(j: int, i: int, n: int, q: Any, qd: Any, lam: Any, mu: Any, target: Any, Qs: Any, Vs: Any,
+                   LAMs: Any, MUs: Any, TGs: Any):
+        """What the reverse sweep reads of step j of a segment: the state after it, its Lambda, mu
+        (rhs[0..N] after the velocity projection) and midpoint control targets."""
+        FL.store_row(Qs, j + 1, i, n, q)
+        FL.store_row(Vs, j + 1, i, n, qd)
+        store_reals(LAMs, j, i, n, lam)
+        store_reals(MUs, j, i, n, mu)
+        store_reals(TGs, j, i, n, target)
+
+    @wp.func
     def impulse_adjoint(joint: Any, pa: int, i: int, n: int, q_old: Any, lam: Any, b: Any, scale: R,
                         with_lam: int, lambar: Any, qbar: Any, zero: Any):
         """Adjoint of scale W G(q)^T Lambda (row j: w_j (Lambda_j r_j - Lambda_j+1 r_j+1), r the links of
@@ -342,6 +353,8 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         frame_weights: wp.array(dtype=R), targets: wp.array(dtype=P.vec2),
         # checkpoints (slot 0 the initial state): q, v, v_n-1, Lambda every checkpoint_steps (0: none)
         checkpoint_steps: int, n_checkpoints: int, CPq: FL.Steps, CPv: FL.Steps, CPo: FL.Steps, CPl: FL.RealSteps,
+        # the last segment's per-step storage from global step store_from on (-1: none), as segment_adjoint's
+        store_from: int, Qs: FL.Steps, Vs: FL.Steps, LAMs: FL.RealSteps, MUs: FL.RealSteps, TGs: FL.RealSteps,
         # rows of the step
         q: IL.Rows, qd: IL.Rows, lam: IL.Reals, target: IL.Reals, q_old: IL.Rows, v_old: IL.Rows, y: IL.Rows,
         vh: IL.Rows, force: IL.Rows, fric: IL.Rows, band: IL.Band, work: IL.Band, rhs: IL.Reals, cp: IL.Reals,
@@ -365,6 +378,9 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         if u.shape[1] == 1:
             IL.control_targets(joint, pa, i, batch, u, u_times, zero, one, n, target)
         alive = one
+        if store_from == 0:
+            FL.store_row(Qs, 0, i, n, q)
+            FL.store_row(Vs, 0, i, n, qd)
         for it in range(steps):
             ok = step_forward(joint, pa, i, batch, n, link_length, u, u_times,
                               R(it) * step + step * R(0.5), step, alive, constraint_tol, newton_tol, max_newton,
@@ -373,6 +389,12 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             record_failures(ok, alive, i, batch, it + 1, status_out)
             alive = times(alive, ok)
             s = it + 1
+            if store_from >= 0:
+                if s == store_from:
+                    FL.store_row(Qs, 0, i, n, q)
+                    FL.store_row(Vs, 0, i, n, qd)
+                if it >= store_from:
+                    store_step(it - store_from, i, n, q, qd, lam, rhs, target, Qs, Vs, LAMs, MUs, TGs)
             if checkpoint_steps > 0:
                 if s % checkpoint_steps == 0 and s // checkpoint_steps < n_checkpoints:
                     FL.store_row(CPq, s // checkpoint_steps, i, n, q)
@@ -390,8 +412,9 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         joint: IL.Joint, link_length: R, nodes: int, batch: int,
         # control
         u: P.Controls, u_times: wp.array(dtype=R),
-        # segment: checkpoint slot, first global step, steps, substeps per frame, step size, Newton settings
-        seg: int, n0: int, steps: int, substeps: int, step: R, constraint_tol: R, newton_tol: R, max_newton: int,
+        # segment: checkpoint slot, recompute (0: the storage already holds it, from replay_forward), first
+        # global step, steps, substeps per frame, step size, Newton settings
+        seg: int, recompute: int, n0: int, steps: int, substeps: int, step: R, constraint_tol: R, newton_tol: R, max_newton: int,
         chord_rate: R,
         # loss: frame weights of the segment (row 0 = its first frame), a_q, a_v (0 unless last), targets
         frame_weights: wp.array(dtype=R), distance_weight: R, kinetic_weight: R, targets: wp.array(dtype=P.vec2),
@@ -421,33 +444,31 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         tx, ty = target_xy(targets, i, batch, zero)
         t0 = R(n0) * step
         # ---------------- forward recompute
-        FL.load_row(CPq, seg, i, n, q)
-        FL.load_row(CPv, seg, i, n, qd)
-        FL.load_row(CPo, seg, i, n, v_old)
-        load_reals(CPl, seg, i, n, lam)
-        FL.store_row(Qs, 0, i, n, q)
-        FL.store_row(Vs, 0, i, n, qd)
-        loss = frame_weights[0] * tip_distance2(q, i, n, tx, ty)
-        if u.shape[1] == 1:
-            IL.control_targets(joint, pa, i, batch, u, u_times, zero, one, n, target)
-        alive = one
-        for it in range(steps):
-            ok = step_forward(joint, pa, i, batch, n, link_length, u, u_times,
-                              t0 + R(it) * step + step * R(0.5), step, alive, constraint_tol, newton_tol, max_newton,
-                              chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs, cp,
-                              dp, sigma)
-            record_failures(ok, alive, i, batch, n0 + it + 1, status_out)
-            alive = times(alive, ok)
-            FL.store_row(Qs, it + 1, i, n, q)
-            FL.store_row(Vs, it + 1, i, n, qd)
-            store_reals(LAMs, it, i, n, lam)
-            store_reals(MUs, it, i, n, rhs)
-            store_reals(TGs, it, i, n, target)
-            if (it + 1) % substeps == 0:
-                loss += frame_weights[(it + 1) // substeps] * tip_distance2(q, i, n, tx, ty)
-        kin = kinetic(joint, pa, i, n, qd, zero)
-        write_real(i, batch, loss, jq_out)
-        write_real(i, batch, kin, kinetic_out)
+        if recompute != 0:
+            FL.load_row(CPq, seg, i, n, q)
+            FL.load_row(CPv, seg, i, n, qd)
+            FL.load_row(CPo, seg, i, n, v_old)
+            load_reals(CPl, seg, i, n, lam)
+            FL.store_row(Qs, 0, i, n, q)
+            FL.store_row(Vs, 0, i, n, qd)
+            loss = frame_weights[0] * tip_distance2(q, i, n, tx, ty)
+            if u.shape[1] == 1:
+                IL.control_targets(joint, pa, i, batch, u, u_times, zero, one, n, target)
+            alive = one
+            for it in range(steps):
+                ok = step_forward(joint, pa, i, batch, n, link_length, u, u_times,
+                                  t0 + R(it) * step + step * R(0.5), step, alive, constraint_tol, newton_tol,
+                                  max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band,
+                                  work, rhs, cp, dp, sigma)
+                record_failures(ok, alive, i, batch, n0 + it + 1, status_out)
+                alive = times(alive, ok)
+                store_step(it, i, n, q, qd, lam, rhs, target, Qs, Vs, LAMs, MUs, TGs)
+                if (it + 1) % substeps == 0:
+                    loss += frame_weights[(it + 1) // substeps] * tip_distance2(q, i, n, tx, ty)
+            write_real(i, batch, loss, jq_out)
+            write_real(i, batch, kinetic(joint, pa, i, n, qd, zero), kinetic_out)
+        else:
+            FL.load_row(Vs, steps, i, n, qd)
         # ---------------- reverse sweep
         for k in range(n + 1):
             x, yy = get_xy(adj_q, i, k)
