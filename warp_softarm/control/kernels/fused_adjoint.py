@@ -7,9 +7,12 @@ the same discrete adjoint in one launch per checkpoint segment:
 
 1. Recompute the segment forward from its checkpoint (q, v) with exactly the step of the taped
    replay (kick + drift, Newton position projection from the drift to the forward's tolerance,
-   forces at the new positions, kick, velocity projection), storing q_i, v_i, the control targets
+   forces at the new positions, kick, velocity projection), keeping q_i, v_i, the control targets
    sin(alpha u) of the forces at q_i, the accumulated position multipliers lambda_i and the
-   velocity multipliers mu_i per step; on the way the segment's
+   velocity multipliers mu_i of every step: the step works in place on step i's rows of
+   step-major per-step arrays (``layout.step_rows``, views), which the reverse sweep reads there
+   (no row copies: after a line search 1.81 -> 1.62 s at B = 64, N = 50, T = 0.2, float64, with
+   flush_control_grad); on the way the segment's
    sum_f c_f |q_N(t_f) - q*|^2 (``jq_out``) and the kinetic energy of its last state
    (``kinetic_out``), so a one-segment gradient needs no separate forward.
 2. The reverse sweep, step by step:
@@ -50,8 +53,8 @@ docs/control.md): gradient 0.275 s fused against 9.62 s taped (32x its forward),
 T = 0.2: 3.28 s against 7.82 s. Warp's autodiff cannot run inside this kernel either: the
 step is a loop-carried recursion (Thomas sweeps, Newton), which Warp's reverse mode does not
 replay. Why lanes: at B = 64, N = 50, T = 2 (float64, one core, 24 substeps; CPU seconds,
-benchmarks/bench_control.md) the one-arm-per-thread adjoint takes 60.8 s, 9.4x the vector-lane
-forward of the same batch (6.5 s); in lanes 30.4 s (4.6x; 20.6 s = 3.1x after a line search,
+benchmarks/bench_control.md) the one-arm-per-thread adjoint takes 46.6 s, 7.4x the vector-lane
+forward of the same batch (6.3-6.9 s); in lanes 28.0 s (4.0x; 18.8 s = 2.7x after a line search,
 whose checkpoints it reuses).
 
 The result is accumulated into ``u_grad`` (B, M, N+1); ``adj_q``/``adj_v`` carry the adjoint of
