@@ -261,7 +261,8 @@ def implicit_adjoint_main(args):
             n_seg = -(-obj.n_intervals // obj.segment_intervals)
 
             def cold():
-                obj._replay_u = None  # no checkpoints from a line search: the gradient replays for them
+                # nothing from a line search or an earlier gradient: the checkpoints and the steps recomputed
+                obj._replay_u = obj._stored_u = None
                 obj.gradient(u)
 
             grad = _best_cpu(cold, args.repeats)
