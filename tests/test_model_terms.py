@@ -111,7 +111,7 @@ def _taped(model, tab, q, v, h):
     for i in range(STEPS):
         vh, qp, qb, vp, lam, f1, vh2, vb = rows(), rows(), rows(), rows(), rows(dtype=T), rows(), rows(), rows()
         wp.launch(K.kick_drift, dim=(ARMS, n + 1), inputs=[model.joint, l, n, T(h), qa, va, force], outputs=[vh, qp])
-        wp.launch(K.project_positions, dim=ARMS, inputs=[model.joint, l, n, T(h), NEWTON, qa, qp, vh, cp, dp],
+        wp.launch(K.project_positions, dim=ARMS, inputs=[model.joint, l, n, T(h), NEWTON, T(0.0), qa, qp, vh, cp, dp],
                   outputs=[qb, vp, lam])
         lo, hi, w = _control_weights(tab.times, (i + 1) * h)
         wp.launch(K.eval_conservative_forces, dim=(ARMS, n + 1), inputs=[model.joint, l, n, u, lo, hi, T(w), qb],
