@@ -227,3 +227,25 @@ def test_gradient_after_the_line_search_forward_reuses_its_steps(segment_interva
     _, g_other = warm.gradient(other)
     _, _, fresh, _ = _problem("lanes", batch=3, segment_intervals=segment_intervals)
     assert np.array_equal(g_other, fresh.gradient(other)[1])
+
+
+def test_with_converging_step_refines_where_the_newton_solve_fails():
+    """u = 1 switched on at t = 0 from the straight arm (N = 50, Test 2's I) is too violent for the
+    implicit step at h = 1e-3: the fixed-step rollout diverges (J = inf for the line searches, an
+    error for the gradient); with_converging_step takes the whole horizon at h / 2, where it converges;
+    an explicit objective is returned as it is."""
+    from warp_softarm.errors import SimulationDiverged
+    from warp_softarm.model.presets import get_preset, params_from_preset
+
+    pr = get_preset("paper-dynamic-test2")
+    pr["nodes"] = 50
+    p = params_from_preset(pr)
+    obj = DynamicObjective(p, T=0.03, dt=1e-3, integrator="implicit")
+    u = obj.constant_control(np.full(51, 1.0))
+    assert obj.substeps == 1 and np.isinf(obj.forward(u, allow_divergence=True).total_J[0])
+    with pytest.raises(SimulationDiverged, match="implicit step h = 0.001"):
+        obj.gradient(u)
+    fine = obj.with_converging_step(u)
+    assert fine.substeps == 2 and np.isfinite(fine.gradient(u)[1]).all()
+    explicit = DynamicObjective(p, T=0.03, dt=1e-3)
+    assert explicit.with_converging_step(u) is explicit

@@ -233,6 +233,7 @@ class DynamicObjective:
                  newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
                  adjoint: str = "lanes", initial_state=None, obstacle=None, obstacle_tau: float | None = None,
                  obstacle_friction: float = 0.0, grasp_object=None, grasp_weight=None, integrator: str = "explicit"):
+        self._arguments = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         if adjoint not in ADJOINTS:
             raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
         from warp_softarm.dynamics.integrator import INTEGRATORS
@@ -766,6 +767,28 @@ class DynamicObjective:
         return parts, grad
 
     # ------------------------------------------------------------------ implicit integrator
+    def with_converging_step(self, u, max_doublings: int = 4) -> "DynamicObjective":
+        """This objective, or for the implicit integrator the same one at 2, 4, ... 2^max_doublings
+        times its substeps, the first whose rollout of u converges.
+
+        The implicit objective differentiates a fixed-step map (no step halving: J stays a smooth
+        function of u), so where a step is too large for the Newton solve (paper Test 2: u switched
+        on at t = 0 launches bending waves; N = 50 fails at t = 0.013 with h = 1e-3) the whole
+        horizon takes the smaller step, chosen once at the start (the optimizer's trial controls
+        that still fail count as J = inf in its line searches). Raises SimulationDiverged when
+        even the finest step fails."""
+        from warp_softarm.errors import SimulationDiverged
+
+        obj = self
+        for k in range(max_doublings + 1):
+            if obj.integrator != "implicit" or np.all(np.isfinite(obj.forward(u, allow_divergence=True).total_J)):
+                return obj
+            if k == max_doublings:
+                break
+            obj = DynamicObjective(**{**self._arguments, "substeps": 2 * obj.substeps})
+        raise SimulationDiverged(f"the implicit rollout of the start control did not converge even at "
+                                 f"{obj.substeps} substeps (h = {obj.step:.3g})")
+
     def _implicit_adjoint(self):
         """The implicit integrator's rollout and adjoint (integrator="implicit"): the wp.Tape
         replay of control/kernels/implicit_taped.py, whose solves' adjoint is the implicit

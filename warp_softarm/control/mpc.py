@@ -549,6 +549,9 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
     rest = None if q_start is None else (q_start, np.zeros_like(q_start))
     full = DynamicObjective(plist, uniq, T=T, substeps=sub, batch=len(uniq), initial_state=rest, **common)
     u_start = full.constant_control(u0)
+    if substeps is None:  # the implicit model's fixed step: finer where its Newton solve fails (with_converging_step)
+        full = full.with_converging_step(u_start)
+        sub = full.substeps
     open_res = optimize_control(full, u_start, method=st.method, max_iterations=st.open_loop_iterations)
     q_plant = None if q_start is None else q_start[inverse]
     plant_open = Plant(plist, scenarios, targets=tgt0, dt=dt, substeps=substeps, q0=q_plant, device=device)
@@ -570,6 +573,8 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
         obj = DynamicObjective(plist, plant.target_at(t_k), T=horizon, substeps=sub, batch=B, initial_state=(q, v),
                                **common)
         warm = u_prev[:, :obj.control_times.size] if k == 0 else _shifted(u_prev, shift, obj.control_times.size)
+        if substeps is None:
+            obj = obj.with_converging_step(warm)
         res = optimize_control(obj, warm, method=st.method, max_iterations=st.iterations)
         seconds.append(time.perf_counter() - t0)
         times = t_k + obj.control_times

@@ -595,6 +595,8 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
                            segment_intervals=segment_intervals, substeps=substeps, device=device,
                            integrator=integrator)
     u_s = obj.constant_control(static.u)
+    if substeps is None:
+        obj = obj.with_converging_step(u_s)  # the implicit fixed-step map: smaller steps where Newton fails
     res = optimize_control(obj, u_s, method=method, max_iterations=max_iterations, gtol=gtol, ftol=ftol,
                            callback=callback)
     trajs = []
