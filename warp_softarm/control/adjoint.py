@@ -956,7 +956,7 @@ class DynamicObjective:
                               pool["CPq"], pool["CPv"], pool["CPo"], pool["CPl"],
                               *self._implicit_storage(pool), *self._implicit_step_rows(pool), *adj, pool["adj_q"],
                               pool["adj_v"], u_grad,
-                              pool["jq"], pool["kinetic"], pool["status"], self.obstacle], device=dev)
+                              pool["jq"], pool["kinetic"], pool["status"]], device=dev)
         # earlier segments' recomputes overwrote the storage; one segment leaves u's own steps there
         self._stored_u = None
         status = pool["status"].numpy()

@@ -10,7 +10,9 @@ rollout, step by step ``implicit_step.implicit_substep`` (Newton on the banded K
 taped tolerances, no step halving), from a checkpoint of (q, v, v_n-1, Lambda) (the predictor's
 previous velocity and the multipliers' warm start, so that a segment replays the horizon's
 iterates bit for bit). The segment stores q_i, v_i, the converged Lambda_i, the velocity
-multipliers mu_i and the control targets of the midpoint forces.
+multipliers mu_i and the control targets of the midpoint forces; the replay stores the same for
+the last segment, so a gradient right after it (a line search's accepted trial) sweeps that
+segment back without a recompute (``recompute = 0``).
 
 Reverse sweep, per step (state q, v -> x, v'; y = (q + x)/2, vh = (x - q)/h):
 
@@ -30,11 +32,11 @@ physics.control_target_du (the terms' own second derivatives, physics/terms.py; 
 fused_adjoint.force_adjoint applies to the explicit step) and F_f is linear and symmetric (the
 friction pass applied to g). Nothing of the physics is written here.
 
-Why hand-written (the tape stays the reference): the taped gradient costs 8.7x one vector-lane
-forward at N = 50, B = 64 and 10.7x at N = 200, B = 1 (docs/dynamics.md): it replays the one-arm
+Why hand-written (the tape stays the reference): the taped gradient costs 7-25x one vector-lane
+forward (N = 50, 200; B = 1, 64; 100 steps; benchmarks/bench_dynamics.md): it replays the one-arm
 kernel with ~10 launches and fresh arrays per step; Warp's reverse mode cannot run the Newton
-solve or the banded sweeps (loop-carried recursions) inside one kernel. Measured cost of this
-one: docs/dynamics.md and benchmarks/bench_dynamics.md.
+solve or the banded sweeps (loop-carried recursions) inside one kernel. This one: 1.4-2.1x cold,
+0.6-1.1x right after the line search's forward (same sizes; docs/dynamics.md has T = 2 too).
 """
 
 
@@ -45,9 +47,8 @@ import numpy as np
 import warp as wp
 
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
-from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_kernels, lane_masks
+from warp_softarm.dynamics.kernels.implicit_step import BAND, implicit_kernels, lane_masks
 from warp_softarm.dynamics.kernels.rollout_groups import group_joint_array, rollout_groups
-from warp_softarm.physics.contact import contact
 from warp_softarm.physics.terms import physics, precision_factory
 
 
@@ -135,7 +136,6 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     IL = IK.layout
     FL = implicit_storage(precision, lanes)
     M = lane_masks(precision)
-    CT = contact(precision)
     KL = IL.lanes
     get_xy, set_xy, link_xy, times, dot_xy, zero_like, splat = (C.get_xy, C.set_xy, C.link_xy, P.times, P.dot_xy,
                                                                   P.zero_like, P.splat)
@@ -433,7 +433,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         adj_q: IL.Rows, adj_v: IL.Rows,
         # out
         u_grad: P.Controls, jq_out: wp.array(dtype=R), kinetic_out: wp.array(dtype=R),
-        status_out: wp.array(dtype=int), obstacle: CT.Obstacle,
+        status_out: wp.array(dtype=int),
     ):
         i = wp.tid()
         pa = i % joint.shape[0]
