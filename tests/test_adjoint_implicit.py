@@ -249,3 +249,17 @@ def test_with_converging_step_refines_where_the_newton_solve_fails():
     assert fine.substeps == 2 and np.isfinite(fine.gradient(u)[1]).all()
     explicit = DynamicObjective(p, T=0.03, dt=1e-3)
     assert explicit.with_converging_step(u) is explicit
+
+
+def test_per_arm_parameters():
+    """B different arms (friction, density, a deactivation set) in one implicit objective: lanes and
+    fused against the tape to round-off (measured 2.5e-14, 3.1e-14)."""
+    ps = [make_params(N), make_params(N, beta=0.5, gamma=0.02, rho=1.5), make_params(N, deactivate=[(0.3, 0.6)])]
+    kw = dict(T=0.02, dt=1e-3, integrator="implicit")
+    tape = DynamicObjective(ps, **kw, adjoint="tape")
+    u = np.random.default_rng(3).uniform(-0.9, 0.9, tape.control_shape) * tape.control_mask[:, None, :]
+    pt, gt = tape.gradient(u)
+    for adjoint in ("lanes", "fused"):
+        pl, gl = DynamicObjective(ps, **kw, adjoint=adjoint).gradient(u)
+        assert np.allclose(pl.total_J, pt.total_J, rtol=ROUNDOFF, atol=0)
+        assert np.max(np.abs(gl - gt)) <= ROUNDOFF * np.max(np.abs(gt))
