@@ -37,7 +37,7 @@ def _problem(adjoint="tape", batch=2, rows=None, **kw):
     targets = np.stack([[0.3 - 0.05 * i, -0.4 - 0.02 * i] for i in b])
     rows = b if rows is None else np.asarray(rows)
     q0 = initial_positions(p, batch, kappa)[rows]
-    obj = DynamicObjective(p, targets[rows], T=0.02, dt=1e-3, batch=len(rows),
+    obj = DynamicObjective(p, targets[rows], T=0.02, dt=1e-3, control_dt=0.01, batch=len(rows),
                            initial_state=(q0, np.zeros_like(q0)), integrator="implicit", adjoint=adjoint, **kw)
     return p, q0, obj, u[rows] * obj.control_mask[:, None, :]
 
@@ -194,7 +194,7 @@ def test_implicit_gradient_from_a_moving_state():
     tr = simulate(p, np.where(p.controlled, 0.8, 0.0), T=0.04, dt=2e-3)
     q, v = tr.q[-1], tr.qdot[-1]
     assert np.max(np.abs(v)) > 0.1
-    kw = dict(T=0.02, dt=1e-3, initial_state=(q, v), integrator="implicit")
+    kw = dict(T=0.02, dt=1e-3, control_dt=0.01, initial_state=(q, v), integrator="implicit")
     tape, lanes = DynamicObjective(p, **kw, adjoint="tape"), DynamicObjective(p, **kw)
     u = np.random.default_rng(1).uniform(-0.5, 0.5, lanes.control_shape) * lanes.control_mask[:, None, :]
     pt, gt = tape.gradient(u)
@@ -255,7 +255,7 @@ def test_per_arm_parameters():
     """B different arms (friction, density, a deactivation set) in one implicit objective: lanes and
     fused against the tape to round-off (measured 2.5e-14, 3.1e-14)."""
     ps = [make_params(N), make_params(N, beta=0.5, gamma=0.02, rho=1.5), make_params(N, deactivate=[(0.3, 0.6)])]
-    kw = dict(T=0.02, dt=1e-3, integrator="implicit")
+    kw = dict(T=0.02, dt=1e-3, control_dt=0.01, integrator="implicit")
     tape = DynamicObjective(ps, **kw, adjoint="tape")
     u = np.random.default_rng(3).uniform(-0.9, 0.9, tape.control_shape) * tape.control_mask[:, None, :]
     pt, gt = tape.gradient(u)

@@ -190,7 +190,7 @@ def test_diverged_lanes_are_inf_and_leave_their_neighbours_alone():
     from warp_softarm.control.adjoint import DynamicObjective
     from warp_softarm.errors import SimulationDiverged
 
-    kw = dict(T=0.1, dt=5e-3, substeps=1, adjoint="lanes")
+    kw = dict(T=0.1, dt=5e-3, control_dt=0.01, substeps=1, adjoint="lanes")
     obj = DynamicObjective(_stiff_params(), [0.3, -0.5], batch=ARMS, **kw)
     u = np.sign(np.random.default_rng(1).normal(size=obj.control_shape)) * obj.control_mask[:, None, :]
     calm = np.array([1, 4])

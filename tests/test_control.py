@@ -124,7 +124,8 @@ def test_diverged_trial_is_inf_for_line_searches(adjoint):
     from warp_softarm.control.adjoint import DynamicObjective
     from warp_softarm.errors import SimulationDiverged
 
-    obj = DynamicObjective(_stiff_params(), [0.3, -0.5], T=0.1, dt=5e-3, substeps=1, adjoint=adjoint)
+    obj = DynamicObjective(_stiff_params(), [0.3, -0.5], T=0.1, dt=5e-3, control_dt=0.01, substeps=1,
+                          adjoint=adjoint)
     u = np.sign(np.random.default_rng(1).normal(size=obj.control_shape)) * obj.control_mask[:, None, :]
     assert np.isinf(obj.forward(u, allow_divergence=True).total_J[0])
     with pytest.raises(SimulationDiverged):
@@ -295,15 +296,16 @@ def test_hessian_vector_products_are_symmetric():
     assert np.all(hessian_vector_product(obj, u, np.zeros_like(v), g) == 0.0)
 
 
-def test_default_control_grid_is_10_ms_and_divides_T():
+def test_default_control_grid_is_50_ms_and_divides_T():
     from warp_softarm.control.adjoint import CONTROL_DT, DynamicObjective, default_control_dt
 
-    assert CONTROL_DT == pytest.approx(0.01)
-    assert default_control_dt(2.0, 1e-3) == pytest.approx(0.01)
-    assert default_control_dt(0.015, 1e-3) == pytest.approx(0.005)  # 15 intervals: 5 divides, 10 does not
-    assert default_control_dt(0.1, 0.02) == pytest.approx(0.02)  # never below dt
-    obj = DynamicObjective(make_small_params(), None, T=0.05, dt=1e-3)
-    assert obj.control_dt == pytest.approx(0.01) and obj.control_times.size == 6
+    assert CONTROL_DT == pytest.approx(0.05)
+    assert default_control_dt(2.0, 1e-3) == pytest.approx(0.05)
+    assert default_control_dt(0.03, 1e-3) == pytest.approx(0.03)  # T itself when T < 50 ms
+    assert default_control_dt(0.07, 1e-3) == pytest.approx(0.035)  # 70 intervals: 35 divides, 50 does not
+    assert default_control_dt(0.16, 0.08) == pytest.approx(0.08)  # never below dt
+    obj = DynamicObjective(make_small_params(), None, T=0.2, dt=1e-3)
+    assert obj.control_dt == pytest.approx(0.05) and obj.control_times.size == 5
 
 
 def make_small_params():
@@ -387,7 +389,7 @@ def test_paper_dynamic_test2_observations():
 @pytest.mark.slow
 def test_paper_dynamic_test2_cli_robust_observations_and_step_converged_J(tmp_path):
     """`softarm control --preset paper-dynamic-test2` as `softarm paper` runs it (30 L-BFGS
-    iterations, the 10 ms control grid, half the stability limit: 24 substeps; ~60 s). Asserted: the
+    iterations, the 50 ms control grid, half the stability limit: 24 substeps; ~60 s). Asserted: the
     observations that held in every run we measured (docs/control.md): J(u^d) < J(u^s) and the tip
     within 0.05 of q* for most of [0, T]; result.json reports the stationarity; and J(u^d) is
     converged in the internal step: halving it moves J by less than 0.5% (measured 0.07%; at the

@@ -70,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--T", type=float, default=None, help="horizon T (default: the preset's, 2)")
     parser.add_argument("--dt", type=float, default=None, help="output interval (default: the preset's, 1e-3)")
     parser.add_argument("--control-dt", type=float, default=None,
-                        help="spacing of the control time grid, a multiple of dt (default: 10 ms, or the "
+                        help="spacing of the control time grid, a multiple of dt (default: 50 ms, or the "
                              "largest multiple of dt below it that divides T; see docs/control.md)")
     parser.add_argument("--tau", type=float, default=None, help="target penalty tau (default 1e-4)")
     parser.add_argument("--weights", type=float, nargs=3, metavar=("A_Q", "A_U", "A_V"), default=None,

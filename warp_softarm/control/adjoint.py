@@ -69,8 +69,12 @@ NEWTON_ITERATIONS = 5
 #: apart. On the output grid (1 ms) the optimizer of the paper's dynamic Test 2 whips the arm into
 #: motions the stability-limited step does not resolve (kinetic energy up to 29 against 2.8; J =
 #: 190 at 13 internal steps per ms but 558 at 26) and its gradient is rough (|dJ/du| ~ 1e39).
-#: With 10 ms samples J changes by 0.06% when the step is halved (docs/control.md).
-CONTROL_DT = 0.01
+#: With 10 ms samples J changes by 0.06% when the step is halved, but L-BFGS crawls: 50 ms samples
+#: (a 10 Hz control bandwidth, above the arm's slow physics of a few Hz) reach far lower J in the
+#: same iterations on Test 2 (J = 72.1 after 30, 55.8 after 100, against 160.1 and 116.6 with 10 ms;
+#: 25 ms: 106.4 and 65.5; 100 ms: 79.6 and 70.6) and on a second target (0.5, -0.5: 103.8 against
+#: 220.6 after 60); halving the step then moves J by 0.025% (docs/control.md).
+CONTROL_DT = 0.05
 
 
 #: Internal step of the control rollouts as a fraction of the explicit stability limit. The optimizer
@@ -203,7 +207,7 @@ class DynamicObjective:
         T, dt: horizon and output interval (T a multiple of dt).
         tau: target penalty; sets a_q = 1/(2 tau) unless ``weights`` is given.
         control_dt: spacing of the control time grid (a multiple of dt; default
-            :func:`default_control_dt`, 10 ms where dt divides it).
+            :func:`default_control_dt`, 50 ms where dt divides it).
         batch: B (default: the largest leading dimension of params and targets).
         substeps: internal steps per output interval (default :func:`control_substeps`: half the
             explicit stability limit).

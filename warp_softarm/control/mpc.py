@@ -65,7 +65,7 @@ from warp_softarm.physics.table import build_model, joint_table
 #: docs/control.md): with 0.2 s plans the closed loop lets the hold drift (J 2.7x the open loop's),
 #: with 0.3 and 0.4 s it holds it to 0.1% in J and tracks a moving target 4-4.3x better.
 HORIZON = 0.3
-#: Default re-plan interval (s): five 10 ms control samples of each plan are applied.
+#: Default re-plan interval (s): one 50 ms control interval of each plan is applied.
 REPLAN_INTERVAL = 0.05
 #: Default L-BFGS iterations per plan (warm-started plans need few: 3, 5 and 8 iterations track
 #: the moving target 3.2x, 4.3x and 5.2x better than the open loop, docs/control.md).
@@ -98,7 +98,7 @@ class MPCSettings:
             horizon (default REPLAN_INTERVAL).
         iterations: L-BFGS iterations per plan (default ITERATIONS).
         control_dt: spacing of the plans' control samples (default: the largest multiple of dt
-            that is at most CONTROL_DT = 10 ms and divides the re-plan interval).
+            that is at most CONTROL_DT = 50 ms and divides the re-plan interval).
         open_loop_iterations: L-BFGS iterations of the open-loop baseline (default: iterations x
             the number of plans, the closed loop's total).
         method: the optimizer of the plans and of the open loop (``optimize_control``'s method;
