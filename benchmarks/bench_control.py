@@ -1,8 +1,11 @@
 """Cost of one gradient of the dynamic functional J relative to the fastest forward of the same batch.
 
 Setting: the paper's dynamic Test 2 (N = 50, dt = 1e-3, internal step from the stability estimate,
-T = 2 unless --T shortens it), controls on the 1e-3 grid, u = the constant 0.5 (any control costs
-the same), one CPU core (Warp's CPU backend runs a launch on one thread).
+T = 2 unless --T shortens it), controls on the library's grid (CONTROL_DT), u = the constant 0.5
+(any control costs the same), one CPU core (Warp's CPU backend runs a launch on one thread).
+--grasp times the dynamic grasp functional instead (issue 13): paper Test 5's circle in the
+dynamics (its inside term, tau_c = tau) and the grasp term integrated in time in place of the tip
+term, the forward being ``simulate`` with the same obstacle.
 
 - "forward" is what users run: ``integrator.simulate`` (the ``softarm simulate`` path: the
   vector-lane rollout of dynamics/kernels/rollout_groups.py, 8 float32 / 4 float64 arms per
@@ -22,7 +25,7 @@ thread, and on a machine shared with other jobs CPU time is steadier than wall t
 Optionally (--converge) the paper's dynamic Test 2 optimization end to end.
 
     .venv/bin/python benchmarks/bench_control.py [--T 2] [--batches 64 1024] [--precisions float64 float32]
-                                                 [--adjoints lanes fused tape] [--converge]
+                                                 [--adjoints lanes fused tape] [--grasp] [--converge]
 
 Notes for the table: the hand-written JAX model's checkpointed reverse-mode gradient took 30.8 s
 at B = 64, N = 50, T = 2, float64 on this machine (issue 15).
@@ -45,6 +48,7 @@ def main(argv=None):
     ap.add_argument("--precisions", nargs="+", default=["float64", "float32"], choices=["float64", "float32"])
     ap.add_argument("--segment-intervals", type=int, default=None)
     ap.add_argument("--adjoints", nargs="+", default=["lanes"], choices=["lanes", "fused", "tape"])
+    ap.add_argument("--grasp", action="store_true", help="the dynamic grasp functional of paper Test 5")
     ap.add_argument("--converge", action="store_true", help="also time the paper's dynamic Test 2 end to end")
     ap.add_argument("--max-iterations", type=int, default=20)
     ap.add_argument("--discretization", default=None, help="consistent or paper (default: the library's)")
@@ -60,7 +64,16 @@ def main(argv=None):
     pre = get_preset("paper-dynamic-test2")
     pre["nodes"] = args.nodes
     p = params_from_preset(pre, discretization=args.discretization)
-    print(f"dynamic Test 2, N = {args.nodes}, T = {args.T}, dt = 1e-3, discretization {args.discretization or 'default'}")
+    grasp, obstacle = {}, {}
+    if args.grasp:
+        from warp_softarm.statics.grasp import GraspWeight, object_from_spec
+
+        gpre = get_preset("paper-test5")
+        circle = object_from_spec(gpre["object"])
+        obstacle = dict(obstacle=circle, obstacle_tau=gpre["tau"])
+        grasp = dict(obstacle, grasp_object=circle, grasp_weight=GraspWeight.from_spec(gpre["grasp_weight"]))
+    problem = "dynamic grasp of Test 5's circle" if args.grasp else "dynamic Test 2"
+    print(f"{problem}, N = {args.nodes}, T = {args.T}, dt = 1e-3, discretization {args.discretization or 'default'}")
     print("forward = integrator.simulate (vector-lane rollout + per-frame observables); line-search = "
           "DynamicObjective.forward; ratio = gradient / forward")
     print(f"{'batch':>5} {'precision':>9} {'adjoint':>7} {'lanes':>5} {'substeps':>8} {'segments':>8} "
@@ -71,21 +84,21 @@ def main(argv=None):
             plist = [p] * B
             for adjoint in args.adjoints:
                 kw = dict(T=args.T, dt=1e-3, tau=pre["tau"], batch=B, segment_intervals=args.segment_intervals,
-                          precision=precision)
+                          precision=precision, **grasp)
                 obj = DynamicObjective(plist, pre["target"], adjoint=adjoint, **kw)
                 u = 0.5 * obj.constant_control(np.ones((B, args.nodes + 1)))
                 # compile outside the timings (the same kernels: precision and lanes)
                 small = DynamicObjective(plist, pre["target"], T=1e-3, dt=1e-3, substeps=1, adjoint=adjoint,
-                                         batch=B, precision=precision)
+                                         batch=B, precision=precision, **grasp)
                 us = small.constant_control(np.zeros(args.nodes + 1))
                 small.gradient(us)
                 small.forward(us)
                 simulate(plist, small.tabulated(us), T=1e-3, dt=1e-3, targets=pre["target"], precision=precision,
-                         substeps=1)
+                         substeps=1, **obstacle)
                 obj.memory_bytes()  # allocates the pools outside the timings
                 t0 = time.process_time()
                 simulate(plist, obj.tabulated(u), T=args.T, dt=1e-3, targets=pre["target"], precision=precision,
-                         substeps=obj.substeps)
+                         substeps=obj.substeps, **obstacle)
                 t_fwd = time.process_time() - t0
                 t0 = time.process_time()
                 obj.gradient(u)
