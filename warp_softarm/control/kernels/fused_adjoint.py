@@ -482,17 +482,17 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         return dot_xy(x - tx, y - ty, x - tx, y - ty)
 
     @wp.func
-    def force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, target: Any, n: int, link_length: R,
-                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, glo: Any, ghi: Any,
-                      ob: CT.Obstacle):
-        """qbar += (dF/dq)^T fbar, (glo, ghi) += the shares of u[lo], u[hi] in (dF/du)^T fbar (fbar_0
-        ignored: F_0 = 0; flush_control_grad adds them to u_grad); ``target``: the control targets
-        the replay's forces used (stored: no second sine).
+    def conservative_force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, target: Any, n: int,
+                                   link_length: R, u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any,
+                                   qbar: Any, glo: Any, ghi: Any):
+        """qbar += (dF/dq)^T fbar, (glo, ghi) += the shares of u[lo], u[hi] in (dF/du)^T fbar for the
+        terms' forces F = -dV/dq (fbar_0 ignored: F_0 = 0; flush_control_grad adds the shares to
+        u_grad); ``target``: the control targets the forces used (stored: no second sine). Also the
+        implicit adjoint's (control/kernels/implicit_adjoint.py: q the midpoint y, no object).
 
         F = -Delta^T g (g_k = dV/dd_k), so with gbar = -Delta fbar per joint (abar, bbar):
         dbar = H_d gbar (physics.joint_hessian_product_xy), qbar += Delta^T dbar, and the target's
-        share d(grad V_k . gbar)/dtarget_k times dtarget_k/du_k. An object adds its Hessian-vector
-        product (physics/contact.py: F_obs = -grad V_obs, qbar -= H_obs fbar).
+        share d(grad V_k . gbar)/dtarget_k times dtarget_k/du_k.
         """
         zero = zero_like(joint[pa, 0].inv_mass)
         zero_row(dbar, i, n, zero)
@@ -533,6 +533,15 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             x, y = get_xy(qbar, i, j)
             dx, dy = get_xy(dbar, i, j)
             set_xy(qbar, i, j, x + dx - nx, y + dy - ny)
+
+    @wp.func
+    def force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, target: Any, n: int, link_length: R,
+                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, glo: Any, ghi: Any,
+                      ob: CT.Obstacle):
+        """conservative_force_adjoint, and an object's Hessian-vector product (physics/contact.py:
+        F_obs = -grad V_obs, qbar -= H_obs fbar)."""
+        conservative_force_adjoint(joint, pa, i, batch, q, target, n, link_length, u, lo, hi, w, fbar, dbar, qbar,
+                                   glo, ghi)
         if ob.active != 0:
             L.obstacle_adjoint(ob, i, batch, q, fbar, qbar)
 
@@ -545,7 +554,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         steps) in these per-thread rows and adds them to u_grad once, instead of a scattered
         read-modify-write of u_grad per step, joint and lane (the lanes adjoint: within the noise
         of the shared machine, 1.81-1.88 s against 1.85-1.86 s after a line search at B = 64,
-        N = 50, T = 0.2, float64; control/kernels/implicit_adjoint.py sums the same way)."""
+        N = 50, T = 0.2, float64; control/kernels/implicit_adjoint.py calls this one)."""
         if lo >= 0:
             for k in range(n):
                 L.add_control_grad(u_grad, i, batch, lo, hi, k, glo[i, k], ghi[i, k])
@@ -840,7 +849,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         copy_row(xbar, i, n, adj_v)
 
     return _pytypes.SimpleNamespace(physics=P, layout=L, lanes=lanes, segment_adjoint=segment_adjoint,
-                                    replay_forward=replay_forward)
+                                    replay_forward=replay_forward,
+                                    conservative_force_adjoint=conservative_force_adjoint,
+                                    flush_control_grad=flush_control_grad)
 
 
 def fused_adjoint(precision) -> _pytypes.SimpleNamespace:

@@ -27,10 +27,11 @@ Reverse sweep, per step (state q, v -> x, v'; y = (q + x)/2, vh = (x - q)/h):
                            qbar += -eta + (impulse in q) + 1/2 (dF/dy)^T g - 1/h F_f(g),
                            vbar += -h eta,  ubar += (dF/du)^T g,   g = -h^2/2 W eta
 
-where (dF/dy)^T g and its control share come from physics.joint_hessian_product_xy and
-physics.control_target_du (the terms' own second derivatives, physics/terms.py; the product
-fused_adjoint.force_adjoint applies to the explicit step) and F_f is linear and symmetric (the
-friction pass applied to g). Nothing of the physics is written here.
+where (dF/dy)^T g and its control share are fused_adjoint's conservative_force_adjoint (the
+explicit step's force adjoint, from physics.joint_hessian_product_xy and physics.control_target_du:
+the terms' own second derivatives, physics/terms.py), the shares summed per control interval by its
+flush_control_grad, and F_f is linear and symmetric (the friction pass applied to g). Nothing of the
+physics is written here.
 
 Why hand-written (the tape stays the reference): the taped gradient costs 7-25x one vector-lane
 forward (N = 50, 200; B = 1, 64; 100 steps; benchmarks/bench_dynamics.md): it replays the one-arm
@@ -46,6 +47,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from warp_softarm.control.kernels.fused_adjoint import adjoint_kernels
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
 from warp_softarm.dynamics.kernels.implicit_step import BAND, implicit_kernels, lane_masks
 from warp_softarm.dynamics.kernels.rollout_groups import group_joint_array, rollout_groups
@@ -135,6 +137,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     IK = implicit_kernels(precision, lanes)
     IL = IK.layout
     FL = implicit_storage(precision, lanes)
+    FA = adjoint_kernels(precision, lanes)  # the explicit adjoint's: the force adjoint, the control sums
     M = lane_masks(precision)
     KL = IL.lanes
     get_xy, set_xy, link_xy, times, dot_xy, zero_like, splat = (C.get_xy, C.set_xy, C.link_xy, P.times, P.dot_xy,
@@ -185,77 +188,6 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         for lane in range(wp.static(KL)):
             if IL.owns(i, lane, batch) != 0:
                 out[IL.arm_of(i, lane, batch)] = M.lane_value(value, lane)
-
-    @wp.func
-    def control_du(jp: Any, u: P.Controls, i: int, batch: int, lo: int, hi: int, w: R, k: int, zero: Any):
-        """d sin(alpha_k clip(u_k(t))) / du_k per lane (physics.control_target_du)."""
-        du = zero
-        for lane in range(wp.static(KL)):
-            uk = P.control_at(u, IL.arm_of(i, lane, batch) % u.shape[0], lo, hi, w, k)
-            du = M.with_lane(du, lane, P.control_target_du(uk, M.lane_value(jp.alpha, lane),
-                                                           M.lane_value(jp.u_bound, lane)))
-        return du
-
-    @wp.func
-    def flush_control_grad(u_grad: P.Controls, i: int, batch: int, lo: int, hi: int, n: int, glo: Any, ghi: Any,
-                           zero: Any):
-        """u_grad[lo] += glo, u_grad[hi] += ghi, then glo = ghi = 0 (nothing while lo < 0): a control
-        interval's steps are summed in these rows, as in fused_adjoint."""
-        if lo >= 0:
-            for k in range(n):
-                for lane in range(wp.static(KL)):
-                    if IL.owns(i, lane, batch) != 0:
-                        ua = IL.arm_of(i, lane, batch) % u_grad.shape[0]
-                        u_grad[ua, lo, k] = u_grad[ua, lo, k] + M.lane_value(glo[i, k], lane)
-                        u_grad[ua, hi, k] = u_grad[ua, hi, k] + M.lane_value(ghi[i, k], lane)
-                glo[i, k] = zero
-                ghi[i, k] = zero
-
-    @wp.func
-    def force_adjoint(joint: Any, pa: int, i: int, batch: int, y: Any, target: Any, n: int, link_length: R,
-                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, glo: Any, ghi: Any):
-        """qbar += (dF/dy)^T fbar and (glo, ghi) += the control samples' shares of (dF/du)^T fbar, F = -dV/dy
-        = -Delta^T g (g_k = dV/dd_k): with gbar = -Delta fbar per joint, dbar = H_d gbar from the terms'
-        own derivatives (physics.joint_hessian_product_xy), qbar += Delta^T dbar, the target's share
-        times physics.control_target_du (the product fused_adjoint.force_adjoint applies)."""
-        zero = zero_like(joint[pa, 0].inv_mass)
-        zero_row(dbar, i, n, zero)
-        ax = zero  # d_0 = (0, -l), the clamp ghost
-        ay = splat(zero, -link_length)
-        abx = zero
-        aby = zero
-        for k in range(n):
-            bx, by = link_xy(y, i, k + 1)
-            f1x, f1y = get_xy(fbar, i, k + 1)
-            bbx = -f1x
-            bby = -f1y
-            if k >= 1:
-                f0x, f0y = get_xy(fbar, i, k)
-                bbx = f0x - f1x
-                bby = f0y - f1y
-            jp = joint[pa, k]
-            dax, day, dbx, dby, dtarget = P.joint_hessian_product_xy(ax, ay, bx, by, abx, aby, bbx, bby, jp,
-                                                                     target[i, k], link_length)
-            if k >= 1:
-                x, yy = get_xy(dbar, i, k)
-                set_xy(dbar, i, k, x + dax, yy + day)
-            x, yy = get_xy(dbar, i, k + 1)
-            set_xy(dbar, i, k + 1, x + dbx, yy + dby)
-            ub = times(dtarget, control_du(jp, u, i, batch, lo, hi, w, k, zero))
-            glo[i, k] = glo[i, k] + (R(1.0) - w) * ub
-            ghi[i, k] = ghi[i, k] + w * ub
-            ax = bx
-            ay = by
-            abx = bbx
-            aby = bby
-        for j in range(1, n + 1):
-            nx = zero
-            ny = zero
-            if j < n:
-                nx, ny = get_xy(dbar, i, j + 1)
-            x, yy = get_xy(qbar, i, j)
-            dx, dy = get_xy(dbar, i, j)
-            set_xy(qbar, i, j, x + dx - nx, yy + dy - ny)
 
     @wp.func
     def record_failures(ok: Any, alive: Any, i: int, batch: int, s: int, status: wp.array(dtype=int)):
@@ -533,11 +465,12 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             # forces F(y) at t_mid: (dF/dy)^T g into force (free), 1/2 of it to q; the control's share
             lo, hi, w = control_interval(u_times, t0 + R(it) * step + step * R(0.5))
             if lo != cur_lo or hi != cur_hi:
-                flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
+                FA.flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
                 cur_lo = lo
                 cur_hi = hi
             zero_row(force, i, n, zero)
-            force_adjoint(joint, pa, i, batch, y, target, n, link_length, u, lo, hi, w, gbar, dbar, force, glo, ghi)
+            FA.conservative_force_adjoint(joint, pa, i, batch, y, target, n, link_length, u, lo, hi, w, gbar, dbar,
+                                          force, glo, ghi)
             # friction F_f(vh), vh = (x - q)/h: linear and symmetric, its adjoint the same pass on g
             IL.friction_forces(joint, pa, i, gbar, n, link_length, fric)
             for j in range(1, n + 1):
@@ -547,7 +480,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 set_xy(qbar, i, j, bx + R(0.5) * fx - inv_h * rx, by + R(0.5) * fy - inv_h * ry)
             set_xy(qbar, i, 0, zero, zero)
             set_xy(vbar, i, 0, zero, zero)
-        flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
+        FA.flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
         for k in range(n + 1):
             x, yy = get_xy(qbar, i, k)
             set_xy(adj_q, i, k, x, yy)
