@@ -40,8 +40,8 @@ GRASP_DT = 1e-3
 #: the iterates: L-BFGS's backtracking from the unit quasi-Newton step stalls there (Test 5: 3
 #: iterations, then a failed line search), where the trust radius adapts (docs/control.md).
 GRASP_METHOD = "newton"
-#: Optimizer iterations of a dynamic grasp (Test 5, N = 50, T = 2: the contact part ends 4.3e-3
-#: from the circle after 15, 2.6e-3 after 30 (178 s on 2 cores); docs/control.md "Dynamic grasping").
+#: Optimizer iterations of a dynamic grasp (Test 5, N = 50, T = 2, 50 ms control grid: the contact
+#: part ends 6.1e-3 from the circle after 30, 74 s on 2 cores; docs/control.md "Dynamic grasping").
 GRASP_MAX_ITERATIONS = 30
 
 
