@@ -424,6 +424,16 @@ class DynamicObjective:
         np.add.at(grad, (slice(None), hi), w[None, :, None] * g_f)
         return ju, ju @ self.frame_weights, grad
 
+    def _segment_frame_weights(self, f0: int, K: int, size: int | None = None) -> np.ndarray:
+        """Quadrature weights of the output frames f0..f0+K of the segment starting at interval f0
+        (padded to size + 1): frame 0 counts in the first segment only, every other frame in the
+        segment that ends there."""
+        fw = np.zeros((K if size is None else size) + 1)
+        fw[1:K + 1] = self.frame_weights[f0 + 1:f0 + K + 1]
+        if f0 == 0:
+            fw[0] = self.frame_weights[0]
+        return fw
+
     def _wp(self, x, dtype, requires_grad=False):
         return wp.array(np.ascontiguousarray(x, dtype=self.types.np_dtype), dtype=dtype, device=self.device,
                         requires_grad=requires_grad)
@@ -668,10 +678,7 @@ class DynamicObjective:
             Q, Vv, Fo = views["Q"], views["V"], views["F"]
             wp.copy(Q[0], q_cp)
             wp.copy(Vv[0], v_cp)
-            fw = np.zeros(self.segment_intervals + 1)
-            fw[1:K + 1] = self.frame_weights[f0 + 1:f0 + K + 1]
-            if f0 == 0:
-                fw[0] = self.frame_weights[0]
+            fw = self._segment_frame_weights(f0, K, self.segment_intervals)
             fw_wp = self._wp(fw, T.real)
             n0 = f0 * self.substeps
             l_real, h = T.real(m.link_length), T.real(self.step)
@@ -741,10 +748,7 @@ class DynamicObjective:
             f0 = seg * self.segment_intervals
             K = min(self.segment_intervals, self.n_intervals - f0)
             last = f0 + K == self.n_intervals
-            fw = np.zeros(K + 1)
-            fw[1:] = self.frame_weights[f0 + 1:f0 + K + 1]
-            if f0 == 0:
-                fw[0] = self.frame_weights[0]
+            fw = self._segment_frame_weights(f0, K)
             wp.launch(kf.segment_adjoint, dim=pool["threads"],
                       inputs=[pool["joint"], T.real(m.link_length), m.nodes, B, u_wp, pool["step_lo"],
                               pool["step_hi"], pool["step_w"], seg, f0 * self.substeps, K * self.substeps,
@@ -947,10 +951,7 @@ class DynamicObjective:
             f0 = seg * self.segment_intervals
             K = min(self.segment_intervals, self.n_intervals - f0)
             last = f0 + K == self.n_intervals
-            fw = np.zeros(K + 1)
-            fw[1:] = self.frame_weights[f0 + 1:f0 + K + 1]
-            if f0 == 0:
-                fw[0] = self.frame_weights[0]
+            fw = self._segment_frame_weights(f0, K)
             wp.launch(self._ikf.segment_adjoint, dim=pool["threads"],
                       inputs=[pool["joint"], T.real(m.link_length), m.nodes, B, u_wp, pool["u_times"], seg,
                               0 if (last and stored) else 1, f0 * self.substeps, K * self.substeps, self.substeps,
