@@ -44,88 +44,24 @@ solve or the banded sweeps (loop-carried recursions) inside one kernel. This one
 import types as _pytypes
 from typing import Any
 
-import numpy as np
 import warp as wp
 
-from warp_softarm.control.kernels.fused_adjoint import adjoint_kernels
+from warp_softarm.control.kernels.fused_adjoint import adjoint_kernels, lane_layout, one_arm_layout
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
 from warp_softarm.dynamics.kernels.implicit_step import BAND, implicit_kernels, lane_masks
-from warp_softarm.dynamics.kernels.rollout_groups import group_joint_array, rollout_groups
+from warp_softarm.dynamics.kernels.rollout_groups import rollout_groups
 from warp_softarm.physics.terms import physics, precision_factory
 
 
 @precision_factory
 def implicit_storage(precision, lanes: int) -> _pytypes.SimpleNamespace:
-    """Rows and per-step storage of the implicit adjoint: one arm per thread, rows (B, N+1) of vec2 and
-    steps (B, S, N+1); or K = lanes arms per thread, rollout_groups' lane rows and (G, S, N+1) lanes."""
-    P = physics(precision)
-    R, V = P.real, P.vec2
-    dtype = P.types.np_dtype
-    if lanes == 0:
-        Steps, RealSteps = wp.array3d(dtype=V), wp.array3d(dtype=R)
-
-        @wp.func
-        def load_row(src: Steps, s: int, i: int, n: int, dst: P.Vec2Rows):
-            for k in range(n + 1):
-                dst[i, k] = src[i, s, k]
-
-        @wp.func
-        def store_row(dst: Steps, s: int, i: int, n: int, src: P.Vec2Rows):
-            for k in range(n + 1):
-                dst[i, s, k] = src[i, k]
-
-        def vec_steps(count, steps, n1, device, first=None):
-            a = np.zeros((count, steps, n1, 2), dtype=dtype)
-            if first is not None:
-                a[:, 0] = first
-            return wp.array(a, dtype=V, device=device)
-
-        return _pytypes.SimpleNamespace(
-            Steps=Steps, RealSteps=RealSteps, load_row=load_row, store_row=store_row, real=R,
-            threads=lambda batch: batch, joint=lambda model, batch: model.joint, vec_steps=vec_steps,
-            vec_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=V, device=device),
-            real_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=R, device=device),
-            real_steps=lambda count, steps, n1, device: wp.zeros((count, steps, n1), dtype=R, device=device))
-    K = int(lanes)
-    RG = rollout_groups(precision, K)
-    RL, LaneRows, LaneSteps = RG.real_lanes, RG.LaneRows, RG.LaneSteps
-
-    @wp.func
-    def load_row(src: LaneSteps, s: int, g: int, n: int, dst: LaneRows):
-        for k in range(n + 1):
-            dst.x[g, k] = src.x[g, s, k]
-            dst.y[g, k] = src.y[g, s, k]
-
-    @wp.func
-    def store_row(dst: LaneSteps, s: int, g: int, n: int, src: LaneRows):
-        for k in range(n + 1):
-            dst.x[g, s, k] = src.x[g, k]
-            dst.y[g, s, k] = src.y[g, k]
-
-    def vec_rows(count, n1, device):
-        r = LaneRows()
-        r.x = wp.zeros((count, n1), dtype=RL, device=device)
-        r.y = wp.zeros((count, n1), dtype=RL, device=device)
-        return r
-
-    def vec_steps(count, steps, n1, device, first=None):
-        """(G, steps, N+1) x and y lanes; ``first`` (B, N+1, 2) per arm into step 0 (padding: the last arm)."""
-        r = LaneSteps()
-        for c in range(2):
-            a = np.zeros((count, steps, n1, K), dtype=dtype)
-            if first is not None:
-                f = np.asarray(first)[..., c]
-                arms = np.minimum(np.arange(count * K), f.shape[0] - 1)
-                a[:, 0] = np.moveaxis(f[arms].reshape(count, K, n1), 1, -1)
-            setattr(r, "xy"[c], wp.array(a, dtype=RL, device=device))
-        return r
-
-    return _pytypes.SimpleNamespace(
-        Steps=LaneSteps, RealSteps=wp.array3d(dtype=RL), load_row=load_row, store_row=store_row, real=RL,
-        threads=lambda batch: -(-batch // K), joint=lambda model, batch: group_joint_array(model, batch, K),
-        vec_steps=vec_steps, vec_rows=vec_rows,
-        real_rows=lambda count, n1, device: wp.zeros((count, n1), dtype=RL, device=device),
-        real_steps=lambda count, steps, n1, device: wp.zeros((count, steps, n1), dtype=RL, device=device))
+    """Rows and per-step storage of the implicit adjoint: fused_adjoint's one_arm_layout (lanes = 0) or
+    lane_layout (K = lanes arms per thread), whose load_row/store_row, vec_steps and real_steps keep
+    their default (B or G, steps, N+1) order (not step_major); plus ``real``, the element type of the
+    banded KKT rows (real, or K-lane real)."""
+    L = one_arm_layout(precision) if lanes == 0 else lane_layout(precision, lanes)
+    real = physics(precision).real if lanes == 0 else rollout_groups(precision, lanes).real_lanes
+    return _pytypes.SimpleNamespace(**vars(L), real=real)
 
 
 @precision_factory
