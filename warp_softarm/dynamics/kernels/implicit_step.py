@@ -413,6 +413,20 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             set_xy(vh_out, i, k, times(inv_step, xx - ox), times(inv_step, xy - oy))
 
     @wp.func
+    def joint_constraint_impulse(joint: Any, pa: int, i: int, j: int, n: int, q_old: Any, lam: Any, zero: Any):
+        """(W G(q_n)^T Lambda)_j = w_j (Lambda_j d_j - Lambda_{j+1} d_{j+1}), d from q_n (no link beyond the tip)."""
+        rx, ry = link_xy(q_old, i, j)
+        rnx = zero
+        rny = zero
+        lam_next = zero
+        if j < n:
+            rnx, rny = link_xy(q_old, i, j + 1)
+            lam_next = lam[i, j + 1]
+        w_j = joint[pa, j].inv_mass
+        return (C.constraint_impulse(w_j, lam[i, j], rx, lam_next, rnx),
+                C.constraint_impulse(w_j, lam[i, j], ry, lam_next, rny))
+
+    @wp.func
     def step_residual(joint: Any, pa: int, i: int, n: int, step: Any, link_length: R, q_old: Any, v_old: Any,
                       x: Any, lam: Any, force: Any, fric: Any, rhs_out: Any):
         """rhs = -(residual) of the step equations (module docstring); returns max_k |C_k| / l^2 at x."""
@@ -421,22 +435,15 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         half_h2 = R(0.5) * times(step, step)
         worst = zero
         for j in range(1, n + 1):
-            w_j = joint[pa, j].inv_mass
-            rx, ry = link_xy(q_old, i, j)
-            rnx = zero
-            rny = zero
-            lam_next = zero
-            if j < n:
-                rnx, rny = link_xy(q_old, i, j + 1)
-                lam_next = lam[i, j + 1]
-            hw = times(half_h2, w_j)
+            hw = times(half_h2, joint[pa, j].inv_mass)
             xx, xy = get_xy(x, i, j)
             ox, oy = get_xy(q_old, i, j)
             vx, vy = get_xy(v_old, i, j)
             fx, fy = get_xy(force, i, j)
             ffx, ffy = get_xy(fric, i, j)
-            res_x = xx - ox - times(step, vx) - times(hw, fx + ffx) + C.constraint_impulse(w_j, lam[i, j], rx, lam_next, rnx)
-            res_y = xy - oy - times(step, vy) - times(hw, fy + ffy) + C.constraint_impulse(w_j, lam[i, j], ry, lam_next, rny)
+            ix, iy = joint_constraint_impulse(joint, pa, i, j, n, q_old, lam, zero)
+            res_x = xx - ox - times(step, vx) - times(hw, fx + ffx) + ix
+            res_y = xy - oy - times(step, vy) - times(hw, fy + ffy) + iy
             dx, dy = link_xy(x, i, j)
             cj = dot_xy(dx, dy, dx, dy) - splat(zero, l2)
             worst = wp.max(worst, wp.abs(cj))
@@ -546,19 +553,10 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         if any_on(ok) != 0:
             # v* = 2 vh - v_n + w G(q_n)^T Lambda / h (into force, free now), then G(q_n+1) v_n+1 = 0
             for j in range(1, n + 1):
-                rx, ry = link_xy(q_old, i, j)
-                rnx = zero
-                rny = zero
-                lam_next = zero
-                if j < n:
-                    rnx, rny = link_xy(q_old, i, j + 1)
-                    lam_next = lam[i, j + 1]
-                w_j = joint[pa, j].inv_mass
                 hx, hy = get_xy(vh, i, j)
                 ox, oy = get_xy(v_old, i, j)
-                set_xy(force, i, j,
-                       R(2.0) * hx - ox + times(inv_step, C.constraint_impulse(w_j, lam[i, j], rx, lam_next, rnx)),
-                       R(2.0) * hy - oy + times(inv_step, C.constraint_impulse(w_j, lam[i, j], ry, lam_next, rny)))
+                ix, iy = joint_constraint_impulse(joint, pa, i, j, n, q_old, lam, zero)
+                set_xy(force, i, j, R(2.0) * hx - ox + times(inv_step, ix), R(2.0) * hy - oy + times(inv_step, iy))
             # the multipliers mu into rhs (free now), sigma = -2 l mu / h
             C.project_velocities(joint, pa, i, n, q, force, cp, dp, R(1.0), force, rhs)
             keep_rows(ok, i, n, force, qd)
