@@ -396,3 +396,45 @@ def test_terms_on_lanes_equal_the_one_arm_terms():
     one_arm = np.concatenate([one_arm, xy], axis=1)
     scale = np.maximum(np.abs(one_arm).max(axis=0), 1e-300)
     assert np.all(np.abs(lane - one_arm).max(axis=0) <= LANES_RTOL * scale), np.abs(lane - one_arm).max(axis=0) / scale
+
+
+#: control_target_du_smooth against control_target_du where it applies (|alpha u| <= 1: the square
+#: root of 1 - s^2 loses at most ~4 ulp there)
+SMOOTH_DU_RTOL = 1e-14
+
+
+@wp.kernel
+def eval_control_du(u: wp.array(dtype=R), alpha: wp.array(dtype=R), bound: R, out: wp.array2d(dtype=R),
+                    lanes_out: wp.array(dtype=RL)):
+    i = wp.tid()
+    s = P.control_target(u[i], alpha[i], bound)
+    out[i, 0] = P.control_target_du(u[i], alpha[i], bound)
+    out[i, 1] = P.control_target_du_smooth(s, alpha[i])
+    out[i, 2] = R(P.control_target_du_is_smooth(u[i], alpha[i], bound))
+    if i % 4 == 0 and i + 3 < u.shape[0]:
+        sl = RL()
+        al = RL()
+        for lane in range(4):
+            sl[lane] = P.control_target(u[i + lane], alpha[i + lane], bound)
+            al[lane] = alpha[i + lane]
+        lanes_out[i // 4] = P.control_target_du_smooth(sl, al)
+
+
+def test_control_target_du_from_the_target():
+    """The fused adjoints' dtarget/du from the stored target sin(alpha u) equals control_target_du
+    wherever control_target_du_is_smooth allows it (inside the clip, |alpha u| <= 1), one arm and on
+    lanes; the clip's kinks and |alpha u| > 1 are left to control_target_du."""
+    rng = np.random.default_rng(9)
+    m = 400
+    u = np.concatenate([rng.uniform(-1.5, 1.5, m - 8), [1.0, -1.0, 1.0 - 1e-12, -1.0 + 1e-12, 0.0, 0.999, -0.999, 1.2]])
+    alpha = np.concatenate([rng.uniform(0.01, 2.0, m - 8), np.full(8, 0.5)])
+    out = wp.zeros((m, 3), dtype=R)
+    lanes = wp.zeros(m // 4, dtype=RL)
+    wp.launch(eval_control_du, dim=m, inputs=[wp.array(u, dtype=R), wp.array(alpha, dtype=R), R(1.0)],
+              outputs=[out, lanes])
+    exact, smooth, flag = out.numpy().T
+    on = flag == 1.0
+    assert np.array_equal(on, (np.abs(u) <= 1.0 - 1e-6) & (np.abs(alpha * u) <= 1.0))
+    assert on.sum() > m // 4 and (~on).sum() > m // 4
+    assert np.all(np.abs(smooth - exact)[on] <= SMOOTH_DU_RTOL * np.abs(exact[on]))
+    assert np.array_equal(lanes.numpy().reshape(-1), smooth)

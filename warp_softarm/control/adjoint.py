@@ -644,7 +644,7 @@ class DynamicObjective:
 
     _FUSED_VEC_ROWS = ("qa", "qb", "v", "vh", "qp", "force", "fric", "tmp", "zbar", "qbar", "qabar", "fbar", "xbar",
                        "ybar")
-    _FUSED_REAL_ROWS = ("tgt", "lam", "mu", "cp", "dp", "glo", "ghi")
+    _FUSED_REAL_ROWS = ("tgt", "lam", "mu", "cp", "dp", "glo", "ghi", "ulo", "uhi")
 
     def gradient(self, u) -> tuple[Parts, np.ndarray]:
         """(Parts, dJ/du (B, M, N+1)); entries off ``control_mask`` are zeroed."""
@@ -853,7 +853,7 @@ class DynamicObjective:
                 "CPo": L.vec_steps(G, n_seg, n1, dev), "CPl": L.real_steps(G, n_seg, n1, dev)}
         for name in self._IMPLICIT_VEC_ROWS + self._IMPLICIT_ADJ_ROWS + ("adj_q", "adj_v"):
             pool[name] = L.vec_rows(G, n1, dev)
-        for name in self._IMPLICIT_REAL_ROWS + ("cp", "dp", "sigma", "lambar", "glo", "ghi"):
+        for name in self._IMPLICIT_REAL_ROWS + ("cp", "dp", "sigma", "lambar", "glo", "ghi", "ulo", "uhi"):
             pool[name] = L.real_rows(G, n1, dev)
         pool["rhs"] = L.real_rows(G, 3 * n, dev)
         real = L.real
@@ -946,7 +946,7 @@ class DynamicObjective:
         for name in ("adj_q", "adj_v"):
             _zero(pool[name])
         pool["status"].zero_()
-        adj = [pool[k] for k in self._IMPLICIT_ADJ_ROWS + ("lambar", "glo", "ghi")]
+        adj = [pool[k] for k in self._IMPLICIT_ADJ_ROWS + ("lambar", "glo", "ghi", "ulo", "uhi")]
         for seg in reversed(range(n_seg)):
             f0 = seg * self.segment_intervals
             K = min(self.segment_intervals, self.n_intervals - f0)

@@ -132,6 +132,17 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         return on
 
     @wp.func
+    def square_root(x: R):
+        return wp.sqrt(x)
+
+    @wp.func
+    def square_root(x: Lanes):
+        r = type(x)()
+        for i in range(len(x)):
+            r[i] = wp.sqrt(x[i])
+        return r
+
+    @wp.func
     def zero_like(x: R):
         """0 of one arm's type."""
         return R(0.0)
@@ -232,6 +243,25 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         if u >= -u_bound and u < u_bound:
             return alpha * wp.cos(alpha * u)
         return R(0.0)
+
+    @wp.func
+    def control_target_du_is_smooth(u: R, alpha: R, u_bound: R) -> int:
+        """1 where control_target_du_smooth gives control_target_du at every u between two such samples:
+        |u| <= (1 - 1e-6) u_bound (strictly inside the clip, with room for the interpolation's rounding in float32)
+        and |alpha u| <= 1 (cos(alpha u) >= 0.54: the square root's error below 4 ulp)."""
+        if wp.abs(u) <= (R(1.0) - R(1e-6)) * u_bound and wp.abs(alpha * u) <= R(1.0):
+            return 1
+        return 0
+
+    @wp.func
+    def control_target_du_smooth(target: Any, alpha: Any):
+        """control_target_du inside the clip from the target s = sin(alpha u) itself: alpha cos(alpha u) =
+        alpha sqrt((1 - s)(1 + s)) where cos(alpha u) > 0 (control_target_du_is_smooth); one arm or lanes.
+
+        No second libm call per lane, joint and step in the fused adjoints, which store the targets
+        (fused_adjoint.next_control_interval has the measurement)."""
+        one = splat(target, R(1.0))
+        return times(alpha, square_root(times(one - target, one + target)))
 
     # ------------------------------------------------------------ bending B_k/(2 l^5), in c
 
@@ -439,12 +469,14 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         types=T, real=R, vec2=V, JointParams=JointParams,
         JointRows=wp.array2d(dtype=JointParams), Vec2Rows=wp.array2d(dtype=V), RealRows=wp.array2d(dtype=R),
         Controls=wp.array3d(dtype=R),
-        times=times, zero_like=zero_like, splat=splat, divide_by=divide_by, reciprocal=reciprocal,
+        times=times, square_root=square_root, zero_like=zero_like, splat=splat, divide_by=divide_by,
+        reciprocal=reciprocal,
         positive_part=positive_part, is_positive=is_positive,
         cross_xy=cross_xy, dot_xy=dot_xy,
         cross2=cross2, clamp_ghost_link=clamp_ghost_link, link_vector=link_vector,
         control_segment=control_segment, control_at=control_at,
         control_target=control_target, control_target_at=control_target_at, control_target_du=control_target_du,
+        control_target_du_is_smooth=control_target_du_is_smooth, control_target_du_smooth=control_target_du_smooth,
         bending_potential=bending_potential, bending_dc=bending_dc, bending_dc2=bending_dc2,
         control_potential=control_potential, control_dc=control_dc, control_dc2=control_dc2,
         control_dc_dtarget=control_dc_dtarget,

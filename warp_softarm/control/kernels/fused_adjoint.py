@@ -30,7 +30,8 @@ the same discrete adjoint in one launch per checkpoint segment:
    in c = d_k x d_{k+1} and p = d_k . d_{k+1} (physics/terms.py: a new term brings its second
    derivatives there, nothing here changes). Subgradients at the kinks follow Warp's autodiff
    (physics.is_positive: the penalty's second derivative is taken where cos(alpha) - p/l^2 > 0;
-   physics.control_target_du: the control passes for -bound <= u < bound), so the result equals
+   physics.control_target_du: the control passes for -bound <= u < bound; inside the clip it is
+   taken from the stored target, physics.control_target_du_smooth), so the result equals
    the tape's to round-off (tests/test_control.py, tests/test_model_terms.py,
    tests/test_adjoint_lanes.py check it).
 
@@ -148,9 +149,29 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
         return t[0], t[1]
 
     @wp.func
-    def control_du(jp: P.JointParams, u: P.Controls, i: int, batch: int, lo: int, hi: int, w: R, k: int):
-        """d sin(alpha_k clip(u_k(t))) / du_k."""
-        return P.control_target_du(P.control_at(u, i % u.shape[0], lo, hi, w, k), jp.alpha, jp.u_bound)
+    def load_controls(joint: P.JointRows, pa: int, u: P.Controls, i: int, batch: int, lo: int, hi: int, n: int,
+                      ulo: P.RealRows, uhi: P.RealRows) -> int:
+        """ulo[i, k] = u[lo, k], uhi[i, k] = u[hi, k] (a single sample: u[0, k] in both); 1 when every
+        joint's samples are physics.control_target_du_is_smooth."""
+        ua = i % u.shape[0]
+        a = lo
+        b = hi
+        if u.shape[1] == 1:
+            a = 0
+            b = 0
+        smooth = int(1)
+        for k in range(n):
+            ulo[i, k] = u[ua, a, k]
+            uhi[i, k] = u[ua, b, k]
+            jp = joint[pa, k]
+            smooth = smooth * P.control_target_du_is_smooth(u[ua, a, k], jp.alpha, jp.u_bound)
+            smooth = smooth * P.control_target_du_is_smooth(u[ua, b, k], jp.alpha, jp.u_bound)
+        return smooth
+
+    @wp.func
+    def control_du(jp: P.JointParams, uk: R):
+        """d sin(alpha_k clip(u_k)) / du_k."""
+        return P.control_target_du(uk, jp.alpha, jp.u_bound)
 
     @wp.func
     def add_control_grad(u_grad: P.Controls, i: int, batch: int, lo: int, hi: int, k: int, glo: R, ghi: R):
@@ -221,7 +242,7 @@ def one_arm_layout(precision) -> _pytypes.SimpleNamespace:
         obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint, contact_damping=contact_damping,
         contact_damping_adjoint=contact_damping_adjoint, grasp_penalty=grasp_penalty, grasp_gradient=grasp_gradient,
         write_real=write_real,
-        kick_with_friction=kick_with_friction, target_xy=target_xy, control_du=control_du,
+        kick_with_friction=kick_with_friction, target_xy=target_xy, load_controls=load_controls, control_du=control_du,
         add_control_grad=add_control_grad, start=start, record_divergence=record_divergence,
         write_outputs=write_outputs, write_segment=write_segment, load_row=load_row, store_row=store_row,
         step_rows=step_rows,
@@ -324,11 +345,35 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
         return tx, ty
 
     @wp.func
-    def control_du(jp: RG.JointLanes, u: P.Controls, g: int, batch: int, lo: int, hi: int, w: R, k: int):
+    def load_controls(joint: GJRows, pa: int, u: P.Controls, g: int, batch: int, lo: int, hi: int, n: int,
+                      ulo: Rows, uhi: Rows) -> int:
+        """The group's u[lo, k] and u[hi, k], lane by lane (a single sample: u[0, k] in both); 1 when
+        every lane's are physics.control_target_du_is_smooth."""
+        a = lo
+        b = hi
+        if u.shape[1] == 1:
+            a = 0
+            b = 0
+        smooth = int(1)
+        for k in range(n):
+            rlo = RL()
+            rhi = RL()
+            jp = joint[pa, k]
+            for lane in range(wp.static(K)):
+                ua = RG.lane_arm(g, lane, batch) % u.shape[0]
+                rlo[lane] = u[ua, a, k]
+                rhi[lane] = u[ua, b, k]
+                smooth = smooth * P.control_target_du_is_smooth(rlo[lane], jp.alpha[lane], jp.u_bound[lane])
+                smooth = smooth * P.control_target_du_is_smooth(rhi[lane], jp.alpha[lane], jp.u_bound[lane])
+            ulo[g, k] = rlo
+            uhi[g, k] = rhi
+        return smooth
+
+    @wp.func
+    def control_du(jp: RG.JointLanes, uk: RL):
         du = RL()
         for lane in range(wp.static(K)):
-            uk = P.control_at(u, RG.lane_arm(g, lane, batch) % u.shape[0], lo, hi, w, k)
-            du[lane] = P.control_target_du(uk, jp.alpha[lane], jp.u_bound[lane])
+            du[lane] = P.control_target_du(uk[lane], jp.alpha[lane], jp.u_bound[lane])
         return du
 
     @wp.func
@@ -436,7 +481,7 @@ def lane_layout(precision, K: int) -> _pytypes.SimpleNamespace:
         joint_row=joint_row, friction=friction, forces=forces, kick_with_friction=kick_with_friction,
         obstacle_forces=obstacle_forces, obstacle_adjoint=obstacle_adjoint, contact_damping=contact_damping,
         contact_damping_adjoint=contact_damping_adjoint, grasp_penalty=grasp_penalty, grasp_gradient=grasp_gradient,
-        write_real=write_real, target_xy=target_xy, control_du=control_du,
+        write_real=write_real, target_xy=target_xy, load_controls=load_controls, control_du=control_du,
         add_control_grad=add_control_grad,
         start=start, record_divergence=record_divergence, write_outputs=write_outputs, write_segment=write_segment,
         load_row=load_row, store_row=store_row, step_rows=step_rows,
@@ -483,11 +528,12 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def conservative_force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, target: Any, n: int,
-                                   link_length: R, u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any,
+                                   link_length: R, ulo: Any, uhi: Any, w: R, smooth: int, fbar: Any, dbar: Any,
                                    qbar: Any, glo: Any, ghi: Any):
         """qbar += (dF/dq)^T fbar, (glo, ghi) += the shares of u[lo], u[hi] in (dF/du)^T fbar for the
         terms' forces F = -dV/dq (fbar_0 ignored: F_0 = 0; flush_control_grad adds the shares to
-        u_grad); ``target``: the control targets the forces used (stored: no second sine). Also the
+        u_grad); ``target``: the control targets the forces used (stored: no second sine); ulo, uhi: the
+        interval's samples u[lo], u[hi] and ``smooth`` their flag (next_control_interval). Also the
         implicit adjoint's (control/kernels/implicit_adjoint.py: q the midpoint y, no object).
 
         F = -Delta^T g (g_k = dV/dd_k), so with gbar = -Delta fbar per joint (abar, bbar):
@@ -518,7 +564,12 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 set_xy(dbar, i, k, x + dax, y + day)
             x, y = get_xy(dbar, i, k + 1)
             set_xy(dbar, i, k + 1, x + dbx, y + dby)
-            ub = times(dtarget, L.control_du(jp, u, i, batch, lo, hi, w, k))
+            # dtarget_k/du_k from the stored target where the interval's samples allow it (smooth), else at
+            # u_k(t) = (1-w) u[lo] + w u[hi] (physics.control_at) from the interval's rows
+            if smooth != 0:
+                ub = times(dtarget, P.control_target_du_smooth(target[i, k], jp.alpha))
+            else:
+                ub = times(dtarget, L.control_du(jp, (R(1.0) - w) * ulo[i, k] + w * uhi[i, k]))
             glo[i, k] = glo[i, k] + (R(1.0) - w) * ub
             ghi[i, k] = ghi[i, k] + w * ub
             ax = bx
@@ -536,12 +587,12 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def force_adjoint(joint: Any, pa: int, i: int, batch: int, q: Any, target: Any, n: int, link_length: R,
-                      u: P.Controls, lo: int, hi: int, w: R, fbar: Any, dbar: Any, qbar: Any, glo: Any, ghi: Any,
+                      ulo: Any, uhi: Any, w: R, smooth: int, fbar: Any, dbar: Any, qbar: Any, glo: Any, ghi: Any,
                       ob: CT.Obstacle):
         """conservative_force_adjoint, and an object's Hessian-vector product (physics/contact.py:
         F_obs = -grad V_obs, qbar -= H_obs fbar)."""
-        conservative_force_adjoint(joint, pa, i, batch, q, target, n, link_length, u, lo, hi, w, fbar, dbar, qbar,
-                                   glo, ghi)
+        conservative_force_adjoint(joint, pa, i, batch, q, target, n, link_length, ulo, uhi, w, smooth, fbar, dbar,
+                                   qbar, glo, ghi)
         if ob.active != 0:
             L.obstacle_adjoint(ob, i, batch, q, fbar, qbar)
 
@@ -560,6 +611,20 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 L.add_control_grad(u_grad, i, batch, lo, hi, k, glo[i, k], ghi[i, k])
                 glo[i, k] = zero
                 ghi[i, k] = zero
+
+    @wp.func
+    def next_control_interval(joint: Any, pa: int, u_grad: P.Controls, u: P.Controls, i: int, batch: int, lo: int,
+                              hi: int, new_lo: int, new_hi: int, n: int, glo: Any, ghi: Any, ulo: Any, uhi: Any,
+                              zero: Any) -> int:
+        """flush_control_grad of the interval (lo, hi), then u[new_lo], u[new_hi] into the rows (ulo, uhi)
+        that the force adjoints interpolate u(t) from; returns the force adjoints' ``smooth`` (1: every
+        joint's dtarget/du from its stored target, physics.control_target_du_smooth).
+
+        Once per control interval instead of a gather (an arm's sample, a modulo) and a libm cos per
+        step, joint and lane: with the smooth path, the lanes gradient after a line search 1.59 ->
+        1.38 s at B = 64, N = 50, T = 0.2, float64 (CPU s, min of 8)."""
+        flush_control_grad(u_grad, i, batch, lo, hi, n, glo, ghi, zero)
+        return L.load_controls(joint, pa, u, i, batch, new_lo, new_hi, n, ulo, uhi)
 
     @wp.func
     def kick_adjoint(joint: Any, pa: int, i: int, xbar: Any, n: int, link_length: R, step: R,
@@ -727,8 +792,9 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         qa: L.Rows, qb: L.Rows, v: L.Rows, vh: L.Rows, qp: L.Rows, force: L.Rows, fric: L.Rows,
         tmp: L.Rows, zbar: L.Rows, qbar: L.Rows, qabar: L.Rows, fbar: L.Rows, xbar: L.Rows, ybar: L.Rows,
         tgt: L.Reals, lam: L.Reals, mu: L.Reals, cp: L.Reals, dp: L.Reals,
-        # the current control interval's shares of u_grad (zero between launches: flush_control_grad)
-        glo: L.Reals, ghi: L.Reals,
+        # the current control interval's shares of u_grad (zero between launches: flush_control_grad) and
+        # its two control samples (next_control_interval)
+        glo: L.Reals, ghi: L.Reals, ulo: L.Reals, uhi: L.Reals,
         # adjoint of the last state in, of the first state out
         adj_q: L.Rows, adj_v: L.Rows,
         # out
@@ -785,6 +851,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         zero_row(fbar, i, n, zero)
         cur_lo = int(-1)  # the control samples whose shares glo, ghi hold
         cur_hi = int(-1)
+        smooth = int(0)
         for ii in range(steps):
             it = steps - 1 - ii
             # the step's stored rows (views)
@@ -814,11 +881,12 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             # forces at q_{i+1}
             s = n0 + it + 1
             if step_lo[s] != cur_lo or step_hi[s] != cur_hi:
-                flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
+                smooth = next_control_interval(joint, pa, u_grad, u, i, batch, cur_lo, cur_hi, step_lo[s], step_hi[s],
+                                               n, glo, ghi, ulo, uhi, zero)
                 cur_lo = step_lo[s]
                 cur_hi = step_hi[s]
-            force_adjoint(joint, pa, i, batch, q1, TGs[it + 1], n, link_length, u, step_lo[s], step_hi[s], step_w[s],
-                          fbar, zbar, qbar, glo, ghi, obstacle)
+            force_adjoint(joint, pa, i, batch, q1, TGs[it + 1], n, link_length, ulo, uhi, step_w[s], smooth, fbar, zbar,
+                          qbar, glo, ghi, obstacle)
             # position projection: adj of q_i (qabar), qp (tmp), vh (ybar)
             zero_row(qabar, i, n, zero)
             zero_row(tmp, i, n, zero)
@@ -839,11 +907,12 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             copy_row(qabar, i, n, qbar)
         # forces at the segment's first state
         if step_lo[n0] != cur_lo or step_hi[n0] != cur_hi:
-            flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
+            smooth = next_control_interval(joint, pa, u_grad, u, i, batch, cur_lo, cur_hi, step_lo[n0], step_hi[n0], n,
+                                           glo, ghi, ulo, uhi, zero)
             cur_lo = step_lo[n0]
             cur_hi = step_hi[n0]
-        force_adjoint(joint, pa, i, batch, q_first, TGs[0], n, link_length, u, step_lo[n0], step_hi[n0], step_w[n0],
-                      fbar, zbar, qbar, glo, ghi, obstacle)
+        force_adjoint(joint, pa, i, batch, q_first, TGs[0], n, link_length, ulo, uhi, step_w[n0], smooth, fbar, zbar,
+                      qbar, glo, ghi, obstacle)
         flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
         copy_row(qbar, i, n, adj_q)
         copy_row(xbar, i, n, adj_v)
@@ -851,7 +920,7 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(physics=P, layout=L, lanes=lanes, segment_adjoint=segment_adjoint,
                                     replay_forward=replay_forward,
                                     conservative_force_adjoint=conservative_force_adjoint,
-                                    flush_control_grad=flush_control_grad)
+                                    flush_control_grad=flush_control_grad, next_control_interval=next_control_interval)
 
 
 def fused_adjoint(precision) -> _pytypes.SimpleNamespace:

@@ -296,7 +296,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         dp: IL.Reals, sigma: IL.Reals,
         # adjoint rows
         qbar: IL.Rows, vbar: IL.Rows, vsbar: IL.Rows, gbar: IL.Rows, ybar: IL.Rows, dbar: IL.Rows,
-        lambar: IL.Reals, glo: IL.Reals, ghi: IL.Reals,
+        lambar: IL.Reals, glo: IL.Reals, ghi: IL.Reals, ulo: IL.Reals, uhi: IL.Reals,
         # adjoint of the last state in, of the first state out
         adj_q: IL.Rows, adj_v: IL.Rows,
         # out
@@ -349,6 +349,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         half_h2 = R(0.5) * step * step
         cur_lo = int(-1)  # the control samples whose shares glo, ghi hold
         cur_hi = int(-1)
+        smooth = int(0)
         for ii in range(steps):
             it = steps - 1 - ii
             FL.load_row(Qs, it, i, n, q_old)
@@ -401,12 +402,13 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             # forces F(y) at t_mid: (dF/dy)^T g into force (free), 1/2 of it to q; the control's share
             lo, hi, w = control_interval(u_times, t0 + R(it) * step + step * R(0.5))
             if lo != cur_lo or hi != cur_hi:
-                FA.flush_control_grad(u_grad, i, batch, cur_lo, cur_hi, n, glo, ghi, zero)
+                smooth = FA.next_control_interval(joint, pa, u_grad, u, i, batch, cur_lo, cur_hi, lo, hi, n, glo, ghi,
+                                                  ulo, uhi, zero)
                 cur_lo = lo
                 cur_hi = hi
             zero_row(force, i, n, zero)
-            FA.conservative_force_adjoint(joint, pa, i, batch, y, target, n, link_length, u, lo, hi, w, gbar, dbar,
-                                          force, glo, ghi)
+            FA.conservative_force_adjoint(joint, pa, i, batch, y, target, n, link_length, ulo, uhi, w, smooth, gbar,
+                                          dbar, force, glo, ghi)
             # friction F_f(vh), vh = (x - q)/h: linear and symmetric, its adjoint the same pass on g
             IL.friction_forces(joint, pa, i, gbar, n, link_length, fric)
             for j in range(1, n + 1):
