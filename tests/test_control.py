@@ -204,7 +204,7 @@ def test_optimizer_stops_on_stationarity_at_a_local_minimum():
     kinetic energy (a_v = 0), which makes the problem badly conditioned (docs/control.md), L-BFGS
     converges in ~40 iterations here."""
     from warp_softarm.control.adjoint import DynamicObjective, Weights
-    from warp_softarm.control.optimize import optimize_control
+    from warp_softarm.control.optimize import UPPER_MARGIN, optimize_control
     from warp_softarm.model.params import make_params
 
     p = make_params(6, deactivate=[[0.4, 0.6]])
@@ -218,7 +218,7 @@ def test_optimizer_stops_on_stationarity_at_a_local_minimum():
     # the reported stationarity is the projected gradient at the returned control
     parts, g = obj.gradient(res.u)
     M = obj.metric()
-    free = ~(((res.u <= -1) & (g > 0)) | ((res.u >= 1) & (g < 0))) & obj.control_mask[:, None, :]
+    free = ~(((res.u <= -1) & (g > 0)) | ((res.u >= 1 - UPPER_MARGIN) & (g < 0))) & obj.control_mask[:, None, :]
     assert np.sqrt(np.sum((g * free) ** 2 / M)) == pytest.approx(res.projected_gradient[0], rel=1e-9)
     rng = np.random.default_rng(3)
     for _ in range(3):
@@ -251,7 +251,7 @@ def test_newton_cg_converges_with_the_final_kinetic_energy():
     """method="newton" (trust-region Newton-CG) takes the a_v = 1 problem to stationarity 1e-3
     within NEWTON_TEST_ITERATIONS, with J monotone, and the result is a local minimum: no
     feasible random perturbation lowers J beyond the first-order bound its stationarity leaves."""
-    from warp_softarm.control.optimize import optimize_control
+    from warp_softarm.control.optimize import UPPER_MARGIN, optimize_control
 
     obj = _kinetic_problem()
     gtol = 1e-3
@@ -262,7 +262,7 @@ def test_newton_cg_converges_with_the_final_kinetic_energy():
     assert np.all(np.diff(J) <= 0), J
     parts, g = obj.gradient(res.u)
     M = obj.metric()
-    free = ~(((res.u <= -1) & (g > 0)) | ((res.u >= 1) & (g < 0))) & obj.control_mask[:, None, :]
+    free = ~(((res.u <= -1) & (g > 0)) | ((res.u >= 1 - UPPER_MARGIN) & (g < 0))) & obj.control_mask[:, None, :]
     assert np.sqrt(np.sum((g * free) ** 2 / M)) == pytest.approx(res.projected_gradient[0], rel=1e-9)
     rng = np.random.default_rng(5)
     for _ in range(4):

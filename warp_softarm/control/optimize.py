@@ -74,7 +74,7 @@ CG_MAX_ITERATIONS = 40
 #: central ones at 1e-4, 1e-6, 1e-8 with each other), at half the gradients of central ones.
 HVP_STEP = 1e-6
 HVP_CENTRAL = False
-#: Newton-CG: relative margin below the upper bound (see optimize_control).
+#: Relative margin below the upper bound that every method keeps (see optimize_control).
 UPPER_MARGIN = 1e-12
 #: Newton-CG trust region: first radius as an RMS change of the controls, and the least ratio of
 #: actual to predicted decrease that accepts a step.
@@ -164,11 +164,13 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
     u = obj.constant_control(u0) if u0.ndim == 2 else obj.check_control(u0)
     mask = obj.control_mask[:, None, :]
     bound = obj.u_bound[:, None, None]
-    # Newton-CG keeps u a hair below +1: the dynamics' clamp passes its derivative for -1 <= u < 1
+    # Every method keeps u a hair below +1: the dynamics' clamp passes its derivative for -1 <= u < 1
     # (Warp's subgradient), so at exactly u = +1 the adjoint returns the derivative from outside the
-    # box (zero dynamics part), which would make a control at its upper bound look free to the
-    # active set and the curvature products (a change of J ~ 1e-12 relative)
-    upper = bound * (1.0 - UPPER_MARGIN) if method is Method.NEWTON else bound
+    # box (no dynamics part, only the control cost's, which points inward). A control on its upper
+    # bound then looked free to the active set, with the wrong gradient, and the next step pulled it
+    # back in: on paper Test 2, L-BFGS from u^s reached J = 59.04 in 100 iterations with u = +1 and
+    # 56.49 with the margin (a change of J ~ 1e-12 relative).
+    upper = bound * (1.0 - UPPER_MARGIN)
     u = np.clip(u, -bound, upper) * mask
     M = obj.metric()
     Minv = 1.0 / M
@@ -214,7 +216,7 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
             if not active.any():
                 break
             # search directions (metric gradient d = -M^-1 g on the free set, or L-BFGS)
-            free = ~(((u <= -bound) & (g > 0)) | ((u >= bound) & (g < 0))) & mask
+            free = ~(((u <= -bound) & (g > 0)) | ((u >= upper) & (g < 0))) & mask
             pgrad = Minv * g
             direction = -pgrad * free
             alpha0 = alpha_pg.copy()
