@@ -24,9 +24,9 @@ iterations and 861 gradients (0.9 s), where L-BFGS is at 3.8 after 300 iteration
 (838 gradients, 1.9 s) for 9e-4; batched over 4 targets, Newton-CG converges all in 213
 iterations and 2,684 batched gradients, L-BFGS in 837 and 838 (and in lower minima for two of
 them). So Newton-CG needs ~10x fewer iterations and line searches but 1-3x the gradients. On the
-paper's dynamic Test 2 neither converges (its J is only once continuously differentiable: the
-curvature penalty switches on and off along the trajectory), and L-BFGS lowers J faster per
-second. L-BFGS stays the default.
+paper's dynamic Test 2 neither converges (the curvature penalty switches on and off along the
+trajectory: J's gradient changes by tens of percent over control changes of 1e-7-1e-5, and Newton-CG's
+trust radius stays near 2e-5), and L-BFGS lowers J faster per second. L-BFGS stays the default.
 
 Every instance of the batch has its own step sizes, history and stopping decision; the trial
 controls of all instances are evaluated in one batched rollout. Accepted steps satisfy Armijo,
