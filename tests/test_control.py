@@ -197,6 +197,29 @@ def test_optimizer_decreases_J_monotonically_from_static(small_test2, method):
         assert total == pytest.approx(row["J"][0], rel=1e-12)
 
 
+@pytest.mark.parametrize("method", ["pg", "lbfgs", "newton"])
+def test_stationarity_on_the_upper_bound_uses_the_derivative_from_inside(small_test2, method):
+    """Controls on |u| <= 1's upper face: the optimizers measure (and step with) dJ/du from inside
+    the box. At exactly u = +1 the adjoint's clamp passes no dynamics derivative (the subgradient
+    of wp.clamp), which would leave only the control cost's gradient there."""
+    from warp_softarm.control.optimize import optimize_control
+
+    obj, _ = small_test2
+    mask = obj.control_mask[:, None, :]
+    u = np.ones(obj.control_shape) * mask
+    res = optimize_control(obj, u, method=method, max_iterations=0)
+    _, g_in = obj.gradient(u * (1.0 - 1e-9))
+    _, g_at = obj.gradient(u)
+    M = obj.metric()
+    held = g_in < 0  # pushed outward from inside: held at the bound
+    assert held.any() and (~held & mask).any()
+    expected = np.sqrt(np.sum((g_in * (~held & mask)) ** 2 / M))
+    assert res.projected_gradient[0] == pytest.approx(expected, rel=1e-6)
+    # the derivative at exactly +1 lacks the dynamics: measured there, the stationarity is another number
+    at_bound = np.sqrt(np.sum((g_at * (~(g_at < 0) & mask)) ** 2 / M))
+    assert abs(at_bound - expected) > 1e-3 * expected
+
+
 def test_optimizer_stops_on_stationarity_at_a_local_minimum():
     """The stationarity stop: on a small problem L-BFGS reaches ||g_P||_M <= gtol * start, reports it,
     and the returned control is a local minimum: no feasible perturbation of it lowers J by more
