@@ -256,7 +256,7 @@ def test_optimizer_stops_on_stationarity_at_a_local_minimum():
 def _kinetic_problem():
     """The small problem with the paper's functional (final kinetic energy, a_v = 1): smooth (the
     curvature penalty never switches: |theta_k| stays far below alpha_k) but badly conditioned
-    (Hessian eigenvalues -3.5 ... 1.4e5 in the metric at L-BFGS's iterate 300): L-BFGS needs 837
+    (Hessian eigenvalues -3.5 ... 1.4e5 in the metric at L-BFGS's iterate 300): L-BFGS needs 537
     iterations for stationarity 1e-3 (docs/control.md)."""
     from warp_softarm.control.adjoint import DynamicObjective, Weights
     from warp_softarm.model.params import make_params

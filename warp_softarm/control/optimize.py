@@ -19,11 +19,11 @@ step and the iteration counts do not depend on N or the control grid:
   actual to predicted decrease (so J decreases monotonically too).
 
 Measured (docs/control.md, "What limits convergence"): on the small problem with the paper's
-final kinetic energy (N = 6, T = 0.1, a_v = 1) Newton-CG reaches stationarity 7e-5 in 81
-iterations and 861 gradients (0.9 s), where L-BFGS is at 3.8 after 300 iterations and needs 837
-(838 gradients, 1.9 s) for 9e-4; batched over 4 targets, Newton-CG converges all in 213
-iterations and 2,684 batched gradients, L-BFGS in 837 and 838 (and in lower minima for two of
-them). So Newton-CG needs ~10x fewer iterations and line searches but 1-3x the gradients. On the
+final kinetic energy (N = 6, T = 0.1, a_v = 1) Newton-CG reaches stationarity 3.8e-4 in 87
+iterations and 869 gradients (0.8 s), where L-BFGS is at 0.33 after 300 iterations and needs 537
+(538 gradients, 1.2 s) for 7.8e-4; batched over 4 targets, Newton-CG converges all in 215 iterations
+and 2,643 batched gradients, L-BFGS in 721 and 722 (in lower minima for three of them). So Newton-CG
+needs 3-6x fewer iterations and line searches but 1.6-3.7x the gradients. On the
 paper's dynamic Test 2 neither converges (the curvature penalty switches on and off along the
 trajectory: J's gradient changes by tens of percent over control changes of 1e-7-1e-5, and Newton-CG's
 trust radius stays near 2e-5), and L-BFGS lowers J faster per second. L-BFGS stays the default.
