@@ -38,6 +38,9 @@ SAME_SIGMA_RTOL = 1e-9
 FD_REL_STEP = 1e-6
 FD_RTOL = 1e-6
 FD_CONTROL_STEP = 1e-5
+#: control_target_du_smooth against control_target_du where it applies (|alpha u| <= 1: the square
+#: root of 1 - s^2 loses at most ~4 ulp there)
+SMOOTH_DU_RTOL = 1e-14
 FUSED_VS_TAPE_RTOL = 1e-10
 LANES_RTOL = 1e-14    # a few ulps: x * (1/s) against x / s
 
@@ -396,11 +399,6 @@ def test_terms_on_lanes_equal_the_one_arm_terms():
     one_arm = np.concatenate([one_arm, xy], axis=1)
     scale = np.maximum(np.abs(one_arm).max(axis=0), 1e-300)
     assert np.all(np.abs(lane - one_arm).max(axis=0) <= LANES_RTOL * scale), np.abs(lane - one_arm).max(axis=0) / scale
-
-
-#: control_target_du_smooth against control_target_du where it applies (|alpha u| <= 1: the square
-#: root of 1 - s^2 loses at most ~4 ulp there)
-SMOOTH_DU_RTOL = 1e-14
 
 
 @wp.kernel

@@ -54,8 +54,8 @@ docs/control.md): gradient 0.275 s fused against 9.62 s taped (32x its forward),
 T = 0.2: 3.28 s against 7.82 s. Warp's autodiff cannot run inside this kernel either: the
 step is a loop-carried recursion (Thomas sweeps, Newton), which Warp's reverse mode does not
 replay. Why lanes: at B = 64, N = 50, T = 2 (float64, one core, 24 substeps; CPU seconds,
-benchmarks/bench_control.md) the one-arm-per-thread adjoint takes 46.6 s, 7.4x the vector-lane
-forward of the same batch (6.3-6.9 s); in lanes 28.0 s (4.0x; 18.8 s = 2.7x after a line search,
+benchmarks/bench_control.md) the one-arm-per-thread adjoint takes 47.8 s, 7.4x the vector-lane
+forward of the same batch (6.0-6.4 s); in lanes 22.2 s (3.7x; 15.2 s = 2.5x after a line search,
 whose checkpoints it reuses).
 
 The result is accumulated into ``u_grad`` (B, M, N+1); ``adj_q``/``adj_v`` carry the adjoint of
