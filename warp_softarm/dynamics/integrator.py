@@ -145,15 +145,20 @@ class Rollout:
         if float(self.obstacle.damping) > 0.0:
             self.lanes = 0  # contact damping is in the one-arm kernel only
 
-    def advance(self, intervals: int = 1) -> None:
-        """Advance every arm by ``intervals`` output intervals (one launch)."""
+    def advance(self, intervals: int = 1, tol: float | None = None) -> None:
+        """Advance every arm by ``intervals`` output intervals (one launch).
+
+        ``tol``: the position projection's Newton stops per arm below it (default the precision's
+        constraint tolerance); 0 runs all ``max_newton`` iterations, which makes the end state a
+        smooth function of the start state and the control at round-off (the control rollouts')."""
         T, m = self.types, self.model
+        tol = self.types.constraint_tol if tol is None else float(tol)
         steps = int(intervals) * self.substeps
         if self.lanes != 0:
             if self._groups is None:
                 self._groups = GroupRollout(m, self.batch, self.lanes)
             self._groups.launch(m, self.u_values, self.u_times, self.time, self.step, steps, self.steps_done,
-                                self.types.constraint_tol, self.max_newton, self.state.q, self.state.qd,
+                                tol, self.max_newton, self.state.q, self.state.qd,
                                 self.force, self.target, self.sigma, self.status, self.constraint_error,
                                 self.obstacle)
             self.steps_done += steps
@@ -162,7 +167,7 @@ class Rollout:
         wp.launch(self.kernels.advance_arms, dim=self.batch,
                   inputs=[m.joint, T.real(m.link_length), m.nodes, self.u_values, self.u_times,
                           T.real(self.time), T.real(self.step), steps, self.steps_done,
-                          T.real(self.types.constraint_tol), self.max_newton,
+                          T.real(tol), self.max_newton,
                           self.state.q, self.state.qd, self.force, self.target,
                           self.fric, self.link, self.cp, self.dp],
                   outputs=[self.sigma, self.status, self.constraint_error, self.obstacle], device=m.device)
