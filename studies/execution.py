@@ -19,7 +19,10 @@ it finishes; ``close(cancel)``):
   per worker, safe whatever the driver holds (a Warp runtime, threads, a notebook). Each
   worker ignores Ctrl-C (the driver stops the run), keeps Warp quiet and warms the solver up
   once (:attr:`studies.solvers.SolverAdapter.warm`). A crashing worker fails its shards
-  instead of the driver.
+  instead of the driver. A worker exits as soon as its driver is gone, however it died
+  (:func:`exit_with_driver`), so a killed study leaves no processes behind; the
+  multiprocessing resource tracker then exits too (its pipe's last writers are gone). The
+  threads executor starts no processes.
 - ``dask``: ``--scheduler ADDRESS``, a Dask distributed cluster. Its workers need this
   package installed and must see ``--out`` (a shared file system): they write the shards.
 
@@ -43,6 +46,8 @@ FAULT_ENV = "SOFTARM_STUDY_FAULT"
 EXECUTORS = ("processes", "threads")
 #: The multiprocessing start method of the worker processes (see the module docstring).
 START_METHOD = "spawn"
+#: Exit status of a worker process that ended because its driver was gone.
+DRIVER_GONE_EXIT = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,9 +121,36 @@ def warm_up(solver: str, device: str = "cpu") -> None:
 
 
 def _process_init(solver: str, device: str) -> None:
-    """A worker process leaves Ctrl-C to the driver (which stops the run) and warms up."""
+    """A worker process leaves Ctrl-C to the driver (which stops the run), exits with its
+    driver, and warms up."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    exit_with_driver()
     warm_up(solver, device)
+
+
+def exit_with_driver() -> None:
+    """End this (spawned) worker process as soon as its driver is gone, however it went.
+
+    multiprocessing gives every spawned child a pipe from its parent (the read end is
+    ``multiprocessing.parent_process().sentinel``; only the parent holds the write end), so
+    the pipe reads end-of-file the moment the driver exits, also after SIGKILL or an
+    out-of-memory kill. A daemon thread waits on it and ends the process at once
+    (``os._exit``): a shard being solved or written is dropped with its ``shard_finished``
+    flag unset, so the next run solves it again. Works on Linux and macOS alike.
+    """
+    import multiprocessing
+    import threading
+    from multiprocessing.connection import wait
+
+    parent = multiprocessing.parent_process()
+    if parent is None:  # not a multiprocessing child
+        return
+
+    def watch() -> None:
+        wait([parent.sentinel])
+        os._exit(DRIVER_GONE_EXIT)
+
+    threading.Thread(target=watch, name="softarm-driver-watch", daemon=True).start()
 
 
 def _ready() -> bool:

@@ -261,11 +261,11 @@ def test_same_dataset_from_a_dask_scheduler_and_workers_in_their_own_processes(r
 
 
 # -- interruption, resume, failures -------------------------------------------------------------
-def _spawn_cli(out: Path, fault: str, workers: int = 1, executor: str = "processes"):
+def _spawn_cli(out: Path, fault: str, workers: int = 1, executor: str = "processes", log=subprocess.PIPE):
     return subprocess.Popen([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
                              "--workers", str(workers), "--executor", executor, "--out", str(out)],
                             env={**ENV, "SOFTARM_STUDY_FAULT": fault},
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+                            stdout=log, stderr=log, start_new_session=True)
 
 
 def _wait_for_shards(out: Path, proc, count: int, timeout: float = 120.0) -> None:
@@ -275,7 +275,7 @@ def _wait_for_shards(out: Path, proc, count: int, timeout: float = 120.0) -> Non
         if store.exists() and finished_flags(store).sum() >= count:
             return
         if proc.poll() is not None:
-            pytest.fail(f"study ended before {count} shards: {proc.communicate()[1].decode()[-2000:]}")
+            pytest.fail(f"study ended before {count} shards: {(proc.communicate()[1] or b'').decode()[-2000:]}")
         time.sleep(0.05)
     pytest.fail("no shards finished in time")
 
@@ -284,13 +284,52 @@ def _chunk_times(out: Path) -> dict:
     return {p.name: p.stat().st_mtime_ns for p in (out / STORE_NAME / "cost" / "c").iterdir()}
 
 
-def test_killed_study_resumes_recomputing_only_unfinished_shards(reference, tmp_path):
-    proc = _spawn_cli(tmp_path, SLOW_SHARD)
+def _processes() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, state) of every process (``ps``: Linux and macOS)."""
+    out = subprocess.run(["ps", "-A", "-o", "pid=,ppid=,stat="], capture_output=True, text=True, check=True).stdout
+    return {int(pid): (int(ppid), stat) for pid, ppid, stat in (line.split()[:3] for line in out.splitlines())}
+
+
+def _children(pid: int) -> list[int]:
+    return [p for p, (ppid, stat) in _processes().items() if ppid == pid and not stat.startswith("Z")]
+
+
+def _assert_no_orphans(pids: list[int], within: float = 10.0) -> None:
+    """Every process of ``pids`` ends within ``within`` seconds (zombies count as ended); any
+    left are killed, so that a failing test leaves nothing behind."""
+    deadline = time.time() + within
+    while True:
+        table = _processes()
+        alive = [p for p in pids if p in table and not table[p][1].startswith("Z")]
+        if not alive or time.time() > deadline:
+            break
+        time.sleep(0.1)
+    for p in alive:
+        os.kill(p, signal.SIGKILL)
+    assert not alive, f"worker processes {alive} outlived their driver by {within} s"
+
+
+def _kill_driver_mid_run(out: Path, sig: int):
+    """A two-worker study, ``sig`` to its driver alone once 2 shards are stored; returns the
+    driver (ended) and its child processes (the workers and the resource tracker)."""
+    log_path = out.parent / f"{out.name}-driver.log"  # a file: orphans would hold a pipe open
+    with open(log_path, "wb") as log:
+        proc = _spawn_cli(out, SLOW_SHARD, workers=2, log=log)
+    children = []
     try:
-        _wait_for_shards(tmp_path, proc, 2)
-        os.killpg(proc.pid, signal.SIGKILL)  # no chance to clean up
-    finally:
+        _wait_for_shards(out, proc, 2)
+        children = _children(proc.pid)
+        os.kill(proc.pid, sig)
         proc.wait(timeout=60)
+    finally:
+        _stop(proc)
+    assert len(children) >= 2, children  # 2 workers (and multiprocessing's resource tracker)
+    return proc, log_path.read_text(errors="replace"), children
+
+
+def test_killed_study_resumes_recomputing_only_unfinished_shards(reference, tmp_path):
+    _, _, workers = _kill_driver_mid_run(tmp_path, signal.SIGKILL)  # no chance to clean up
+    _assert_no_orphans(workers)
     flags = finished_flags(tmp_path / STORE_NAME)
     assert 2 <= flags.sum() < reference[0]["execution"]["n_shards"]
     assert not (tmp_path / "result.json").exists()
@@ -310,6 +349,16 @@ def test_killed_study_resumes_recomputing_only_unfinished_shards(reference, tmp_
     ds = open_study(tmp_path)
     assert_same_dataset(reference[1], ds)
     assert_matches_solver(ds)
+
+
+def test_sigterm_stops_the_study_like_ctrl_c_and_leaves_no_worker(reference, tmp_path):
+    proc, err, workers = _kill_driver_mid_run(tmp_path, signal.SIGTERM)
+    _assert_no_orphans(workers)
+    assert proc.returncode == 130 and "interrupted" in err, err[-2000:]
+    kept = int(finished_flags(tmp_path / STORE_NAME).sum())
+    result, _ = _small(tmp_path, workers=1)
+    assert result["execution"]["shards_resumed"] == kept
+    assert_same_dataset(reference[1], open_study(tmp_path))
 
 
 @pytest.mark.parametrize("workers, executor", [(1, "processes"), (2, "threads"), (2, "processes")])

@@ -12,13 +12,17 @@ the workers write each shard into the study's Zarr store, ``DIR/study.zarr`` (re
 ``studies.open_study(DIR)``, an xarray Dataset; ``--csv`` also exports dataset.csv).
 Rerunning with the same ``--out`` resumes (only unfinished shards are computed; a different
 study in that folder is refused with exit 2); failed shards are listed in result.json
-(exit 1) and the others kept.
+(exit 1) and the others kept. Ctrl-C or SIGTERM stops a run (exit 130), keeping every
+finished shard; the worker processes exit with the driver, even when it is SIGKILLed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
+import threading
 from pathlib import Path
 
 from warp_softarm.errors import InputError, flag_names
@@ -84,8 +88,27 @@ def run(args, timer):
     if study is None:
         raise InputError("NAME", None, "name a study: reachability-map or sweep")
     _check_execution(args)
-    with flag_names(*FLAGS, out_dir="--out"):
+    with flag_names(*FLAGS, out_dir="--out"), _sigterm_stops_the_run():
         return study(args, timer)
+
+
+@contextlib.contextmanager
+def _sigterm_stops_the_run():
+    """SIGTERM (a scheduler's job kill, ``kill PID``) stops the study as Ctrl-C does: queued
+    shards are dropped, running ones finish and are stored, the workers exit, exit 130."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt("SIGTERM")
+
+    previous = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _check_execution(args) -> None:
