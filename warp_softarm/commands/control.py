@@ -78,6 +78,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=("pg", "lbfgs", "newton"), default=None,
                         help="optimizer: projected gradient, projected L-BFGS, or trust-region Newton-CG (default: "
                              "lbfgs; newton for dynamic grasping, docs/control.md)")
+    parser.add_argument("--transcription", choices=("single", "multiple"), default="single",
+                        help="single shooting (default: --method on J(u)) or multiple shooting (the Gauss-Newton "
+                             "solver of control/gauss_newton.py; --method is then not used); docs/control.md")
+    parser.add_argument("--intervals", type=int, default=None,
+                        help="shooting intervals of --transcription multiple (must divide the control grid's "
+                             "intervals; default: one per control interval)")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="optimizer iterations (default: the library's, control.optimize.MAX_ITERATIONS; "
                              "GRASP_MAX_ITERATIONS = 30 for dynamic grasping)")
@@ -155,6 +161,8 @@ def _setup(args):
             raise InputError("--control-dt", args.control_dt, f"must be a multiple of dt = {dt} dividing T = {T}")
     if args.max_iterations is not None and args.max_iterations < 0:
         raise InputError("--max-iterations", args.max_iterations, "must be >= 0")
+    if args.intervals is not None and args.transcription != "multiple":
+        raise InputError("--intervals", args.intervals, "is for --transcription multiple")
     for flag, value in (("--segment-intervals", args.segment_intervals), ("--substeps", args.substeps)):
         if value is not None and value < 1:
             raise InputError(flag, value, "must be >= 1")
@@ -193,9 +201,11 @@ def _summary(traj, tau, weights, iterations, seconds, target):
 def _progress(row):
     import sys
 
-    print(f"softarm control: iteration {row['iteration']}: J = {row['J']}, int_Jq = {row['int_Jq']}, "
-          f"int_Ju = {row['int_Ju']}, Jv(T) = {row['Jv_final']}, stationarity = {row['stationarity']}",
-          file=sys.stderr, flush=True)
+    from warp_softarm.commands._progress import batch_size, values
+
+    print(f"softarm control: iteration {row['iteration']}{batch_size(row['J'], 'arm')}: {values('J', row['J'])}, "
+          f"{values('int_Jq', row['int_Jq'])}, {values('int_Ju', row['int_Ju'])}, {values('Jv(T)', row['Jv_final'])}, "
+          f"{values('stationarity', row['stationarity'])}", file=sys.stderr, flush=True)
 
 
 def _grasp_problem(args):
@@ -345,7 +355,8 @@ def run(args, timer):
                                      control_dt=args.control_dt, weights=weights, method=args.method or "lbfgs",
                                      max_iterations=max_iterations, gtol=gtol, ftol=args.ftol or 0.0,
                                      segment_intervals=args.segment_intervals, substeps=substeps,
-                                     device=args.device, callback=_progress, integrator=integrator)
+                                     device=args.device, callback=_progress, integrator=integrator,
+                                     transcription=args.transcription, intervals=args.intervals)
     obj, res = cmp.objective, cmp.result
     tgt = obj.targets
     dyn = _summary(cmp.traj_dynamic, tau, obj.weights, res.iterations, res.wall_seconds, tgt)
@@ -368,6 +379,8 @@ def run(args, timer):
         "control_samples": int(obj.control_times.size), "internal_dt": obj.step,
         "weights": {"distance": obj.weights.distance, "control": obj.weights.control, "kinetic": obj.weights.kinetic},
         "method": res.method, "converged": _per_arm(res.converged), "stationarity": _per_arm(res.stationarity),
+        "transcription": res.transcription, "intervals": res.intervals,
+        "max_gap": _per_arm(res.max_gap if res.max_gap is not None else np.zeros(len(res))),
         "gtol": res.gtol, "stop_reason": res.reason,
         "gradient_evaluations": res.gradients, "line_search_rollouts": res.forwards,
         "projected_gradient_norm": _per_arm(res.projected_gradient),

@@ -66,6 +66,41 @@ def _control_hessian_time(obj) -> np.ndarray:
     return A.T @ (obj.frame_weights[:, None] * A)
 
 
+def _lagrangian_curvature_secant(prob, b, lay, old, new, lam, tan_old, tan_new, vals_new):
+    """Per interval m: (s_m, y_m) of the Hessian part Gauss-Newton drops (the residuals' and the gaps'
+    second derivatives), y_m = (T_m(z+) - T_m(z))^T r(z+) + (G_m(z+) - G_m(z))^T lambda_m (Dennis and
+    Martinez's structured secant), s_m = z_m+ - z_m, over the interval's columns."""
+    obj = prob.objective
+    a = obj.weights
+    c = prob.frame_weights
+    out = []
+    for m in range(prob.M):
+        idx = lay.cols[m]
+        ok = idx >= 0
+        step = np.zeros(idx.size)
+        step[ok] = new[idx[ok]] - old[idx[ok]]
+        err = vals_new.tips[b, m] - obj.targets[b]
+        dT = tan_new["tips"][b, m] - tan_old["tips"][b, m]
+        y = 2.0 * a.distance * np.einsum("f,fic,fi->c", c, dT, err)
+        if m == prob.M - 1 and a.kinetic:
+            dV = tan_new["end_velocity"][b] - tan_old["end_velocity"][b]
+            y += a.kinetic * np.einsum("k,kic,ki->c", prob.masses[b][1:], dV[1:], vals_new.end_velocity[b, 1:])
+        if m < prob.M - 1 and lam is not None:
+            dG = tan_new["end"][b, m] - tan_old["end"][b, m]
+            y += dG.T @ lam[m * prob.n:(m + 1) * prob.n]
+        out.append((step[ok], y[ok], idx[ok]))
+    return out
+
+
+def _sr1_update(Bm, s, y):
+    """Symmetric rank-one update of one interval's block (skipped where its denominator is tiny)."""
+    r = y - Bm @ s
+    den = float(r @ s)
+    if abs(den) > 1e-8 * np.linalg.norm(r) * np.linalg.norm(s) and np.linalg.norm(s) > 0:
+        Bm += np.outer(r, r) / den
+    return Bm
+
+
 class _Layout:
     """Global variable indices of one instance: states s_1..s_{M-1}, then the active controls."""
 
@@ -101,7 +136,7 @@ class _Layout:
         return S, u
 
 
-def _model(prob: ShootingProblem, b: int, lay: _Layout, vals, tan, u, Wt):
+def _model(prob: ShootingProblem, b: int, lay: _Layout, vals, tan, gu, Wt):
     """(H dense-in-blocks as COO triplets, g, A triplets, d) of instance b's Gauss-Newton QP."""
     obj = prob.objective
     a = obj.weights
@@ -126,9 +161,8 @@ def _model(prob: ShootingProblem, b: int, lay: _Layout, vals, tan, u, Wt):
         cols_h.append(np.tile(ii, ii.size))
         data_h.append(Hs.ravel())
         np.add.at(g, ii, gm[ok])
-    # control energy: exact quadratic (inside the box)
-    _, _, gu = obj.control_energy(u[None].repeat(obj.batch, 0) if u.ndim == 2 else u)
-    gu = gu[b][:, lay.active]
+    # control energy: exact quadratic (inside the box); gu its gradient (Mc, N+1) at the iterate
+    gu = gu[:, lay.active]
     g[lay.n_states:] += a.control * gu.ravel()
     Mc = Wt.shape[0]
     na = lay.active.size
@@ -160,45 +194,79 @@ def _model(prob: ShootingProblem, b: int, lay: _Layout, vals, tan, u, Wt):
     return H, g, A, d
 
 
-def _kkt_step(H, g, A, d, size, free, mu):
-    """(dz, lambda, the Lagrangian's gradient g + A^T lambda on ``free``) of min 1/2 dz^T (H + mu I) dz + g^T dz s.t. A dz = -d, dz = 0 off ``free``."""
+def _matrices(H, A, size, n_c):
+    import scipy.sparse as sp
+
+    Hm = sp.coo_matrix((H[2], (H[0], H[1])), shape=(size, size)).tocsc()
+    Am = sp.coo_matrix((A[2], (A[0], A[1])), shape=(n_c, size)).tocsc() if A is not None else None
+    return Hm, Am
+
+
+def _kkt_step(Hm, Am, g, d, free, damping):
+    """(dz, lambda) of  min 1/2 dz^T (H + diag(damping)) dz + g^T dz  s.t.  A dz = -d,  dz = 0 off ``free``:
+    one sparse (block-banded) KKT solve."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
-    Hm = sp.coo_matrix((H[2], (H[0], H[1])), shape=(size, size)).tocsc()
     f = np.flatnonzero(free)
-    Hf = Hm[f][:, f] + mu * sp.identity(f.size, format="csc")
-    if A is None:
-        dz = np.zeros(size)
+    Hf = Hm[f][:, f] + sp.diags(damping[f], format="csc")
+    dz = np.zeros(g.size)
+    if Am is None:
         dz[f] = spla.spsolve(Hf, -g[f])
-        return dz, np.zeros(0), g * free
-    n_c = d.size
-    Am = sp.coo_matrix((A[2], (A[0], A[1])), shape=(n_c, size)).tocsc()
+        return dz, np.zeros(0)
     Af = Am[:, f]
     K = sp.bmat([[Hf, Af.T], [Af, None]], format="csc")
-    rhs = np.concatenate([-g[f], -d])
-    sol = spla.splu(K).solve(rhs)
-    dz = np.zeros(size)
+    sol = spla.splu(K).solve(np.concatenate([-g[f], -d]))
     dz[f] = sol[:f.size]
-    lam = sol[f.size:]
-    return dz, lam, (g + Am.T @ lam) * free
+    return dz, sol[f.size:]
+
+
+def _stationarity(Am, g, free, scale):
+    """||(g + A^T lambda)_free||_scale with the least-squares multipliers (the KKT residual of the
+    transcribed problem; ``scale``: the inverse control metric on controls, 1 on states)."""
+    import scipy.sparse.linalg as spla
+
+    f = np.flatnonzero(free)
+    if Am is None:
+        r = g[f]
+    else:
+        Af = Am[:, f]
+        lam = spla.splu((Af @ Af.T).tocsc()).solve(-(Af @ g[f]))
+        r = g[f] + Af.T @ lam
+    return float(np.sqrt(np.sum(scale[f] * r * r)))
+
+
+#: Levenberg-Marquardt damping: initial mu (relative to the model's diagonal), its floor, the
+#: factors on a good / poor / rejected step and the rejections per iteration before giving up.
+MU_START = 1e-6
+MU_MIN = 1e-10
+MU_MAX = 1e10
+MAX_REJECTIONS = 12
 
 
 def solve_multiple_shooting(prob: ShootingProblem, u0, *, max_iterations: int = MAX_ITERATIONS, gtol: float = GTOL,
-                            gap_tol: float = GAP_TOL, callback=None, S0=None) -> ShootingResult:
+                            gap_tol: float = GAP_TOL, callback=None, S0=None, secant: bool = True) -> ShootingResult:
     """Minimize J over (S, u) subject to closed gaps, from the control u0 (B, Mc, N+1) (interval
-    states from its single-shooting rollout unless ``S0`` is given)."""
+    states from its single-shooting rollout unless ``S0`` is given).
+
+    The globalization is a Levenberg-Marquardt trust region on the l1 merit
+    phi = J + nu ||d||_1: the step solves the damped QP (H + mu D) with D = diag(H) + 1e-8 max diag(H)
+    (Marquardt's scaling: the states' and controls' units differ), is accepted when the merit's
+    actual decrease is a fair fraction of the model's predicted one (rho > 1e-4), and mu
+    shrinks after good steps (rho > 0.75) and grows after poor or rejected ones; a rejected step is
+    re-solved with a larger mu without a new linearization (one batched rollout per trial)."""
     t_start = time.perf_counter()
     obj = prob.objective
     u = obj.check_control(u0).copy()
     B = prob.B
-    upper = np.where(np.isfinite(obj.u_bound), obj.u_bound - 1e-12, np.inf)
+    upper = np.where(np.isfinite(obj.u_bound), obj.u_bound * (1.0 - 1e-12), np.inf)
     lower = -obj.u_bound
     u = np.clip(u, lower[:, None, None], upper[:, None, None]) * obj.control_mask[:, None, :]
     S = prob.interval_states(u) if S0 is None else np.array(S0, dtype=np.float64)
     Wt = _control_hessian_time(obj)
+    metric = obj.metric()
     layouts = [_Layout(prob, b) for b in range(B)]
-    mu = np.full(B, 1e-8)
+    mu = np.full(B, MU_START)
     nu = np.zeros(B)
     res0 = np.full(B, np.nan)
     res = np.full(B, np.inf)
@@ -207,85 +275,119 @@ def solve_multiple_shooting(prob: ShootingProblem, u0, *, max_iterations: int = 
     iterations = np.zeros(B, dtype=int)
     log = []
     vals = None
+    blocks = [[None] * prob.M for _ in range(B)]  # the secant blocks, per instance and interval
+    last = [None] * B  # (packed variables, lambda, tangents) of the last accepted step
     for it in range(max_iterations + 1):
         vals, tan = prob.linearize(S, u)
         J = prob.total(vals, u)
+        _, _, gu_all = obj.control_energy(u)
         gaps = np.max(np.abs(vals.gaps), axis=(1, 2)) if prob.M > 1 else np.zeros(B)
-        steps = []
-        for b in range(B):
+        l1 = np.sum(np.abs(vals.gaps), axis=(1, 2)) if prob.M > 1 else np.zeros(B)
+        models = [None] * B
+        for b in np.flatnonzero(active):
             lay = layouts[b]
-            if not active[b]:
-                steps.append(None)
-                continue
-            H, g, A, d = _model(prob, b, lay, vals, tan, u, Wt)
+            H, g, A, d = _model(prob, b, lay, vals, tan, gu_all[b], Wt)
             w = lay.pack(S[b], u[b])
-            x_u = w[lay.n_states:]
-            lo = lower[b]
-            hi = upper[b]
+            if secant and last[b] is not None:
+                w_old, lam_old, tan_old = last[b]
+                pieces = _lagrangian_curvature_secant(prob, b, lay, w_old, w, lam_old, tan_old, tan, vals)
+                for m, (sm, ym, ii) in enumerate(pieces):
+                    if blocks[b][m] is None:
+                        blocks[b][m] = np.zeros((ii.size, ii.size))
+                    blocks[b][m] = _sr1_update(blocks[b][m], sm, ym)
+            if secant:
+                for m in range(prob.M):
+                    if blocks[b][m] is not None:
+                        ii = lay.cols[m][lay.cols[m] >= 0]
+                        H = (np.concatenate([H[0], np.repeat(ii, ii.size)]), np.concatenate([H[1], np.tile(ii, ii.size)]),
+                             np.concatenate([H[2], blocks[b][m].ravel()]))
+            Hm, Am = _matrices(H, A, lay.size, d.size)
+            w = lay.pack(S[b], u[b])
             at_lo = np.zeros(lay.size, bool)
             at_hi = np.zeros(lay.size, bool)
-            at_lo[lay.n_states:] = x_u <= lo
-            at_hi[lay.n_states:] = x_u >= hi
+            at_lo[lay.n_states:] = w[lay.n_states:] <= lower[b]
+            at_hi[lay.n_states:] = w[lay.n_states:] >= upper[b]
             free = ~((at_lo & (g > 0)) | (at_hi & (g < 0)))
-            dz, lam, r_l = _kkt_step(H, g, A, d, lay.size, free, mu[b])
-            stat = float(np.linalg.norm(r_l))
+            scale = np.ones(lay.size)
+            scale[lay.n_states:] = 1.0 / metric[b][:, lay.active].ravel()
+            stat = _stationarity(Am, g, free, scale)
             if it == 0:
                 res0[b] = max(stat, 1e-300)
             res[b] = stat / res0[b]
-            nu[b] = max(nu[b], 2.0 * float(np.max(np.abs(lam), initial=0.0)))
             if res[b] <= gtol and gaps[b] <= gap_tol:
                 active[b], reason[b] = False, "converged"
-                steps.append(None)
                 continue
-            if it == max_iterations:
-                steps.append(None)
-                continue
-            slope = float(g @ dz) - nu[b] * float(np.sum(np.abs(d)))
-            steps.append((lay, w, dz, slope))
-        log.append({"iteration": it, "J": J.tolist(), "max_gap": gaps.tolist(), "stationarity": res.tolist(),
-                    "mu": mu.tolist()})
+            diag = np.abs(Hm.diagonal())
+            D = diag + 1e-8 * max(float(diag.max()), 1e-300)
+            models[b] = (lay, Hm, Am, g, d, w, free, D)
+        a = obj.weights
+        _, int_ju, _ = obj.control_energy(u)
+        log.append({"iteration": it, "J": J.tolist(),
+                    "int_Jq": (vals.tracking.sum(axis=1) / a.distance if a.distance else 0.0 * J).tolist(),
+                    "int_Ju": int_ju.tolist(), "Jv_final": vals.kinetic.tolist(), "max_gap": gaps.tolist(),
+                    "stationarity": res.tolist(), "mu": mu.tolist()})
         if callback:
             callback(log[-1])
         if not active.any() or it == max_iterations:
             break
-        # line search on the merit, all instances' trials in one batched rollout per backtrack
-        merit0 = J + nu * (np.sum(np.abs(vals.gaps), axis=(1, 2)) if prob.M > 1 else 0.0)
-        alpha = np.where([s is not None for s in steps], 1.0, 0.0)
-        accepted = np.zeros(B, dtype=bool)
+        pending = np.array([m is not None for m in models])
+        merit0 = J + nu * l1
         S_new, u_new = S.copy(), u.copy()
-        for bt in range(MAX_BACKTRACKS):
+        for _ in range(MAX_REJECTIONS):
+            trials = {}
+            lams = {}
             S_try, u_try = S.copy(), u.copy()
-            for b, st in enumerate(steps):
-                if st is None or accepted[b]:
-                    continue
-                lay, w, dz, _ = st
-                Sb, ub = lay.unpack(w + alpha[b] * dz, S[b], u[b])
-                S_try[b], u_try[b] = Sb, np.clip(ub, lower[b], upper[b]) * obj.control_mask[b]
+            for b in np.flatnonzero(pending):
+                lay, Hm, Am, g, d, w, free, D = models[b]
+                dz, lam = _kkt_step(Hm, Am, g, d, free, mu[b] * D)
+                nu[b] = max(nu[b], 2.0 * float(np.max(np.abs(lam), initial=0.0)))
+                Sb, ub = lay.unpack(w + dz, S[b], u[b])
+                ub = np.clip(ub, lower[b], upper[b]) * obj.control_mask[b]
+                step = lay.pack(Sb, ub) - w  # the step after the box's projection
+                lin_gap = np.sum(np.abs(d + Am @ step)) if Am is not None else 0.0
+                pred = -(g @ step + 0.5 * step @ (Hm @ step)) + nu[b] * (np.sum(np.abs(d)) - lin_gap)
+                trials[b] = pred
+                lams[b] = lam
+                S_try[b], u_try[b] = Sb, ub
+            merit0 = J + nu * l1
             tv = prob.calc(S_try, u_try, allow_divergence=True)
             Jt = prob.total(tv, u_try)
             merit = Jt + nu * (np.sum(np.abs(tv.gaps), axis=(1, 2)) if prob.M > 1 else 0.0)
-            for b, st in enumerate(steps):
-                if st is None or accepted[b]:
-                    continue
-                if np.isfinite(merit[b]) and merit[b] <= merit0[b] + ARMIJO * alpha[b] * min(st[3], 0.0):
-                    accepted[b] = True
-                    S_new[b], u_new[b] = S_try[b], u_try[b]
-                else:
-                    alpha[b] *= BACKTRACK
-            if all(accepted[b] or steps[b] is None for b in range(B)):
-                break
-        for b, st in enumerate(steps):
-            if st is None:
-                continue
-            iterations[b] += 1
-            if not accepted[b]:
-                mu[b] = max(mu[b] * 100.0, 1e-6)  # no decrease: damp harder next time
-                if mu[b] > 1e12:
-                    active[b], reason[b] = False, "line_search_failed"
-            elif alpha[b] == 1.0:
-                mu[b] = max(mu[b] / 10.0, 1e-12)
+            if prob.M > 1:
+                # second-order correction (Maratos): the trial's gaps closed along the linearized state recursion
+                S_soc = S_try.copy()
+                for b in trials:
+                    ds = np.zeros(prob.n)
+                    for m in range(prob.M - 1):
+                        ds = tv.gaps[b, m] + tan["end"][b, m][:, :prob.n] @ ds
+                        S_soc[b, m + 1] += ds
+                tc = prob.calc(S_soc, u_try, allow_divergence=True)
+                Jc = prob.total(tc, u_try)
+                merit_c = Jc + nu * np.sum(np.abs(tc.gaps), axis=(1, 2))
+                better = np.isfinite(merit_c) & ~(merit_c >= merit)
+                S_try = np.where(better[:, None, None], S_soc, S_try)
+                merit = np.where(better, merit_c, merit)
+                Jt = np.where(better, Jc, Jt)
+                tv_gaps = np.where(better[:, None, None], tc.gaps, tv.gaps)
             else:
-                mu[b] = mu[b] * 4.0
+                tv_gaps = tv.gaps
+            for b, pred in trials.items():
+                actual = merit0[b] - merit[b]
+                rho = actual / pred if pred > 0 else -np.inf
+                if np.isfinite(merit[b]) and rho > 1e-4:
+                    pending[b] = False
+                    S_new[b], u_new[b] = S_try[b], u_try[b]
+                    last[b] = (models[b][5], lams[b], tan)
+                    mu[b] = max(mu[b] * max(0.1, 1.0 - (2.0 * rho - 1.0) ** 3), MU_MIN)  # Nielsen (1999)
+                else:
+                    mu[b] = mu[b] * 2.0
+                    if mu[b] > MU_MAX:
+                        pending[b], active[b], reason[b] = False, False, "no_decrease"
+            if not pending.any():
+                break
+        for b in range(B):
+            if models[b] is not None:
+                iterations[b] += 1
         S, u = S_new, u_new
     max_gap = np.max(np.abs(vals.gaps), axis=(1, 2)) if prob.M > 1 else np.zeros(B)
     return ShootingResult(u=u, S=S, J=prob.total(vals, u), max_gap=max_gap, stationarity=res, iterations=iterations,

@@ -93,6 +93,10 @@ class Method(str, enum.Enum):
     NEWTON = "newton"
 
 
+#: The transcriptions of the dynamic problem (optimize_control).
+TRANSCRIPTIONS = ("single", "multiple")
+
+
 @dataclasses.dataclass
 class ControlResult(Solution):
     """Optimized controls of a batch (a :class:`~warp_softarm.model.solution.Solution`: ``len``,
@@ -113,7 +117,12 @@ class ControlResult(Solution):
             Newton-CG adds cg_steps, cg_end (why CG stopped), radius and ratio).
         gradients: number of gradient evaluations; forwards: number of extra rollouts.
         wall_seconds: time of the optimization.
-        method: "pg", "lbfgs" or "newton".
+        method: "pg", "lbfgs" or "newton" (single shooting), "gauss-newton" (multiple shooting).
+        transcription: "single" or "multiple" (control/shooting.py, control/gauss_newton.py).
+        intervals: the number of shooting intervals (1 for single shooting).
+        max_gap: (B,) the largest continuity gap of the multiple-shooting iterate (0 for single
+            shooting); the returned control is always re-simulated in one rollout, and ``parts``,
+            ``stationarity`` and ``converged`` are of that rollout.
     """
 
     u: np.ndarray
@@ -130,8 +139,12 @@ class ControlResult(Solution):
     forwards: int
     wall_seconds: float
     method: str
+    transcription: str = "single"
+    intervals: int = 1
+    max_gap: np.ndarray | None = None
 
-    _shared = frozenset({"log", "gradients", "forwards", "wall_seconds", "method", "gtol"})
+    _shared = frozenset({"log", "gradients", "forwards", "wall_seconds", "method", "gtol", "transcription",
+                         "intervals"})
     _batch_field = "iterations"
 
     def _derived_scalars(self):
@@ -147,8 +160,20 @@ def _dot(a, b, m):
 
 def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_iterations: int = MAX_ITERATIONS,
                      gtol: float = GTOL, ftol: float = 0.0, memory: int = LBFGS_MEMORY,
-                     callback=None) -> ControlResult:
-    """Minimize J from ``u0`` (B, M, N+1) or (B, N+1) (time-constant, e.g. the static optimum)."""
+                     callback=None, transcription: str = "single", intervals: int | None = None) -> ControlResult:
+    """Minimize J from ``u0`` (B, M, N+1) or (B, N+1) (time-constant, e.g. the static optimum).
+
+    ``transcription="single"`` (default) runs ``method`` on J(u) (one rollout per evaluation);
+    ``"multiple"`` runs the Gauss-Newton multiple-shooting solver (control/gauss_newton.py, its
+    ``intervals`` shooting intervals, default one per control interval; ``method`` is ignored).
+    Either way the returned control's J and stationarity are of one single-shooting rollout and
+    adjoint gradient, relative to the start's."""
+    if transcription not in TRANSCRIPTIONS:
+        raise InputError("transcription", transcription, f"expected one of {TRANSCRIPTIONS}")
+    if transcription == "multiple":
+        from warp_softarm.control.shooting import ShootingProblem
+
+        shooting = ShootingProblem(objective, intervals)  # checks the transcription's inputs first
     try:
         method = Method(method.value if isinstance(method, Method) else str(method))
     except ValueError:
@@ -197,6 +222,9 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
     # first step: change u by at most 0.1 (sup norm); later steps start from the last accepted one
     alpha_pg = np.minimum(1.0, 0.1 / np.maximum(np.max(np.abs(Minv * g), axis=(1, 2)), 1e-300))
     S, Y = [[] for _ in range(B)], [[] for _ in range(B)]
+    if transcription == "multiple":
+        return _multiple_shooting(shooting, u, initial, res0, projected_gradient, max_iterations=max_iterations,
+                                  gtol=gtol, callback=callback, t_start=t_start)
     log = [_log_row(0, parts, res / np.maximum(res0, 1e-300), np.zeros(B))]
     if callback:
         callback(log[-1])
@@ -303,6 +331,26 @@ def optimize_control(objective: DynamicObjective, u0, *, method="lbfgs", max_ite
                          reason=reason, stationarity=stationarity, projected_gradient=res, gtol=float(gtol),
                          log=log, gradients=n_grad, forwards=n_fwd,
                          wall_seconds=time.perf_counter() - t_start, method=method.value)
+
+
+def _multiple_shooting(prob, u, initial, res0, projected_gradient, *, max_iterations, gtol, callback,
+                       t_start) -> ControlResult:
+    """optimize_control(transcription="multiple"): the Gauss-Newton solve, then the returned control
+    re-simulated and its single-shooting stationarity measured (the same measure as the methods')."""
+    from warp_softarm.control.gauss_newton import GAP_TOL, solve_multiple_shooting
+
+    obj = prob.objective
+    sol = solve_multiple_shooting(prob, u, max_iterations=max_iterations, gtol=gtol, callback=callback)
+    parts, g = obj.gradient(sol.u)
+    res = projected_gradient(sol.u, g)
+    stationarity = np.where(res0 > 0, res / np.maximum(res0, 1e-300), 0.0)
+    converged = (stationarity <= gtol) & (sol.max_gap <= GAP_TOL)
+    reason = ["stationary" if c else r for c, r in zip(converged, sol.reason)]
+    return ControlResult(u=sol.u, parts=parts, initial=initial, iterations=sol.iterations, converged=converged,
+                         reason=reason, stationarity=stationarity, projected_gradient=res, gtol=float(gtol),
+                         log=sol.log, gradients=1, forwards=int(prob.stats["rollouts"]),
+                         wall_seconds=time.perf_counter() - t_start, method="gauss-newton",
+                         transcription="multiple", intervals=prob.M, max_gap=sol.max_gap)
 
 
 @dataclasses.dataclass
@@ -579,7 +627,8 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
                            weights: Weights | None = None, method="lbfgs", max_iterations: int = MAX_ITERATIONS,
                            gtol: float = GTOL, ftol: float = 0.0, segment_intervals: int | None = None,
                            substeps: int | None = None, device: str = "cpu", callback=None,
-                           integrator: str = "explicit") -> Comparison:
+                           integrator: str = "explicit", transcription: str = "single",
+                           intervals: int | None = None) -> Comparison:
     """u^s from the static Test (solve_reach), u^d by optimize_control from u^s, both simulated
     (with ``integrator``'s dynamics and adjoint, DynamicObjective(integrator=...))."""
     from warp_softarm.dynamics.integrator import simulate
@@ -600,7 +649,7 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
     if substeps is None:
         obj = obj.with_converging_step(u_s)  # the implicit fixed-step map: smaller steps where Newton fails
     res = optimize_control(obj, u_s, method=method, max_iterations=max_iterations, gtol=gtol, ftol=ftol,
-                           callback=callback)
+                           callback=callback, transcription=transcription, intervals=intervals)
     trajs = []
     for u in (u_s, res.u):
         trajs.append(simulate(plist, obj.tabulated(u), T=T, dt=dt, targets=obj.targets, substeps=obj.substeps,

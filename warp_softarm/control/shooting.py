@@ -124,7 +124,7 @@ class ShootingProblem:
                                                 device=self.objective.device)
         return self._models[members]
 
-    def interval_states(self, u) -> np.ndarray:
+    def interval_states(self, u, *, allow_divergence: bool = False) -> np.ndarray:
         """(B, M, 2N) the states at the interval starts along the single-shooting rollout of u
         (closed gaps: the solver's start)."""
         obj = self.objective
@@ -138,7 +138,10 @@ class ShootingProblem:
         for m in range(self.M):
             S[:, m] = state_vector(*reduced_state(ro.state.q.numpy(), ro.state.qd.numpy()))
             ro.advance(self.K, tol=0.0)
-        self._check(ro, "the start control's rollout")
+        if not allow_divergence:
+            self._check(ro, "the start control's rollout")
+        elif np.any(ro.status.numpy() != 0):
+            S[ro.status.numpy() != 0] = np.nan
         return S
 
     def _check(self, ro, what):
