@@ -1,0 +1,96 @@
+"""Multiple shooting + Gauss-Newton (control/gauss_newton.py) against single shooting's methods.
+
+Prints one table: per problem and method, the final J (of one single-shooting rollout of the
+returned control), its single-shooting stationarity (projected gradient relative to the start's,
+the measure of optimize_control), the largest gap, iterations and wall seconds; then the cost of one
+Gauss-Newton linearization against one adjoint gradient at N = 50.
+
+    python benchmarks/multiple_shooting.py            # ~3 min on 2 cores
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from warp_softarm.runtime import quiet_warp
+
+quiet_warp()
+
+from warp_softarm.control.adjoint import DynamicObjective, Weights  # noqa: E402
+from warp_softarm.control.optimize import optimize_control  # noqa: E402
+from warp_softarm.control.shooting import ShootingProblem  # noqa: E402
+from warp_softarm.model.params import make_params  # noqa: E402
+from warp_softarm.model.presets import get_preset, params_from_preset  # noqa: E402
+
+
+def small(target, curvature_bound=True, control=0.5):
+    p = make_params(6, deactivate=[[0.4, 0.6]], curvature_bound=curvature_bound)
+    return DynamicObjective(p, target, T=0.1, dt=2e-3, control_dt=0.02, tau=1.0, weights=Weights(0.5, control, 1.0))
+
+
+def test2(nodes, T, curvature_bound):
+    pr = get_preset("paper-dynamic-test2")
+    pr["nodes"], pr["curvature_bound"] = nodes, curvature_bound
+    return DynamicObjective(params_from_preset(pr), pr["target"], T=T, dt=1e-3, tau=pr["tau"])
+
+
+PROBLEMS = [
+    ("near-LQ (N=6, T=0.1, nu=0, target 2 mm off)", lambda: small((0.002, -0.9995), False, 0.05), 1e-6,
+     [("multiple", None, 20), ("single", "newton", 100), ("single", "lbfgs", 300)]),
+    ("small a_v=1 (N=6, T=0.1; tests' _kinetic_problem)", lambda: small((0.4, -0.6)), 1e-3,
+     [("multiple", None, 300), ("single", "newton", 150), ("single", "lbfgs", 700)]),
+    ("Test 2 smooth (N=10, T=0.2, nu=0)", lambda: test2(10, 0.2, False), 1e-3,
+     [("multiple", None, 60), ("single", "lbfgs", 60), ("single", "newton", 60)]),
+    ("Test 2 (N=10, T=0.2, penalty on)", lambda: test2(10, 0.2, True), 1e-3,
+     [("multiple", None, 60), ("single", "lbfgs", 60)]),
+]
+
+
+def main():
+    rows = []
+    for name, make, gtol, runs in PROBLEMS:
+        obj = make()
+        u0 = np.zeros((1, obj.nodes + 1))
+        for transcription, method, its in runs:
+            t = time.perf_counter()
+            r = optimize_control(obj, u0, method=method or "lbfgs", transcription=transcription, max_iterations=its,
+                                 gtol=gtol)
+            sec = time.perf_counter() - t
+            gap = r.max_gap[0] if r.max_gap is not None else 0.0
+            rows.append((name, f"{transcription}/{r.method}", its, f"{r.parts.total_J[0]:.8g}",
+                         f"{r.stationarity[0]:.2e}", f"{gap:.1e}", int(r.iterations[0]), bool(r.converged[0]),
+                         f"{sec:.1f}"))
+            print(" | ".join(map(str, rows[-1])), flush=True)
+    print()
+    print("| problem | transcription/method | budget | J | stationarity | max gap | iterations | converged | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print("| " + " | ".join(map(str, r)) + " |")
+    # cost of one Gauss-Newton linearization against one adjoint gradient (B = 1, float64)
+    print()
+    print("| N | T | intervals | columns | members | linearize s | gradient s | ratio |")
+    print("|---|---|---|---|---|---|---|---|")
+    for nodes, T in ((50, 0.5),):
+        obj = test2(nodes, T, True)
+        u = obj.constant_control(np.zeros((1, nodes + 1)))
+        obj.gradient(u)
+        prob = ShootingProblem(obj)
+        S = prob.interval_states(u)
+        prob.linearize(S, u)  # compile
+        tl, tg = [], []
+        for _ in range(3):
+            t = time.perf_counter()
+            prob.linearize(S, u)
+            tl.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            obj.gradient(u)
+            tg.append(time.perf_counter() - t)
+        members = prob.M * (prob.columns + 1)
+        print(f"| {nodes} | {T} | {prob.M} | {prob.columns} | {members} | {np.median(tl):.2f} | {np.median(tg):.3f} | "
+              f"{np.median(tl) / np.median(tg):.0f}x |")
+
+
+if __name__ == "__main__":
+    main()
