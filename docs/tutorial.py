@@ -9,7 +9,7 @@
 # The path: the arm's parameters -> the static optimal control that reaches a target -> a
 # simulation driven by that control, which settles on the static shape -> a short dynamic
 # optimal control with exact adjoint gradients -> a small study of several targets, stored as a
-# Zarr dataset -> the dataset as a table -> a figure.
+# Zarr dataset -> the dataset as a table -> a reachability map on its grid -> a figure.
 
 # %%
 import sys
@@ -148,15 +148,39 @@ np.testing.assert_allclose(ds["u"].to_numpy(), direct.u, rtol=1e-10, atol=1e-14)
 assert ds.attrs["discretization"] == params.discretization
 
 # %% [markdown]
-# ## 7. A figure
+# ## 7. A reachability map, on its grid
+#
+# `run_reachability_map` solves every target of a G x G grid inside the unit disc (here G = 16,
+# a coarse N = 10 arm: a few seconds; `softarm study reachability-map` is the same from the
+# shell). Its dataset opens on the map's natural axes, `(deactivation, y, x)`, with NaN at the
+# cells outside the disc, so a map is one `.sel` away from a plot and means over `x` and `y` are
+# fractions of the targets. `open_study(DIR, flat=True)` gives the flat, one-row-per-target form.
+
+# %%
+from studies.reachability import run_reachability_map
+
+map_dir = OUT / "map"
+map_result, _ = run_reachability_map(map_dir, grid=16, nodes=10, deactivation_sets="paper-test2", n_starts=2,
+                                     workers=1, figures=False, recording=False, progress=False)
+maps = studies.open_study(map_dir)
+print(maps.cost.dims, dict(maps.sizes))
+print("reached fraction per set:", maps.reached.mean(["x", "y"]).to_series().to_dict())
+assert maps.cost.dims == ("deactivation", "y", "x")
+assert int(np.isfinite(maps.cost).sum()) == map_result["n_instances"]  # NaN outside the disc
+
+# %% [markdown]
+# ## 8. A figure
 #
 # The figure helpers build matplotlib Figures without pyplot (nothing global, any backend):
 # `new_figure` gives a Figure and its axes, `save_figure` writes it. Left: the static optimal
 # shape for q* with the uncontrolled joints in grey, and where the simulation's tip ended.
-# Right: the study's reach error along the row of targets.
+# Middle: the study's reach error along the row of targets. Right: the map's optimal cost,
+# plotted from the Dataset in one line (xarray labels the axes and the colour bar).
 
 # %%
-fig, (ax_arm, ax_map) = new_figure(1, 2, figsize=(10, 4.5), layout="constrained")
+from matplotlib.colors import LogNorm
+
+fig, (ax_arm, ax_map, ax_grid) = new_figure(1, 3, figsize=(15, 4.5), layout="constrained")
 q = sol.q[0]
 ax_arm.plot(q[:, 0], q[:, 1], "-", color="tab:blue", label="static optimum")
 ax_arm.plot(q[~params.controlled, 0], q[~params.controlled, 1], ".", color="grey", label="uncontrolled joints")
@@ -167,6 +191,8 @@ ax_arm.set(xlabel="x", ylabel="y", title="Test 2: static optimal shape")
 ax_arm.legend(loc="upper right", fontsize=8)
 ax_map.semilogy(table["target_x"], table["reach_error"], "o-")
 ax_map.set(xlabel="target x (y = -0.45)", ylabel="reach error |q(1) - q*|", title="study: a row of targets")
+maps.cost.sel(deactivation="paper-test2").plot(ax=ax_grid, norm=LogNorm())  # the map, on x and y
+ax_grid.set(aspect="equal", title="Test 2: optimal cost over the targets")
 figure_path = save_figure(fig, OUT / "tutorial.png")
 print(f"figure: {figure_path}")
 assert figure_path.stat().st_size > 0

@@ -190,6 +190,39 @@ def factors_from_spec(spec) -> Factor | Product | Zip:
 
 
 @dataclasses.dataclass(frozen=True)
+class GridAxis:
+    """One dimension of a study whose instances lie on a grid (see :attr:`Study.layout`).
+
+    Attributes:
+        dim: the dimension's name in the dataset (e.g. ``x``); its coordinate holds ``values``.
+        column: the store column whose value places an instance on this axis (e.g. ``target_x``,
+            or a factor's own name such as ``deactivation``).
+        values: every point of the axis, in order, including points no instance sits on (a
+            reachability map's square grid around its disc of targets).
+        long_name: what the axis is, for labels (``target x``); empty: the column's name.
+    """
+
+    dim: str
+    column: str
+    values: tuple
+    long_name: str = ""
+
+    def __init__(self, dim: str, column: str, values: Iterable, long_name: str = ""):
+        if not isinstance(dim, str) or not dim.isidentifier():
+            raise InputError("study.layout.dim", dim, "a grid dimension's name must be an identifier")
+        vals = tuple(_canonical(v) for v in values)
+        if not vals or len(set(map(repr, vals))) != len(vals):
+            raise InputError(f"study.layout.{dim}", list(vals), "a grid axis needs distinct values")
+        object.__setattr__(self, "dim", dim)
+        object.__setattr__(self, "column", str(column))
+        object.__setattr__(self, "values", vals)
+        object.__setattr__(self, "long_name", str(long_name))
+
+    def spec(self) -> dict:
+        return {"dim": self.dim, "column": self.column, "values": list(self.values), "long_name": self.long_name}
+
+
+@dataclasses.dataclass(frozen=True)
 class Shard:
     """A batch of instances solved by one solver call.
 
@@ -217,6 +250,10 @@ class Study:
         fixed: inputs shared by every instance (a factor of the same name overrides).
         shard_size: most instances per solver call.
         seed: seed passed to every solver call (multi-start draws); part of the inputs.
+        layout: the grid the instances lie on, one :class:`GridAxis` per dimension, or empty
+            (a list of instances). With a layout, :func:`studies.open_study` gives the dataset on
+            those dimensions (points without an instance hold NaN); ``flat=True`` keeps
+            ``instance``. How the results are shown, not an input: not part of the inputs hash.
     """
 
     name: str
@@ -225,6 +262,7 @@ class Study:
     fixed: dict = dataclasses.field(default_factory=dict)
     shard_size: int = DEFAULT_SHARD_SIZE
     seed: int = 0
+    layout: tuple = ()
 
     def __post_init__(self):
         from .solvers import get_solver
@@ -236,6 +274,12 @@ class Study:
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise InputError("study.seed", self.seed, "expected an integer >= 0")
         self.fixed = {k: _canonical(v) for k, v in self.fixed.items()}
+        self.layout = tuple(self.layout)
+        if any(not isinstance(a, GridAxis) for a in self.layout):
+            raise InputError("study.layout", self.layout, "expected a list of GridAxis")
+        dims = [a.dim for a in self.layout]
+        if len(set(dims)) != len(dims):
+            raise InputError("study.layout", dims, "a grid dimension appears twice")
         names = set(self.factors.names) | set(self.fixed)
         unknown = sorted(names - set(self._solver.inputs))
         if unknown:

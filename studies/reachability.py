@@ -17,7 +17,7 @@ import numpy as np
 
 from warp_softarm.errors import InputError
 
-from .core import Factor, Product, Study
+from .core import Factor, GridAxis, Product, Study
 from .execution import run_study
 from .store import StudyStore, export_csv, read_columns
 
@@ -130,10 +130,19 @@ def reachability_study(*, grid: int = 100, nodes: int | None = None, deactivatio
             raise InputError("nodes", nodes, f"expected an integer in [{MIN_NODES}, 2000] (library max {MAX_NODES})")
     factors = Product(Factor("deactivation", sets, labels=[set_label(s) for s in sets]),
                       Factor("target", targets.tolist()))
-    study = Study("reachability-map", "reach", factors, fixed=fixed, shard_size=shard_size, seed=seed)
+    study = Study("reachability-map", "reach", factors, fixed=fixed, shard_size=shard_size, seed=seed,
+                  layout=map_layout(grid, sets))
     study.grid = int(grid)  # for figures; not an input (the targets are)
     study.region = region
     return study
+
+
+def map_layout(grid: int, sets: list[str]) -> tuple[GridAxis, ...]:
+    """The map's dataset dimensions (deactivation, y, x): the sets, and the G cell centres of
+    each axis (``open_study`` gives NaN at the cells outside the disc)."""
+    axis = grid_axis(grid).tolist()
+    return (GridAxis("deactivation", "deactivation", sets, "deactivation set"),
+            GridAxis("y", "target_y", axis, "target y"), GridAxis("x", "target_x", axis, "target x"))
 
 
 #: The store arrays the summary, the figures, the recording and ``softarm paper`` read.

@@ -18,11 +18,16 @@ def _image(data, item, grid, key):
     return img
 
 
+#: Legend of the maps' circle: the bound it draws (no target beyond the arm's length is reachable).
+REACH_LIMIT_LABEL = "|q*| = 1: arm length"
+
+
 def _decorate(ax):
     t = np.linspace(0, 2 * np.pi, 256)
-    ax.plot(np.cos(t), np.sin(t), color="0.5", lw=0.6)
-    ax.plot([0, 0], [0, -1], color="0.3", lw=1.0, ls=":")  # the arm at rest
-    ax.plot(0, 0, "k^", ms=5)
+    ax.plot(np.cos(t), np.sin(t), color="0.5", lw=0.6, label=REACH_LIMIT_LABEL)
+    ax.plot([0, 0], [0, -1], color="0.3", lw=1.0, ls=":", label="arm at rest")
+    ax.plot(0, 0, "k^", ms=5, label="base")
+    ax.legend(loc="upper right", fontsize=6, framealpha=0.8)
     ax.set_xlim(-1.02, 1.02)
     ax.set_ylim(-1.02, 1.02)
     ax.set_aspect("equal")

@@ -222,6 +222,7 @@ class StudyStore:
                 "discretization": disc, "package_version": __version__, "n_instances": len(self.study),
                 "n_shards": len(shards), "slots_per_shard": chunk, "inputs": spec, "fixed": fixed,
                 "provenance": provenance(), "outputs": {k: [v[0], v[3], v[4]] for k, v in arrays.items()},
+                **({"layout": [a.spec() for a in self.study.layout]} if self.study.layout else {}),
                 **(attrs or {})}
         # Created under a temporary name and renamed: a store exists only complete.
         tmp = self.out_dir / f".{STORE_NAME}.tmp"
@@ -383,22 +384,30 @@ def read_columns(out_dir, names=None, *, allow_incomplete: bool = True) -> dict[
     return out
 
 
-def open_study(out_dir, *, allow_incomplete: bool = False):
-    """A study's results as an :class:`xarray.Dataset` (lazily loaded from its Zarr store).
+def open_study(out_dir, *, allow_incomplete: bool = False, flat: bool = False):
+    """A study's results as an :class:`xarray.Dataset`.
 
-    Dimensions: ``instance`` (the study's rows, in its order), ``s`` for per-joint profiles
-    (``u``, ``kappa``: padded with NaN beyond a row's N + 1 joints; ``resolved_nodes`` gives N),
-    and a solver's own (``sample`` for a dynamic sweep's tip trajectory). Coordinates: the
-    factors along ``instance`` (pairs as ``NAME_x`` / ``NAME_y``, labelled factors also
-    ``NAME_label``). Attributes: the study's name, solver, seed, discretization, package
-    version, its full spec (``inputs``), fixed inputs, provenance and inputs hash.
+    A study with a grid layout (:attr:`studies.core.Study.layout`; a reachability map:
+    ``(deactivation, y, x)``) comes on the grid's dimensions, NaN where no instance is (a map's
+    targets outside the disc), booleans and integers then as float64
+    (:func:`studies.grid.grid_view`; loaded into memory). Otherwise, or with ``flat=True``, the
+    dimension is ``instance`` (the study's rows, in its order; lazily loaded), with the factors
+    as coordinates along it (pairs as ``NAME_x`` / ``NAME_y``, labelled factors also
+    ``NAME_label``). Per-joint profiles (``u``, ``kappa``) have the dimension ``s``, padded with
+    NaN beyond a row's N + 1 joints (``resolved_nodes`` gives N); its coordinate is the joints'
+    arclength j / N when every row has the same N, else the joint index, with the
+    per-row arclengths in ``arclength`` (:func:`studies.grid.with_arclength`). A solver's own
+    dimensions follow (``sample`` for a dynamic sweep's tip trajectory). Attributes: the
+    study's name, solver, seed, discretization, package version, its full spec (``inputs``),
+    fixed inputs, provenance, inputs hash and ``layout``.
 
-    ``ds.drop_dims("s").to_dataframe()`` is the tidy table, one row per instance.
+    ``ds.drop_dims("s").to_dataframe()`` is the tidy table (of a flat dataset: one row per instance).
 
     Args:
         out_dir: the study's output folder (``--out``), or its ``study.zarr``.
         allow_incomplete: open a study whose shards are not all finished; their rows hold the
             fill (NaN, -1, False, "") and the variable ``finished`` says which rows are real.
+        flat: keep the ``instance`` dimension for a study with a grid layout too.
 
     Raises:
         InputError (field ``out_dir``): no such folder, not a study, or (unless
@@ -430,17 +439,27 @@ def open_study(out_dir, *, allow_incomplete: bool = False):
     meta.pop("outputs", None)
     meta.pop("slots_per_shard", None)
     ds.attrs = meta
-    if "s" in ds.dims:
-        ds = ds.assign_coords(s=np.arange(ds.sizes["s"]))
-        ds["s"].attrs["long_name"] = "joint index (arc length s_j = j / N for the row's N = resolved_nodes)"
-    return ds
+    from .grid import grid_view, with_arclength
+
+    ds = with_arclength(ds)
+    return ds if flat or not meta.get("layout") else grid_view(ds)
 
 
 def tidy_table(ds):
     """The one-row-per-instance table (a pandas DataFrame) of a dataset from :func:`open_study`:
-    every variable along ``instance`` alone (profiles and other extra dimensions left out)."""
-    extra = [d for d in ds.dims if d != INSTANCE]
+    every variable along ``instance`` alone (profiles and other extra dimensions left out). Of a
+    dataset on a grid: one row per grid point that holds an instance, indexed by ``instance``,
+    with the grid's coordinates as columns."""
+    from .grid import layout_of
+
+    grid = [a["dim"] for a in layout_of(ds)] if INSTANCE not in ds.dims else []
+    keep = grid or [INSTANCE]
+    extra = [d for d in ds.dims if d not in keep]
     flat = ds.drop_dims(extra) if extra else ds
+    if grid:
+        table = flat.to_dataframe().reset_index()
+        table = table[table[INSTANCE] >= 0].set_index(INSTANCE).sort_index()
+        return table[grid + [k for k in flat.coords if k not in grid and k != INSTANCE] + list(flat.data_vars)]
     columns = [k for k in flat.coords if k != INSTANCE] + list(flat.data_vars)
     return flat.to_dataframe()[columns]
 
@@ -454,7 +473,7 @@ def export_csv(source, path) -> Path:
     import os
     import tempfile
 
-    ds = open_study(source, allow_incomplete=True) if isinstance(source, (str, Path)) else source
+    ds = open_study(source, allow_incomplete=True, flat=True) if isinstance(source, (str, Path)) else source
     table = tidy_table(ds)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -72,7 +72,7 @@ def reference(tmp_path_factory):
     out = tmp_path_factory.mktemp("reference")
     result, _ = _small(out, workers=1)
     assert result["execution"]["executor"] == "serial"
-    return result, open_study(out).load()
+    return result, open_study(out, flat=True).load()
 
 
 # -- expansion and sharding -------------------------------------------------------------------
@@ -137,6 +137,46 @@ def test_open_study_is_a_labelled_dataset_equal_to_the_solver(reference):
     assert set(result["sets"]) == {"test1", "test2"}
 
 
+def test_a_map_opens_on_its_grid_and_each_point_is_its_target_solved_alone(tmp_path):
+    """Issue 25: a grid-24 map (one set, N = 10) opens on (deactivation, y, x[, s]) with NaN
+    outside the disc; a point of ds.cost is solve_reach of that target alone (batch of one)."""
+    from warp_softarm.model.presets import get_preset, params_from_preset
+    from warp_softarm.statics.reach import solve_reach
+
+    grid, name = 24, "paper-test2"
+    result, _ = _small(tmp_path, workers=1, grid=grid, deactivation_sets=name, shard_size=512)
+    ds = open_study(tmp_path)
+    axis = -1.0 + (np.arange(grid) + 0.5) * 2.0 / grid
+    assert ds.cost.dims == ("deactivation", "y", "x") and ds.u.dims == ds.kappa.dims == ("deactivation", "y", "x", "s")
+    assert dict(ds.sizes) == {"deactivation": 1, "y": grid, "x": grid, "s": 11}
+    np.testing.assert_allclose(ds.x.values, axis, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(ds.y.values, axis, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(ds.s.values, np.arange(11) / 10, rtol=0, atol=1e-15)  # the joints' arclengths
+    assert ds.deactivation.values.tolist() == [name] and ds.deactivation_label.dims == ("deactivation",)
+
+    outside = np.hypot(*np.meshgrid(axis, axis)) > 1.0  # (y, x)
+    assert outside.sum() == grid * grid - result["n_instances"] > 0
+    for key in ("cost", "reach_error", "reached", "converged"):
+        missing = np.isnan(ds[key].values[0])
+        np.testing.assert_array_equal(missing, outside, err_msg=key)
+    assert int(np.isnan(ds.u.values[0]).all(axis=-1).sum()) == outside.sum()
+    assert float(ds.reached.mean(["x", "y"]).sel(deactivation=name)) == result["sets"]["test2"]["reached_fraction"]
+
+    flat = open_study(tmp_path, flat=True)  # the flat form: one row per instance
+    assert flat.cost.dims == ("instance",) and flat.sizes["instance"] == result["n_instances"]
+    np.testing.assert_array_equal(ds.cost.values[0][~outside], flat.cost.values)  # rows are row-major (y, x)
+
+    params = params_from_preset(get_preset(name), nodes=10, discretization=ds.attrs["discretization"])
+    for iy, ix in ((3, 12), (12, 21), (20, 5)):
+        x, y = ds.x.values[ix], ds.y.values[iy]
+        point = ds.sel(deactivation=name, x=x, y=y)
+        alone = solve_reach(params, np.array([[x, y]]), tau=1e-4, n_starts=2, seed=ds.attrs["seed"], tol=1e-6,
+                            max_iterations=200)
+        assert float(point.cost) == alone.cost[0] and float(point.reach_error) == alone.reach_error[0]
+        np.testing.assert_array_equal(point.u.values, alone.u[0])
+        assert [float(point.tip_x), float(point.tip_y)] == alone.tip[0].tolist()
+
+
 def test_paper_discretization_is_recorded_in_the_attrs(tmp_path):
     _small(tmp_path, workers=1, deactivation_sets="paper-test1", grid=4, discretization="paper")
     ds = open_study(tmp_path)
@@ -177,7 +217,7 @@ def test_open_study_bad_input_is_an_input_error(tmp_path):
 def test_same_dataset_on_several_workers(reference, tmp_path, executor):
     result, _ = _small(tmp_path, workers=2, executor=executor)
     assert result["execution"]["executor"] == executor and result["execution"]["workers"] == 2
-    assert_same_dataset(reference[1], open_study(tmp_path))
+    assert_same_dataset(reference[1], open_study(tmp_path, flat=True))
 
 
 def test_worker_processes_from_the_cli_give_the_same_dataset_and_only_json_on_stdout(reference, tmp_path):
@@ -188,7 +228,7 @@ def test_worker_processes_from_the_cli_give_the_same_dataset_and_only_json_on_st
     result = json.loads(proc.stdout)  # the workers' Warp start-up messages stay off stdout
     assert result["execution"]["executor"] == "processes" and result["execution"]["workers"] == 2
     assert result["files"]["dataset"] == STORE_NAME
-    assert_same_dataset(reference[1], open_study(tmp_path))
+    assert_same_dataset(reference[1], open_study(tmp_path, flat=True))
 
 
 def test_a_bad_executor_is_refused(tmp_path, capsys):
@@ -204,7 +244,7 @@ def test_same_dataset_on_a_local_dask_cluster(reference, tmp_path):
                                   host="127.0.0.1") as cluster:
         result, _ = _small(tmp_path, scheduler=cluster.scheduler_address)
     assert result["execution"]["executor"] == "dask" and result["execution"]["workers"] == 2
-    assert_same_dataset(reference[1], open_study(tmp_path))
+    assert_same_dataset(reference[1], open_study(tmp_path, flat=True))
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -250,7 +290,7 @@ def test_same_dataset_from_a_dask_scheduler_and_workers_in_their_own_processes(r
         assert code == 0
         result = json.loads((out / "result.json").read_text())
         assert result["execution"]["executor"] == "dask" and result["execution"]["workers"] == 2
-        ds = open_study(out)
+        ds = open_study(out, flat=True)
         assert_same_dataset(reference[1], ds)
         assert_matches_solver(ds)
     finally:
@@ -335,7 +375,7 @@ def test_killed_study_resumes_recomputing_only_unfinished_shards(reference, tmp_
     assert not (tmp_path / "result.json").exists()
     with pytest.raises(InputError, match=rf"{flags.sum()} of {flags.size} shards finished"):
         open_study(tmp_path)
-    partial = open_study(tmp_path, allow_incomplete=True)
+    partial = open_study(tmp_path, allow_incomplete=True, flat=True)
     assert partial.finished.sum() == 8 * flags.sum() and np.isnan(partial.cost.values[~partial.finished.values]).all()
     before = _chunk_times(tmp_path)
 
@@ -346,7 +386,7 @@ def test_killed_study_resumes_recomputing_only_unfinished_shards(reference, tmp_
     after = _chunk_times(tmp_path)
     kept = [str(i) for i in np.flatnonzero(flags)]
     assert all(after[k] == before[k] for k in kept), "a finished shard was rewritten"
-    ds = open_study(tmp_path)
+    ds = open_study(tmp_path, flat=True)
     assert_same_dataset(reference[1], ds)
     assert_matches_solver(ds)
 
@@ -358,7 +398,7 @@ def test_sigterm_stops_the_study_like_ctrl_c_and_leaves_no_worker(reference, tmp
     kept = int(finished_flags(tmp_path / STORE_NAME).sum())
     result, _ = _small(tmp_path, workers=1)
     assert result["execution"]["shards_resumed"] == kept
-    assert_same_dataset(reference[1], open_study(tmp_path))
+    assert_same_dataset(reference[1], open_study(tmp_path, flat=True))
 
 
 @pytest.mark.parametrize("workers, executor", [(1, "processes"), (2, "threads"), (2, "processes")])
@@ -376,7 +416,7 @@ def test_ctrl_c_keeps_finished_shards_and_exits_130(reference, tmp_path, workers
     assert kept >= 1
     result, _ = _small(tmp_path, workers=1)
     assert result["execution"]["shards_resumed"] == kept
-    assert_same_dataset(reference[1], open_study(tmp_path))
+    assert_same_dataset(reference[1], open_study(tmp_path, flat=True))
 
 
 @pytest.mark.parametrize("executor", ["threads", "processes"])
@@ -391,14 +431,14 @@ def test_failing_shard_is_reported_and_the_others_kept(reference, tmp_path, monk
     n = result["execution"]["n_shards"]
     with pytest.raises(InputError, match=f"not finished: {n - 2} of {n} shards finished"):
         open_study(tmp_path)
-    partial = open_study(tmp_path, allow_incomplete=True)
+    partial = open_study(tmp_path, allow_incomplete=True, flat=True)
     assert (~partial.finished.values).sum() == 16 and np.isnan(partial.cost.values[~partial.finished.values]).all()
 
     monkeypatch.delenv("SOFTARM_STUDY_FAULT")
     assert main(["study", "reachability-map", *SMALL_ARGS, "--workers", "1", "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "result.json").read_text())
     assert result["execution"]["shards_computed"] == 2 and result["execution"]["failed_shards"] == []
-    assert_same_dataset(reference[1], open_study(tmp_path))
+    assert_same_dataset(reference[1], open_study(tmp_path, flat=True))
 
 
 # -- bad inputs: exit 2 naming the field ----------------------------------------------------------

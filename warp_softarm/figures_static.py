@@ -35,11 +35,21 @@ def plot_shape(q: np.ndarray, controlled: np.ndarray, *, target=None, outline=No
     return fig
 
 
+#: Legend of the curvature figure's bound curves: what they are (see :func:`plot_curvature`).
+BOUND_LABEL = r"$\pm\bar\omega = \pm\mu\omega/(\mu+\varepsilon)$: $\kappa$ at $|u| = 1$"
+
+
 def plot_curvature(s: np.ndarray, kappa: np.ndarray, omega_bar: np.ndarray, controlled: np.ndarray, *,
                    title: str = ""):
-    """kappa(s) (bold) with the bounds +-omega_bar (thin); uncontrolled joints shaded."""
+    """kappa(s) (bold) with the bounds +-omega_bar (thin); uncontrolled joints shaded.
+
+    The bound curves are omega_bar = mu omega / (mu + eps): the equilibrium curvature at |u| = 1
+    (kappa = omega_bar u), the static problem's curvature constraint |q_ss| <= omega_bar, as the
+    paper's Figs. stationary1-4 draw it. It is not the maximal curvature omega (4 pi (1 + s^2),
+    12.6 at s = 0, where omega_bar = 11.4 for mu = 10 eps); the legend says so (:data:`BOUND_LABEL`).
+    """
     fig, ax = new_figure(figsize=(6, 3.5))
-    ax.plot(s, omega_bar, "k-", lw=0.8, label=r"$\pm\bar\omega$")
+    ax.plot(s, omega_bar, "k-", lw=0.8, label=BOUND_LABEL)
     ax.plot(s, -omega_bar, "k-", lw=0.8)
     ax.plot(s, kappa, "-", color="tab:blue", lw=2.2, label=r"$\kappa(s)$")
     off = ~controlled
