@@ -217,6 +217,11 @@ def test_cli_mpc_example_writes_results(tmp_path):
     ("[mpc]\nsteps = 3\n", "mpc.steps"),
     ("[mpc]\nstart = 'moving'\n", "mpc.start"),
     ("[mpc]\nmethod = 'adam'\n", "mpc.method"),
+    ("[mpc]\nplan_nodes = 3\n", "mpc.plan_nodes"),                  # below MIN_PLAN_NODES = 4
+    ("[mpc]\nplan_nodes = 11\n", "mpc.plan_nodes"),                 # more links than the plant's 10
+    ("[mpc]\nplan_nodes = 7.5\n", "mpc.plan_nodes"),                # not an integer
+    ("[mpc]\nplan_nodes = '8'\n", "mpc.plan_nodes"),
+    ("[mpc]\niterations = 0\n", "mpc.iterations"),                  # a plan needs >= 1 iteration
     ("[disturbance]\nwind = 1.0\n", "disturbance.wind"),            # unknown disturbance kind
     ("[disturbance]\neps_scale = -1.0\n", "disturbance.eps_scale"),
     ("[disturbance]\nimpulse = { t = 0.1, dv = [0.1, 0.0] }\n", "disturbance.impulse.s"),
@@ -230,3 +235,145 @@ def test_cli_mpc_bad_config_exits_2_naming_the_field(tmp_path, capsys, text, fie
     cfg.write_text('preset = "paper-dynamic-test2"\nnodes = 10\nT = 1.0\ndt = 1e-3\n' + text)
     assert main(["mpc", "--config", str(cfg), "--out", str(tmp_path / "o"), "--no-figures", "--no-recording"]) == 2
     assert f"invalid {field} = " in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ the coarse planning arm (issue 22)
+def _slope(sizes, errors):
+    """The fitted order p of errors ~ C sizes^-p (log-log least squares)."""
+    return -np.polyfit(np.log(sizes), np.log(errors), 1)[0]
+
+
+def _smooth_control(params, amplitude=0.8):
+    """A control smooth in s on the joints where it acts (u at the points where it acts)."""
+    return np.where(params.controlled, amplitude * np.cos(2.5 * params.control_centroids), 0.0)
+
+
+def test_restriction_of_a_fine_equilibrium_converges_at_second_order():
+    """A coarse control u_c (plan_nodes = 20, 40, 80) prolonged to a fine arm (N = 320): the fine
+    static equilibrium restricted to the coarse grid approaches the coarse equilibrium of u_c at
+    second order in plan_nodes (fitted order >= 1.8; measured 1.9). The restriction keeps the
+    links at length 1/plan_nodes and the velocities tangent to the constraints exactly, and is
+    the identity at plan_nodes = N; the prolongation is a convex combination (rows sum to 1
+    where the control acts, no negative weights)."""
+    from warp_softarm.dynamics.state import control_transfer, restrict_state
+    from warp_softarm.model.equilibrium import equilibrium_shape
+
+    fine = _params(320)
+    sizes, errors = [20, 40, 80], []
+    for n in sizes:
+        coarse = fine.with_nodes(n)
+        u_c = _smooth_control(coarse)
+        M = control_transfer(coarse, fine)
+        assert np.all(M >= 0) and np.allclose(M.sum(axis=1), fine.controlled.astype(float), atol=1e-12)
+        q_fine = equilibrium_shape(fine, M @ u_c)
+        Q, _ = restrict_state(q_fine, np.zeros_like(q_fine), n)
+        errors.append(np.max(np.linalg.norm(Q - equilibrium_shape(coarse, u_c), axis=-1)))
+    order = _slope(sizes, errors)
+    assert order >= 1.8, (errors, order)
+    # exact constraints of a moving state, and the identity
+    rng = np.random.default_rng(7)
+    p = _params(12)
+    q = equilibrium_shape(p, _smooth_control(p))
+    d = np.diff(q, axis=0)
+    v = np.concatenate([np.zeros((1, 2)), np.cumsum(rng.normal(size=12)[:, None] * d[:, ::-1] * [-1, 1], axis=0)])
+    Q, V = restrict_state(q, v, 5)
+    D, DV = np.diff(Q, axis=0), np.diff(V, axis=0)
+    np.testing.assert_allclose(np.linalg.norm(D, axis=1), 1 / 5, rtol=1e-14)
+    np.testing.assert_allclose(np.sum(D * DV, axis=1), 0.0, atol=1e-14)
+    Q, V = restrict_state(q, v, 12)
+    np.testing.assert_allclose(Q, q, atol=1e-14)
+    np.testing.assert_allclose(V, v, atol=1e-12)
+
+
+def test_prolonged_plan_on_the_fine_plant_converges_at_second_order():
+    """A coarse plan (plan_nodes = 10, 20, 40: a control smooth in s, switched on smoothly over
+    one 50 ms re-plan interval from straight rest) prolonged to the fine plant (N = 160) and
+    simulated there: over the interval the restricted plant follows the coarse prediction, the
+    largest position error converging at second order in plan_nodes (fitted order >= 1.7;
+    measured 1.9), the tip too (>= 1.6; measured 1.8)."""
+    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.dynamics.state import TabulatedControl, control_transfer, restrict_state
+
+    fine, T = _params(160), 0.05
+    times = np.linspace(0.0, T, 51)
+    ramp = np.sin(0.5 * np.pi * times / T) ** 2
+    sizes, errors, tips = [10, 20, 40], [], []
+    for n in sizes:
+        coarse = fine.with_nodes(n)
+        u_c = _smooth_control(coarse)
+        u_f = control_transfer(coarse, fine) @ u_c
+        plant = simulate(fine, TabulatedControl(times, ramp[:, None] * u_f), T=T, dt=1e-3)
+        plan = simulate(coarse, TabulatedControl(times, ramp[:, None] * u_c), T=T, dt=1e-3)
+        Q, _ = restrict_state(plant.q, plant.qdot, n)
+        errors.append(np.max(np.linalg.norm(Q - plan.q, axis=-1)))
+        tips.append(np.max(np.linalg.norm(plant.tip - plan.tip, axis=-1)))
+    assert _slope(sizes, errors) >= 1.7, errors
+    assert _slope(sizes, tips) >= 1.6, tips
+
+
+def test_control_transfer_skips_sliver_cells():
+    """At N = 10 the cell of s = 0.6 is [0.55, 0.65], inside I = [0.35, 0.65] up to a round-off
+    sliver: its control moves nothing, so the prolonged control on the fine joints just past
+    0.65 is its neighbour's (held), whatever value the sliver joint carries."""
+    from warp_softarm.dynamics.state import control_transfer
+
+    coarse, fine = _params(10), _params(50)
+    k = 6
+    assert coarse.controlled[k] and coarse.control_weights[k] < 1e-12
+    M = control_transfer(coarse, fine)
+    assert np.all(M[:, k] == 0.0)
+    past = (fine.s > 0.65) & (fine.s < 0.70)
+    np.testing.assert_allclose(M[past, k + 1], 1.0)
+
+
+@pytest.fixture(scope="module")
+def coarse_runs():
+    """N = 40 plant, T = 0.5, 0.25 s plans every 50 ms (3 L-BFGS iterations), the target moving
+    0.1 in x over [0.05, 0.3]: the default planning arm (20 links) and the plant's own grid."""
+    from warp_softarm.control.mpc import MPCSettings, Scenario, TargetMotion, run_mpc
+
+    scenarios = [Scenario(target_motion=TargetMotion((0.1, 0.0), 0.05, 0.3))]
+    return {pn: run_mpc(_params(40), scenarios, targets=[0.3563, -0.4423], start="hold", T=0.5, dt=1e-3, tau=1e-4,
+                        settings=MPCSettings(horizon=0.25, replan_interval=0.05, iterations=3, plan_nodes=pn))
+            for pn in (None, 40)}
+
+
+def test_planning_coarse_is_nearly_as_good_as_planning_fine(coarse_runs):
+    """The closed loop's int J_q with the default plan_nodes (min(PLAN_NODES, N) = 20 links for
+    the N = 40 plant) is within 10% of planning on the plant's grid (measured 1.5%) and at least
+    2x better than the open loop (measured 5.8x). A smaller configuration than the shipped
+    N = 50 example, whose own numbers benchmarks/bench_mpc.py measures."""
+    from warp_softarm.control.mpc import PLAN_NODES
+
+    coarse, fine = coarse_runs[None], coarse_runs[40]
+    assert coarse.plan_nodes == PLAN_NODES == 20 and fine.plan_nodes == 40
+    assert coarse.plan_params[0].nodes == 20 and coarse.plans[0].u.shape[-1] == 41
+    assert coarse.plans[0].u_plan.shape[-1] == 21
+    jq_coarse, jq_fine = coarse.closed_parts.int_Jq[0], fine.closed_parts.int_Jq[0]
+    assert abs(jq_coarse / jq_fine - 1.0) <= 0.10, (jq_coarse, jq_fine)
+    assert coarse.open_parts.int_Jq[0] >= 2.0 * jq_coarse, (coarse.open_parts.int_Jq[0], jq_coarse)
+    assert np.all(coarse.plans[-1].iterations <= 3)
+
+
+@pytest.mark.parametrize("flags, field", [
+    (["--plan-nodes", "3"], "--plan-nodes"),
+    (["--plan-nodes", "11"], "--plan-nodes"),
+    (["--iterations", "0"], "--iterations"),
+    (["--nodes", "8"], "mpc.plan_nodes"),  # the config's plan_nodes = 9 > the overridden nodes
+])
+def test_cli_mpc_bad_plan_flags_exit_2_naming_the_field(tmp_path, capsys, flags, field):
+    from warp_softarm.cli import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('preset = "paper-dynamic-test2"\nnodes = 10\nT = 1.0\ndt = 1e-3\n[mpc]\nplan_nodes = 9\n')
+    assert main(["mpc", "--config", str(cfg), "--out", str(tmp_path / "o"), "--no-figures", "--no-recording",
+                 *flags]) == 2
+    assert f"invalid {field} = " in capsys.readouterr().err
+
+
+def test_cli_mpc_non_integer_plan_nodes_exits_2(tmp_path, capsys):
+    from warp_softarm.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["mpc", "--config", str(_example_config()), "--out", str(tmp_path / "o"), "--plan-nodes", "7.5"])
+    assert exc.value.code == 2 and "--plan-nodes" in capsys.readouterr().err

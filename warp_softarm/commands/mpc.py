@@ -4,8 +4,9 @@ horizon) against a disturbed plant, beside the open-loop optimum under the same 
 The config has the model keys of ``softarm control``'s config (preset, nodes, T, dt, tau, target,
 [params]; its [control] u is not used: the plans start from the static optimal control) plus
 
-    [mpc]            horizon, replan_interval, iterations (per plan), control_dt,
-                     open_loop_iterations, method ("lbfgs" | "newton" | "pg"), start ("rest" | "hold")
+    [mpc]            horizon, replan_interval, iterations (per plan, >= 1), control_dt,
+                     open_loop_iterations, method ("lbfgs" | "newton" | "pg"), start ("rest" | "hold"),
+                     plan_nodes (links of the planning arm, 4..nodes; default min(20, nodes))
     [disturbance]    target_motion = {by = [dx, dy], t = [t0, t1]}
                      impulse = {t = t_i, s = [s_a, s_b], dv = [vx, vy]}
                      load = {t = [t0, t1], s = [s_a, s_b], force = [fx, fy]}
@@ -17,8 +18,10 @@ library is warp_softarm.control.mpc (the model, plant and disturbances are docum
 
 Writes result.json (for the closed loop int_Jq, int_Ju, Jv_final, total_J, the integrated and
 final tip-target distance; the same under "open_loop"; replan_seconds (median) and
-real_time_factor; per-scenario lists when B > 1), arrays.npz (batch-first: tracking_error_closed/
-_open (B, F), effort_closed/_open (B, F) = int u^2 ds of the applied control, tip_*, target,
+replan_seconds_max, real_time_factor (T / wall seconds of the closed loop: plans + plants, not the
+open-loop baseline), plan_nodes, plan_integrator ("explicit" unless --integrator), plan_iterations
+(per plan, the setting), plan_iterations_done (per plan and scenario); per-scenario lists when
+B > 1), arrays.npz (batch-first: tracking_error_closed/_open (B, F), effort_closed/_open (B, F) = int u^2 ds of the applied control, tip_*, target,
 u_closed (B, F, N+1) at the frames, u_open (B, M, N+1), plan_times, replan_seconds), the figure
 mpc_tracking.png and recording.rrd (the plans, the closed- and open-loop arms, the moving target).
 """
@@ -34,7 +37,8 @@ import numpy as np
 
 from warp_softarm.errors import InputError
 
-MPC_KEYS = ("horizon", "replan_interval", "iterations", "control_dt", "open_loop_iterations", "method", "start")
+MPC_KEYS = ("horizon", "replan_interval", "iterations", "control_dt", "open_loop_iterations", "method", "start",
+            "plan_nodes")
 DISTURBANCE_KEYS = ("target_motion", "impulse", "load", "eps_scale", "mu_scale", "rho_scale")
 _SPEC_KEYS = {"target_motion": ("by", "t"), "impulse": ("t", "s", "dv"), "load": ("t", "s", "force")}
 
@@ -47,7 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nodes", type=int, default=None, help="override the config's nodes")
     parser.add_argument("--horizon", type=float, default=None, help="override mpc.horizon")
     parser.add_argument("--replan-interval", type=float, default=None, help="override mpc.replan_interval")
-    parser.add_argument("--iterations", type=int, default=None, help="override mpc.iterations (L-BFGS per plan)")
+    parser.add_argument("--iterations", type=int, default=None, help="override mpc.iterations (L-BFGS per plan, >= 1)")
+    parser.add_argument("--plan-nodes", type=int, default=None,
+                        help="override mpc.plan_nodes: links of the planning arm (4 <= plan_nodes <= nodes; "
+                             "default min(PLAN_NODES = 20, nodes))")
     parser.add_argument("--integrator", choices=("explicit", "implicit"), default=None,
                         help="the plans' model: explicit (RATTLE, default) or implicit (midpoint-force RATTLE, its "
                              "adjoint control/kernels/implicit_adjoint.py); overrides the config key; the plants "
@@ -178,10 +185,10 @@ def _setup(args):
     for flag, value in (("--T", args.T), ("--horizon", args.horizon), ("--replan-interval", args.replan_interval)):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise InputError(flag, value, "must be a finite number > 0")
-    for flag, value in (("--nodes", args.nodes), ("--iterations", args.iterations),
-                        ("--open-loop-iterations", args.open_loop_iterations)):
-        if value is not None and value < (3 if flag == "--nodes" else 0):
-            raise InputError(flag, value, "must be >= 3" if flag == "--nodes" else "must be >= 0")
+    for flag, value, least in (("--nodes", args.nodes, 3), ("--iterations", args.iterations, 1),
+                               ("--open-loop-iterations", args.open_loop_iterations, 0), ("--plan-nodes", args.plan_nodes, 4)):
+        if value is not None and value < least:
+            raise InputError(flag, value, f"must be >= {least}")
     if args.T is not None:
         cfg["T"] = args.T
     if args.nodes is not None:
@@ -190,7 +197,7 @@ def _setup(args):
     if setup.initial_kappa is not None:
         raise InputError("initial.kappa", "...", "softarm mpc starts from rest (mpc.start = 'rest' or 'hold')")
     overrides = {"horizon": args.horizon, "replan_interval": args.replan_interval, "iterations": args.iterations,
-                 "open_loop_iterations": args.open_loop_iterations}
+                 "open_loop_iterations": args.open_loop_iterations, "plan_nodes": args.plan_nodes}
     values = {k: mpc_tab[k] for k in MPC_KEYS if k in mpc_tab and k != "start"}
     values.update({k: v for k, v in overrides.items() if v is not None})
     from warp_softarm.control.mpc import STARTS
@@ -199,7 +206,9 @@ def _setup(args):
     if start not in STARTS:
         raise InputError("mpc.start", start, f"expected one of {', '.join(map(repr, STARTS))}")
     settings = MPCSettings(**values)
-    st = settings.resolved(setup.T, setup.dt, "mpc.")
+    if args.plan_nodes is not None and args.plan_nodes > setup.params[0].nodes:
+        raise InputError("--plan-nodes", args.plan_nodes, f"must be <= nodes = {setup.params[0].nodes}")
+    st = settings.resolved(setup.T, setup.dt, "mpc.", nodes=setup.params[0].nodes)
     scenarios = scenarios_from_table(dist_tab, T=setup.T, dt=setup.dt, batch=setup.batch)
     return setup, settings, st, start, scenarios
 
@@ -218,8 +227,11 @@ def _summary(run, parts) -> dict:
 
 
 def _progress(row):
-    print(f"softarm mpc: plan {row['k'] + 1}/{row['plans']} at t = {row['t']:.4g}: {row['seconds']:.3g} s, "
-          f"predicted J = {np.round(row['predicted_J'], 6).tolist()}, iterations = {row['iterations']}",
+    from warp_softarm.commands._progress import batch_size, counts, values
+
+    J = row["predicted_J"]
+    print(f"softarm mpc: plan {row['k'] + 1}/{row['plans']} at t = {row['t']:.4g}{batch_size(J, 'scenario')}: "
+          f"{row['seconds']:.3g} s, {values('predicted J', J)}, {counts('iterations', row['iterations'])}",
           file=sys.stderr, flush=True)
 
 
@@ -239,12 +251,13 @@ def _record(out: Path, res, params, targets0) -> Path:
         rec.log_trajectory("target", t=res.closed.t, q=np.stack([tgt, tgt], axis=2), tip=tgt,
                            stride=_stride(res.closed.t.size))
         # every plan: the model's prediction over its horizon, from the state measured at t_k
+        pp = res.plan_params[0] if res.plan_params else params  # the planning arm
         for k, plan in enumerate(res.plans):
             if plan.predicted is None:
                 continue
             pred = plan.predicted
             rec.log_trajectory(f"plans/plan_{k:03d}", t=pred["t"], q=pred["q"][:, :arms], tip=pred["tip"][:, :arms],
-                               controlled=params.controlled, s=params.s)
+                               controlled=pp.controlled, s=pp.s)
     return path
 
 
@@ -288,17 +301,19 @@ def run(args, timer):
                                                                                            1e-300)),
         "replan_seconds": res.median_replan_seconds, "replan_seconds_max": float(np.max(res.replan_seconds)),
         "real_time_factor": res.real_time_factor, "closed_loop_seconds": res.closed_loop_seconds,
-        "plans": len(res.plans), "plan_iterations": [p.iterations.tolist() for p in res.plans],
+        "plans": len(res.plans), "plan_nodes": res.plan_nodes, "plan_integrator": res.plan_integrator,
+        "plan_iterations": st.iterations, "plan_substeps": res.substeps,
+        "plan_iterations_done": [p.iterations.tolist() for p in res.plans],
         "mpc": {"horizon": st.horizon, "replan_interval": st.replan_interval, "iterations": st.iterations,
                 "control_dt": st.control_dt, "open_loop_iterations": st.open_loop_iterations, "method": st.method,
-                "start": start},
+                "start": start, "plan_nodes": st.plan_nodes},
         "scenarios": [_describe(sc) for sc in scenarios],
         "T": setup.T, "dt": dt, "substeps": res.substeps, "batch": B, "nodes": p0.nodes, "integrator": setup.integrator,
         "discretization": p0.discretization, "tau": setup.tau, "target": _per(targets0),
         "weights": {"distance": weights.distance, "control": weights.control, "kinetic": weights.kinetic},
         "inputs": {"config": str(args.config), "T": args.T, "nodes": args.nodes, "horizon": args.horizon,
                    "replan_interval": args.replan_interval, "iterations": args.iterations,
-                   "open_loop_iterations": args.open_loop_iterations},
+                   "open_loop_iterations": args.open_loop_iterations, "plan_nodes": args.plan_nodes},
     }
 
     def bf(x):  # frames-first (F, B, ...) -> batch-first (B, F, ...)

@@ -56,7 +56,7 @@ import warp as wp
 from warp_softarm.control.adjoint import CONTROL_DT, DynamicObjective, Parts, Weights, control_substeps
 from warp_softarm.control.optimize import ControlResult, optimize_control
 from warp_softarm.dynamics.integrator import MAX_NEWTON, Rollout
-from warp_softarm.dynamics.state import TabulatedControl, initial_positions
+from warp_softarm.dynamics.state import TabulatedControl, control_transfer, initial_positions, restrict_state
 from warp_softarm.errors import InputError
 from warp_softarm.model.params import ArmParams
 from warp_softarm.physics.table import build_model, joint_table
@@ -70,6 +70,15 @@ REPLAN_INTERVAL = 0.05
 #: Default L-BFGS iterations per plan (warm-started plans need few: 3, 5 and 8 iterations track
 #: the moving target 3.2x, 4.3x and 5.2x better than the open loop, docs/control.md).
 ITERATIONS = 10
+#: Default links of the planning arm (the plan on min(PLAN_NODES, N) links): the smallest tried
+#: whose closed loop is within 10% of planning on the plant's grid. Measured (docs/control.md,
+#: "A coarse planning arm"): the N = 50 plant of examples/mpc_real_time.toml (0.5 s plans every
+#: 50 ms, 1-3 L-BFGS iterations each), int J_q of plan_nodes = 20 is 1-10% above plan_nodes = 50
+#: at the same iterations, 16: 11-57%, 12: 29-91%, 10: up to 19x (three scenarios) while a
+#: re-plan costs 1/10-1/20 of the fine one's.
+PLAN_NODES = 20
+#: The coarsest planning arm: fewer links do not resolve the deactivation set and the tip.
+MIN_PLAN_NODES = 4
 #: Initial states of run_mpc: at rest straight, or at rest in the static optimal shape.
 STARTS = ("rest", "hold")
 
@@ -96,13 +105,17 @@ class MPCSettings:
         horizon: length of every plan (s), at most T, a multiple of control_dt (default HORIZON).
         replan_interval: time between plans (s), a multiple of dt and of control_dt, at most the
             horizon (default REPLAN_INTERVAL).
-        iterations: L-BFGS iterations per plan (default ITERATIONS).
+        iterations: optimizer iterations per plan, >= 1 (default ITERATIONS): real-time
+            iterations, each plan warm-started from the shifted last one.
         control_dt: spacing of the plans' control samples (default: the largest multiple of dt
             that is at most CONTROL_DT = 50 ms and divides the re-plan interval).
         open_loop_iterations: L-BFGS iterations of the open-loop baseline (default: iterations x
             the number of plans, the closed loop's total).
         method: the optimizer of the plans and of the open loop (``optimize_control``'s method;
             default "lbfgs").
+        plan_nodes: links of the planning arm, MIN_PLAN_NODES <= plan_nodes <= N (default
+            min(PLAN_NODES, N)): the model's profiles on a coarser grid (``ArmParams.with_nodes``),
+            the plant's state restricted to it, its plan prolonged to the plant's joints.
     """
 
     horizon: float = HORIZON
@@ -111,9 +124,11 @@ class MPCSettings:
     control_dt: float | None = None
     open_loop_iterations: int | None = None
     method: str = "lbfgs"
+    plan_nodes: int | None = None
 
-    def resolved(self, T: float, dt: float, prefix: str = "") -> "MPCSettings":
-        """Checked against T and dt, with the defaults filled in (InputError names ``prefix + field``)."""
+    def resolved(self, T: float, dt: float, prefix: str = "", nodes: int | None = None) -> "MPCSettings":
+        """Checked against T, dt and the plant's N (``nodes``), with the defaults filled in
+        (InputError names ``prefix + field``)."""
         horizon = _positive(self.horizon, prefix + "horizon")
         replan = _positive(self.replan_interval, prefix + "replan_interval")
         if horizon > T * (1 + 1e-12):
@@ -132,19 +147,28 @@ class MPCSettings:
             _multiple(replan, control_dt, prefix + "replan_interval", f"{prefix}control_dt")
         _multiple(horizon, control_dt, prefix + "horizon", f"{prefix}control_dt")
         _multiple(T, control_dt, "T", f"{prefix}control_dt")
-        for name in ("iterations", "open_loop_iterations"):
+        for name, least in (("iterations", 1), ("open_loop_iterations", 0)):
             v = getattr(self, name)
             if v is None and name == "open_loop_iterations":
                 continue
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-                raise InputError(prefix + name, v, "must be a non-negative integer")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+                raise InputError(prefix + name, v, f"must be an integer >= {least}")
+        plan_nodes = self.plan_nodes
+        if plan_nodes is None:
+            plan_nodes = None if nodes is None else min(PLAN_NODES, int(nodes))
+        elif isinstance(plan_nodes, bool) or not isinstance(plan_nodes, (int, np.integer)):
+            raise InputError(prefix + "plan_nodes", plan_nodes, "expected an integer number of links")
+        elif plan_nodes < MIN_PLAN_NODES or (nodes is not None and plan_nodes > nodes):
+            raise InputError(prefix + "plan_nodes", plan_nodes,
+                             f"need {MIN_PLAN_NODES} <= plan_nodes <= nodes" + (f" = {nodes}" if nodes else ""))
         from warp_softarm.control.optimize import Method
 
         if self.method not in [m.value for m in Method]:
             raise InputError(prefix + "method", self.method, f"expected one of {[m.value for m in Method]}")
         plans = len(self.plan_times(T, replan))
         ol = self.iterations * plans if self.open_loop_iterations is None else self.open_loop_iterations
-        return MPCSettings(horizon, replan, int(self.iterations), control_dt, int(ol), self.method)
+        return MPCSettings(horizon, replan, int(self.iterations), control_dt, int(ol), self.method,
+                           None if plan_nodes is None else int(plan_nodes))
 
     @staticmethod
     def plan_times(T: float, replan: float) -> np.ndarray:
@@ -395,7 +419,9 @@ class Plant:
 
 @dataclasses.dataclass
 class Plan:
-    """One re-plan: start time, the plan's control on its own grid (absolute times), its result."""
+    """One re-plan: start time, its control grid (absolute times), the control applied to the plant
+    (u, on the plant's joints: the plan prolonged), its result; u_plan: the plan on the planning
+    arm's joints; predicted: {"t", "q", "tip"} of the planning arm (record_plans)."""
 
     t: float
     times: np.ndarray
@@ -403,7 +429,8 @@ class Plan:
     predicted_J: np.ndarray
     iterations: np.ndarray
     seconds: float
-    predicted: dict | None = None  # {"t", "q", "tip"} of the model's prediction (record_plans)
+    predicted: dict | None = None
+    u_plan: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -417,10 +444,14 @@ class MPCResult:
         open_result: ControlResult of the open-loop optimization (one row per distinct initial
             target: scenarios that share it share the optimization).
         open_u: (B, M, N+1) the open-loop control of every scenario, on open_control_times (M,).
-        replan_seconds: (K,) wall time of every plan (objective + optimization).
-        closed_loop_seconds: wall time of the closed loop (plans + plant).
-        real_time_factor: simulated seconds per wall second of the closed loop (all B scenarios).
-        settings: the resolved MPCSettings; substeps: of the model (plans).
+        replan_seconds: (K,) wall time of every plan (restriction of the measured state, objective,
+            optimization, prolongation).
+        closed_loop_seconds: wall time of the closed loop (plans + plant; not the open-loop
+            baseline, nor the recording's predictions or the callback).
+        real_time_factor: T / closed_loop_seconds, simulated seconds per wall second of the closed
+            loop (all B scenarios at once).
+        settings: the resolved MPCSettings; substeps: of the plans' model; plan_params: the
+            planning arm's ArmParams (one per model instance); plan_integrator: the plans' integrator.
     """
 
     closed: PlantRun
@@ -436,6 +467,12 @@ class MPCResult:
     real_time_factor: float
     settings: MPCSettings
     substeps: int
+    plan_params: list = dataclasses.field(default_factory=list)
+    plan_integrator: str = "explicit"
+
+    @property
+    def plan_nodes(self) -> int:
+        return self.settings.plan_nodes
 
     @property
     def median_replan_seconds(self) -> float:
@@ -470,8 +507,9 @@ def _shifted(u: np.ndarray, shift: int, samples: int) -> np.ndarray:
     return np.concatenate([rest, hold], axis=1)
 
 
-def _predict(obj: DynamicObjective, u: np.ndarray, stride: int) -> dict:
-    """The model's prediction of a plan (every ``stride``-th frame): t (F,), q (F, B, N+1, 2), tip."""
+def predict(obj: DynamicObjective, u: np.ndarray, stride: int = 1) -> dict:
+    """The model's prediction of a plan u on ``obj``'s grid from ``obj``'s initial state (every
+    ``stride``-th frame): t (F,) from 0, q (F, B, N+1, 2), tip (F, B, 2)."""
     if obj.integrator == "implicit":
         from warp_softarm.dynamics.implicit import ImplicitRollout
 
@@ -492,6 +530,23 @@ def _predict(obj: DynamicObjective, u: np.ndarray, stride: int) -> dict:
     return {"t": np.asarray(ts), "q": q, "tip": q[:, :, -1]}
 
 
+def plan_step(obj: DynamicObjective, warm: np.ndarray, settings: MPCSettings) -> ControlResult:
+    """One re-plan's optimization: ``settings.iterations`` iterations of ``settings.method`` from the
+    warm start (the one place the plans call an optimizer: swap it here)."""
+    return optimize_control(obj, warm, method=settings.method, max_iterations=settings.iterations)
+
+
+def _transfers(source: Sequence[ArmParams], target: Sequence[ArmParams]) -> np.ndarray:
+    """(P, N_t+1, N_s+1) control_transfer of each model instance (P = len(source))."""
+    return np.stack([control_transfer(a, b) for a, b in zip(source, target)])
+
+
+def _apply(M: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """u (B, M, N_s+1) through the transfer of instance b % P."""
+    P = M.shape[0]
+    return np.einsum("bij,bmj->bmi", M[np.arange(u.shape[0]) % P], u)
+
+
 def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenario], *, targets, T: float, dt: float,
             tau: float = 1e-4, weights: Weights | None = None, settings: MPCSettings = MPCSettings(),
             substeps: int | None = None, u0=None, start: str = "rest", device: str = "cpu", callback=None,
@@ -502,33 +557,49 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
     Args:
         params: the model's (nominal) ArmParams, one or B.
         targets: (2,) or (B, 2) initial targets q*_0.
+        substeps: internal steps per output interval of the plants and of the open-loop model
+            (default: their step rules); of the plans too when they plan on the plant's grid
+            (plan_nodes = N), else the planning arm's own rule.
         u0: start of the first plan and of the open loop, (B, N+1) time-constant (default: the
             static optimal control of q*_0, ``solve_reach``).
         start: the state at t = 0 of the plants and of the open-loop problem: "rest" (at rest,
             straight, as the paper's dynamic Test 2) or "hold" (at rest in the static optimal
             shape of q*_0, which u0 holds: the arm already at the target when it starts to move).
         callback: called after every plan with a dict (k, t, seconds, predicted_J, iterations).
-        record_plans: keep the model's predicted trajectory of every plan (Plan.predicted).
-        integrator: the model's (the plans' DynamicObjective(integrator=...) and their predictions):
-            "explicit" or "implicit" (its step rule's substeps unless ``substeps`` is given); the
-            plants stay the explicit RATTLE simulation.
+        record_plans: keep the planning arm's predicted trajectory of every plan (Plan.predicted).
+        integrator: the plans' (their DynamicObjective(integrator=...) and predictions) and the open
+            loop's: "explicit" (at the planning arm's stability step) or "implicit" (at its accuracy
+            step); the plants stay the explicit RATTLE simulation.
     """
     for name, v in (("T", T), ("dt", dt), ("tau", tau)):
         _positive(v, name)
     if start not in STARTS:
         raise InputError(settings_prefix + "start", start, f"expected one of {', '.join(map(repr, STARTS))}")
-    st = settings.resolved(T, dt, settings_prefix)
     plist = [params] if isinstance(params, ArmParams) else list(params)
+    st = settings.resolved(T, dt, settings_prefix, nodes=plist[0].nodes)
     B = len(scenarios)
     tgt0 = np.broadcast_to(np.asarray(targets, dtype=np.float64).reshape(-1, 2), (B, 2)).copy()
     weights = weights or Weights.paper(tau)
     common = dict(dt=dt, tau=tau, weights=weights, control_dt=st.control_dt, device=device, integrator=integrator)
-    if integrator == "implicit":
-        from warp_softarm.physics.table import choose_substeps, estimate_accurate_step
-
-        sub = int(substeps or choose_substeps(dt, estimate_accurate_step(plist)))
+    coarse = st.plan_nodes != plist[0].nodes
+    if coarse:
+        try:
+            pplist = [p.with_nodes(st.plan_nodes) for p in plist]
+            to_plant, to_plan = _transfers(pplist, plist), _transfers(plist, pplist)
+        except InputError as err:
+            raise InputError(settings_prefix + "plan_nodes", st.plan_nodes, err.reason) from None
     else:
-        sub = int(substeps or control_substeps(dt, plist))
+        pplist = plist
+
+    def step_rule(models, given):
+        if integrator == "implicit":
+            from warp_softarm.physics.table import choose_substeps, estimate_accurate_step
+
+            return int(given or choose_substeps(dt, estimate_accurate_step(models)))
+        return int(given or control_substeps(dt, models))
+
+    sub_full = step_rule(plist, substeps)
+    sub = step_rule(pplist, None if coarse else substeps)
     # the open-loop optimum of the initial target over [0, T] from rest: it does not depend on the
     # disturbances, so scenarios that share the model and q*_0 share one optimization
     if len(plist) == 1:
@@ -547,11 +618,12 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
     if u0.ndim == 1 or u0.shape[0] != len(uniq):  # per scenario (or shared) -> per distinct open-loop problem
         u0 = np.broadcast_to(u0, (B, plist[0].nodes + 1))[np.unique(inverse, return_index=True)[1]]
     rest = None if q_start is None else (q_start, np.zeros_like(q_start))
-    full = DynamicObjective(plist, uniq, T=T, substeps=sub, batch=len(uniq), initial_state=rest, **common)
+    full = DynamicObjective(plist, uniq, T=T, substeps=sub_full, batch=len(uniq), initial_state=rest, **common)
     u_start = full.constant_control(u0)
     if substeps is None:  # the implicit model's fixed step: finer where its Newton solve fails (with_converging_step)
         full = full.with_converging_step(u_start)
-        sub = full.substeps
+        if not coarse:
+            sub = full.substeps
     open_res = optimize_control(full, u_start, method=st.method, max_iterations=st.open_loop_iterations)
     q_plant = None if q_start is None else q_start[inverse]
     plant_open = Plant(plist, scenarios, targets=tgt0, dt=dt, substeps=substeps, q0=q_plant, device=device)
@@ -565,34 +637,46 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
     shift = int(round(st.replan_interval / st.control_dt))
     plans, seconds = [], []
     u_prev = u_start[inverse]
+    if coarse:
+        u_prev = _apply(to_plan, u_prev)
+    n_plans = len(st.plan_times(T, st.replan_interval))
+    outside = 0.0  # wall time inside the loop that is not the loop's: recording predictions, callback
     t_loop = time.perf_counter()
     for k, t_k in enumerate(st.plan_times(T, st.replan_interval)):
         t0 = time.perf_counter()
         horizon = min(st.horizon, T - t_k)
         q, v = plant.state()
-        obj = DynamicObjective(plist, plant.target_at(t_k), T=horizon, substeps=sub, batch=B, initial_state=(q, v),
+        target = plant.target_at(t_k)
+        if coarse:
+            q, v = restrict_state(q, v, st.plan_nodes)
+        obj = DynamicObjective(pplist, target, T=horizon, substeps=sub, batch=B, initial_state=(q, v),
                                **common)
         warm = u_prev[:, :obj.control_times.size] if k == 0 else _shifted(u_prev, shift, obj.control_times.size)
-        if substeps is None:
+        if substeps is None or coarse:
             obj = obj.with_converging_step(warm)
-        res = optimize_control(obj, warm, method=st.method, max_iterations=st.iterations)
-        seconds.append(time.perf_counter() - t0)
+        res = plan_step(obj, warm, st)
         times = t_k + obj.control_times
-        plant.set_control(times, res.u)
-        plan = Plan(float(t_k), times, res.u, res.parts.total_J, res.iterations, seconds[-1])
+        u_applied = _apply(to_plant, res.u) if coarse else res.u
+        plant.set_control(times, u_applied)
+        seconds.append(time.perf_counter() - t0)
+        plan = Plan(float(t_k), times, u_applied, res.parts.total_J, res.iterations, seconds[-1],
+                    u_plan=res.u if coarse else None)
+        t_out = time.perf_counter()
         if record_plans:
-            pred = _predict(obj, res.u, plan_stride)
+            pred = predict(obj, res.u, plan_stride)
             pred["t"] = pred["t"] + t_k
             plan.predicted = pred
         plans.append(plan)
         if callback:
             callback({"k": k, "t": float(t_k), "seconds": seconds[-1], "predicted_J": res.parts.total_J.tolist(),
-                      "iterations": res.iterations.tolist(), "plans": len(st.plan_times(T, st.replan_interval))})
+                      "iterations": res.iterations.tolist(), "plans": n_plans})
+        outside += time.perf_counter() - t_out
         plant.advance(min(replan_intervals, n_total - plant.frame))
         u_prev = res.u
-    loop_seconds = time.perf_counter() - t_loop
+    loop_seconds = time.perf_counter() - t_loop - outside
     closed, opened = plant.run(), plant_open.run()
     return MPCResult(closed=closed, open=opened, closed_parts=closed.parts(weights), open_parts=opened.parts(weights),
                      plans=plans, open_result=open_res, open_u=open_res.u[inverse], open_control_times=full.control_times,
                      replan_seconds=np.asarray(seconds), closed_loop_seconds=loop_seconds,
-                     real_time_factor=T / loop_seconds if loop_seconds > 0 else math.inf, settings=st, substeps=sub)
+                     real_time_factor=T / loop_seconds if loop_seconds > 0 else math.inf, settings=st, substeps=sub,
+                     plan_params=pplist, plan_integrator=integrator)

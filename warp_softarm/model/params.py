@@ -183,6 +183,39 @@ class ArmParams:
         specs.update({k: ScaledProfile(self.specs[k], float(f)) for k, f in factors.items()})
         return self._rebuilt(specs)
 
+    def with_nodes(self, nodes: int) -> "ArmParams":
+        """The same arm (profiles, deactivation set, bound, discretization) on ``nodes`` links.
+
+        The profiles are re-sampled from their specs (an array spec as the piecewise-linear
+        interpolant of its samples), so "consistent" keeps the exact cell integrals on the new grid:
+        the coarse planning arm of MPC (control/mpc.py) is this at ``plan_nodes``.
+        """
+        if nodes == self.nodes:
+            return self
+        if self.specs is None:
+            raise InputError("params.specs", None, "with_nodes needs the profile specs: build the ArmParams with make_params")
+        specs = {k: (InterpolatedProfile(tuple(np.asarray(v, dtype=np.float64)))
+                     if not (callable(v) or isinstance(v, (str, int, float))) else v) for k, v in self.specs.items()}
+        return make_params(nodes, **specs, deactivate=[list(x) for x in self.deactivation],
+                           controlled_points=self.controlled_points or None, curvature_bound=self.curvature_bound,
+                           discretization=self.discretization)
+
+    @functools.cached_property
+    def control_centroids(self) -> np.ndarray:
+        """Where in s each joint's control acts, shape (N+1,).
+
+        "consistent": the omega_bar-weighted centroid int_{D_k \\ I} s omega_bar ds / W_k of the
+        joint's free cell (W_k u_k is the cell's turning angle, so u_k is the control at this point
+        to second order; s_k + O(l^2) inside a segment of [0, 1] \\ I, inside the free part of a
+        cell cut by I, l/4 + O(l^2) for the base half cell); s_k where the joint has no control.
+        "paper": s_k.
+        """
+        if self.discretization == "paper" or self.cells is None:
+            return self.s.copy()
+        c = self.cells
+        return np.where(c.omega_bar_free > 0.0, c.omega_bar_moment / np.where(c.omega_bar_free > 0.0,
+                                                                               c.omega_bar_free, 1.0), self.s)
+
     def _rebuilt(self, specs: dict) -> "ArmParams":
         return make_params(self.nodes, **specs, deactivate=[list(x) for x in self.deactivation],
                            controlled_points=self.controlled_points or None, curvature_bound=self.curvature_bound,
@@ -198,6 +231,18 @@ class ScaledProfile:
 
     def __call__(self, s):
         return self.factor * _profile_function(self.spec, "profile")(s)
+
+
+@dataclasses.dataclass(frozen=True)
+class InterpolatedProfile:
+    """The piecewise-linear interpolant in s of samples on a uniform grid of [0, 1] (picklable;
+    :meth:`ArmParams.with_nodes` of an array profile)."""
+
+    values: tuple
+
+    def __call__(self, s):
+        v = np.asarray(self.values, dtype=np.float64)
+        return np.interp(s, np.linspace(0.0, 1.0, v.size), v)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,7 +278,8 @@ class CellIntegrals:
 
     length |D_k|, free_length |D_k \\ I|, compliance int_{D_k} ds / (eps + mu 1_{D_k \\ I}) (the
     bending compliance of the cell; the control stiffens the arm only where it acts), the
-    integrals over D_k of omega, nu, gamma and over D_k \\ I of omega_bar = mu omega/(mu + eps).
+    integrals over D_k of omega, nu, gamma and over D_k \\ I of omega_bar = mu omega/(mu + eps) and
+    of s omega_bar (omega_bar_moment: where in the cell the control acts, ArmParams.control_centroids).
     """
 
     length: np.ndarray
@@ -243,6 +289,7 @@ class CellIntegrals:
     omega_bar_free: np.ndarray
     nu: np.ndarray
     gamma: np.ndarray
+    omega_bar_moment: np.ndarray | None = None
 
 
 def _paper_coefficients(p: ArmParams) -> JointCoefficients:
@@ -486,6 +533,7 @@ def _integrate_pieces(functions: dict, pieces, size: int, fields: dict) -> dict[
     pts = (0.5 * (hi + lo))[:, None] + half[:, None] * x[None, :]
     weights = half[:, None] * w[None, :]
     values = {name: f(pts) for name, f in functions.items()}
+    values["s"] = pts
     for name, v in values.items():
         if not np.all(np.isfinite(v)):
             bad = pts[~np.isfinite(v)][0]
@@ -530,6 +578,7 @@ def cell_integrals(specs: dict, nodes: int, deactivation: Deactivation, controll
     pieces = [p for p in pieces if p[0].size] or [(np.zeros(0, dtype=int), np.zeros(0), np.zeros(0))]
     free = _integrate_pieces(functions, pieces, n + 1, {
         "omega_bar_free": lambda v: v["mu"] * v["omega"] / (v["mu"] + v["eps"]),
+        "omega_bar_moment": lambda v: v["s"] * v["mu"] * v["omega"] / (v["mu"] + v["eps"]),
         "free_length": lambda v: np.ones_like(v["mu"]),
         "compliance": lambda v: 1.0 / (v["eps"] + v["mu"]) - 1.0 / v["eps"],  # where the control stiffens the arm
     })
@@ -538,7 +587,8 @@ def cell_integrals(specs: dict, nodes: int, deactivation: Deactivation, controll
     nu = whole["nu"] if curvature_bound else np.zeros(n + 1)
     return CellIntegrals(length=length, free_length=free["free_length"],
                          compliance=whole["compliance"] + free["compliance"], omega=whole["omega"],
-                         omega_bar_free=free["omega_bar_free"], nu=nu, gamma=whole["gamma"])
+                         omega_bar_free=free["omega_bar_free"], nu=nu, gamma=whole["gamma"],
+                         omega_bar_moment=free["omega_bar_moment"])
 
 
 def _spec_text(spec):
