@@ -286,7 +286,9 @@ class RunReport:
 
     Attributes:
         n_shards: shards in the study.
-        resumed: shards found finished in the store and not recomputed.
+        resumed: shards found finished (and intact) in the store and not recomputed.
+        damaged: finished shards whose chunks were missing or damaged (checksums): un-flagged
+            and solved again (they are in ``computed`` too).
         computed: shards computed and written by this run.
         failed: shard index -> error message.
         shard_seconds: total seconds the workers spent in the solver (sum over shards).
@@ -295,6 +297,7 @@ class RunReport:
 
     n_shards: int
     resumed: list = dataclasses.field(default_factory=list)
+    damaged: list = dataclasses.field(default_factory=list)
     computed: list = dataclasses.field(default_factory=list)
     failed: dict = dataclasses.field(default_factory=dict)
     shard_seconds: float = 0.0
@@ -303,6 +306,7 @@ class RunReport:
 
     def as_dict(self) -> dict:
         return {"n_shards": self.n_shards, "shards_resumed": len(self.resumed), "shards_computed": len(self.computed),
+                "shards_damaged": sorted(self.damaged),
                 "failed_shards": sorted(self.failed), "failures": {str(k): v for k, v in sorted(self.failed.items())},
                 "shard_seconds": self.shard_seconds, "executor": self.executor, "workers": self.workers}
 
@@ -355,7 +359,9 @@ def run_study(study: Study, store: StudyStore, *, workers: int | None = None, sc
         shards = study.shards()
         store.prepare(shards, study_schema(study, shards), attrs)
         done = store.finished()
-        report = RunReport(n_shards=len(shards), resumed=[s.index for s in shards if done[s.index]])
+        damaged = _damaged_shards(store, done, study.name)
+        done[damaged] = False
+        report = RunReport(n_shards=len(shards), resumed=[s.index for s in shards if done[s.index]], damaged=damaged)
         fault = os.environ.get(FAULT_ENV, "")
         path = str(Path(store.path).resolve())
         tasks = [ShardTask(path, store.inputs_hash, study.solver, s.index, tuple(rows[i] for i in s.instances),
@@ -368,6 +374,29 @@ def run_study(study: Study, store: StudyStore, *, workers: int | None = None, sc
         runner.close(cancel=cancel)
     report.computed.sort()
     return report, shards
+
+
+def _damaged_shards(store: StudyStore, done, name: str) -> list[int]:
+    """A resume verifies the finished shards first (:mod:`studies.integrity`): damaged ones are
+    un-flagged (and so solved again), and the run says how many on stderr."""
+    import sys
+
+    from .integrity import NO_CHECKSUMS_NOTE, StudyDamaged, describe, unflag, verify_store
+
+    if not done.any():
+        return []
+    check = verify_store(store.path, done)
+    if not check.checksummed:
+        print(f"{name}: the store {store.out_dir} {NO_CHECKSUMS_NOTE}", file=sys.stderr)
+        return []
+    if any(d.shard is None for d in check.damage):  # written once, with the store: no shard to solve again
+        raise StudyDamaged(store.out_dir, [d for d in check.damage if d.shard is None])
+    if check.shards:
+        unflag(store.path, check.shards)
+        n = len(check.shards)
+        print(f"{name}: {n} finished shard{'s' if n != 1 else ''} damaged, solving {'them' if n != 1 else 'it'} "
+              f"again: {describe(check.damage)}", file=sys.stderr)
+    return check.shards
 
 
 def _run_tasks(runner: Executor, tasks: list[ShardTask], report: RunReport, progress: bool, n_shards: int,

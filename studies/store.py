@@ -247,6 +247,9 @@ class StudyStore:
             create(name, dtype, dims, sizes, chunk)
         group.create_array(FLAG, shape=(len(shards),), chunks=(1,), dtype=bool, fill_value=False,
                            dimension_names=["shard"], compressors=None)
+        from .integrity import create_checksums
+
+        meta["checksums"] = create_checksums(group, tmp, arrays, len(shards), [INSTANCE, *inputs])
         # the attributes last: the spec (every factor value) makes the group's metadata large,
         # and zarr rereads it for each array created in the group
         group.update_attributes({"softarm_study": meta, "coordinates": [INSTANCE, *inputs]})
@@ -296,6 +299,17 @@ class ShardWriter:
         self.outputs = {k: tuple(v) for k, v in meta["outputs"].items()}
         self.arrays = {k: self.group[k] for k in self.outputs}
         self.flags = self.group[FLAG]
+        from .integrity import checksum_spec
+
+        self.checksum_spec = checksum_spec(meta)
+        self.checksums = self.group[self.checksum_spec["array"]] if self.checksum_spec else None
+
+    @classmethod
+    def forget(cls, path) -> None:
+        """Drop this process's cached writers of the store at ``path`` (its layout changed)."""
+        with cls._lock:
+            for key in [k for k in cls._cache if k[0] == str(path)]:
+                del cls._cache[key]
 
     @classmethod
     def get(cls, path, inputs_hash: str) -> "ShardWriter":
@@ -332,6 +346,11 @@ class ShardWriter:
             block = np.full((self.chunk, *arr.shape[1:]), _FILL[dtype], dtype=object if dtype == "str" else _NP[dtype])
             block[(slice(0, rows), *(slice(0, n) for n in v.shape[1:]))] = v
             arr[start:start + self.chunk] = block.astype(str) if dtype == "str" else block
+        if self.checksums is not None:  # the chunk files as written (read back from the page cache), then the flag
+            from .integrity import shard_row
+
+            self.checksums[index] = shard_row(self.path, self.checksum_spec["arrays"], self.checksum_spec["ndims"],
+                                              index)
         self.flags[index] = True
 
 
@@ -364,18 +383,24 @@ def _finished_or_raise(path: Path, field: str, allow_incomplete: bool) -> np.nda
 
 def read_columns(out_dir, names=None, *, allow_incomplete: bool = True) -> dict[str, np.ndarray]:
     """Arrays of a study's store in instance order, with NumPy only (no xarray): ``names``
-    (default: every array), plus ``finished`` (bool per instance). Text comes back as ``str``."""
+    (default: every array), plus ``finished`` (bool per instance). Text comes back as ``str``.
+    The finished shards of those arrays are verified first (:class:`studies.integrity.StudyDamaged`)."""
     import zarr
+
+    from .integrity import CHECKSUMS, StudyDamaged, verify_store
 
     path = _check_dir(out_dir, "out_dir")
     flags = _finished_or_raise(path, "out_dir", allow_incomplete)
     group = zarr.open_group(path, mode="r")
     meta = dict(group.attrs)["softarm_study"]
+    if names is None:
+        names = [k for k in group.array_keys() if k not in (INSTANCE, FLAG, CHECKSUMS)]
+    check = verify_store(path, flags, [INSTANCE, *names])
+    if check.damage:
+        raise StudyDamaged(path.parent, check.damage)
     slot_of = np.asarray(group[INSTANCE][:])
     slots = np.flatnonzero(slot_of >= 0)
     slots = slots[np.argsort(slot_of[slots], kind="stable")]
-    if names is None:
-        names = [k for k in group.array_keys() if k not in (INSTANCE, FLAG)]
     out = {}
     for name in names:
         a = np.asarray(group[name][:])[slots]
@@ -384,7 +409,7 @@ def read_columns(out_dir, names=None, *, allow_incomplete: bool = True) -> dict[
     return out
 
 
-def open_study(out_dir, *, allow_incomplete: bool = False, flat: bool = False):
+def open_study(out_dir, *, allow_incomplete: bool = False, flat: bool = False, damaged: str = "raise"):
     """A study's results as an :class:`xarray.Dataset`.
 
     A study with a grid layout (:attr:`studies.core.Study.layout`; a reachability map:
@@ -408,17 +433,44 @@ def open_study(out_dir, *, allow_incomplete: bool = False, flat: bool = False):
         allow_incomplete: open a study whose shards are not all finished; their rows hold the
             fill (NaN, -1, False, "") and the variable ``finished`` says which rows are real.
         flat: keep the ``instance`` dimension for a study with a grid layout too.
+        damaged: ``"raise"`` (default): a missing or damaged chunk of a finished shard raises
+            :class:`studies.integrity.StudyDamaged`; ``"nan"``: read what is intact, the damaged
+            variables' rows of those shards NaN (booleans and integers then float64), listed in
+            ``ds.attrs["damaged"]`` (shard, variable, kind) and ``ds.attrs["damaged_instances"]``.
+
+    Every finished shard is verified against its checksums first (:mod:`studies.integrity`); a
+    store written before checksums opens unverified with an :class:`~studies.integrity.UncheckedStore`
+    warning (``softarm study verify --repair`` adds them).
 
     Raises:
         InputError (field ``out_dir``): no such folder, not a study, or (unless
         ``allow_incomplete``) a study not finished yet, saying how many shards are.
+        StudyDamaged (an InputError, field ``out_dir``): damage, naming each variable and shard
+            (with ``damaged="nan"`` too for a damaged coordinate, which no row can stand in for).
     """
+    import warnings
+
     import xarray as xr
 
+    from .integrity import NO_CHECKSUMS_NOTE, StudyDamaged, UncheckedStore, verify_store
+
+    if damaged not in ("raise", "nan"):
+        raise InputError("damaged", damaged, "expected 'raise' or 'nan'")
     path = _check_dir(out_dir, "out_dir")
     flags = _finished_or_raise(path, "out_dir", allow_incomplete)
+    check = verify_store(path, flags)
+    fatal = check.damage if damaged == "raise" else [d for d in check.damage if d.shard is None]
+    if fatal:
+        raise StudyDamaged(path.parent, fatal)
+    if not check.checksummed:
+        warnings.warn(f"study store {path.parent} {NO_CHECKSUMS_NOTE}", UncheckedStore, stacklevel=2)
     ds = xr.open_zarr(path, consolidated=False, chunks=None, zarr_format=3)
     meta = dict(ds.attrs["softarm_study"])
+    chunk = int(meta["slots_per_shard"])
+    for name in sorted({d.variable for d in check.damage}):  # before anything reads the damaged chunks
+        var = ds[name]
+        ds[name] = xr.Variable(var.dims, _read_intact(path / name, chunk, [d.shard for d in check.damage
+                                                                           if d.variable == name]), var.attrs)
     coords = [c for c in ds.attrs.get("coordinates", []) if c in ds.variables]
     slot_of = np.asarray(ds[INSTANCE].values)
     slots = np.flatnonzero(slot_of >= 0)
@@ -438,11 +490,32 @@ def open_study(out_dir, *, allow_incomplete: bool = False, flat: bool = False):
     meta.pop("format", None)
     meta.pop("outputs", None)
     meta.pop("slots_per_shard", None)
+    meta["checksums"] = "crc32 of every shard's chunks" if check.checksummed else "none"
+    if check.damage:
+        meta["damaged"] = [d.as_dict() for d in check.damage]
+        bad = np.isin(np.arange(slot_of.size) // chunk, check.shards) & (slot_of >= 0)
+        meta["damaged_instances"] = np.sort(slot_of[bad]).tolist()
     ds.attrs = meta
     from .grid import grid_view, with_arclength
 
     ds = with_arclength(ds)
     return ds if flat or not meta.get("layout") else grid_view(ds)
+
+
+def _read_intact(path: Path, chunk: int, bad_shards) -> np.ndarray:
+    """An array of the store read shard by shard, skipping ``bad_shards`` (their rows NaN)."""
+    import zarr
+
+    arr = zarr.open_array(path, mode="r")
+    kind = np.dtype(arr.dtype).kind if not isinstance(arr.dtype, str) else "T"
+    dtype = np.float64 if kind in "biuf" else object
+    out = np.full(arr.shape, np.nan, dtype=dtype)
+    bad = set(int(b) for b in bad_shards)
+    for k in range(arr.shape[0] // chunk):
+        if k not in bad:
+            block = np.asarray(arr[k * chunk:(k + 1) * chunk])
+            out[k * chunk:(k + 1) * chunk] = block.astype(object) if dtype is object else block
+    return out
 
 
 def tidy_table(ds):

@@ -68,11 +68,12 @@ def assert_matches_solver(ds: xr.Dataset):
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    """The small map in this process (workers=1): the dataset the other runs must reproduce."""
+    """The small map in this process (workers=1): the dataset the other runs must reproduce
+    (result, flat dataset, its folder: copy it before changing it)."""
     out = tmp_path_factory.mktemp("reference")
     result, _ = _small(out, workers=1)
     assert result["execution"]["executor"] == "serial"
-    return result, open_study(out, flat=True).load()
+    return result, open_study(out, flat=True).load(), out
 
 
 # -- expansion and sharding -------------------------------------------------------------------
@@ -114,7 +115,7 @@ def test_inputs_hash_changes_with_any_input():
 
 # -- the labelled dataset ------------------------------------------------------------------------
 def test_open_study_is_a_labelled_dataset_equal_to_the_solver(reference):
-    result, ds = reference
+    result, ds, _ = reference
     n = result["n_instances"]
     assert dict(ds.sizes) == {"instance": n, "s": 11}
     for coord in ("deactivation", "deactivation_label", "target_x", "target_y"):
@@ -439,6 +440,108 @@ def test_failing_shard_is_reported_and_the_others_kept(reference, tmp_path, monk
     result = json.loads((tmp_path / "result.json").read_text())
     assert result["execution"]["shards_computed"] == 2 and result["execution"]["failed_shards"] == []
     assert_same_dataset(reference[1], open_study(tmp_path, flat=True))
+
+
+# -- a damaged store: checksums, verification, repair ----------------------------------------------
+def _copy_store(reference, dest: Path) -> Path:
+    import shutil
+
+    shutil.copytree(reference[2] / STORE_NAME, dest / STORE_NAME)  # copy2: the chunks keep their mtimes
+    return dest / STORE_NAME
+
+
+def _damage(chunk: Path, how: str) -> None:
+    if how == "deleted":
+        chunk.unlink()
+    elif how == "random bytes":
+        chunk.write_bytes(np.random.default_rng(0).bytes(100))
+    else:  # truncated
+        chunk.write_bytes(chunk.read_bytes()[:chunk.stat().st_size // 2])
+
+
+def _damaged_lines(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line.startswith("damaged")]
+
+
+#: The damage a disk, a partial copy or a careless rsync does, to one finished shard's chunk each
+#: (shard 7 is the second set's first: u is (slot, s), its chunk c/7/0).
+DAMAGE = [("deleted", "cost", 3, "missing"), ("random bytes", "tip_x", 5, "checksum mismatch"),
+          ("truncated", "u", 7, "checksum mismatch")]
+
+
+@pytest.mark.parametrize("how, name, shard, kind", DAMAGE)
+def test_a_damaged_chunk_is_named_listed_by_verify_and_its_shard_alone_solved_again(reference, tmp_path, capsys,
+                                                                                    how, name, shard, kind):
+    from studies.integrity import StudyDamaged
+
+    store = _copy_store(reference, tmp_path)
+    _damage(store / name / "c" / str(shard) / ("0" if name == "u" else ""), how)
+    with pytest.raises(StudyDamaged, match=rf"shard {shard}: {name} \({kind}\)") as info:
+        open_study(tmp_path)
+    assert isinstance(info.value, InputError) and info.value.field == "out_dir"
+    assert [(d.shard, d.variable, d.kind) for d in info.value.damage] == [(shard, name, kind)]
+    with pytest.raises(StudyDamaged, match=rf"shard {shard}: {name}"):
+        export_csv(tmp_path, tmp_path / "table.csv")  # every reader verifies
+    capsys.readouterr()
+    assert main(["study", "verify", "--out", str(tmp_path)]) == 1
+    assert _damaged_lines(capsys.readouterr().out) == [f"damaged shard {shard}: {name}: {kind}"]
+
+    ref = reference[1]
+    part = open_study(tmp_path, damaged="nan", flat=True)  # the intact rest, the damaged rows NaN
+    rows = np.isin(part.instance.values, Study.from_spec(part.attrs["inputs"]).shards()[shard].instances)
+    assert part.attrs["damaged"] == [{"shard": shard, "variable": name, "kind": kind}]
+    assert part.attrs["damaged_instances"] == part.instance.values[rows].tolist() and rows.sum() == 8
+    assert np.isnan(part[name].values[rows]).all()
+    np.testing.assert_array_equal(part[name].values[~rows], ref[name].values[~rows])
+    for other in ("cost", "tip_x", "u", "reached"):
+        if other != name:
+            np.testing.assert_array_equal(part[other].values, ref[other].values)
+
+    before = _chunk_times(tmp_path)
+    result, _ = _small(tmp_path, workers=1)  # the resume verifies first
+    ex = result["execution"]
+    assert ex["shards_damaged"] == [shard] and ex["shards_computed"] == 1 and ex["shards_resumed"] == ex["n_shards"] - 1
+    assert "1 finished shard damaged" in capsys.readouterr().err
+    after = _chunk_times(tmp_path)
+    assert all(after[k] == t for k, t in before.items() if k != str(shard)), "an intact shard was rewritten"
+    assert_same_dataset(ref, open_study(tmp_path, flat=True))
+    assert main(["study", "verify", "--out", str(tmp_path)]) == 0
+    assert _damaged_lines(capsys.readouterr().out) == []
+
+
+def test_a_store_without_checksums_opens_with_a_note_and_verify_repair_adds_them(reference, tmp_path, capsys):
+    import warnings
+
+    import zarr
+
+    from studies.integrity import CHECKSUMS, StudyDamaged, UncheckedStore
+
+    store = _copy_store(reference, tmp_path)
+    import shutil
+
+    shutil.rmtree(store / CHECKSUMS)  # what a store written before checksums lacks: the array and its entry
+    group = zarr.open_group(store, mode="r+")
+    meta = dict(group.attrs)["softarm_study"]
+    del meta["checksums"]
+    group.update_attributes({"softarm_study": meta})
+
+    with pytest.warns(UncheckedStore, match="no checksums"):
+        old = open_study(tmp_path, flat=True)
+    xr.testing.assert_equal(reference[1], old)  # the data as before; attrs say "checksums: none"
+    assert old.attrs["checksums"] == "none"
+    _damage(store / "tip_x" / "c" / "5", "random bytes")  # found by decoding; a deleted chunk would not be
+    assert main(["study", "verify", "--out", str(tmp_path)]) == 1
+    assert _damaged_lines(capsys.readouterr().out) == ["damaged shard 5: tip_x: unreadable"]
+
+    assert main(["study", "verify", "--repair", "--no-progress", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "solved 1 shards again [5]" in out and "checksums added for 14 finished shards" in out
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UncheckedStore)
+        assert_same_dataset(reference[1], open_study(tmp_path, flat=True))
+    (store / "cost" / "c" / "2").unlink()  # upgraded: now a deleted chunk is caught too
+    with pytest.raises(StudyDamaged, match=r"shard 2: cost \(missing\)"):
+        open_study(tmp_path)
 
 
 # -- bad inputs: exit 2 naming the field ----------------------------------------------------------

@@ -5,6 +5,9 @@ Studies:
     sweep              any study given as a JSON or TOML file (factors, fixed inputs, solver:
                        reach, grasp, equilibrium or simulate, the batched dynamics;
                        example: warp_softarm/examples/dynamic_sweep.toml)
+    verify             check a study's store against its checksums (exit 0 intact, 1 damaged);
+                       --repair solves the damaged shards again (and adds checksums to an
+                       older store)
 
 Every study shards its instances across workers (default: a worker process per core,
 ``--executor threads`` for threads of this process), or a Dask cluster (``--scheduler``);
@@ -12,7 +15,8 @@ the workers write each shard into the study's Zarr store, ``DIR/study.zarr`` (re
 ``studies.open_study(DIR)``, an xarray Dataset; ``--csv`` also exports dataset.csv).
 Rerunning with the same ``--out`` resumes (only unfinished shards are computed; a different
 study in that folder is refused with exit 2); failed shards are listed in result.json
-(exit 1) and the others kept. Ctrl-C or SIGTERM stops a run (exit 130), keeping every
+(exit 1) and the others kept. A resume first verifies the finished shards' checksums and
+solves damaged ones again (studies.integrity). Ctrl-C or SIGTERM stops a run (exit 130), keeping every
 finished shard; the worker processes exit with the driver, even when it is SIGKILLed.
 """
 
@@ -82,12 +86,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _common(p)
     p.set_defaults(_study=_sweep)
 
+    p = sub.add_parser("verify", parents=[shared], formatter_class=fmt,
+                       help="check a study's store (--out) against its checksums; --repair re-solves damage",
+                       description="Verify every finished shard of the study in --out against its checksums and list "
+                                   "each damaged shard with its variables and the kind of damage (missing, checksum "
+                                   "mismatch; a store written before checksums: unreadable chunks). Exit 0 intact, 1 "
+                                   "damaged. --repair solves the damaged (and unfinished) shards again, as a resume "
+                                   "does, and adds checksums to an older store.")
+    p.add_argument("--repair", action="store_true", help="solve the damaged shards again (and add missing checksums)")
+    g = p.add_argument_group("execution (--repair)")
+    g.add_argument("--workers", type=int, default=1, help="workers for the repair (1: this process)")
+    g.add_argument("--executor", default="processes", metavar="{processes,threads}", help="as for a study")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS", help="as for a study")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(_study=_verify, shard_size=None, seed=0)
+
 
 def run(args, timer):
     study = getattr(args, "_study", None)
     if study is None:
-        raise InputError("NAME", None, "name a study: reachability-map or sweep")
+        raise InputError("NAME", None, "name a study: reachability-map, sweep or verify")
     _check_execution(args)
+    if study is _verify:  # its StudyDamaged exits 1; its only path is --out already
+        with _sigterm_stops_the_run():
+            return study(args, timer)
     with flag_names(*FLAGS, out_dir="--out"), _sigterm_stops_the_run():
         return study(args, timer)
 
@@ -201,3 +223,54 @@ def _sweep(args, timer):
     if failures:
         result["failure"] = "; ".join(failures)
     return result, None
+
+
+def _verify(args, timer):
+    """``softarm study verify --out DIR [--repair]``: the report on stdout, exit 1 when damaged."""
+    from studies.core import Study
+    from studies.execution import run_study
+    from studies.integrity import StudyDamaged, unflag, upgrade, verify_store
+    from studies.store import StudyStore, _check_dir, finished_flags
+
+    path = _check_dir(args.out, "--out")
+
+    def check(label):
+        flags = finished_flags(path)
+        found = verify_store(path, flags, deep=True)
+        kind = "checksums (crc32)" if found.checksummed else "no checksums: chunks decoded; a deleted chunk is not seen"
+        print(f"softarm study verify: {path}{label}: {flags.size} shards, {int(flags.sum())} finished, "
+              f"{found.checked} checked ({kind})")
+        for d in sorted(found.damage, key=lambda d: (d.shard is None, d.shard or 0, d.variable)):
+            where = "coordinate" if d.shard is None else f"shard {d.shard}"
+            print(f"damaged {where}: {d.variable}: {d.kind}")
+        return flags, found
+
+    flags, found = check("")
+    if args.repair and (found.damage or not found.checksummed or not flags.all()):
+        if any(d.shard is None for d in found.damage):
+            raise StudyDamaged(path.parent, [d for d in found.damage if d.shard is None])  # not a shard's: no repair
+        import zarr
+
+        meta = dict(dict(zarr.open_group(path, mode="r").attrs)["softarm_study"])
+        study = Study.from_spec(meta["inputs"])
+        if study.inputs_hash() != meta["inputs_hash"]:  # pragma: no cover - a spec the package reads differently
+            raise InputError("--out", str(args.out), "its study spec no longer gives the stored inputs hash; "
+                                                      "rerun the study's own command to repair it")
+        if not found.checksummed and found.shards:
+            unflag(path, found.shards)  # unreadable chunks: solved again below
+        with timer:
+            report, _ = run_study(study, StudyStore(path.parent, study), workers=args.workers, executor=args.executor,
+                                  scheduler=args.scheduler, device=args.device, progress=not args.no_progress)
+        if report.failed:
+            raise StudyDamaged(path.parent, found.damage)
+        solved = sorted(set(report.computed))
+        added = upgrade(path) if not found.checksummed else 0
+        print(f"softarm study verify: repaired: solved {len(solved)} shards again {solved}"
+              + (f"; checksums added for {added} finished shards" if added else ""))
+        flags, found = check(" after the repair")
+    if found.damage:
+        raise StudyDamaged(path.parent, found.damage)
+    if not found.checksummed:
+        print(f"softarm study verify: no checksums yet; `softarm study verify --repair --out {args.out}` adds them")
+    print(f"softarm study verify: intact{'' if flags.all() else f' ({int((~flags).sum())} shards not finished)'}")
+    return None
