@@ -1,117 +1,125 @@
-"""Cost of one MPC re-plan (control/mpc.py) and of the closed loop per scenario.
+"""MPC in real time (issue 22): re-plan cost and real-time factor of the closed loop against the
+planning arm (plan_nodes), the plans' integrator and iterations per plan, at B = 1 and B = 8.
 
-Setting: the paper's dynamic Test 2 parameters (N = 50 unless --nodes), dt = 1e-3, plans over a
-0.5 s horizon (--horizon) on the library's control grid (CONTROL_DT, 50 ms; --control-dt), the arm
-at rest in the static optimal shape
-of q* (start "hold") after a 0.1 velocity kick on its outer half, so the plan has work to do.
-One re-plan = building the DynamicObjective from the measured state + ``iterations`` L-BFGS
-iterations of optimize_control (what run_mpc times as replan_seconds). B scenarios are planned in
-one batch; "scenario-plans per second" = B / (time of one re-plan).
+Setting: warp_softarm/examples/mpc_real_time.toml: the paper's dynamic Test 2 parameters, an
+N = 50 plant (float64), T = 1, dt = 1e-3, 0.5 s plans every 50 ms on the 50 ms control grid, the
+arm at rest in the static optimal shape of q* (start "hold"), the target moving 0.1 in x over
+[0.1, 0.4] (B = 8: 0.1 in eight directions, 45 degrees apart, one scenario each, planned in one
+batch). Every row is one whole closed loop (``run_mpc``), the rows in one process one after the
+other ("before": plan_nodes = N, the plant's own grid; "after": the default PLAN_NODES).
 
-Times are CPU seconds of this process (time.process_time; Warp's CPU backend runs a launch on one
-thread, so this is one core; on a shared machine CPU time is steadier than wall time). All cores
-(--processes P): P independent processes plan their own B scenarios at the same time (one per
-scenario group, as a study would run them); "all cores" = P * B / the wall time of the slowest
-process's re-plan, measured after every process has compiled.
+Columns: re-plan = restriction + objective + the plan's L-BFGS iterations + prolongation (median
+and max over the 20 plans, wall ms, and the median in CPU ms: time.process_time, one core, since
+a Warp CPU launch runs on one thread); real-time factor = T / the closed loop's seconds (plans +
+plant, not the open-loop baseline), wall and CPU; int J_q of the closed loop (B = 8: the mean
+over the scenarios) and its ratio to the plan on the plant's grid at the same B, integrator and
+iterations; the open loop's int J_q (the static hold control of q*_0: open_loop_iterations = 0,
+as the open-loop L-BFGS does not leave the hold, docs/control.md).
 
-    .venv/bin/python benchmarks/bench_mpc.py [--nodes 50] [--horizon 0.5] [--iterations 10]
-                                             [--batches 1 8] [--processes 2] [--device cpu]
+``--plants``: the largest plant N that runs in real time, the default planning arm
+(min(PLAN_NODES, N) links) and ``--plant-iterations`` iterations per plan, B = 1.
+
+    .venv/bin/python benchmarks/bench_mpc.py [--table grid plants] [--plant-iterations 3]
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import statistics
 import time
 
 import numpy as np
 
-
-def replan(p, static, tgt, B, args, sub):
-    """One timed re-plan of B kicked scenarios (after a compile pass): (CPU s, wall s, iterations)."""
-    from warp_softarm.control.adjoint import DynamicObjective
-    from warp_softarm.control.mpc import Impulse, Plant, Scenario
-    from warp_softarm.control.optimize import optimize_control
-
-    kick = Scenario(impulse=Impulse(0.0, (0.5, 1.0), (0.1, 0.0)))
-    plant = Plant(p, [kick] * B, targets=tgt, dt=1e-3, q0=static.q, device=args.device)
-    plant.set_control(np.zeros(1), np.broadcast_to(static.u[:, None], (B, 1, p.nodes + 1)))
-    plant.advance(2)
-    q, v = plant.state()
-    for _ in range(2):  # the first pass compiles (or loads) the kernels
-        t0, w0 = time.process_time(), time.perf_counter()
-        obj = DynamicObjective(p, np.broadcast_to(tgt, (B, 2)), T=args.horizon, dt=1e-3, tau=1e-4,
-                               control_dt=args.control_dt, batch=B, substeps=sub, initial_state=(q, v),
-                               device=args.device)
-        u0 = obj.constant_control(np.broadcast_to(static.u, (B, p.nodes + 1)))
-        res = optimize_control(obj, u0, max_iterations=args.iterations)
-        seconds, wall = time.process_time() - t0, time.perf_counter() - w0
-    return seconds, wall, max(1, int(np.max(res.iterations)))
+TARGET = (0.3563, -0.4423)
+MOTION = dict(t0=0.1, t1=0.4, distance=0.1)
 
 
-def _setup(args):
-    from warp_softarm.control.adjoint import control_substeps
-    from warp_softarm.model.presets import PAPER_TARGET, get_preset, params_from_preset
-    from warp_softarm.statics.reach import solve_reach
+def _params(nodes):
+    from warp_softarm.model.presets import get_preset, params_from_preset
 
     pr = get_preset("paper-dynamic-test2")
-    pr["nodes"] = args.nodes
-    p = params_from_preset(pr)
-    tgt = np.asarray(PAPER_TARGET)
-    static = solve_reach(p, tgt[None], tau=1e-4, abandon=False, device=args.device)
-    return p, static, tgt, control_substeps(1e-3, p)
+    pr["nodes"] = nodes
+    return params_from_preset(pr)
 
 
-def _worker(args, B, barrier):
-    from warp_softarm.runtime import quiet_warp
+def _scenarios(B):
+    from warp_softarm.control.mpc import Scenario, TargetMotion
 
-    quiet_warp()
-    p, static, tgt, sub = _setup(args)
-    replan(p, static, tgt, B, args, sub)  # compile, and let every process get here
-    barrier.wait()
-    return replan(p, static, tgt, B, args, sub)
+    angles = [0.0] if B == 1 else np.arange(B) * 2 * np.pi / B
+    d = MOTION["distance"]
+    return [Scenario(target_motion=TargetMotion((d * np.cos(a), d * np.sin(a)), MOTION["t0"], MOTION["t1"]))
+            for a in angles]
 
 
-def all_cores(args, B):
-    """P processes re-planning B scenarios each at once: scenario-plans per wall second."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+def closed_loop(nodes, B, plan_nodes, integrator, iterations):
+    """One closed loop of the example: a dict of the row's numbers."""
+    from warp_softarm.control.mpc import MPCSettings, run_mpc
 
-    ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager:
-        barrier = manager.Barrier(args.processes)
-        with ProcessPoolExecutor(args.processes, mp_context=ctx) as pool:
-            runs = list(pool.map(_worker, [args] * args.processes, [B] * args.processes, [barrier] * args.processes))
-    return args.processes * B / max(wall for _, wall, _ in runs)
+    t0 = time.perf_counter()
+    r = run_mpc(_params(nodes), _scenarios(B), targets=TARGET, start="hold", T=1.0, dt=1e-3, tau=1e-4,
+                integrator=integrator,
+                settings=MPCSettings(horizon=0.5, replan_interval=0.05, iterations=iterations, plan_nodes=plan_nodes,
+                                     open_loop_iterations=0))
+    return {"B": B, "nodes": nodes, "plan_nodes": r.plan_nodes, "integrator": integrator, "iterations": iterations,
+            "substeps": r.substeps, "median_ms": 1e3 * r.median_replan_seconds,
+            "max_ms": 1e3 * float(np.max(r.replan_seconds)),
+            "cpu_ms": 1e3 * float(statistics.median(r.replan_cpu_seconds)),
+            "rtf": r.real_time_factor, "rtf_cpu": 1.0 / r.closed_loop_cpu_seconds,
+            "jq": float(np.mean(r.closed_parts.int_Jq)), "open_jq": float(np.mean(r.open_parts.int_Jq)),
+            "wall_s": time.perf_counter() - t0}
+
+
+def grid(args):
+    from warp_softarm.control.mpc import PLAN_NODES
+
+    rows = [(1, pn, "explicit", it) for it in args.iterations for pn in args.plan_nodes]
+    rows += [(1, pn, "implicit", it) for it in args.implicit_iterations for pn in args.implicit_plan_nodes]
+    rows += [(8, pn, "explicit", it) for it in args.batch8_iterations for pn in (50, PLAN_NODES)]
+    print(f"N = 50 plant, float64, T = 1, 0.5 s plans every 50 ms, default plan_nodes = {PLAN_NODES}")
+    print("| B | plan_nodes | integrator | iterations | substeps | re-plan median / max wall ms | re-plan median CPU ms "
+          "| real-time factor wall / CPU | int J_q | / plan_nodes = 50 | open loop int J_q |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    done = {}
+    for B, pn, integ, it in rows:
+        row = closed_loop(50, B, pn, integ, it)
+        done[(B, pn, integ, it)] = row
+        ref = done.get((B, 50, "explicit", it))
+        ratio = f"{row['jq'] / ref['jq']:.3f}" if ref else ""
+        print(f"| {B} | {pn} | {integ} | {it} | {row['substeps']} | {row['median_ms']:.0f} / {row['max_ms']:.0f} | "
+              f"{row['cpu_ms']:.0f} | {row['rtf']:.2f} / {row['rtf_cpu']:.2f} | {row['jq']:.3e} | {ratio} | "
+              f"{row['open_jq']:.3e} |", flush=True)
+
+
+def plants(args):
+    print(f"default planning arm, {args.plant_iterations} iterations per plan, B = 1")
+    print("| plant N | plan_nodes | substeps (plan) | re-plan median CPU ms | real-time factor wall / CPU | int J_q |")
+    print("|---|---|---|---|---|---|")
+    for n in args.plant_nodes:
+        row = closed_loop(n, 1, None, "explicit", args.plant_iterations)
+        print(f"| {n} | {row['plan_nodes']} | {row['substeps']} | {row['cpu_ms']:.0f} | {row['rtf']:.2f} / "
+              f"{row['rtf_cpu']:.2f} | {row['jq']:.3e} |", flush=True)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--nodes", type=int, default=50)
-    ap.add_argument("--horizon", type=float, default=0.5)
-    ap.add_argument("--iterations", type=int, default=10)
-    ap.add_argument("--batches", type=int, nargs="+", default=[1, 8])
-    ap.add_argument("--control-dt", type=float, default=None, help="control grid (default: CONTROL_DT)")
-    ap.add_argument("--processes", type=int, default=os.cpu_count() or 1,
-                    help="independent processes for the all-cores column (default: the CPU count; 1 skips it)")
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--table", nargs="+", choices=("grid", "plants"), default=["grid", "plants"])
+    # plan_nodes = 50 first in each block: the reference of the ratio column
+    ap.add_argument("--plan-nodes", type=int, nargs="+", default=[50, 25, 20, 16, 10])
+    ap.add_argument("--iterations", type=int, nargs="*", default=[1, 3])
+    ap.add_argument("--implicit-plan-nodes", type=int, nargs="*", default=[25, 20, 16])
+    ap.add_argument("--implicit-iterations", type=int, nargs="+", default=[3])
+    ap.add_argument("--batch8-iterations", type=int, nargs="*", default=[3])
+    ap.add_argument("--plant-nodes", type=int, nargs="+", default=[20, 30, 40, 50, 60, 80])
+    ap.add_argument("--plant-iterations", type=int, default=3)
     args = ap.parse_args(argv)
-
-    from warp_softarm.control.adjoint import CONTROL_DT
     from warp_softarm.runtime import quiet_warp
 
-    if args.control_dt is None:
-        args.control_dt = CONTROL_DT
     quiet_warp()
-    p, static, tgt, sub = _setup(args)
-    print(f"N = {args.nodes}, horizon {args.horizon} s, control grid {args.control_dt * 1e3:g} ms, "
-          f"{args.iterations} L-BFGS iterations, {sub} substeps per ms, {args.processes} processes for all cores")
-    print("| B | re-plan CPU s | per iteration s | scenario-plans / s, one core | scenario-plans / s, all cores |")
-    print("|---|---|---|---|---|")
-    for B in args.batches:
-        seconds, _, it = replan(p, static, tgt, B, args, sub)
-        every = f"{all_cores(args, B):.3g}" if args.processes > 1 else ""
-        print(f"| {B} | {seconds:.3g} | {seconds / it:.3g} | {B / seconds:.3g} | {every} |", flush=True)
+    closed_loop(20, 1, None, "explicit", 1)  # compile (or load) the kernels outside the table
+    if "grid" in args.table:
+        grid(args)
+    if "plants" in args.table:
+        plants(args)
 
 
 if __name__ == "__main__":

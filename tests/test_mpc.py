@@ -203,6 +203,9 @@ def test_cli_mpc_example_writes_results(tmp_path):
     assert result["replan_seconds"] > 0 and result["real_time_factor"] > 0
     assert result["plans"] == 4 and result["mpc"]["open_loop_iterations"] == 8 and result["mpc"]["start"] == "hold"
     assert result["scenarios"][1]["impulse"]["dv"] == [0.0, 0.3]
+    # N = 10 <= PLAN_NODES: the plan is on the plant's grid
+    assert result["plan_nodes"] == 10 and result["plan_integrator"] == "explicit" and result["plan_iterations"] == 2
+    assert result["replan_seconds_max"] >= result["replan_seconds"]
     with np.load(out / "arrays.npz") as z:
         assert z["tracking_error_closed"].shape == z["tracking_error_open"].shape == (5, 201)
         assert z["effort_closed"].shape == (5, 201) and z["u_closed"].shape == (5, 201, 11)
@@ -328,21 +331,23 @@ def test_control_transfer_skips_sliver_cells():
 
 @pytest.fixture(scope="module")
 def coarse_runs():
-    """N = 40 plant, T = 0.5, 0.25 s plans every 50 ms (3 L-BFGS iterations), the target moving
-    0.1 in x over [0.05, 0.3]: the default planning arm (20 links) and the plant's own grid."""
+    """N = 40 plant, T = 0.5, 0.25 s plans every 50 ms of one L-BFGS iteration each (the real-time
+    example's), the target moving 0.1 in x over [0.05, 0.3]: the default planning arm (20 links)
+    and the plant's own grid."""
     from warp_softarm.control.mpc import MPCSettings, Scenario, TargetMotion, run_mpc
 
     scenarios = [Scenario(target_motion=TargetMotion((0.1, 0.0), 0.05, 0.3))]
     return {pn: run_mpc(_params(40), scenarios, targets=[0.3563, -0.4423], start="hold", T=0.5, dt=1e-3, tau=1e-4,
-                        settings=MPCSettings(horizon=0.25, replan_interval=0.05, iterations=3, plan_nodes=pn))
+                        settings=MPCSettings(horizon=0.25, replan_interval=0.05, iterations=1, plan_nodes=pn))
             for pn in (None, 40)}
 
 
 def test_planning_coarse_is_nearly_as_good_as_planning_fine(coarse_runs):
     """The closed loop's int J_q with the default plan_nodes (min(PLAN_NODES, N) = 20 links for
-    the N = 40 plant) is within 10% of planning on the plant's grid (measured 1.5%) and at least
-    2x better than the open loop (measured 5.8x). A smaller configuration than the shipped
-    N = 50 example, whose own numbers benchmarks/bench_mpc.py measures."""
+    the N = 40 plant) is within 10% of planning on the plant's grid (measured 1.8% lower) and at
+    least 2x better than the open loop (measured 4.0x). A smaller configuration than the shipped
+    N = 50 example (too slow for the suite: the fine plans take 0.3-1 s each), whose own numbers
+    benchmarks/bench_mpc.py measures (there: 2% above, 6.6x better than the open loop)."""
     from warp_softarm.control.mpc import PLAN_NODES
 
     coarse, fine = coarse_runs[None], coarse_runs[40]
@@ -352,7 +357,7 @@ def test_planning_coarse_is_nearly_as_good_as_planning_fine(coarse_runs):
     jq_coarse, jq_fine = coarse.closed_parts.int_Jq[0], fine.closed_parts.int_Jq[0]
     assert abs(jq_coarse / jq_fine - 1.0) <= 0.10, (jq_coarse, jq_fine)
     assert coarse.open_parts.int_Jq[0] >= 2.0 * jq_coarse, (coarse.open_parts.int_Jq[0], jq_coarse)
-    assert np.all(coarse.plans[-1].iterations <= 3)
+    assert all(np.all(plan.iterations <= 1) for plan in coarse.plans)
 
 
 @pytest.mark.parametrize("flags, field", [
@@ -377,3 +382,22 @@ def test_cli_mpc_non_integer_plan_nodes_exits_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["mpc", "--config", str(_example_config()), "--out", str(tmp_path / "o"), "--plan-nodes", "7.5"])
     assert exc.value.code == 2 and "--plan-nodes" in capsys.readouterr().err
+
+
+def test_cli_real_time_example_plans_on_the_coarse_arm(tmp_path):
+    """The shipped real-time example (shortened: a 24-link plant, 0.1 s) plans on the default
+    20-link arm and records the plan settings; the applied control lives on the plant's joints."""
+    import json
+
+    from warp_softarm.cli import main
+
+    config = _example_config().parent / "mpc_real_time.toml"
+    out = tmp_path / "rt"
+    assert main(["mpc", "--config", str(config), "--nodes", "24", "--T", "0.1", "--horizon", "0.1", "--iterations",
+                 "1", "--out", str(out), "--no-figures", "--no-recording"]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["plan_nodes"] == 20 and result["nodes"] == 24 and result["plan_iterations"] == 1
+    assert result["plan_integrator"] == "explicit" and result["mpc"]["replan_interval"] == 0.05
+    assert result["real_time_factor"] > 0 and result["closed_loop_seconds"] > 0
+    with np.load(out / "arrays.npz") as z:
+        assert z["u_closed"].shape == (1, 101, 25)

@@ -301,6 +301,8 @@ def run(args, timer):
                                                                                            1e-300)),
         "replan_seconds": res.median_replan_seconds, "replan_seconds_max": float(np.max(res.replan_seconds)),
         "real_time_factor": res.real_time_factor, "closed_loop_seconds": res.closed_loop_seconds,
+        "closed_loop_cpu_seconds": res.closed_loop_cpu_seconds,
+        "replan_cpu_seconds": float(np.median(res.replan_cpu_seconds)),
         "plans": len(res.plans), "plan_nodes": res.plan_nodes, "plan_integrator": res.plan_integrator,
         "plan_iterations": st.iterations, "plan_substeps": res.substeps,
         "plan_iterations_done": [p.iterations.tolist() for p in res.plans],

@@ -452,6 +452,9 @@ class MPCResult:
             loop (all B scenarios at once).
         settings: the resolved MPCSettings; substeps: of the plans' model; plan_params: the
             planning arm's ArmParams (one per model instance); plan_integrator: the plans' integrator.
+        replan_cpu_seconds, closed_loop_cpu_seconds: the same as CPU seconds of this process
+            (time.process_time; a Warp CPU launch runs on one thread, so one core; steadier than
+            wall time on a shared machine).
     """
 
     closed: PlantRun
@@ -469,6 +472,8 @@ class MPCResult:
     substeps: int
     plan_params: list = dataclasses.field(default_factory=list)
     plan_integrator: str = "explicit"
+    replan_cpu_seconds: np.ndarray | None = None
+    closed_loop_cpu_seconds: float | None = None
 
     @property
     def plan_nodes(self) -> int:
@@ -635,15 +640,15 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
     n_total = full.n_intervals
     replan_intervals = int(round(st.replan_interval / dt))
     shift = int(round(st.replan_interval / st.control_dt))
-    plans, seconds = [], []
+    plans, seconds, cpu = [], [], []
     u_prev = u_start[inverse]
     if coarse:
         u_prev = _apply(to_plan, u_prev)
     n_plans = len(st.plan_times(T, st.replan_interval))
-    outside = 0.0  # wall time inside the loop that is not the loop's: recording predictions, callback
-    t_loop = time.perf_counter()
+    outside, outside_cpu = 0.0, 0.0  # time inside the loop that is not the loop's: recording predictions, callback
+    t_loop, c_loop = time.perf_counter(), time.process_time()
     for k, t_k in enumerate(st.plan_times(T, st.replan_interval)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         horizon = min(st.horizon, T - t_k)
         q, v = plant.state()
         target = plant.target_at(t_k)
@@ -659,9 +664,10 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
         u_applied = _apply(to_plant, res.u) if coarse else res.u
         plant.set_control(times, u_applied)
         seconds.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         plan = Plan(float(t_k), times, u_applied, res.parts.total_J, res.iterations, seconds[-1],
                     u_plan=res.u if coarse else None)
-        t_out = time.perf_counter()
+        t_out, c_out = time.perf_counter(), time.process_time()
         if record_plans:
             pred = predict(obj, res.u, plan_stride)
             pred["t"] = pred["t"] + t_k
@@ -671,12 +677,15 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
             callback({"k": k, "t": float(t_k), "seconds": seconds[-1], "predicted_J": res.parts.total_J.tolist(),
                       "iterations": res.iterations.tolist(), "plans": n_plans})
         outside += time.perf_counter() - t_out
+        outside_cpu += time.process_time() - c_out
         plant.advance(min(replan_intervals, n_total - plant.frame))
         u_prev = res.u
     loop_seconds = time.perf_counter() - t_loop - outside
+    loop_cpu = time.process_time() - c_loop - outside_cpu
     closed, opened = plant.run(), plant_open.run()
     return MPCResult(closed=closed, open=opened, closed_parts=closed.parts(weights), open_parts=opened.parts(weights),
                      plans=plans, open_result=open_res, open_u=open_res.u[inverse], open_control_times=full.control_times,
                      replan_seconds=np.asarray(seconds), closed_loop_seconds=loop_seconds,
+                     replan_cpu_seconds=np.asarray(cpu), closed_loop_cpu_seconds=loop_cpu,
                      real_time_factor=T / loop_seconds if loop_seconds > 0 else math.inf, settings=st, substeps=sub,
                      plan_params=pplist, plan_integrator=integrator)
