@@ -20,6 +20,10 @@ EB_BETA1 = 1.8751040687   # first root of 1 + cos b cosh b = 0 (cantilever)
 EB_TOL = 1e-4             # the issue asks 1e-3; the consistent model is -2.1e-5 off at N = 200, the step ~1e-6
 ENERGY_TOL = 1e-5         # relative energy error at h = 1e-3 without friction (measured 1.3e-6 at kappa0 = 1)
 DRIFT_FRACTION = 0.2      # a drift over T = 20 must stay below this fraction of the oscillation
+SWITCH_TIP_TOL = 2e-2     # implicit vs explicit tip after a control switched on at t = 0 (Test 2's I, h = 1e-3):
+                          # the sum of both time errors on waves h does not resolve (measured 5.8e-3 at N = 50,
+                          # u = 1, T = 0.03; 1.3e-2 over T = 0.05; 1.9e-3 at N = 100, u = 0.25)
+RINGING_FRACTION = 1 / 3  # steps on which the base's velocities reverse (measured 0.42 and 0.58)
 
 
 def _ramp_control(p, T=0.5, amplitude=0.6):
@@ -208,29 +212,61 @@ def test_taped_gradient_matches_central_differences():
 
 
 def test_halves_a_step_where_newton_fails():
-    """Paper Test 2 (I = [0.35, 0.65], u = 0.25 switched on at t = 0) at N = 100: the step in the control
-    launches bending waves faster than h = 1e-3 resolves and the Newton solve fails on a few steps; those
-    are redone as halves (the arm's own: a batch with a calm arm gives each arm its solo trajectory),
-    and the result follows the explicit integrator's to its time error."""
+    """Paper Test 2's I = [0.35, 0.65] at N = 50 with u = 1 switched on at t = 0 (too violent for h = 1e-3)
+    beside a calm arm: the Newton solve fails on a step, which is redone as halves (the arm's own: a
+    batch with a calm arm gives each arm its solo trajectory), and the result follows the explicit
+    integrator's to its time error."""
+    from warp_softarm.dynamics.implicit import ImplicitRollout
+    from warp_softarm.dynamics.state import as_tabulated, initial_positions
+    from warp_softarm.physics.table import build_model
+
+    p = make_params(50, deactivate=[[0.35, 0.65]])
+    u = np.stack([np.full(51, 1.0), np.zeros(51)])
+    ro = ImplicitRollout(build_model(p), as_tabulated(u, 50), initial_positions(p, 2), targets=np.zeros((1, 2)),
+                         dt=1e-3, substeps=1)
+    ro.advance(30)
+    ro.check()
+    halved = ro.halved_steps
+    assert halved[0] > 0 and halved[1] == 0, halved
+    assert ro.lanes == 2  # both arms in one group: the calm arm's lane-mate halves its steps
+    alone = simulate(p, u[0], T=0.03, dt=1e-3, integrator="implicit")
+    np.testing.assert_array_equal(ro.state.numpy()[0][0], alone.q[-1, 0])
+    calm = simulate(p, u[1], T=0.03, dt=1e-3, integrator="implicit")
+    np.testing.assert_array_equal(ro.state.numpy()[0][1], calm.q[-1, 0])
+    explicit = simulate(p, u[0], T=0.03, dt=1e-3)
+    assert np.abs(alone.tip - explicit.tip).max() < SWITCH_TIP_TOL, np.abs(alone.tip - explicit.tip).max()
+
+
+def test_newton_starts_where_the_stiff_modes_ring():
+    """Issue 23's root cause, small: the midpoint rule leaves the stiff modes near the clamp that h does
+    not resolve oscillating near the step's Nyquist frequency (the base's velocities reverse from step to
+    step, the mean velocity ~ 0). The Newton start q_n + h vh_n-1/2 (the last step's mean velocity)
+    follows them; the extrapolation q_n + h (3 v_n - v_n-1)/2 it replaced doubled them (~ q_n + 2 h v_n),
+    started Newton 0.2-0.5 l off in those modes, where the step's Jacobian is indefinite, and failed:
+    Test 2 from rest at N = 50 with u = 1 halved 159 of 30 steps (94 Newton iterations a step) and
+    diverged alone at t = 0.036; at N = 100 with the paper's u = 0.25 it halved steps too."""
+    from warp_softarm.dynamics.implicit import MAX_NEWTON
+
+    for n, level, T in ((50, 1.0, 0.05), (100, 0.25, 0.05)):
+        p = make_params(n, deactivate=[[0.35, 0.65]])
+        tr = simulate(p, level, T=T, dt=1e-3, integrator="implicit")   # raised SimulationDiverged before (N = 50)
+        v = tr.qdot[1:, 0, 1:6]
+        reversed_base = np.sum(v[1:] * v[:-1], axis=(1, 2)) < 0.0
+        assert reversed_base.mean() > RINGING_FRACTION, reversed_base.mean()   # the stiff modes do ring
+        explicit = simulate(p, level, T=T, dt=1e-3)
+        assert np.abs(tr.tip - explicit.tip).max() < SWITCH_TIP_TOL, (n, np.abs(tr.tip - explicit.tip).max())
+    # the paper's Test 2 level at N = 100: no Newton failure at all, about 5 iterations a step
     from warp_softarm.dynamics.implicit import ImplicitRollout
     from warp_softarm.dynamics.state import as_tabulated, initial_positions
     from warp_softarm.physics.table import build_model
 
     p = make_params(100, deactivate=[[0.35, 0.65]])
-    u = np.stack([np.full(101, 0.25), np.zeros(101)])
-    ro = ImplicitRollout(build_model(p), as_tabulated(u, 100), initial_positions(p, 2), targets=np.zeros((1, 2)),
-                         dt=1e-3, substeps=1)
+    ro = ImplicitRollout(build_model(p), as_tabulated(np.full(101, 0.25), 100), initial_positions(p, 1),
+                         targets=np.zeros((1, 2)), dt=1e-3, substeps=1)
     ro.advance(50)
     ro.check()
-    halved = ro.halved_steps
-    assert halved[0] > 0 and halved[1] == 0, halved
-    assert ro.lanes == 2  # both arms in one group: the calm arm's lane-mate halves its steps
-    alone = simulate(p, u[0], T=0.05, dt=1e-3, integrator="implicit")
-    np.testing.assert_array_equal(ro.state.numpy()[0][0], alone.q[-1, 0])
-    calm = simulate(p, u[1], T=0.05, dt=1e-3, integrator="implicit")
-    np.testing.assert_array_equal(ro.state.numpy()[0][1], calm.q[-1, 0])
-    explicit = simulate(p, u[0], T=0.05, dt=1e-3)
-    assert np.abs(alone.tip - explicit.tip).max() < 5e-3, np.abs(alone.tip - explicit.tip).max()
+    assert ro.halved_steps[0] == 0 and ro.newton_iterations[0] < 50 * MAX_NEWTON / 2, (
+        ro.halved_steps, ro.newton_iterations)
 
 
 def test_converges_at_large_n():
@@ -244,9 +280,7 @@ def test_converges_at_large_n():
 
 LANES_Q_TOL = 1e-12       # lanes vs one arm per thread, float64: the lanes' force/friction passes and
                           # divide_by (a product with 1/s) change round-off only (measured <= 1.2e-15)
-HALVED_Q_TOL = 5e-10      # ... for an arm whose Newton solves fail and are redone: a retry starts from the
-                          # failed solve's multipliers, so the round-off reaches the Newton tolerance
-                          # (1e-10 l per step; measured 9.3e-11 after 20 steps, 26 of them redone)
+
 
 
 def _implicit_state(params, u, *, lanes, dt, intervals, precision="float64"):
@@ -275,7 +309,11 @@ HALVING_U = (0.0, 0.3, 0.6, 1.0, -0.8)
 
 def test_lanes_match_one_arm_kernel_with_halving():
     """The vector-lane kernel (4 float64 arms per thread) integrates the map of the one-arm kernel, to
-    round-off, with per-arm parameters, a control tabulated in time and per-arm step halving."""
+    round-off, with per-arm parameters, a control tabulated in time and per-arm step halving. Also
+    for the arms that redo steps: a failed solve restarts from the step's first multipliers (before
+    issue 23 a retry started from the failed solve's last ones, which left those arms 9.3e-11 apart,
+    at the Newton tolerance, and could converge to a spurious root: at N = 200 a step from
+    t = 0.853 ended with Lambda_1 400 times the step before's and |v| = 221 at node 3)."""
     p = make_params(20)
     u = np.stack([np.full(21, a) for a in HALVING_U])
     one = _implicit_state(p, u, lanes=0, dt=8e-3, intervals=20)
@@ -287,7 +325,7 @@ def test_lanes_match_one_arm_kernel_with_halving():
     np.testing.assert_array_equal(four[6], one[6])                # same Newton iterations
     calm = one[4] < 2
     dq = np.abs(four[0] - one[0]).max(axis=(1, 2))
-    assert dq[calm].max() < LANES_Q_TOL and dq[~calm].max() < HALVED_Q_TOL, dq
+    assert dq.max() < LANES_Q_TOL, dq  # also the arms that redo steps (each retry from the step's start)
     dv = np.abs(four[1] - one[1]).max(axis=(1, 2))
     assert dv[calm].max() < 1e-12 * np.abs(one[1]).max(), dv
     rng = np.random.default_rng(3)

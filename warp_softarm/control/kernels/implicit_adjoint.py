@@ -7,8 +7,8 @@ against (tests/test_adjoint_implicit.py: round-off in float64, central differenc
 
 Forward (``replay_forward``, and the recompute of a segment): the fixed-step map of the taped
 rollout, step by step ``implicit_step.implicit_substep`` (Newton on the banded KKT system to the
-taped tolerances, no step halving), from a checkpoint of (q, v, v_n-1, Lambda) (the predictor's
-previous velocity and the multipliers' warm start, so that a segment replays the horizon's
+taped tolerances, no step halving), from a checkpoint of (q, v, vh_n-1/2, Lambda) (the predictor's
+velocity, the last step's mean, and the multipliers' warm start, so that a segment replays the horizon's
 iterates bit for bit). The segment stores q_i, v_i, the converged Lambda_i, the velocity
 multipliers mu_i and the control targets of the midpoint forces; the replay stores the same for
 the last segment, so a gradient right after it (a line search's accepted trial) sweeps that
@@ -219,7 +219,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         steps: int, substeps: int, step: R, constraint_tol: R, newton_tol: R, max_newton: int, chord_rate: R,
         # trapezoid weights of the frames, targets
         frame_weights: wp.array(dtype=R), targets: wp.array(dtype=P.vec2),
-        # checkpoints (slot 0 the initial state): q, v, v_n-1, Lambda every checkpoint_steps (0: none)
+        # checkpoints (slot 0 the initial state): q, v, vh_n-1/2 (v_old), Lambda every checkpoint_steps (0: none)
         checkpoint_steps: int, n_checkpoints: int, CPq: FL.Steps, CPv: FL.Steps, CPo: FL.Steps, CPl: FL.RealSteps,
         # the last segment's per-step storage from global step store_from on (-1: none), as segment_adjoint's
         store_from: int, Qs: FL.Steps, Vs: FL.Steps, LAMs: FL.RealSteps, MUs: FL.RealSteps, TGs: FL.RealSteps,

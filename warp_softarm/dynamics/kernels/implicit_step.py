@@ -496,15 +496,20 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         if u.shape[1] > 1:
             L.control_targets(joint, pa, i, batch, u, u_times, t_mid, active, n, target)
         for k in range(n + 1):
-            # predictor: second-order extrapolation q + h v_n + h/2 (v_n - v_n-1) (v_old holds v_n-1),
-            # with the last step's multipliers as the start
+            # predictor: q_n + h vh_n-1/2, the last step's mean velocity (v_old holds it between steps;
+            # 2 q_n - q_n-1 at a constant step; 0 from rest and after a failed step), with the last
+            # step's multipliers as the start (kept in dp to restart from if the solve fails). Not an
+            # extrapolation of v_n: the midpoint rule leaves the stiff modes it does not resolve
+            # oscillating near the step's Nyquist frequency (v_n-1 ~ -v_n) with a mean velocity ~ 0, and
+            # q + h (3 v_n - v_n-1)/2 ~ q + 2 h v_n starts Newton 0.2-0.5 l away in exactly those modes,
+            # where the step's Jacobian is indefinite (issue 23, docs/dynamics.md)
             vx, vy = get_xy(qd, i, k)
-            ox, oy = get_xy(v_old, i, k)
+            hx, hy = get_xy(v_old, i, k)
             qx, qy = get_xy(q, i, k)
             set_xy(q_old, i, k, qx, qy)
-            set_xy(q, i, k, select(active, qx + times(step, R(1.5) * vx - R(0.5) * ox), qx),
-                   select(active, qy + times(step, R(1.5) * vy - R(0.5) * oy), qy))
-            set_xy(v_old, i, k, select(active, vx, ox), select(active, vy, oy))
+            set_xy(q, i, k, select(active, qx + times(step, hx), qx), select(active, qy + times(step, hy), qy))
+            set_xy(v_old, i, k, select(active, vx, hx), select(active, vy, hy))
+            dp[i, k] = lam[i, k]
         it = zero
         factors = zero
         dx = splat(zero, R(1.0e30))
@@ -550,6 +555,11 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             dx = select(going, dx_new, dx)
             it = it + goes_on
             going = goes_on
+        failed = active - ok
+        if any_on(failed) != 0:
+            # a failed solve restarts from the step's first multipliers, not from its last iterate's
+            for k in range(n + 1):
+                lam[i, k] = select(failed, dp[i, k], lam[i, k])
         if any_on(ok) != 0:
             # v* = 2 vh - v_n + w G(q_n)^T Lambda / h (into force, free now), then G(q_n+1) v_n+1 = 0
             for j in range(1, n + 1):
@@ -560,6 +570,8 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             # the multipliers mu into rhs (free now), sigma = -2 l mu / h
             C.project_velocities(joint, pa, i, n, q, force, cp, dp, R(1.0), force, rhs)
             keep_rows(ok, i, n, force, qd)
+            # the next step's predictor velocity: this step's mean velocity
+            keep_rows(ok, i, n, vh, v_old)
             scale = (R(-2.0) * link_length) * inv_step
             for k in range(n + 1):
                 sigma_out[i, k] = select(ok, times(scale, rhs[i, k]), sigma_out[i, k])
@@ -627,6 +639,10 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                         # back to the start of the failed step (q_n, v_n), half the step
                         keep_rows(failed, i, n, q_old, q)
                         keep_rows(failed, i, n, v_old, qd)
+                        # the retry's predictor: q_n (its mean velocity is unknown)
+                        for k in range(n + 1):
+                            ox, oy = get_xy(v_old, i, k)
+                            set_xy(v_old, i, k, select(failed, zero, ox), select(failed, zero, oy))
                         halvings = halvings + failed
                     for lane in range(wp.static(KL)):
                         if lane_value(active, lane) != R(0.0):
@@ -738,7 +754,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         # the arms' state (read at the start, written at the end with sigma and the targets)
         q_arms: wp.array2d(dtype=V), qd_arms: wp.array2d(dtype=V), target_arms: wp.array2d(dtype=R),
         sigma_arms: wp.array2d(dtype=R),
-        # group rows: the state, the multipliers and v_n-1 (kept between launches), scratch
+        # group rows: the state, the multipliers and vh_n-1/2 (v_old, kept between launches), scratch
         q: LaneRows, qd: LaneRows, lam: Rows, target: Rows, q_old: LaneRows, v_old: LaneRows, y: LaneRows,
         vh: LaneRows, force: LaneRows, fric: LaneRows, band: L.Band, work: L.Band, rhs: Rows, cp: Rows, dp: Rows,
         sigma: Rows,
