@@ -10,15 +10,31 @@ second derivatives, which Gauss-Newton drops). Each iteration, per instance:
 2. the model: H = sum_m P_m^T (2 a_q sum_f c_f T_f^T T_f) P_m + H_u + H_v (T_f = d tip_f / d z_m,
    H_u the control energy's exact quadratic, H_v = a_v V^T diag(m) V of the final velocities), g its
    gradient, and the linearized gaps A dz = -d;
-3. the step: the equality-constrained QP  min 1/2 dz^T (H + mu I) dz + g^T dz,  A dz = -d, solved as one
-   sparse (block-banded) KKT system, with the controls on their bound whose gradient points
-   outward held fixed (a projected Newton step, Bertsekas 1982) and mu a Levenberg-Marquardt
-   damping adapted by the line search's outcome;
-4. a backtracking line search on the l1 merit phi = J + nu ||d||_1 (nu >= 2 ||lambda||_inf), the
-   controls projected on the box.
+3. the step: the equality-constrained QP  min 1/2 dz^T (H + mu D) dz + g^T dz,  A dz = -d, solved as
+   one sparse (block-banded) KKT system, with the controls on their bound whose gradient points
+   outward held fixed (a projected Newton step, Bertsekas 1982). D is the controls' L2(s, t)
+   metric (the one optimize_control measures stationarity in), scaled to the model's control
+   diagonal, and ~0 on the states (the gap constraints fix them);
+4. the trial, the controls projected on the box, and up to ``SOC_STEPS`` second-order corrections
+   (Maratos): the trial's gaps closed along the linearized state recursion
+   ds_{m+1} = c_m + G_m ds_m, a chord iteration in the states with the controls fixed (its k-th
+   pass closes the first k gaps exactly);
+5. Levenberg-Marquardt on the l1 merit phi = J + nu ||d||_1 (nu >= 2 ||lambda||_inf): accepted when
+   the merit's actual decrease is more than 1e-4 of the model's prediction, mu adapted by the ratio
+   (Nielsen 1999), doubled on a rejection and the QP re-solved without a new linearization.
 
 It stops when the largest gap is at most ``gap_tol`` and the QP's Lagrangian stationarity
-||g + A^T lambda|| (free variables) is at most ``gtol`` relative to the first iteration's.
+||g + A^T lambda|| (free variables, least-squares multipliers, in the controls' metric) is at most
+``gtol`` relative to the first iteration's.
+
+Measured (benchmarks/multiple_shooting.md): each design choice against the alternatives tried on
+the small a_v = 1 problem (N = 6, T = 0.1, from u = 0) and Test 2 at N = 10, T = 0.2, nu = 0
+(J after 60 iterations; L-BFGS: 91.5): Marquardt's damping D = diag(H) instead of the metric: no
+convergence in 300 iterations, Test 2 J 291; one correction instead of SOC_STEPS: 199 iterations
+instead of 114 ... 61 (below); a structured SR1 secant for the dropped second derivatives: 114
+iterations instead of 61, Test 2 J 115 instead of 93; the exact interval Hessians (second
+differences) instead of Gauss-Newton: no better (J 0.01055 after 200 iterations); a filter or an
+open-loop rollout of each trial instead of the corrections: Test 2 J 164-216.
 """
 
 from __future__ import annotations
@@ -33,10 +49,8 @@ from warp_softarm.control.shooting import ShootingProblem
 GAP_TOL = 1e-8
 GTOL = 1e-3
 MAX_ITERATIONS = 50
-#: Armijo constant and backtracking factor of the merit line search
-ARMIJO = 1e-4
-BACKTRACK = 0.5
-MAX_BACKTRACKS = 30
+#: Second-order corrections per trial (each one batched rollout of the intervals, no tangents).
+SOC_STEPS = 4
 
 
 @dataclasses.dataclass
@@ -64,41 +78,6 @@ def _control_hessian_time(obj) -> np.ndarray:
     A[np.arange(F), obj._frame_lo] += 1.0 - obj._frame_w
     A[np.arange(F), obj._frame_hi] += obj._frame_w
     return A.T @ (obj.frame_weights[:, None] * A)
-
-
-def _lagrangian_curvature_secant(prob, b, lay, old, new, lam, tan_old, tan_new, vals_new):
-    """Per interval m: (s_m, y_m) of the Hessian part Gauss-Newton drops (the residuals' and the gaps'
-    second derivatives), y_m = (T_m(z+) - T_m(z))^T r(z+) + (G_m(z+) - G_m(z))^T lambda_m (Dennis and
-    Martinez's structured secant), s_m = z_m+ - z_m, over the interval's columns."""
-    obj = prob.objective
-    a = obj.weights
-    c = prob.frame_weights
-    out = []
-    for m in range(prob.M):
-        idx = lay.cols[m]
-        ok = idx >= 0
-        step = np.zeros(idx.size)
-        step[ok] = new[idx[ok]] - old[idx[ok]]
-        err = vals_new.tips[b, m] - obj.targets[b]
-        dT = tan_new["tips"][b, m] - tan_old["tips"][b, m]
-        y = 2.0 * a.distance * np.einsum("f,fic,fi->c", c, dT, err)
-        if m == prob.M - 1 and a.kinetic:
-            dV = tan_new["end_velocity"][b] - tan_old["end_velocity"][b]
-            y += a.kinetic * np.einsum("k,kic,ki->c", prob.masses[b][1:], dV[1:], vals_new.end_velocity[b, 1:])
-        if m < prob.M - 1 and lam is not None:
-            dG = tan_new["end"][b, m] - tan_old["end"][b, m]
-            y += dG.T @ lam[m * prob.n:(m + 1) * prob.n]
-        out.append((step[ok], y[ok], idx[ok]))
-    return out
-
-
-def _sr1_update(Bm, s, y):
-    """Symmetric rank-one update of one interval's block (skipped where its denominator is tiny)."""
-    r = y - Bm @ s
-    den = float(r @ s)
-    if abs(den) > 1e-8 * np.linalg.norm(r) * np.linalg.norm(s) and np.linalg.norm(s) > 0:
-        Bm += np.outer(r, r) / den
-    return Bm
 
 
 class _Layout:
@@ -236,8 +215,8 @@ def _stationarity(Am, g, free, scale):
     return float(np.sqrt(np.sum(scale[f] * r * r)))
 
 
-#: Levenberg-Marquardt damping: initial mu (relative to the model's diagonal), its floor, the
-#: factors on a good / poor / rejected step and the rejections per iteration before giving up.
+#: Levenberg-Marquardt damping: initial mu (relative to the model's control diagonal), its floor
+#: and ceiling, and the rejected trials per iteration before an instance stops.
 MU_START = 1e-6
 MU_MIN = 1e-10
 MU_MAX = 1e10
@@ -245,16 +224,11 @@ MAX_REJECTIONS = 12
 
 
 def solve_multiple_shooting(prob: ShootingProblem, u0, *, max_iterations: int = MAX_ITERATIONS, gtol: float = GTOL,
-                            gap_tol: float = GAP_TOL, callback=None, S0=None, secant: bool = True) -> ShootingResult:
+                            gap_tol: float = GAP_TOL, callback=None, S0=None) -> ShootingResult:
     """Minimize J over (S, u) subject to closed gaps, from the control u0 (B, Mc, N+1) (interval
-    states from its single-shooting rollout unless ``S0`` is given).
-
-    The globalization is a Levenberg-Marquardt trust region on the l1 merit
-    phi = J + nu ||d||_1: the step solves the damped QP (H + mu D) with D = diag(H) + 1e-8 max diag(H)
-    (Marquardt's scaling: the states' and controls' units differ), is accepted when the merit's
-    actual decrease is a fair fraction of the model's predicted one (rho > 1e-4), and mu
-    shrinks after good steps (rho > 0.75) and grows after poor or rejected ones; a rejected step is
-    re-solved with a larger mu without a new linearization (one batched rollout per trial)."""
+    states from its single-shooting rollout unless ``S0`` is given); the module docstring has the
+    method. Instances are independent: each has its own damping, merit and stop, and every
+    rollout (linearizations, trials, corrections) runs all of them in one batch."""
     t_start = time.perf_counter()
     obj = prob.objective
     u = obj.check_control(u0).copy()
@@ -265,6 +239,7 @@ def solve_multiple_shooting(prob: ShootingProblem, u0, *, max_iterations: int = 
     S = prob.interval_states(u) if S0 is None else np.array(S0, dtype=np.float64)
     Wt = _control_hessian_time(obj)
     metric = obj.metric()
+    a = obj.weights
     layouts = [_Layout(prob, b) for b in range(B)]
     mu = np.full(B, MU_START)
     nu = np.zeros(B)
@@ -275,32 +250,15 @@ def solve_multiple_shooting(prob: ShootingProblem, u0, *, max_iterations: int = 
     iterations = np.zeros(B, dtype=int)
     log = []
     vals = None
-    blocks = [[None] * prob.M for _ in range(B)]  # the secant blocks, per instance and interval
-    last = [None] * B  # (packed variables, lambda, tangents) of the last accepted step
     for it in range(max_iterations + 1):
         vals, tan = prob.linearize(S, u)
         J = prob.total(vals, u)
-        _, _, gu_all = obj.control_energy(u)
+        _, int_ju, gu_all = obj.control_energy(u)
         gaps = np.max(np.abs(vals.gaps), axis=(1, 2)) if prob.M > 1 else np.zeros(B)
-        l1 = np.sum(np.abs(vals.gaps), axis=(1, 2)) if prob.M > 1 else np.zeros(B)
         models = [None] * B
         for b in np.flatnonzero(active):
             lay = layouts[b]
             H, g, A, d = _model(prob, b, lay, vals, tan, gu_all[b], Wt)
-            w = lay.pack(S[b], u[b])
-            if secant and last[b] is not None:
-                w_old, lam_old, tan_old = last[b]
-                pieces = _lagrangian_curvature_secant(prob, b, lay, w_old, w, lam_old, tan_old, tan, vals)
-                for m, (sm, ym, ii) in enumerate(pieces):
-                    if blocks[b][m] is None:
-                        blocks[b][m] = np.zeros((ii.size, ii.size))
-                    blocks[b][m] = _sr1_update(blocks[b][m], sm, ym)
-            if secant:
-                for m in range(prob.M):
-                    if blocks[b][m] is not None:
-                        ii = lay.cols[m][lay.cols[m] >= 0]
-                        H = (np.concatenate([H[0], np.repeat(ii, ii.size)]), np.concatenate([H[1], np.tile(ii, ii.size)]),
-                             np.concatenate([H[2], blocks[b][m].ravel()]))
             Hm, Am = _matrices(H, A, lay.size, d.size)
             w = lay.pack(S[b], u[b])
             at_lo = np.zeros(lay.size, bool)
@@ -308,8 +266,9 @@ def solve_multiple_shooting(prob: ShootingProblem, u0, *, max_iterations: int = 
             at_lo[lay.n_states:] = w[lay.n_states:] <= lower[b]
             at_hi[lay.n_states:] = w[lay.n_states:] >= upper[b]
             free = ~((at_lo & (g > 0)) | (at_hi & (g < 0)))
+            metric_u = metric[b][:, lay.active].ravel()
             scale = np.ones(lay.size)
-            scale[lay.n_states:] = 1.0 / metric[b][:, lay.active].ravel()
+            scale[lay.n_states:] = 1.0 / metric_u
             stat = _stationarity(Am, g, free, scale)
             if it == 0:
                 res0[b] = max(stat, 1e-300)
@@ -317,11 +276,10 @@ def solve_multiple_shooting(prob: ShootingProblem, u0, *, max_iterations: int = 
             if res[b] <= gtol and gaps[b] <= gap_tol:
                 active[b], reason[b] = False, "converged"
                 continue
-            diag = np.abs(Hm.diagonal())
-            D = diag + 1e-8 * max(float(diag.max()), 1e-300)
+            diag = np.abs(Hm.diagonal())[lay.n_states:]
+            D = np.full(lay.size, 1e-12)
+            D[lay.n_states:] = metric_u * max(float(np.median(diag / metric_u)), 1e-300)
             models[b] = (lay, Hm, Am, g, d, w, free, D)
-        a = obj.weights
-        _, int_ju, _ = obj.control_energy(u)
         log.append({"iteration": it, "J": J.tolist(),
                     "int_Jq": (vals.tracking.sum(axis=1) / a.distance if a.distance else 0.0 * J).tolist(),
                     "int_Ju": int_ju.tolist(), "Jv_final": vals.kinetic.tolist(), "max_gap": gaps.tolist(),
@@ -330,66 +288,67 @@ def solve_multiple_shooting(prob: ShootingProblem, u0, *, max_iterations: int = 
             callback(log[-1])
         if not active.any() or it == max_iterations:
             break
-        pending = np.array([m is not None for m in models])
-        merit0 = J + nu * l1
-        S_new, u_new = S.copy(), u.copy()
-        for _ in range(MAX_REJECTIONS):
-            trials = {}
-            lams = {}
-            S_try, u_try = S.copy(), u.copy()
-            for b in np.flatnonzero(pending):
-                lay, Hm, Am, g, d, w, free, D = models[b]
-                dz, lam = _kkt_step(Hm, Am, g, d, free, mu[b] * D)
-                nu[b] = max(nu[b], 2.0 * float(np.max(np.abs(lam), initial=0.0)))
-                Sb, ub = lay.unpack(w + dz, S[b], u[b])
-                ub = np.clip(ub, lower[b], upper[b]) * obj.control_mask[b]
-                step = lay.pack(Sb, ub) - w  # the step after the box's projection
-                lin_gap = np.sum(np.abs(d + Am @ step)) if Am is not None else 0.0
-                pred = -(g @ step + 0.5 * step @ (Hm @ step)) + nu[b] * (np.sum(np.abs(d)) - lin_gap)
-                trials[b] = pred
-                lams[b] = lam
-                S_try[b], u_try[b] = Sb, ub
-            merit0 = J + nu * l1
-            tv = prob.calc(S_try, u_try, allow_divergence=True)
-            Jt = prob.total(tv, u_try)
-            merit = Jt + nu * (np.sum(np.abs(tv.gaps), axis=(1, 2)) if prob.M > 1 else 0.0)
-            if prob.M > 1:
-                # second-order correction (Maratos): the trial's gaps closed along the linearized state recursion
-                S_soc = S_try.copy()
-                for b in trials:
-                    ds = np.zeros(prob.n)
-                    for m in range(prob.M - 1):
-                        ds = tv.gaps[b, m] + tan["end"][b, m][:, :prob.n] @ ds
-                        S_soc[b, m + 1] += ds
-                tc = prob.calc(S_soc, u_try, allow_divergence=True)
-                Jc = prob.total(tc, u_try)
-                merit_c = Jc + nu * np.sum(np.abs(tc.gaps), axis=(1, 2))
-                better = np.isfinite(merit_c) & ~(merit_c >= merit)
-                S_try = np.where(better[:, None, None], S_soc, S_try)
-                merit = np.where(better, merit_c, merit)
-                Jt = np.where(better, Jc, Jt)
-                tv_gaps = np.where(better[:, None, None], tc.gaps, tv.gaps)
-            else:
-                tv_gaps = tv.gaps
-            for b, pred in trials.items():
-                actual = merit0[b] - merit[b]
-                rho = actual / pred if pred > 0 else -np.inf
-                if np.isfinite(merit[b]) and rho > 1e-4:
-                    pending[b] = False
-                    S_new[b], u_new[b] = S_try[b], u_try[b]
-                    last[b] = (models[b][5], lams[b], tan)
-                    mu[b] = max(mu[b] * max(0.1, 1.0 - (2.0 * rho - 1.0) ** 3), MU_MIN)  # Nielsen (1999)
-                else:
-                    mu[b] = mu[b] * 2.0
-                    if mu[b] > MU_MAX:
-                        pending[b], active[b], reason[b] = False, False, "no_decrease"
-            if not pending.any():
-                break
-        for b in range(B):
-            if models[b] is not None:
-                iterations[b] += 1
-        S, u = S_new, u_new
+        S, u = _levenberg_marquardt_step(prob, models, S, u, J, vals, tan, mu, nu, lower, upper, active, reason)
+        iterations += np.array([m is not None for m in models])
     max_gap = np.max(np.abs(vals.gaps), axis=(1, 2)) if prob.M > 1 else np.zeros(B)
     return ShootingResult(u=u, S=S, J=prob.total(vals, u), max_gap=max_gap, stationarity=res, iterations=iterations,
                           converged=np.array([r == "converged" for r in reason]), reason=reason, log=log,
                           seconds=time.perf_counter() - t_start)
+
+
+def _gap_l1(prob, gaps) -> np.ndarray:
+    return np.sum(np.abs(gaps), axis=(1, 2)) if prob.M > 1 else np.zeros(gaps.shape[0])
+
+
+def _levenberg_marquardt_step(prob, models, S, u, J, vals, tan, mu, nu, lower, upper, active, reason):
+    """One accepted step per instance with a model: up to MAX_REJECTIONS trials, mu doubled after each
+    rejection (past MU_MAX the instance stops, "no_decrease"). Updates mu, nu, active and reason in place."""
+    obj = prob.objective
+    pending = np.array([m is not None for m in models])
+    S_new, u_new = S.copy(), u.copy()
+    merit0 = None
+    for _ in range(MAX_REJECTIONS):
+        pred = {}
+        S_try, u_try = S.copy(), u.copy()
+        for b in np.flatnonzero(pending):
+            lay, Hm, Am, g, d, w, free, D = models[b]
+            dz, lam = _kkt_step(Hm, Am, g, d, free, mu[b] * D)
+            nu[b] = max(nu[b], 2.0 * float(np.max(np.abs(lam), initial=0.0)))
+            Sb, ub = lay.unpack(w + dz, S[b], u[b])
+            ub = np.clip(ub, lower[b], upper[b]) * obj.control_mask[b]
+            step = lay.pack(Sb, ub) - w  # the step after the box's projection
+            lin_gap = np.sum(np.abs(d + Am @ step)) if Am is not None else 0.0
+            pred[b] = -(g @ step + 0.5 * step @ (Hm @ step)) + nu[b] * (np.sum(np.abs(d)) - lin_gap)
+            S_try[b], u_try[b] = Sb, ub
+        merit0 = J + nu * _gap_l1(prob, vals.gaps)
+        tv = prob.calc(S_try, u_try, allow_divergence=True)
+        J_try = prob.total(tv, u_try)
+        merit = J_try + nu * _gap_l1(prob, tv.gaps)
+        gaps_try = tv.gaps
+        for _soc in range(SOC_STEPS if prob.M > 1 else 0):
+            S_soc = S_try.copy()
+            for b in pred:
+                ds = np.zeros(prob.n)
+                for m in range(prob.M - 1):
+                    ds = gaps_try[b, m] + tan["end"][b, m][:, :prob.n] @ ds
+                    S_soc[b, m + 1] += ds
+            tc = prob.calc(S_soc, u_try, allow_divergence=True)
+            J_soc = prob.total(tc, u_try)
+            merit_soc = J_soc + nu * _gap_l1(prob, tc.gaps)
+            better = np.isfinite(merit_soc) & (merit_soc < merit) & pending
+            if not better.any():
+                break
+            S_try[better], merit[better], gaps_try[better] = S_soc[better], merit_soc[better], tc.gaps[better]
+        for b, p in pred.items():
+            rho = (merit0[b] - merit[b]) / p if p > 0 else -np.inf
+            if np.isfinite(merit[b]) and rho > 1e-4:
+                pending[b] = False
+                S_new[b], u_new[b] = S_try[b], u_try[b]
+                mu[b] = max(mu[b] * max(0.1, 1.0 - (2.0 * rho - 1.0) ** 3), MU_MIN)  # Nielsen (1999)
+            else:
+                mu[b] *= 2.0
+                if mu[b] > MU_MAX:
+                    pending[b], active[b], reason[b] = False, False, "no_decrease"
+        if not pending.any():
+            break
+    return S_new, u_new  # still pending: the next iteration re-linearizes there with the larger mu
