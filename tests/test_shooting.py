@@ -101,6 +101,32 @@ def test_gauss_newton_reaches_the_single_shooting_optimum_of_a_nearly_quadratic_
     assert abs(res.parts.total_J[0] - ref.parts.total_J[0]) <= 1e-8 * ref.parts.total_J[0]
 
 
+def test_gauss_newton_converges_the_small_problem_in_fewer_iterations_than_newton_cg():
+    """The tests' small problem with the final kinetic energy (a_v = 1: an indefinite Hessian with
+    condition ~1e6, L-BFGS needs ~540 iterations): multiple shooting reaches stationarity 1e-3 with
+    closed gaps in fewer iterations than Newton-CG, at Newton-CG's minimum, and no feasible small
+    step lowers J beyond the first-order bound its stationarity leaves (forward runs only)."""
+    from warp_softarm.control.optimize import optimize_control
+
+    obj = _problem()
+    start = np.zeros((1, obj.nodes + 1))
+    ref = optimize_control(obj, start, method="newton", max_iterations=150)
+    res = optimize_control(obj, start, transcription="multiple", max_iterations=150)
+    assert ref.converged[0] and res.converged[0], (res.reason, res.stationarity)
+    assert res.iterations[0] < ref.iterations[0], (res.iterations, ref.iterations)
+    assert res.max_gap[0] <= 1e-8
+    assert res.parts.total_J[0] == pytest.approx(ref.parts.total_J[0], rel=1e-6)
+    M = obj.metric()
+    mask = obj.control_mask[:, None, :]
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        d = rng.standard_normal(res.u.shape) * mask
+        d /= np.sqrt(np.sum(M * d * d))
+        for h in (1e-2, 1e-3):
+            trial = np.clip(res.u + h * d, -1, 1) * mask
+            assert obj.forward(trial).total_J[0] >= res.parts.total_J[0] - h * res.projected_gradient[0] - 1e-12
+
+
 def test_cli_multiple_shooting_reports_its_transcription(tmp_path):
     from warp_softarm.cli import main
 
