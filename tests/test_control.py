@@ -446,3 +446,19 @@ def test_paper_dynamic_test2_cli_robust_observations_and_step_converged_J(tmp_pa
     assert abs(J[2 * res["substeps"]] / J[res["substeps"]] - 1) < 5e-3, J
     print("int J_u dynamic/static:", res["int_Ju"], res["static"]["int_Ju"],
           "J_v(T) dynamic/static:", res["Jv_final"], res["static"]["Jv_final"], "stationarity", stat)
+
+
+def test_the_worked_example_of_docs_control_runs_and_lowers_J(capsys):
+    """docs/control.md opens with a worked example: it runs as printed, and its optimizer lowers J
+    from the static start."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "control.md").read_text()
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    namespace = {}
+    exec(compile(code, "docs/control.md", "exec"), namespace)
+    result = namespace["result"]
+    assert result.parts.total_J[0] < result.initial.total_J[0]
+    assert len(namespace["table"]) == 1
+    printed = capsys.readouterr().out.splitlines()
+    assert len(printed) == 5 and printed[0].startswith("[") and "->" in printed[0]

@@ -18,7 +18,7 @@ step and the iteration counts do not depend on N or the control grid:
   the trust radius, at negative curvature and at the box |u| <= 1, steps accepted on the ratio of
   actual to predicted decrease (so J decreases monotonically too).
 
-Measured (docs/control.md, "What limits convergence"): on the small problem with the paper's
+Measured (benchmarks/control_convergence.md, "What limits convergence"): on the small problem with the paper's
 final kinetic energy (N = 6, T = 0.1, a_v = 1) Newton-CG reaches stationarity 3.8e-4 in 87
 iterations and 869 gradients (0.8 s), where L-BFGS is at 0.33 after 300 iterations and needs 537
 (538 gradients, 1.2 s) for 7.8e-4; batched over 4 targets, Newton-CG converges all in 215 iterations
