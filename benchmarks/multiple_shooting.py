@@ -5,7 +5,7 @@ returned control), its single-shooting stationarity (projected gradient relative
 the measure of optimize_control), the largest gap, iterations and wall seconds; then the cost of one
 Gauss-Newton linearization against one adjoint gradient at N = 50.
 
-    python benchmarks/multiple_shooting.py            # ~2 min on 2 cores
+    python benchmarks/multiple_shooting.py            # ~5 min on 2 cores
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ PROBLEMS = [
      [("multiple", None, 300), ("single", "newton", 150), ("single", "lbfgs", 700)]),
     ("Test 2 smooth (N=10, T=0.2, nu=0)", lambda: test2(10, 0.2, False), 1e-3,
      [("multiple", None, 60), ("single", "lbfgs", 60), ("multiple", None, 300), ("single", "lbfgs", 300),
-      ("single", "newton", 300)]),
+      ("single", "newton", 300), ("multiple", None, 1500)]),
     ("Test 2 (N=10, T=0.2, penalty on)", lambda: test2(10, 0.2, True), 1e-3,
      [("multiple", None, 300), ("single", "lbfgs", 300)]),
 ]
