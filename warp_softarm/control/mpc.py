@@ -11,6 +11,15 @@ the first plan starts from the static optimal control of the initial target (as
 ``compare_static_dynamic``). Every plan's J keeps the weights of J, its kinetic term at the plan's
 own end (a terminal cost: a plan that ends in motion is charged for it).
 
+The plans may use a coarser arm than the plant (``plan_nodes`` links, default
+min(PLAN_NODES, N)): the model's profiles on the coarse grid (``ArmParams.with_nodes``), the
+measured state restricted to it (``dynamics.state.restrict_state``: link angles sampled at the
+coarse midpoints, rates averaged over the coarse links, exact inextensibility) and every plan
+prolonged to the plant's joints (``dynamics.state.control_transfer``); both second order in
+plan_nodes. Each plan runs a small fixed number of iterations (real-time iterations,
+:func:`plan_step`); ``real_time_factor`` = T / the wall seconds of the closed loop (plans + plant,
+not the open-loop baseline).
+
 The plant is the same simulator (:class:`~warp_softarm.dynamics.integrator.Rollout`, RATTLE at the
 model's control step, the Newton projection of ``simulate``) with its own parameters and
 disturbances, B scenarios in one batched rollout (one :class:`Scenario` per instance):
@@ -36,7 +45,7 @@ same optimizer with the same budget (as many L-BFGS iterations as all re-plans t
 Public API::
 
     MPCSettings(horizon=HORIZON, replan_interval=REPLAN_INTERVAL, iterations=ITERATIONS,
-                control_dt=None, open_loop_iterations=None)
+                control_dt=None, open_loop_iterations=None, method="lbfgs", plan_nodes=None)
     Scenario(target_motion=None, impulse=None, load=None, eps_scale=1, mu_scale=1, rho_scale=1)
     Plant(params, scenarios, targets=..., dt=..., substeps=...)       # the disturbed plant
     run_mpc(params, scenarios, targets=..., T=..., dt=..., tau=..., settings=...) -> MPCResult
@@ -70,12 +79,12 @@ REPLAN_INTERVAL = 0.05
 #: Default L-BFGS iterations per plan (warm-started plans need few: 3, 5 and 8 iterations track
 #: the moving target 3.2x, 4.3x and 5.2x better than the open loop, docs/control.md).
 ITERATIONS = 10
-#: Default links of the planning arm (the plan on min(PLAN_NODES, N) links): the smallest tried
-#: whose closed loop is within 10% of planning on the plant's grid. Measured (docs/control.md,
-#: "A coarse planning arm"): the N = 50 plant of examples/mpc_real_time.toml (0.5 s plans every
-#: 50 ms, 1-3 L-BFGS iterations each), int J_q of plan_nodes = 20 is 1-10% above plan_nodes = 50
-#: at the same iterations, 16: 11-57%, 12: 29-91%, 10: up to 19x (three scenarios) while a
-#: re-plan costs 1/10-1/20 of the fine one's.
+#: Default links of the planning arm (the plan on min(PLAN_NODES, N) links): the coarsest tried
+#: whose closed loop on the real-time example (examples/mpc_real_time.toml: N = 50 plant, 0.5 s
+#: plans every 50 ms) stays within about 10% of planning on the plant's grid, measured
+#: (benchmarks/bench_mpc.md, docs/control.md "A coarse planning arm"): int J_q / the fine plan's
+#: at 1 and 3 iterations per plan 1.02 and 1.10 (16 links: 1.12, 1.11; 10 links: 0.96, 1.44, and
+#: unstable under an impulse), the re-plan 14x cheaper (19 against 267 CPU ms at one iteration).
 PLAN_NODES = 20
 #: The coarsest planning arm: fewer links do not resolve the deactivation set and the tip.
 MIN_PLAN_NODES = 4
