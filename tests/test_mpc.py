@@ -401,3 +401,21 @@ def test_cli_real_time_example_plans_on_the_coarse_arm(tmp_path):
     assert result["real_time_factor"] > 0 and result["closed_loop_seconds"] > 0
     with np.load(out / "arrays.npz") as z:
         assert z["u_closed"].shape == (1, 101, 25)
+
+
+def test_point_controls_plan_on_the_plant_grid_by_default():
+    """An arm controlled on isolated points (paper Test 4's kind) has no grid transfer: the default
+    plan_nodes falls back to the plant's N (N = 24 > PLAN_NODES), an explicit coarser one exits 2
+    naming mpc.plan_nodes."""
+    from warp_softarm.control.mpc import MPCSettings, Scenario, run_mpc
+    from warp_softarm.errors import InputError
+    from warp_softarm.model.presets import get_preset, params_from_preset
+
+    pr = get_preset("paper-dynamic-test2")
+    pr.update(nodes=24, controlled_points=[0.0, 0.25, 0.5, 0.75], deactivate=[[0.0, 1.0]])
+    p = params_from_preset(pr)
+    kw = dict(targets=[0.3563, -0.4423], T=0.05, dt=1e-3, settings_prefix="mpc.")
+    r = run_mpc(p, [Scenario()], settings=MPCSettings(horizon=0.05, iterations=1, open_loop_iterations=0), **kw)
+    assert r.plan_nodes == 24 and r.plan_params[0] is p
+    with pytest.raises(InputError, match="mpc.plan_nodes"):
+        run_mpc(p, [Scenario()], settings=MPCSettings(horizon=0.05, iterations=1, plan_nodes=12), **kw)

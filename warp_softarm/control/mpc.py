@@ -123,8 +123,9 @@ class MPCSettings:
         method: the optimizer of the plans and of the open loop (``optimize_control``'s method;
             default "lbfgs").
         plan_nodes: links of the planning arm, MIN_PLAN_NODES <= plan_nodes <= N (default
-            min(PLAN_NODES, N)): the model's profiles on a coarser grid (``ArmParams.with_nodes``),
-            the plant's state restricted to it, its plan prolonged to the plant's joints.
+            min(PLAN_NODES, N); N for an arm controlled on isolated points, which has no grid
+            transfer): the model's profiles on a coarser grid (``ArmParams.with_nodes``), the
+            plant's state restricted to it, its plan prolonged to the plant's joints.
     """
 
     horizon: float = HORIZON
@@ -590,6 +591,9 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
     if start not in STARTS:
         raise InputError(settings_prefix + "start", start, f"expected one of {', '.join(map(repr, STARTS))}")
     plist = [params] if isinstance(params, ArmParams) else list(params)
+    if settings.plan_nodes is None and any(p.controlled_points for p in plist):
+        # a control on isolated points has no grid transfer: the default plans on the plant's grid
+        settings = dataclasses.replace(settings, plan_nodes=plist[0].nodes)
     st = settings.resolved(T, dt, settings_prefix, nodes=plist[0].nodes)
     B = len(scenarios)
     tgt0 = np.broadcast_to(np.asarray(targets, dtype=np.float64).reshape(-1, 2), (B, 2)).copy()
