@@ -19,7 +19,7 @@ as the open-loop L-BFGS does not leave the hold, docs/control.md).
 ``--plants``: the largest plant N that runs in real time, the default planning arm
 (min(PLAN_NODES, N) links) and ``--plant-iterations`` iterations per plan, B = 1.
 
-    .venv/bin/python benchmarks/bench_mpc.py [--table grid plants] [--plant-iterations 3]
+    .venv/bin/python benchmarks/bench_mpc.py [--table grid plants] [--plant-iterations 1]
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def grid(args):
 
     rows = [(1, pn, "explicit", it) for it in args.iterations for pn in args.plan_nodes]
     rows += [(1, pn, "implicit", it) for it in args.implicit_iterations for pn in args.implicit_plan_nodes]
-    rows += [(8, pn, "explicit", it) for it in args.batch8_iterations for pn in (50, PLAN_NODES)]
+    rows += [(8, pn, "explicit", it) for it in args.batch8_iterations for pn in args.batch8_plan_nodes]
     print(f"N = 50 plant, float64, T = 1, 0.5 s plans every 50 ms, default plan_nodes = {PLAN_NODES}")
     print("| B | plan_nodes | integrator | iterations | substeps | re-plan median / max wall ms | re-plan median CPU ms "
           "| real-time factor wall / CPU | int J_q | / plan_nodes = 50 | open loop int J_q |")
@@ -107,10 +107,11 @@ def main(argv=None):
     ap.add_argument("--plan-nodes", type=int, nargs="+", default=[50, 25, 20, 16, 10])
     ap.add_argument("--iterations", type=int, nargs="*", default=[1, 3])
     ap.add_argument("--implicit-plan-nodes", type=int, nargs="*", default=[25, 20, 16])
-    ap.add_argument("--implicit-iterations", type=int, nargs="+", default=[3])
-    ap.add_argument("--batch8-iterations", type=int, nargs="*", default=[3])
-    ap.add_argument("--plant-nodes", type=int, nargs="+", default=[20, 30, 40, 50, 60, 80])
-    ap.add_argument("--plant-iterations", type=int, default=3)
+    ap.add_argument("--implicit-iterations", type=int, nargs="+", default=[1, 3])
+    ap.add_argument("--batch8-iterations", type=int, nargs="*", default=[1, 3])
+    ap.add_argument("--batch8-plan-nodes", type=int, nargs="+", default=[50, 25, 20, 16, 10])
+    ap.add_argument("--plant-nodes", type=int, nargs="+", default=[20, 50, 80, 90, 100, 120])
+    ap.add_argument("--plant-iterations", type=int, default=1)
     args = ap.parse_args(argv)
     from warp_softarm.runtime import quiet_warp
 
