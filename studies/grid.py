@@ -155,9 +155,11 @@ def with_arclength(ds):
     ds = ds.assign_coords({JOINTS: np.arange(size)})
     ds[JOINTS].attrs["long_name"] = "joint index j (arclength in the coordinate 'arclength')"
     if known.size:
-        n = np.where(nodes >= 1, nodes, np.nan).astype(np.float64)[..., None]
         j = np.arange(size, dtype=np.float64)
-        arc = np.where(j <= n, j / n, np.nan)
-        ds = ds.assign_coords(arclength=((*ds["resolved_nodes"].dims, JOINTS), arc))
+        rows = np.full((known.size + 1, size), np.nan)  # one row per N (and a NaN row for unfinished ones)
+        for i, n in enumerate(known):
+            rows[i, :int(n) + 1] = j[:int(n) + 1] / n
+        which = np.where(nodes >= 1, np.searchsorted(known, nodes), known.size)
+        ds = ds.assign_coords(arclength=((*ds["resolved_nodes"].dims, JOINTS), rows[which]))
         ds["arclength"].attrs["long_name"] = "arclength s_j = j / N of the row's joint j (NaN past its N + 1 joints)"
     return ds

@@ -42,7 +42,8 @@ NO_CHUNK = -1
 #: A checksum entry (the array's fill): no checksum recorded for this shard.
 NO_CHECKSUM = -2
 ALGORITHM = "crc32"
-#: Chunk files read per thread batch when verifying (zlib.crc32 releases the GIL on large buffers).
+#: Threads reading and checksumming chunk files when verifying (zlib.crc32 releases the GIL on
+#: large buffers, and so do file reads).
 _THREADS = 4
 
 
@@ -146,10 +147,12 @@ def create_checksums(group, store: Path, outputs: dict, n_shards: int, coordinat
     ndims = [int(group[n].ndim) for n in names]
     for n, d in zip(names, ndims):  # the chunk files this module reads are zarr's own keys
         assert group[n].metadata.encode_chunk_key((1,) + (0,) * (d - 1)) == chunk_key(1, d), n
+    from zarr.codecs import BytesCodec
+
     group.create_array(CHECKSUMS, shape=(n_shards, max(1, len(names))), chunks=(1, max(1, len(names))),
                        dtype=np.int64, fill_value=NO_CHECKSUM, dimension_names=["shard", "checksummed_array"],
-                       compressors=None)
-    coords = {c: file_checksum(Path(store) / c / chunk_key(0, int(group[c].ndim))) for c in coordinates}
+                       compressors=None, serializer=BytesCodec(endian="little"))  # what read_rows reads
+    coords = {c: file_checksum(Path(store) / c / chunk_key(0, 1)) for c in coordinates}  # (slot,), one chunk
     return {"algorithm": ALGORITHM, "array": CHECKSUMS, "arrays": names, "ndims": ndims, "coordinates": coords}
 
 
@@ -159,7 +162,27 @@ def _meta(path: Path) -> dict:
     return dict(dict(zarr.open_group(path, mode="r").attrs)["softarm_study"])
 
 
-def verify_store(path, flags: np.ndarray | None = None, names=None, *, deep: bool = False) -> Verification:
+def read_rows(path: Path, n_shards: int, width: int) -> list[list[int]]:
+    """The checksum rows, read from their chunk files directly (int64 little endian, no
+    compressor: the array as :func:`create_checksums` makes it; zarr's own reader takes ~0.3 ms
+    a chunk, 0.7 s for a grid-600 map's 2,212 rows). A row whose file is absent, or of the wrong
+    size (damaged), is all :data:`NO_CHECKSUM`: its shard is reported and solved again."""
+    base = f"{path}/{CHECKSUMS}/c"
+    empty = [NO_CHECKSUM] * width
+    rows = []
+    for k in range(n_shards):
+        try:
+            with open(f"{base}/{k}/0", "rb", buffering=0) as fh:
+                raw = fh.read()
+        except FileNotFoundError:
+            rows.append(empty)
+            continue
+        rows.append(np.frombuffer(raw, dtype="<i8").tolist() if len(raw) == 8 * width else empty)
+    return rows
+
+
+def verify_store(path, flags: np.ndarray | None = None, names=None, *, deep: bool = False,
+                 meta: dict | None = None) -> Verification:
     """Check every finished shard of the store at ``path`` (``.../study.zarr``).
 
     Args:
@@ -167,16 +190,16 @@ def verify_store(path, flags: np.ndarray | None = None, names=None, *, deep: boo
         names: check only these arrays (default: every output and coordinate).
         deep: for a store without checksums, decode every chunk of the finished shards
             (``unreadable`` damage); with checksums this changes nothing.
+        meta: the store's ``softarm_study`` attributes, when the caller has read them already
+            (a map's spec lists every target: ~1 s to parse for grid 600).
 
     Returns:
         A :class:`Verification` (an empty ``damage`` list: intact).
     """
-    import zarr
-
     from .store import finished_flags
 
     path = Path(path)
-    meta = _meta(path)
+    meta = _meta(path) if meta is None else meta
     flags = finished_flags(path) if flags is None else np.asarray(flags, dtype=bool)
     shards = np.flatnonzero(flags)
     spec = checksum_spec(meta)
@@ -189,32 +212,43 @@ def verify_store(path, flags: np.ndarray | None = None, names=None, *, deep: boo
     for name, crc in spec.get("coordinates", {}).items():
         if wanted is not None and name not in wanted:
             continue
-        got = file_checksum(path / name / chunk_key(0, zarr.open_array(path / name, mode="r").ndim))
+        got = file_checksum(path / name / chunk_key(0, 1))  # coordinates: (slot,), one chunk
         if got != crc:
             damage.append(Damage(None, name, "missing" if got == NO_CHUNK else "checksum mismatch"))
     cols = [(j, n, d) for j, (n, d) in enumerate(zip(spec["arrays"], spec["ndims"])) if wanted is None or n in wanted]
     if not cols or not shards.size:
         return Verification(damage, True, int(shards.size))
-    table = np.asarray(zarr.open_array(path / spec["array"], mode="r")[:], dtype=np.int64)
-    jobs = [(int(k), j, n, path / n / chunk_key(int(k), d)) for k in shards for j, n, d in cols]
+    rows = read_rows(path, flags.size, len(spec["arrays"]))
+    prefix = str(path)
+    tails = {d: "/0" * (d - 1) for _, _, d in cols}
 
-    def check(job):
-        k, j, n, file = job
-        want = int(table[k, j])
-        if want == NO_CHECKSUM:
-            return Damage(k, n, "no checksum")
-        got = file_checksum(file)
-        if got == want:
-            return None
-        return Damage(k, n, "missing" if got == NO_CHUNK else "checksum mismatch")
+    def check(batch):  # plain strings and lists: ~40 us a chunk file, most of it the read and the CRC
+        out = []
+        for k in batch:
+            row = rows[k]
+            for j, n, d in cols:
+                want = row[j]
+                if want == NO_CHECKSUM:
+                    out.append(Damage(k, n, "no checksum"))
+                    continue
+                try:
+                    with open(f"{prefix}/{n}/c/{k}{tails[d]}", "rb", buffering=0) as fh:
+                        got = zlib.crc32(fh.read())
+                except FileNotFoundError:
+                    got = NO_CHUNK
+                if got != want:
+                    out.append(Damage(k, n, "missing" if got == NO_CHUNK else "checksum mismatch"))
+        return out
 
-    if len(jobs) > 256:
+    ks = [int(k) for k in shards]
+    threads = min(_THREADS, os.cpu_count() or 1) if len(ks) * len(cols) > 256 else 1
+    if threads > 1:  # a few long batches: the reads and CRCs overlap, the pool's overhead does not add up
         from concurrent.futures import ThreadPoolExecutor
 
-        with ThreadPoolExecutor(max_workers=min(_THREADS, os.cpu_count() or 1)) as pool:
-            found = list(pool.map(check, jobs, chunksize=64))
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            found = [d for part in pool.map(check, [ks[i::threads] for i in range(threads)]) for d in part]
     else:
-        found = [check(j) for j in jobs]
+        found = check(ks)
     damage += [d for d in found if d is not None]
     return Verification(damage, True, int(shards.size))
 
@@ -256,7 +290,7 @@ def upgrade(path) -> int:
     (check it first: ``verify_store(path, deep=True)``). Returns the shards checksummed."""
     import zarr
 
-    from .store import FLAG, ShardWriter, finished_flags
+    from .store import ShardWriter, finished_flags
 
     path = Path(path)
     group = zarr.open_group(path, mode="r+")
@@ -272,5 +306,4 @@ def upgrade(path) -> int:
     meta["checksums"] = spec
     group.update_attributes({"softarm_study": meta})
     ShardWriter.forget(path)  # a cached writer of this process knew the store without checksums
-    assert FLAG in group
     return int(flags.sum())

@@ -245,8 +245,10 @@ class StudyStore:
             create(name, dtype, (), (), n_slots)[:] = full.astype(str) if dtype == "str" else full
         for name, (dtype, dims, sizes, _, _) in arrays.items():
             create(name, dtype, dims, sizes, chunk)
+        from zarr.codecs import BytesCodec
+
         group.create_array(FLAG, shape=(len(shards),), chunks=(1,), dtype=bool, fill_value=False,
-                           dimension_names=["shard"], compressors=None)
+                           dimension_names=["shard"], compressors=None, serializer=BytesCodec())  # finished_flags
         from .integrity import create_checksums
 
         meta["checksums"] = create_checksums(group, tmp, arrays, len(shards), [INSTANCE, *inputs])
@@ -277,9 +279,22 @@ def _study_attrs(path: Path) -> dict | None:
 
 
 def finished_flags(path: Path) -> np.ndarray:
+    """(n_shards,) bool: the ``shard_finished`` flags, read from their chunk files directly (one
+    byte each, no compressor; zarr's reader takes ~0.3 ms a chunk). A flag's file is absent
+    while unset (zarr writes no chunk equal to the fill value, False); one that is not a single
+    byte (damaged) reads as unset, so its shard is solved again."""
     import zarr
 
-    return np.asarray(zarr.open_array(Path(path) / FLAG, mode="r")[:], dtype=bool)
+    n = int(zarr.open_array(Path(path) / FLAG, mode="r").shape[0])
+    base = f"{path}/{FLAG}/c"
+    out = np.zeros(n, dtype=bool)
+    for k in range(n):
+        try:
+            with open(f"{base}/{k}", "rb", buffering=0) as fh:
+                out[k] = fh.read() == b"\x01"
+        except FileNotFoundError:
+            pass
+    return out
 
 
 # -- writing a shard (in the worker) ---------------------------------------------------------
@@ -355,7 +370,7 @@ class ShardWriter:
 
 
 # -- reading ---------------------------------------------------------------------------------
-def _check_dir(out_dir, field: str) -> Path:
+def _check_dir(out_dir, field: str, with_meta: bool = False):
     if isinstance(out_dir, (str, Path)):
         out_dir = Path(out_dir)
     else:
@@ -365,10 +380,11 @@ def _check_dir(out_dir, field: str) -> Path:
     if not out_dir.is_dir():
         raise InputError(field, str(out_dir), "no such folder")
     path = out_dir / STORE_NAME
-    if _study_attrs(path) is None:
+    meta = _study_attrs(path)
+    if meta is None:
         raise InputError(field, str(out_dir), f"not a study: no {STORE_NAME} store written by a softarm study "
                                                "(studies.run_study, softarm study) in it")
-    return path
+    return (path, meta) if with_meta else path
 
 
 def _finished_or_raise(path: Path, field: str, allow_incomplete: bool) -> np.ndarray:
@@ -395,7 +411,7 @@ def read_columns(out_dir, names=None, *, allow_incomplete: bool = True) -> dict[
     meta = dict(group.attrs)["softarm_study"]
     if names is None:
         names = [k for k in group.array_keys() if k not in (INSTANCE, FLAG, CHECKSUMS)]
-    check = verify_store(path, flags, [INSTANCE, *names])
+    check = verify_store(path, flags, [INSTANCE, *names], meta=meta)
     if check.damage:
         raise StudyDamaged(path.parent, check.damage)
     slot_of = np.asarray(group[INSTANCE][:])
@@ -456,9 +472,9 @@ def open_study(out_dir, *, allow_incomplete: bool = False, flat: bool = False, d
 
     if damaged not in ("raise", "nan"):
         raise InputError("damaged", damaged, "expected 'raise' or 'nan'")
-    path = _check_dir(out_dir, "out_dir")
+    path, meta = _check_dir(out_dir, "out_dir", with_meta=True)
     flags = _finished_or_raise(path, "out_dir", allow_incomplete)
-    check = verify_store(path, flags)
+    check = verify_store(path, flags, meta=meta)
     fatal = check.damage if damaged == "raise" else [d for d in check.damage if d.shard is None]
     if fatal:
         raise StudyDamaged(path.parent, fatal)

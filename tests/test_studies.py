@@ -356,15 +356,20 @@ def _kill_driver_mid_run(out: Path, sig: int):
     log_path = out.parent / f"{out.name}-driver.log"  # a file: orphans would hold a pipe open
     with open(log_path, "wb") as log:
         proc = _spawn_cli(out, SLOW_SHARD, workers=2, log=log)
-    children = []
+    children, commands = [], {}
     try:
         _wait_for_shards(out, proc, 2)
         children = _children(proc.pid)
+        commands = dict(line.strip().split(" ", 1) for line in subprocess.run(
+            ["ps", "-ww", "-o", "pid=,args=", "-p", ",".join(map(str, children))], capture_output=True, text=True,
+            check=True).stdout.splitlines())
         os.kill(proc.pid, sig)
         proc.wait(timeout=60)
     finally:
         _stop(proc)
-    assert len(children) >= 2, children  # 2 workers (and multiprocessing's resource tracker)
+    # the two workers and multiprocessing's resource tracker: none may outlive the driver
+    kinds = [("multiprocessing.resource_tracker" in cmd, "multiprocessing.spawn" in cmd) for cmd in commands.values()]
+    assert kinds.count((False, True)) == 2 and kinds.count((True, False)) == 1, commands
     return proc, log_path.read_text(errors="replace"), children
 
 
