@@ -301,9 +301,10 @@ def _implicit_state(params, u, *, lanes, dt, intervals, precision="float64"):
             ro.newton_iterations, ro.lanes)
 
 
-# five arms at N = 20, h = 8e-3, constant controls 0 ... 1: arms 3 and 4 fail Newton on some steps
-# and halve them (26 and 1 redone steps, 465 and 55 factorizations against 20 for the calm arm), so
-# the lanes of one group disagree on refactoring and on the step size; groups of 4 (one padded)
+# five arms at N = 20, h = 8e-3, constant controls 0 ... 1: arm 3 fails Newton on some steps and
+# halves them (9 redone steps, 224 factorizations against 20 for the calm arm; before issue 23's
+# Newton start arms 3 and 4 redid 26 and 1, with 465 and 55), so the lanes of one group disagree on
+# refactoring and on the step size; groups of 4 (one padded)
 HALVING_U = (0.0, 0.3, 0.6, 1.0, -0.8)
 
 
