@@ -72,7 +72,7 @@ def grid_view(ds, layout: list[dict] | None = None):
     points = math.prod(shape)
     pos = [_positions(np.asarray(ds[a["column"]].values), list(a["values"]), a["column"]) for a in axes]
     flat = np.ravel_multi_index(pos, shape) if pos else np.zeros(ds.sizes[INSTANCE], dtype=np.int64)
-    if np.unique(flat).size != flat.size:
+    if flat.size and np.bincount(flat, minlength=points).max() > 1:
         raise ValueError(f"study layout: two instances on one grid point of {dims}")
     holes = flat.size < points
 
