@@ -269,6 +269,21 @@ def test_newton_starts_where_the_stiff_modes_ring():
         ro.halved_steps, ro.newton_iterations)
 
 
+@pytest.mark.xfail(raises=SimulationDiverged, strict=True,
+                   reason="issue 23, open: the midpoint step's growing Nyquist mode where the penalty is active")
+def test_smooth_control_runs_at_200_nodes():
+    """Issue 23's remaining failure, reproduced: the paper's profiles, no deactivated region,
+    u = 0.9 sin(pi t), N = 200, h = dt = 1e-3, which the explicit integrator runs. The Newton solves
+    converge, but where the curvature penalty is active near the clamp the midpoint step maps the
+    model's fast local growth there to eigenvalues below -1 (docs/dynamics.md): the base's velocity
+    grows ~1.5x a step until no step can be solved (t = 0.363). Passes once the scheme damps it."""
+    p = make_params(200)
+    ts = np.linspace(0.0, 0.4, 41)
+    u = TabulatedControl(ts, 0.9 * np.sin(np.pi * ts)[:, None] * np.ones(201)[None, :])
+    tr = simulate(p, u, T=0.4, dt=1e-3, integrator="implicit")
+    assert np.all(np.isfinite(tr.tip))
+
+
 def test_converges_at_large_n():
     """N = 800: the constraint residual's round-off floor (1.8e-13 in float64) is above the 1e-13 of
     small N; the tolerance follows it (dynamics.implicit.constraint_tolerance), so no false divergence."""
