@@ -302,8 +302,14 @@ def test_same_dataset_from_a_dask_scheduler_and_workers_in_their_own_processes(r
 
 
 # -- interruption, resume, failures -------------------------------------------------------------
+#: The CLI with Python's own Ctrl-C handler even when this process ignores SIGINT (as a shell's
+#: background job does, and its children inherit): the interrupt tests then test the CLI.
+_CLI_WITH_CTRL_C = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                    "sys.argv[0] = 'softarm'; runpy.run_module('warp_softarm.cli', run_name='__main__')")
+
+
 def _spawn_cli(out: Path, fault: str, workers: int = 1, executor: str = "processes", log=subprocess.PIPE):
-    return subprocess.Popen([sys.executable, "-m", "warp_softarm.cli", "study", "reachability-map", *SMALL_ARGS,
+    return subprocess.Popen([sys.executable, "-c", _CLI_WITH_CTRL_C, "study", "reachability-map", *SMALL_ARGS,
                              "--workers", str(workers), "--executor", executor, "--out", str(out)],
                             env={**ENV, "SOFTARM_STUDY_FAULT": fault},
                             stdout=log, stderr=log, start_new_session=True)
