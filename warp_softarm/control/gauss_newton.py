@@ -27,14 +27,14 @@ It stops when the largest gap is at most ``gap_tol`` and the QP's Lagrangian sta
 ||g + A^T lambda|| (free variables, least-squares multipliers, in the controls' metric) is at most
 ``gtol`` relative to the first iteration's.
 
-Measured (benchmarks/multiple_shooting.md): each design choice against the alternatives tried on
-the small a_v = 1 problem (N = 6, T = 0.1, from u = 0) and Test 2 at N = 10, T = 0.2, nu = 0
-(J after 60 iterations; L-BFGS: 91.5): Marquardt's damping D = diag(H) instead of the metric: no
-convergence in 300 iterations, Test 2 J 291; one correction instead of SOC_STEPS: 199 iterations
-instead of 114 ... 61 (below); a structured SR1 secant for the dropped second derivatives: 114
-iterations instead of 61, Test 2 J 115 instead of 93; the exact interval Hessians (second
-differences) instead of Gauss-Newton: no better (J 0.01055 after 200 iterations); a filter or an
-open-loop rollout of each trial instead of the corrections: Test 2 J 164-216.
+Measured (benchmarks/multiple_shooting.md, its design table): on the small a_v = 1 problem
+(N = 6, T = 0.1, from u = 0) this converges in 60 iterations; with Marquardt's damping
+D = diag(H) in place of the metric it does not in 300; with one correction per trial in place of
+SOC_STEPS it needs 199 (with a structured SR1 secant for the dropped second derivatives, 114). On
+Test 2 at N = 10, T = 0.2, nu = 0 (J after 60 iterations: 92.7 here, L-BFGS 91.5): 291 with
+Marquardt's damping, 115 with the secant, 164-216 with a filter or an open-loop rollout of each
+trial in place of the corrections. Exact interval Hessians (second differences) lower J faster per
+iteration but not per second.
 """
 
 from __future__ import annotations
@@ -220,7 +220,7 @@ def _stationarity(Am, g, free, scale):
 MU_START = 1e-6
 MU_MIN = 1e-10
 MU_MAX = 1e10
-MAX_REJECTIONS = 12
+MAX_REJECTIONS = 40
 
 
 def solve_multiple_shooting(prob: ShootingProblem, u0, *, max_iterations: int = MAX_ITERATIONS, gtol: float = GTOL,
