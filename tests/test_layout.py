@@ -43,3 +43,40 @@ def test_every_layer_is_a_package_with_its_kernels():
     for layer in ("dynamics", "statics", "control"):
         assert any((ROOT / layer / "kernels").glob("*.py")), layer
     assert not (ROOT / "kernels").exists()  # no shared kernel drawer: kernels sit beside their problem
+
+
+def test_no_import_cycles_between_modules():
+    """No two modules of the package import each other, directly or through others, counting the
+    imports inside functions (a cycle hidden in a function body is still a tangle: the explicit
+    and implicit engines once imported each other that way)."""
+    modules = {}
+    for path in ROOT.rglob("*.py"):
+        rel = path.relative_to(ROOT.parent).with_suffix("")
+        name = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
+        modules[name] = path
+    graph = {}
+    for name, path in modules.items():
+        targets = set()
+        for module in _imports(path):
+            while module and module not in modules:
+                module = module.rpartition(".")[0]
+            if module and module != name and not name.startswith(module + ".") and not module.endswith("__init__"):
+                if modules[module].name != "__init__.py":
+                    targets.add(module)
+        graph[name] = targets
+    cycles = []
+    state = {}
+
+    def visit(node, stack):
+        state[node] = "open"
+        for nxt in graph[node]:
+            if state.get(nxt) == "open":
+                cycles.append(stack[stack.index(nxt):] + [nxt])
+            elif nxt not in state:
+                visit(nxt, stack + [nxt])
+        state[node] = "done"
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [node])
+    assert not cycles, cycles

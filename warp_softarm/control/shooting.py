@@ -16,7 +16,7 @@ two intervals, so the sum is the single-shooting quadrature exactly). When the g
 J equals DynamicObjective's J of the same u (tested).
 
 Every interval of every instance is one member of one batched rollout: the vector-lane forward
-(dynamics/integrator.Rollout) with the control rollouts' internal step and a fixed number of
+(dynamics/explicit.Rollout) with the control rollouts' internal step and a fixed number of
 Newton iterations (no early exit: the interval map is smooth in (s_m, u) at round-off). Members
 are ordered with the instance fastest, so a per-instance parameter table (arm % B) serves them.
 
@@ -37,7 +37,7 @@ import numpy as np
 from warp_softarm.errors import InputError, SimulationDiverged
 from warp_softarm.control.adjoint import NEWTON_ITERATIONS, DynamicObjective
 from warp_softarm.control.reduced import full_state, reduced_state, state_difference, state_vector
-from warp_softarm.dynamics.integrator import Rollout
+from warp_softarm.dynamics.explicit import Rollout
 from warp_softarm.dynamics.state import TabulatedControl
 from warp_softarm.physics.table import build_model, joint_table
 

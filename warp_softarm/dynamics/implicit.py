@@ -31,6 +31,7 @@ import warp as wp
 from warp_softarm.errors import SimulationDiverged
 from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, implicit_kernels
 from warp_softarm.dynamics.kernels.rollout_groups import default_lanes, group_joint_array
+from warp_softarm.dynamics.explicit import Rollout
 from warp_softarm.physics.table import Model
 
 #: Newton iterations per step before the step counts as failed.
@@ -57,7 +58,7 @@ def constraint_tolerance(types, nodes: int, floor: float | None = None) -> float
 class ImplicitRollout:
     """A batched implicit rollout on the device (the engine behind ``simulate(integrator="implicit")``).
 
-    Same interface as :class:`warp_softarm.dynamics.integrator.Rollout` (``advance``, ``check``,
+    Same interface as :class:`warp_softarm.dynamics.explicit.Rollout` (``advance``, ``check``,
     ``measure``, ``state``, ``sigma``, ``constraint_error``, ``step``, ``substeps``) plus
     ``newton_iterations`` (per arm, since the start) and ``factorizations``. ``lanes``: arms per
     thread (None: rollout_groups.default_lanes, 4 float64 / 8 float32 arms in vector lanes, fewer
@@ -67,8 +68,6 @@ class ImplicitRollout:
     def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
                  max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE,
                  max_halvings: int = MAX_HALVINGS, lanes: int | None = None):
-        from warp_softarm.dynamics.integrator import Rollout
-
         # the explicit rollout owns the state, the control, the observables and their rows
         self._base = Rollout(model, control, q0, targets=targets, dt=dt, substeps=substeps, lanes=0)
         self.model, self.types = model, self._base.types
