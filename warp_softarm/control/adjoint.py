@@ -22,6 +22,11 @@ hands the adjoint of the segment's first state on. The control part of J is a cl
 quadratic of u, differentiated on the host. Memory: one segment's states plus the checkpoints
 (``memory_bytes``).
 
+The code: the problem's definitions in control/functional.py (Weights, Parts, the control grid and
+step), the tape path in control/adjoint_tape.py, the fused paths in control/adjoint_fused.py, the
+implicit integrator's in control/adjoint_implicit.py; this module sets the problem up (targets,
+control grid, masks, memory budgets) and runs the plain forward.
+
 That is ``adjoint="tape"``, the reference the gradient tests check against central differences.
 The default ``adjoint="lanes"`` and ``adjoint="fused"`` compute the same discrete adjoint of the
 same replay in one kernel launch per checkpoint segment (control/kernels/fused_adjoint.py:
@@ -35,7 +40,6 @@ value the line searches see are the same arithmetic. docs/control.md has the cos
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Sequence
 
@@ -50,11 +54,16 @@ from warp_softarm.dynamics.kernels.rollout import DIVERGENCE_CONSTRAINT
 from warp_softarm.dynamics.kernels.rollout import rollout as rollout_kernels
 from warp_softarm.control.kernels.taped_step import taped_step
 from warp_softarm.physics.contact import obstacle_struct
-from warp_softarm.physics.table import build_model, choose_substeps, estimate_stable_step
+from warp_softarm.physics.table import build_model, choose_substeps
 from warp_softarm.model.params import ArmParams
 from warp_softarm.model.precision import as_precision, types_of
 from warp_softarm.model.presets import PAPER_TARGET
 from warp_softarm.dynamics.state import TabulatedControl, initial_positions
+from warp_softarm.control.adjoint_fused import FusedAdjoint, _device_bytes
+from warp_softarm.control.adjoint_implicit import ImplicitPaths
+from warp_softarm.control.adjoint_tape import TapedAdjoint
+from warp_softarm.control.functional import (CONTROL_DT, CONTROL_STEP_SAFETY, Parts, Weights,  # noqa: F401
+                                             _segment_weights, control_substeps, default_control_dt)
 
 #: Newton iterations of the position projection in the control rollouts: from the drift's O(h^2)
 #: residual three reach round-off at the paper's step; two more keep the violent trial controls of
@@ -64,40 +73,6 @@ from warp_softarm.dynamics.state import TabulatedControl, initial_positions
 #: changes), which took the lanes replay from 1.26x to 1.07x the vector-lane forward (B = 64,
 #: N = 50, float64; 2-3 iterations instead of 5).
 NEWTON_ITERATIONS = 5
-
-#: Default spacing of the control time grid (s): u(s, t) is linear in t between samples this far
-#: apart. On the output grid (1 ms) the optimizer of the paper's dynamic Test 2 whips the arm into
-#: motions the stability-limited step does not resolve (kinetic energy up to 29 against 2.8; J =
-#: 190 at 13 internal steps per ms but 558 at 26) and its gradient is rough (|dJ/du| ~ 1e39).
-#: With 10 ms samples J changes by 0.06% when the step is halved, but L-BFGS crawls: 50 ms samples
-#: (a 10 Hz control bandwidth, above the arm's slow physics of a few Hz) reach far lower J in the
-#: same iterations on Test 2 (J = 72.1 after 30, 55.8 after 100, against 160.1 and 116.6 with 10 ms;
-#: 25 ms: 106.4 and 65.5; 100 ms: 79.6 and 70.6) and on a second target (0.5, -0.5: 103.8 against
-#: 220.6 after 60); halving the step then moves J by 0.025% (docs/control.md).
-CONTROL_DT = 0.05
-
-
-#: Internal step of the control rollouts as a fraction of the explicit stability limit. The optimizer
-#: drives the arm where the limit itself (simulate's choice) makes J depend on the step: on the
-#: paper's dynamic Test 2 a u^d optimized at the limit (12 substeps) has J = 160.78 there and 161.81
-#: at 24 after 30 iterations (0.6%), 137.46 against 141.44 after 100 (2.9%); optimized at half the
-#: limit (24), J = 160.06 there and 160.18 at 48 (0.07%). docs/control.md.
-CONTROL_STEP_SAFETY = 0.5
-
-
-def control_substeps(dt: float, params) -> int:
-    """Internal steps per output interval of a control rollout: h <= CONTROL_STEP_SAFETY x the limit."""
-    limit = estimate_stable_step(params).stable_step
-    return max(1, int(math.ceil(dt / (CONTROL_STEP_SAFETY * limit) - 1e-9)))
-
-
-def default_control_dt(T: float, dt: float) -> float:
-    """The largest multiple of dt that is at most CONTROL_DT and divides T (at least dt)."""
-    n = int(round(T / dt))
-    ratio = max(1, min(n, int(CONTROL_DT / dt + 1e-9)))
-    while n % ratio:
-        ratio -= 1
-    return ratio * dt
 
 #: The implementations of the same discrete adjoint: "lanes" (the default: control/kernels/fused_adjoint.py
 #: with K arms per thread in vector lanes, one launch per checkpoint segment), "fused" (the same
@@ -110,44 +85,6 @@ ADJOINTS = ("lanes", "fused", "tape")
 #: of a segment): segments are as long as this allows, so a problem that fits is one segment and
 #: its gradient needs no separate checkpoint forward (B = 1, N = 50, T = 2: 26,000 steps, 64 MB).
 FUSED_SEGMENT_BUDGET_BYTES = 256 * 2**20
-
-
-@dataclasses.dataclass(frozen=True)
-class Weights:
-    """Weights of the terms: a_q (tip-target distance), a_u (control), a_v (final kinetic) and a_g
-    (the grasp functional's state term integrated in time, dynamic grasping; 0 otherwise)."""
-
-    distance: float
-    control: float = 0.5
-    kinetic: float = 1.0
-    grasp: float = 0.0
-
-    @classmethod
-    def paper(cls, tau: float) -> "Weights":
-        return cls(distance=1.0 / (2.0 * tau))
-
-
-@dataclasses.dataclass
-class Parts:
-    """Per-arm values (B,): int_Jq = int |q(1,t)-q*|^2 dt, int_Ju = int int u^2 ds dt,
-    Jv_final = J_v(T), int_Jg = int G(q(t)) dt (G = 1/(2 tau) int dist^2 (chi_in + mu0 chi_out) ds,
-    dynamic grasping; zeros otherwise); total_J = a_q int_Jq + a_u int_Ju + a_v Jv_final + a_g int_Jg."""
-
-    int_Jq: np.ndarray
-    int_Ju: np.ndarray
-    Jv_final: np.ndarray
-    total_J: np.ndarray
-    int_Jg: np.ndarray = None
-
-    def __post_init__(self):
-        if self.int_Jg is None:
-            self.int_Jg = np.zeros_like(np.asarray(self.total_J, dtype=np.float64))
-
-    def row(self, i: int) -> dict:
-        return {k: float(getattr(self, k)[i]) for k in ("int_Jq", "int_Ju", "Jv_final", "total_J")}
-
-    def take(self, rows) -> "Parts":
-        return Parts(*(getattr(self, f.name)[rows] for f in dataclasses.fields(self)))
 
 
 def _objects(spec, field: str):
@@ -173,32 +110,7 @@ def _grasp_quadratures(plist, grasp_weight, batch: int) -> list:
             for i in range(max(len(plist), len(weights)))]
 
 
-def _segment_weights(times: np.ndarray, t: np.ndarray):
-    """lo, hi, w of linear interpolation u(t) = (1-w) u[lo] + w u[hi] (held outside the grid),
-    the rule of dynamics/kernels/rollout.py control_segment."""
-    m = times.size
-    if m == 1:
-        z = np.zeros(t.shape, dtype=np.int64)
-        return z, z, np.zeros(t.shape)
-    lo = np.clip(np.searchsorted(times, t, side="right") - 1, 0, m - 2)
-    w = np.clip((t - times[lo]) / (times[lo + 1] - times[lo]), 0.0, 1.0)
-    return lo, lo + 1, w
-
-
-def _device_bytes(x) -> int:
-    """Bytes of a device array, or of the arrays in a layout's row struct (x, y); 0 for the rest."""
-    if isinstance(x, wp.array):
-        return x.capacity
-    return sum(getattr(x, f).capacity for f in ("x", "y") if isinstance(getattr(x, f, None), wp.array))
-
-
-def _zero(rows):
-    """Zero a device array or a layout's row struct (x, y)."""
-    for a in ((rows,) if isinstance(rows, wp.array) else (rows.x, rows.y)):
-        a.zero_()
-
-
-class DynamicObjective:
+class DynamicObjective(TapedAdjoint, FusedAdjoint, ImplicitPaths):
     """J(u) and dJ/du for a batch of B instances (see the module docstring).
 
     Args:
@@ -555,35 +467,6 @@ class DynamicObjective:
     def value(self, u) -> Parts:
         return self.forward(u)
 
-    # ------------------------------------------------------------------ taped backward
-    def _allocate(self):
-        S = self.segment_intervals * self.substeps
-        B, n1 = self.batch, self.nodes + 1
-        T, dev = self.types, self.device
-
-        def big(count, dtype=None, grad=True):
-            return wp.zeros((count, B, n1), dtype=dtype or T.vec2, device=dev, requires_grad=grad)
-
-        pool = {
-            "Q": big(S + 1), "V": big(S + 1), "F": big(S + 1), "VH": big(S), "QP": big(S), "VP": big(S),
-            "VH2": big(S), "LAM": big(S, T.real, False), "MU": big(S, T.real, False),
-        }
-        if self._damped:  # the kicks' forces with the contact damping (first, second kick)
-            pool["FE1"], pool["FE2"] = big(S), big(S)
-        pool["views"] = {k: [pool[k][i] for i in range(pool[k].shape[0])] for k in ("Q", "V", "F", "VH", "QP", "VP",
-                                                                                   "VH2", "LAM", "MU")}
-        pool["views"].update({k: [pool[k][i] for i in range(S)] for k in ("FE1", "FE2") if k in pool})
-        pool["JQ"] = wp.zeros((self.segment_intervals + 1, B), dtype=T.real, device=dev, requires_grad=True)
-        pool["JG"] = wp.zeros((self.segment_intervals + 1, B), dtype=T.real, device=dev, requires_grad=True)
-        pool["loss"] = wp.zeros(B, dtype=T.real, device=dev, requires_grad=True)
-        pool["ones"] = wp.array(np.ones(B, dtype=T.np_dtype), dtype=T.real, device=dev)
-        pool["cp"] = wp.zeros((B, n1), dtype=T.real, device=dev)
-        pool["dp"] = wp.zeros((B, n1), dtype=T.real, device=dev)
-        pool["bar"] = wp.zeros((B, n1), dtype=T.vec2, device=dev)
-        pool["targets"] = self._wp(self.targets, T.vec2)
-        self._pool = pool
-        return pool
-
     def memory_bytes(self) -> dict:
         """Device bytes held by the backward: the segment pool (tape: 9 step arrays with
         gradients; fused and lanes: q, v, the control targets, lambda, mu per step and ~20
@@ -612,40 +495,6 @@ class DynamicObjective:
             seg = sum(sizes.values()) - cps
         return {"segment_pool": int(seg), "checkpoints": int(cps), "total": int(seg + cps)}
 
-    def _allocate_fused(self):
-        S = self.segment_intervals * self.substeps
-        n_seg = -(-self.n_intervals // self.segment_intervals)
-        B, n1 = self.batch, self.nodes + 1
-        T, dev, L = self.types, self.device, self._kf.layout
-        G = L.threads(B)
-        # step-major (steps, threads, N+1): the kernels work on each step's rows in place (views)
-        major = dict(step_major=True)
-        pool = {"Qs": L.vec_steps(G, S + 1, n1, dev, **major), "Vs": L.vec_steps(G, S + 1, n1, dev, **major),
-                "TGs": L.real_steps(G, S + 1, n1, dev, **major), "LAMs": L.real_steps(G, S, n1, dev, **major),
-                "MUs": L.real_steps(G, S, n1, dev, **major),
-                # checkpoint slot 0: the initial state (q0, v0)
-                "CPq": L.vec_steps(G, n_seg, n1, dev, first=self.q0, **major),
-                "CPv": L.vec_steps(G, n_seg, n1, dev, first=self.v0, **major)}
-        for name in self._FUSED_VEC_ROWS + ("adj_q", "adj_v"):
-            pool[name] = L.vec_rows(G, n1, dev)
-        for name in self._FUSED_REAL_ROWS:
-            pool[name] = L.real_rows(G, n1, dev)
-        pool["joint"] = L.joint(self.model, B)
-        for name, dtype in (("jq", T.real), ("kinetic", T.real), ("jg", T.real), ("status", int), ("error", T.real)):
-            pool[name] = wp.zeros(B, dtype=dtype, device=dev)
-        pool["targets"] = self._wp(self.targets, T.vec2)
-        pool["frame_weights"] = self._wp(self.frame_weights, T.real)
-        pool["step_lo"] = wp.array(self._step_lo.astype(np.int32), dtype=int, device=dev)
-        pool["step_hi"] = wp.array(self._step_hi.astype(np.int32), dtype=int, device=dev)
-        pool["step_w"] = self._wp(self._step_w, T.real)
-        pool["threads"], pool["n_segments"] = G, n_seg
-        self._fpool = pool
-        return pool
-
-    _FUSED_VEC_ROWS = ("qa", "qb", "v", "vh", "qp", "force", "fric", "tmp", "zbar", "qbar", "qabar", "fbar", "xbar",
-                       "ybar")
-    _FUSED_REAL_ROWS = ("tgt", "lam", "mu", "cp", "dp", "glo", "ghi", "ulo", "uhi")
-
     def gradient(self, u) -> tuple[Parts, np.ndarray]:
         """(Parts, dJ/du (B, M, N+1)); entries off ``control_mask`` are zeroed."""
         u = self.check_control(u)
@@ -655,124 +504,7 @@ class DynamicObjective:
             return self._implicit_forward(u, gradient=True)
         if self._kf is not None:
             return self._gradient_fused(u)
-        parts, cps = self.forward(u, checkpoints=True)
-        pool = self._pool or self._allocate()
-        T, m, k = self.types, self.model, self._k
-        dev, B = self.device, self.batch
-        u_wp = self._wp(u, T.real, requires_grad=True)
-        a = self.weights
-        adj_q = adj_v = None
-        taped_total = np.zeros(B)
-        for f0, q_cp, v_cp in reversed(cps):
-            K = min(self.segment_intervals, self.n_intervals - f0)
-            S = K * self.substeps
-            last = f0 + K == self.n_intervals
-            views = pool["views"]
-            for name in ("Q", "V", "F", "VH", "QP", "VP", "VH2", "FE1", "FE2"):
-                if name in pool:
-                    pool[name].grad.zero_()
-            pool["JQ"].zero_()
-            pool["JQ"].grad.zero_()
-            pool["JG"].zero_()
-            pool["loss"].grad.zero_()
-            Q, Vv, Fo = views["Q"], views["V"], views["F"]
-            wp.copy(Q[0], q_cp)
-            wp.copy(Vv[0], v_cp)
-            fw = self._segment_frame_weights(f0, K, self.segment_intervals)
-            fw_wp = self._wp(fw, T.real)
-            n0 = f0 * self.substeps
-            l_real, h = T.real(m.link_length), T.real(self.step)
-            tape = wp.Tape()
-            with tape:
-                wp.launch(k.eval_conservative_forces, dim=(B, m.nodes + 1),
-                          inputs=[m.joint, l_real, m.nodes, u_wp, int(self._step_lo[n0]), int(self._step_hi[n0]),
-                                  T.real(self._step_w[n0]), Q[0]], outputs=[Fo[0]], device=dev)
-                self._taped_obstacle(tape, Q[0], Fo[0])
-                if f0 == 0:
-                    wp.launch(k.tip_target_distance, dim=B, inputs=[Q[0], pool["targets"], m.nodes, 0],
-                              outputs=[pool["JQ"]], device=dev)
-                    self._taped_grasp(tape, pool, Q[0], 0)
-                for i in range(S):
-                    self._taped_step(tape, pool, i, n0 + i + 1, u_wp, l_real, h)
-                    if (i + 1) % self.substeps == 0:
-                        wp.launch(k.tip_target_distance, dim=B,
-                                  inputs=[Q[i + 1], pool["targets"], m.nodes, (i + 1) // self.substeps],
-                                  outputs=[pool["JQ"]], device=dev)
-                        self._taped_grasp(tape, pool, Q[i + 1], (i + 1) // self.substeps)
-                wp.launch(k.segment_loss, dim=B,
-                          inputs=[m.joint, m.nodes, fw_wp, T.real(a.distance), T.real(a.kinetic if last else 0.0),
-                                  pool["JQ"], Vv[S]], outputs=[pool["loss"]], device=dev)
-            taped_total += pool["loss"].numpy()
-            seeds = {pool["loss"]: pool["ones"]}
-            if self.grasp.active != 0:
-                # a_g sum_f c_f G(q(t_f)): its adjoint seeds the frames' penalties (recorded in _taped_grasp)
-                taped_total += a.grasp * (fw @ pool["JG"].numpy().astype(np.float64))
-                seeds[pool["JG"]] = self._wp(np.repeat(a.grasp * fw[:, None], B, axis=1), T.real)
-            if adj_q is not None:
-                seeds[Q[S]] = adj_q
-                seeds[Vv[S]] = adj_v
-            tape.backward(grads=seeds)
-            adj_q, adj_v = wp.clone(Q[0].grad), wp.clone(Vv[0].grad)
-            tape.launches = []  # drop the closures; the pool is reused by the next segment
-        grad = u_wp.grad.numpy().astype(np.float64)
-        _, _, grad_u = self.control_energy(u)
-        grad = (grad + a.control * grad_u) * self.control_mask[:, None, :]
-        self.taped_state_part = taped_total  # a_q int_Jq + a_v J_v(T) as the taped replay computed it
-        self.stats["gradient_runs"] += 1
-        return parts, grad
-
-    def _gradient_fused(self, u) -> tuple[Parts, np.ndarray]:
-        """The same discrete adjoint as the tape, one kernel launch per checkpoint segment (lanes
-        or one arm per thread). With several segments the checkpoints and J's parts come from one
-        replay_forward launch of the same step; with one, from the segment kernel's recompute."""
-        from warp_softarm.errors import SimulationDiverged
-
-        pool = self._fpool or self._allocate_fused()
-        T, m, kf = self.types, self.model, self._kf
-        dev, B = self.device, self.batch
-        n_seg = pool["n_segments"]
-        a = self.weights
-        parts = None
-        if n_seg > 1:
-            if self._replay_u is not None and np.array_equal(self._replay_u, u):
-                parts = self._replay_parts  # checkpoints of this u from the line search's replay
-            else:
-                parts = self._forward_replay(u, False)
-                self.stats["forward_runs"] -= 1
-        u_wp = self._wp(u, T.real)
-        u_grad = wp.zeros(u.shape, dtype=T.real, device=dev)
-        for name in ("adj_q", "adj_v"):
-            _zero(pool[name])
-        rows = [pool[k] for k in self._FUSED_VEC_ROWS + self._FUSED_REAL_ROWS]
-        for seg in reversed(range(n_seg)):
-            f0 = seg * self.segment_intervals
-            K = min(self.segment_intervals, self.n_intervals - f0)
-            last = f0 + K == self.n_intervals
-            fw = self._segment_frame_weights(f0, K)
-            wp.launch(kf.segment_adjoint, dim=pool["threads"],
-                      inputs=[pool["joint"], T.real(m.link_length), m.nodes, B, u_wp, pool["step_lo"],
-                              pool["step_hi"], pool["step_w"], seg, f0 * self.substeps, K * self.substeps,
-                              self.substeps, T.real(self.step), self.newton_iterations, T.real(self.newton_tol),
-                              self._wp(fw, T.real),
-                              T.real(a.distance), T.real(a.kinetic if last else 0.0), pool["targets"],
-                              pool["CPq"], pool["CPv"], pool["Qs"], pool["Vs"], pool["TGs"], pool["LAMs"], pool["MUs"],
-                              *rows,
-                              pool["adj_q"], pool["adj_v"], u_grad, pool["jq"], pool["kinetic"], self.obstacle,
-                              self.grasp, T.real(a.grasp), pool["jg"]], device=dev)
-        grad = u_grad.numpy().astype(np.float64)
-        _, int_ju, grad_u = self.control_energy(u)
-        if parts is None:
-            int_jq = pool["jq"].numpy().astype(np.float64)
-            jv_final = pool["kinetic"].numpy().astype(np.float64)
-            int_jg = pool["jg"].numpy().astype(np.float64)
-            parts = Parts(int_jq, int_ju, jv_final,
-                          a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final + a.grasp * int_jg, int_jg)
-        if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(parts.total_J))):
-            raise SimulationDiverged("the adjoint's recompute of the rollout is not finite")
-        grad = (grad + a.control * grad_u) * self.control_mask[:, None, :]
-        self.taped_state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final + a.grasp * parts.int_Jg
-        self.stats["gradient_runs"] += 1
-        return parts, grad
+        return self._gradient_taped(u)
 
     # ------------------------------------------------------------------ implicit integrator
     def with_converging_step(self, u, max_doublings: int = 4) -> "DynamicObjective":
@@ -796,272 +528,3 @@ class DynamicObjective:
             obj = DynamicObjective(**{**self._arguments, "substeps": 2 * obj.substeps})
         raise SimulationDiverged(f"the implicit rollout of the start control did not converge even at "
                                  f"{obj.substeps} substeps (h = {obj.step:.3g})")
-
-    def _implicit_adjoint(self):
-        """The implicit integrator's rollout and adjoint (integrator="implicit"): the wp.Tape
-        replay of control/kernels/implicit_taped.py, whose solves' adjoint is the implicit
-        function theorem (the transposed banded solve with the converged Newton Jacobian)."""
-        from warp_softarm.control.kernels.implicit_taped import ImplicitTapedRollout
-
-        zeros = np.zeros(self.control_shape)
-        return ImplicitTapedRollout(self.model, self.tabulated(zeros), self.q0, v0=self.v0, targets=self.targets,
-                                    dt=self.dt, substeps=self.substeps, intervals=self.n_intervals,
-                                    distance_weight=self.weights.distance, kinetic_weight=self.weights.kinetic)
-
-    def _implicit_forward(self, u, *, gradient: bool = False, curves: bool = False, allow_divergence: bool = False):
-        """Parts (and dJ/du, or the curves) of the implicit rollout: the same arithmetic for the
-        value, the gradient and the curves."""
-        ro, a = self._implicit, self.weights
-        state, grad = ro.loss_and_gradient(u, gradient=gradient, allow_divergence=allow_divergence and not gradient,
-                                           frames=curves)
-        last = ro.last
-        ju_f, int_ju, grad_u = self.control_energy(u)
-        int_jq, jv_final = last["int_jq"], last["jv_final"]
-        total = np.where(last["diverged"], np.inf, state + a.control * int_ju)
-        parts = Parts(int_jq, int_ju, jv_final, total, np.zeros(self.batch))
-        self.max_constraint_error = 0.0  # the solve holds the links to constraint_tolerance
-        if gradient:
-            self.taped_state_part = state
-            self.stats["gradient_runs"] += 1
-            return parts, (grad + a.control * grad_u) * self.control_mask[:, None, :]
-        self.stats["forward_runs"] += 1
-        if curves:
-            tip = last["tip"]
-            jq = np.sum((tip - self.targets[:, None, :]) ** 2, axis=-1)
-            return parts, {"t": self.frame_times.copy(), "J_q": jq, "J_u": ju_f, "J_v": last["jv"], "tip": tip}
-        return parts
-
-    _IMPLICIT_VEC_ROWS = ("q", "qd", "q_old", "v_old", "y", "vh", "force", "fric")
-    _IMPLICIT_REAL_ROWS = ("lam", "target")
-    _IMPLICIT_SCRATCH = ("rhs", "cp", "dp", "sigma")
-    _IMPLICIT_ADJ_ROWS = ("qbar", "vbar", "vsbar", "gbar", "ybar", "dbar")
-
-    def _allocate_implicit(self):
-        """Device rows of the fused implicit adjoint (control/kernels/implicit_adjoint.py)."""
-        from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH
-
-        S = self.segment_intervals * self.substeps
-        n_seg = -(-self.n_intervals // self.segment_intervals)
-        B, n1, n = self.batch, self.nodes + 1, self.nodes
-        T, dev, L, k = self.types, self.device, self._ikf.layout, self._ikf
-        G = L.threads(B)
-        pool = {"Qs": L.vec_steps(G, S + 1, n1, dev), "Vs": L.vec_steps(G, S + 1, n1, dev),
-                "LAMs": L.real_steps(G, S, n1, dev), "MUs": L.real_steps(G, S, n1, dev),
-                "TGs": L.real_steps(G, S, n1, dev),
-                # checkpoints: q, v, the predictor's previous velocity and the multipliers (slot 0: the start)
-                "CPq": L.vec_steps(G, n_seg, n1, dev, first=self.q0), "CPv": L.vec_steps(G, n_seg, n1, dev, first=self.v0),
-                "CPo": L.vec_steps(G, n_seg, n1, dev), "CPl": L.real_steps(G, n_seg, n1, dev)}
-        for name in self._IMPLICIT_VEC_ROWS + self._IMPLICIT_ADJ_ROWS + ("adj_q", "adj_v"):
-            pool[name] = L.vec_rows(G, n1, dev)
-        for name in self._IMPLICIT_REAL_ROWS + ("cp", "dp", "sigma", "lambar", "glo", "ghi", "ulo", "uhi"):
-            pool[name] = L.real_rows(G, n1, dev)
-        pool["rhs"] = L.real_rows(G, 3 * n, dev)
-        real = L.real
-        pool["band"] = wp.zeros((G, 3 * n, BAND_WIDTH), dtype=real, device=dev)
-        pool["work"] = pool["band"] if k.lanes == 0 else wp.zeros((G, 3 * n, BAND_WIDTH), dtype=real, device=dev)
-        pool["joint"] = L.joint(self.model, B)
-        for name, dtype in (("jq", T.real), ("kinetic", T.real), ("status", int)):
-            pool[name] = wp.zeros(B, dtype=dtype, device=dev)
-        pool["targets"] = self._wp(self.targets, T.vec2)
-        pool["frame_weights"] = self._wp(self.frame_weights, T.real)
-        pool["u_times"] = self._wp(self.control_times, T.real)
-        pool["threads"], pool["n_segments"] = G, n_seg
-        self._ipool = pool
-        return pool
-
-    def _implicit_settings(self):
-        from warp_softarm.control.kernels.implicit_taped import TAPED_MAX_NEWTON, taped_tolerances
-        from warp_softarm.dynamics.implicit import CHORD_RATE
-
-        T = self.types
-        return [*[T.real(x) for x in taped_tolerances(T, self.nodes)],
-                TAPED_MAX_NEWTON, T.real(CHORD_RATE)]
-
-    def _implicit_step_rows(self, pool):
-        return ([pool[k] for k in ("q", "qd", "lam", "target", "q_old", "v_old", "y", "vh", "force", "fric",
-                                   "band", "work", "rhs", "cp", "dp", "sigma")])
-
-    def _implicit_diverged(self, status, what):
-        from warp_softarm.errors import SimulationDiverged
-
-        b = int(np.flatnonzero(status)[0])
-        return SimulationDiverged(f"arm {b}: the implicit step h = {self.step:.3g} from t = {(status[b] - 1) * self.step:.6g}"
-                                  f" did not converge ({what}); use a smaller dt or more substeps")
-
-    def _implicit_replay(self, u, allow_divergence: bool) -> Parts:
-        """J of the fused implicit adjoint's own rollout (one launch) and the gradient's checkpoints."""
-        pool = self._ipool or self._allocate_implicit()
-        self._replay_u = self._stored_u = None
-        T, m = self.types, self.model
-        n_seg = pool["n_segments"]
-        store_from = (n_seg - 1) * self.segment_intervals * self.substeps
-        wp.launch(self._ikf.replay_forward, dim=pool["threads"],
-                  inputs=[pool["joint"], T.real(m.link_length), m.nodes, self.batch, self._wp(u, T.real), pool["u_times"],
-                          self.n_intervals * self.substeps, self.substeps, T.real(self.step), *self._implicit_settings(),
-                          pool["frame_weights"], pool["targets"],
-                          int(self.segment_intervals * self.substeps if n_seg > 1 else 0), n_seg,
-                          pool["CPq"], pool["CPv"], pool["CPo"], pool["CPl"], store_from, *self._implicit_storage(pool),
-                          *self._implicit_step_rows(pool), pool["jq"], pool["kinetic"], pool["status"]],
-                  device=self.device)
-        status = pool["status"].numpy()
-        int_jq = pool["jq"].numpy().astype(np.float64)
-        jv_final = pool["kinetic"].numpy().astype(np.float64)
-        diverged = (status != 0) | ~np.isfinite(int_jq) | ~np.isfinite(jv_final)
-        if diverged.any() and not allow_divergence:
-            raise self._implicit_diverged(np.where(diverged, np.maximum(status, 1), 0), "Newton solve of the replay")
-        self.max_constraint_error = 0.0
-        _, int_ju, _ = self.control_energy(u)
-        a = self.weights
-        total = a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final
-        self.stats["forward_runs"] += 1
-        parts = Parts(int_jq, int_ju, jv_final, np.where(diverged, np.inf, total), np.zeros(self.batch))
-        if not diverged.any():
-            # the checkpoints and the last segment's per-step storage now hold u's rollout
-            self._replay_u, self._replay_parts = u.copy(), parts
-            self._stored_u, self._stored_parts = u.copy(), parts
-        return parts
-
-    def _implicit_storage(self, pool):
-        return [pool[k] for k in ("Qs", "Vs", "LAMs", "MUs", "TGs")]
-
-    def _implicit_gradient_fused(self, u) -> tuple[Parts, np.ndarray]:
-        """dJ/du of the implicit rollout by control/kernels/implicit_adjoint.py, one launch per segment."""
-        pool = self._ipool or self._allocate_implicit()
-        T, m, dev, B, a = self.types, self.model, self.device, self.batch, self.weights
-        n_seg = pool["n_segments"]
-        parts = None
-        replayed = self._replay_u is not None and np.array_equal(self._replay_u, u)
-        if replayed:
-            parts = self._replay_parts  # a line search's accepted trial: its checkpoints and J
-        elif n_seg > 1:
-            parts = self._implicit_replay(u, False)
-            self.stats["forward_runs"] -= 1
-        # the last segment's steps are in the storage when a replay of u (or a one-segment gradient of
-        # u) left them there: its reverse sweep then needs no recompute
-        stored = self._stored_u is not None and np.array_equal(self._stored_u, u)
-        if stored and parts is None:
-            parts = self._stored_parts
-        u_wp = self._wp(u, T.real)
-        u_grad = wp.zeros(u.shape, dtype=T.real, device=dev)
-        for name in ("adj_q", "adj_v"):
-            _zero(pool[name])
-        pool["status"].zero_()
-        adj = [pool[k] for k in self._IMPLICIT_ADJ_ROWS + ("lambar", "glo", "ghi", "ulo", "uhi")]
-        for seg in reversed(range(n_seg)):
-            f0 = seg * self.segment_intervals
-            K = min(self.segment_intervals, self.n_intervals - f0)
-            last = f0 + K == self.n_intervals
-            fw = self._segment_frame_weights(f0, K)
-            wp.launch(self._ikf.segment_adjoint, dim=pool["threads"],
-                      inputs=[pool["joint"], T.real(m.link_length), m.nodes, B, u_wp, pool["u_times"], seg,
-                              0 if (last and stored) else 1, f0 * self.substeps, K * self.substeps, self.substeps,
-                              T.real(self.step),
-                              *self._implicit_settings(), self._wp(fw, T.real), T.real(a.distance),
-                              T.real(a.kinetic if last else 0.0), pool["targets"],
-                              pool["CPq"], pool["CPv"], pool["CPo"], pool["CPl"],
-                              *self._implicit_storage(pool), *self._implicit_step_rows(pool), *adj, pool["adj_q"],
-                              pool["adj_v"], u_grad,
-                              pool["jq"], pool["kinetic"], pool["status"]], device=dev)
-        # earlier segments' recomputes overwrote the storage; one segment leaves u's own steps there
-        self._stored_u = None
-        status = pool["status"].numpy()
-        if status.any():
-            raise self._implicit_diverged(status, "Newton solve of the adjoint's recompute")
-        grad = u_grad.numpy().astype(np.float64)
-        _, int_ju, grad_u = self.control_energy(u)
-        if parts is None:
-            int_jq = pool["jq"].numpy().astype(np.float64)
-            jv_final = pool["kinetic"].numpy().astype(np.float64)
-            parts = Parts(int_jq, int_ju, jv_final, a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final,
-                          np.zeros(B))
-        if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(parts.total_J))):
-            from warp_softarm.errors import SimulationDiverged
-
-            raise SimulationDiverged("the implicit adjoint's recompute of the rollout is not finite")
-        if n_seg == 1:
-            self._stored_u, self._stored_parts = u.copy(), parts
-        self.taped_state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final
-        self.stats["gradient_runs"] += 1
-        return parts, (grad + a.control * grad_u) * self.control_mask[:, None, :]
-
-    def _taped_step(self, tape, pool, i, n_next, u_wp, l_real, h):
-        """One RATTLE step under the tape: state i -> state i+1 (internal step index n_next)."""
-        T, m, k, dev, B = self.types, self.model, self._k, self.device, self.batch
-        v = pool["views"]
-        Q, Vv, Fo, VH, QP, VP, VH2, LAM, MU = (v[n] for n in ("Q", "V", "F", "VH", "QP", "VP", "VH2", "LAM", "MU"))
-        n1 = m.nodes + 1
-        f_first = self._taped_damping(tape, v["FE1"][i], Q[i], Vv[i], Fo[i]) if self._damped else Fo[i]
-        wp.launch(k.kick_drift, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, Q[i], Vv[i], f_first],
-                  outputs=[VH[i], QP[i]], device=dev)
-        wp.launch(k.project_positions, dim=B,
-                  inputs=[m.joint, l_real, m.nodes, h, self.newton_iterations, T.real(self.newton_tol), Q[i], QP[i], VH[i],
-                          pool["cp"], pool["dp"]],
-                  outputs=[Q[i + 1], VP[i], LAM[i]], device=dev, record_tape=False)
-        q_i, qp_i, vh_i, q1, vp_i, lam_i = Q[i], QP[i], VH[i], Q[i + 1], VP[i], LAM[i]
-
-        def back_positions():
-            wp.launch(k.project_positions_adjoint, dim=B,
-                      inputs=[m.joint, l_real, m.nodes, h, q_i, q1, lam_i, q1.grad, vp_i.grad,
-                              pool["cp"], pool["dp"], pool["bar"], q_i.grad, qp_i.grad, vh_i.grad], device=dev)
-
-        tape.record_func(back_positions, [q_i, qp_i, vh_i, q1, vp_i])
-        wp.launch(k.eval_conservative_forces, dim=(B, n1),
-                  inputs=[m.joint, l_real, m.nodes, u_wp, int(self._step_lo[n_next]), int(self._step_hi[n_next]),
-                          T.real(self._step_w[n_next]), Q[i + 1]], outputs=[Fo[i + 1]], device=dev)
-        self._taped_obstacle(tape, Q[i + 1], Fo[i + 1])
-        f_second = self._taped_damping(tape, v["FE2"][i], Q[i + 1], VP[i], Fo[i + 1]) if self._damped else Fo[i + 1]
-        wp.launch(k.kick, dim=(B, n1), inputs=[m.joint, l_real, m.nodes, h, VP[i], f_second], outputs=[VH2[i]],
-                  device=dev)
-        wp.launch(k.project_velocities, dim=B,
-                  inputs=[m.joint, l_real, m.nodes, Q[i + 1], VH2[i], pool["cp"], pool["dp"]],
-                  outputs=[Vv[i + 1], MU[i]], device=dev, record_tape=False)
-        vh2_i, v1, mu_i = VH2[i], Vv[i + 1], MU[i]
-
-        def back_velocities():
-            wp.launch(k.project_velocities_adjoint, dim=B,
-                      inputs=[m.joint, l_real, m.nodes, q1, v1, mu_i, v1.grad, pool["cp"], pool["dp"], pool["bar"],
-                              q1.grad, vh2_i.grad], device=dev)
-
-        tape.record_func(back_velocities, [q1, vh2_i, v1])
-
-    def _taped_obstacle(self, tape, q, force):
-        """force += F_obs(q) outside the tape (the polygon's nearest-feature search is a loop Warp's
-        reverse mode does not replay), with its adjoint qbar += (dF_obs/dq)^T Fbar recorded
-        (physics/contact.py's Hessian-vector product, the one the fused adjoints apply)."""
-        if self.obstacle.active == 0:
-            return
-        k, ob, dev, B = self._k, self.obstacle, self.device, self.batch
-        wp.launch(k.add_obstacle_forces, dim=B, inputs=[ob, q, force], device=dev, record_tape=False)
-
-        def back_obstacle():
-            wp.launch(k.obstacle_force_adjoint, dim=B, inputs=[ob, q, force.grad, q.grad], device=dev)
-
-        tape.record_func(back_obstacle, [q, force])
-
-    def _taped_damping(self, tape, out, q, v, force):
-        """out = force + F_cd(q, v) (the contact damping a kick adds to its force) outside the tape,
-        with its adjoint (Fbar += outbar, vbar += F_cd(q, outbar), qbar += d(outbar . F_cd)/dq)
-        recorded; returns out, the force the kick kernel reads."""
-        ct, ob, dev, B = self._k.contact, self.obstacle, self.device, self.batch
-        wp.launch(ct.add_contact_damping_kernel, dim=B, inputs=[ob, q, v, force, out], device=dev, record_tape=False)
-
-        def back_damping():
-            wp.launch(ct.contact_damping_adjoint_kernel, dim=B, inputs=[ob, q, v, out.grad, force.grad, v.grad, q.grad],
-                      device=dev)
-
-        tape.record_func(back_damping, [q, v, force, out])
-        return out
-
-    def _taped_grasp(self, tape, pool, q, frame):
-        """JG[frame] = G(q) (the grasp functional's state term) outside the tape, its adjoint
-        qbar += JG.grad[frame] dG/dq recorded (physics/contact.py)."""
-        if self.grasp.active == 0:
-            return
-        ct, dev, B, jg = self._k.contact, self.device, self.batch, pool["JG"]
-        wp.launch(ct.grasp_penalty_kernel, dim=B, inputs=[self.grasp, q, frame, jg], device=dev, record_tape=False)
-
-        def back_grasp():
-            wp.launch(ct.grasp_penalty_adjoint_kernel, dim=B, inputs=[self.grasp, q, frame, jg.grad, q.grad],
-                      device=dev)
-
-        tape.record_func(back_grasp, [q, jg])

@@ -35,7 +35,7 @@ import dataclasses
 import numpy as np
 
 from warp_softarm.errors import InputError, SimulationDiverged
-from warp_softarm.control.adjoint import NEWTON_ITERATIONS, DynamicObjective
+from warp_softarm.control.adjoint import DynamicObjective
 from warp_softarm.control.reduced import full_state, reduced_state, state_difference, state_vector
 from warp_softarm.dynamics.explicit import Rollout
 from warp_softarm.dynamics.state import TabulatedControl
