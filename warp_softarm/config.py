@@ -111,14 +111,19 @@ def _number(value, field: str, *, positive: bool = False, integer: bool = False)
     return value
 
 
-def _target(value, field: str) -> list[float]:
+def vec2_field(value, field: str) -> tuple[float, float]:
+    """A finite [x, y] of a user file (InputError naming ``field`` otherwise)."""
     try:
         x, y = (float(v) for v in value)
     except (TypeError, ValueError):
         raise InputError(field, value, "expected [x, y]") from None
     if not (math.isfinite(x) and math.isfinite(y)):
-        raise InputError(field, value, "non-finite target")
-    return [x, y]
+        raise InputError(field, value, "must be finite")
+    return (x, y)
+
+
+def _target(value, field: str) -> list[float]:
+    return list(vec2_field(value, field))
 
 
 def _kappa(spec, s: np.ndarray, field: str) -> np.ndarray:

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_softarm.errors import InputError
+from warp_softarm.commands.grasp import add_object_arguments
 
 #: Horizon and output interval of a dynamic grasp from a (static) grasp preset: the paper's dynamic T and dt.
 GRASP_T = 2.0
@@ -100,16 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="time integrator of the dynamics and their adjoint: explicit (RATTLE, the default) or "
                              "implicit (midpoint-force RATTLE, step set by accuracy; reaching only, docs/dynamics.md)")
     grasp = parser.add_argument_group("dynamic grasping (a grasp preset, or --object)")
-    grasp.add_argument("--object", choices=("circle", "square", "rectangle", "polygon"), default=None,
-                       help="object to grasp (default: the grasp preset's; none for a control preset)")
-    grasp.add_argument("--center", type=float, nargs=2, metavar=("X", "Y"), default=None, help="object center")
-    grasp.add_argument("--radius", type=float, default=None, help="circle radius")
-    grasp.add_argument("--half-side", type=float, default=None, help="square half side")
-    grasp.add_argument("--half-width", type=float, default=None, help="rectangle half width")
-    grasp.add_argument("--half-height", type=float, default=None, help="rectangle half height")
-    grasp.add_argument("--vertices", default=None, help='polygon vertices "x1,y1;x2,y2;..."')
-    grasp.add_argument("--weight-intervals", default=None, help='mu0 indicator intervals "a:b,c:d"')
-    grasp.add_argument("--weight-points", default=None, help='mu0 point masses "s1,s2"')
+    add_object_arguments(grasp, "object to grasp (default: the grasp preset's; none for a control preset)")
     grasp.add_argument("--obstacle-friction", type=float, default=0.0,
                        help="contact damping of the object in the dynamics (default 0; docs/dynamics.md)")
 

@@ -18,10 +18,11 @@ from warp_softarm.errors import InputError
 from warp_softarm.commands.reach import _quiet_warp, add_shared_static_arguments, save_static_figures, static_setup
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_shared_static_arguments(parser, "paper-test5")
+def add_object_arguments(parser, object_help: str) -> None:
+    """The object and grasp-weight options (read by object_spec and weight_spec), for ``softarm
+    grasp`` and ``softarm control``'s dynamic grasping."""
     parser.add_argument("--object", choices=("circle", "square", "rectangle", "polygon"), default=None,
-                        help="object type (default: the preset's)")
+                        help=object_help)
     parser.add_argument("--center", type=float, nargs=2, metavar=("X", "Y"), default=None, help="object center")
     parser.add_argument("--radius", type=float, default=None, help="circle radius")
     parser.add_argument("--half-side", type=float, default=None, help="square half side")
@@ -30,6 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vertices", default=None, help='polygon vertices "x1,y1;x2,y2;..."')
     parser.add_argument("--weight-intervals", default=None, help='mu0 indicator intervals "a:b,c:d"')
     parser.add_argument("--weight-points", default=None, help='mu0 point masses "s1,s2"')
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_shared_static_arguments(parser, "paper-test5")
+    add_object_arguments(parser, "object type (default: the preset's)")
 
 
 def _numbers(text, field, sep=","):

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_softarm.errors import InputError
+from warp_softarm.config import vec2_field
 
 MPC_KEYS = ("horizon", "replan_interval", "iterations", "control_dt", "open_loop_iterations", "method", "start",
             "plan_nodes")
@@ -64,16 +65,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # ------------------------------------------------------------------------------------ config
-def _vec2(value, field):
-    try:
-        x, y = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise InputError(field, value, "expected [x, y]") from None
-    if not (math.isfinite(x) and math.isfinite(y)):
-        raise InputError(field, value, "must be finite")
-    return (x, y)
-
-
 def _num(value, field):
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise InputError(field, value, "expected a finite number")
@@ -81,7 +72,7 @@ def _num(value, field):
 
 
 def _range(value, field, lo=None, hi=None):
-    a, b = _vec2(value, field)
+    a, b = vec2_field(value, field)
     if b < a or (lo is not None and a < lo) or (hi is not None and b > hi):
         raise InputError(field, value, f"expected [a, b] with {lo if lo is not None else '-inf'} <= a <= b"
                                        f" <= {hi if hi is not None else 'inf'}")
@@ -114,16 +105,16 @@ def _spec(kind, value, field, T, dt):
             raise InputError(f"{field}.{key}", None, "missing")
     if kind == "target_motion":
         t0, t1 = _range(value["t"], f"{field}.t", 0.0, None)
-        return TargetMotion(_vec2(value["by"], f"{field}.by"), t0, t1)
+        return TargetMotion(vec2_field(value["by"], f"{field}.by"), t0, t1)
     s = _range(value["s"], f"{field}.s", 0.0, 1.0)
     if kind == "impulse":
         t = _num(value["t"], f"{field}.t")
         if t < 0:  # at or after T it does not happen (a run shortened with --T keeps its config)
             raise InputError(f"{field}.t", t, "must be >= 0")
-        return Impulse(_on_grid(t, dt, f"{field}.t"), s, _vec2(value["dv"], f"{field}.dv"))
+        return Impulse(_on_grid(t, dt, f"{field}.t"), s, vec2_field(value["dv"], f"{field}.dv"))
     t0, t1 = _range(value["t"], f"{field}.t", 0.0, None)
     return Load((_on_grid(t0, dt, f"{field}.t[0]"), _on_grid(t1, dt, f"{field}.t[1]")), s,
-                _vec2(value["force"], f"{field}.force"))
+                vec2_field(value["force"], f"{field}.force"))
 
 
 def scenarios_from_table(table, *, T: float, dt: float, batch: int = 1) -> list:

@@ -920,7 +920,8 @@ def adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     return _pytypes.SimpleNamespace(physics=P, layout=L, lanes=lanes, segment_adjoint=segment_adjoint,
                                     replay_forward=replay_forward,
                                     conservative_force_adjoint=conservative_force_adjoint,
-                                    flush_control_grad=flush_control_grad, next_control_interval=next_control_interval)
+                                    flush_control_grad=flush_control_grad, next_control_interval=next_control_interval,
+                                    zero_row=zero_row, tip_distance2=tip_distance2)
 
 
 def fused_adjoint(precision) -> _pytypes.SimpleNamespace:

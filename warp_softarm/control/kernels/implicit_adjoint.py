@@ -79,6 +79,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     get_xy, set_xy, link_xy, times, dot_xy, zero_like, splat = (C.get_xy, C.set_xy, C.link_xy, P.times, P.dot_xy,
                                                                   P.zero_like, P.splat)
     reciprocal = P.reciprocal
+    zero_row, tip_distance2 = FA.zero_row, FA.tip_distance2
 
     @wp.func
     def load_reals(src: Any, s: int, i: int, n: int, dst: Any):
@@ -89,16 +90,6 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     def store_reals(dst: Any, s: int, i: int, n: int, src: Any):
         for k in range(n + 1):
             dst[i, s, k] = src[i, k]
-
-    @wp.func
-    def zero_row(x: Any, i: int, n: int, zero: Any):
-        for k in range(n + 1):
-            set_xy(x, i, k, zero, zero)
-
-    @wp.func
-    def tip_distance2(q: Any, i: int, n: int, tx: Any, ty: Any):
-        x, y = get_xy(q, i, n)
-        return dot_xy(x - tx, y - ty, x - tx, y - ty)
 
     @wp.func
     def kinetic(joint: Any, pa: int, i: int, n: int, v: Any, zero: Any):
