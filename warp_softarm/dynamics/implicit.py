@@ -21,6 +21,14 @@ cantilever's first three modes to a relative frequency error of 1e-3, independen
 output interval dt is split into ceil(dt / h) substeps (1 at the paper's dt = 1e-3 and
 parameters). A step that Newton cannot solve (too large for the nonlinearity) raises
 :class:`SimulationDiverged` naming the step size, the arm and the time.
+
+Adaptive steps (``rtol``, issue 23): each arm's step H = h / 2^level (h = dt / substeps the
+largest) is set by a step-doubling error estimate (one step H against two of H/2 from the same
+start, the halves kept; :func:`~warp_softarm.dynamics.kernels.implicit_step.implicit_kernels`'
+``advance_adaptive``): local error per step <= rtol times the arm's length N l, in positions and
+H times velocities. Rejected steps shrink, smooth ones grow back (to h at most: outputs stay on
+the dt grid). Steps below the floor h / 2^(MAX_LEVEL - 1) raise SimulationDiverged naming the
+arm, the time and the reason. rtol = None: the fixed step above.
 """
 
 from __future__ import annotations
@@ -47,6 +55,12 @@ NEWTON_TOL = {"float64": 1e-10, "float32": 1e-4}
 #: positions of size 1 on links of l = 1/N, ROUNDOFF eps N, where that is larger (measured floor
 #: 1.8e-13 at N = 800, 3.4e-13 at N = 1600 in float64).
 ROUNDOFF = 4.0
+#: Adaptive steps: the recommended rtol (docs/dynamics.md: runs issue 23's N = 200 cases, tips
+#: within ... of the explicit integrator) ...
+DEFAULT_RTOL = 1e-5
+#: ... and the floor: the controlled step H >= h / 2^(MAX_LEVEL - 1) (h = dt / substeps), its halves
+#: h / 2^MAX_LEVEL (9.8e-7 and 4.9e-7 at h = 1e-3).
+MAX_LEVEL = 11
 
 
 def constraint_tolerance(types, nodes: int, floor: float | None = None) -> float:
@@ -67,7 +81,8 @@ class ImplicitRollout:
 
     def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
                  max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE,
-                 max_halvings: int = MAX_HALVINGS, lanes: int | None = None):
+                 max_halvings: int = MAX_HALVINGS, lanes: int | None = None, rtol: float | None = None,
+                 max_level: int = MAX_LEVEL):
         # the explicit rollout owns the state, the control, the observables and their rows
         self._base = Rollout(model, control, q0, targets=targets, dt=dt, substeps=substeps, lanes=0)
         self.model, self.types = model, self._base.types
@@ -103,6 +118,19 @@ class ImplicitRollout:
         self.newton = wp.zeros(B, dtype=int, device=dev)
         self.factors = wp.zeros(B, dtype=int, device=dev)
         self.halved = wp.zeros(B, dtype=int, device=dev)
+        #: adaptive steps (rtol not None): the start and whole-step rows of step doubling, per arm the level,
+        #: accepted and rejected steps, the smallest and largest accepted step, where and why it stopped
+        self.rtol, self.max_level = (None if rtol is None else float(rtol)), int(max_level)
+        if self.rtol is not None:
+            self.s_q, self.s_v, self.s_vh, self.b_q, self.b_v = (vec_rows() for _ in range(5))
+            self.s_lam = rows(real)
+            self.level = wp.zeros(B, dtype=int, device=dev)
+            self.accepted = wp.zeros(B, dtype=int, device=dev)
+            self.rejected = wp.zeros(B, dtype=int, device=dev)
+            self.hmin = wp.zeros(B, dtype=T.real, device=dev)
+            self.hmax = wp.zeros(B, dtype=T.real, device=dev)
+            self.fail_time = wp.zeros(B, dtype=T.real, device=dev)
+            self.reason = wp.zeros(B, dtype=int, device=dev)
         self.steps_done = 0
         self.time = 0.0
 
@@ -126,7 +154,28 @@ class ImplicitRollout:
                   T.real(constraint_tolerance(T, m.nodes)), T.real(NEWTON_TOL[T.name]), self.max_newton,
                   T.real(self.chord_rate), self.max_halvings]
         counts = [b.status, b.constraint_error, self.newton, self.factors, self.halved]
-        if self.lanes == 0:
+        if self.rtol is not None:
+            common[-1] = self.max_level
+            common.append(T.real(self.rtol))
+            saved = [self.s_q, self.s_v, self.s_vh, self.s_lam, self.b_q, self.b_v, self.level]
+            counts = [b.status, b.constraint_error, self.newton, self.factors, self.accepted, self.rejected,
+                      self.hmin, self.hmax, self.fail_time, self.reason]
+            if self.lanes == 0:
+                wp.launch(self.kernels.advance_arms_adaptive, dim=self.batch,
+                          inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times, *common,
+                                  b.state.q, b.state.qd, self.lam, b.target,
+                                  self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs,
+                                  b.cp, b.dp, *saved],
+                          outputs=[b.sigma, *counts], device=m.device)
+            else:
+                wp.launch(self.kernels.advance_groups_adaptive, dim=self.threads,
+                          inputs=[self.joint, T.real(m.link_length), m.nodes, self.batch, b.u_values, b.u_times,
+                                  *common, b.state.q, b.state.qd, b.target, b.sigma,
+                                  self.q, self.qd, self.lam, self.target, self.q_old, self.v_old, self.y, self.vh,
+                                  self.force, self.fric, self.band, self.work, self.rhs, self.cp, self.dp,
+                                  self.sigma_lanes, *saved],
+                          outputs=counts, device=m.device)
+        elif self.lanes == 0:
             wp.launch(self.kernels.advance_arms_implicit, dim=self.batch,
                       inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times, *common,
                               b.state.q, b.state.qd, self.lam, b.target,
@@ -148,6 +197,18 @@ class ImplicitRollout:
         """Raise SimulationDiverged if the Newton solve of a step failed for any arm."""
         status = self._base.status.numpy()
         bad = np.flatnonzero(status)
+        if bad.size and self.rtol is not None:
+            arm = int(bad[0])
+            t_fail = float(self.fail_time.numpy()[arm])
+            err = float(self._base.constraint_error.numpy()[arm])
+            floor = self.step / 2 ** (self.max_level - 1)
+            why = (f"its Newton solve did not converge in {self.max_newton} iterations (last residual/update {err:.3g})"
+                   if int(self.reason.numpy()[arm]) == 1 else
+                   f"its error estimate is {err:.3g} times the tolerance rtol = {self.rtol:.3g}")
+            raise SimulationDiverged(
+                f"arm {arm}: the adaptive implicit step from t = {t_fail:.6g} would fall below the floor "
+                f"h = {floor:.3g} (dt/substeps / 2^{self.max_level - 1}): {why}; a larger rtol or the explicit "
+                f"integrator may run it")
         if bad.size:
             arm = int(bad[0])
             t_fail = (float(status[arm]) - 1.0) * self.step
@@ -174,3 +235,13 @@ class ImplicitRollout:
     def halved_steps(self) -> np.ndarray:
         """Per arm, the steps redone as two halves since the start (Newton failed at their size)."""
         return self.halved.numpy().astype(np.int64)
+
+    def step_counts(self) -> dict[str, np.ndarray] | None:
+        """Adaptive steps (rtol set): per arm the accepted and rejected steps and the smallest and
+        largest accepted step H since the start (each H integrated as two halves); None at a fixed step."""
+        if self.rtol is None:
+            return None
+        return {"accepted_steps": self.accepted.numpy().astype(np.int64),
+                "rejected_steps": self.rejected.numpy().astype(np.int64),
+                "min_step": np.asarray(self.hmin.numpy(), dtype=np.float64),
+                "max_step": np.asarray(self.hmax.numpy(), dtype=np.float64)}

@@ -52,6 +52,11 @@ from warp_softarm.physics.terms import physics, precision_factory
 #: x_j-1 .. x_j+1 (3 * 2 + 1 = 7 rows apart), a link couples Lambda_k with x_k-1 (5 apart).
 BAND = wp.constant(7)
 BAND_WIDTH = 15
+#: Adaptive steps (advance_adaptive): a step doubles where its error estimate is at most this
+#: fraction of the tolerance (doubling multiplies a local error ~H^3 by 8: 0.5 of it next) ...
+GROW_ERR = wp.constant(0.0625)
+#: ... and a rejected step shrinks until the estimate, scaled by H^3, is below this fraction.
+SAFETY_CUBED = wp.constant(0.5)
 
 
 @precision_factory
@@ -674,10 +679,212 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 factor_out[arm] = factor_out[arm] + int(lane_value(factors, lane))
                 halvings_out[arm] = halvings_out[arm] + int(lane_value(halvings, lane))
 
+    @wp.func
+    def keep_reals(mask: Any, i: int, n: int, src: Any, dst: Any):
+        """dst = src where mask (a row of reals)."""
+        for k in range(n + 1):
+            dst[i, k] = select(mask, src[i, k], dst[i, k])
+
+    @wp.func
+    def advance_adaptive(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
+                         u_times: wp.array(dtype=R),
+                         t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R,
+                         max_newton: int, chord_rate: R, max_level: int, rtol: R,
+                         q: Any, qd: Any, lam: Any, target: Any, q_old: Any, v_old: Any, y: Any, vh: Any,
+                         force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any, sigma_out: Any,
+                         s_q: Any, s_v: Any, s_vh: Any, s_lam: Any, b_q: Any, b_v: Any,
+                         level_io: wp.array(dtype=int),
+                         status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+                         newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
+                         accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
+                         hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R),
+                         fail_time_out: wp.array(dtype=R), reason_out: wp.array(dtype=int)):
+        """``steps`` output sub-intervals of size ``step`` (= h_max) with error-controlled steps (issue 23).
+
+        Step doubling: a step H = step / 2^level is taken once whole and once as two halves from the
+        same start; the halves are kept, err = max_j max(|dq_j|, H |dv_j|) / 3 / (rtol N l) (the
+        Richardson estimate of the halves' local error, order 2). err <= 1: accepted, and the level
+        goes down one (H doubles) where err <= GROW_ERR and the step's end is aligned to 2H; err > 1
+        or a Newton failure: rejected, back to the start, the level up by what err^(1/3) asks (one at
+        least). A level beyond max_level (the halves below step / 2^(max_level+1), the floor) stops the arm:
+        status = its global step + 1, fail_time_out the time, reason_out 1 (Newton failed) or 2
+        (error above tolerance). The level is per arm (per lane) and carried between launches in
+        level_io, so a batch integrates every arm as it would alone.
+        """
+        zero = zero_like(joint[pa, 0].inv_mass)
+        one = splat(zero, R(1.0))
+        alive = zero
+        worst = zero
+        level = zero
+        hmin = zero
+        hmax = zero
+        for lane in range(wp.static(KL)):
+            arm = L.arm_of(i, lane, batch)
+            if status_out[arm] == 0:
+                alive = with_lane(alive, lane, R(1.0))
+            worst = with_lane(worst, lane, constraint_error_out[arm])
+            level = with_lane(level, lane, R(level_io[arm]))
+            hmin = with_lane(hmin, lane, hmin_out[arm])
+            hmax = with_lane(hmax, lane, hmax_out[arm])
+        newton = zero
+        factors = zero
+        accepted = zero
+        rejected = zero
+        inv_tol = R(1.0) / (rtol * R(n) * link_length)
+        if any_on(alive) != 0:
+            if u.shape[1] == 1:
+                L.control_targets(joint, pa, i, batch, u, u_times, splat(zero, t_start), alive, n, target)
+            tps = int(1) << max_level
+            for s in range(steps):
+                t_i = t_start + R(s) * step
+                ticks = zero
+                phase = zero
+                active = alive
+                while any_on(active) != 0:
+                    h = splat(zero, step)
+                    t_mid = zero
+                    start = zero
+                    for lane in range(wp.static(KL)):
+                        lv = int(lane_value(level, lane))
+                        ph = int(lane_value(phase, lane))
+                        tk = lane_value(ticks, lane)
+                        fspan = R(tps >> lv)
+                        hh = step / R(int(1) << lv)
+                        tm = tk + R(0.5) * fspan
+                        if ph == 0:
+                            if lane_value(active, lane) != R(0.0):
+                                start = with_lane(start, lane, R(1.0))
+                        else:
+                            hh = R(0.5) * hh
+                            tm = tk + R(0.25) * fspan
+                            if ph == 2:
+                                tm = tk + R(0.75) * fspan
+                        h = with_lane(h, lane, hh)
+                        t_mid = with_lane(t_mid, lane, t_i + step * tm / R(tps))
+                    if any_on(start) != 0:
+                        keep_rows(start, i, n, q, s_q)
+                        keep_rows(start, i, n, qd, s_v)
+                        keep_rows(start, i, n, v_old, s_vh)
+                        keep_reals(start, i, n, lam, s_lam)
+                    ok, cres, dx, it, nf = implicit_substep(
+                        joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
+                        max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs,
+                        cp, dp, sigma_out)
+                    newton = newton + it
+                    factors = factors + nf
+                    failed = active - ok
+                    # the whole step done: keep it, back to the start for the halves
+                    whole = zero
+                    # the halves done: their error against the whole step
+                    halves = zero
+                    for lane in range(wp.static(KL)):
+                        if lane_value(ok, lane) != R(0.0):
+                            ph = int(lane_value(phase, lane))
+                            if ph == 0:
+                                whole = with_lane(whole, lane, R(1.0))
+                            if ph == 2:
+                                halves = with_lane(halves, lane, R(1.0))
+                    err = zero
+                    if any_on(halves) != 0:
+                        for j in range(1, n + 1):
+                            ax, ay = get_xy(q, i, j)
+                            bx, by = get_xy(b_q, i, j)
+                            vx, vy = get_xy(qd, i, j)
+                            wx, wy = get_xy(b_v, i, j)
+                            e_q = wp.max(wp.abs(ax - bx), wp.abs(ay - by))
+                            e_v = times(wp.max(wp.abs(vx - wx), wp.abs(vy - wy)), R(2.0) * h)
+                            err = wp.max(err, wp.max(e_q, e_v))
+                        err = times(halves, err) * (inv_tol / R(3.0))
+                    if any_on(whole) != 0:
+                        keep_rows(whole, i, n, q, b_q)
+                        keep_rows(whole, i, n, qd, b_v)
+                    if any_on(failed) != 0:
+                        # a failed Newton solve: the retries start from q_n (as the fixed step's halving)
+                        for k in range(n + 1):
+                            ox, oy = get_xy(s_vh, i, k)
+                            set_xy(s_vh, i, k, select(failed, zero, ox), select(failed, zero, oy))
+                    # back to the start: after the whole step, a failure, or rejected halves
+                    back = zero
+                    for lane in range(wp.static(KL)):
+                        if lane_value(active, lane) != R(0.0):
+                            lv = int(lane_value(level, lane))
+                            ph = int(lane_value(phase, lane))
+                            span = tps >> lv
+                            hh = step / R(int(1) << lv)
+                            new_lv = lv
+                            why = 0
+                            if lane_value(ok, lane) == R(0.0):
+                                why = 1
+                                new_lv = lv + 1
+                            elif ph < 2:
+                                phase = with_lane(phase, lane, R(ph + 1))
+                                if ph == 0:
+                                    back = with_lane(back, lane, R(1.0))
+                            else:
+                                e = lane_value(err, lane)
+                                if e <= R(1.0):
+                                    # accepted
+                                    worst = with_lane(worst, lane, wp.max(lane_value(worst, lane), lane_value(cres, lane)))
+                                    accepted = with_lane(accepted, lane, lane_value(accepted, lane) + R(1.0))
+                                    if lane_value(hmax, lane) == R(0.0):
+                                        hmin = with_lane(hmin, lane, hh)
+                                    hmin = with_lane(hmin, lane, wp.min(lane_value(hmin, lane), hh))
+                                    hmax = with_lane(hmax, lane, wp.max(lane_value(hmax, lane), hh))
+                                    itk = int(lane_value(ticks, lane)) + span
+                                    ticks = with_lane(ticks, lane, R(itk))
+                                    phase = with_lane(phase, lane, R(0.0))
+                                    if lv > 0 and e <= R(GROW_ERR) and itk % (2 * span) == 0:
+                                        new_lv = lv - 1
+                                else:
+                                    why = 2
+                                    # err ~ H^3: the level that brings it to SAFETY^3 of the tolerance
+                                    up = int(1)
+                                    while up < 8 and e > R(SAFETY_CUBED) * wp.pow(R(8.0), R(up)):
+                                        up = up + 1
+                                    new_lv = lv + up
+                            if why != 0:
+                                rejected = with_lane(rejected, lane, lane_value(rejected, lane) + R(1.0))
+                                phase = with_lane(phase, lane, R(0.0))
+                                back = with_lane(back, lane, R(1.0))
+                                if new_lv >= max_level:
+                                    # the halves would be below the floor step / 2^max_level
+                                    alive = with_lane(alive, lane, R(0.0))
+                                    if L.owns(i, lane, batch) != 0:
+                                        arm = L.arm_of(i, lane, batch)
+                                        status_out[arm] = step_offset + s + 1
+                                        fail_time_out[arm] = t_i + step * lane_value(ticks, lane) / R(tps)
+                                        reason_out[arm] = why
+                                        if why == 1:
+                                            constraint_error_out[arm] = wp.max(lane_value(cres, lane), lane_value(dx, lane))
+                                        else:
+                                            constraint_error_out[arm] = lane_value(err, lane)
+                                    new_lv = max_level - 1
+                            level = with_lane(level, lane, R(new_lv))
+                    if any_on(back) != 0:
+                        keep_rows(back, i, n, s_q, q)
+                        keep_rows(back, i, n, s_v, qd)
+                        keep_rows(back, i, n, s_vh, v_old)
+                        keep_reals(back, i, n, s_lam, lam)
+                    active = times(alive, below(ticks, R(tps)))
+                if any_on(alive) == 0:
+                    break
+        for lane in range(wp.static(KL)):
+            if L.owns(i, lane, batch) != 0:
+                arm = L.arm_of(i, lane, batch)
+                if lane_value(alive, lane) != R(0.0):
+                    constraint_error_out[arm] = lane_value(worst, lane)
+                level_io[arm] = int(lane_value(level, lane))
+                newton_out[arm] = newton_out[arm] + int(lane_value(newton, lane))
+                factor_out[arm] = factor_out[arm] + int(lane_value(factors, lane))
+                accepted_out[arm] = accepted_out[arm] + int(lane_value(accepted, lane))
+                rejected_out[arm] = rejected_out[arm] + int(lane_value(rejected, lane))
+                hmin_out[arm] = lane_value(hmin, lane)
+                hmax_out[arm] = lane_value(hmax, lane)
+
     names = dict(physics=P, layout=L, Band=L.Band, joint_hessian_blocks=joint_hessian_blocks,
                  assemble_jacobian=assemble_jacobian, band_factor=band_factor, band_solve=band_solve,
                  midpoint_state=midpoint_state, step_residual=step_residual, implicit_substep=implicit_substep,
-                 advance_implicit=advance_implicit)
+                 advance_implicit=advance_implicit, advance_adaptive=advance_adaptive)
 
     if lanes == 0:
         @wp.kernel(module="unique")
@@ -706,6 +913,33 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                              status_out, constraint_error_out, newton_out, factor_out, halvings_out)
 
         names["advance_arms_implicit"] = advance_arms_implicit
+        @wp.kernel(module="unique")
+        def advance_arms_adaptive(
+            joint: P.JointRows, link_length: R, nodes: int,
+            u: P.Controls, u_times: wp.array(dtype=R),
+            t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
+            chord_rate: R, max_level: int, rtol: R,
+            q: P.Vec2Rows, qd: P.Vec2Rows, lam: P.RealRows, target: P.RealRows,
+            q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
+            fric: P.Vec2Rows, band: wp.array3d(dtype=R), rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
+            s_q: P.Vec2Rows, s_v: P.Vec2Rows, s_vh: P.Vec2Rows, s_lam: P.RealRows, b_q: P.Vec2Rows, b_v: P.Vec2Rows,
+            level_io: wp.array(dtype=int),
+            sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+            newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
+            accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
+            hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R),
+            fail_time_out: wp.array(dtype=R), reason_out: wp.array(dtype=int),
+        ):
+            """advance_adaptive of every arm, one thread per arm."""
+            arm = wp.tid()
+            advance_adaptive(joint, arm % joint.shape[0], arm, q.shape[0], nodes, link_length, u, u_times, t_start,
+                             step, steps, step_offset, constraint_tol, newton_tol, max_newton, chord_rate, max_level,
+                             rtol, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, band, rhs, cp, dp,
+                             sigma_out, s_q, s_v, s_vh, s_lam, b_q, b_v, level_io, status_out, constraint_error_out,
+                             newton_out, factor_out, accepted_out, rejected_out, hmin_out, hmax_out, fail_time_out,
+                             reason_out)
+
+        names["advance_arms_adaptive"] = advance_arms_adaptive
         return _pytypes.SimpleNamespace(**names)
 
     K = L.lanes
@@ -776,7 +1010,40 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         store_reals(sigma, g, batch, n, sigma_arms)
         store_reals(target, g, batch, n, target_arms)
 
-    names.update(advance_groups_implicit=advance_groups_implicit, lanes=K, real_lanes=RL, LaneRows=LaneRows)
+    @wp.kernel(module="unique")
+    def advance_groups_adaptive(
+        gj: L.Joint, link_length: R, nodes: int, batch: int,
+        u: P.Controls, u_times: wp.array(dtype=R),
+        t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
+        chord_rate: R, max_level: int, rtol: R,
+        q_arms: wp.array2d(dtype=V), qd_arms: wp.array2d(dtype=V), target_arms: wp.array2d(dtype=R),
+        sigma_arms: wp.array2d(dtype=R),
+        q: LaneRows, qd: LaneRows, lam: Rows, target: Rows, q_old: LaneRows, v_old: LaneRows, y: LaneRows,
+        vh: LaneRows, force: LaneRows, fric: LaneRows, band: L.Band, work: L.Band, rhs: Rows, cp: Rows, dp: Rows,
+        sigma: Rows, s_q: LaneRows, s_v: LaneRows, s_vh: LaneRows, s_lam: Rows, b_q: LaneRows, b_v: LaneRows,
+        level_io: wp.array(dtype=int),
+        status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R), newton_out: wp.array(dtype=int),
+        factor_out: wp.array(dtype=int), accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
+        hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R), fail_time_out: wp.array(dtype=R),
+        reason_out: wp.array(dtype=int),
+    ):
+        """advance_adaptive of the K arms g*K .. g*K+K-1 (one thread per group)."""
+        g = wp.tid()
+        n = nodes
+        load_lanes(q_arms, g, batch, n, q)
+        load_lanes(qd_arms, g, batch, n, qd)
+        advance_adaptive(gj, g, g, batch, n, link_length, u, u_times, t_start, step, steps, step_offset,
+                         constraint_tol, newton_tol, max_newton, chord_rate, max_level, rtol, q, qd, lam, target,
+                         q_old, v_old, y, vh, force, fric, band, work, rhs, cp, dp, sigma, s_q, s_v, s_vh, s_lam,
+                         b_q, b_v, level_io, status_out, constraint_error_out, newton_out, factor_out, accepted_out,
+                         rejected_out, hmin_out, hmax_out, fail_time_out, reason_out)
+        store_lanes(q, g, batch, n, q_arms)
+        store_lanes(qd, g, batch, n, qd_arms)
+        store_reals(sigma, g, batch, n, sigma_arms)
+        store_reals(target, g, batch, n, target_arms)
+
+    names.update(advance_groups_implicit=advance_groups_implicit,
+                 advance_groups_adaptive=advance_groups_adaptive, lanes=K, real_lanes=RL, LaneRows=LaneRows)
     return _pytypes.SimpleNamespace(**names)
 
 
