@@ -377,3 +377,183 @@ def test_lanes_batch_independence_with_halving_and_stops():
                     assert alone[-1] == 1
                     for a, b in zip(base[:7], alone[:7]):
                         np.testing.assert_array_equal(b[0], a[arm])
+
+
+# ---------------------------------------------------------------- adaptive steps (issue 23, item 4)
+
+ADAPTIVE_ORDER = 2.0 / 3.0  # error-per-step control of a second-order step: local error ~ H^3 <= rtol, so
+                            # H ~ rtol^(1/3) and the global error ~ H^2 ~ rtol^(2/3) (measured: 8.9e-3,
+                            # 1.9e-3, 4.5e-4, 1.0e-4, 2.0e-5 at rtol = 1e-3 ... 1e-7, N = 20, h_max = 1e-2)
+ADAPTIVE_ERR_FACTOR = 3.0   # max tip error <= this * rtol^(2/3) on an arm of length 1 (measured 0.9-1.0)
+
+
+def _adaptive_state(params, u, *, lanes, dt, intervals, rtol, max_level=None, precision="float64"):
+    """(q, qdot, sigma, status, accepted, rejected, min_step, max_step, newton, lanes) of an adaptive
+    ImplicitRollout after ``intervals`` output intervals of dt (h_max = dt)."""
+    from warp_softarm.dynamics.implicit import MAX_LEVEL, ImplicitRollout
+    from warp_softarm.dynamics.state import as_tabulated, initial_positions
+    from warp_softarm.physics.table import build_model
+
+    plist = params if isinstance(params, list) else [params]
+    n = plist[0].nodes
+    tab = u if isinstance(u, TabulatedControl) else as_tabulated(u, n)
+    B = max(len(plist), tab.values.shape[0])
+    ro = ImplicitRollout(build_model(plist, precision=precision), tab, initial_positions(plist[0], B),
+                         targets=np.zeros((1, 2)), dt=dt, substeps=1, lanes=lanes, rtol=rtol,
+                         max_level=MAX_LEVEL if max_level is None else max_level)
+    ro.advance(intervals)
+    q, qd = ro.state.numpy()
+    c = ro.step_counts()
+    return (q, qd, ro.sigma.numpy(), ro._base.status.numpy(), c["accepted_steps"], c["rejected_steps"],
+            c["min_step"], c["max_step"], ro.newton_iterations, ro.lanes)
+
+
+def _control_step(n, t_on=0.05, amplitude=0.8):
+    """u = 0 until t_on, then amplitude on the whole arm (switched on within 1 ms)."""
+    return TabulatedControl([0.0, t_on, t_on + 1e-3, 1.0],
+                            np.array([0.0, 0.0, amplitude, amplitude])[:, None] * np.ones(n + 1)[None, :])
+
+
+def test_adaptive_error_follows_rtol():
+    """Paper parameters, N = 20, the smooth ramp of the order test with h_max = 1e-2 (10x the accuracy
+    step): against the fixed step h = 1e-2/128, the tip error falls with rtol as rtol^(2/3) (100x
+    smaller rtol: 21x smaller error; measured 18.9x) and stays within a small multiple of it; a loose
+    rtol takes steps of h_max (error 2.0e-2: the fixed step's), a tight one halves them."""
+    p = make_params(20)
+    u = _ramp_control(p)
+    ref = simulate(p, u, T=0.5, dt=1e-2, substeps=128, integrator="implicit").tip[:, 0]
+    errs = {}
+    for rtol in (1e-4, 1e-6):
+        tr = simulate(p, u, T=0.5, dt=1e-2, substeps=1, integrator="implicit", rtol=rtol)
+        errs[rtol] = np.linalg.norm(tr.tip[:, 0] - ref, axis=1).max()
+        assert errs[rtol] < ADAPTIVE_ERR_FACTOR * rtol ** ADAPTIVE_ORDER, (rtol, errs[rtol])
+        assert tr.stable_step["min_step"] < 1e-2 and tr.stable_step["max_step"] <= 1e-2, tr.stable_step
+        assert tr.link_error.max() < LINK_TOL
+    ratio = errs[1e-4] / errs[1e-6]
+    assert ratio > 0.5 * 100 ** ADAPTIVE_ORDER, (ratio, errs)
+    loose = simulate(p, u, T=0.5, dt=1e-2, substeps=1, integrator="implicit", rtol=1.0)
+    assert loose.stable_step["min_step"] == 1e-2 and loose.stable_step["rejected_steps"] == 0
+    assert np.linalg.norm(loose.tip[:, 0] - ref, axis=1).max() > 10 * errs[1e-6]
+
+
+def test_adaptive_step_shrinks_at_an_abrupt_control_and_grows_back():
+    """N = 50, u = 0.8 switched on at t = 0.05 within 1 ms, rtol = 1e-5, h_max = dt = 1e-3: steps of h
+    before, a rejected step and halved ones at the switch (measured: 13 steps in its 10 ms, 1 rejected,
+    smallest 5e-4), steps of h again from 10 ms after it; the tip follows the explicit integrator."""
+    from warp_softarm.dynamics.implicit import ImplicitRollout
+    from warp_softarm.dynamics.state import initial_positions
+    from warp_softarm.physics.table import build_model
+
+    p = make_params(50)
+    u = _control_step(50)
+    ro = ImplicitRollout(build_model(p), u, initial_positions(p, 1), targets=np.zeros((1, 2)), dt=1e-3, substeps=1,
+                         rtol=1e-5)
+    per_chunk, rejected = [], []
+    for _ in range(10):
+        ro.advance(10)
+        ro.check()
+        c = ro.step_counts()
+        per_chunk.append(int(c["accepted_steps"][0]))
+        rejected.append(int(c["rejected_steps"][0]))
+    per_chunk = np.diff([0] + per_chunk)
+    assert np.all(per_chunk[:5] == 10) and rejected[4] == 0, (per_chunk, rejected)     # smooth: steps of h
+    assert per_chunk[5] > 10 and rejected[5] > 0, (per_chunk, rejected)               # the switch: shrinks
+    assert ro.step_counts()["min_step"][0] < 1e-3 and ro.step_counts()["max_step"][0] == 1e-3
+    assert np.all(per_chunk[7:] == 10) and rejected[-1] == rejected[6], (per_chunk, rejected)   # grows back
+    adaptive = simulate(p, u, T=0.1, dt=1e-3, integrator="implicit", rtol=1e-5, record_every=10)   # same launches
+    np.testing.assert_array_equal(adaptive.q[-1, 0], ro.state.numpy()[0][0])
+    explicit = simulate(p, u, T=0.1, dt=1e-3, record_every=10)
+    assert np.abs(adaptive.tip - explicit.tip).max() < SWITCH_TIP_TOL, np.abs(adaptive.tip - explicit.tip).max()
+
+
+def test_adaptive_batch_independence_in_both_layouts():
+    """With rtol, an arm's trajectory, step counts and stop do not depend on the other arms of its
+    launch, bit for bit, one arm per thread and in vector lanes (lanes of one group on different
+    levels, rejecting at different times): five constant controls at N = 20, h_max = 8e-3, rtol =
+    1e-5 (steps of 8e-3 for the calm arm, down to 1e-3 for the others), and with the floor at 2e-3
+    (max_level = 3), where two arms stop (at step 1 and 16) beside three that go on. The batch
+    permuted, and each arm alone."""
+    rng = np.random.default_rng(7)
+    perm = rng.permutation(len(HALVING_U))
+    p = make_params(20)
+    u = np.stack([np.full(21, a) for a in HALVING_U])
+    for lanes in (0, None):
+        for max_level in (None, 3):
+            kw = dict(lanes=lanes, dt=8e-3, intervals=20, rtol=1e-5, max_level=max_level)
+            base = _adaptive_state(p, u, **kw)
+            assert base[-1] == (0 if lanes == 0 else 4)
+            if max_level is None:
+                assert np.all(base[3] == 0) and len(set(base[6].tolist())) > 1, (base[3], base[6])
+            else:
+                assert np.any(base[3] != 0) and np.any(base[3] == 0), base[3]       # some stop, some go on
+            shuffled = _adaptive_state(p, u[perm], **kw)
+            for a, b in zip(base[:9], shuffled[:9]):
+                np.testing.assert_array_equal(b, a[perm])
+            for arm in range(len(HALVING_U)):
+                alone = _adaptive_state(p, u[arm:arm + 1], **kw)
+                for a, b in zip(base[:9], alone[:9]):
+                    np.testing.assert_array_equal(b[0], a[arm])
+
+
+def test_adaptive_float32_and_layouts_agree():
+    """float32 runs the adaptive step at its precision (tip within 1e-4 of float64), and the vector
+    lanes integrate the one-arm kernel's map (same step sequence, q to round-off)."""
+    ps = [make_params(16), make_params(16, deactivate=[[0.3, 0.6]])]
+    u = _control_step(16, t_on=0.01)
+    one = _adaptive_state(ps, u, lanes=0, dt=2e-3, intervals=25, rtol=1e-5)
+    lanes = _adaptive_state(ps, u, lanes=None, dt=2e-3, intervals=25, rtol=1e-5)
+    for k in (3, 4, 5):
+        np.testing.assert_array_equal(lanes[k], one[k])
+    assert one[5].max() > 0 and np.all(one[3] == 0), one[3:6]
+    assert np.abs(lanes[0] - one[0]).max() < LANES_Q_TOL
+    for layout in (0, None):
+        f32 = _adaptive_state(ps, u, lanes=layout, dt=2e-3, intervals=25, rtol=1e-4, precision="float32")
+        f64 = _adaptive_state(ps, u, lanes=layout, dt=2e-3, intervals=25, rtol=1e-4)
+        assert np.all(f32[3] == 0)
+        assert np.abs(f32[0][:, -1] - f64[0][:, -1]).max() < 1e-4
+
+
+def test_fixed_step_unchanged_and_loose_rtol_is_two_halves():
+    """rtol = None is the fixed step (no adaptive counts recorded); with a tolerance no step fails,
+    each accepted step H = h is its two halves: the fixed step at substeps = 2, bit for bit (a
+    time-constant control; both layouts)."""
+    p = make_params(20)
+    fixed = simulate(p, 0.3, T=0.03, dt=1e-3, integrator="implicit")
+    assert "accepted_steps" not in fixed.stable_step and "rtol" not in fixed.stable_step
+    again = simulate(p, 0.3, T=0.03, dt=1e-3, integrator="implicit", rtol=None)
+    np.testing.assert_array_equal(again.q, fixed.q)
+    halves = simulate(p, 0.3, T=0.03, dt=1e-3, substeps=2, integrator="implicit")
+    loose = simulate(p, 0.3, T=0.03, dt=1e-3, integrator="implicit", rtol=1e30)
+    assert loose.stable_step["accepted_steps"] == 30 and loose.stable_step["rejected_steps"] == 0
+    np.testing.assert_array_equal(loose.q, halves.q)
+    np.testing.assert_array_equal(loose.sigma, halves.sigma)
+    u = np.stack([np.full(21, a) for a in (0.3, -0.5, 0.1)])
+    for lanes in (0, None):
+        a = _adaptive_state(p, u, lanes=lanes, dt=1e-3, intervals=30, rtol=1e30)
+        b = _implicit_state(p, u, lanes=lanes, dt=5e-4, intervals=60)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_adaptive_floor_names_the_arm_the_time_and_the_reason():
+    """A step rejected at the floor (here max_level = 3: H >= h/4) stops the arm with SimulationDiverged
+    naming the arm, the time, the floor and the reason; rtol <= 0, a non-number, or rtol with the
+    explicit integrator are input errors naming rtol."""
+    from warp_softarm.dynamics.implicit import ImplicitRollout
+    from warp_softarm.dynamics.state import as_tabulated, initial_positions
+    from warp_softarm.physics.table import build_model
+
+    p = make_params(20)
+    u = np.stack([np.full(21, a) for a in HALVING_U])
+    ro = ImplicitRollout(build_model(p), as_tabulated(u, 20), initial_positions(p, 5), targets=np.zeros((1, 2)),
+                         dt=8e-3, substeps=1, rtol=1e-5, max_level=3)
+    ro.advance(20)
+    with pytest.raises(SimulationDiverged, match=r"arm 3: the adaptive implicit step from t = 0 would fall below the "
+                                                 r"floor h = 0\.002 \(dt/substeps / 2\^2\): its (error estimate is "
+                                                 r"[0-9.e+]+ times the tolerance|Newton solve did not converge)"):
+        ro.check()
+    for bad in (0.0, -1e-3, "1e-4", float("nan"), True):
+        with pytest.raises(InputError, match="rtol"):
+            simulate(p, 0.2, T=1e-3, dt=1e-3, integrator="implicit", rtol=bad)
+    with pytest.raises(InputError, match="rtol.*implicit"):
+        simulate(p, 0.2, T=1e-3, dt=1e-3, rtol=1e-4)

@@ -111,3 +111,46 @@ def test_simulate_implicit_integrator(tmp_path, capsys):
     assert main(["simulate", "--config", str(cfg), "--out", str(tmp_path / "bad"), "--integrator", "rk4",
                  "--no-progress"]) == 2
     assert "invalid --integrator " in capsys.readouterr().err
+
+
+def test_simulate_adaptive_steps_report_their_counts(tmp_path):
+    """--rtol / the config's rtol run the adaptive implicit steps; result.json reports rtol, the accepted
+    and rejected steps and the smallest and largest step (h_max = dt = 4e-3, a control switched on at
+    t = 0.01: the step shrinks there); --rtol alone is dynamics.implicit.DEFAULT_RTOL; without rtol none of these keys."""
+    from warp_softarm.dynamics.implicit import DEFAULT_RTOL
+
+    text = 'integrator = "implicit"\nnodes = 20\nT = 0.04\ndt = 4e-3\nsubsteps = 1\n[control]\nu = "0.8*(t > 0.01)"\n'
+    cfg = _write(tmp_path, "rtol = 1e-5\n" + text)
+    out = tmp_path / "out"
+    assert main(["simulate", "--config", str(cfg), "--out", str(out), "--no-figures", "--no-recording",
+                 "--no-progress"]) == 0
+    result, _ = read_results(out)
+    assert result["rtol"] == 1e-5
+    assert result["accepted_steps"] > 10 and result["rejected_steps"] > 0, result    # measured 34 and 1
+    assert result["min_step"] < result["max_step"] == 4e-3
+    plain = _write(tmp_path, text, "plain.toml")
+    assert main(["simulate", "--config", str(plain), "--out", str(tmp_path / "d"), "--rtol", "--no-figures",
+                 "--no-recording", "--no-progress"]) == 0
+    assert read_results(tmp_path / "d")[0]["rtol"] == DEFAULT_RTOL
+    assert main(["simulate", "--config", str(plain), "--out", str(tmp_path / "f"), "--no-figures",
+                 "--no-recording", "--no-progress"]) == 0
+    fixed = read_results(tmp_path / "f")[0]
+    assert not {"rtol", "accepted_steps", "rejected_steps", "min_step", "max_step"} & set(fixed)
+
+
+@pytest.mark.parametrize("text, args, field", [
+    ('integrator = "implicit"\nrtol = 0.0\n', [], "rtol"),
+    ('integrator = "implicit"\nrtol = -1e-4\n', [], "rtol"),
+    ('integrator = "implicit"\nrtol = "1e-4"\n', [], "rtol"),
+    ('rtol = 1e-4\n', [], "rtol"),                                   # the explicit integrator has no rtol
+    ('integrator = "implicit"\n', ["--rtol", "0"], "--rtol"),
+    ('integrator = "implicit"\n', ["--rtol", "abc"], "--rtol"),
+    ('integrator = "implicit"\n', ["--rtol", "nan"], "--rtol"),
+    ('', ["--rtol", "1e-4"], "--rtol"),
+])
+def test_bad_rtol_exits_2_naming_the_field(tmp_path, capsys, text, args, field):
+    cfg = _write(tmp_path, text + "nodes = 10\nT = 0.01\n")
+    code = main(["simulate", "--config", str(cfg), "--out", str(tmp_path / "out"), "--no-progress", *args])
+    assert code == 2
+    assert f"invalid {field} " in capsys.readouterr().err
+    assert not (tmp_path / "out" / "result.json").exists()

@@ -8,7 +8,10 @@ Top-level keys: ``preset``, ``nodes``, ``T``, ``dt``, ``target``, ``tau``, ``cur
 ``discretization`` ("consistent" default | "paper", docs/model.md),
 and the run options ``precision`` ("float64" default | "float32"), ``integrator`` ("explicit"
 default | "implicit", docs/dynamics.md), ``substeps`` (internal steps per output interval; default
-from the integrator's step rule), ``record_every`` (store every k-th
+from the integrator's step rule), ``rtol`` (adaptive implicit steps: each step's local error
+estimate at most rtol times the arm's length; a positive number, implicit integrator only;
+default none: the fixed step; dynamics.implicit.DEFAULT_RTOL is the measured recommendation),
+``record_every`` (store every k-th
 output frame; default 1, raised automatically when the frames of a large batch would exceed
 ``MAX_FRAME_BYTES``). Tables: ``[params]`` (eps, mu, omega, rho, nu, beta, gamma, deactivate,
 controlled_points), ``[control]`` (``u``: expression in s and t; a t-dependent u is tabulated on
@@ -39,7 +42,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 TOP_KEYS = ("preset", "nodes", "T", "dt", "target", "tau", "curvature_bound", "discretization", "precision", "integrator",
-            "substeps", "record_every", "params", "control", "initial", "batch")
+            "substeps", "rtol", "record_every", "params", "control", "initial", "batch")
 PARAM_KEYS = PROFILE_NAMES + ("deactivate", "controlled_points")
 CONTROL_KEYS = ("u",)
 INITIAL_KEYS = ("kappa",)
@@ -61,6 +64,7 @@ class SimulationSetup:
         T, dt, tau: final time, output interval, target weight of total_J.
         batch: B.
         precision, substeps, record_every: run options (substeps None = automatic).
+        rtol: the adaptive implicit step's tolerance, or None (the fixed step).
         integrator: "explicit" or "implicit" (docs/dynamics.md).
         echo: the merged inputs, for result.json.
     """
@@ -78,6 +82,7 @@ class SimulationSetup:
     record_every: int
     echo: dict
     integrator: str = "explicit"
+    rtol: float | None = None
 
 
 def load_config(path) -> dict:
@@ -190,12 +195,15 @@ def setup_from_config(cfg: dict, *, discretization: str | None = None, integrato
     precision = merged.get("precision", "float64")
     if precision not in ("float32", "float64"):
         raise InputError("precision", precision, "expected 'float32' or 'float64'")
-    from warp_softarm.dynamics.integrator import DEFAULT_INTEGRATOR, check_integrator
+    from warp_softarm.dynamics.integrator import DEFAULT_INTEGRATOR, check_integrator, check_rtol
 
     if integrator is not None:
         integrator = check_integrator(integrator, "--integrator")
     else:
         integrator = check_integrator(cfg.get("integrator", DEFAULT_INTEGRATOR))
+    rtol = cfg.get("rtol")
+    if rtol is not None:
+        rtol = check_rtol(_number(rtol, "rtol", positive=True), integrator)
     substeps = merged.get("substeps")
     if substeps is not None:
         substeps = _number(substeps, "substeps", positive=True, integer=True)
@@ -275,4 +283,4 @@ def setup_from_config(cfg: dict, *, discretization: str | None = None, integrato
                  "control": control_tab, "initial": initial_tab, "batch": batch_tab})
     return SimulationSetup(params=params, control=control, targets=targets, initial_kappa=kappa, T=T, dt=dt, tau=tau,
                            batch=B, precision=precision, substeps=substeps, record_every=record_every, echo=echo,
-                           integrator=integrator)
+                           integrator=integrator, rtol=rtol)

@@ -1,7 +1,9 @@
 """``softarm simulate --config FILE.toml --out DIR``: simulate the dynamics of a batch.
 
 Writes result.json (integrator, T, dt, substeps, internal_dt, stable_step, batch, tip_final, int_Jq, int_Ju,
-Jv_final, total_J, max_constraint_error, max_link_error; per-arm lists when B > 1), arrays.npz
+Jv_final, total_J, max_constraint_error, max_link_error; per-arm lists when B > 1; with ``--rtol`` / the
+config's ``rtol`` also rtol, accepted_steps, rejected_steps, min_step, max_step: the adaptive implicit
+steps, summed over the arms, the smallest and largest accepted), arrays.npz
 (s, t, q, qdot, tip, sigma, J_q, J_u, J_v, total_energy) and the figures snapshots.png and
 energies.png (first arm). Ctrl-C keeps the frames finished so far (result.json says
 ``interrupted``) and exits 130.
@@ -24,6 +26,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(midpoint-force RATTLE, step set by accuracy; docs/dynamics.md)")
     parser.add_argument("--substeps", type=int, default=None,
                         help="internal steps per output interval (default: from the integrator's step rule)")
+    parser.add_argument("--rtol", nargs="?", const="default", default=None, metavar="RTOL",
+                        help="adaptive implicit steps (--integrator implicit): each step's local error estimate at most "
+                             "RTOL times the arm's length, steps halved down to dt/substeps/2^10 where needed "
+                             "(docs/dynamics.md); --rtol alone: the measured default "
+                             "(dynamics.implicit.DEFAULT_RTOL); default: the config's rtol, else the fixed step")
     parser.add_argument("--record-every", type=int, default=None, help="store every k-th output frame")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -48,12 +55,25 @@ def run(args, timer):
     for name, v in (("--substeps", substeps), ("--record-every", record_every)):
         if v is not None and v < 1:
             raise InputError(name, v, "must be >= 1")
+    rtol = setup.rtol
+    if args.rtol is not None:
+        from warp_softarm.dynamics.implicit import DEFAULT_RTOL
+        from warp_softarm.dynamics.integrator import check_rtol
+
+        if args.rtol == "default":
+            rtol = DEFAULT_RTOL
+        else:
+            try:
+                rtol = float(args.rtol)
+            except ValueError:
+                raise InputError("--rtol", args.rtol, "expected a positive number") from None
+        rtol = check_rtol(rtol, setup.integrator, "--rtol")
     kwargs = dict(T=setup.T, dt=setup.dt, targets=setup.targets, initial_kappa=setup.initial_kappa,
                   precision=precision, device=args.device, substeps=substeps, record_every=record_every,
-                  integrator=setup.integrator)
+                  integrator=setup.integrator, rtol=rtol)
     # compile (or load from the kernel cache) outside the timed region
     simulate(setup.params[0], np.zeros(setup.params[0].nodes + 1), T=setup.dt, dt=setup.dt, substeps=1,
-             precision=precision, device=args.device, integrator=setup.integrator)
+             precision=precision, device=args.device, integrator=setup.integrator, rtol=rtol)
     with timer:
         traj = simulate(setup.params, setup.control, progress=not args.no_progress, **kwargs)
     integ = traj.integrals(setup.tau)
@@ -69,6 +89,9 @@ def run(args, timer):
         "interrupted": traj.interrupted, "t_final": float(traj.t[-1]),
         "config": str(args.config), "inputs": setup.echo,
     }
+    if rtol is not None:
+        result.update({key: traj.stable_step[key] for key in ("rtol", "accepted_steps", "rejected_steps", "min_step",
+                                                                "max_step")})
     arrays = {"s": setup.params[0].s, **traj.arrays()}
     if not args.no_figures and traj.t.size > 1:
         from warp_softarm.figures import save_figure, trajectory_figures

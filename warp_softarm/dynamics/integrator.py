@@ -30,7 +30,8 @@ kernel the adjoint uses and ``Rollout(lanes=0)`` selects), every substep of ``re
 intervals in one launch. Public API::
 
     simulate(params, control, *, T, dt, targets=None, initial_kappa=None, precision="float64",
-             device="cpu", substeps=None, record_every=1, progress=False, integrator="explicit") -> Trajectory
+             device="cpu", substeps=None, record_every=1, progress=False, integrator="explicit",
+             rtol=None) -> Trajectory
 
 ``integrator="implicit"`` runs :mod:`warp_softarm.dynamics.implicit` instead (midpoint-force
 RATTLE, Newton on a banded system per step, the step set by accuracy:
@@ -69,7 +70,7 @@ from warp_softarm.dynamics.trajectory import Trajectory
 from warp_softarm.dynamics.explicit import LINK_ERROR_DIVERGED, MAX_NEWTON, Rollout  # noqa: F401
 from warp_softarm.dynamics.implicit import MAX_NEWTON as IMPLICIT_NEWTON, ImplicitRollout
 
-__all__ = ["simulate", "TabulatedControl", "Rollout", "INTEGRATORS", "DEFAULT_INTEGRATOR", "check_integrator"]
+__all__ = ["simulate", "TabulatedControl", "Rollout", "INTEGRATORS", "DEFAULT_INTEGRATOR", "check_integrator", "check_rtol"]
 
 #: The time integrators (docs/dynamics.md): RATTLE with the stability step, or the midpoint-force
 #: implicit RATTLE of dynamics/implicit.py with the accuracy step.
@@ -90,17 +91,35 @@ def check_integrator(value, field: str = "integrator") -> str:
     return value
 
 
+def check_rtol(value, integrator: str, field: str = "rtol") -> float | None:
+    """The adaptive implicit step's tolerance: None, or a positive finite number with the implicit
+    integrator (InputError naming ``field`` otherwise)."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+            or not math.isfinite(value) or value <= 0:
+        raise InputError(field, value, "must be a positive number")
+    if integrator != "implicit":
+        raise InputError(field, value, "adaptive steps are the implicit integrator's (integrator = \"implicit\")")
+    return float(value)
+
+
 def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: float, targets=None,
              initial_kappa=None, precision="float64", device: str = "cpu", substeps: int | None = None,
              record_every: int = 1, progress: bool = False, max_newton: int | None = None,
              integrator: str = DEFAULT_INTEGRATOR, obstacle=None, obstacle_tau: float | None = None,
-             obstacle_friction: float = 0.0) -> Trajectory:
+             obstacle_friction: float = 0.0, rtol: float | None = None) -> Trajectory:
     """Simulate a batch of arms from rest; see the module docstring for arguments and scheme.
 
     ``integrator``: "explicit" (RATTLE, step set by stability) or "implicit"
-    (:mod:`warp_softarm.dynamics.implicit`, step set by accuracy).
+    (:mod:`warp_softarm.dynamics.implicit`, step set by accuracy). ``rtol`` (implicit only): adaptive
+    steps, each step's local error estimate at most rtol times the arm's length (None: the fixed
+    step dt/substeps; dynamics.implicit.DEFAULT_RTOL is the measured recommendation);
+    ``Trajectory.stable_step`` then also holds rtol and, summed over the arms, accepted_steps and
+    rejected_steps, and the smallest and largest accepted step min_step, max_step.
     """
     integrator = check_integrator(integrator)
+    rtol = check_rtol(rtol, integrator)
     prec = as_precision(precision)
     plist = [params] if isinstance(params, ArmParams) else list(params)
     if not plist:
@@ -146,11 +165,15 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
                   f"h = dt/substeps = {float(dt) / int(substeps):.3g} <= {estimate.step:.3g} (safety factor)")
     else:
         ro = ImplicitRollout(model, tab, q0, targets=tgt, dt=dt, substeps=int(substeps),
-                             max_newton=IMPLICIT_NEWTON if max_newton is None else max_newton)
+                             max_newton=IMPLICIT_NEWTON if max_newton is None else max_newton, rtol=rtol)
         reason = (f"accuracy: (omega_3 h)^2/12 <= {estimate.phase_tol:.3g} on the cantilever's third mode "
                   f"omega_3 <= {estimate.omega_resolved:.4g}; h = dt/substeps = {float(dt) / int(substeps):.3g} "
                   f"<= {estimate.step:.3g}; modes up to omega_max = {estimate.stiffest_mode:.4g} are not resolved "
                   f"(kept in amplitude, frequency lowered)")
+        if rtol is not None:
+            reason = (f"adaptive: local error estimate <= rtol = {rtol:.3g} times the arm's length, step halvings of "
+                      f"h = dt/substeps = {float(dt) / int(substeps):.3g} (the largest) down to "
+                      f"{float(dt) / int(substeps) / 2 ** (ro.max_level - 1):.3g}; the largest from " + reason)
 
     frame_intervals = list(range(0, n_intervals, record_every)) + [n_intervals]
     F = len(frame_intervals)
@@ -206,4 +229,9 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
         if bar is not None:
             bar.close()
     traj.max_constraint_error = float(np.max(ro.constraint_error.numpy()))
+    if rtol is not None:
+        counts = ro.step_counts()
+        traj.stable_step.update(rtol=rtol, accepted_steps=int(counts["accepted_steps"].sum()),
+                                rejected_steps=int(counts["rejected_steps"].sum()),
+                                min_step=float(counts["min_step"].min()), max_step=float(counts["max_step"].max()))
     return traj

@@ -706,7 +706,8 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         Richardson estimate of the halves' local error, order 2). err <= 1: accepted, and the level
         goes down one (H doubles) where err <= GROW_ERR and the step's end is aligned to 2H; err > 1
         or a Newton failure: rejected, back to the start, the level up by what err^(1/3) asks (one at
-        least). A level beyond max_level (the halves below step / 2^(max_level+1), the floor) stops the arm:
+        least), to the floor max_level - 1 at most (H = step / 2^(max_level-1), its halves step /
+        2^max_level). A step rejected at the floor stops the arm:
         status = its global step + 1, fail_time_out the time, reason_out 1 (Newton failed) or 2
         (error above tolerance). The level is per arm (per lane) and carried between launches in
         level_io, so a batch integrates every arm as it would alone.
@@ -846,8 +847,11 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                                 rejected = with_lane(rejected, lane, lane_value(rejected, lane) + R(1.0))
                                 phase = with_lane(phase, lane, R(0.0))
                                 back = with_lane(back, lane, R(1.0))
+                                # a jump of several levels stops at the floor, which is tried before giving up
+                                if new_lv > max_level - 1 and lv < max_level - 1:
+                                    new_lv = max_level - 1
                                 if new_lv >= max_level:
-                                    # the halves would be below the floor step / 2^max_level
+                                    # rejected at the floor: the halves would be below step / 2^max_level
                                     alive = with_lane(alive, lane, R(0.0))
                                     if L.owns(i, lane, batch) != 0:
                                         arm = L.arm_of(i, lane, batch)
