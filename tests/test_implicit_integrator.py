@@ -418,7 +418,8 @@ def test_adaptive_error_follows_rtol():
     """Paper parameters, N = 20, the smooth ramp of the order test with h_max = 1e-2 (10x the accuracy
     step): against the fixed step h = 1e-2/128, the tip error falls with rtol as rtol^(2/3) (100x
     smaller rtol: 21x smaller error; measured 18.9x) and stays within a small multiple of it; a loose
-    rtol takes steps of h_max (error 2.0e-2: the fixed step's), a tight one halves them."""
+    rtol takes steps of h_max (error 2.0e-2: the fixed step h_max/2's, its halves), a tight one
+    shrinks them."""
     p = make_params(20)
     u = _ramp_control(p)
     ref = simulate(p, u, T=0.5, dt=1e-2, substeps=128, integrator="implicit").tip[:, 0]

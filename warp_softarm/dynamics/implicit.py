@@ -27,8 +27,11 @@ largest) is set by a step-doubling error estimate (one step H against two of H/2
 start, the halves kept; :func:`~warp_softarm.dynamics.kernels.implicit_step.implicit_kernels`'
 ``advance_adaptive``): local error per step <= rtol times the arm's length N l, in positions and
 H times velocities. Rejected steps shrink, smooth ones grow back (to h at most: outputs stay on
-the dt grid). Steps below the floor h / 2^(MAX_LEVEL - 1) raise SimulationDiverged naming the
-arm, the time and the reason. rtol = None: the fixed step above.
+the dt grid). A step rejected at the floor H = h / 2^(MAX_LEVEL - 1) raises SimulationDiverged
+naming the arm, the time and the reason. rtol = None: the fixed step above, unchanged. Global tip
+error ~ rtol^(2/3) (error per step ~ H^3; tests/test_implicit_integrator.py); issue 23's N = 200
+cases run at every rtol in 1e-3 ... 1e-6 (DEFAULT_RTOL below). The adjoints differentiate the
+fixed step only.
 """
 
 from __future__ import annotations
@@ -55,8 +58,14 @@ NEWTON_TOL = {"float64": 1e-10, "float32": 1e-4}
 #: positions of size 1 on links of l = 1/N, ROUNDOFF eps N, where that is larger (measured floor
 #: 1.8e-13 at N = 800, 3.4e-13 at N = 1600 in float64).
 ROUNDOFF = 4.0
-#: Adaptive steps: the recommended rtol (docs/dynamics.md: runs issue 23's N = 200 cases, tips
-#: within ... of the explicit integrator) ...
+#: Adaptive steps: the recommended rtol (``softarm simulate --rtol`` alone), measured on issue 23's
+#: N = 200 cases (benchmarks/bench_implicit_adaptive.md; paper profiles, T = 2, dt = 1e-3, where the
+#: fixed step stops at t = 1.125, 0.363, 0.111): 0.6 sin(2 pi t/1.5)(1 - s^2), 0.9 sin(pi t) and
+#: Test 2 run over T = 2 with the tip within 4.0e-3, 3.5e-3, 1.2e-3 of the explicit integrator
+#: (whose own time error is ~1e-5), 2920 / 7227 / 2327 steps (50 / 293 / 14 rejected, the smallest
+#: 1.25e-4 / 3.1e-5 / 3.1e-5, the explicit's 4.2e-6) at 0.22 / 0.97 / 0.46 of the explicit's CPU
+#: time. 1e-4 costs about the same (0.23 / 1.12 / 0.32) for up to 6.7e-3; 1e-6 gives 1.2e-3 /
+#: 8.2e-4 / 4.1e-4 for 0.33 / 1.28 / 0.49 (every rtol from 1e-3 to 1e-6 ran all three) ...
 DEFAULT_RTOL = 1e-5
 #: ... and the floor: the controlled step H >= h / 2^(MAX_LEVEL - 1) (h = dt / substeps), its halves
 #: h / 2^MAX_LEVEL (9.8e-7 and 4.9e-7 at h = 1e-3).
@@ -77,6 +86,9 @@ class ImplicitRollout:
     ``newton_iterations`` (per arm, since the start) and ``factorizations``. ``lanes``: arms per
     thread (None: rollout_groups.default_lanes, 4 float64 / 8 float32 arms in vector lanes, fewer
     for a smaller batch; 0: one arm per thread); the lanes never mix, so it changes the speed only.
+    ``rtol``: adaptive steps (module docstring; None: the fixed step), down to the floor
+    h / 2^(max_level - 1); ``step_counts()`` then gives each arm's accepted and rejected steps and
+    its smallest and largest step.
     """
 
     def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
