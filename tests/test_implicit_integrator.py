@@ -284,6 +284,22 @@ def test_smooth_control_runs_at_200_nodes():
     assert np.all(np.isfinite(tr.tip))
 
 
+def test_adaptive_steps_run_the_200_node_case():
+    """The case above with rtol = DEFAULT_RTOL: the adaptive step shrinks where the fixed one stops
+    (measured: 1131 steps to t = 0.45, 48 rejected, the smallest 6.25e-5) and the tip follows the
+    explicit integrator's (measured 1.0e-4; the fixed step's own gap before it stops is 3.6e-4)."""
+    from warp_softarm.dynamics.implicit import DEFAULT_RTOL
+
+    p = make_params(200)
+    ts = np.linspace(0.0, 0.45, 46)
+    u = TabulatedControl(ts, 0.9 * np.sin(np.pi * ts)[:, None] * np.ones(201)[None, :])
+    tr = simulate(p, u, T=0.45, dt=1e-3, integrator="implicit", rtol=DEFAULT_RTOL)
+    assert tr.stable_step["rejected_steps"] > 0 and tr.stable_step["min_step"] < 1e-3 / 4, tr.stable_step
+    assert tr.link_error.max() < LINK_TOL
+    explicit = simulate(p, u, T=0.45, dt=1e-3)
+    assert np.abs(tr.tip - explicit.tip).max() < 1e-3, np.abs(tr.tip - explicit.tip).max()
+
+
 def test_converges_at_large_n():
     """N = 800: the constraint residual's round-off floor (1.8e-13 in float64) is above the 1e-13 of
     small N; the tolerance follows it (dynamics.implicit.constraint_tolerance), so no false divergence."""
