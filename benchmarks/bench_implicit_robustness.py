@@ -18,13 +18,20 @@ in turn without a deactivated region, with Test 2's I = [0.35, 0.65] and with Te
 One batch per N (the params a list of B, the control a (B, M, N+1) table): one batched run per
 integrator, dt = 1e-3, float64, from rest.
 
-For each N: the explicit integrator (the reference, ``simulate``), the adaptive implicit step at
-``--rtol`` (default DEFAULT_RTOL) and the fixed implicit step (rtol = None, its default substeps:
-the state before adaptive steps), both through :class:`ImplicitRollout` directly, so that an arm
-that stops is counted per arm instead of stopping the batch (``simulate`` raises on the first).
-Per (N, family): runs, adaptive failures, the largest and median max-over-frames tip deviation
-|tip - tip_explicit| of the adaptive runs, fixed-step failures (and the earliest stop). Per N: CPU
-seconds of the process (compile excluded) of each integrator.
+For each N: the explicit integrator (the reference: :func:`explicit_reference`, at its default
+step, an arm that diverges there at 2x its substeps), the adaptive implicit step at ``--rtol``
+(default DEFAULT_RTOL) and the fixed implicit step (rtol = None, its default substeps: the state
+before adaptive steps), all through the rollouts ``simulate`` builds (:func:`batch_run`), so that
+an arm that stops is counted per arm instead of stopping the batch (``simulate`` raises on the
+first). A run passes if the adaptive step runs to T and its largest tip deviation from the
+reference is within :func:`allowed_deviation` (TIP_TOL, plus REF_FACTOR times the reference's
+own error, measured by its run at half the step where the deviation exceeds TIP_TOL;
+``--half``: on every run). Per (N, family): runs, adaptive failures, the largest and median tip
+deviation, runs above TIP_TOL, the reference's largest own error where measured, runs beyond
+their tolerance, arms whose explicit diverged at its default step, fixed-step failures (and the
+earliest stop), the adaptive step's rejections and smallest step. Per N: CPU seconds of the
+process (compile excluded) of each integrator. Every run beyond its tolerance or stopping is
+printed with its seed, N, arm and family.
 
     .venv/bin/python benchmarks/bench_implicit_robustness.py [--nodes 50 100 200 400] [--runs 64 64 48 32] [--T 0.3] [--seed 23]
 """
@@ -48,7 +55,8 @@ TIP_TOL = 5e-3
 #: ... plus this many times the reference's own error where a run exceeds TIP_TOL: the abrupt and
 #: bang-bang controls whip the arm (|v| up to ~75 m/s, tensions ~1.4e4), where every integrator's
 #: local error is amplified and the explicit at its step is itself 1e-2 ... 1.6e-1 from its run at
-#: half the step (N = 50). Measured the ratio dev / (TIP_TOL + 2 ref) reaches 0.96 at N = 50.
+#: half the step (N = 50). In the default sweep (208 runs, bench_implicit_robustness.md) 3 runs are
+#: beyond this, all abrupt controls with Test 3's I (tests/test_implicit_robustness.py BEYOND).
 REF_FACTOR = 3.0
 
 
