@@ -5,13 +5,15 @@ Controls from four families (smooth in s and t, abrupt in t with levels held >= 
 in s, random smooth fields; |u| <= 1), the paper's profiles without a deactivated region, with
 Test 2's and with Test 3's: benchmarks/bench_implicit_robustness.py (``draw_batch``; its
 docstring). All runs of one N are one batch per integrator. The draws are sequential, so a test
-with k runs at a seed is the first k runs of the benchmark's batch at that seed (seed = 23000 + N).
+with k runs at a seed has the controls of the benchmark's first k runs at that seed (seed = 23000 +
+N); its control table's sample times (the dt grid and the batch's switches) are fewer, which moves
+a sensitive whip's tip by ~1e-4 (N = 400 arm 21: 8.58e-3 alone against 8.52e-3 in the batch).
 
 The tolerance (bench_implicit_robustness.TIP_TOL, REF_FACTOR, with their measurements): a run's
 largest tip deviation from the explicit integrator is at most 5e-3 m, or where it is larger, 5e-3
 plus 3 times the explicit's own error there (its tip against its run at half the step): the
-abrupt and bang-bang controls whip the arm (|v| up to ~75 m/s), where either integrator at its
-step is 1e-2 ... 1e-1 from a converged run, so the explicit is no sharper a reference than that.
+abrupt and bang-bang controls whip the arm (|v| 44-74 m/s where examined), where the explicit at
+its step is up to 0.16 from its own run at half the step (N = 50), no sharper a reference than that.
 The explicit reference is the rollout at its default step, where an arm diverges there at 2x its
 substeps (the benchmark's ``explicit_reference``; its stability rule is linearized about the
 straight shape: one of the benchmark's 64 runs at N = 100 needs 2x).
@@ -26,7 +28,7 @@ import pytest
 from warp_softarm.dynamics.implicit import DEFAULT_RTOL
 from warp_softarm.dynamics.integrator import TabulatedControl, simulate
 
-T = 0.3                   # s: long enough for the whips (they start at t ~ 0.02-0.25), affordable at N = 400
+T = 0.3                   # s: long enough for the whips (those examined peak at t ~ 0.2-0.3), affordable at N = 400
 LINK_TOL = 1e-12          # relative link-length error of the implicit step (Newton to round-off)
 
 
