@@ -300,6 +300,22 @@ def test_adaptive_steps_run_the_200_node_case():
     assert np.abs(tr.tip - explicit.tip).max() < 1e-3, np.abs(tr.tip - explicit.tip).max()
 
 
+def test_paper_test2_runs_implicit_at_200_nodes():
+    """Issue 23's bar: paper Test 2 (u = 0.25 switched on at t = 0, I = [0.35, 0.65]) at N = 200. The
+    fixed step stops (measured t = 0.111); the adaptive step at DEFAULT_RTOL runs (827 steps, 14
+    rejected, the smallest 3.1e-5), and its tip stays within the robustness suite's 5e-3 of the
+    explicit integrator's (measured 1.15e-3 over T = 0.5; 1.2e-3 over T = 2, bench_implicit_adaptive.md)."""
+    from warp_softarm.dynamics.implicit import DEFAULT_RTOL
+
+    p = make_params(200, deactivate=[[0.35, 0.65]])
+    with pytest.raises(SimulationDiverged):
+        simulate(p, 0.25, T=0.5, dt=1e-3, integrator="implicit")
+    tr = simulate(p, 0.25, T=0.5, dt=1e-3, integrator="implicit", rtol=DEFAULT_RTOL)
+    explicit = simulate(p, 0.25, T=0.5, dt=1e-3)
+    assert tr.link_error.max() < LINK_TOL
+    assert np.abs(tr.tip - explicit.tip).max() < 5e-3, np.abs(tr.tip - explicit.tip).max()
+
+
 def test_converges_at_large_n():
     """N = 800: the constraint residual's round-off floor (1.8e-13 in float64) is above the 1e-13 of
     small N; the tolerance follows it (dynamics.implicit.constraint_tolerance), so no false divergence."""
