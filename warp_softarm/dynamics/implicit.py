@@ -230,7 +230,8 @@ class ImplicitRollout:
                 f"arm {arm}: the implicit step h = {self.step:.3g} from t = {t_fail:.6g} did not converge in "
                 f"{self.max_newton} Newton iterations even halved {self.max_halvings} times (to h = "
                 f"{self.step / 2**self.max_halvings:.3g}; last residual/update {err:.3g}): the step is too large "
-                f"for the Newton solve; use a smaller dt or more substeps (simulate(substeps=...), --substeps)")
+                f"for the Newton solve; use adaptive steps (simulate(rtol=...), --rtol: they ran every case of the "
+                f"robustness suite where this fixed step stops), a smaller dt or more substeps (--substeps)")
 
     def measure(self) -> dict[str, np.ndarray]:
         """Observables of the current state (see Rollout.measure)."""
