@@ -6,6 +6,7 @@ the measure of optimize_control), the largest gap, iterations and wall seconds; 
 Gauss-Newton linearization against one adjoint gradient at N = 50.
 
     python benchmarks/multiple_shooting.py            # ~5 min on 2 cores
+    python benchmarks/multiple_shooting.py --coarse-test2 20 2 100   # Test 2 on a 20-link arm (~2 min)
 """
 
 from __future__ import annotations
@@ -49,7 +50,53 @@ PROBLEMS = [
 ]
 
 
+def coarse_test2(nodes: int, T: float, iterations: int):
+    """Paper Test 2 from u^s on a coarse arm (the MPC plans' 20 links) over the whole horizon:
+    Gauss-Newton multiple shooting against L-BFGS at the same iteration budget, and the
+    linearization's cost in gradients (medians of 3)."""
+    from warp_softarm.statics.reach import solve_reach
+
+    pr = get_preset("paper-dynamic-test2")
+    pr["nodes"] = nodes
+    p = params_from_preset(pr)
+    static = solve_reach(p, np.array([pr["target"]]), tau=pr["tau"], abandon=False)
+    obj = DynamicObjective(p, pr["target"], T=T, dt=1e-3, tau=pr["tau"])
+    u0 = obj.constant_control(static.u)
+    prob = ShootingProblem(obj)
+    S = prob.interval_states(u0)
+    obj.gradient(u0)
+    prob.linearize(S, u0)  # compile
+    tl, tg = [], []
+    for _ in range(3):
+        t = time.perf_counter()
+        prob.linearize(S, u0)
+        tl.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        obj.gradient(u0)
+        tg.append(time.perf_counter() - t)
+    print(f"Test 2 from u^s, N = {nodes}, T = {T}: {prob.M} intervals, {prob.columns} columns, {obj.substeps} substeps; "
+          f"linearize {np.median(tl):.3f} s = {np.median(tl) / np.median(tg):.0f} gradients ({np.median(tg):.3f} s)\n")
+    print("| transcription/method | iterations | J | stationarity | max gap | s |")
+    print("|---|---|---|---|---|---|")
+    for transcription, method in (("single", "lbfgs"), ("multiple", "lbfgs")):
+        t = time.perf_counter()
+        r = optimize_control(obj, u0, method=method, transcription=transcription, max_iterations=iterations)
+        gap = r.max_gap[0] if r.max_gap is not None else 0.0
+        print(f"| {transcription}/{r.method} | {int(r.iterations[0])} | {r.parts.total_J[0]:.5g} | {r.stationarity[0]:.3g} "
+              f"| {gap:.1e} | {time.perf_counter() - t:.1f} |", flush=True)
+
+
 def main():
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--coarse-test2", type=float, nargs=3, metavar=("NODES", "T", "ITERATIONS"), default=None,
+                    help="only Test 2 from u^s on a coarse arm over T (see coarse_test2)")
+    args = ap.parse_args()
+    if args.coarse_test2:
+        nodes, T, its = args.coarse_test2
+        coarse_test2(int(nodes), T, int(its))
+        return
     rows = []
     for name, make, gtol, runs in PROBLEMS:
         obj = make()
