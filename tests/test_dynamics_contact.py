@@ -208,8 +208,9 @@ def test_bad_obstacle_input():
         simulate(p, 0.1, T=0.01, dt=1e-3, obstacle=Circle((0, -0.5), 0.1), obstacle_tau=-1.0)
     with pytest.raises(InputError, match="obstacle_friction"):
         simulate(p, 0.1, T=0.01, dt=1e-3, obstacle=Circle((0, -0.5), 0.1), obstacle_friction=-1.0)
-    with pytest.raises(InputError, match="integrator"):
-        simulate(p, 0.1, T=0.01, dt=1e-3, obstacle=Circle((0, -0.5), 0.1), integrator="implicit")
+    with pytest.raises(InputError, match="obstacle_friction"):  # the implicit step takes no contact damping
+        simulate(p, 0.1, T=0.01, dt=1e-3, obstacle=Circle((0, -0.5), 0.1), integrator="implicit",
+                 obstacle_friction=1.0)
     with pytest.raises(InputError, match="obstacle"):
         simulate([p, p, p], 0.1, T=0.01, dt=1e-3, obstacle=[Circle((0, -0.5), 0.1)] * 2)
     with pytest.raises(InputError, match="obstacle"):

@@ -32,6 +32,11 @@ naming the arm, the time and the reason. rtol = None: the fixed step above, unch
 error ~ rtol^(2/3) (error per step ~ H^3; tests/test_implicit_integrator.py); issue 23's N = 200
 cases run at every rtol in 1e-3 ... 1e-6 (DEFAULT_RTOL below). The adjoints differentiate the
 fixed step only.
+
+Obstacles (issue 23, item 6): F_obs(y) (physics/contact.py) is part of F(y), its Hessian part of
+the Newton Jacobian (implicit_step.assemble_jacobian_contact); second order against the explicit
+integrator on an arm pressed onto a circle (docs/dynamics.md, tests/test_implicit_contact.py).
+Contact damping is the explicit integrator's only.
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from warp_softarm.errors import SimulationDiverged
+from warp_softarm.errors import InputError, SimulationDiverged
 from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, implicit_kernels
 from warp_softarm.dynamics.kernels.rollout_groups import default_lanes, group_joint_array
 from warp_softarm.dynamics.explicit import Rollout
@@ -92,15 +97,24 @@ class ImplicitRollout:
     for a smaller batch; 0: one arm per thread); the lanes never mix, so it changes the speed only.
     ``rtol``: adaptive steps (module docstring; None: the fixed step), down to the floor
     h / 2^(max_level - 1); ``step_counts()`` then gives each arm's accepted and rejected steps and
-    its smallest and largest step.
+    its smallest and largest step. ``obstacle``: the Obstacle struct (physics/contact.obstacle_struct;
+    None: none): its force F_obs(y) is in the step's midpoint force and its Hessian in the Newton
+    Jacobian; contact damping (damping > 0) is the explicit integrator's only (an InputError).
     """
 
     def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
                  max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE,
                  max_halvings: int = MAX_HALVINGS, lanes: int | None = None, rtol: float | None = None,
-                 max_level: int = MAX_LEVEL):
-        # the explicit rollout owns the state, the control, the observables and their rows
-        self._base = Rollout(model, control, q0, targets=targets, dt=dt, substeps=substeps, lanes=0)
+                 max_level: int = MAX_LEVEL, obstacle=None):
+        if obstacle is not None and float(obstacle.damping) > 0.0:
+            # F_cd(q, v) would need its velocity and position derivatives in the Jacobian
+            raise InputError("obstacle_friction", float(obstacle.damping),
+                             "contact damping is in the explicit integrator only (the implicit step takes an "
+                             "obstacle without it: obstacle_friction = 0)")
+        # the explicit rollout owns the state, the control, the observables (the obstacle energy) and their rows
+        self._base = Rollout(model, control, q0, targets=targets, dt=dt, substeps=substeps, lanes=0,
+                             obstacle=obstacle)
+        self.obstacle = self._base.obstacle
         self.model, self.types = model, self._base.types
         self.batch, self.dt, self.substeps, self.step = self._base.batch, self._base.dt, self._base.substeps, self._base.step
         self.max_newton, self.chord_rate, self.max_halvings = int(max_newton), float(chord_rate), int(max_halvings)
@@ -181,7 +195,7 @@ class ImplicitRollout:
                           inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times, *common,
                                   b.state.q, b.state.qd, self.lam, b.target,
                                   self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs,
-                                  b.cp, b.dp, *saved],
+                                  b.cp, b.dp, *saved, self.obstacle],
                           outputs=[b.sigma, *counts], device=m.device)
             else:
                 wp.launch(self.kernels.advance_groups_adaptive, dim=self.threads,
@@ -189,13 +203,14 @@ class ImplicitRollout:
                                   *common, b.state.q, b.state.qd, b.target, b.sigma,
                                   self.q, self.qd, self.lam, self.target, self.q_old, self.v_old, self.y, self.vh,
                                   self.force, self.fric, self.band, self.work, self.rhs, self.cp, self.dp,
-                                  self.sigma_lanes, *saved],
+                                  self.sigma_lanes, *saved, self.obstacle],
                           outputs=counts, device=m.device)
         elif self.lanes == 0:
-            wp.launch(self.kernels.advance_arms_implicit, dim=self.batch,
+            wp.launch(self.kernels.advance_arms_implicit_contact, dim=self.batch,
                       inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times, *common,
                               b.state.q, b.state.qd, self.lam, b.target,
-                              self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs, b.cp, b.dp],
+                              self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs, b.cp, b.dp,
+                              self.obstacle],
                       outputs=[b.sigma, *counts], device=m.device)
         else:
             wp.launch(self.kernels.advance_groups_implicit, dim=self.threads,
@@ -203,7 +218,7 @@ class ImplicitRollout:
                               b.state.q, b.state.qd, b.target, b.sigma,
                               self.q, self.qd, self.lam, self.target, self.q_old, self.v_old, self.y, self.vh,
                               self.force, self.fric, self.band, self.work, self.rhs, self.cp, self.dp,
-                              self.sigma_lanes],
+                              self.sigma_lanes, self.obstacle],
                       outputs=counts, device=m.device)
         self.steps_done += steps
         self.time = self.steps_done * self.step

@@ -48,8 +48,8 @@ The batch size B is the largest leading dimension among params, control, targets
 ``obstacle``: one or B statics objects (Circle, Rectangle, Polygon) that the arm cannot enter:
 the grasp functional's inside term dist^2 chi / (2 obstacle_tau) as a potential
 (physics/contact.py, default tau the paper's 1e-4), with optional contact damping
-``obstacle_friction``; ``Trajectory.obstacle_energy`` holds its energy per frame (explicit
-integrator only).
+``obstacle_friction``; ``Trajectory.obstacle_energy`` holds its energy per frame. Both
+integrators take an obstacle; contact damping (obstacle_friction > 0) is the explicit one's only.
 """
 
 from __future__ import annotations
@@ -151,8 +151,10 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
     q0 = initial_positions(plist[0], B, initial_kappa)
     ob = None
     if obstacle is not None:
-        if integrator != "explicit":
-            raise InputError("integrator", integrator, "an obstacle is in the explicit integrator only")
+        if integrator != "explicit" and obstacle_friction:
+            raise InputError("obstacle_friction", obstacle_friction,
+                             "contact damping is in the explicit integrator only (the implicit step takes an "
+                             "obstacle without it: obstacle_friction = 0)")
         from warp_softarm.model.presets import PAPER_TAU
 
         ob = obstacle_struct(obstacle, plist, B, tau=PAPER_TAU if obstacle_tau is None else obstacle_tau,
@@ -165,7 +167,8 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
                   f"h = dt/substeps = {float(dt) / int(substeps):.3g} <= {estimate.step:.3g} (safety factor)")
     else:
         ro = ImplicitRollout(model, tab, q0, targets=tgt, dt=dt, substeps=int(substeps),
-                             max_newton=IMPLICIT_NEWTON if max_newton is None else max_newton, rtol=rtol)
+                             max_newton=IMPLICIT_NEWTON if max_newton is None else max_newton, rtol=rtol,
+                             obstacle=ob)
         reason = (f"accuracy: (omega_3 h)^2/12 <= {estimate.phase_tol:.3g} on the cantilever's third mode "
                   f"omega_3 <= {estimate.omega_resolved:.4g}; h = dt/substeps = {float(dt) / int(substeps):.3g} "
                   f"<= {estimate.step:.3g}; modes up to omega_max = {estimate.stiffest_mode:.4g} are not resolved "

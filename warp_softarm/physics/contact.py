@@ -535,6 +535,7 @@ def contact(precision) -> _pytypes.SimpleNamespace:
         add_obstacle_forces_kernel=add_obstacle_forces_kernel,
         obstacle_force_adjoint_kernel=obstacle_force_adjoint_kernel, obstacle_energy_kernel=obstacle_energy_kernel,
         obstacle_point_kernel=obstacle_point_kernel,
+        quadrature_row=quadrature_row, link_point=link_point, link_point_lane=link_point_lane,
     )
 
 

@@ -46,6 +46,7 @@ import warp as wp
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
 from warp_softarm.dynamics.kernels.rollout import rollout
 from warp_softarm.dynamics.kernels.rollout_groups import rollout_groups
+from warp_softarm.physics.contact import contact
 from warp_softarm.physics.terms import physics, precision_factory
 
 #: Half bandwidth of the Jacobian in the ordering (x_j, y_j, Lambda_j): the joint term couples
@@ -160,6 +161,7 @@ def implicit_layout(precision, lanes: int) -> _pytypes.SimpleNamespace:
     (dynamics/kernels/rollout_groups.py)."""
     P = physics(precision)
     R = P.real
+    CT = contact(precision)
     if lanes == 0:
         RO = rollout(precision)
 
@@ -188,10 +190,53 @@ def implicit_layout(precision, lanes: int) -> _pytypes.SimpleNamespace:
                             out: P.Vec2Rows):
             RO.eval_friction_forces(joint, pa, v, i, n, link_length, out)
 
+        @wp.func
+        def obstacle_forces(ob: CT.Obstacle, i: int, batch: int, y: P.Vec2Rows, out: P.Vec2Rows):
+            """out += F_obs(y) (physics/contact.add_obstacle_forces)."""
+            CT.add_obstacle_forces(ob, i, y, out)
+
+        @wp.func
+        def obstacle_jacobian(ob: CT.Obstacle, joint: P.JointRows, pa: int, i: int, batch: int, step: R,
+                              y: P.Vec2Rows, band: wp.array3d(dtype=R)):
+            """J += h^2/(4 m_a) c_a c_b Hess V(P) on the node blocks (a, b) of every point P on link k
+            (c_k = t, c_k-1 = 1 - t: the force's weights; node 0 is clamped, not an unknown)."""
+            r = CT.quadrature_row(ob, i)
+            quarter_h2 = R(0.25) * step * step
+            for m in range(ob.pt_count[r]):
+                k = ob.pt_link[r, m]
+                t = ob.pt_frac[r, m]
+                w = ob.pt_w[r, m]
+                px, py = CT.link_point(y, i, k, t)
+                # Hess V e_x = (H_xx, H_yx), Hess V e_y = (H_xy, H_yy): the potential's own product
+                hxx, hyx = CT.obstacle_hessian_product(ob, i, px, py, w, R(1.0), R(0.0))
+                hxy, hyy = CT.obstacle_hessian_product(ob, i, px, py, w, R(0.0), R(1.0))
+                if hxx != R(0.0) or hxy != R(0.0) or hyx != R(0.0) or hyy != R(0.0):
+                    for aa in range(2):
+                        na = k - 1 + aa
+                        ca = t
+                        if aa == 0:
+                            ca = R(1.0) - t
+                        if na >= 1 and ca != R(0.0):
+                            sa = quarter_h2 * joint[pa, na].inv_mass * ca
+                            for bb in range(2):
+                                nb = k - 1 + bb
+                                cb = t
+                                if bb == 0:
+                                    cb = R(1.0) - t
+                                if nb >= 1 and cb != R(0.0):
+                                    f = sa * cb
+                                    r0 = 3 * (na - 1)
+                                    c0 = 3 * (nb - 1)
+                                    band[i, r0, c0 - r0 + BAND] = band[i, r0, c0 - r0 + BAND] + f * hxx
+                                    band[i, r0, c0 + 1 - r0 + BAND] = band[i, r0, c0 + 1 - r0 + BAND] + f * hxy
+                                    band[i, r0 + 1, c0 - r0 - 1 + BAND] = band[i, r0 + 1, c0 - r0 - 1 + BAND] + f * hyx
+                                    band[i, r0 + 1, c0 - r0 + BAND] = band[i, r0 + 1, c0 - r0 + BAND] + f * hyy
+
         return _pytypes.SimpleNamespace(
             lanes=1, Joint=P.JointRows, Rows=P.Vec2Rows, Reals=P.RealRows, Band=wp.array3d(dtype=R),
             arm_of=arm_of, owns=owns, control_targets=control_targets, conservative_forces=conservative_forces,
-            friction_forces=friction_forces)
+            friction_forces=friction_forces, obstacle_forces=obstacle_forces, obstacle_jacobian=obstacle_jacobian,
+            contact=CT)
 
     K = int(lanes)
     RG = rollout_groups(precision, K)
@@ -233,10 +278,60 @@ def implicit_layout(precision, lanes: int) -> _pytypes.SimpleNamespace:
     def friction_forces(gj: GJRows, g: int, i: int, v: LaneRows, n: int, link_length: R, out: LaneRows):
         RG.eval_friction_forces(gj, g, v.x, v.y, n, link_length, out.x, out.y)
 
+    @wp.func
+    def obstacle_forces(ob: CT.Obstacle, g: int, batch: int, y: LaneRows, out: LaneRows):
+        """out += F_obs(y) lane by lane (rollout_groups.add_obstacle_forces)."""
+        RG.add_obstacle_forces(ob, g, batch, y.x, y.y, out.x, out.y)
+
+    @wp.func
+    def band_add_lane(band: wp.array3d(dtype=RL), g: int, row: int, col: int, lane: int, value: R):
+        v = band[g, row, col - row + BAND]
+        v[lane] = v[lane] + value
+        band[g, row, col - row + BAND] = v
+
+    @wp.func
+    def obstacle_jacobian(ob: CT.Obstacle, gj: GJRows, g: int, i: int, batch: int, step: RL, y: LaneRows,
+                          band: wp.array3d(dtype=RL)):
+        """The one-arm layout's obstacle_jacobian lane by lane (each lane its arm's object and points)."""
+        for lane in range(wp.static(K)):
+            arm = RG.lane_arm(g, lane, batch)
+            r = CT.quadrature_row(ob, arm)
+            h = step[lane]
+            quarter_h2 = R(0.25) * h * h
+            for m in range(ob.pt_count[r]):
+                k = ob.pt_link[r, m]
+                t = ob.pt_frac[r, m]
+                w = ob.pt_w[r, m]
+                px, py = CT.link_point_lane(y.x, y.y, g, lane, k, t)
+                hxx, hyx = CT.obstacle_hessian_product(ob, arm, px, py, w, R(1.0), R(0.0))
+                hxy, hyy = CT.obstacle_hessian_product(ob, arm, px, py, w, R(0.0), R(1.0))
+                if hxx != R(0.0) or hxy != R(0.0) or hyx != R(0.0) or hyy != R(0.0):
+                    for aa in range(2):
+                        na = k - 1 + aa
+                        ca = t
+                        if aa == 0:
+                            ca = R(1.0) - t
+                        if na >= 1 and ca != R(0.0):
+                            sa = quarter_h2 * gj[g, na].inv_mass[lane] * ca
+                            for bb in range(2):
+                                nb = k - 1 + bb
+                                cb = t
+                                if bb == 0:
+                                    cb = R(1.0) - t
+                                if nb >= 1 and cb != R(0.0):
+                                    f = sa * cb
+                                    r0 = 3 * (na - 1)
+                                    c0 = 3 * (nb - 1)
+                                    band_add_lane(band, g, r0, c0, lane, f * hxx)
+                                    band_add_lane(band, g, r0, c0 + 1, lane, f * hxy)
+                                    band_add_lane(band, g, r0 + 1, c0, lane, f * hyx)
+                                    band_add_lane(band, g, r0 + 1, c0 + 1, lane, f * hyy)
+
     return _pytypes.SimpleNamespace(
         lanes=K, Joint=GJRows, Rows=LaneRows, Reals=Rows, Band=wp.array3d(dtype=RL), real_lanes=RL,
         arm_of=arm_of, owns=owns, control_targets=control_targets, conservative_forces=conservative_forces,
-        friction_forces=friction_forces, groups=RG)
+        friction_forces=friction_forces, obstacle_forces=obstacle_forces, obstacle_jacobian=obstacle_jacobian,
+        contact=CT, groups=RG)
 
 
 @precision_factory
@@ -246,6 +341,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     R, V = P.real, P.vec2
     C = chain_solves(precision)
     L = implicit_layout(precision, lanes)
+    CT = L.contact
     M = lane_masks(precision)
     KL = L.lanes
     get_xy, set_xy, link_xy = C.get_xy, C.set_xy, C.link_xy
@@ -375,6 +471,15 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 band_add(band, i, row + 2, row - 2, -dy)
 
     @wp.func
+    def assemble_jacobian_contact(ob: CT.Obstacle, batch: int, joint: Any, pa: int, i: int, n: int, step: Any,
+                                  link_length: R, q_old: Any, y: Any, x: Any, target: Any, band: Any):
+        """assemble_jacobian plus the obstacle's h^2/(4 m) Hess V_obs(y) (L.obstacle_jacobian: per
+        point a 4x4 block on the link's two nodes, inside the band; active = 0: nothing added)."""
+        assemble_jacobian(joint, pa, i, n, step, link_length, q_old, y, x, target, band)
+        if ob.active != 0:
+            L.obstacle_jacobian(ob, joint, pa, i, batch, step, y, band)
+
+    @wp.func
     def band_factor(band: Any, i: int, rows: int):
         """In-place LU without pivoting of the banded J (L below the diagonal, unit diagonal implied).
         Returns the smallest |pivot| (a breakdown shows as 0 or NaN)."""
@@ -486,14 +591,15 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 dst[i, r, c] = select(mask, src[i, r, c], dst[i, r, c])
 
     @wp.func
-    def implicit_substep(joint: Any, pa: int, i: int, batch: int, n: int, u: P.Controls,
+    def implicit_substep_contact(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, u: P.Controls,
                          u_times: wp.array(dtype=R), t_mid: Any, step: Any, active: Any, link_length: R,
                          constraint_tol: R, newton_tol: R, max_newton: int, chord_rate: R,
                          q: Any, qd: Any, lam: Any, target: Any, q_old: Any, v_old: Any, y: Any, vh: Any,
                          force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any, sigma_out: Any):
         """One step of size h from (q, qd) in place where ``active``; returns (converged, max |C|/l^2,
         last update / l, Newton iterations, factorizations). On failure q_old, v_old hold the start
-        of the step (q_n, v_n); an inactive arm keeps every row but the scratch."""
+        of the step (q_n, v_n); an inactive arm keeps every row but the scratch. With an object
+        (ob.active) F(y) gains F_obs(y) and the Jacobian its Hessian (no contact damping here)."""
         zero = zero_like(active)
         one = splat(zero, R(1.0))
         rows = 3 * n
@@ -525,6 +631,8 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         while any_on(going) != 0:
             midpoint_state(i, n, step, q_old, q, y, vh)
             L.conservative_forces(joint, pa, i, y, target, n, link_length, force)
+            if ob.active != 0:
+                L.obstacle_forces(ob, i, batch, y, force)
             L.friction_forces(joint, pa, i, vh, n, link_length, fric)
             cres = select(going, step_residual(joint, pa, i, n, step, link_length, q_old, v_old, q, lam, force,
                                                fric, rhs), cres)
@@ -540,11 +648,13 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 piv = zero
                 if any_on(going - need) == 0:
                     # every arm still iterating refactors: in place
-                    assemble_jacobian(joint, pa, i, n, step, link_length, q_old, y, q, target, band)
+                    assemble_jacobian_contact(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, target,
+                                              band)
                     piv = band_factor(band, i, rows)
                 else:
                     # the others keep their factors
-                    assemble_jacobian(joint, pa, i, n, step, link_length, q_old, y, q, target, work)
+                    assemble_jacobian_contact(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, target,
+                                              work)
                     piv = band_factor(work, i, rows)
                     keep_factors(need, i, rows, work, band)
                 factors = factors + need
@@ -583,7 +693,18 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         return ok, cres, dx, it, factors
 
     @wp.func
-    def advance_implicit(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
+    def implicit_substep(joint: Any, pa: int, i: int, batch: int, n: int, u: P.Controls,
+                         u_times: wp.array(dtype=R), t_mid: Any, step: Any, active: Any, link_length: R,
+                         constraint_tol: R, newton_tol: R, max_newton: int, chord_rate: R,
+                         q: Any, qd: Any, lam: Any, target: Any, q_old: Any, v_old: Any, y: Any, vh: Any,
+                         force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any, sigma_out: Any):
+        """implicit_substep_contact without an object (the adjoints' step: they refuse obstacles)."""
+        return implicit_substep_contact(CT.Obstacle(), joint, pa, i, batch, n, u, u_times, t_mid, step, active,
+                                        link_length, constraint_tol, newton_tol, max_newton, chord_rate, q, qd, lam,
+                                        target, q_old, v_old, y, vh, force, fric, band, work, rhs, cp, dp, sigma_out)
+
+    @wp.func
+    def advance_implicit(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
                          u_times: wp.array(dtype=R),
                          t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R,
                          max_newton: int, chord_rate: R, max_halvings: int,
@@ -633,8 +754,8 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                         h = with_lane(h, lane, step / R(int(1) << lv))
                         t_mid = with_lane(t_mid, lane, t_i + step * (lane_value(ticks, lane) + R(0.5) * R(span))
                                           / R(ticks_per_step))
-                    ok, cres, dx, it, nf = implicit_substep(
-                        joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
+                    ok, cres, dx, it, nf = implicit_substep_contact(
+                        ob, joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
                         max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs,
                         cp, dp, sigma_out)
                     newton = newton + it
@@ -686,7 +807,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             dst[i, k] = select(mask, src[i, k], dst[i, k])
 
     @wp.func
-    def advance_adaptive(joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
+    def advance_adaptive(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
                          u_times: wp.array(dtype=R),
                          t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R,
                          max_newton: int, chord_rate: R, max_level: int, rtol: R,
@@ -767,8 +888,8 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                         keep_rows(start, i, n, qd, s_v)
                         keep_rows(start, i, n, v_old, s_vh)
                         keep_reals(start, i, n, lam, s_lam)
-                    ok, cres, dx, it, nf = implicit_substep(
-                        joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
+                    ok, cres, dx, it, nf = implicit_substep_contact(
+                        ob, joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
                         max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs,
                         cp, dp, sigma_out)
                     newton = newton + it
@@ -886,8 +1007,10 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 hmax_out[arm] = lane_value(hmax, lane)
 
     names = dict(physics=P, layout=L, Band=L.Band, joint_hessian_blocks=joint_hessian_blocks,
-                 assemble_jacobian=assemble_jacobian, band_factor=band_factor, band_solve=band_solve,
+                 assemble_jacobian=assemble_jacobian, assemble_jacobian_contact=assemble_jacobian_contact,
+                 band_factor=band_factor, band_solve=band_solve,
                  midpoint_state=midpoint_state, step_residual=step_residual, implicit_substep=implicit_substep,
+                 implicit_substep_contact=implicit_substep_contact, contact=CT,
                  advance_implicit=advance_implicit, advance_adaptive=advance_adaptive)
 
     if lanes == 0:
@@ -909,14 +1032,37 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
             newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int), halvings_out: wp.array(dtype=int),
         ):
-            """advance_implicit of every arm, one thread per arm (one arm never needs a second band)."""
+            """advance_implicit of every arm, one thread per arm (one arm never needs a second band); no object
+            (the taped rollout's step; advance_arms_implicit_contact has one)."""
             arm = wp.tid()
-            advance_implicit(joint, arm % joint.shape[0], arm, q.shape[0], nodes, link_length, u, u_times, t_start, step, steps,
+            advance_implicit(CT.Obstacle(), joint, arm % joint.shape[0], arm, q.shape[0], nodes, link_length, u, u_times, t_start, step, steps,
                              step_offset, constraint_tol, newton_tol, max_newton, chord_rate, max_halvings,
                              q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, band, rhs, cp, dp, sigma_out,
                              status_out, constraint_error_out, newton_out, factor_out, halvings_out)
 
         names["advance_arms_implicit"] = advance_arms_implicit
+
+        @wp.kernel(module="unique")
+        def advance_arms_implicit_contact(
+            joint: P.JointRows, link_length: R, nodes: int,
+            u: P.Controls, u_times: wp.array(dtype=R),
+            t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
+            chord_rate: R, max_halvings: int,
+            q: P.Vec2Rows, qd: P.Vec2Rows, lam: P.RealRows, target: P.RealRows,
+            q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
+            fric: P.Vec2Rows, band: wp.array3d(dtype=R), rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
+            obstacle: CT.Obstacle,
+            sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+            newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int), halvings_out: wp.array(dtype=int),
+        ):
+            """advance_arms_implicit with the object ``obstacle`` (physics/contact.obstacle_struct)."""
+            arm = wp.tid()
+            advance_implicit(obstacle, joint, arm % joint.shape[0], arm, q.shape[0], nodes, link_length, u, u_times,
+                             t_start, step, steps, step_offset, constraint_tol, newton_tol, max_newton, chord_rate,
+                             max_halvings, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, band, rhs, cp,
+                             dp, sigma_out, status_out, constraint_error_out, newton_out, factor_out, halvings_out)
+
+        names["advance_arms_implicit_contact"] = advance_arms_implicit_contact
         @wp.kernel(module="unique")
         def advance_arms_adaptive(
             joint: P.JointRows, link_length: R, nodes: int,
@@ -927,7 +1073,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
             fric: P.Vec2Rows, band: wp.array3d(dtype=R), rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
             s_q: P.Vec2Rows, s_v: P.Vec2Rows, s_vh: P.Vec2Rows, s_lam: P.RealRows, b_q: P.Vec2Rows, b_v: P.Vec2Rows,
-            level_io: wp.array(dtype=int),
+            level_io: wp.array(dtype=int), obstacle: CT.Obstacle,
             sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
             newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
             accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
@@ -936,7 +1082,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         ):
             """advance_adaptive of every arm, one thread per arm."""
             arm = wp.tid()
-            advance_adaptive(joint, arm % joint.shape[0], arm, q.shape[0], nodes, link_length, u, u_times, t_start,
+            advance_adaptive(obstacle, joint, arm % joint.shape[0], arm, q.shape[0], nodes, link_length, u, u_times, t_start,
                              step, steps, step_offset, constraint_tol, newton_tol, max_newton, chord_rate, max_level,
                              rtol, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, band, rhs, cp, dp,
                              sigma_out, s_q, s_v, s_vh, s_lam, b_q, b_v, level_io, status_out, constraint_error_out,
@@ -995,7 +1141,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         # group rows: the state, the multipliers and vh_n-1/2 (v_old, kept between launches), scratch
         q: LaneRows, qd: LaneRows, lam: Rows, target: Rows, q_old: LaneRows, v_old: LaneRows, y: LaneRows,
         vh: LaneRows, force: LaneRows, fric: LaneRows, band: L.Band, work: L.Band, rhs: Rows, cp: Rows, dp: Rows,
-        sigma: Rows,
+        sigma: Rows, obstacle: CT.Obstacle,
         # out
         status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R), newton_out: wp.array(dtype=int),
         factor_out: wp.array(dtype=int), halvings_out: wp.array(dtype=int),
@@ -1005,7 +1151,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         n = nodes
         load_lanes(q_arms, g, batch, n, q)
         load_lanes(qd_arms, g, batch, n, qd)
-        advance_implicit(gj, g, g, batch, n, link_length, u, u_times, t_start, step, steps, step_offset, constraint_tol, newton_tol,
+        advance_implicit(obstacle, gj, g, g, batch, n, link_length, u, u_times, t_start, step, steps, step_offset, constraint_tol, newton_tol,
                          max_newton, chord_rate, max_halvings, q, qd, lam, target, q_old, v_old, y, vh, force, fric,
                          band, work, rhs, cp, dp, sigma, status_out, constraint_error_out, newton_out, factor_out,
                          halvings_out)
@@ -1025,7 +1171,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         q: LaneRows, qd: LaneRows, lam: Rows, target: Rows, q_old: LaneRows, v_old: LaneRows, y: LaneRows,
         vh: LaneRows, force: LaneRows, fric: LaneRows, band: L.Band, work: L.Band, rhs: Rows, cp: Rows, dp: Rows,
         sigma: Rows, s_q: LaneRows, s_v: LaneRows, s_vh: LaneRows, s_lam: Rows, b_q: LaneRows, b_v: LaneRows,
-        level_io: wp.array(dtype=int),
+        level_io: wp.array(dtype=int), obstacle: CT.Obstacle,
         status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R), newton_out: wp.array(dtype=int),
         factor_out: wp.array(dtype=int), accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
         hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R), fail_time_out: wp.array(dtype=R),
@@ -1036,7 +1182,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         n = nodes
         load_lanes(q_arms, g, batch, n, q)
         load_lanes(qd_arms, g, batch, n, qd)
-        advance_adaptive(gj, g, g, batch, n, link_length, u, u_times, t_start, step, steps, step_offset,
+        advance_adaptive(obstacle, gj, g, g, batch, n, link_length, u, u_times, t_start, step, steps, step_offset,
                          constraint_tol, newton_tol, max_newton, chord_rate, max_level, rtol, q, qd, lam, target,
                          q_old, v_old, y, vh, force, fric, band, work, rhs, cp, dp, sigma, s_q, s_v, s_vh, s_lam,
                          b_q, b_v, level_io, status_out, constraint_error_out, newton_out, factor_out, accepted_out,
