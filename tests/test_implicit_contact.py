@@ -212,6 +212,10 @@ def test_layouts_precisions_adaptive_and_batch_independence():
     # the same Newton solves: iterations and refactorizations (a Jacobian off in one layout would differ)
     np.testing.assert_array_equal(lanes[3], one[3])
     np.testing.assert_array_equal(lanes[4], one[4])
+    # the explicit integrator at h = 3.1e-5 (64 substeps of dt = 2e-3) as the reference at t = 0.12
+    ref = simulate([p] * 5, u, T=0.12, dt=2e-3, substeps=64, obstacle=objs, obstacle_tau=1e-3).q[-1]
+    # the fixed step h = 2e-3: measured 0.4-2.2e-3 from it (the rectangle's arm the most)
+    assert np.abs(one[0] - ref).max() < 3e-3
     for layout in (0, None):
         free = _rollout_state(p, u, None, lanes=layout)
         # contact changed the arms that touch, not the others
@@ -220,10 +224,11 @@ def test_layouts_precisions_adaptive_and_batch_independence():
         np.testing.assert_array_equal(with_objects[0][[2, 4]], free[0][[2, 4]])
         np.testing.assert_array_equal(with_objects[1][[2, 4]], free[1][[2, 4]])
         f32 = _rollout_state(p, u, objs, lanes=layout, precision="float32")
-        assert np.abs(f32[0] - one[0]).max() < 1e-4
+        assert np.abs(f32[0] - one[0]).max() < 5e-5    # measured 5.5e-6
         adaptive = _rollout_state(p, u, objs, lanes=layout, rtol=1e-6)
-        # h_max = 2e-3 against the fixed 2e-3: the controlled run is the more accurate; both near the explicit
-        assert np.abs(adaptive[0] - one[0]).max() < 1e-2
+        # steps set by accuracy through the contact: measured 0.4-4.9e-4 from the reference (not monotone in
+        # rtol on the rectangle's arm, whose corners' medial axis the arm crosses: physics/contact.py)
+        assert np.abs(adaptive[0] - ref).max() < 1e-3
 
 
 def test_contact_damping_is_refused_and_the_adjoint_still_refuses():
