@@ -206,7 +206,7 @@ class ImplicitRollout:
                                   self.sigma_lanes, *saved, self.obstacle],
                           outputs=counts, device=m.device)
         elif self.lanes == 0:
-            wp.launch(self.kernels.advance_arms_implicit_contact, dim=self.batch,
+            wp.launch(self.kernels.advance_arms_implicit, dim=self.batch,
                       inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times, *common,
                               b.state.q, b.state.qd, self.lam, b.target,
                               self.q_old, self.v_old, self.y, self.vh, b.force, b.fric, self.band, self.rhs, b.cp, b.dp,

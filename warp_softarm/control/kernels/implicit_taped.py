@@ -34,6 +34,7 @@ from warp_softarm.control.kernels.taped_step import taped_step
 from warp_softarm.dynamics.implicit import constraint_tolerance
 from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_step
 from warp_softarm.dynamics.kernels.rollout import rollout
+from warp_softarm.physics.contact import obstacle_struct
 from warp_softarm.physics.terms import physics, precision_factory
 
 #: Forward Newton tolerances of the taped rollout (tighter than a plain rollout's: central
@@ -219,6 +220,8 @@ class ImplicitTapedRollout:
         self.k = implicit_taped(model.precision)
         self.ts = taped_step(model.precision)
         self.step_kernel = implicit_step(model.precision).advance_arms_implicit
+        self.no_object = obstacle_struct(None, model.params, 1, tau=1.0, precision=model.precision,
+                                         device=model.device)
         self.times = np.asarray(control.times, dtype=np.float64)
         self.u_shape = control.values.shape
         self.q0 = np.ascontiguousarray(q0, dtype=self.T.np_dtype)
@@ -277,7 +280,7 @@ class ImplicitTapedRollout:
                                   TAPED_MAX_NEWTON,
                                   T.real(0.05), 0, x, scratch["v_tmp"], lam, scratch["target"],
                                   scratch["q_old"], scratch["v_old"], scratch["y"], scratch["vh"], scratch["force"],
-                                  scratch["fric"], band, rhs, scratch["cp"], scratch["dp"]],
+                                  scratch["fric"], band, rhs, scratch["cp"], scratch["dp"], self.no_object],
                           outputs=[scratch["sigma"], status, cerr, counts[0], counts[1], counts[2]], device=dev,
                           record_tape=False)
                 if gradient:

@@ -1016,34 +1016,6 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     if lanes == 0:
         @wp.kernel(module="unique")
         def advance_arms_implicit(
-            # model
-            joint: P.JointRows, link_length: R, nodes: int,
-            # control
-            u: P.Controls, u_times: wp.array(dtype=R),
-            # integration
-            t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
-            chord_rate: R, max_halvings: int,
-            # state, advanced in place
-            q: P.Vec2Rows, qd: P.Vec2Rows, lam: P.RealRows, target: P.RealRows,
-            # scratch rows
-            q_old: P.Vec2Rows, v_old: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows, force: P.Vec2Rows,
-            fric: P.Vec2Rows, band: wp.array3d(dtype=R), rhs: P.RealRows, cp: P.RealRows, dp: P.RealRows,
-            # out
-            sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
-            newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int), halvings_out: wp.array(dtype=int),
-        ):
-            """advance_implicit of every arm, one thread per arm (one arm never needs a second band); no object
-            (the taped rollout's step; advance_arms_implicit_contact has one)."""
-            arm = wp.tid()
-            advance_implicit(CT.Obstacle(), joint, arm % joint.shape[0], arm, q.shape[0], nodes, link_length, u, u_times, t_start, step, steps,
-                             step_offset, constraint_tol, newton_tol, max_newton, chord_rate, max_halvings,
-                             q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, band, rhs, cp, dp, sigma_out,
-                             status_out, constraint_error_out, newton_out, factor_out, halvings_out)
-
-        names["advance_arms_implicit"] = advance_arms_implicit
-
-        @wp.kernel(module="unique")
-        def advance_arms_implicit_contact(
             joint: P.JointRows, link_length: R, nodes: int,
             u: P.Controls, u_times: wp.array(dtype=R),
             t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R, max_newton: int,
@@ -1055,14 +1027,15 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             sigma_out: P.RealRows, status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
             newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int), halvings_out: wp.array(dtype=int),
         ):
-            """advance_arms_implicit with the object ``obstacle`` (physics/contact.obstacle_struct)."""
+            """advance_implicit of every arm, one thread per arm (one arm never needs a second band), with the
+            object ``obstacle`` (physics/contact.obstacle_struct; the taped rollout passes an inactive one)."""
             arm = wp.tid()
             advance_implicit(obstacle, joint, arm % joint.shape[0], arm, q.shape[0], nodes, link_length, u, u_times,
                              t_start, step, steps, step_offset, constraint_tol, newton_tol, max_newton, chord_rate,
                              max_halvings, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, band, rhs, cp,
                              dp, sigma_out, status_out, constraint_error_out, newton_out, factor_out, halvings_out)
 
-        names["advance_arms_implicit_contact"] = advance_arms_implicit_contact
+        names["advance_arms_implicit"] = advance_arms_implicit
         @wp.kernel(module="unique")
         def advance_arms_adaptive(
             joint: P.JointRows, link_length: R, nodes: int,
