@@ -7,6 +7,7 @@ Gauss-Newton linearization against one adjoint gradient at N = 50.
 
     python benchmarks/multiple_shooting.py            # ~5 min on 2 cores
     python benchmarks/multiple_shooting.py --coarse-test2 20 2 100   # Test 2 on a 20-link arm (~2 min)
+    python benchmarks/multiple_shooting.py --cost 20 0.5             # one iteration's cost, B = 1 and 64
 """
 
 from __future__ import annotations
@@ -86,13 +87,74 @@ def coarse_test2(nodes: int, T: float, iterations: int):
               f"| {gap:.1e} | {time.perf_counter() - t:.1f} |", flush=True)
 
 
+def cost_per_iteration(nodes: int, T: float, batches, precisions):
+    """Seconds of one iteration's parts, medians of 3, on Test 2 from u^s with B copies of the
+    target spread over a 5 cm disc. Single shooting (L-BFGS): one adjoint gradient plus one
+    forward (the line search's usual trial). Gauss-Newton multiple shooting: one linearization,
+    one trial (``calc``), and the B per-instance sparse KKT models and solves (a Python loop over
+    instances)."""
+    from warp_softarm.control.gauss_newton import _Layout, _control_hessian_time, _kkt_step, _matrices, _model
+    from warp_softarm.statics.reach import solve_reach
+
+    pr = get_preset("paper-dynamic-test2")
+    pr["nodes"] = nodes
+    p = params_from_preset(pr)
+    print("| B | precision | gradient s | forward s | L-BFGS iteration s | linearize s | trial s | KKT s (all B) "
+          "| Gauss-Newton iteration s | ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for B in batches:
+        rng = np.random.default_rng(0)
+        ang = rng.uniform(0, 2 * np.pi, B)
+        rad = 0.05 * np.sqrt(rng.uniform(0, 1, B))
+        targets = np.asarray(pr["target"])[None] + rad[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        static = solve_reach(p, targets, tau=pr["tau"], abandon=False)
+        for precision in precisions:
+            obj = DynamicObjective(p, targets, T=T, dt=1e-3, tau=pr["tau"], precision=precision)
+            u = obj.constant_control(static.u)
+            u = np.clip(u, -1.0, 1.0 - 1e-12) * obj.control_mask[:, None, :]
+            prob = ShootingProblem(obj)
+            S = prob.interval_states(u)
+            Wt = _control_hessian_time(obj)
+            lays = [_Layout(prob, b) for b in range(B)]
+
+            def kkt(vals, tan):
+                _, _, gu = obj.control_energy(u)
+                for b in range(B):
+                    H, g, A, d = _model(prob, b, lays[b], vals, tan, gu[b], Wt)
+                    Hm, Am = _matrices(H, A, lays[b].size, d.size)
+                    _kkt_step(Hm, Am, g, d, np.ones(lays[b].size, bool), np.full(lays[b].size, 1e-6))
+
+            obj.gradient(u)
+            obj.value(u)
+            vals, tan = prob.linearize(S, u)
+            prob.calc(S, u)
+            times = {k: [] for k in ("gradient", "forward", "linearize", "trial", "kkt")}
+            for _ in range(3):
+                for name, fn in (("gradient", lambda: obj.gradient(u)), ("forward", lambda: obj.value(u)),
+                                 ("linearize", lambda: prob.linearize(S, u)), ("trial", lambda: prob.calc(S, u)),
+                                 ("kkt", lambda: kkt(vals, tan))):
+                    t = time.perf_counter()
+                    fn()
+                    times[name].append(time.perf_counter() - t)
+            m = {k: float(np.median(v)) for k, v in times.items()}
+            single = m["gradient"] + m["forward"]
+            gn = m["linearize"] + m["trial"] + m["kkt"]
+            print(f"| {B} | {precision} | {m['gradient']:.3f} | {m['forward']:.3f} | {single:.3f} | {m['linearize']:.3f} "
+                  f"| {m['trial']:.3f} | {m['kkt']:.3f} | {gn:.3f} | {gn / single:.0f}x |", flush=True)
+
+
 def main():
     import argparse
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--coarse-test2", type=float, nargs=3, metavar=("NODES", "T", "ITERATIONS"), default=None,
                     help="only Test 2 from u^s on a coarse arm over T (see coarse_test2)")
+    ap.add_argument("--cost", type=float, nargs=2, metavar=("NODES", "T"), default=None,
+                    help="only the cost of one iteration, B = 1 and 64, float64 and float32 (see cost_per_iteration)")
     args = ap.parse_args()
+    if args.cost:
+        cost_per_iteration(int(args.cost[0]), args.cost[1], (1, 64), ("float64", "float32"))
+        return
     if args.coarse_test2:
         nodes, T, its = args.coarse_test2
         coarse_test2(int(nodes), T, int(its))
