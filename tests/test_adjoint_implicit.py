@@ -263,3 +263,82 @@ def test_per_arm_parameters():
         pl, gl = DynamicObjective(ps, **kw, adjoint=adjoint).gradient(u)
         assert np.allclose(pl.total_J, pt.total_J, rtol=ROUNDOFF, atol=0)
         assert np.max(np.abs(gl - gt)) <= ROUNDOFF * np.max(np.abs(gt))
+
+
+# --- adaptive steps (issue 23, item 5): the differentiated map replays the accepted step sequence
+ADAPTIVE_RTOL = 1e-6     # _problem's arms at this rtol: each arm has rejections, arm 1 shrinks and regrows
+ADAPTIVE_FD_EPS = 1e-4   # 4x more and smaller solves than the fixed step: their round-off in J (~1e-13 of J)
+                         # gives 1e-6 relative noise at eps = 1e-6 (measured 1.1e-6), 5e-9 at 1e-4 (eps^2 ~1e-8)
+REPLAY_TIP = 1e-10       # the replay's final tip against the adaptive rollout's (both solve to <= 1e-10 l)
+
+
+def test_adaptive_schedule_has_rejections_and_is_replayed():
+    """With rtol the objective records each arm's accepted steps (levels, H = h / 2^level, each taken as
+    two halves): here rejections in both arms, arm 1's steps shrink and grow back; the taped replay
+    of that sequence ends where the adaptive rollout ends; a held all-h sequence is the fixed step's
+    map at 2 substeps (its halves), bit for bit."""
+    from warp_softarm.dynamics.implicit import ImplicitRollout
+
+    _, _, obj, u = _problem(rtol=ADAPTIVE_RTOL)
+    assert obj.adjoint == "tape" and obj.rtol == ADAPTIVE_RTOL
+    ro = ImplicitRollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps,
+                         lanes=0, rtol=ADAPTIVE_RTOL, schedule_capacity=1000)
+    ro.advance(obj.n_intervals)
+    ro.check()
+    counts, levels = ro.step_counts(), obj.schedules(u)
+    assert np.all(counts["rejected_steps"] > 0), counts
+    assert [len(s) for s in levels] == counts["accepted_steps"].tolist()
+    assert np.any(np.diff(levels[1]) > 0) and np.any(np.diff(levels[1]) < 0), levels[1]   # shrinks, grows back
+    assert [obj.step / 2.0 ** s.max() for s in levels] == counts["min_step"].tolist()
+    parts, curves = obj.forward(u, curves=True)
+    tip = ro.state.q.numpy()[:, -1]
+    assert np.max(np.abs(curves["tip"][:, -1] - tip)) < REPLAY_TIP
+    obj.hold_schedules(schedules=[np.zeros(obj.n_intervals, dtype=int)] * 2)
+    ph, gh = obj.gradient(u)
+    _, _, fixed, _ = _problem(substeps=2)
+    pf, gf = fixed.gradient(u)
+    assert np.array_equal(ph.total_J, pf.total_J) and np.array_equal(gh, gf)
+
+
+def test_adaptive_gradient_matches_central_differences():
+    """dJ/du through the adaptive step sequence (rejections in both arms) within GRAD_RTOL of central
+    differences of J with that sequence held (a rejection moving with u would make J jump)."""
+    _, _, obj, u = _problem(rtol=ADAPTIVE_RTOL)
+    parts, grad = obj.gradient(u)
+    held = obj.hold_schedules(u)
+    assert all(np.array_equal(a, b) for a, b in zip(held, obj.schedules(u)))
+    assert np.array_equal(obj.forward(u).total_J, parts.total_J)   # the value differentiated
+    for idx in [(0, 0, 3), (0, 1, 5), (1, 2, 7), (1, 1, 1), (0, 2, 9), (1, 0, 2), (1, 1, 4), (0, 1, 2)]:
+        plus, minus = u.copy(), u.copy()
+        plus[idx] += ADAPTIVE_FD_EPS
+        minus[idx] -= ADAPTIVE_FD_EPS
+        fd = (obj.forward(plus).total_J.sum() - obj.forward(minus).total_J.sum()) / (2 * ADAPTIVE_FD_EPS)
+        assert abs(grad[idx] - fd) <= GRAD_RTOL * max(abs(fd), 1e-12), (idx, grad[idx], fd)
+    assert np.all(grad[0, :, 2] == 0.0)
+
+
+def test_adaptive_gradient_batch_independence():
+    """An arm's adaptive step sequence, J and gradient do not depend on the other arms, bit for bit:
+    three arms, the same permuted, and each alone."""
+    _, _, obj, u = _problem(rtol=ADAPTIVE_RTOL, batch=3)
+    parts, grad = obj.gradient(u)
+    levels = obj.schedules(u)
+    perm = np.array([2, 0, 1])
+    _, _, objp, up = _problem(rtol=ADAPTIVE_RTOL, batch=3, rows=perm)
+    pp, gp = objp.gradient(up)
+    assert np.array_equal(pp.total_J, parts.total_J[perm]) and np.array_equal(gp, grad[perm])
+    for arm in range(3):
+        _, _, alone, ua = _problem(rtol=ADAPTIVE_RTOL, batch=3, rows=[arm])
+        pa, ga = alone.gradient(ua)
+        assert np.array_equal(alone.schedules(ua)[0], levels[arm])
+        assert np.array_equal(pa.total_J, parts.total_J[arm:arm + 1]) and np.array_equal(ga[0], grad[arm])
+
+
+def test_adaptive_objective_input_errors():
+    p = make_params(N)
+    with pytest.raises(InputError, match="adjoint"):
+        DynamicObjective(p, T=0.01, dt=1e-3, integrator="implicit", rtol=1e-5, adjoint="lanes")
+    with pytest.raises(InputError, match="rtol"):
+        DynamicObjective(p, T=0.01, dt=1e-3, rtol=1e-5)
+    with pytest.raises(InputError, match="rtol"):
+        DynamicObjective(p, T=0.01, dt=1e-3, integrator="implicit", rtol=-1.0)

@@ -127,7 +127,13 @@ class DynamicObjective(TapedAdjoint, FusedAdjoint, ImplicitPaths):
             count; fused as long as FUSED_SEGMENT_BUDGET_BYTES allows, in balanced segments).
         newton_iterations: fixed Newton iterations of the position projection.
         adjoint: "lanes" (hand-written adjoint kernel on vector lanes, default), "fused" (the same,
-            one arm per thread) or "tape" (wp.Tape replay, the reference).
+            one arm per thread) or "tape" (wp.Tape replay, the reference; the default and the only
+            one with ``rtol``).
+        rtol: the implicit integrator's adaptive steps (dynamics/implicit.py; None: the fixed step
+            dt / substeps). Each value and gradient runs the adaptive rollout of its u, records each
+            arm's accepted step sequence and differentiates the fixed-schedule map of that sequence
+            (the step sizes constants; control/adjoint_implicit.py); ``hold_schedules`` keeps one
+            sequence for later calls (central differences, a line search on one map).
         initial_state: (q, v), each (B, N+1, 2) or (N+1, 2), the state at t = 0 (default: rest at
             the straight shape). Every path (forward, lanes, fused, tape) starts from it; a
             receding-horizon plan starts from the plant's measured state (control/mpc.py).
@@ -147,15 +153,25 @@ class DynamicObjective(TapedAdjoint, FusedAdjoint, ImplicitPaths):
                  tau: float = 1e-4, control_dt: float | None = None, weights: Weights | None = None,
                  batch: int | None = None, substeps: int | None = None, segment_intervals: int | None = None,
                  newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
-                 adjoint: str = "lanes", initial_state=None, obstacle=None, obstacle_tau: float | None = None,
-                 obstacle_friction: float = 0.0, grasp_object=None, grasp_weight=None, integrator: str = "explicit"):
+                 adjoint: str | None = None, initial_state=None, obstacle=None, obstacle_tau: float | None = None,
+                 obstacle_friction: float = 0.0, grasp_object=None, grasp_weight=None, integrator: str = "explicit",
+                 rtol: float | None = None):
         self._arguments = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
-        if adjoint not in ADJOINTS:
-            raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
-        from warp_softarm.dynamics.integrator import INTEGRATORS
+        from warp_softarm.dynamics.integrator import INTEGRATORS, check_rtol
 
         if integrator not in INTEGRATORS:
             raise InputError("integrator", integrator, f"expected one of {INTEGRATORS}")
+        #: adaptive implicit steps (None: the fixed step): the differentiated map replays each arm's
+        #: accepted step sequence (control/adjoint_implicit.py), on the tape
+        self.rtol = check_rtol(rtol, integrator)
+        if adjoint is None:
+            adjoint = "lanes" if self.rtol is None else "tape"
+        if adjoint not in ADJOINTS:
+            raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
+        if self.rtol is not None and adjoint != "tape":
+            raise InputError("adjoint", adjoint, "adaptive implicit steps (rtol) are differentiated on the tape only "
+                                                 "(adjoint = \"tape\", the default with rtol); the fused adjoints "
+                                                 "take the fixed step")
         if integrator == "implicit" and (obstacle is not None or grasp_object is not None):
             raise InputError("integrator", integrator, "an obstacle or a grasp object is in the explicit integrator only")
         self.integrator = integrator

@@ -1,6 +1,13 @@
 """The implicit integrator's paths of DynamicObjective (``integrator="implicit"``): its rollout,
 the taped reference (control/kernels/implicit_taped.py) and the fused adjoint
-(control/kernels/implicit_adjoint.py: the implicit function theorem through each step's solve)."""
+(control/kernels/implicit_adjoint.py: the implicit function theorem through each step's solve).
+
+With ``rtol`` (adaptive steps, issue 23 item 5) a value or gradient at u first runs u's adaptive
+rollout (dynamics.implicit.ImplicitRollout, one arm per thread) and records each arm's accepted
+step sequence (``schedules``), then the tape replays and differentiates the fixed-schedule map of
+that sequence (the step sizes constants): the standard choice, exact for the map whose J the line
+searches see. ``hold_schedules`` keeps one sequence (central differences). The fused adjoints
+take the fixed step only (their kernels step every arm of a launch by the same h)."""
 
 from __future__ import annotations
 
@@ -13,6 +20,45 @@ from warp_softarm.control.functional import Parts
 
 class ImplicitPaths:
     """DynamicObjective's implicit rollout, replay and adjoints."""
+
+    #: with rtol: the per-arm step sequences every value and gradient uses instead of their u's own
+    #: (``hold_schedules``; None: each call runs the adaptive rollout of its u)
+    held_schedules = None
+
+    def schedules(self, u, *, allow_divergence: bool = False):
+        """With rtol: per arm the levels of the accepted steps of u's adaptive rollout
+        (dynamics.implicit.ImplicitRollout, one arm per thread: an arm's sequence is its own alone),
+        in order, step H = (dt / substeps) / 2^level, each taken as two halves. The differentiated map
+        replays them. An arm the adaptive step cannot advance raises SimulationDiverged, or with
+        ``allow_divergence`` gets None."""
+        from warp_softarm.dynamics.implicit import ImplicitRollout
+
+        if self.rtol is None:
+            return None
+        u = self.check_control(u)
+        capacity = 4 * self.n_intervals * self.substeps
+        while True:
+            ro = ImplicitRollout(self.model, self.tabulated(u), self.q0, targets=self.targets, dt=self.dt,
+                                 substeps=self.substeps, lanes=0, rtol=self.rtol, schedule_capacity=capacity)
+            ro.state.qd.assign(self._wp(self.v0, self.types.vec2))
+            ro.advance(self.n_intervals)
+            status = ro._base.status.numpy()
+            if status.any() and not allow_divergence:
+                ro.check()
+            found = ro.schedules()
+            if found is not None:
+                return [None if status[b] else levels for b, levels in enumerate(found)]
+            capacity = int(ro.step_counts()["accepted_steps"].max())
+
+    def hold_schedules(self, u=None, schedules=None):
+        """Hold the step sequences of u's adaptive rollout (or ``schedules`` as given) for every later
+        value and gradient: they are then one smooth map of u (central differences of J need that:
+        a rejection that moves with u changes the map by a jump). Neither: release. Returns them."""
+        self.held_schedules = None
+        if schedules is None and u is not None:
+            schedules = self.schedules(u)
+        self.held_schedules = None if schedules is None else [np.asarray(s, dtype=np.int64) for s in schedules]
+        return self.held_schedules
 
     def _implicit_adjoint(self):
         """The implicit integrator's rollout and adjoint (integrator="implicit"): the wp.Tape
@@ -29,9 +75,20 @@ class ImplicitPaths:
         """Parts (and dJ/du, or the curves) of the implicit rollout: the same arithmetic for the
         value, the gradient and the curves."""
         ro, a = self._implicit, self.weights
-        state, grad = ro.loss_and_gradient(u, gradient=gradient, allow_divergence=allow_divergence and not gradient,
-                                           frames=curves)
+        schedules, stopped = None, np.zeros(self.batch, dtype=bool)
+        if self.rtol is not None:
+            schedules = self.held_schedules
+            if schedules is None:
+                schedules = self.schedules(u, allow_divergence=allow_divergence and not gradient)
+            stopped = np.array([s is None for s in schedules])
+            # an arm the adaptive step cannot advance: J = inf (its replay on the fixed step's halves)
+            schedules = [np.zeros(self.n_intervals * self.substeps, dtype=np.int64) if s is None else s
+                         for s in schedules]
+        state, grad = ro.loss_and_gradient(u, gradient=gradient,
+                                           allow_divergence=(allow_divergence or stopped.any()) and not gradient,
+                                           frames=curves, schedules=schedules)
         last = ro.last
+        last["diverged"] = last["diverged"] | stopped
         ju_f, int_ju, grad_u = self.control_energy(u)
         int_jq, jv_final = last["int_jq"], last["jv_final"]
         total = np.where(last["diverged"], np.inf, state + a.control * int_ju)

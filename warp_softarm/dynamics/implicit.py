@@ -30,8 +30,10 @@ H times velocities. Rejected steps shrink, smooth ones grow back (to h at most: 
 the dt grid). A step rejected at the floor H = h / 2^(MAX_LEVEL - 1) raises SimulationDiverged
 naming the arm, the time and the reason. rtol = None: the fixed step above, unchanged. Global tip
 error ~ rtol^(2/3) (error per step ~ H^3; tests/test_implicit_integrator.py); issue 23's N = 200
-cases run at every rtol in 1e-3 ... 1e-6 (DEFAULT_RTOL below). The adjoints differentiate the
-fixed step only.
+cases run at every rtol in 1e-3 ... 1e-6 (DEFAULT_RTOL below). The adjoint through adaptive
+steps (``DynamicObjective(integrator="implicit", rtol=...)``, on the tape only) differentiates the
+fixed-schedule map of each arm's recorded accepted step sequence (``schedule_capacity``,
+``schedules()``; the step sizes constants); the fused adjoints take the fixed step only.
 
 Obstacles (issue 23, item 6): F_obs(y) (physics/contact.py) is part of F(y), its Hessian part of
 the Newton Jacobian (implicit_step.assemble_jacobian_contact); second order against the explicit
@@ -97,7 +99,8 @@ class ImplicitRollout:
     for a smaller batch; 0: one arm per thread); the lanes never mix, so it changes the speed only.
     ``rtol``: adaptive steps (module docstring; None: the fixed step), down to the floor
     h / 2^(max_level - 1); ``step_counts()`` then gives each arm's accepted and rejected steps and
-    its smallest and largest step. ``obstacle``: the Obstacle struct (physics/contact.obstacle_struct;
+    its smallest and largest step, and with ``schedule_capacity`` > 0 ``schedules()`` each arm's
+    accepted step sequence (the differentiated map's, control/adjoint_implicit.py). ``obstacle``: the Obstacle struct (physics/contact.obstacle_struct;
     None: none): its force F_obs(y) is in the step's midpoint force and its Hessian in the Newton
     Jacobian; contact damping (damping > 0) is the explicit integrator's only (an InputError).
     """
@@ -105,7 +108,7 @@ class ImplicitRollout:
     def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
                  max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE,
                  max_halvings: int = MAX_HALVINGS, lanes: int | None = None, rtol: float | None = None,
-                 max_level: int = MAX_LEVEL, obstacle=None):
+                 max_level: int = MAX_LEVEL, obstacle=None, schedule_capacity: int = 0):
         if obstacle is not None and float(obstacle.damping) > 0.0:
             # F_cd(q, v) would need its velocity and position derivatives in the Jacobian
             raise InputError("obstacle_friction", float(obstacle.damping),
@@ -161,6 +164,8 @@ class ImplicitRollout:
             self.hmax = wp.zeros(B, dtype=T.real, device=dev)
             self.fail_time = wp.zeros(B, dtype=T.real, device=dev)
             self.reason = wp.zeros(B, dtype=int, device=dev)
+            #: the levels of each arm's first schedule_capacity accepted steps, in order (``schedules()``)
+            self.schedule = wp.zeros((B, max(0, int(schedule_capacity))), dtype=int, device=dev)
         self.steps_done = 0
         self.time = 0.0
 
@@ -189,7 +194,7 @@ class ImplicitRollout:
             common.append(T.real(self.rtol))
             saved = [self.s_q, self.s_v, self.s_vh, self.s_lam, self.b_q, self.b_v, self.level]
             counts = [b.status, b.constraint_error, self.newton, self.factors, self.accepted, self.rejected,
-                      self.hmin, self.hmax, self.fail_time, self.reason]
+                      self.hmin, self.hmax, self.fail_time, self.reason, self.schedule]
             if self.lanes == 0:
                 wp.launch(self.kernels.advance_arms_adaptive, dim=self.batch,
                           inputs=[m.joint, T.real(m.link_length), m.nodes, b.u_values, b.u_times, *common,
@@ -267,6 +272,17 @@ class ImplicitRollout:
     def halved_steps(self) -> np.ndarray:
         """Per arm, the steps redone as two halves since the start (Newton failed at their size)."""
         return self.halved.numpy().astype(np.int64)
+
+    def schedules(self) -> list[np.ndarray] | None:
+        """Adaptive steps recorded (``schedule_capacity`` > 0): per arm the levels of its accepted steps
+        since the start, in order (step H = step / 2^level, integrated as two halves of H/2); None where
+        an arm took more steps than the capacity (or at a fixed step)."""
+        if self.rtol is None:
+            return None
+        counts, levels = self.accepted.numpy(), self.schedule.numpy()
+        if counts.max(initial=0) > levels.shape[1]:
+            return None
+        return [levels[b, :counts[b]].astype(np.int64) for b in range(self.batch)]
 
     def step_counts(self) -> dict[str, np.ndarray] | None:
         """Adaptive steps (rtol set): per arm the accepted and rejected steps and the smallest and

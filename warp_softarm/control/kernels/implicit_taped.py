@@ -21,6 +21,14 @@ residual is written as per-node kernels (midpoint and mean velocity, the conserv
 taped_step, the friction, the residual rows) that Warp's autodiff differentiates on a second
 tape seeded with -xi. Exact for the converged solve; the forward solves to a tight tolerance so
 that the map is smooth at round-off.
+
+Adaptive steps (issue 23, item 5; ``loss_and_gradient(schedules=...)``): each arm replays the
+accepted step sequence an adaptive run recorded (dynamics.implicit.ImplicitRollout.schedules(): a
+level per accepted step H = h / 2^level, taken as its two halves as advance_adaptive keeps them),
+the step sizes held constant: the map differentiated is the fixed-schedule map of that sequence
+(a rejection moving with u would change it by a jump; central differences hold the sequence). One
+tape per arm (B = 1), so an arm's loss and gradient are those of the arm alone, bit for bit; an
+all-h sequence is the fixed step at 2 substeps, bit for bit (tests/test_adjoint_implicit.py).
 """
 
 
@@ -201,6 +209,32 @@ def _segment(times: np.ndarray, t: float) -> tuple[int, int, float]:
     return lo, lo + 1, float((t - times[lo]) / (times[lo + 1] - times[lo]))
 
 
+def schedule_steps(levels, h: float, substeps: int, intervals: int):
+    """(plan, frame_steps) of an adaptive step sequence: ``levels`` the accepted steps' levels in order
+    (H = h / 2^level, each integrated as two halves, dynamics/kernels/implicit_step.advance_adaptive),
+    plan the (start time, size) of every half step, frame_steps[f] the number of steps to output
+    frame f (t = f dt, dt = substeps h). Raises ValueError where the levels do not tile the horizon
+    in aligned dyadic steps."""
+    levels = [int(x) for x in levels]
+    top = max(levels, default=0) + 1
+    whole = 1 << top  # ticks of h / 2^top per step h
+    plan, frame_steps, j, tick = [], [0], 0, 0
+    for lv in levels:
+        span = whole >> lv
+        if lv < 0 or tick % span:
+            raise ValueError(f"level {lv} at tick {tick}/{whole} of step {j}: not an aligned dyadic step")
+        for half in (0, 1):
+            plan.append(((j + (tick + half * (span // 2)) / whole) * h, h / (1 << (lv + 1))))
+        tick += span
+        if tick == whole:
+            j, tick = j + 1, 0
+            if j % substeps == 0:
+                frame_steps.append(len(plan))
+    if j != intervals * substeps or tick:
+        raise ValueError(f"the levels cover {j + tick / whole} steps h, not {intervals * substeps}")
+    return plan, frame_steps
+
+
 class ImplicitTapedRollout:
     """Loss and gradient (w.r.t. the control samples) of an implicit rollout from rest.
 
@@ -241,20 +275,72 @@ class ImplicitTapedRollout:
         return wp.zeros((self.batch, n1), dtype=dtype, device=self.model.device, requires_grad=grad)
 
     def loss_and_gradient(self, values: np.ndarray, *, gradient: bool = True, allow_divergence: bool = False,
-                          frames: bool = False):
+                          frames: bool = False, schedules=None):
         """(loss (B,), d sum(loss) / d values, shaped like values) for control samples ``values``.
 
         After a call ``self.last`` holds per-arm ``int_jq`` (sum_f c_f J_q(t_f)), ``jv_final``,
         ``diverged`` (bool; with ``allow_divergence`` such an arm's loss is inf instead of an error)
-        and, with ``frames``, ``tip`` (B, F, 2) and ``jv`` (B, F) at the output frames."""
+        and, with ``frames``, ``tip`` (B, F, 2) and ``jv`` (B, F) at the output frames.
+
+        ``schedules`` (None: every arm the uniform steps h = dt / substeps): per arm the levels of an
+        adaptive run's accepted steps (dynamics.implicit.ImplicitRollout.schedules()); arm b then
+        takes that sequence, each accepted H = h / 2^level as its two halves (:func:`schedule_steps`),
+        the step sizes constants of the map. Each arm runs on its own tape (its steps are its own),
+        so its loss and gradient are those of the arm alone, bit for bit."""
+        if schedules is not None:
+            return self._scheduled(values, schedules, gradient=gradient, allow_divergence=allow_divergence,
+                                   frames=frames)
+        steps = self.intervals * self.substeps
+        plan = [(i * self.h, self.h) for i in range(steps)]
+        return self._run(values, plan, [f * self.substeps for f in range(self.intervals + 1)], gradient=gradient,
+                         allow_divergence=allow_divergence, frames=frames)
+
+    def _scheduled(self, values, schedules, *, gradient, allow_divergence, frames):
+        """loss_and_gradient of per-arm step sequences: one B = 1 tape per arm."""
+        if len(schedules) != self.batch:
+            raise ValueError(f"expected {self.batch} schedules, got {len(schedules)}")
+        vals = np.broadcast_to(values, self.u_shape)
+        outs, grads, lasts = [], [], []
+        for b, levels in enumerate(schedules):
+            sub = self._arm(b)
+            plan, frame_steps = schedule_steps(levels, self.h, self.substeps, self.intervals)
+            out, grad = sub._run(vals[b:b + 1], plan, frame_steps, gradient=gradient,
+                                 allow_divergence=allow_divergence, frames=frames, arm=b)
+            outs.append(out)
+            grads.append(grad)
+            lasts.append(sub.last)
+        self.last = {key: np.concatenate([x[key] for x in lasts]) for key in lasts[0]}
+        return np.concatenate(outs), (np.concatenate(grads) if gradient else None)
+
+    def _arm(self, b: int) -> "ImplicitTapedRollout":
+        """Arm b's rollout alone (its joint row, start, target and control samples), kept."""
+        import dataclasses
+
+        self._arms = getattr(self, "_arms", {})
+        if b not in self._arms:
+            m = self.model
+            pb = b % m.joint.shape[0]
+            model = dataclasses.replace(m, params=[m.params[pb % len(m.params)]], joint=m.joint[pb:pb + 1])
+            control = _pytypes.SimpleNamespace(times=self.times, values=np.zeros((1,) + tuple(self.u_shape[1:])))
+            tg = self.targets.numpy()
+            self._arms[b] = ImplicitTapedRollout(model, control, self.q0[b:b + 1], v0=self.v0[b:b + 1],
+                                                 targets=tg[b % tg.shape[0]:b % tg.shape[0] + 1], dt=self.dt,
+                                                 substeps=self.substeps, intervals=self.intervals,
+                                                 distance_weight=self.a_q, kinetic_weight=self.a_v)
+        return self._arms[b]
+
+    def _run(self, values, plan, frame_steps, *, gradient, allow_divergence, frames, arm=0):
+        """The taped rollout of the steps ``plan`` ((start time, size) each, every arm the same) with
+        the output frames after steps ``frame_steps`` (frame f: the state after frame_steps[f] steps).
+        ``arm``: the batch row of this rollout's first arm (error messages)."""
         T, m, k, ts = self.T, self.model, self.k, self.ts
-        dev, B, n, h = m.device, self.batch, m.nodes, self.h
+        dev, B, n = m.device, self.batch, m.nodes
         n1 = n + 1
-        l_real, h_real = T.real(m.link_length), T.real(h)
+        l_real = T.real(m.link_length)
         u = wp.array(np.ascontiguousarray(np.broadcast_to(values, self.u_shape), dtype=T.np_dtype), dtype=T.real,
                      device=dev, requires_grad=True)
         u_times = wp.array(self.times.astype(T.np_dtype), dtype=T.real, device=dev)
-        steps = self.intervals * self.substeps
+        frame_of = {s: f for f, s in enumerate(frame_steps) if f > 0}
         q = [wp.array(self.q0, dtype=T.vec2, device=dev, requires_grad=True)]
         v = [wp.array(self.v0, dtype=T.vec2, device=dev, requires_grad=True)]
         lam_prev = self._rows(T.real)
@@ -270,12 +356,13 @@ class ImplicitTapedRollout:
         tape = wp.Tape()
         with tape:
             wp.launch(ts.tip_target_distance, dim=B, inputs=[q[0], self.targets, n, 0], outputs=[jq], device=dev)
-            for i in range(steps):
+            for i, (t0, h) in enumerate(plan):
+                h_real = T.real(h)
                 x, lam = self._rows(T.vec2, grad=True), self._rows(T.real, grad=True)
                 wp.launch(k.copy_state, dim=(B, n1), inputs=[q[i], v[i], lam_prev],
                           outputs=[x, scratch["v_tmp"], lam], device=dev, record_tape=False)
                 wp.launch(self.step_kernel, dim=B,
-                          inputs=[m.joint, l_real, n, u, u_times, T.real(i * h), h_real, 1, i,
+                          inputs=[m.joint, l_real, n, u, u_times, T.real(t0), h_real, 1, i,
                                   *[T.real(x) for x in taped_tolerances(T, n)],
                                   TAPED_MAX_NEWTON,
                                   T.real(0.05), 0, x, scratch["v_tmp"], lam, scratch["target"],
@@ -284,7 +371,8 @@ class ImplicitTapedRollout:
                           outputs=[scratch["sigma"], status, cerr, counts[0], counts[1], counts[2]], device=dev,
                           record_tape=False)
                 if gradient:
-                    tape.record_func(self._solve_adjoint(u, u_times, i, q[i], v[i], x, lam), [q[i], v[i], x, lam])
+                    tape.record_func(self._solve_adjoint(u, u_times, t0, h, q[i], v[i], x, lam),
+                                     [q[i], v[i], x, lam])
                 vs = self._rows(T.vec2, grad=True)
                 wp.launch(k.velocity_rows, dim=(B, n1), inputs=[m.joint, n, h_real, q[i], v[i], x, lam],
                           outputs=[vs], device=dev)
@@ -297,8 +385,8 @@ class ImplicitTapedRollout:
                 q.append(x)
                 v.append(v_next)
                 lam_prev = lam
-                if (i + 1) % self.substeps == 0:
-                    wp.launch(ts.tip_target_distance, dim=B, inputs=[x, self.targets, n, (i + 1) // self.substeps],
+                if i + 1 in frame_of:
+                    wp.launch(ts.tip_target_distance, dim=B, inputs=[x, self.targets, n, frame_of[i + 1]],
                               outputs=[jq], device=dev)
             wp.launch(ts.segment_loss, dim=B,
                       inputs=[m.joint, n, self.frame_weights, T.real(self.a_q), T.real(self.a_v), jq, v[-1]],
@@ -310,15 +398,16 @@ class ImplicitTapedRollout:
         out = loss.numpy().astype(np.float64)
         self.last = {"int_jq": fw @ jq_np, "jv_final": self._kinetic(v[-1]), "diverged": status_np != 0}
         if frames:
-            fr = [q[f * self.substeps].numpy() for f in range(self.intervals + 1)]
+            fr = [q[s].numpy() for s in frame_steps]
             self.last["tip"] = np.stack([x[:, -1] for x in fr], axis=1).astype(np.float64)
-            self.last["jv"] = np.stack([self._kinetic(v[f * self.substeps]) for f in range(self.intervals + 1)], axis=1)
+            self.last["jv"] = np.stack([self._kinetic(v[s]) for s in frame_steps], axis=1)
         if bad.size and not allow_divergence:
-            raise SimulationDiverged(f"arm {int(bad[0])}: the taped implicit step h = {h:.3g} from t = {(status.numpy()[bad[0]] - 1) * h:.6g} did not converge (last residual/update {cerr.numpy()[bad[0]]:.3g})")
+            t_fail, h_fail = plan[status_np[bad[0]] - 1]
+            raise SimulationDiverged(f"arm {arm + int(bad[0])}: the taped implicit step h = {h_fail:.3g} from t = {t_fail:.6g} did not converge (last residual/update {cerr.numpy()[bad[0]]:.3g})")
         if bad.size:
             out = np.where(status_np != 0, np.inf, out)
             if gradient:
-                raise SimulationDiverged(f"arm {int(bad[0])}: the taped implicit step did not converge")
+                raise SimulationDiverged(f"arm {arm + int(bad[0])}: the taped implicit step did not converge")
         if not gradient:
             tape.reset()
             return out, None
@@ -334,12 +423,12 @@ class ImplicitTapedRollout:
         m = mass[np.arange(self.batch) % mass.shape[0]]
         return 0.5 * np.einsum("bk,bk->b", m[:, 1:], np.sum(vv[:, 1:] ** 2, axis=-1))
 
-    def _solve_adjoint(self, u, u_times, i, q_i, v_i, x, lam):
-        """The implicit-function adjoint of step i's solve (module docstring)."""
+    def _solve_adjoint(self, u, u_times, t0, h, q_i, v_i, x, lam):
+        """The implicit-function adjoint of the solve of the step of size h from t0 (module docstring)."""
         T, m, k, ts = self.T, self.model, self.k, self.ts
-        dev, B, n, h = m.device, self.batch, m.nodes, self.h
+        dev, B, n = m.device, self.batch, m.nodes
         n1 = n + 1
-        t_mid = i * h + 0.5 * h
+        t_mid = t0 + 0.5 * h
         lo, hi, w = _segment(self.times, t_mid)
 
         def backward():

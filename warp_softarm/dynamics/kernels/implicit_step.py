@@ -819,7 +819,8 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                          newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
                          accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
                          hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R),
-                         fail_time_out: wp.array(dtype=R), reason_out: wp.array(dtype=int)):
+                         fail_time_out: wp.array(dtype=R), reason_out: wp.array(dtype=int),
+                         schedule_out: wp.array2d(dtype=int)):
         """``steps`` output sub-intervals of size ``step`` (= h_max) with error-controlled steps (issue 23).
 
         Step doubling: a step H = step / 2^level is taken once whole and once as two halves from the
@@ -831,7 +832,10 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         2^max_level). A step rejected at the floor stops the arm:
         status = its global step + 1, fail_time_out the time, reason_out 1 (Newton failed) or 2
         (error above tolerance). The level is per arm (per lane) and carried between launches in
-        level_io, so a batch integrates every arm as it would alone.
+        level_io, so a batch integrates every arm as it would alone. The accepted steps' levels are
+        recorded in order: schedule_out[arm, a] = the level of the arm's a-th accepted step since the
+        start (a = accepted_out + those of this launch), where a < schedule_out.shape[1] (width 0: none
+        recorded); the differentiated map replays that sequence (control/kernels/implicit_taped.py).
         """
         zero = zero_like(joint[pa, 0].inv_mass)
         one = splat(zero, R(1.0))
@@ -947,6 +951,11 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                                 if e <= R(1.0):
                                     # accepted
                                     worst = with_lane(worst, lane, wp.max(lane_value(worst, lane), lane_value(cres, lane)))
+                                    if L.owns(i, lane, batch) != 0:
+                                        arm = L.arm_of(i, lane, batch)
+                                        slot = accepted_out[arm] + int(lane_value(accepted, lane))
+                                        if slot < schedule_out.shape[1]:
+                                            schedule_out[arm, slot] = lv
                                     accepted = with_lane(accepted, lane, lane_value(accepted, lane) + R(1.0))
                                     if lane_value(hmax, lane) == R(0.0):
                                         hmin = with_lane(hmin, lane, hh)
@@ -1051,7 +1060,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
             accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
             hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R),
-            fail_time_out: wp.array(dtype=R), reason_out: wp.array(dtype=int),
+            fail_time_out: wp.array(dtype=R), reason_out: wp.array(dtype=int), schedule_out: wp.array2d(dtype=int),
         ):
             """advance_adaptive of every arm, one thread per arm."""
             arm = wp.tid()
@@ -1060,7 +1069,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                              rtol, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, band, rhs, cp, dp,
                              sigma_out, s_q, s_v, s_vh, s_lam, b_q, b_v, level_io, status_out, constraint_error_out,
                              newton_out, factor_out, accepted_out, rejected_out, hmin_out, hmax_out, fail_time_out,
-                             reason_out)
+                             reason_out, schedule_out)
 
         names["advance_arms_adaptive"] = advance_arms_adaptive
         return _pytypes.SimpleNamespace(**names)
@@ -1148,7 +1157,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R), newton_out: wp.array(dtype=int),
         factor_out: wp.array(dtype=int), accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
         hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R), fail_time_out: wp.array(dtype=R),
-        reason_out: wp.array(dtype=int),
+        reason_out: wp.array(dtype=int), schedule_out: wp.array2d(dtype=int),
     ):
         """advance_adaptive of the K arms g*K .. g*K+K-1 (one thread per group)."""
         g = wp.tid()
@@ -1159,7 +1168,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                          constraint_tol, newton_tol, max_newton, chord_rate, max_level, rtol, q, qd, lam, target,
                          q_old, v_old, y, vh, force, fric, band, work, rhs, cp, dp, sigma, s_q, s_v, s_vh, s_lam,
                          b_q, b_v, level_io, status_out, constraint_error_out, newton_out, factor_out, accepted_out,
-                         rejected_out, hmin_out, hmax_out, fail_time_out, reason_out)
+                         rejected_out, hmin_out, hmax_out, fail_time_out, reason_out, schedule_out)
         store_lanes(q, g, batch, n, q_arms)
         store_lanes(qd, g, batch, n, qd_arms)
         store_reals(sigma, g, batch, n, sigma_arms)
