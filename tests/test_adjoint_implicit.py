@@ -342,3 +342,22 @@ def test_adaptive_objective_input_errors():
         DynamicObjective(p, T=0.01, dt=1e-3, rtol=1e-5)
     with pytest.raises(InputError, match="rtol"):
         DynamicObjective(p, T=0.01, dt=1e-3, integrator="implicit", rtol=-1.0)
+
+
+def test_softarm_control_rtol_flag(tmp_path):
+    """softarm control --integrator implicit --rtol: the objective's rollouts take adaptive steps and its
+    gradient the tape through them; result.json reports rtol and u^d's steps; a bad rtol, or rtol
+    with the explicit integrator, exits 2."""
+    import json
+
+    from warp_softarm.cli import main
+
+    out = tmp_path / "adaptive"
+    args = ["control", "--nodes", "10", "--T", "0.02", "--max-iterations", "2", "--no-figures", "--no-recording"]
+    assert main(args + ["--integrator", "implicit", "--rtol", "1e-6", "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["integrator"] == "implicit" and result["rtol"] == 1e-6 and result["adjoint"] == "tape"
+    assert result["accepted_steps"] > 20 and result["min_step"] < 1e-3   # 20 output intervals: steps below dt
+    assert result["total_J"] <= result["static"]["total_J"]
+    assert main(args + ["--integrator", "implicit", "--rtol", "-1", "--out", str(tmp_path / "b")]) == 2
+    assert main(args + ["--rtol", "1e-5", "--out", str(tmp_path / "c")]) == 2

@@ -100,6 +100,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--integrator", choices=("explicit", "implicit"), default=None,
                         help="time integrator of the dynamics and their adjoint: explicit (RATTLE, the default) or "
                              "implicit (midpoint-force RATTLE, step set by accuracy; reaching only, docs/dynamics.md)")
+    parser.add_argument("--rtol", nargs="?", const="default", default=None, metavar="RTOL",
+                        help="adaptive implicit steps (--integrator implicit), as softarm simulate's: the rollouts take "
+                             "error-controlled steps and the gradient differentiates each one's accepted step "
+                             "sequence, on the tape (docs/dynamics.md); --rtol alone: dynamics.implicit.DEFAULT_RTOL")
     grasp = parser.add_argument_group("dynamic grasping (a grasp preset, or --object)")
     add_object_arguments(grasp, "object to grasp (default: the grasp preset's; none for a control preset)")
     grasp.add_argument("--obstacle-friction", type=float, default=0.0,
@@ -331,13 +335,17 @@ def run(args, timer):
     integrator = args.integrator or "explicit"
     if problem is not None and integrator != "explicit":
         raise InputError("--integrator", integrator, "dynamic grasping (an obstacle) is in the explicit integrator only")
+    from warp_softarm.commands.simulate import rtol_flag
+
+    rtol = None if args.rtol is None else rtol_flag(args.rtol, integrator)
     if problem is not None:
         return _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights)
     # compile (or load from the kernel cache) outside the timed region
     p0 = params[0]
-    warm = DynamicObjective(p0, targets[:1], T=dt, dt=dt, tau=tau, substeps=1, integrator=integrator)
+    warm = DynamicObjective(p0, targets[:1], T=dt, dt=dt, tau=tau, substeps=1, integrator=integrator, rtol=rtol)
     warm.gradient(warm.constant_control(np.zeros(p0.nodes + 1)))
-    simulate(p0, np.zeros(p0.nodes + 1), T=dt, dt=dt, substeps=1, device=args.device, integrator=integrator)
+    simulate(p0, np.zeros(p0.nodes + 1), T=dt, dt=dt, substeps=1, device=args.device, integrator=integrator,
+             rtol=rtol)
     solve_reach(p0, targets[:1], tau=tau, max_iterations=0, n_starts=1, device=args.device)
     substeps = args.substeps
     max_iterations = MAX_ITERATIONS if args.max_iterations is None else args.max_iterations
@@ -348,7 +356,7 @@ def run(args, timer):
                                      max_iterations=max_iterations, gtol=gtol, ftol=args.ftol or 0.0,
                                      segment_intervals=args.segment_intervals, substeps=substeps,
                                      device=args.device, callback=_progress, integrator=integrator,
-                                     transcription=args.transcription, intervals=args.intervals)
+                                     transcription=args.transcription, intervals=args.intervals, rtol=rtol)
     obj, res = cmp.objective, cmp.result
     tgt = obj.targets
     dyn = _summary(cmp.traj_dynamic, tau, obj.weights, res.iterations, res.wall_seconds, tgt)
@@ -383,6 +391,10 @@ def run(args, timer):
                    "gtol": gtol, "ftol": args.ftol},
     }
     ts, td = cmp.traj_static, cmp.traj_dynamic
+    if rtol is not None:
+        # the adaptive steps of u^d's simulation (summed over the arms), as softarm simulate reports them
+        result.update({"rtol": rtol, "adjoint": obj.adjoint,
+                       **{k: td.stable_step[k] for k in ("accepted_steps", "rejected_steps", "min_step", "max_step")}})
     arrays = {"s": p0.s, "t": td.t, "control_times": obj.control_times, "u_static": cmp.static.u,
               "u_dynamic": cmp.u_dynamic}
     for tag, tr in (("static", ts), ("dynamic", td)):

@@ -35,6 +35,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def rtol_flag(value: str, integrator: str) -> float:
+    """``--rtol [RTOL]``'s value ("default": dynamics.implicit.DEFAULT_RTOL); an InputError naming
+    --rtol where it is not a positive number or the integrator is not the implicit one."""
+    from warp_softarm.dynamics.implicit import DEFAULT_RTOL
+    from warp_softarm.dynamics.integrator import check_rtol
+    from warp_softarm.errors import InputError
+
+    if value == "default":
+        rtol = DEFAULT_RTOL
+    else:
+        try:
+            rtol = float(value)
+        except ValueError:
+            raise InputError("--rtol", value, "expected a positive number") from None
+    return check_rtol(rtol, integrator, "--rtol")
+
+
 def _per_arm(x):
     x = np.asarray(x)
     return x[0].tolist() if x.shape[0] == 1 else x.tolist()
@@ -55,19 +72,7 @@ def run(args, timer):
     for name, v in (("--substeps", substeps), ("--record-every", record_every)):
         if v is not None and v < 1:
             raise InputError(name, v, "must be >= 1")
-    rtol = setup.rtol
-    if args.rtol is not None:
-        from warp_softarm.dynamics.implicit import DEFAULT_RTOL
-        from warp_softarm.dynamics.integrator import check_rtol
-
-        if args.rtol == "default":
-            rtol = DEFAULT_RTOL
-        else:
-            try:
-                rtol = float(args.rtol)
-            except ValueError:
-                raise InputError("--rtol", args.rtol, "expected a positive number") from None
-        rtol = check_rtol(rtol, setup.integrator, "--rtol")
+    rtol = setup.rtol if args.rtol is None else rtol_flag(args.rtol, setup.integrator)
     kwargs = dict(T=setup.T, dt=setup.dt, targets=setup.targets, initial_kappa=setup.initial_kappa,
                   precision=precision, device=args.device, substeps=substeps, record_every=record_every,
                   integrator=setup.integrator, rtol=rtol)

@@ -628,9 +628,10 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
                            gtol: float = GTOL, ftol: float = 0.0, segment_intervals: int | None = None,
                            substeps: int | None = None, device: str = "cpu", callback=None,
                            integrator: str = "explicit", transcription: str = "single",
-                           intervals: int | None = None) -> Comparison:
+                           intervals: int | None = None, rtol: float | None = None) -> Comparison:
     """u^s from the static Test (solve_reach), u^d by optimize_control from u^s, both simulated
-    (with ``integrator``'s dynamics and adjoint, DynamicObjective(integrator=...))."""
+    (with ``integrator``'s dynamics and adjoint, DynamicObjective(integrator=...); ``rtol``: the
+    implicit integrator's adaptive steps, in the objective and the simulations)."""
     from warp_softarm.dynamics.integrator import simulate
     from warp_softarm.statics.reach import solve_reach
 
@@ -644,7 +645,7 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
     static_seconds = time.perf_counter() - t0
     obj = DynamicObjective(plist, tgt, T=T, dt=dt, tau=tau, control_dt=control_dt, weights=weights,
                            segment_intervals=segment_intervals, substeps=substeps, device=device,
-                           integrator=integrator)
+                           integrator=integrator, rtol=rtol)
     u_s = obj.constant_control(static.u)
     if substeps is None:
         obj = obj.with_converging_step(u_s)  # the implicit fixed-step map: smaller steps where Newton fails
@@ -653,5 +654,5 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
     trajs = []
     for u in (u_s, res.u):
         trajs.append(simulate(plist, obj.tabulated(u), T=T, dt=dt, targets=obj.targets, substeps=obj.substeps,
-                              device=device, integrator=integrator))
+                              device=device, integrator=integrator, rtol=rtol))
     return Comparison(obj, static, static_seconds, res, u_s, res.u, trajs[0], trajs[1])
