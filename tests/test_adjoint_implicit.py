@@ -361,3 +361,23 @@ def test_softarm_control_rtol_flag(tmp_path):
     assert result["total_J"] <= result["static"]["total_J"]
     assert main(args + ["--integrator", "implicit", "--rtol", "-1", "--out", str(tmp_path / "b")]) == 2
     assert main(args + ["--rtol", "1e-5", "--out", str(tmp_path / "c")]) == 2
+
+
+def test_softarm_mpc_plans_with_adaptive_implicit_steps(tmp_path):
+    """softarm mpc --integrator implicit --rtol: the plans' objective takes the adaptive steps (its
+    gradient the tape through them), result.json says so; --rtol with explicit plans exits 2."""
+    import json
+    from pathlib import Path
+
+    import warp_softarm
+    from warp_softarm.cli import main
+
+    cfg = Path(warp_softarm.__file__).parent / "examples" / "mpc_moving_target.toml"
+    args = ["mpc", "--config", str(cfg), "--nodes", "10", "--T", "0.1", "--horizon", "0.05", "--replan-interval",
+            "0.05", "--iterations", "2", "--no-figures"]
+    out = tmp_path / "mpc"
+    assert main(args + ["--integrator", "implicit", "--rtol", "1e-6", "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["plan_integrator"] == "implicit" and result["plan_rtol"] == 1e-6 and result["plans"] == 2
+    assert all(np.isfinite(result["total_J"])) and all(np.isfinite(result["open_loop"]["total_J"]))
+    assert main(args + ["--rtol", "1e-6", "--out", str(tmp_path / "e")]) == 2

@@ -60,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the plans' model: explicit (RATTLE, default) or implicit (midpoint-force RATTLE, its "
                              "adjoint control/kernels/implicit_adjoint.py); overrides the config key; the plants "
                              "stay explicit")
+    parser.add_argument("--rtol", nargs="?", const="default", default=None, metavar="RTOL",
+                        help="the implicit plans' adaptive steps (--integrator implicit; their gradient: the tape through "
+                             "each rollout's accepted steps, docs/dynamics.md); --rtol alone: "
+                             "dynamics.implicit.DEFAULT_RTOL; default: the config's rtol, else the fixed step")
     parser.add_argument("--open-loop-iterations", type=int, default=None,
                         help="override mpc.open_loop_iterations (default: iterations x plans)")
 
@@ -265,6 +269,9 @@ def run(args, timer):
     if len(scenarios) == 1 and B > 1:
         scenarios = scenarios * B
     targets0 = np.broadcast_to(setup.targets, (B, 2)).copy()
+    from warp_softarm.commands.simulate import rtol_flag
+
+    rtol = setup.rtol if args.rtol is None else rtol_flag(args.rtol, setup.integrator)
     p0 = params[0]
     model = params if len(params) > 1 else p0
     # compile (or load from the kernel cache) outside the timed region: the same batch, two output
@@ -273,11 +280,12 @@ def run(args, timer):
     warm = [Scenario(impulse=Impulse(0.0, (1.0, 1.0), (1e-9, 0.0)))] * B
     run_mpc(model, warm, targets=targets0, T=2 * dt, dt=dt, tau=setup.tau,
             settings=MPCSettings(horizon=dt, replan_interval=dt, iterations=1, control_dt=dt, open_loop_iterations=1),
-            substeps=setup.substeps, device=args.device, start="rest", integrator=setup.integrator)
+            substeps=setup.substeps, device=args.device, start="rest", integrator=setup.integrator, rtol=rtol)
     with timer:
         res = run_mpc(model, scenarios, targets=targets0, T=setup.T, dt=dt, tau=setup.tau, settings=settings,
                       substeps=setup.substeps, start=start, device=args.device, callback=_progress,
-                      record_plans=not args.no_recording, settings_prefix="mpc.", integrator=setup.integrator)
+                      record_plans=not args.no_recording, settings_prefix="mpc.", integrator=setup.integrator,
+                      rtol=rtol)
     st = res.settings
     weights = Weights.paper(setup.tau)
     ol = res.open_result
@@ -295,6 +303,7 @@ def run(args, timer):
         "closed_loop_cpu_seconds": res.closed_loop_cpu_seconds,
         "replan_cpu_seconds": float(np.median(res.replan_cpu_seconds)),
         "plans": len(res.plans), "plan_nodes": res.plan_nodes, "plan_integrator": res.plan_integrator,
+        "plan_rtol": res.plan_rtol,
         "plan_iterations": st.iterations, "plan_substeps": res.substeps,
         "plan_iterations_done": [p.iterations.tolist() for p in res.plans],
         "mpc": {"horizon": st.horizon, "replan_interval": st.replan_interval, "iterations": st.iterations,

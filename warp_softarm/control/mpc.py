@@ -482,6 +482,8 @@ class MPCResult:
     substeps: int
     plan_params: list = dataclasses.field(default_factory=list)
     plan_integrator: str = "explicit"
+    #: the plans' adaptive implicit steps (None: the fixed step)
+    plan_rtol: float | None = None
     replan_cpu_seconds: np.ndarray | None = None
     closed_loop_cpu_seconds: float | None = None
 
@@ -528,7 +530,8 @@ def predict(obj: DynamicObjective, u: np.ndarray, stride: int = 1) -> dict:
     if obj.integrator == "implicit":
         from warp_softarm.dynamics.implicit import ImplicitRollout
 
-        ro = ImplicitRollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps)
+        ro = ImplicitRollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps,
+                             rtol=obj.rtol)
     else:
         ro = Rollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps,
                      max_newton=obj.newton_iterations)
@@ -566,7 +569,7 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
             tau: float = 1e-4, weights: Weights | None = None, settings: MPCSettings = MPCSettings(),
             substeps: int | None = None, u0=None, start: str = "rest", device: str = "cpu", callback=None,
             record_plans: bool = False, plan_stride: int = 10, settings_prefix: str = "",
-            integrator: str = "explicit") -> MPCResult:
+            integrator: str = "explicit", rtol: float | None = None) -> MPCResult:
     """The closed loop and the open-loop baseline on B = len(scenarios) disturbed plants (module docstring).
 
     Args:
@@ -585,6 +588,9 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
         integrator: the plans' (their DynamicObjective(integrator=...) and predictions) and the open
             loop's: "explicit" (at the planning arm's stability step) or "implicit" (at its accuracy
             step); the plants stay the explicit RATTLE simulation.
+        rtol: the implicit plans' adaptive steps (DynamicObjective(rtol=...): the tape through each
+            rollout's accepted step sequence; their predictions and the open loop's too); None: the
+            fixed step.
     """
     for name, v in (("T", T), ("dt", dt), ("tau", tau)):
         _positive(v, name)
@@ -598,7 +604,8 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
     B = len(scenarios)
     tgt0 = np.broadcast_to(np.asarray(targets, dtype=np.float64).reshape(-1, 2), (B, 2)).copy()
     weights = weights or Weights.paper(tau)
-    common = dict(dt=dt, tau=tau, weights=weights, control_dt=st.control_dt, device=device, integrator=integrator)
+    common = dict(dt=dt, tau=tau, weights=weights, control_dt=st.control_dt, device=device, integrator=integrator,
+                  rtol=rtol)
     coarse = st.plan_nodes != plist[0].nodes
     if coarse:
         try:
@@ -701,4 +708,4 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
                      replan_seconds=np.asarray(seconds), closed_loop_seconds=loop_seconds,
                      replan_cpu_seconds=np.asarray(cpu), closed_loop_cpu_seconds=loop_cpu,
                      real_time_factor=T / loop_seconds if loop_seconds > 0 else math.inf, settings=st, substeps=sub,
-                     plan_params=pplist, plan_integrator=integrator)
+                     plan_params=pplist, plan_integrator=integrator, plan_rtol=rtol)
