@@ -1,9 +1,9 @@
 """The implicit adjoint through adaptive steps (issue 23, item 5): cost and a gradient check; prints a table.
 
 DynamicObjective(integrator="implicit", rtol=RTOL) (control/adjoint_implicit.py: u's adaptive rollout
-records each arm's accepted steps, the tape differentiates that fixed-schedule map) against the
-adaptive forward alone (``schedules(u)``: one ImplicitRollout run) and the fixed-step objective's
-gradients (tape and lanes), float64, B = 1, paper parameters (make_params), from rest, dt =
+records each arm's accepted steps, the fused one-arm adjoint (the default) or the tape differentiates
+that fixed-schedule map) against the adaptive forward alone (``schedules(u)``: one ImplicitRollout
+run) and the fixed-step objective's lanes gradient, float64, B = 1, paper parameters (make_params), from rest, dt =
 control_dt = 1e-3, u = 0.8 (off the deactivated set) switched on at T/2 within 1 ms (the step
 shrinks there: rejected steps). Per N: accepted and rejected steps and the levels taken, CPU wall
 seconds (best of --repeats, compile excluded), the gradient against the adaptive forward, and the
@@ -37,21 +37,22 @@ def measure(n: int, T: float, rtol: float, repeats: int) -> dict:
     p = make_params(n)
     kw = dict(T=T, dt=1e-3, control_dt=1e-3, integrator="implicit")
     obj = DynamicObjective(p, **kw, rtol=rtol)
+    tape = DynamicObjective(p, **kw, rtol=rtol, adjoint="tape")
     on = (obj.control_times >= T / 2)[None, :, None]
     u = obj.constant_control(np.where(p.controlled, 0.8, 0.0)) * on * obj.control_mask[:, None, :]
     obj.gradient(u)  # compile
+    tape.gradient(u)
     t_adaptive, levels = _best(lambda: obj.schedules(u), repeats)
     t_value, _ = _best(lambda: obj.forward(u), repeats)
     t_grad, (_, g) = _best(lambda: obj.gradient(u), repeats)
+    t_tape, (_, gt) = _best(lambda: tape.gradient(u), repeats)
     ro = ImplicitRollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps,
                          lanes=0, rtol=rtol)
     ro.advance(obj.n_intervals)
     counts = ro.step_counts()
-    fixed = {}
-    for adjoint in ("tape", "lanes"):
-        f = DynamicObjective(p, **kw, adjoint=adjoint)
-        f.gradient(u)
-        fixed[adjoint] = _best(lambda: f.gradient(u), repeats)[0]
+    f = DynamicObjective(p, **kw)
+    f.gradient(u)
+    t_lanes = _best(lambda: f.gradient(u), repeats)[0]
     obj.hold_schedules(u)
     idx = np.unravel_index(np.argmax(np.abs(g)), g.shape)
     eps = 1e-4
@@ -61,7 +62,8 @@ def measure(n: int, T: float, rtol: float, repeats: int) -> dict:
     fd = (obj.forward(plus).total_J[0] - obj.forward(minus).total_J[0]) / (2 * eps)
     return {"N": n, "accepted": int(counts["accepted_steps"][0]), "rejected": int(counts["rejected_steps"][0]),
             "levels": sorted(set(levels[0].tolist())), "adaptive": t_adaptive, "value": t_value, "gradient": t_grad,
-            "tape_fixed": fixed["tape"], "lanes_fixed": fixed["lanes"], "fd": abs(g[idx] - fd) / abs(fd)}
+            "tape": t_tape, "lanes_fixed": t_lanes, "fd": abs(g[idx] - fd) / abs(fd),
+            "vs_tape": float(np.max(np.abs(g - gt)) / np.max(np.abs(gt)))}
 
 
 def main() -> None:
@@ -75,14 +77,14 @@ def main() -> None:
 
     quiet_warp()
     print(f"T = {args.T}, rtol = {args.rtol}, B = 1, float64, CPU s (best of {args.repeats})\n")
-    print("| N | accepted / rejected | levels | adaptive forward | value | gradient | / adaptive forward "
-          "| fixed-step tape gradient | fixed-step lanes gradient | gradient vs central differences |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| N | accepted / rejected | levels | adaptive forward | value (fused) | gradient (fused) "
+          "| / adaptive forward | tape gradient | fixed-step lanes gradient | fused vs tape | vs central differences |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for n in args.nodes:
         r = measure(n, args.T, args.rtol, args.repeats)
         print(f"| {r['N']} | {r['accepted']} / {r['rejected']} | {r['levels']} | {r['adaptive']:.3g} | {r['value']:.3g} "
-              f"| {r['gradient']:.3g} | {r['gradient'] / r['adaptive']:.1f} | {r['tape_fixed']:.3g} "
-              f"| {r['lanes_fixed']:.3g} | {r['fd']:.1e} |", flush=True)
+              f"| {r['gradient']:.3g} | {r['gradient'] / r['adaptive']:.1f} | {r['tape']:.3g} "
+              f"| {r['lanes_fixed']:.3g} | {r['vs_tape']:.1e} | {r['fd']:.1e} |", flush=True)
 
 
 if __name__ == "__main__":

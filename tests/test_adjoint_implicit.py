@@ -279,8 +279,8 @@ def test_adaptive_schedule_has_rejections_and_is_replayed():
     map at 2 substeps (its halves), bit for bit."""
     from warp_softarm.dynamics.implicit import ImplicitRollout
 
-    _, _, obj, u = _problem(rtol=ADAPTIVE_RTOL)
-    assert obj.adjoint == "tape" and obj.rtol == ADAPTIVE_RTOL
+    _, _, obj, u = _problem("tape", rtol=ADAPTIVE_RTOL)
+    assert obj.rtol == ADAPTIVE_RTOL
     ro = ImplicitRollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps,
                          lanes=0, rtol=ADAPTIVE_RTOL, schedule_capacity=1000)
     ro.advance(obj.n_intervals)
@@ -300,10 +300,12 @@ def test_adaptive_schedule_has_rejections_and_is_replayed():
     assert np.array_equal(ph.total_J, pf.total_J) and np.array_equal(gh, gf)
 
 
-def test_adaptive_gradient_matches_central_differences():
-    """dJ/du through the adaptive step sequence (rejections in both arms) within GRAD_RTOL of central
-    differences of J with that sequence held (a rejection moving with u would make J jump)."""
-    _, _, obj, u = _problem(rtol=ADAPTIVE_RTOL)
+@pytest.mark.parametrize("adjoint", ["tape", "fused"])
+def test_adaptive_gradient_matches_central_differences(adjoint):
+    """dJ/du through the adaptive step sequence (rejections in both arms), taped and fused, within
+    GRAD_RTOL of central differences of J with that sequence held (a rejection moving with u would
+    make J jump)."""
+    _, _, obj, u = _problem(adjoint, rtol=ADAPTIVE_RTOL)
     parts, grad = obj.gradient(u)
     held = obj.hold_schedules(u)
     assert all(np.array_equal(a, b) for a, b in zip(held, obj.schedules(u)))
@@ -317,18 +319,33 @@ def test_adaptive_gradient_matches_central_differences():
     assert np.all(grad[0, :, 2] == 0.0)
 
 
-def test_adaptive_gradient_batch_independence():
+def test_adaptive_fused_adjoint_matches_the_tape():
+    """adjoint="fused" with rtol (per arm, each run of one step size a segment_adjoint launch: forward for
+    the runs' checkpoints, backward in reverse) against the tape through the same step sequences:
+    J and the gradient to ROUNDOFF (measured 1.1e-13 and 3.1e-13); the line searches' value is
+    the one differentiated."""
+    _, _, tape, u = _problem("tape", rtol=ADAPTIVE_RTOL, batch=3)
+    _, _, fused, _ = _problem("fused", rtol=ADAPTIVE_RTOL, batch=3)
+    pt, gt = tape.gradient(u)
+    pf, gf = fused.gradient(u)
+    assert np.allclose(pf.total_J, pt.total_J, rtol=ROUNDOFF, atol=0)
+    assert np.max(np.abs(gf - gt)) <= ROUNDOFF * np.max(np.abs(gt))
+    assert np.array_equal(fused.forward(u).total_J, pf.total_J)
+
+
+@pytest.mark.parametrize("adjoint", ["tape", "fused"])
+def test_adaptive_gradient_batch_independence(adjoint):
     """An arm's adaptive step sequence, J and gradient do not depend on the other arms, bit for bit:
     three arms, the same permuted, and each alone."""
-    _, _, obj, u = _problem(rtol=ADAPTIVE_RTOL, batch=3)
+    _, _, obj, u = _problem(adjoint, rtol=ADAPTIVE_RTOL, batch=3)
     parts, grad = obj.gradient(u)
     levels = obj.schedules(u)
     perm = np.array([2, 0, 1])
-    _, _, objp, up = _problem(rtol=ADAPTIVE_RTOL, batch=3, rows=perm)
+    _, _, objp, up = _problem(adjoint, rtol=ADAPTIVE_RTOL, batch=3, rows=perm)
     pp, gp = objp.gradient(up)
     assert np.array_equal(pp.total_J, parts.total_J[perm]) and np.array_equal(gp, grad[perm])
     for arm in range(3):
-        _, _, alone, ua = _problem(rtol=ADAPTIVE_RTOL, batch=3, rows=[arm])
+        _, _, alone, ua = _problem(adjoint, rtol=ADAPTIVE_RTOL, batch=3, rows=[arm])
         pa, ga = alone.gradient(ua)
         assert np.array_equal(alone.schedules(ua)[0], levels[arm])
         assert np.array_equal(pa.total_J, parts.total_J[arm:arm + 1]) and np.array_equal(ga[0], grad[arm])
@@ -336,6 +353,7 @@ def test_adaptive_gradient_batch_independence():
 
 def test_adaptive_objective_input_errors():
     p = make_params(N)
+    assert DynamicObjective(p, T=0.01, dt=1e-3, integrator="implicit", rtol=1e-5).adjoint == "fused"   # the default
     with pytest.raises(InputError, match="adjoint"):
         DynamicObjective(p, T=0.01, dt=1e-3, integrator="implicit", rtol=1e-5, adjoint="lanes")
     with pytest.raises(InputError, match="rtol"):
@@ -356,7 +374,7 @@ def test_softarm_control_rtol_flag(tmp_path):
     args = ["control", "--nodes", "10", "--T", "0.02", "--max-iterations", "2", "--no-figures", "--no-recording"]
     assert main(args + ["--integrator", "implicit", "--rtol", "1e-6", "--out", str(out)]) == 0
     result = json.loads((out / "result.json").read_text())
-    assert result["integrator"] == "implicit" and result["rtol"] == 1e-6 and result["adjoint"] == "tape"
+    assert result["integrator"] == "implicit" and result["rtol"] == 1e-6 and result["adjoint"] == "fused"
     assert result["accepted_steps"] > 20 and result["min_step"] < 1e-3   # 20 output intervals: steps below dt
     assert result["total_J"] <= result["static"]["total_J"]
     assert main(args + ["--integrator", "implicit", "--rtol", "-1", "--out", str(tmp_path / "b")]) == 2

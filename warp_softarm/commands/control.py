@@ -103,7 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rtol", nargs="?", const="default", default=None, metavar="RTOL",
                         help="adaptive implicit steps (--integrator implicit), as softarm simulate's: the rollouts take "
                              "error-controlled steps and the gradient differentiates each one's accepted step "
-                             "sequence, on the tape (docs/dynamics.md); --rtol alone: dynamics.implicit.DEFAULT_RTOL")
+                             "sequence (fused, one arm per thread; docs/dynamics.md); --rtol alone: dynamics.implicit.DEFAULT_RTOL")
     grasp = parser.add_argument_group("dynamic grasping (a grasp preset, or --object)")
     add_object_arguments(grasp, "object to grasp (default: the grasp preset's; none for a control preset)")
     grasp.add_argument("--obstacle-friction", type=float, default=0.0,

@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "adjoint control/kernels/implicit_adjoint.py); overrides the config key; the plants "
                              "stay explicit")
     parser.add_argument("--rtol", nargs="?", const="default", default=None, metavar="RTOL",
-                        help="the implicit plans' adaptive steps (--integrator implicit; their gradient: the tape through "
+                        help="the implicit plans' adaptive steps (--integrator implicit; their gradient: the fused adjoint through "
                              "each rollout's accepted steps, docs/dynamics.md); --rtol alone: "
                              "dynamics.implicit.DEFAULT_RTOL; default: the config's rtol, else the fixed step")
     parser.add_argument("--open-loop-iterations", type=int, default=None,

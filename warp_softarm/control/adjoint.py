@@ -127,8 +127,8 @@ class DynamicObjective(TapedAdjoint, FusedAdjoint, ImplicitPaths):
             count; fused as long as FUSED_SEGMENT_BUDGET_BYTES allows, in balanced segments).
         newton_iterations: fixed Newton iterations of the position projection.
         adjoint: "lanes" (hand-written adjoint kernel on vector lanes, default), "fused" (the same,
-            one arm per thread) or "tape" (wp.Tape replay, the reference; the default and the only
-            one with ``rtol``).
+            one arm per thread; the default with ``rtol``) or "tape" (wp.Tape replay, the reference);
+            "lanes" with ``rtol`` is an InputError.
         rtol: the implicit integrator's adaptive steps (dynamics/implicit.py; None: the fixed step
             dt / substeps). Each value and gradient runs the adaptive rollout of its u, records each
             arm's accepted step sequence and differentiates the fixed-schedule map of that sequence
@@ -165,13 +165,13 @@ class DynamicObjective(TapedAdjoint, FusedAdjoint, ImplicitPaths):
         #: accepted step sequence (control/adjoint_implicit.py), on the tape
         self.rtol = check_rtol(rtol, integrator)
         if adjoint is None:
-            adjoint = "lanes" if self.rtol is None else "tape"
+            adjoint = "lanes" if self.rtol is None else "fused"
         if adjoint not in ADJOINTS:
             raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
-        if self.rtol is not None and adjoint != "tape":
-            raise InputError("adjoint", adjoint, "adaptive implicit steps (rtol) are differentiated on the tape only "
-                                                 "(adjoint = \"tape\", the default with rtol); the fused adjoints "
-                                                 "take the fixed step")
+        if self.rtol is not None and adjoint == "lanes":
+            raise InputError("adjoint", adjoint, "adaptive implicit steps (rtol) are differentiated one arm per "
+                                                 "thread (adjoint = \"fused\", the default with rtol) or on the tape "
+                                                 "(\"tape\"); the vector lanes take the fixed step")
         if integrator == "implicit" and (obstacle is not None or grasp_object is not None):
             raise InputError("integrator", integrator, "an obstacle or a grasp object is in the explicit integrator only")
         self.integrator = integrator
@@ -490,7 +490,9 @@ class DynamicObjective(TapedAdjoint, FusedAdjoint, ImplicitPaths):
         checkpoints (two state rows per segment)."""
         n_seg = -(-self.n_intervals // self.segment_intervals)
         if self._ikf is not None:  # the fused implicit adjoint: per-step rows, bands and checkpoints
-            sizes = {k: _device_bytes(a) for k, a in (self._ipool or self._allocate_implicit()).items()}
+            pool = (getattr(self, "_spool", None) or self._scheduled_pool(1)) if self.rtol is not None else \
+                (self._ipool or self._allocate_implicit())  # with rtol: one arm's pool, its longest run so far
+            sizes = {k: _device_bytes(a) for k, a in pool.items() if k != "S"}
             cps = sum(sizes[k] for k in ("CPq", "CPv", "CPo", "CPl"))
             seg = sum(sizes.values()) - cps
             return {"segment_pool": int(seg), "checkpoints": int(cps), "total": int(seg + cps)}

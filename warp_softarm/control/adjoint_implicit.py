@@ -6,8 +6,10 @@ With ``rtol`` (adaptive steps, issue 23 item 5) a value or gradient at u first r
 rollout (dynamics.implicit.ImplicitRollout, one arm per thread) and records each arm's accepted
 step sequence (``schedules``), then the tape replays and differentiates the fixed-schedule map of
 that sequence (the step sizes constants): the standard choice, exact for the map whose J the line
-searches see. ``hold_schedules`` keeps one sequence (central differences). The fused adjoints
-take the fixed step only (their kernels step every arm of a launch by the same h)."""
+searches see. ``hold_schedules`` keeps one sequence (central differences). ``adjoint="fused"``
+(the default with rtol) runs that map through the fused one-arm kernels, per arm one launch per
+run of one step size (``_implicit_scheduled``); the vector lanes take the fixed step only (a
+group's lanes step together)."""
 
 from __future__ import annotations
 
@@ -164,6 +166,8 @@ class ImplicitPaths:
 
     def _implicit_replay(self, u, allow_divergence: bool) -> Parts:
         """J of the fused implicit adjoint's own rollout (one launch) and the gradient's checkpoints."""
+        if self.rtol is not None:
+            return self._implicit_scheduled(u, gradient=False, allow_divergence=allow_divergence)
         pool = self._ipool or self._allocate_implicit()
         self._replay_u = self._stored_u = None
         T, m = self.types, self.model
@@ -200,6 +204,8 @@ class ImplicitPaths:
 
     def _implicit_gradient_fused(self, u) -> tuple[Parts, np.ndarray]:
         """dJ/du of the implicit rollout by control/kernels/implicit_adjoint.py, one launch per segment."""
+        if self.rtol is not None:
+            return self._implicit_scheduled(u, gradient=True, allow_divergence=False)
         pool = self._ipool or self._allocate_implicit()
         T, m, dev, B, a = self.types, self.model, self.device, self.batch, self.weights
         n_seg = pool["n_segments"]
@@ -255,5 +261,142 @@ class ImplicitPaths:
         if n_seg == 1:
             self._stored_u, self._stored_parts = u.copy(), parts
         self.taped_state_part = a.distance * parts.int_Jq + a.kinetic * parts.Jv_final
+        self.stats["gradient_runs"] += 1
+        return parts, (grad + a.control * grad_u) * self.control_mask[:, None, :]
+
+    def _scheduled_pool(self, S: int):
+        """A one-arm pool (B = 1, one-arm kernels) for runs of up to S steps, one checkpoint slot."""
+        from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH
+
+        pool = getattr(self, "_spool", None)
+        if pool is not None and pool["S"] >= S:
+            return pool
+        n1, n, T, dev, L = self.nodes + 1, self.nodes, self.types, self.device, self._ikf.layout
+        pool = {"Qs": L.vec_steps(1, S + 1, n1, dev), "Vs": L.vec_steps(1, S + 1, n1, dev),
+                "LAMs": L.real_steps(1, S, n1, dev), "MUs": L.real_steps(1, S, n1, dev),
+                "TGs": L.real_steps(1, S, n1, dev),
+                "CPq": L.vec_steps(1, 1, n1, dev), "CPv": L.vec_steps(1, 1, n1, dev),
+                "CPo": L.vec_steps(1, 1, n1, dev), "CPl": L.real_steps(1, 1, n1, dev)}
+        for name in self._IMPLICIT_VEC_ROWS + self._IMPLICIT_ADJ_ROWS + ("adj_q", "adj_v"):
+            pool[name] = L.vec_rows(1, n1, dev)
+        for name in self._IMPLICIT_REAL_ROWS + ("cp", "dp", "sigma", "lambar", "glo", "ghi", "ulo", "uhi"):
+            pool[name] = L.real_rows(1, n1, dev)
+        pool["rhs"] = L.real_rows(1, 3 * n, dev)
+        pool["band"] = pool["work"] = wp.zeros((1, 3 * n, BAND_WIDTH), dtype=T.real, device=dev)
+        for name, dtype in (("jq", T.real), ("kinetic", T.real), ("status", int)):
+            pool[name] = wp.zeros(1, dtype=dtype, device=dev)
+        pool["u_times"] = self._wp(self.control_times, T.real)
+        pool["S"] = S
+        self._spool = pool
+        return pool
+
+    def _implicit_scheduled(self, u, *, gradient: bool, allow_divergence: bool):
+        """J (and dJ/du) of the fixed-schedule map of each arm's adaptive step sequence by the fused
+        one-arm kernels (adjoint="fused" with rtol): per arm, the sequence's runs of one step size are
+        segment_adjoint launches (substeps 1, per-step frame weights), forward in order for the
+        checkpoints at the runs' starts and J, then backward in reverse order for the gradient (the
+        last run's steps still in the storage). The same map as the tape's (implicit_taped.py)."""
+        from warp_softarm.control.kernels.implicit_taped import schedule_steps
+        from warp_softarm.errors import SimulationDiverged
+
+        schedules = self.held_schedules
+        if schedules is None:
+            schedules = self.schedules(u, allow_divergence=allow_divergence and not gradient)
+        T, m, dev, B, a, k = self.types, self.model, self.device, self.batch, self.weights, self._ikf
+        n = self.nodes
+        int_jq, jv_final = np.zeros(B), np.zeros(B)
+        diverged = np.zeros(B, dtype=bool)
+        grad = np.zeros(u.shape)
+        plans = []
+        for b, levels in enumerate(schedules):
+            if levels is None:
+                plans.append(None)
+                continue
+            plan, frame_steps = schedule_steps(levels, self.step, self.substeps, self.n_intervals)
+            fw = np.zeros(len(plan) + 1)
+            fw[frame_steps] = self.frame_weights
+            runs, s0 = [], 0
+            for s in range(1, len(plan) + 1):
+                if s == len(plan) or plan[s][1] != plan[s0][1]:
+                    runs.append((s0, s - s0, plan[s0][1], plan[s0][0]))
+                    s0 = s
+            plans.append((runs, fw))
+        S = max((r[1] for p in plans if p is not None for r in p[0]), default=1)
+        pool = self._scheduled_pool(S)
+        settings = self._implicit_settings()
+        rows = self._implicit_step_rows(pool)
+        adj = [pool[x] for x in self._IMPLICIT_ADJ_ROWS + ("lambar", "glo", "ghi", "ulo", "uhi")]
+        storage = self._implicit_storage(pool)
+        cps = [pool[x] for x in ("CPq", "CPv", "CPo", "CPl")]
+        for b, p in enumerate(plans):
+            if p is None:
+                diverged[b] = True
+                continue
+            runs, fw = p
+            pb = b % m.joint.shape[0]
+            joint = m.joint[pb:pb + 1]
+            u_b = self._wp(u[b:b + 1], T.real)
+            tgt = self._wp(self.targets[b:b + 1], T.vec2)
+            starts = []
+            q, v = self.q0[b:b + 1, None], self.v0[b:b + 1, None]
+            vh, lam = np.zeros_like(q), np.zeros((1, 1, n + 1))
+            jq = 0.0
+
+            def launch(r, recompute, seeds, out_grad):
+                s0, L, h, t0 = runs[r]
+                last = r == len(runs) - 1
+                w = fw[s0:s0 + L + 1].copy()
+                if s0 > 0:
+                    w[0] = 0.0  # a frame at a run's start counts in the run that ends there
+                wp.launch(k.segment_adjoint, dim=1,
+                          inputs=[joint, T.real(m.link_length), n, 1, u_b, pool["u_times"], 0, recompute,
+                                  int(round(t0 / h)), L, 1, T.real(h), *settings, self._wp(w, T.real),
+                                  T.real(a.distance if seeds else 0.0), T.real(a.kinetic if (seeds and last) else 0.0),
+                                  tgt, *cps, *storage, *rows, *adj, pool["adj_q"], pool["adj_v"], out_grad,
+                                  pool["jq"], pool["kinetic"], pool["status"]], device=dev)
+
+            dummy = wp.zeros(u_b.shape, dtype=T.real, device=dev)
+            pool["status"].zero_()
+            for r, (s0, L, h, _) in enumerate(runs):
+                starts.append((q, v, vh, lam))
+                for arr, x in zip(cps, (q, v, vh, lam)):
+                    arr.assign(np.ascontiguousarray(x, dtype=T.np_dtype))
+                for name in ("adj_q", "adj_v"):
+                    pool[name].zero_()
+                launch(r, 1, False, dummy)
+                jq += float(pool["jq"].numpy()[0])
+                Qs, Vs = pool["Qs"].numpy(), pool["Vs"].numpy()
+                q, v = Qs[:, L:L + 1].copy(), Vs[:, L:L + 1].copy()
+                # the predictor's mean velocity, as implicit_step.midpoint_state computes it
+                vh = (1.0 / h) * (Qs[:, L:L + 1] - Qs[:, L - 1:L])
+                lam = pool["LAMs"].numpy()[:, L - 1:L].copy()
+            if pool["status"].numpy()[0] != 0 or not np.isfinite(jq):
+                diverged[b] = True
+                if gradient or not allow_divergence:
+                    raise SimulationDiverged(f"arm {b}: the fused implicit replay of its adaptive step sequence did "
+                                             f"not converge")
+                continue
+            int_jq[b] = jq
+            jv_final[b] = float(pool["kinetic"].numpy()[0])
+            if gradient:
+                u_grad = wp.zeros(u_b.shape, dtype=T.real, device=dev)
+                for name in ("adj_q", "adj_v"):
+                    pool[name].zero_()
+                for r in reversed(range(len(runs))):
+                    if r < len(runs) - 1:
+                        for arr, x in zip(cps, starts[r]):
+                            arr.assign(np.ascontiguousarray(x, dtype=T.np_dtype))
+                    launch(r, 0 if r == len(runs) - 1 else 1, True, u_grad)
+                if pool["status"].numpy()[0] != 0:
+                    raise SimulationDiverged(f"arm {b}: the fused implicit adjoint's recompute did not converge")
+                grad[b] = u_grad.numpy()[0]
+        _, int_ju, grad_u = self.control_energy(u)
+        total = np.where(diverged, np.inf, a.distance * int_jq + a.control * int_ju + a.kinetic * jv_final)
+        parts = Parts(int_jq, int_ju, jv_final, total, np.zeros(B))
+        self.max_constraint_error = 0.0
+        if not gradient:
+            self.stats["forward_runs"] += 1
+            return parts
+        self.taped_state_part = a.distance * int_jq + a.kinetic * jv_final
         self.stats["gradient_runs"] += 1
         return parts, (grad + a.control * grad_u) * self.control_mask[:, None, :]

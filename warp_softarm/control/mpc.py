@@ -588,7 +588,7 @@ def run_mpc(params: ArmParams | Sequence[ArmParams], scenarios: Sequence[Scenari
         integrator: the plans' (their DynamicObjective(integrator=...) and predictions) and the open
             loop's: "explicit" (at the planning arm's stability step) or "implicit" (at its accuracy
             step); the plants stay the explicit RATTLE simulation.
-        rtol: the implicit plans' adaptive steps (DynamicObjective(rtol=...): the tape through each
+        rtol: the implicit plans' adaptive steps (DynamicObjective(rtol=...): the fused adjoint through each
             rollout's accepted step sequence; their predictions and the open loop's too); None: the
             fixed step.
     """

@@ -31,9 +31,10 @@ the dt grid). A step rejected at the floor H = h / 2^(MAX_LEVEL - 1) raises Simu
 naming the arm, the time and the reason. rtol = None: the fixed step above, unchanged. Global tip
 error ~ rtol^(2/3) (error per step ~ H^3; tests/test_implicit_integrator.py); issue 23's N = 200
 cases run at every rtol in 1e-3 ... 1e-6 (DEFAULT_RTOL below). The adjoint through adaptive
-steps (``DynamicObjective(integrator="implicit", rtol=...)``, on the tape only) differentiates the
-fixed-schedule map of each arm's recorded accepted step sequence (``schedule_capacity``,
-``schedules()``; the step sizes constants); the fused adjoints take the fixed step only.
+steps (``DynamicObjective(integrator="implicit", rtol=...)``, fused one arm per thread or on the
+tape) differentiates the fixed-schedule map of each arm's recorded accepted step sequence
+(``schedule_capacity``, ``schedules()``; the step sizes constants); the vector-lane adjoint takes
+the fixed step only.
 
 Obstacles (issue 23, item 6): F_obs(y) (physics/contact.py) is part of F(y), its Hessian part of
 the Newton Jacobian (implicit_step.assemble_jacobian_contact); second order against the explicit

@@ -212,19 +212,21 @@ def _segment(times: np.ndarray, t: float) -> tuple[int, int, float]:
 def schedule_steps(levels, h: float, substeps: int, intervals: int):
     """(plan, frame_steps) of an adaptive step sequence: ``levels`` the accepted steps' levels in order
     (H = h / 2^level, each integrated as two halves, dynamics/kernels/implicit_step.advance_adaptive),
-    plan the (start time, size) of every half step, frame_steps[f] the number of steps to output
+    plan the (start time, size) of every half step (in each run of one size H', the start n0 H' + i H'),
+    frame_steps[f] the number of steps to output
     frame f (t = f dt, dt = substeps h). Raises ValueError where the levels do not tile the horizon
     in aligned dyadic steps."""
     levels = [int(x) for x in levels]
     top = max(levels, default=0) + 1
     whole = 1 << top  # ticks of h / 2^top per step h
     plan, frame_steps, j, tick = [], [0], 0, 0
+    ticks = []  # each half step's start in ticks from t = 0, and its level
     for lv in levels:
         span = whole >> lv
         if lv < 0 or tick % span:
             raise ValueError(f"level {lv} at tick {tick}/{whole} of step {j}: not an aligned dyadic step")
-        for half in (0, 1):
-            plan.append(((j + (tick + half * (span // 2)) / whole) * h, h / (1 << (lv + 1))))
+        ticks += [(j * whole + tick, lv), (j * whole + tick + span // 2, lv)]
+        plan += [h / (1 << (lv + 1))] * 2
         tick += span
         if tick == whole:
             j, tick = j + 1, 0
@@ -232,7 +234,15 @@ def schedule_steps(levels, h: float, substeps: int, intervals: int):
                 frame_steps.append(len(plan))
     if j != intervals * substeps or tick:
         raise ValueError(f"the levels cover {j + tick / whole} steps h, not {intervals * substeps}")
-    return plan, frame_steps
+    # start times: n0 H' + i H' in each run of one step size H' (n0 = the run's start / H', an
+    # integer: the steps are aligned), the arithmetic of the fused adjoint's segment launches
+    times, s0 = [], 0
+    for s, (start, lv) in enumerate(ticks):
+        if lv != ticks[s0][1]:
+            s0 = s
+        n0 = ticks[s0][0] // ((whole >> lv) // 2)
+        times.append(n0 * plan[s] + (s - s0) * plan[s])
+    return list(zip(times, plan)), frame_steps
 
 
 class ImplicitTapedRollout:
