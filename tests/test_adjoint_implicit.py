@@ -319,11 +319,16 @@ def test_adaptive_gradient_matches_central_differences(adjoint):
     assert np.all(grad[0, :, 2] == 0.0)
 
 
-def test_adaptive_fused_adjoint_matches_the_tape():
+@pytest.mark.parametrize("run_steps", [None, 7])
+def test_adaptive_fused_adjoint_matches_the_tape(run_steps, monkeypatch):
     """adjoint="fused" with rtol (per arm, each run of one step size a segment_adjoint launch: forward for
     the runs' checkpoints, backward in reverse) against the tape through the same step sequences:
-    J and the gradient to ROUNDOFF (measured 1.1e-13 and 3.1e-13); the line searches' value is
-    the one differentiated."""
+    J and the gradient to ROUNDOFF (measured 1.1e-13 and 3.2e-13), also with the runs cut every 7
+    steps (implicit_taped.RUN_STEPS); the line searches' value is the one differentiated."""
+    if run_steps is not None:
+        from warp_softarm.control.kernels import implicit_taped
+
+        monkeypatch.setattr(implicit_taped, "RUN_STEPS", run_steps)
     _, _, tape, u = _problem("tape", rtol=ADAPTIVE_RTOL, batch=3)
     _, _, fused, _ = _problem("fused", rtol=ADAPTIVE_RTOL, batch=3)
     pt, gt = tape.gradient(u)

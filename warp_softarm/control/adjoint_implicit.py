@@ -296,7 +296,7 @@ class ImplicitPaths:
         segment_adjoint launches (substeps 1, per-step frame weights), forward in order for the
         checkpoints at the runs' starts and J, then backward in reverse order for the gradient (the
         last run's steps still in the storage). The same map as the tape's (implicit_taped.py)."""
-        from warp_softarm.control.kernels.implicit_taped import schedule_steps
+        from warp_softarm.control.kernels.implicit_taped import schedule_runs
         from warp_softarm.errors import SimulationDiverged
 
         schedules = self.held_schedules
@@ -312,15 +312,10 @@ class ImplicitPaths:
             if levels is None:
                 plans.append(None)
                 continue
-            plan, frame_steps = schedule_steps(levels, self.step, self.substeps, self.n_intervals)
+            plan, frame_steps, cuts = schedule_runs(levels, self.step, self.substeps, self.n_intervals)
             fw = np.zeros(len(plan) + 1)
             fw[frame_steps] = self.frame_weights
-            runs, s0 = [], 0
-            for s in range(1, len(plan) + 1):
-                if s == len(plan) or plan[s][1] != plan[s0][1]:
-                    runs.append((s0, s - s0, plan[s0][1], plan[s0][0]))
-                    s0 = s
-            plans.append((runs, fw))
+            plans.append(([(s0, L, plan[s0][1], plan[s0][0]) for s0, L in cuts], fw))
         S = max((r[1] for p in plans if p is not None for r in p[0]), default=1)
         pool = self._scheduled_pool(S)
         settings = self._implicit_settings()

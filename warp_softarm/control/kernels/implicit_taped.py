@@ -209,13 +209,25 @@ def _segment(times: np.ndarray, t: float) -> tuple[int, int, float]:
     return lo, lo + 1, float((t - times[lo]) / (times[lo + 1] - times[lo]))
 
 
+#: A run of one step size in a replayed step sequence is cut after this many steps (the fused
+#: adjoint's per-run storage: at N = 400, 2048 steps hold ~46 MB per arm).
+RUN_STEPS = 2048
+
+
 def schedule_steps(levels, h: float, substeps: int, intervals: int):
-    """(plan, frame_steps) of an adaptive step sequence: ``levels`` the accepted steps' levels in order
-    (H = h / 2^level, each integrated as two halves, dynamics/kernels/implicit_step.advance_adaptive),
-    plan the (start time, size) of every half step (in each run of one size H', the start n0 H' + i H'),
-    frame_steps[f] the number of steps to output
-    frame f (t = f dt, dt = substeps h). Raises ValueError where the levels do not tile the horizon
-    in aligned dyadic steps."""
+    """(plan, frame_steps) of :func:`schedule_runs`."""
+    plan, frame_steps, _ = schedule_runs(levels, h, substeps, intervals)
+    return plan, frame_steps
+
+
+def schedule_runs(levels, h: float, substeps: int, intervals: int):
+    """(plan, frame_steps, runs) of an adaptive step sequence: ``levels`` the accepted steps' levels
+    in order (H = h / 2^level, each integrated as two halves, dynamics/kernels/implicit_step.advance_adaptive),
+    plan the (start time, size) of every half step, frame_steps[f] the number of steps to output
+    frame f (t = f dt, dt = substeps h), runs the (first step, steps) of the runs of one size H' (at
+    most RUN_STEPS long), in which the steps start at n0 H' + i H' (n0 = the run's start / H'; the
+    fused adjoint launches one run at a time with that arithmetic). Raises ValueError where the
+    levels do not tile the horizon in aligned dyadic steps."""
     levels = [int(x) for x in levels]
     top = max(levels, default=0) + 1
     whole = 1 << top  # ticks of h / 2^top per step h
@@ -236,13 +248,16 @@ def schedule_steps(levels, h: float, substeps: int, intervals: int):
         raise ValueError(f"the levels cover {j + tick / whole} steps h, not {intervals * substeps}")
     # start times: n0 H' + i H' in each run of one step size H' (n0 = the run's start / H', an
     # integer: the steps are aligned), the arithmetic of the fused adjoint's segment launches
-    times, s0 = [], 0
+    times, runs, s0 = [], [], 0
     for s, (start, lv) in enumerate(ticks):
-        if lv != ticks[s0][1]:
+        if lv != ticks[s0][1] or s - s0 == RUN_STEPS:
+            runs.append((s0, s - s0))
             s0 = s
         n0 = ticks[s0][0] // ((whole >> lv) // 2)
         times.append(n0 * plan[s] + (s - s0) * plan[s])
-    return list(zip(times, plan)), frame_steps
+    if ticks:
+        runs.append((s0, len(ticks) - s0))
+    return list(zip(times, plan)), frame_steps, runs
 
 
 class ImplicitTapedRollout:
