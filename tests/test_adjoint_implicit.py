@@ -404,3 +404,27 @@ def test_softarm_mpc_plans_with_adaptive_implicit_steps(tmp_path):
     assert result["plan_integrator"] == "implicit" and result["plan_rtol"] == 1e-6 and result["plans"] == 2
     assert all(np.isfinite(result["total_J"])) and all(np.isfinite(result["open_loop"]["total_J"]))
     assert main(args + ["--rtol", "1e-6", "--out", str(tmp_path / "e")]) == 2
+
+
+def test_adaptive_gradient_where_the_fixed_step_stops_at_200_nodes():
+    """Issue 23's N = 200 case (paper profiles, u = 0.9 sin(pi t), T = 0.45): the fixed-step objective
+    diverges (J = inf); with rtol = DEFAULT_RTOL its value and gradient exist (measured 1131 accepted
+    steps, levels 0-4) and the largest gradient entry is within GRAD_RTOL of central differences
+    with the sequence held (measured 9.0e-9)."""
+    from warp_softarm.dynamics.implicit import DEFAULT_RTOL
+
+    p = make_params(200)
+    kw = dict(T=0.45, dt=1e-3, control_dt=0.01, integrator="implicit")
+    obj = DynamicObjective(p, **kw, rtol=DEFAULT_RTOL)
+    u = 0.9 * np.sin(np.pi * obj.control_times)[None, :, None] * obj.control_mask[:, None, :]
+    assert np.isinf(DynamicObjective(p, **kw).forward(u, allow_divergence=True).total_J[0])
+    levels = obj.hold_schedules(u)[0]
+    assert levels.max() >= 3 and levels.min() == 0
+    _, grad = obj.gradient(u)
+    assert np.all(np.isfinite(grad))
+    idx = np.unravel_index(np.argmax(np.abs(grad)), grad.shape)
+    plus, minus = u.copy(), u.copy()
+    plus[idx] += ADAPTIVE_FD_EPS
+    minus[idx] -= ADAPTIVE_FD_EPS
+    fd = (obj.forward(plus).total_J[0] - obj.forward(minus).total_J[0]) / (2 * ADAPTIVE_FD_EPS)
+    assert abs(grad[idx] - fd) <= GRAD_RTOL * abs(fd), (idx, grad[idx], fd)
