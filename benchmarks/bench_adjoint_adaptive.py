@@ -6,7 +6,7 @@ that fixed-schedule map) against the adaptive forward alone (``schedules(u)``: o
 run) and the fixed-step objective's lanes gradient, float64, B = 1, paper parameters (make_params), from rest, dt =
 control_dt = 1e-3, u = 0.8 (off the deactivated set) switched on at T/2 within 1 ms (the step
 shrinks there: rejected steps). Per N: accepted and rejected steps and the levels taken, CPU wall
-seconds (best of --repeats, compile excluded), the gradient against the adaptive forward, and the
+seconds (median of --repeats, compile excluded), the gradient against the adaptive forward, and the
 largest gradient entry against central differences of J with the step sequence held (eps 1e-4).
 
     .venv/bin/python benchmarks/bench_adjoint_adaptive.py [--nodes 50 200] [--T 0.1] [--rtol 1e-5] [--repeats 2]
@@ -20,13 +20,13 @@ import time
 import numpy as np
 
 
-def _best(f, repeats):
+def _median(f, repeats):
     times, out = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
         out = f()
         times.append(time.perf_counter() - t0)
-    return min(times), out
+    return float(np.median(times)), out
 
 
 def measure(n: int, T: float, rtol: float, repeats: int) -> dict:
@@ -42,17 +42,17 @@ def measure(n: int, T: float, rtol: float, repeats: int) -> dict:
     u = obj.constant_control(np.where(p.controlled, 0.8, 0.0)) * on * obj.control_mask[:, None, :]
     obj.gradient(u)  # compile
     tape.gradient(u)
-    t_adaptive, levels = _best(lambda: obj.schedules(u), repeats)
-    t_value, _ = _best(lambda: obj.forward(u), repeats)
-    t_grad, (_, g) = _best(lambda: obj.gradient(u), repeats)
-    t_tape, (_, gt) = _best(lambda: tape.gradient(u), repeats)
+    t_adaptive, levels = _median(lambda: obj.schedules(u), repeats)
+    t_value, _ = _median(lambda: obj.forward(u), repeats)
+    t_grad, (_, g) = _median(lambda: obj.gradient(u), repeats)
+    t_tape, (_, gt) = _median(lambda: tape.gradient(u), repeats)
     ro = ImplicitRollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt, substeps=obj.substeps,
                          lanes=0, rtol=rtol)
     ro.advance(obj.n_intervals)
     counts = ro.step_counts()
     f = DynamicObjective(p, **kw)
     f.gradient(u)
-    t_lanes = _best(lambda: f.gradient(u), repeats)[0]
+    t_lanes = _median(lambda: f.gradient(u), repeats)[0]
     obj.hold_schedules(u)
     idx = np.unravel_index(np.argmax(np.abs(g)), g.shape)
     eps = 1e-4
@@ -76,7 +76,7 @@ def main() -> None:
     from warp_softarm.runtime import quiet_warp
 
     quiet_warp()
-    print(f"T = {args.T}, rtol = {args.rtol}, B = 1, float64, CPU s (best of {args.repeats})\n")
+    print(f"T = {args.T}, rtol = {args.rtol}, B = 1, float64, CPU s (median of {args.repeats})\n")
     print("| N | accepted / rejected | levels | adaptive forward | value (fused) | gradient (fused) "
           "| / adaptive forward | tape gradient | fixed-step lanes gradient | fused vs tape | vs central differences |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
