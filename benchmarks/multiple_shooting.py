@@ -27,6 +27,16 @@ from warp_softarm.model.params import make_params  # noqa: E402
 from warp_softarm.model.presets import get_preset, params_from_preset  # noqa: E402
 
 
+def median_seconds(fn, repeats: int = 3) -> float:
+    """Median wall seconds of ``repeats`` calls of fn (compiled before)."""
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
 def small(target, curvature_bound=True, control=0.5):
     p = make_params(6, deactivate=[[0.4, 0.6]], curvature_bound=curvature_bound)
     return DynamicObjective(p, target, T=0.1, dt=2e-3, control_dt=0.02, tau=1.0, weights=Weights(0.5, control, 1.0))
@@ -67,16 +77,9 @@ def coarse_test2(nodes: int, T: float, iterations: int):
     S = prob.interval_states(u0)
     obj.gradient(u0)
     prob.linearize(S, u0)  # compile
-    tl, tg = [], []
-    for _ in range(3):
-        t = time.perf_counter()
-        prob.linearize(S, u0)
-        tl.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        obj.gradient(u0)
-        tg.append(time.perf_counter() - t)
+    tl, tg = median_seconds(lambda: prob.linearize(S, u0)), median_seconds(lambda: obj.gradient(u0))
     print(f"Test 2 from u^s, N = {nodes}, T = {T}: {prob.M} intervals, {prob.columns} columns, {obj.substeps} substeps; "
-          f"linearize {np.median(tl):.3f} s = {np.median(tl) / np.median(tg):.0f} gradients ({np.median(tg):.3f} s)\n")
+          f"linearize {tl:.3f} s = {tl / tg:.0f} gradients ({tg:.3f} s)\n")
     print("| transcription/method | iterations | J | stationarity | max gap | s |")
     print("|---|---|---|---|---|---|")
     for transcription, method in (("single", "lbfgs"), ("multiple", "lbfgs")):
@@ -128,15 +131,10 @@ def cost_per_iteration(nodes: int, T: float, batches, precisions):
             obj.value(u)
             vals, tan = prob.linearize(S, u)
             prob.calc(S, u)
-            times = {k: [] for k in ("gradient", "forward", "linearize", "trial", "kkt")}
-            for _ in range(3):
-                for name, fn in (("gradient", lambda: obj.gradient(u)), ("forward", lambda: obj.value(u)),
-                                 ("linearize", lambda: prob.linearize(S, u)), ("trial", lambda: prob.calc(S, u)),
-                                 ("kkt", lambda: kkt(vals, tan))):
-                    t = time.perf_counter()
-                    fn()
-                    times[name].append(time.perf_counter() - t)
-            m = {k: float(np.median(v)) for k, v in times.items()}
+            m = {name: median_seconds(fn) for name, fn in (
+                ("gradient", lambda: obj.gradient(u)), ("forward", lambda: obj.value(u)),
+                ("linearize", lambda: prob.linearize(S, u)), ("trial", lambda: prob.calc(S, u)),
+                ("kkt", lambda: kkt(vals, tan)))}
             single = m["gradient"] + m["forward"]
             gn = m["linearize"] + m["trial"] + m["kkt"]
             print(f"| {B} | {precision} | {m['gradient']:.3f} | {m['forward']:.3f} | {single:.3f} | {m['linearize']:.3f} "
@@ -189,17 +187,9 @@ def main():
         prob = ShootingProblem(obj)
         S = prob.interval_states(u)
         prob.linearize(S, u)  # compile
-        tl, tg = [], []
-        for _ in range(3):
-            t = time.perf_counter()
-            prob.linearize(S, u)
-            tl.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            obj.gradient(u)
-            tg.append(time.perf_counter() - t)
+        tl, tg = median_seconds(lambda: prob.linearize(S, u)), median_seconds(lambda: obj.gradient(u))
         members = prob.M * (prob.columns + 1)
-        print(f"| {nodes} | {T} | {prob.M} | {prob.columns} | {members} | {np.median(tl):.2f} | {np.median(tg):.3f} | "
-              f"{np.median(tl) / np.median(tg):.0f}x |")
+        print(f"| {nodes} | {T} | {prob.M} | {prob.columns} | {members} | {tl:.2f} | {tg:.3f} | {tl / tg:.0f}x |")
 
 
 if __name__ == "__main__":
