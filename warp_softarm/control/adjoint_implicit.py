@@ -295,7 +295,11 @@ class ImplicitPaths:
         one-arm kernels (adjoint="fused" with rtol): per arm, the sequence's runs of one step size are
         segment_adjoint launches (substeps 1, per-step frame weights), forward in order for the
         checkpoints at the runs' starts and J, then backward in reverse order for the gradient (the
-        last run's steps still in the storage). The same map as the tape's (implicit_taped.py)."""
+        last run's steps still in the storage). The same map as the tape's (implicit_taped.py).
+
+        Why a Python loop over arms: each arm has its own step sequence, so arms cannot share a
+        launch or a lane group. A gradient costs 3.0-4.0x its arm's adaptive forward at N = 50 and
+        200 (the tape 8-20x: benchmarks/bench_adjoint_adaptive.md), and a batch costs B of them."""
         from warp_softarm.control.kernels.implicit_taped import schedule_runs
         from warp_softarm.errors import SimulationDiverged
 
