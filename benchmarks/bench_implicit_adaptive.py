@@ -79,6 +79,8 @@ def main(argv=None) -> None:
     ap.add_argument("--no-half", action="store_true", help="skip the explicit run at half its step")
     ap.add_argument("--fixed-substeps", type=int, nargs="*", default=[8, 16, 32],
                     help="implicit runs at fixed h = dt/k")
+    ap.add_argument("--schemes", nargs="+", default=["midpoint", "energy"],
+                    help="the implicit step's schemes (dynamics/implicit.py)")
     args = ap.parse_args(argv)
 
     from warp_softarm.runtime import quiet_warp
@@ -106,13 +108,15 @@ def main(argv=None) -> None:
                 print(f"| {name} | explicit, h/2 | - | runs | {d.max():.2e} (t = {half.t[d.argmax()]:.3f}) | "
                       f"{args.T / half.internal_dt:.0f} | 0 | {half.internal_dt:.3g} | {half.internal_dt:.3g} | "
                       f"{t_half:.1f} | {t_half / t_ex:.2f} |", flush=True)
-        runs = [(None, 1)] + [(None, k) for k in args.fixed_substeps] + [(r, 1) for r in args.rtol]
-        for rtol, k in runs:
-            traj, wall, err = _run(setup, args.T, integrator="implicit", rtol=rtol, substeps=k)
+        runs = [(sc, None, 1) for sc in args.schemes] + [(sc, None, k) for sc in args.schemes
+                                                          for k in args.fixed_substeps]
+        runs += [(sc, r, 1) for sc in args.schemes for r in args.rtol]
+        for scheme, rtol, k in runs:
+            traj, wall, err = _run(setup, args.T, integrator="implicit", rtol=rtol, substeps=k, scheme=scheme)
             label = (f"fixed h = dt/{k}" if k > 1 else "fixed h = dt") if rtol is None else f"{rtol:.0e}"
             part = traj
             if err is not None:
-                part = _partial(setup, args.T, err, integrator="implicit", rtol=rtol, substeps=k)
+                part = _partial(setup, args.T, err, integrator="implicit", rtol=rtol, substeps=k, scheme=scheme)
             dev = ""
             if part is not None:
                 F = part.t.size
@@ -135,7 +139,7 @@ def main(argv=None) -> None:
                 s = src.stable_step
                 acc, rej = s["accepted_steps"], s["rejected_steps"]
                 hmin, hmax = f"{s['min_step']:.3g}", f"{s['max_step']:.3g}"
-            print(f"| {name} | implicit | {label} | {result} | {dev} | {acc} | {rej} | {hmin} | {hmax} | "
+            print(f"| {name} | implicit, {scheme} | {label} | {result} | {dev} | {acc} | {rej} | {hmin} | {hmax} | "
                   f"{wall:.1f} | {wall / t_ex:.2f} |", flush=True)
 
 

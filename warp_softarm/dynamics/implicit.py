@@ -48,7 +48,7 @@ import numpy as np
 import warp as wp
 
 from warp_softarm.errors import InputError, SimulationDiverged
-from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, implicit_kernels
+from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, SCHEMES, implicit_kernels  # noqa: F401
 from warp_softarm.dynamics.kernels.rollout_groups import default_lanes, group_joint_array
 from warp_softarm.dynamics.explicit import Rollout
 from warp_softarm.physics.table import Model
@@ -109,7 +109,7 @@ class ImplicitRollout:
     def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
                  max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE,
                  max_halvings: int = MAX_HALVINGS, lanes: int | None = None, rtol: float | None = None,
-                 max_level: int = MAX_LEVEL, obstacle=None, schedule_capacity: int = 0):
+                 max_level: int = MAX_LEVEL, obstacle=None, schedule_capacity: int = 0, scheme: str = "midpoint"):
         if obstacle is not None and float(obstacle.damping) > 0.0:
             # F_cd(q, v) would need its velocity and position derivatives in the Jacobian
             raise InputError("obstacle_friction", float(obstacle.damping),
@@ -123,7 +123,10 @@ class ImplicitRollout:
         self.batch, self.dt, self.substeps, self.step = self._base.batch, self._base.dt, self._base.substeps, self._base.step
         self.max_newton, self.chord_rate, self.max_halvings = int(max_newton), float(chord_rate), int(max_halvings)
         self.lanes = default_lanes(model.precision, self.batch) if lanes is None else int(lanes)
-        self.kernels = implicit_kernels(model.precision, self.lanes)
+        if scheme not in SCHEMES:
+            raise InputError("scheme", scheme, f"one of {', '.join(SCHEMES)}")
+        self.scheme = scheme
+        self.kernels = implicit_kernels(model.precision, self.lanes, scheme)
         T, dev, B, n = self.types, model.device, self.batch, model.nodes
         # one row per thread: an arm's (vec2 / real) or a group's (x and y lanes / real lanes)
         self.threads = threads = B if self.lanes == 0 else -(-B // self.lanes)

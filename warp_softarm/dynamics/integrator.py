@@ -68,9 +68,14 @@ from warp_softarm.model.presets import PAPER_TARGET
 from warp_softarm.dynamics.state import TabulatedControl, as_tabulated, initial_positions
 from warp_softarm.dynamics.trajectory import Trajectory
 from warp_softarm.dynamics.explicit import LINK_ERROR_DIVERGED, MAX_NEWTON, Rollout  # noqa: F401
-from warp_softarm.dynamics.implicit import MAX_NEWTON as IMPLICIT_NEWTON, ImplicitRollout
+from warp_softarm.dynamics.implicit import MAX_NEWTON as IMPLICIT_NEWTON, SCHEMES, ImplicitRollout
 
-__all__ = ["simulate", "TabulatedControl", "Rollout", "INTEGRATORS", "DEFAULT_INTEGRATOR", "check_integrator", "check_rtol"]
+#: The implicit step's default scheme (docs/dynamics.md): the midpoint rule, which the implicit
+#: adjoints differentiate.
+DEFAULT_SCHEME = "midpoint"
+
+__all__ = ["simulate", "TabulatedControl", "Rollout", "INTEGRATORS", "DEFAULT_INTEGRATOR", "check_integrator", "check_rtol",
+           "check_scheme"]
 
 #: The time integrators (docs/dynamics.md): RATTLE with the stability step, or the midpoint-force
 #: implicit RATTLE of dynamics/implicit.py with the accuracy step.
@@ -104,11 +109,23 @@ def check_rtol(value, integrator: str, field: str = "rtol") -> float | None:
     return float(value)
 
 
+def check_scheme(value, integrator: str, field: str = "scheme") -> str | None:
+    """The implicit step's scheme: None (the default, "midpoint" with the implicit integrator) or one of
+    dynamics.implicit.SCHEMES with the implicit integrator (InputError naming ``field`` otherwise)."""
+    if value is None:
+        return DEFAULT_SCHEME if integrator == "implicit" else None
+    if value not in SCHEMES:
+        raise InputError(field, value, f"expected one of {', '.join(repr(s) for s in SCHEMES)}")
+    if integrator != "implicit":
+        raise InputError(field, value, "the scheme is the implicit integrator's (integrator = \"implicit\")")
+    return value
+
+
 def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: float, targets=None,
              initial_kappa=None, precision="float64", device: str = "cpu", substeps: int | None = None,
              record_every: int = 1, progress: bool = False, max_newton: int | None = None,
              integrator: str = DEFAULT_INTEGRATOR, obstacle=None, obstacle_tau: float | None = None,
-             obstacle_friction: float = 0.0, rtol: float | None = None) -> Trajectory:
+             obstacle_friction: float = 0.0, rtol: float | None = None, scheme: str | None = None) -> Trajectory:
     """Simulate a batch of arms from rest; see the module docstring for arguments and scheme.
 
     ``integrator``: "explicit" (RATTLE, step set by stability) or "implicit"
@@ -116,10 +133,13 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
     steps, each step's local error estimate at most rtol times the arm's length (None: the fixed
     step dt/substeps; dynamics.implicit.DEFAULT_RTOL is the measured recommendation);
     ``Trajectory.stable_step`` then also holds rtol and, summed over the arms, accepted_steps and
-    rejected_steps, and the smallest and largest accepted step min_step, max_step.
+    rejected_steps, and the smallest and largest accepted step min_step, max_step. ``scheme``
+    (implicit only): "midpoint" (the default) or "energy", the energy-consistent step
+    (dynamics/implicit.py); ``Trajectory.stable_step["scheme"]`` records it.
     """
     integrator = check_integrator(integrator)
     rtol = check_rtol(rtol, integrator)
+    scheme = check_scheme(scheme, integrator)
     prec = as_precision(precision)
     plist = [params] if isinstance(params, ArmParams) else list(params)
     if not plist:
@@ -168,7 +188,7 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
     else:
         ro = ImplicitRollout(model, tab, q0, targets=tgt, dt=dt, substeps=int(substeps),
                              max_newton=IMPLICIT_NEWTON if max_newton is None else max_newton, rtol=rtol,
-                             obstacle=ob)
+                             obstacle=ob, scheme=scheme)
         reason = (f"accuracy: (omega_3 h)^2/12 <= {estimate.phase_tol:.3g} on the cantilever's third mode "
                   f"omega_3 <= {estimate.omega_resolved:.4g}; h = dt/substeps = {float(dt) / int(substeps):.3g} "
                   f"<= {estimate.step:.3g}; modes up to omega_max = {estimate.stiffest_mode:.4g} are not resolved "
@@ -188,7 +208,8 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
         total_energy=np.zeros((F, B)), link_error=np.zeros((F, B)),
         dt=float(dt), substeps=int(substeps), internal_dt=float(dt) / int(substeps), record_every=int(record_every),
         precision=prec.value, nodes=nodes,
-        stable_step={**estimate.as_dict(), "integrator": integrator, "reason": reason},
+        stable_step={**estimate.as_dict(), "integrator": integrator, "reason": reason,
+                     **({} if scheme is None else {"scheme": scheme})},
     )
 
     def record(f: int) -> None:

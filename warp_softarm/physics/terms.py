@@ -420,12 +420,60 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         return joint_potential_cp(cross2(a, b), wp.dot(a, b), jp, target, link_length)
 
     @wp.func
-    def joint_gradients_xy(ax: Any, ay: Any, bx: Any, by: Any, jp: Any, target: Any, link_length: R):
-        """(dV_k/dd_k, dV_k/dd_{k+1}) by components (one arm or lanes), through c = a x b and p = a . b."""
-        dc, dp = joint_dc_dp(cross_xy(ax, ay, bx, by), dot_xy(ax, ay, bx, by), jp, target, link_length)
+    def joint_gradients_from(dc: Any, dp: Any, ax: Any, ay: Any, bx: Any, by: Any):
+        """dc grad c + dp grad p in (d_k = a, d_{k+1} = b), by components (c = a x b, p = a . b)."""
         # d(a x b)/da = (b_y, -b_x), d(a x b)/db = (-a_y, a_x); d(a.b)/da = b, d(a.b)/db = a.
         return (times(dc, by) + times(dp, bx), times(dp, by) - times(dc, bx),
                 times(dp, ax) - times(dc, ay), times(dc, ax) + times(dp, ay))
+
+    @wp.func
+    def joint_gradients_xy(ax: Any, ay: Any, bx: Any, by: Any, jp: Any, target: Any, link_length: R):
+        """(dV_k/dd_k, dV_k/dd_{k+1}) by components (one arm or lanes), through c = a x b and p = a . b."""
+        dc, dp = joint_dc_dp(cross_xy(ax, ay, bx, by), dot_xy(ax, ay, bx, by), jp, target, link_length)
+        return joint_gradients_from(dc, dp, ax, ay, bx, by)
+
+    # ------------------------------------------------------------ discrete gradients (the energy-consistent step)
+
+    @wp.func
+    def curvature_constraint_secant(p0: Any, p1: Any, jp: Any, link_length: R):
+        """(S, dS/dp1): S = (G(p1) - G(p0)) / (p1 - p0) of the penalty G = nu (cos alpha - p/l^2)_+^2 / l^3,
+        the derivative at the mean where p1 = p0. With g = cos alpha - p/l^2 and A, B = g(p1)_+, g(p0)_+:
+        S = -nu (A + B) r / l^5, r = (A - B)/(g1 - g0) in [0, 1] (1 where both are active, 0 where neither),
+        dS/dp1 = nu phi'/l^7, phi' = 1 / 0 there and g1 (g1 - 2 g0)/(g1 - g0)^2 or g0^2/(g1 - g0)^2 where the
+        step crosses the switch (each in [0, 1]; closed forms, no cancellation as p1 -> p0)."""
+        l2 = link_length * link_length
+        g1 = curvature_constraint_gap(p1, jp, link_length)
+        g0 = curvature_constraint_gap(p0, jp, link_length)
+        a = positive_part(g1)
+        b = positive_part(g0)
+        on1 = is_positive(g1)
+        on0 = is_positive(g0)
+        one = splat(g1, R(1.0))
+        both = times(on1, on0)
+        up = times(on1, one - on0)      # the step switches the penalty on
+        down = times(one - on1, on0)    # ... and off
+        crossing = up + down
+        # g1 - g0 where the step crosses (nonzero there: the signs differ), 1 elsewhere (unused)
+        delta = times(crossing, g1 - g0) + (one - crossing)
+        inv = reciprocal(delta)
+        r = both + times(times(up, g1), inv) - times(times(down, g0), inv)
+        phi = both + times(times(up, times(g1, g1 - R(2.0) * g0)), times(inv, inv)) + times(
+            times(down, times(g0, g0)), times(inv, inv))
+        s = divide_by(times(times(-jp.nu, a + b), r), l2 * l2 * link_length)
+        ds = divide_by(times(jp.nu, phi), l2 * l2 * l2 * link_length)
+        return s, ds
+
+    @wp.func
+    def joint_discrete_gradient(c0: Any, c1: Any, p0: Any, p1: Any, jp: Any, target: Any, link_length: R):
+        """(D_c, D_p, dD_c/dc1, dD_p/dp1): the discrete gradient of V_k over a step from (c0, p0) to
+        (c1, p1), D_c (c1 - c0) + D_p (p1 - p0) = V_k(c1, p1) - V_k(c0, p0) exactly: dV/dc at the mean c
+        (exact: the bending and control terms are quadratic in c, the target fixed over the step) and the
+        penalty's secant in p. A term that is not quadratic in c needs its own secant here."""
+        c_mean = R(0.5) * (c0 + c1)
+        d_c, unused = joint_dc_dp(c_mean, p0, jp, target, link_length)
+        v_cc, v_cp, v_pp = joint_second_derivatives(c_mean, p0, jp, target, link_length)
+        d_p, d_pp = curvature_constraint_secant(p0, p1, jp, link_length)
+        return d_c, d_p, R(0.5) * v_cc, d_pp
 
     @wp.func
     def joint_gradients(a: V, b: V, jp: JointParams, target: R, link_length: R):
@@ -489,6 +537,8 @@ def physics(precision) -> _pytypes.SimpleNamespace:
         kinetic_energy_dv_xy=kinetic_energy_dv_xy, constraint_force=constraint_force,
         joint_potential_cp=joint_potential_cp, joint_dc_dp=joint_dc_dp,
         joint_second_derivatives=joint_second_derivatives, joint_dc_dtarget=joint_dc_dtarget,
-        joint_potential=joint_potential, joint_gradients_xy=joint_gradients_xy, joint_gradients=joint_gradients,
+        joint_potential=joint_potential, joint_gradients_xy=joint_gradients_xy,
+        joint_gradients_from=joint_gradients_from, curvature_constraint_secant=curvature_constraint_secant,
+        joint_discrete_gradient=joint_discrete_gradient, joint_gradients=joint_gradients,
         joint_hessian_product=joint_hessian_product, joint_hessian_product_xy=joint_hessian_product_xy,
     )

@@ -53,6 +53,15 @@ from warp_softarm.physics.terms import physics, precision_factory
 #: x_j-1 .. x_j+1 (3 * 2 + 1 = 7 rows apart), a link couples Lambda_k with x_k-1 (5 apart).
 BAND = wp.constant(7)
 BAND_WIDTH = 15
+#: The implicit schemes (implicit_kernels' ``scheme``; docs/dynamics.md): "midpoint", the forces at
+#: the midpoint y; "energy", the energy-consistent step. The energy-consistent step's force does
+#: exactly the work V(q_n) - V(q_n+1) over a step (c, p are bilinear in the links, so
+#: grad c(y) . (x - q_n) = c(x) - c(q_n)), its constraint impulse on the midpoint links none
+#: (|d_k(x)| = |d_k(q_n)| = l), so the step's energy changes by the friction's and the control's
+#: work and the velocity projection's loss only: the midpoint rule's image of the fast growth where
+#: the curvature penalty is active (a real rate sigma h > 2 maps to mu < -1: a growing Nyquist
+#: oscillation, issue 23) cannot grow.
+SCHEMES = ("midpoint", "energy")
 #: Adaptive steps (advance_adaptive): a step doubles where its error estimate is at most this
 #: fraction of the tolerance (doubling multiplies a local error ~H^3 by 8: 0.5 of it next) ...
 GROW_ERR = wp.constant(0.0625)
@@ -335,8 +344,17 @@ def implicit_layout(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
 
 @precision_factory
-def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
-    """The implicit step and its launch, one arm per thread (lanes = 0) or K = lanes arms per thread."""
+def implicit_kernels(precision, lanes: int, scheme: str = "midpoint") -> _pytypes.SimpleNamespace:
+    """The implicit step and its launch, one arm per thread (lanes = 0) or K = lanes arms per thread.
+
+    ``scheme``: "midpoint" (the forces and the constraint impulse of the module docstring) or
+    "energy" (the energy-consistent step, :data:`SCHEMES`): the same residual with the joint terms'
+    discrete gradient (physics/terms.joint_discrete_gradient) times grad c, grad p at y instead of
+    their gradient at y, the constraint impulse on the midpoint links G(y) instead of G(q_n), and
+    v* = 2 vh - v_n before the velocity projection."""
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme {scheme!r}: one of {', '.join(SCHEMES)}")
+    ENERGY = scheme == "energy"
     P = physics(precision)
     R, V = P.real, P.vec2
     C = chain_solves(precision)
@@ -362,27 +380,58 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 + times(v_pp, times(gp_r, gp_s)))
 
     @wp.func
+    def joint_jacobian_blocks(ax: Any, ay: Any, bx: Any, by: Any, sx: Any, sy: Any, tx: Any, ty: Any,
+                              v_c: Any, v_p: Any, v_cc: Any, v_cp: Any, v_pp: Any):
+        """The 4x4 matrix V_cc gc gc'^T + V_cp (gc gp'^T + gp gc'^T) + V_pp gp gp'^T + V_c c'' + V_p p'' in
+        (d_k, d_k+1), gc, gp = grad c, grad p at the links (a, b), gc', gp' at (s, t), as 2x2 blocks
+        aa, ab, ba, bb, each (xx, xy, yx, yy). The midpoint step's Hessian H(y) is (a, b) = (s, t) = the links
+        of y with V's derivatives there (symmetric: ba = ab^T); the energy-consistent step's dF/dx takes
+        gc', gp' at x and its discrete gradient's derivatives (joint_step_blocks)."""
+        # gc = (b_y, -b_x, -a_y, a_x), gp = (b_x, b_y, a_x, a_y); gc' = (t_y, -t_x, -s_y, s_x), gp' = (t_x, t_y, s_x, s_y)
+        aa_xx = hessian_entry(v_cc, v_cp, v_pp, by, bx, ty, tx)
+        aa_xy = hessian_entry(v_cc, v_cp, v_pp, by, bx, -tx, ty)
+        aa_yx = hessian_entry(v_cc, v_cp, v_pp, -bx, by, ty, tx)
+        aa_yy = hessian_entry(v_cc, v_cp, v_pp, -bx, by, -tx, ty)
+        # c = a_x b_y - a_y b_x and p = a . b are bilinear: constant second derivatives in the ab, ba blocks
+        ab_xx = hessian_entry(v_cc, v_cp, v_pp, by, bx, -sy, sx) + v_p
+        ab_xy = hessian_entry(v_cc, v_cp, v_pp, by, bx, sx, sy) + v_c
+        ab_yx = hessian_entry(v_cc, v_cp, v_pp, -bx, by, -sy, sx) - v_c
+        ab_yy = hessian_entry(v_cc, v_cp, v_pp, -bx, by, sx, sy) + v_p
+        ba_xx = hessian_entry(v_cc, v_cp, v_pp, -ay, ax, ty, tx) + v_p
+        ba_xy = hessian_entry(v_cc, v_cp, v_pp, -ay, ax, -tx, ty) - v_c
+        ba_yx = hessian_entry(v_cc, v_cp, v_pp, ax, ay, ty, tx) + v_c
+        ba_yy = hessian_entry(v_cc, v_cp, v_pp, ax, ay, -tx, ty) + v_p
+        bb_xx = hessian_entry(v_cc, v_cp, v_pp, -ay, ax, -sy, sx)
+        bb_xy = hessian_entry(v_cc, v_cp, v_pp, -ay, ax, sx, sy)
+        bb_yx = hessian_entry(v_cc, v_cp, v_pp, ax, ay, -sy, sx)
+        bb_yy = hessian_entry(v_cc, v_cp, v_pp, ax, ay, sx, sy)
+        return (aa_xx, aa_xy, aa_yx, aa_yy, ab_xx, ab_xy, ab_yx, ab_yy, ba_xx, ba_xy, ba_yx, ba_yy,
+                bb_xx, bb_xy, bb_yx, bb_yy)
+
+    @wp.func
     def joint_hessian_blocks(ax: Any, ay: Any, bx: Any, by: Any, jp: Any, target: Any, link_length: R):
-        """d2 V_k / d(d_k = a, d_k+1 = b)^2 = V_cc gc gc^T + V_cp (gc gp^T + gp gc^T) + V_pp gp gp^T + V_c c'' + V_p p''
-        (gc = grad c, gp = grad p in (a_x, a_y, b_x, b_y)), as its 2x2 blocks:
-        aa (xx, xy, yy), ab (xx, xy, yx, yy), bb (xx, xy, yy) (aa, bb symmetric, ba = ab^T)."""
+        """d2 V_k / d(d_k = a, d_k+1 = b)^2 (joint_jacobian_blocks at one pair of links)."""
         c = cross_xy(ax, ay, bx, by)
         p = dot_xy(ax, ay, bx, by)
         v_c, v_p = P.joint_dc_dp(c, p, jp, target, link_length)
         v_cc, v_cp, v_pp = P.joint_second_derivatives(c, p, jp, target, link_length)
-        # gc = (b_y, -b_x, -a_y, a_x), gp = (b_x, b_y, a_x, a_y)
-        aa_xx = hessian_entry(v_cc, v_cp, v_pp, by, bx, by, bx)
-        aa_xy = hessian_entry(v_cc, v_cp, v_pp, by, bx, -bx, by)
-        aa_yy = hessian_entry(v_cc, v_cp, v_pp, -bx, by, -bx, by)
-        # c = a_x b_y - a_y b_x and p = a . b are bilinear: constant second derivatives in the ab block
-        ab_xx = hessian_entry(v_cc, v_cp, v_pp, by, bx, -ay, ax) + v_p
-        ab_xy = hessian_entry(v_cc, v_cp, v_pp, by, bx, ax, ay) + v_c
-        ab_yx = hessian_entry(v_cc, v_cp, v_pp, -bx, by, -ay, ax) - v_c
-        ab_yy = hessian_entry(v_cc, v_cp, v_pp, -bx, by, ax, ay) + v_p
-        bb_xx = hessian_entry(v_cc, v_cp, v_pp, -ay, ax, -ay, ax)
-        bb_xy = hessian_entry(v_cc, v_cp, v_pp, -ay, ax, ax, ay)
-        bb_yy = hessian_entry(v_cc, v_cp, v_pp, ax, ay, ax, ay)
-        return aa_xx, aa_xy, aa_yy, ab_xx, ab_xy, ab_yx, ab_yy, bb_xx, bb_xy, bb_yy
+        return joint_jacobian_blocks(ax, ay, bx, by, ax, ay, bx, by, v_c, v_p, v_cc, v_cp, v_pp)
+
+    @wp.func
+    def joint_step_blocks(ax: Any, ay: Any, bx: Any, by: Any, ox: Any, oy: Any, px: Any, py: Any,
+                          sx: Any, sy: Any, tx: Any, ty: Any, jp: Any, target: Any, link_length: R):
+        """The joint's -2 dF/dx blocks (the Jacobian's h^2/(4m) factor convention) over the step from the links
+        (o, p) of q_n to (s, t) of x, (a, b) those of y. Midpoint: H(y). Energy-consistent,
+        F = -(D_c grad c(y) + D_p grad p(y)): 2 (dD_c/dc1 gc(y) gc(x)^T + dD_p/dp1 gp(y) gp(x)^T) + D_c c'' + D_p p''
+        with (D_c, D_p) the discrete gradient (physics/terms.joint_discrete_gradient): not symmetric."""
+        if wp.static(ENERGY):
+            d_c, d_p, d_cc, d_pp = P.joint_discrete_gradient(cross_xy(ox, oy, px, py), cross_xy(sx, sy, tx, ty),
+                                                             dot_xy(ox, oy, px, py), dot_xy(sx, sy, tx, ty), jp,
+                                                             target, link_length)
+            return joint_jacobian_blocks(ax, ay, bx, by, sx, sy, tx, ty, d_c, d_p, R(2.0) * d_cc, R(0.0) * d_cc,
+                                         R(2.0) * d_pp)
+        else:
+            return joint_hessian_blocks(ax, ay, bx, by, jp, target, link_length)
 
     @wp.func
     def link_incidence(i: int):
@@ -409,13 +458,20 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         for r in range(rows):
             for c in range(BAND_WIDTH):
                 band[i, r, c] = zero
-        ax = zero  # d_0 = (0, -l), the clamp ghost
+        ax = zero  # d_0 = (0, -l), the clamp ghost, of y, q_n and x
         ay = splat(zero, -link_length)
+        ox = ax
+        oy = ay
+        sx = ax
+        sy = ay
         for k in range(n):
             bx, by = link_xy(y, i, k + 1)
+            px, py = link_xy(q_old, i, k + 1)
+            tx, ty = link_xy(x, i, k + 1)
             jp = joint[pa, k]
-            aa_xx, aa_xy, aa_yy, ab_xx, ab_xy, ab_yx, ab_yy, bb_xx, bb_xy, bb_yy = joint_hessian_blocks(
-                ax, ay, bx, by, jp, target[i, k], link_length)
+            (aa_xx, aa_xy, aa_yx, aa_yy, ab_xx, ab_xy, ab_yx, ab_yy, ba_xx, ba_xy, ba_yx, ba_yy,
+             bb_xx, bb_xy, bb_yx, bb_yy) = joint_step_blocks(ax, ay, bx, by, ox, oy, px, py, sx, sy, tx, ty, jp,
+                                                             target[i, k], link_length)
             # Rayleigh R_k = g_k |e_k|^2 / 2, e_k = v_k+1 - 2 v_k + v_k-1 (v_0 = v_-1 = 0): D += g_k s s^T
             g_k = P.internal_friction_rate(one, jp, link_length)
             for ii in range(3):
@@ -439,21 +495,29 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                             r0 = 3 * (ni - 1)
                             c0 = 3 * (nj - 1)
                             band_add(band, i, r0, c0,
-                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_xx, ab_xx, ab_xx, bb_xx)) + fr)
+                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_xx, ab_xx, ba_xx, bb_xx)) + fr)
                             band_add(band, i, r0, c0 + 1,
-                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_xy, ab_xy, ab_yx, bb_xy)))
+                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_xy, ab_xy, ba_xy, bb_xy)))
                             band_add(band, i, r0 + 1, c0,
-                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_xy, ab_yx, ab_xy, bb_xy)))
+                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_yx, ab_yx, ba_yx, bb_yx)))
                             band_add(band, i, r0 + 1, c0 + 1,
-                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_yy, ab_yy, ab_yy, bb_yy)) + fr)
+                                     times(s_h, incident(ea_i, eb_i, ea_j, eb_j, aa_yy, ab_yy, ba_yy, bb_yy)) + fr)
             ax = bx
             ay = by
+            ox = px
+            oy = py
+            sx = tx
+            sy = ty
         for j in range(1, n + 1):
             jp = joint[pa, j]
             w_j = jp.inv_mass
             # mass and environmental friction -F_f = beta_w v (diagonal)
             diag = one - times(times(R(0.5) * step, w_j), P.environmental_friction(one, jp))
+            # the constraint impulse's links: q_n's (midpoint), y's (energy-consistent; its derivative in x,
+            # the multipliers' geometric term, is added by assemble_step_jacobian)
             rx, ry = link_xy(q_old, i, j)
+            if wp.static(ENERGY):
+                rx, ry = link_xy(y, i, j)
             dx, dy = link_xy(x, i, j)
             row = 3 * (j - 1)
             band_add(band, i, row, row, diag)
@@ -464,6 +528,8 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             band_add(band, i, row + 2, row + 1, dy)
             if j < n:
                 nx, ny = link_xy(q_old, i, j + 1)
+                if wp.static(ENERGY):
+                    nx, ny = link_xy(y, i, j + 1)
                 band_add(band, i, row, row + 5, -times(w_j, nx))
                 band_add(band, i, row + 1, row + 5, -times(w_j, ny))
             if j >= 2:
@@ -478,6 +544,33 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         assemble_jacobian(joint, pa, i, n, step, link_length, q_old, y, x, target, band)
         if ob.active != 0:
             L.obstacle_jacobian(ob, joint, pa, i, batch, step, y, band)
+
+    @wp.func
+    def assemble_step_jacobian(ob: CT.Obstacle, batch: int, joint: Any, pa: int, i: int, n: int, step: Any,
+                               link_length: R, q_old: Any, y: Any, x: Any, lam: Any, target: Any, band: Any):
+        """The Newton Jacobian of the step's residual (step_residual_at): assemble_jacobian_contact, and for
+        the energy-consistent step the derivative of its impulse w_j (Lambda_j ybar_j - Lambda_j+1 ybar_j+1)
+        in x (ybar_k = (d_k(q_n) + d_k(x))/2): w_j/2 ((Lambda_j + Lambda_j+1) I at node j, -Lambda_j I at j-1,
+        -Lambda_j+1 I at j+1)."""
+        assemble_jacobian_contact(ob, batch, joint, pa, i, n, step, link_length, q_old, y, x, target, band)
+        if wp.static(ENERGY):
+            zero = zero_like(joint[pa, 0].inv_mass)
+            for j in range(1, n + 1):
+                half_w = R(0.5) * joint[pa, j].inv_mass
+                lam_j = lam[i, j]
+                lam_next = zero
+                if j < n:
+                    lam_next = lam[i, j + 1]
+                row = 3 * (j - 1)
+                own = times(half_w, lam_j + lam_next)
+                band_add(band, i, row, row, own)
+                band_add(band, i, row + 1, row + 1, own)
+                if j >= 2:
+                    band_add(band, i, row, row - 3, -times(half_w, lam_j))
+                    band_add(band, i, row + 1, row - 2, -times(half_w, lam_j))
+                if j < n:
+                    band_add(band, i, row, row + 3, -times(half_w, lam_next))
+                    band_add(band, i, row + 1, row + 4, -times(half_w, lam_next))
 
     @wp.func
     def band_factor(band: Any, i: int, rows: int):
@@ -523,14 +616,25 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             set_xy(vh_out, i, k, times(inv_step, xx - ox), times(inv_step, xy - oy))
 
     @wp.func
-    def joint_constraint_impulse(joint: Any, pa: int, i: int, j: int, n: int, q_old: Any, lam: Any, zero: Any):
-        """(W G(q_n)^T Lambda)_j = w_j (Lambda_j d_j - Lambda_{j+1} d_{j+1}), d from q_n (no link beyond the tip)."""
-        rx, ry = link_xy(q_old, i, j)
+    def impulse_link(i: int, k: int, q_old: Any, x: Any):
+        """The link the constraint impulse acts along: d_k(q_n) (midpoint), (d_k(q_n) + d_k(x))/2 (energy)."""
+        rx, ry = link_xy(q_old, i, k)
+        if wp.static(ENERGY):
+            sx, sy = link_xy(x, i, k)
+            rx = R(0.5) * (rx + sx)
+            ry = R(0.5) * (ry + sy)
+        return rx, ry
+
+    @wp.func
+    def joint_constraint_impulse(joint: Any, pa: int, i: int, j: int, n: int, q_old: Any, x: Any, lam: Any,
+                                 zero: Any):
+        """(W G^T Lambda)_j = w_j (Lambda_j d_j - Lambda_{j+1} d_{j+1}), d the impulse_link (no link beyond the tip)."""
+        rx, ry = impulse_link(i, j, q_old, x)
         rnx = zero
         rny = zero
         lam_next = zero
         if j < n:
-            rnx, rny = link_xy(q_old, i, j + 1)
+            rnx, rny = impulse_link(i, j + 1, q_old, x)
             lam_next = lam[i, j + 1]
         w_j = joint[pa, j].inv_mass
         return (C.constraint_impulse(w_j, lam[i, j], rx, lam_next, rnx),
@@ -551,7 +655,7 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             vx, vy = get_xy(v_old, i, j)
             fx, fy = get_xy(force, i, j)
             ffx, ffy = get_xy(fric, i, j)
-            ix, iy = joint_constraint_impulse(joint, pa, i, j, n, q_old, lam, zero)
+            ix, iy = joint_constraint_impulse(joint, pa, i, j, n, q_old, x, lam, zero)
             res_x = xx - ox - times(step, vx) - times(hw, fx + ffx) + ix
             res_y = xy - oy - times(step, vy) - times(hw, fy + ffy) + iy
             dx, dy = link_xy(x, i, j)
@@ -561,6 +665,62 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             rhs_out[i, 3 * (j - 1) + 1] = -res_y
             rhs_out[i, 3 * (j - 1) + 2] = R(-0.5) * cj
         return divide_by(worst, l2)
+
+    @wp.func
+    def add_xy(q: Any, i: int, k: int, x: Any, y: Any):
+        ox, oy = get_xy(q, i, k)
+        set_xy(q, i, k, ox + x, oy + y)
+
+    @wp.func
+    def discrete_gradient_forces(joint: Any, pa: int, i: int, n: int, q_old: Any, x: Any, y: Any, target: Any,
+                                 link_length: R, out: Any):
+        """F_j = -(D_c grad c(y) + D_p grad p(y)) summed over the joints at node j (the energy-consistent step's
+        conservative force; (D_c, D_p) = physics/terms.joint_discrete_gradient from q_n to x)."""
+        zero = zero_like(joint[pa, 0].inv_mass)
+        for k in range(n + 1):
+            set_xy(out, i, k, zero, zero)
+        ax = zero  # d_0 = (0, -l), the clamp ghost, of y, q_n and x
+        ay = splat(zero, -link_length)
+        ox = ax
+        oy = ay
+        sx = ax
+        sy = ay
+        for k in range(n):
+            bx, by = link_xy(y, i, k + 1)
+            px, py = link_xy(q_old, i, k + 1)
+            tx, ty = link_xy(x, i, k + 1)
+            d_c, d_p, d_cc, d_pp = P.joint_discrete_gradient(cross_xy(ox, oy, px, py), cross_xy(sx, sy, tx, ty),
+                                                             dot_xy(ox, oy, px, py), dot_xy(sx, sy, tx, ty),
+                                                             joint[pa, k], target[i, k], link_length)
+            gax, gay, gbx, gby = P.joint_gradients_from(d_c, d_p, ax, ay, bx, by)
+            # d_k = q_k - q_k-1 (the ghost at k = 0), d_k+1 = q_k+1 - q_k
+            if k >= 1:
+                add_xy(out, i, k, gbx - gax, gby - gay)
+            if k >= 2:
+                add_xy(out, i, k - 1, gax, gay)
+            add_xy(out, i, k + 1, -gbx, -gby)
+            ax = bx
+            ay = by
+            ox = px
+            oy = py
+            sx = tx
+            sy = ty
+
+    @wp.func
+    def step_residual_at(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, step: Any,
+                         link_length: R, q_old: Any, v_old: Any, x: Any, lam: Any, target: Any, y: Any, vh: Any,
+                         force: Any, fric: Any, rhs_out: Any):
+        """y, vh, the forces at (q_n, x) of the scheme, with the object's F_obs(y), and rhs = -(residual)
+        (step_residual); returns max_k |C_k| / l^2 at x."""
+        midpoint_state(i, n, step, q_old, x, y, vh)
+        if wp.static(ENERGY):
+            discrete_gradient_forces(joint, pa, i, n, q_old, x, y, target, link_length, force)
+        else:
+            L.conservative_forces(joint, pa, i, y, target, n, link_length, force)
+        if ob.active != 0:
+            L.obstacle_forces(ob, i, batch, y, force)
+        L.friction_forces(joint, pa, i, vh, n, link_length, fric)
+        return step_residual(joint, pa, i, n, step, link_length, q_old, v_old, x, lam, force, fric, rhs_out)
 
     @wp.func
     def newton_update(going: Any, i: int, n: int, link_length: R, delta: Any, x: Any, lam: Any):
@@ -629,13 +789,8 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         refresh = one
         going = active
         while any_on(going) != 0:
-            midpoint_state(i, n, step, q_old, q, y, vh)
-            L.conservative_forces(joint, pa, i, y, target, n, link_length, force)
-            if ob.active != 0:
-                L.obstacle_forces(ob, i, batch, y, force)
-            L.friction_forces(joint, pa, i, vh, n, link_length, fric)
-            cres = select(going, step_residual(joint, pa, i, n, step, link_length, q_old, v_old, q, lam, force,
-                                               fric, rhs), cres)
+            cres = select(going, step_residual_at(ob, joint, pa, i, batch, n, step, link_length, q_old, v_old, q,
+                                                  lam, target, y, vh, force, fric, rhs), cres)
             converged = times(going, times(at_most(dx, newton_tol), at_most(cres, constraint_tol)))
             ok = ok + converged
             going = going - converged
@@ -648,13 +803,13 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 piv = zero
                 if any_on(going - need) == 0:
                     # every arm still iterating refactors: in place
-                    assemble_jacobian_contact(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, target,
-                                              band)
+                    assemble_step_jacobian(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, lam, target,
+                                           band)
                     piv = band_factor(band, i, rows)
                 else:
                     # the others keep their factors
-                    assemble_jacobian_contact(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, target,
-                                              work)
+                    assemble_step_jacobian(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, lam, target,
+                                           work)
                     piv = band_factor(work, i, rows)
                     keep_factors(need, i, rows, work, band)
                 factors = factors + need
@@ -676,12 +831,17 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             for k in range(n + 1):
                 lam[i, k] = select(failed, dp[i, k], lam[i, k])
         if any_on(ok) != 0:
-            # v* = 2 vh - v_n + w G(q_n)^T Lambda / h (into force, free now), then G(q_n+1) v_n+1 = 0
+            # v* = 2 vh - v_n + w G(q_n)^T Lambda / h (into force, free now), then G(q_n+1) v_n+1 = 0. The
+            # energy-consistent step keeps v* = 2 vh - v_n: its kinetic energy balances the step's work exactly,
+            # and the projection can only lower it
             for j in range(1, n + 1):
                 hx, hy = get_xy(vh, i, j)
                 ox, oy = get_xy(v_old, i, j)
-                ix, iy = joint_constraint_impulse(joint, pa, i, j, n, q_old, lam, zero)
-                set_xy(force, i, j, R(2.0) * hx - ox + times(inv_step, ix), R(2.0) * hy - oy + times(inv_step, iy))
+                if wp.static(ENERGY):
+                    set_xy(force, i, j, R(2.0) * hx - ox, R(2.0) * hy - oy)
+                else:
+                    ix, iy = joint_constraint_impulse(joint, pa, i, j, n, q_old, q, lam, zero)
+                    set_xy(force, i, j, R(2.0) * hx - ox + times(inv_step, ix), R(2.0) * hy - oy + times(inv_step, iy))
             # the multipliers mu into rhs (free now), sigma = -2 l mu / h
             C.project_velocities(joint, pa, i, n, q, force, cp, dp, R(1.0), force, rhs)
             keep_rows(ok, i, n, force, qd)
@@ -1018,7 +1178,9 @@ def implicit_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     names = dict(physics=P, layout=L, Band=L.Band, joint_hessian_blocks=joint_hessian_blocks,
                  assemble_jacobian=assemble_jacobian, assemble_jacobian_contact=assemble_jacobian_contact,
                  band_factor=band_factor, band_solve=band_solve,
-                 midpoint_state=midpoint_state, step_residual=step_residual, implicit_substep=implicit_substep,
+                 midpoint_state=midpoint_state, step_residual=step_residual, step_residual_at=step_residual_at,
+                 assemble_step_jacobian=assemble_step_jacobian, discrete_gradient_forces=discrete_gradient_forces,
+                 scheme=scheme, implicit_substep=implicit_substep,
                  implicit_substep_contact=implicit_substep_contact, contact=CT,
                  advance_implicit=advance_implicit, advance_adaptive=advance_adaptive)
 
