@@ -225,6 +225,7 @@ def test_cli_mpc_example_writes_results(tmp_path):
     ("[mpc]\nplan_nodes = 7.5\n", "mpc.plan_nodes"),                # not an integer
     ("[mpc]\nplan_nodes = '8'\n", "mpc.plan_nodes"),
     ("[mpc]\niterations = 0\n", "mpc.iterations"),                  # a plan needs >= 1 iteration
+    ('integrator = "implicit"\nscheme = "energy"\n', "scheme"),     # plans differentiate the midpoint rule
     ("[disturbance]\nwind = 1.0\n", "disturbance.wind"),            # unknown disturbance kind
     ("[disturbance]\neps_scale = -1.0\n", "disturbance.eps_scale"),
     ("[disturbance]\nimpulse = { t = 0.1, dv = [0.1, 0.0] }\n", "disturbance.impulse.s"),

@@ -154,3 +154,41 @@ def test_bad_rtol_exits_2_naming_the_field(tmp_path, capsys, text, args, field):
     assert code == 2
     assert f"invalid {field} " in capsys.readouterr().err
     assert not (tmp_path / "out" / "result.json").exists()
+
+
+def test_simulate_energy_scheme_is_recorded(tmp_path):
+    """--scheme energy / the config's scheme run the energy-consistent implicit step; result.json and
+    stable_step record it; the default implicit scheme is the midpoint rule; the explicit integrator
+    reports none."""
+    text = 'integrator = "implicit"\nnodes = 10\nT = 0.02\ndt = 1e-3\n[control]\nu = "0.4*s"\n'
+    cfg = _write(tmp_path, 'scheme = "energy"\n' + text)
+    assert main(["simulate", "--config", str(cfg), "--out", str(tmp_path / "a"), "--no-figures", "--no-recording",
+                 "--no-progress"]) == 0
+    result = read_results(tmp_path / "a")[0]
+    assert result["scheme"] == result["stable_step"]["scheme"] == "energy"
+    plain = _write(tmp_path, text, "plain.toml")
+    assert main(["simulate", "--config", str(plain), "--out", str(tmp_path / "b"), "--no-figures", "--no-recording",
+                 "--no-progress"]) == 0
+    assert read_results(tmp_path / "b")[0]["scheme"] == "midpoint"
+    assert main(["simulate", "--config", str(plain), "--out", str(tmp_path / "c"), "--scheme", "energy",
+                 "--no-figures", "--no-recording", "--no-progress"]) == 0
+    tip_flag = read_results(tmp_path / "c")[0]["tip_final"]
+    assert tip_flag == result["tip_final"]
+    explicit = _write(tmp_path, "nodes = 10\nT = 0.01\n", "explicit.toml")
+    assert main(["simulate", "--config", str(explicit), "--out", str(tmp_path / "d"), "--no-figures",
+                 "--no-recording", "--no-progress"]) == 0
+    assert "scheme" not in read_results(tmp_path / "d")[0]
+
+
+@pytest.mark.parametrize("text, args, field", [
+    ('integrator = "implicit"\nscheme = "rk4"\n', [], "scheme"),
+    ('scheme = "energy"\n', [], "scheme"),                           # the explicit integrator has no scheme
+    ('integrator = "implicit"\n', ["--scheme", "trapezoid"], "--scheme"),
+    ('', ["--scheme", "energy"], "--scheme"),
+])
+def test_bad_scheme_exits_2_naming_the_field(tmp_path, capsys, text, args, field):
+    cfg = _write(tmp_path, text + "nodes = 10\nT = 0.01\n")
+    code = main(["simulate", "--config", str(cfg), "--out", str(tmp_path / "out"), "--no-progress", *args])
+    assert code == 2
+    assert f"invalid {field} " in capsys.readouterr().err
+    assert not (tmp_path / "out" / "result.json").exists()

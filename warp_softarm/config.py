@@ -11,6 +11,8 @@ default | "implicit", docs/dynamics.md), ``substeps`` (internal steps per output
 from the integrator's step rule), ``rtol`` (adaptive implicit steps: each step's local error
 estimate at most rtol times the arm's length; a positive number, implicit integrator only;
 default none: the fixed step; dynamics.implicit.DEFAULT_RTOL is the measured recommendation),
+``scheme`` (the implicit step: "midpoint" default | "energy", the energy-consistent step; implicit
+integrator only, ``softarm simulate`` only: control and mpc differentiate the midpoint rule),
 ``record_every`` (store every k-th
 output frame; default 1, raised automatically when the frames of a large batch would exceed
 ``MAX_FRAME_BYTES``). Tables: ``[params]`` (eps, mu, omega, rho, nu, beta, gamma, deactivate,
@@ -42,7 +44,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 TOP_KEYS = ("preset", "nodes", "T", "dt", "target", "tau", "curvature_bound", "discretization", "precision", "integrator",
-            "substeps", "rtol", "record_every", "params", "control", "initial", "batch")
+            "substeps", "rtol", "scheme", "record_every", "params", "control", "initial", "batch")
 PARAM_KEYS = PROFILE_NAMES + ("deactivate", "controlled_points")
 CONTROL_KEYS = ("u",)
 INITIAL_KEYS = ("kappa",)
@@ -65,6 +67,7 @@ class SimulationSetup:
         batch: B.
         precision, substeps, record_every: run options (substeps None = automatic).
         rtol: the adaptive implicit step's tolerance, or None (the fixed step).
+        scheme: the implicit step's scheme ("midpoint" / "energy"), None with the explicit integrator.
         integrator: "explicit" or "implicit" (docs/dynamics.md).
         echo: the merged inputs, for result.json.
     """
@@ -83,6 +86,7 @@ class SimulationSetup:
     echo: dict
     integrator: str = "explicit"
     rtol: float | None = None
+    scheme: str | None = None
 
 
 def load_config(path) -> dict:
@@ -195,7 +199,7 @@ def setup_from_config(cfg: dict, *, discretization: str | None = None, integrato
     precision = merged.get("precision", "float64")
     if precision not in ("float32", "float64"):
         raise InputError("precision", precision, "expected 'float32' or 'float64'")
-    from warp_softarm.dynamics.integrator import DEFAULT_INTEGRATOR, check_integrator, check_rtol
+    from warp_softarm.dynamics.integrator import DEFAULT_INTEGRATOR, check_integrator, check_rtol, check_scheme
 
     if integrator is not None:
         integrator = check_integrator(integrator, "--integrator")
@@ -204,6 +208,7 @@ def setup_from_config(cfg: dict, *, discretization: str | None = None, integrato
     rtol = cfg.get("rtol")
     if rtol is not None:
         rtol = check_rtol(_number(rtol, "rtol", positive=True), integrator)
+    scheme = check_scheme(cfg.get("scheme"), integrator)
     substeps = merged.get("substeps")
     if substeps is not None:
         substeps = _number(substeps, "substeps", positive=True, integer=True)
@@ -283,4 +288,4 @@ def setup_from_config(cfg: dict, *, discretization: str | None = None, integrato
                  "control": control_tab, "initial": initial_tab, "batch": batch_tab})
     return SimulationSetup(params=params, control=control, targets=targets, initial_kappa=kappa, T=T, dt=dt, tau=tau,
                            batch=B, precision=precision, substeps=substeps, record_every=record_every, echo=echo,
-                           integrator=integrator, rtol=rtol)
+                           integrator=integrator, rtol=rtol, scheme=scheme)

@@ -120,6 +120,9 @@ def _setup(args):
         setup = setup_from_config(load_config(args.config), discretization=args.discretization)
         if setup.initial_kappa is not None:
             raise InputError("initial.kappa", "...", "softarm control starts from the straight rest shape")
+        if setup.scheme not in (None, "midpoint"):
+            raise InputError("scheme", setup.scheme, "softarm control differentiates the midpoint rule (its adjoints); "
+                             "the energy-consistent scheme is softarm simulate's")
         params, targets, T, dt, tau = setup.params, setup.targets, setup.T, setup.dt, setup.tau
         if args.nodes or args.deactivate or args.no_curvature_bound:
             raise InputError("--config", str(args.config), "give --nodes/--deactivate/--no-curvature-bound in the config")

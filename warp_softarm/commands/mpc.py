@@ -191,6 +191,9 @@ def _setup(args):
     setup = setup_from_config(cfg, discretization=args.discretization, integrator=args.integrator)
     if setup.initial_kappa is not None:
         raise InputError("initial.kappa", "...", "softarm mpc starts from rest (mpc.start = 'rest' or 'hold')")
+    if setup.scheme not in (None, "midpoint"):
+        raise InputError("scheme", setup.scheme, "softarm mpc plans with the midpoint rule's adjoints; the "
+                         "energy-consistent scheme is softarm simulate's")
     overrides = {"horizon": args.horizon, "replan_interval": args.replan_interval, "iterations": args.iterations,
                  "open_loop_iterations": args.open_loop_iterations, "plan_nodes": args.plan_nodes}
     values = {k: mpc_tab[k] for k in MPC_KEYS if k in mpc_tab and k != "start"}

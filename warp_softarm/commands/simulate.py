@@ -31,6 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "RTOL times the arm's length, steps halved down to dt/substeps/2^10 where needed "
                              "(docs/dynamics.md); --rtol alone: the measured default "
                              "(dynamics.implicit.DEFAULT_RTOL); default: the config's rtol, else the fixed step")
+    parser.add_argument("--scheme", default=None,
+                        help="the implicit step's scheme (--integrator implicit; checked against "
+                             "dynamics.implicit.SCHEMES): midpoint (the default) or energy (energy-consistent: its "
+                             "energy never rises without friction; runs issue 23's N >= 200 cases at h = dt where the "
+                             "midpoint rule stops; docs/dynamics.md); default: the config's scheme")
     parser.add_argument("--record-every", type=int, default=None, help="store every k-th output frame")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -63,7 +68,7 @@ def run(args, timer):
     wp = quiet_warp()
     from warp_softarm.config import load_config, setup_from_config
     from warp_softarm.errors import InputError
-    from warp_softarm.dynamics.integrator import simulate
+    from warp_softarm.dynamics.integrator import check_scheme, simulate
 
     setup = setup_from_config(load_config(args.config), discretization=args.discretization, integrator=args.integrator)
     precision = args.precision or setup.precision
@@ -73,12 +78,13 @@ def run(args, timer):
         if v is not None and v < 1:
             raise InputError(name, v, "must be >= 1")
     rtol = setup.rtol if args.rtol is None else rtol_flag(args.rtol, setup.integrator)
+    scheme = setup.scheme if args.scheme is None else check_scheme(args.scheme, setup.integrator, "--scheme")
     kwargs = dict(T=setup.T, dt=setup.dt, targets=setup.targets, initial_kappa=setup.initial_kappa,
                   precision=precision, device=args.device, substeps=substeps, record_every=record_every,
-                  integrator=setup.integrator, rtol=rtol)
+                  integrator=setup.integrator, rtol=rtol, scheme=scheme)
     # compile (or load from the kernel cache) outside the timed region
     simulate(setup.params[0], np.zeros(setup.params[0].nodes + 1), T=setup.dt, dt=setup.dt, substeps=1,
-             precision=precision, device=args.device, integrator=setup.integrator, rtol=rtol)
+             precision=precision, device=args.device, integrator=setup.integrator, rtol=rtol, scheme=scheme)
     with timer:
         traj = simulate(setup.params, setup.control, progress=not args.no_progress, **kwargs)
     integ = traj.integrals(setup.tau)
@@ -94,6 +100,8 @@ def run(args, timer):
         "interrupted": traj.interrupted, "t_final": float(traj.t[-1]),
         "config": str(args.config), "inputs": setup.echo,
     }
+    if scheme is not None:
+        result["scheme"] = scheme
     if rtol is not None:
         result.update({key: traj.stable_step[key] for key in ("rtol", "accepted_steps", "rejected_steps", "min_step",
                                                                 "max_step")})
