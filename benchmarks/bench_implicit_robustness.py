@@ -138,7 +138,7 @@ def draw_batch(seed: int, nodes: int, runs: int, T: float, dt: float = 1e-3, fam
 
 
 def batch_run(plist, control, *, T: float, dt: float = 1e-3, integrator: str = "implicit", rtol=None,
-              substeps: int | None = None):
+              substeps: int | None = None, scheme: str = "midpoint"):
     """Either integrator as ``simulate`` builds it, on the whole batch, without stopping at the
     first arm that fails (``simulate`` raises there; the rollouts' status rows name every arm
     that stopped, and an arm never affects another): (tips (F, B, 2), NaN from an arm's stop on;
@@ -158,7 +158,8 @@ def batch_run(plist, control, *, T: float, dt: float = 1e-3, integrator: str = "
         status_row = ro.status
     else:
         k = choose_substeps(dt, estimate_accurate_step(plist)) if substeps is None else substeps
-        ro = ImplicitRollout(model, control, q0, targets=targets, dt=dt, substeps=k, max_newton=MAX_NEWTON, rtol=rtol)
+        ro = ImplicitRollout(model, control, q0, targets=targets, dt=dt, substeps=k, max_newton=MAX_NEWTON, rtol=rtol,
+                             scheme=scheme)
         status_row = ro._base.status
     n = int(round(T / dt))
     tips = np.full((n + 1, B, 2), np.nan)
@@ -234,6 +235,7 @@ def main(argv=None) -> None:
     ap.add_argument("--rtol", type=float, default=None, help="default: DEFAULT_RTOL")
     ap.add_argument("--no-fixed", action="store_true", help="skip the fixed implicit step")
     ap.add_argument("--half", action="store_true", help="also the explicit at half its step (its own error)")
+    ap.add_argument("--scheme", default="midpoint", help="the implicit step's scheme (dynamics/implicit.py SCHEMES)")
     args = ap.parse_args(argv)
     if len(args.runs) != len(args.nodes):
         ap.error("--runs needs one count per --nodes")
@@ -244,19 +246,20 @@ def main(argv=None) -> None:
     from warp_softarm.dynamics.implicit import DEFAULT_RTOL
 
     rtol = DEFAULT_RTOL if args.rtol is None else args.rtol
-    print(f"T = {args.T}, dt = 1e-3, float64, seed {args.seed}, rtol = {rtol:g}; paper profiles; "
+    print(f"T = {args.T}, dt = 1e-3, float64, seed {args.seed}, rtol = {rtol:g}, scheme {args.scheme}; paper profiles; "
           f"{sum(args.runs)} runs (CPU s, compile excluded)\n")
     rows, cost = [], []
     for N, runs in zip(args.nodes, args.runs):
         seed = args.seed * 1000 + N
         plist, tab, labels = draw_batch(seed, N, runs, args.T)
         one = tab.__class__(tab.times[:2], tab.values[:1, :2])
-        for kw in ({"integrator": "explicit"}, {"rtol": rtol}, {}):   # compile / load the kernels first
+        for kw in ({"integrator": "explicit"}, {"rtol": rtol, "scheme": args.scheme},
+                   {"scheme": args.scheme}):   # compile / load the kernels first
             batch_run(plist[:1], one, T=1e-3, **kw)
         c0 = time.process_time()
         ex, factor = explicit_reference(plist, tab, T=args.T)
         c1 = time.process_time()
-        tips, stop, counts, _ = batch_run(plist, tab, T=args.T, rtol=rtol)
+        tips, stop, counts, _ = batch_run(plist, tab, T=args.T, rtol=rtol, scheme=args.scheme)
         c2 = time.process_time()
         dev = tip_deviation(tips, ex)
         over = np.flatnonzero(dev > TIP_TOL)
@@ -266,7 +269,7 @@ def main(argv=None) -> None:
         fstop = np.full(runs, np.nan)
         c4 = c3
         if not args.no_fixed:
-            _, fstop, _, _ = batch_run(plist, tab, T=args.T)
+            _, fstop, _, _ = batch_run(plist, tab, T=args.T, scheme=args.scheme)
             c4 = time.process_time()
         cost.append((N, runs, c1 - c0, c3 - c2, c2 - c1, c4 - c3, counts, factor))
         for fam in FAMILIES:

@@ -6,7 +6,8 @@ switches on or off within it (the midpoint force does not); (b) its Newton Jacob
 differences of its residual; (c) second order in the step; (d) without friction its energy never
 rises and loses only the velocity projection's O(h^3) share; (e) it runs issue 23's N = 200 case at
 h = dt where the midpoint rule stops, close to the explicit integrator; (f) vector lanes, one arm
-per thread and a batch give every arm the same trajectory; (g) bad names exit 2.
+per thread and a batch give every arm the same trajectory; (g) bad names are refused; (h) with an
+object it converges at second order to the explicit integrator.
 """
 
 import numpy as np
@@ -311,3 +312,22 @@ def test_bad_scheme_is_refused_by_name():
         simulate(p, 0.1, T=0.01, dt=1e-3, integrator="implicit", scheme="rk4")
     with pytest.raises(InputError, match="scheme"):
         simulate(p, 0.1, T=0.01, dt=1e-3, scheme="energy")
+
+
+def test_pressed_on_circle_converges_to_the_explicit():
+    """With an object (F_obs(y) and its Hessian, as the midpoint rule): the arm curled onto a circle
+    (N = 16, u = 0.8, tau_c = 1e-3, T = 0.4) converges at second order to the explicit integrator at
+    32 substeps: max |q - q_ref| 3.3e-3, 1.0e-3, 2.4e-4 at h = 1e-3, 5e-4, 2.5e-4 (measured; the
+    midpoint rule's 3.2e-3, 9.3e-4, 2.4e-4)."""
+    from warp_softarm.statics.grasp import Circle
+
+    p = make_params(16)
+    pressed = dict(obstacle=Circle((0.3, -0.6), 0.15), obstacle_tau=1e-3, T=0.4, dt=1e-3)
+    ref = simulate(p, 0.8, substeps=32, **pressed)
+    errors = []
+    for substeps in (1, 2, 4):
+        im = simulate(p, 0.8, substeps=substeps, integrator="implicit", scheme="energy", **pressed)
+        assert im.obstacle_energy.max() > 0.1          # pressed against it
+        errors.append(np.abs(im.q - ref.q).max())
+    ratios = np.array(errors[:-1]) / np.array(errors[1:])
+    assert np.all(ratios > 3.0), (errors, ratios)
