@@ -36,6 +36,14 @@ tape) differentiates the fixed-schedule map of each arm's recorded accepted step
 (``schedule_capacity``, ``schedules()``; the step sizes constants); the vector-lane adjoint takes
 the fixed step only.
 
+Schemes (``scheme``, :data:`SCHEMES`): "midpoint" (above; the default, and the scheme the
+adjoints differentiate) or "energy", the energy-consistent step: the joint terms' discrete
+gradient (physics/terms.joint_discrete_gradient) instead of their gradient at y, the constraint
+impulse on the midpoint links, v* = 2 vh - v_n. Its force does exactly the work V(q_n) - V(q_n+1)
+and its impulse none, so without friction its energy never rises (the velocity projection only
+lowers it): the midpoint rule's growing Nyquist mode where the curvature penalty is active
+(docs/dynamics.md, issue 23) cannot appear. Second order; forward only (no adjoint yet).
+
 Obstacles (issue 23, item 6): F_obs(y) (physics/contact.py) is part of F(y), its Hessian part of
 the Newton Jacobian (implicit_step.assemble_jacobian_contact); second order against the explicit
 integrator on an arm pressed onto a circle (docs/dynamics.md, tests/test_implicit_contact.py).

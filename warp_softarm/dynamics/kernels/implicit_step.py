@@ -16,6 +16,13 @@ couples nodes k-1..k+1, a link couples nodes k-1, k), factored by banded LU with
 (its leading blocks are KKT matrices of the first joints with full-rank constraints, nonsingular
 while the mass term keeps the node block positive definite).
 
+The energy-consistent scheme (``implicit_kernels(..., scheme="energy")``, :data:`SCHEMES`) is the
+same system with the joint terms' discrete gradient times grad c, grad p at y for F(y)
+(``discrete_gradient_forces``), the impulse on the midpoint links ybar_k = (r_k + d_k(x))/2 for
+r_k (``impulse_link``), and v* = 2 vh - v_n; its Jacobian adds the derivatives of both
+(``joint_step_blocks``, ``assemble_step_jacobian``). Everything else (the solve, the halving,
+adaptive steps, the layouts) is shared.
+
 One definition, two layouts (as control/kernels/fused_adjoint.py): the step and the launch body
 are written once (:func:`implicit_kernels`) against a layout (:func:`implicit_layout`). One arm
 per thread (lanes = 0): rows [arm, ...] of per-arm arrays, (B, 3N, 15) bands, the passes of
