@@ -81,6 +81,8 @@ def main(argv=None) -> None:
                     help="implicit runs at fixed h = dt/k")
     ap.add_argument("--schemes", nargs="+", default=["midpoint", "energy"],
                     help="the implicit step's schemes (dynamics/implicit.py)")
+    ap.add_argument("--estimators", nargs="+", default=["doubling", "local"],
+                    help="the adaptive steps' error estimates (implicit_step.ESTIMATORS)")
     args = ap.parse_args(argv)
 
     from warp_softarm.runtime import quiet_warp
@@ -108,15 +110,17 @@ def main(argv=None) -> None:
                 print(f"| {name} | explicit, h/2 | - | runs | {d.max():.2e} (t = {half.t[d.argmax()]:.3f}) | "
                       f"{args.T / half.internal_dt:.0f} | 0 | {half.internal_dt:.3g} | {half.internal_dt:.3g} | "
                       f"{t_half:.1f} | {t_half / t_ex:.2f} |", flush=True)
-        runs = [(sc, None, 1) for sc in args.schemes] + [(sc, None, k) for sc in args.schemes
-                                                          for k in args.fixed_substeps]
-        runs += [(sc, r, 1) for sc in args.schemes for r in args.rtol]
-        for scheme, rtol, k in runs:
-            traj, wall, err = _run(setup, args.T, integrator="implicit", rtol=rtol, substeps=k, scheme=scheme)
-            label = (f"fixed h = dt/{k}" if k > 1 else "fixed h = dt") if rtol is None else f"{rtol:.0e}"
+        runs = [(sc, None, 1, None) for sc in args.schemes] + [(sc, None, k, None) for sc in args.schemes
+                                                                for k in args.fixed_substeps]
+        runs += [(sc, r, 1, es) for sc in args.schemes for es in args.estimators for r in args.rtol]
+        for scheme, rtol, k, estimator in runs:
+            traj, wall, err = _run(setup, args.T, integrator="implicit", rtol=rtol, substeps=k, scheme=scheme,
+                                   estimator=estimator)
+            label = (f"fixed h = dt/{k}" if k > 1 else "fixed h = dt") if rtol is None else f"{rtol:.0e} {estimator}"
             part = traj
             if err is not None:
-                part = _partial(setup, args.T, err, integrator="implicit", rtol=rtol, substeps=k, scheme=scheme)
+                part = _partial(setup, args.T, err, integrator="implicit", rtol=rtol, substeps=k, scheme=scheme,
+                                estimator=estimator)
             dev = ""
             if part is not None:
                 F = part.t.size

@@ -23,6 +23,7 @@ JAC_TOL = 1e-7         # |J - J_fd| / max |J - I|: central differences at e = 1e
 ORDER_TOL = 0.3        # on the observed order between successive halvings (second order: 2)
 ENERGY_RISE_TOL = 1e-10   # the largest rise of E between frames, relative: Newton's tolerance, not the scheme
 ENERGY_LOSS_TOL = 1e-5    # the total loss over T = 5 without friction from kappa0 = 1, relative (measured 4.4e-7)
+LOCAL_RATIO = 2.5      # error reduction per 10x rtol with the local estimate (rtol^(2/3): 4.6; measured 3.7, 4.3)
 LANES_Q_TOL = 1e-12    # vector lanes against one arm per thread (float64 round-off over 200 steps)
 TIP_200_TOL = 2e-2     # tip against the explicit integrator, N = 200 at h = dt (both schemes' time errors on waves
                        # h does not resolve; measured 1.03e-2, the midpoint rule 6.6e-3 until it stops)
@@ -288,21 +289,22 @@ def test_layouts_and_batch_give_every_arm_its_trajectory():
     amps = np.array([0.5, 0.9, -0.7])
     values = amps[:, None, None] * np.sin(2 * np.pi * ts / 0.4)[None, :, None] * np.cos(2 * p.s)[None, None, :]
 
-    def run(vals, lanes, rtol=None):
+    def run(vals, lanes, rtol=None, estimator=None):
         tab = TabulatedControl(ts, vals) if vals.ndim == 3 else TabulatedControl(ts, vals[None])
         B = tab.values.shape[0]
         ro = ImplicitRollout(build_model([p]), as_tabulated(tab, p.nodes), initial_positions(p, B),
-                             targets=np.zeros((1, 2)), dt=2e-3, substeps=1, lanes=lanes, rtol=rtol, scheme="energy")
+                             targets=np.zeros((1, 2)), dt=2e-3, substeps=1, lanes=lanes, rtol=rtol, scheme="energy",
+                             estimator=estimator)
         ro.advance(200)
         ro.check()
         return ro.state.numpy()[0]
 
-    for rtol in (None, 1e-5):
-        batch_lanes = run(values, 4, rtol)
-        batch_one = run(values, 0, rtol)
+    for rtol, estimator in ((None, None), (1e-5, "local"), (1e-5, "doubling")):
+        batch_lanes = run(values, 4, rtol, estimator)
+        batch_one = run(values, 0, rtol, estimator)
         assert np.abs(batch_lanes - batch_one).max() < LANES_Q_TOL
         for b in range(3):
-            alone = run(values[b], 4, rtol)
+            alone = run(values[b], 4, rtol, estimator)
             assert np.array_equal(alone[0], batch_lanes[b])
 
 
@@ -331,3 +333,26 @@ def test_pressed_on_circle_converges_to_the_explicit():
         errors.append(np.abs(im.q - ref.q).max())
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
     assert np.all(ratios > 3.0), (errors, ratios)
+
+
+def test_local_error_estimate_controls_the_error():
+    """The energy-consistent step's default adaptive estimate ("local", one solve per step;
+    implicit_step.ESTIMATORS): on the order test's control (N = 20, h_max = 1e-3), every 10x smaller
+    rtol divides the tip's error against a converged run by >= LOCAL_RATIO (error ~ rtol^(2/3): 4.6;
+    measured 6.8e-4, 1.8e-4, 4.2e-5 at rtol 1e-5, 1e-6, 1e-7) with more, smaller steps; the
+    estimate is recorded, and it refuses without rtol."""
+    p = make_params(20)
+    u = _ramp_control(p)
+    ref = simulate(p, u, T=0.5, dt=4e-3, substeps=64, integrator="implicit", scheme="energy").tip[:, 0]
+    errors, steps = [], []
+    for rtol in (1e-5, 1e-6, 1e-7):
+        tr = simulate(p, u, T=0.5, dt=4e-3, integrator="implicit", scheme="energy", rtol=rtol)
+        assert tr.stable_step["estimator"] == "local"
+        errors.append(np.abs(tr.tip[:, 0] - ref).max())
+        steps.append(tr.stable_step["accepted_steps"])
+        assert tr.stable_step["min_step"] < tr.stable_step["max_step"] == 1e-3
+    ratios = np.array(errors[:-1]) / np.array(errors[1:])
+    assert np.all(ratios > LOCAL_RATIO), (errors, ratios)
+    assert steps[0] < steps[1] < steps[2], steps
+    with pytest.raises(InputError, match="estimator"):
+        simulate(p, u, T=0.01, dt=1e-3, integrator="implicit", scheme="energy", estimator="local")

@@ -103,7 +103,7 @@ def run(args, timer):
     if scheme is not None:
         result["scheme"] = scheme
     if rtol is not None:
-        result.update({key: traj.stable_step[key] for key in ("rtol", "accepted_steps", "rejected_steps", "min_step",
+        result.update({key: traj.stable_step[key] for key in ("rtol", "estimator", "accepted_steps", "rejected_steps", "min_step",
                                                                 "max_step")})
     arrays = {"s": setup.params[0].s, **traj.arrays()}
     if not args.no_figures and traj.t.size > 1:

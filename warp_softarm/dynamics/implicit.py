@@ -56,7 +56,7 @@ import numpy as np
 import warp as wp
 
 from warp_softarm.errors import InputError, SimulationDiverged
-from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, SCHEMES, implicit_kernels  # noqa: F401
+from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, ESTIMATORS, SCHEMES, implicit_kernels
 from warp_softarm.dynamics.kernels.rollout_groups import default_lanes, group_joint_array
 from warp_softarm.dynamics.explicit import Rollout
 from warp_softarm.physics.table import Model
@@ -92,6 +92,13 @@ DEFAULT_RTOL = 1e-5
 MAX_LEVEL = 11
 
 
+def default_estimator(scheme: str) -> str:
+    """The adaptive steps' error estimate of a scheme (implicit_step.ESTIMATORS): "doubling" for the
+    midpoint rule (its adaptive adjoints replay the halves step doubling keeps), "local" (one solve
+    per step) for the energy-consistent step, which has no adjoint."""
+    return "local" if scheme == "energy" else "doubling"
+
+
 def constraint_tolerance(types, nodes: int, floor: float | None = None) -> float:
     """Tolerance of the implicit step's constraint residual: max(floor, ROUNDOFF eps N)."""
     base = types.constraint_tol if floor is None else floor
@@ -117,7 +124,8 @@ class ImplicitRollout:
     def __init__(self, model: Model, control, q0: np.ndarray, *, targets: np.ndarray, dt: float, substeps: int,
                  max_newton: int = MAX_NEWTON, chord_rate: float = CHORD_RATE,
                  max_halvings: int = MAX_HALVINGS, lanes: int | None = None, rtol: float | None = None,
-                 max_level: int = MAX_LEVEL, obstacle=None, schedule_capacity: int = 0, scheme: str = "midpoint"):
+                 max_level: int = MAX_LEVEL, obstacle=None, schedule_capacity: int = 0, scheme: str = "midpoint",
+                 estimator: str | None = None):
         if obstacle is not None and float(obstacle.damping) > 0.0:
             # F_cd(q, v) would need its velocity and position derivatives in the Jacobian
             raise InputError("obstacle_friction", float(obstacle.damping),
@@ -134,7 +142,14 @@ class ImplicitRollout:
         if scheme not in SCHEMES:
             raise InputError("scheme", scheme, f"one of {', '.join(SCHEMES)}")
         self.scheme = scheme
-        self.kernels = implicit_kernels(model.precision, self.lanes, scheme)
+        self.estimator = default_estimator(scheme) if estimator is None else estimator
+        if self.estimator not in ESTIMATORS:
+            raise InputError("estimator", estimator, f"one of {', '.join(ESTIMATORS)}")
+        if self.estimator != "doubling" and schedule_capacity:
+            # the adaptive adjoints replay each accepted step as the two halves step doubling keeps
+            raise InputError("estimator", self.estimator, "recorded step sequences (the adaptive adjoints) need "
+                             "estimator = 'doubling'")
+        self.kernels = implicit_kernels(model.precision, self.lanes, scheme, self.estimator)
         T, dev, B, n = self.types, model.device, self.batch, model.nodes
         # one row per thread: an arm's (vec2 / real) or a group's (x and y lanes / real lanes)
         self.threads = threads = B if self.lanes == 0 else -(-B // self.lanes)
@@ -202,7 +217,9 @@ class ImplicitRollout:
                   T.real(self.chord_rate), self.max_halvings]
         counts = [b.status, b.constraint_error, self.newton, self.factors, self.halved]
         if self.rtol is not None:
-            common[-1] = self.max_level
+            # both estimators' floor is the controlled step H = h / 2^(max_level - 1) (step doubling's halves
+            # go one level deeper)
+            common[-1] = self.max_level if self.estimator == "doubling" else self.max_level - 1
             common.append(T.real(self.rtol))
             saved = [self.s_q, self.s_v, self.s_vh, self.s_lam, self.b_q, self.b_v, self.level]
             counts = [b.status, b.constraint_error, self.newton, self.factors, self.accepted, self.rejected,

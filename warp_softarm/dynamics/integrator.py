@@ -125,7 +125,8 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
              initial_kappa=None, precision="float64", device: str = "cpu", substeps: int | None = None,
              record_every: int = 1, progress: bool = False, max_newton: int | None = None,
              integrator: str = DEFAULT_INTEGRATOR, obstacle=None, obstacle_tau: float | None = None,
-             obstacle_friction: float = 0.0, rtol: float | None = None, scheme: str | None = None) -> Trajectory:
+             obstacle_friction: float = 0.0, rtol: float | None = None, scheme: str | None = None,
+             estimator: str | None = None) -> Trajectory:
     """Simulate a batch of arms from rest; see the module docstring for arguments and scheme.
 
     ``integrator``: "explicit" (RATTLE, step set by stability) or "implicit"
@@ -135,11 +136,15 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
     ``Trajectory.stable_step`` then also holds rtol and, summed over the arms, accepted_steps and
     rejected_steps, and the smallest and largest accepted step min_step, max_step. ``scheme``
     (implicit only): "midpoint" (the default) or "energy", the energy-consistent step
-    (dynamics/implicit.py); ``Trajectory.stable_step["scheme"]`` records it.
+    (dynamics/implicit.py); ``Trajectory.stable_step["scheme"]`` records it. ``estimator`` (with rtol):
+    the adaptive steps' error estimate, "doubling" or "local" (dynamics.implicit.default_estimator:
+    doubling for the midpoint rule, local for the energy-consistent step), recorded with rtol.
     """
     integrator = check_integrator(integrator)
     rtol = check_rtol(rtol, integrator)
     scheme = check_scheme(scheme, integrator)
+    if estimator is not None and rtol is None:
+        raise InputError("estimator", estimator, "the error estimate of adaptive steps: give rtol too")
     prec = as_precision(precision)
     plist = [params] if isinstance(params, ArmParams) else list(params)
     if not plist:
@@ -188,7 +193,7 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
     else:
         ro = ImplicitRollout(model, tab, q0, targets=tgt, dt=dt, substeps=int(substeps),
                              max_newton=IMPLICIT_NEWTON if max_newton is None else max_newton, rtol=rtol,
-                             obstacle=ob, scheme=scheme)
+                             obstacle=ob, scheme=scheme, estimator=estimator)
         reason = (f"accuracy: (omega_3 h)^2/12 <= {estimate.phase_tol:.3g} on the cantilever's third mode "
                   f"omega_3 <= {estimate.omega_resolved:.4g}; h = dt/substeps = {float(dt) / int(substeps):.3g} "
                   f"<= {estimate.step:.3g}; modes up to omega_max = {estimate.stiffest_mode:.4g} are not resolved "
@@ -255,7 +260,7 @@ def simulate(params: ArmParams | Sequence[ArmParams], control, *, T: float, dt: 
     traj.max_constraint_error = float(np.max(ro.constraint_error.numpy()))
     if rtol is not None:
         counts = ro.step_counts()
-        traj.stable_step.update(rtol=rtol, accepted_steps=int(counts["accepted_steps"].sum()),
+        traj.stable_step.update(rtol=rtol, estimator=ro.estimator, accepted_steps=int(counts["accepted_steps"].sum()),
                                 rejected_steps=int(counts["rejected_steps"].sum()),
                                 min_step=float(counts["min_step"].min()), max_step=float(counts["max_step"].max()))
     return traj

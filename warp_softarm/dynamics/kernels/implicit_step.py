@@ -69,6 +69,12 @@ BAND_WIDTH = 15
 #: the curvature penalty is active (a real rate sigma h > 2 maps to mu < -1: a growing Nyquist
 #: oscillation, issue 23) cannot grow.
 SCHEMES = ("midpoint", "energy")
+#: The adaptive steps' error estimates (implicit_kernels' ``estimator``): "doubling", one step H
+#: against two of H/2 from the same start, the halves kept (three solves per accepted step; the
+#: map the adaptive adjoints replay); "local", one solve per step, err = H^2 |A - A_prev| / 12 with
+#: A = (v_n+1 - v_n)/H the step's mean acceleration and A_prev the last accepted step's: the
+#: trapezoidal rule's local error H^3 q_ttt / 12, q_ttt from the divided difference of A.
+ESTIMATORS = ("doubling", "local")
 #: Adaptive steps (advance_adaptive): a step doubles where its error estimate is at most this
 #: fraction of the tolerance (doubling multiplies a local error ~H^3 by 8: 0.5 of it next) ...
 GROW_ERR = wp.constant(0.0625)
@@ -351,7 +357,8 @@ def implicit_layout(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
 
 @precision_factory
-def implicit_kernels(precision, lanes: int, scheme: str = "midpoint") -> _pytypes.SimpleNamespace:
+def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
+                     estimator: str = "doubling") -> _pytypes.SimpleNamespace:
     """The implicit step and its launch, one arm per thread (lanes = 0) or K = lanes arms per thread.
 
     ``scheme``: "midpoint" (the forces and the constraint impulse of the module docstring) or
@@ -361,7 +368,10 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint") -> _pytype
     v* = 2 vh - v_n before the velocity projection."""
     if scheme not in SCHEMES:
         raise ValueError(f"scheme {scheme!r}: one of {', '.join(SCHEMES)}")
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator {estimator!r}: one of {', '.join(ESTIMATORS)}")
     ENERGY = scheme == "energy"
+    LOCAL = estimator == "local"
     P = physics(precision)
     R, V = P.real, P.vec2
     C = chain_solves(precision)
@@ -974,7 +984,170 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint") -> _pytype
             dst[i, k] = select(mask, src[i, k], dst[i, k])
 
     @wp.func
-    def advance_adaptive(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
+    def advance_local(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
+                      u_times: wp.array(dtype=R),
+                      t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R,
+                      max_newton: int, chord_rate: R, max_level: int, rtol: R,
+                      q: Any, qd: Any, lam: Any, target: Any, q_old: Any, v_old: Any, y: Any, vh: Any,
+                      force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any, sigma_out: Any,
+                      s_q: Any, s_v: Any, s_vh: Any, s_lam: Any, b_q: Any, b_v: Any,
+                      level_io: wp.array(dtype=int),
+                      status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+                      newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
+                      accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
+                      hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R),
+                      fail_time_out: wp.array(dtype=R), reason_out: wp.array(dtype=int),
+                      schedule_out: wp.array2d(dtype=int)):
+        """advance_doubling's contract with the "local" estimate (ESTIMATORS): one solve per step H,
+        err = H^2 max_j |A_j - A_prev,j|_inf / 12 / (rtol N l), A = (v_n+1 - v_n)/H, A_prev the last
+        accepted step's (b_v, carried between launches; 0 at the start: from rest the acceleration
+        before t = 0 is 0); b_q is scratch. An accepted level is one step of H (not two halves), down
+        to the floor H = step / 2^max_level."""
+        zero = zero_like(joint[pa, 0].inv_mass)
+        alive = zero
+        worst = zero
+        level = zero
+        hmin = zero
+        hmax = zero
+        for lane in range(wp.static(KL)):
+            arm = L.arm_of(i, lane, batch)
+            if status_out[arm] == 0:
+                alive = with_lane(alive, lane, R(1.0))
+            worst = with_lane(worst, lane, constraint_error_out[arm])
+            level = with_lane(level, lane, R(level_io[arm]))
+            hmin = with_lane(hmin, lane, hmin_out[arm])
+            hmax = with_lane(hmax, lane, hmax_out[arm])
+        newton = zero
+        factors = zero
+        accepted = zero
+        rejected = zero
+        inv_tol = R(1.0) / (rtol * R(n) * link_length)
+        if any_on(alive) != 0:
+            if u.shape[1] == 1:
+                L.control_targets(joint, pa, i, batch, u, u_times, splat(zero, t_start), alive, n, target)
+            tps = int(1) << max_level
+            for s in range(steps):
+                t_i = t_start + R(s) * step
+                ticks = zero
+                active = alive
+                while any_on(active) != 0:
+                    h = splat(zero, step)
+                    t_mid = zero
+                    for lane in range(wp.static(KL)):
+                        lv = int(lane_value(level, lane))
+                        h = with_lane(h, lane, step / R(int(1) << lv))
+                        t_mid = with_lane(t_mid, lane, t_i + step * (lane_value(ticks, lane) + R(0.5) * R(tps >> lv))
+                                          / R(tps))
+                    keep_rows(active, i, n, q, s_q)
+                    keep_rows(active, i, n, qd, s_v)
+                    keep_rows(active, i, n, v_old, s_vh)
+                    keep_reals(active, i, n, lam, s_lam)
+                    ok, cres, dx, it, nf = implicit_substep_contact(
+                        ob, joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
+                        max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs,
+                        cp, dp, sigma_out)
+                    newton = newton + it
+                    factors = factors + nf
+                    failed = active - ok
+                    err = zero
+                    if any_on(ok) != 0:
+                        # A = (v_n+1 - v_n)/H into b_q; err from its change since the last accepted step
+                        inv_h = reciprocal(h)
+                        for j in range(1, n + 1):
+                            vx, vy = get_xy(qd, i, j)
+                            ox, oy = get_xy(s_v, i, j)
+                            px, py = get_xy(b_v, i, j)
+                            ax = times(inv_h, vx - ox)
+                            ay = times(inv_h, vy - oy)
+                            set_xy(b_q, i, j, ax, ay)
+                            err = wp.max(err, wp.max(wp.abs(ax - px), wp.abs(ay - py)))
+                        err = times(ok, times(times(h, h), err)) * (inv_tol / R(12.0))
+                    if any_on(failed) != 0:
+                        # a failed Newton solve: the retry starts from q_n (as the fixed step's halving)
+                        for k in range(n + 1):
+                            ox, oy = get_xy(s_vh, i, k)
+                            set_xy(s_vh, i, k, select(failed, zero, ox), select(failed, zero, oy))
+                    back = zero
+                    took = zero
+                    for lane in range(wp.static(KL)):
+                        if lane_value(active, lane) != R(0.0):
+                            lv = int(lane_value(level, lane))
+                            span = tps >> lv
+                            hh = step / R(int(1) << lv)
+                            new_lv = lv
+                            why = 0
+                            e = lane_value(err, lane)
+                            if lane_value(ok, lane) == R(0.0):
+                                why = 1
+                                new_lv = lv + 1
+                            elif e <= R(1.0):
+                                took = with_lane(took, lane, R(1.0))
+                                worst = with_lane(worst, lane, wp.max(lane_value(worst, lane), lane_value(cres, lane)))
+                                if L.owns(i, lane, batch) != 0:
+                                    arm = L.arm_of(i, lane, batch)
+                                    slot = accepted_out[arm] + int(lane_value(accepted, lane))
+                                    if slot < schedule_out.shape[1]:
+                                        schedule_out[arm, slot] = lv
+                                accepted = with_lane(accepted, lane, lane_value(accepted, lane) + R(1.0))
+                                if lane_value(hmax, lane) == R(0.0):
+                                    hmin = with_lane(hmin, lane, hh)
+                                hmin = with_lane(hmin, lane, wp.min(lane_value(hmin, lane), hh))
+                                hmax = with_lane(hmax, lane, wp.max(lane_value(hmax, lane), hh))
+                                itk = int(lane_value(ticks, lane)) + span
+                                ticks = with_lane(ticks, lane, R(itk))
+                                if lv > 0 and e <= R(GROW_ERR) and itk % (2 * span) == 0:
+                                    new_lv = lv - 1
+                            else:
+                                why = 2
+                                # err ~ H^3: the level that brings it to SAFETY^3 of the tolerance
+                                up = int(1)
+                                while up < 8 and e > R(SAFETY_CUBED) * wp.pow(R(8.0), R(up)):
+                                    up = up + 1
+                                new_lv = lv + up
+                            if why != 0:
+                                rejected = with_lane(rejected, lane, lane_value(rejected, lane) + R(1.0))
+                                back = with_lane(back, lane, R(1.0))
+                                # a jump of several levels stops at the floor, which is tried before giving up
+                                if new_lv > max_level and lv < max_level:
+                                    new_lv = max_level
+                                if new_lv > max_level:
+                                    alive = with_lane(alive, lane, R(0.0))
+                                    if L.owns(i, lane, batch) != 0:
+                                        arm = L.arm_of(i, lane, batch)
+                                        status_out[arm] = step_offset + s + 1
+                                        fail_time_out[arm] = t_i + step * lane_value(ticks, lane) / R(tps)
+                                        reason_out[arm] = why
+                                        if why == 1:
+                                            constraint_error_out[arm] = wp.max(lane_value(cres, lane), lane_value(dx, lane))
+                                        else:
+                                            constraint_error_out[arm] = e
+                                    new_lv = max_level
+                            level = with_lane(level, lane, R(new_lv))
+                    if any_on(took) != 0:
+                        keep_rows(took, i, n, b_q, b_v)
+                    if any_on(back) != 0:
+                        keep_rows(back, i, n, s_q, q)
+                        keep_rows(back, i, n, s_v, qd)
+                        keep_rows(back, i, n, s_vh, v_old)
+                        keep_reals(back, i, n, s_lam, lam)
+                    active = times(alive, below(ticks, R(tps)))
+                if any_on(alive) == 0:
+                    break
+        for lane in range(wp.static(KL)):
+            if L.owns(i, lane, batch) != 0:
+                arm = L.arm_of(i, lane, batch)
+                if lane_value(alive, lane) != R(0.0):
+                    constraint_error_out[arm] = lane_value(worst, lane)
+                level_io[arm] = int(lane_value(level, lane))
+                newton_out[arm] = newton_out[arm] + int(lane_value(newton, lane))
+                factor_out[arm] = factor_out[arm] + int(lane_value(factors, lane))
+                accepted_out[arm] = accepted_out[arm] + int(lane_value(accepted, lane))
+                rejected_out[arm] = rejected_out[arm] + int(lane_value(rejected, lane))
+                hmin_out[arm] = lane_value(hmin, lane)
+                hmax_out[arm] = lane_value(hmax, lane)
+
+    @wp.func
+    def advance_doubling(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
                          u_times: wp.array(dtype=R),
                          t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R,
                          max_newton: int, chord_rate: R, max_level: int, rtol: R,
@@ -1181,6 +1354,35 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint") -> _pytype
                 rejected_out[arm] = rejected_out[arm] + int(lane_value(rejected, lane))
                 hmin_out[arm] = lane_value(hmin, lane)
                 hmax_out[arm] = lane_value(hmax, lane)
+
+    @wp.func
+    def advance_adaptive(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
+                         u_times: wp.array(dtype=R),
+                         t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R,
+                         max_newton: int, chord_rate: R, max_level: int, rtol: R,
+                         q: Any, qd: Any, lam: Any, target: Any, q_old: Any, v_old: Any, y: Any, vh: Any,
+                         force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any, sigma_out: Any,
+                         s_q: Any, s_v: Any, s_vh: Any, s_lam: Any, b_q: Any, b_v: Any,
+                         level_io: wp.array(dtype=int),
+                         status_out: wp.array(dtype=int), constraint_error_out: wp.array(dtype=R),
+                         newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
+                         accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
+                         hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R),
+                         fail_time_out: wp.array(dtype=R), reason_out: wp.array(dtype=int),
+                         schedule_out: wp.array2d(dtype=int)):
+        """Error-controlled steps with the kernels' estimator (ESTIMATORS): advance_doubling or advance_local."""
+        if wp.static(LOCAL):
+            advance_local(ob, joint, pa, i, batch, n, link_length, u, u_times, t_start, step, steps, step_offset,
+                          constraint_tol, newton_tol, max_newton, chord_rate, max_level, rtol, q, qd, lam, target,
+                          q_old, v_old, y, vh, force, fric, band, work, rhs, cp, dp, sigma_out, s_q, s_v, s_vh, s_lam,
+                          b_q, b_v, level_io, status_out, constraint_error_out, newton_out, factor_out, accepted_out,
+                          rejected_out, hmin_out, hmax_out, fail_time_out, reason_out, schedule_out)
+        else:
+            advance_doubling(ob, joint, pa, i, batch, n, link_length, u, u_times, t_start, step, steps, step_offset,
+                             constraint_tol, newton_tol, max_newton, chord_rate, max_level, rtol, q, qd, lam, target,
+                             q_old, v_old, y, vh, force, fric, band, work, rhs, cp, dp, sigma_out, s_q, s_v, s_vh,
+                             s_lam, b_q, b_v, level_io, status_out, constraint_error_out, newton_out, factor_out,
+                             accepted_out, rejected_out, hmin_out, hmax_out, fail_time_out, reason_out, schedule_out)
 
     names = dict(physics=P, layout=L, Band=L.Band, joint_hessian_blocks=joint_hessian_blocks,
                  assemble_jacobian=assemble_jacobian, assemble_jacobian_contact=assemble_jacobian_contact,
