@@ -1,0 +1,106 @@
+"""Issue 23's performance bar: the implicit integrator's cost against the explicit's at a tip
+accuracy of 0.03 m on the smooth full-arm controls, N = 50 ... 400; prints two tables.
+
+Cases (bench_implicit_adaptive.CASES, issue 23's smooth full-arm controls): paper profiles, no
+deactivated region, u = 0.6 sin(2 pi t/1.5)(1 - s^2) and u = 0.9 sin(pi t), T = 2, dt = 1e-3, float64,
+one arm (B = 1), frames every ``--record-every`` output intervals (10: 10 ms, so that the per-frame
+copies do not count as integration). For each N and case: the explicit integrator at its
+stability step (the reference: its own time error is ~1e-5, bench_implicit_adaptive.md) and the
+implicit settings of ``SETTINGS`` (scheme, rtol; the adaptive steps with each scheme's default
+estimate: step doubling for the midpoint rule, the one-solve local estimate for the
+energy-consistent step), each with whether it runs to T, its largest tip deviation from the
+reference over the frames and its CPU seconds (the process's, compile excluded). The summary
+takes per N and case the cheapest implicit setting within TIP_ACCURACY and gives the explicit's
+CPU time over its, and fits each one's cost ~ N^p over the N given.
+
+    .venv/bin/python benchmarks/bench_implicit_speed.py [--nodes 50 100 200 400] [--T 2] [--record-every 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_implicit_adaptive import CASES, _run  # noqa: E402
+
+#: the issue's accuracy: the tip within this of a converged run (m; the arm is 1 m long)
+TIP_ACCURACY = 0.03
+#: (label, simulate keywords) of the implicit settings tried
+SETTINGS = (
+    ("midpoint, fixed h = dt", dict(scheme="midpoint")),
+    ("midpoint, rtol 1e-4", dict(scheme="midpoint", rtol=1e-4)),
+    ("midpoint, rtol 1e-5", dict(scheme="midpoint", rtol=1e-5)),
+    ("energy, fixed h = dt", dict(scheme="energy")),
+    ("energy, rtol 1e-4", dict(scheme="energy", rtol=1e-4)),
+    ("energy, rtol 1e-5", dict(scheme="energy", rtol=1e-5)),
+)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--nodes", type=int, nargs="+", default=[50, 100, 200, 400])
+    ap.add_argument("--T", type=float, default=2.0)
+    ap.add_argument("--record-every", type=int, default=10)
+    args = ap.parse_args(argv)
+
+    from warp_softarm.runtime import quiet_warp
+
+    quiet_warp()
+    from warp_softarm.config import setup_from_config
+
+    cases = [c for c in CASES if "Test 2" not in c[0]]
+    print(f"T = {args.T}, dt = 1e-3, float64, B = 1, frames every {args.record_every} dt (CPU s, compile excluded)\n")
+    print("| N | case | integrator | result | max tip dev vs explicit | steps (rejected) | CPU s | explicit / this |")
+    print("|---|---|---|---|---|---|---|---|")
+    best = {}
+    for N in args.nodes:
+        for name, cfg in cases:
+            setup = setup_from_config({"nodes": N, "T": args.T, "dt": 1e-3, **cfg})
+            ex, t_ex, err = _run(setup, args.T, record_every=args.record_every)
+            if err is not None:
+                print(f"| {N} | {name} | explicit | stops | | | {t_ex:.2f} | |")
+                continue
+            print(f"| {N} | {name} | explicit | runs | (reference) | {args.T / ex.internal_dt:.0f} | {t_ex:.2f} | 1 |",
+                  flush=True)
+            best[N, name] = (t_ex, None, None)
+            for label, kw in SETTINGS:
+                traj, t_im, err = _run(setup, args.T, integrator="implicit", record_every=args.record_every, **kw)
+                if err is not None:
+                    print(f"| {N} | {name} | {label} | stops | | | {t_im:.2f} | |", flush=True)
+                    continue
+                dev = np.linalg.norm(traj.tip[:, 0] - ex.tip[:, 0], axis=1).max()
+                s = traj.stable_step
+                steps = (f"{s['accepted_steps']} ({s['rejected_steps']})" if "accepted_steps" in s
+                         else f"{args.T / traj.internal_dt:.0f}")
+                print(f"| {N} | {name} | {label} | runs | {dev:.2e} | {steps} | {t_im:.2f} | {t_ex / t_im:.1f} |",
+                      flush=True)
+                if dev <= TIP_ACCURACY and (best[N, name][1] is None or t_im < best[N, name][1]):
+                    best[N, name] = (t_ex, t_im, label)
+    print(f"\nThe cheapest implicit setting within {TIP_ACCURACY} of the explicit:\n")
+    print("| case | N | explicit CPU s | implicit setting | its CPU s | explicit / implicit |")
+    print("|---|---|---|---|---|---|")
+    for name, _ in cases:
+        ns, te, ti = [], [], []
+        for N in args.nodes:
+            if (N, name) not in best:
+                continue
+            t_ex, t_im, label = best[N, name]
+            if t_im is None:
+                print(f"| {name} | {N} | {t_ex:.2f} | none within {TIP_ACCURACY} | | |")
+                continue
+            print(f"| {name} | {N} | {t_ex:.2f} | {label} | {t_im:.2f} | {t_ex / t_im:.1f} |")
+            ns.append(N)
+            te.append(t_ex)
+            ti.append(t_im)
+        if len(ns) >= 2:
+            pe = np.polyfit(np.log(ns), np.log(te), 1)[0]
+            pi = np.polyfit(np.log(ns), np.log(ti), 1)[0]
+            print(f"| {name} | fit N = {ns[0]}-{ns[-1]} | ~N^{pe:.2f} | | ~N^{pi:.2f} | |")
+
+
+if __name__ == "__main__":
+    main()
