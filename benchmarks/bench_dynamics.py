@@ -134,9 +134,13 @@ def _integrator_rollout(integrator, nodes, batch, window_steps):
     p = params_from_preset(get_preset("paper-dynamic"), nodes=nodes)
     dt = 1e-3
     h = dt / choose_substeps(dt, estimate_stable_step(p) if integrator == "explicit" else estimate_accurate_step(p))
-    cls = Rollout if integrator == "explicit" else ImplicitRollout
-    ro = cls(build_model(p), as_tabulated(np.full((batch, nodes + 1), 0.25), nodes), initial_positions(p, batch),
-             targets=np.zeros((1, 2)), dt=h * window_steps, substeps=window_steps)
+    args = (build_model(p), as_tabulated(np.full((batch, nodes + 1), 0.25), nodes), initial_positions(p, batch))
+    kw = dict(targets=np.zeros((1, 2)), dt=h * window_steps, substeps=window_steps)
+    if integrator == "explicit":
+        ro = Rollout(*args, **kw)
+    else:
+        # "implicit": the midpoint rule; "implicit-energy": the energy-consistent step (dynamics/implicit.py)
+        ro = ImplicitRollout(*args, scheme="energy" if integrator == "implicit-energy" else "midpoint", **kw)
     return ro, h
 
 
@@ -178,25 +182,27 @@ def integrators_main(args):
     nodes_list = (50, 100, 200, 400)
     print(f"explicit vs implicit, float64, paper parameters, u = 0.25 from rest, dt = 1e-3, one process, "
           f"{os.cpu_count()} cores (shared: wall >= CPU when other jobs run)")
-    print(f"{'integrator':>10} {'N':>4} {'B':>5} {'h':>9} {'arm-s/wall-s':>13} {'arm-s/CPU-s':>12}")
+    print(f"{'integrator':>15} {'N':>4} {'B':>5} {'h':>9} {'arm-s/wall-s':>13} {'arm-s/CPU-s':>12}")
     cost = {}
+    integrators = ("explicit", "implicit", "implicit-energy")
     for batch in (1, 1024):
         for nodes in nodes_list:
             if args.quick and batch > 1 and nodes > 100:
                 continue
-            for integrator in ("explicit", "implicit"):
+            for integrator in integrators:
                 wall_rate, cpu_rate, h = measure_integrator(integrator, nodes, batch, args.seconds)
                 cost[integrator, nodes, batch] = 1.0 / cpu_rate
-                print(f"{integrator:>10} {nodes:>4} {batch:>5} {h:9.3g} {wall_rate:13.4g} {cpu_rate:12.4g}", flush=True)
+                print(f"{integrator:>15} {nodes:>4} {batch:>5} {h:9.3g} {wall_rate:13.4g} {cpu_rate:12.4g}", flush=True)
     for batch in (1, 1024):
-        for integrator in ("explicit", "implicit"):
+        for integrator in integrators:
             ns = [n for n in nodes_list if (integrator, n, batch) in cost]
             if len(ns) >= 2:
                 slope = np.polyfit(np.log(ns), np.log([cost[integrator, n, batch] for n in ns]), 1)[0]
                 print(f"cost per simulated arm-second ~ N^{slope:.2f} ({integrator}, B = {batch}, N = {ns[0]}..{ns[-1]})")
-        if ("implicit", 200, batch) in cost:
-            print(f"N = 200, B = {batch}: implicit / explicit arm-s per CPU-s = "
-                  f"{cost['explicit', 200, batch] / cost['implicit', 200, batch]:.3g}")
+        for integrator in integrators[1:]:
+            if (integrator, 200, batch) in cost:
+                print(f"N = 200, B = {batch}: {integrator} / explicit arm-s per CPU-s = "
+                      f"{cost['explicit', 200, batch] / cost[integrator, 200, batch]:.3g}")
     if args.quick:
         return
     rows = accuracy_at_equal_cost()
