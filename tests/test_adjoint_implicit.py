@@ -155,6 +155,24 @@ def test_softarm_control_integrator_flag(tmp_path):
     assert code != 0
 
 
+def test_softarm_control_scheme_flag(tmp_path, capsys):
+    """softarm control --integrator implicit --scheme energy optimizes the energy-consistent map on the
+    tape and records scheme and adjoint; --scheme with the explicit integrator exits 2 naming it."""
+    import json
+
+    from warp_softarm.cli import main
+
+    out = tmp_path / "energy"
+    assert main(["control", "--nodes", "10", "--T", "0.02", "--max-iterations", "2", "--integrator", "implicit",
+                 "--scheme", "energy", "--no-figures", "--no-recording", "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["scheme"] == "energy" and result["adjoint"] == "tape"
+    assert result["total_J"] <= result["static"]["total_J"]
+    assert main(["control", "--nodes", "10", "--T", "0.02", "--scheme", "energy", "--no-figures", "--no-recording",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "invalid --scheme " in capsys.readouterr().err
+
+
 def test_softarm_mpc_plans_with_the_implicit_model(tmp_path):
     """softarm mpc --integrator implicit: the plans' model (DynamicObjective and its predictions) is the
     implicit integrator with its adjoint; the plants stay explicit; result.json says which."""
@@ -428,3 +446,36 @@ def test_adaptive_gradient_where_the_fixed_step_stops_at_200_nodes():
     minus[idx] -= ADAPTIVE_FD_EPS
     fd = (obj.forward(plus).total_J[0] - obj.forward(minus).total_J[0]) / (2 * ADAPTIVE_FD_EPS)
     assert abs(grad[idx] - fd) <= GRAD_RTOL * abs(fd), (idx, grad[idx], fd)
+
+
+@pytest.mark.parametrize("rtol", [None, ADAPTIVE_RTOL])
+def test_energy_scheme_gradient_matches_central_differences(rtol):
+    """scheme = "energy" (the energy-consistent step; its default adjoint is the tape): dJ/du within
+    GRAD_RTOL of central differences of J, at the fixed step and through an adaptive sequence (held);
+    its value is the energy-consistent rollout's (the tip where ImplicitRollout(scheme="energy")
+    ends), not the midpoint rule's; the fused and lanes adjoints refuse it by name."""
+    from warp_softarm.dynamics.implicit import ImplicitRollout
+
+    _, _, obj, u = _problem(None, scheme="energy", rtol=rtol)
+    assert obj.adjoint == "tape" and obj.scheme == "energy"
+    parts, grad = obj.gradient(u)
+    eps = FD_EPS if rtol is None else ADAPTIVE_FD_EPS
+    if rtol is not None:
+        obj.hold_schedules(u)
+    for idx in [(0, 0, 3), (0, 1, 5), (1, 2, 7), (1, 1, 1), (0, 2, 9), (1, 0, 2), (1, 1, 4), (0, 1, 2)]:
+        plus, minus = u.copy(), u.copy()
+        plus[idx] += eps
+        minus[idx] -= eps
+        fd = (obj.forward(plus).total_J.sum() - obj.forward(minus).total_J.sum()) / (2 * eps)
+        assert abs(grad[idx] - fd) <= GRAD_RTOL * max(abs(fd), 1e-12), (idx, grad[idx], fd)
+    if rtol is None:
+        ro = ImplicitRollout(obj.model, obj.tabulated(u), obj.q0, targets=obj.targets, dt=obj.dt,
+                             substeps=obj.substeps, lanes=0, scheme="energy")
+        ro.advance(obj.n_intervals)
+        _, curves = obj.forward(u, curves=True)
+        assert np.max(np.abs(curves["tip"][:, -1] - ro.state.q.numpy()[:, -1])) < REPLAY_TIP
+        _, _, mid, _ = _problem()
+        assert np.max(np.abs(mid.forward(u).total_J - parts.total_J)) > 1e-9 * np.max(parts.total_J)
+    for adjoint in ("fused", "lanes"):
+        with pytest.raises(InputError, match="adjoint"):
+            _problem(adjoint, scheme="energy")

@@ -104,10 +104,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="adaptive implicit steps (--integrator implicit), as softarm simulate's: the rollouts take "
                              "error-controlled steps and the gradient differentiates each one's accepted step "
                              "sequence (fused, one arm per thread; docs/dynamics.md); --rtol alone: dynamics.implicit.DEFAULT_RTOL")
+    parser.add_argument("--scheme", default=None,
+                        help="the implicit step's scheme (--integrator implicit), as softarm simulate's: midpoint (the "
+                             "default) or energy (the energy-consistent step, differentiated on the tape; "
+                             "docs/dynamics.md); default: the config's scheme")
     grasp = parser.add_argument_group("dynamic grasping (a grasp preset, or --object)")
     add_object_arguments(grasp, "object to grasp (default: the grasp preset's; none for a control preset)")
     grasp.add_argument("--obstacle-friction", type=float, default=0.0,
                        help="contact damping of the object in the dynamics (default 0; docs/dynamics.md)")
+
+
+def _config_scheme(args):
+    """The config's ``scheme`` key (None without a config or the key)."""
+    if args.config is None:
+        return None
+    from warp_softarm.config import load_config
+
+    return load_config(args.config).get("scheme")
 
 
 def _setup(args):
@@ -120,9 +133,6 @@ def _setup(args):
         setup = setup_from_config(load_config(args.config), discretization=args.discretization)
         if setup.initial_kappa is not None:
             raise InputError("initial.kappa", "...", "softarm control starts from the straight rest shape")
-        if setup.scheme not in (None, "midpoint"):
-            raise InputError("scheme", setup.scheme, "softarm control differentiates the midpoint rule (its adjoints); "
-                             "the energy-consistent scheme is softarm simulate's")
         params, targets, T, dt, tau = setup.params, setup.targets, setup.T, setup.dt, setup.tau
         if args.nodes or args.deactivate or args.no_curvature_bound:
             raise InputError("--config", str(args.config), "give --nodes/--deactivate/--no-curvature-bound in the config")
@@ -341,14 +351,19 @@ def run(args, timer):
     from warp_softarm.commands.simulate import rtol_flag
 
     rtol = None if args.rtol is None else rtol_flag(args.rtol, integrator)
+    from warp_softarm.dynamics.integrator import check_scheme
+
+    scheme = check_scheme(args.scheme if args.scheme is not None else _config_scheme(args), integrator,
+                          "--scheme" if args.scheme is not None else "scheme")
     if problem is not None:
         return _run_grasp(args, timer, problem, params, targets, T, dt, tau, weights)
     # compile (or load from the kernel cache) outside the timed region
     p0 = params[0]
-    warm = DynamicObjective(p0, targets[:1], T=dt, dt=dt, tau=tau, substeps=1, integrator=integrator, rtol=rtol)
+    warm = DynamicObjective(p0, targets[:1], T=dt, dt=dt, tau=tau, substeps=1, integrator=integrator, rtol=rtol,
+                            scheme=scheme)
     warm.gradient(warm.constant_control(np.zeros(p0.nodes + 1)))
     simulate(p0, np.zeros(p0.nodes + 1), T=dt, dt=dt, substeps=1, device=args.device, integrator=integrator,
-             rtol=rtol)
+             rtol=rtol, scheme=scheme, estimator=None if rtol is None else "doubling")
     solve_reach(p0, targets[:1], tau=tau, max_iterations=0, n_starts=1, device=args.device)
     substeps = args.substeps
     max_iterations = MAX_ITERATIONS if args.max_iterations is None else args.max_iterations
@@ -359,7 +374,8 @@ def run(args, timer):
                                      max_iterations=max_iterations, gtol=gtol, ftol=args.ftol or 0.0,
                                      segment_intervals=args.segment_intervals, substeps=substeps,
                                      device=args.device, callback=_progress, integrator=integrator,
-                                     transcription=args.transcription, intervals=args.intervals, rtol=rtol)
+                                     transcription=args.transcription, intervals=args.intervals, rtol=rtol,
+                                     scheme=scheme)
     obj, res = cmp.objective, cmp.result
     tgt = obj.targets
     dyn = _summary(cmp.traj_dynamic, tau, obj.weights, res.iterations, res.wall_seconds, tgt)
@@ -378,6 +394,7 @@ def run(args, timer):
     mem = obj.memory_bytes()
     result = {
         **dyn, "static": sta, "observations": obs, "integrator": obj.integrator,
+        **({} if obj.scheme is None else {"scheme": obj.scheme, "adjoint": obj.adjoint}),
         "nodes": obj.nodes, "discretization": p0.discretization, "tau": tau, "target": _per_arm(tgt), "control_dt": obj.control_dt,
         "control_samples": int(obj.control_times.size), "internal_dt": obj.step,
         "weights": {"distance": obj.weights.distance, "control": obj.weights.control, "kinetic": obj.weights.kinetic},

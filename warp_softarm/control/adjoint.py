@@ -155,19 +155,25 @@ class DynamicObjective(TapedAdjoint, FusedAdjoint, ImplicitPaths):
                  newton_iterations: int = NEWTON_ITERATIONS, precision="float64", device: str = "cpu",
                  adjoint: str | None = None, initial_state=None, obstacle=None, obstacle_tau: float | None = None,
                  obstacle_friction: float = 0.0, grasp_object=None, grasp_weight=None, integrator: str = "explicit",
-                 rtol: float | None = None):
+                 rtol: float | None = None, scheme: str | None = None):
         self._arguments = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
-        from warp_softarm.dynamics.integrator import INTEGRATORS, check_rtol
+        from warp_softarm.dynamics.integrator import INTEGRATORS, check_rtol, check_scheme
 
         if integrator not in INTEGRATORS:
             raise InputError("integrator", integrator, f"expected one of {INTEGRATORS}")
         #: adaptive implicit steps (None: the fixed step): the differentiated map replays each arm's
         #: accepted step sequence (control/adjoint_implicit.py), on the tape
         self.rtol = check_rtol(rtol, integrator)
+        #: the implicit step's scheme (None with the explicit integrator); the energy-consistent step is
+        #: differentiated on the tape only (control/kernels/implicit_taped.py)
+        self.scheme = check_scheme(scheme, integrator)
         if adjoint is None:
-            adjoint = "lanes" if self.rtol is None else "fused"
+            adjoint = "tape" if self.scheme == "energy" else "lanes" if self.rtol is None else "fused"
         if adjoint not in ADJOINTS:
             raise InputError("adjoint", adjoint, f"expected one of {ADJOINTS}")
+        if self.scheme == "energy" and adjoint != "tape":
+            raise InputError("adjoint", adjoint, "the energy-consistent scheme is differentiated on the tape only "
+                                                 "(adjoint = \"tape\", its default)")
         if self.rtol is not None and adjoint == "lanes":
             raise InputError("adjoint", adjoint, "adaptive implicit steps (rtol) are differentiated one arm per "
                                                  "thread (adjoint = \"fused\", the default with rtol) or on the tape "

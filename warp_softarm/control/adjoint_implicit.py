@@ -41,7 +41,8 @@ class ImplicitPaths:
         capacity = 4 * self.n_intervals * self.substeps
         while True:
             ro = ImplicitRollout(self.model, self.tabulated(u), self.q0, targets=self.targets, dt=self.dt,
-                                 substeps=self.substeps, lanes=0, rtol=self.rtol, schedule_capacity=capacity)
+                                 substeps=self.substeps, lanes=0, rtol=self.rtol, schedule_capacity=capacity,
+                                 scheme=self.scheme, estimator="doubling")
             ro.state.qd.assign(self._wp(self.v0, self.types.vec2))
             ro.advance(self.n_intervals)
             status = ro._base.status.numpy()
@@ -71,7 +72,8 @@ class ImplicitPaths:
         zeros = np.zeros(self.control_shape)
         return ImplicitTapedRollout(self.model, self.tabulated(zeros), self.q0, v0=self.v0, targets=self.targets,
                                     dt=self.dt, substeps=self.substeps, intervals=self.n_intervals,
-                                    distance_weight=self.weights.distance, kinetic_weight=self.weights.kinetic)
+                                    distance_weight=self.weights.distance, kinetic_weight=self.weights.kinetic,
+                                    scheme=self.scheme)
 
     def _implicit_forward(self, u, *, gradient: bool = False, curves: bool = False, allow_divergence: bool = False):
         """Parts (and dJ/du, or the curves) of the implicit rollout: the same arithmetic for the

@@ -628,10 +628,12 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
                            gtol: float = GTOL, ftol: float = 0.0, segment_intervals: int | None = None,
                            substeps: int | None = None, device: str = "cpu", callback=None,
                            integrator: str = "explicit", transcription: str = "single",
-                           intervals: int | None = None, rtol: float | None = None) -> Comparison:
+                           intervals: int | None = None, rtol: float | None = None,
+                           scheme: str | None = None) -> Comparison:
     """u^s from the static Test (solve_reach), u^d by optimize_control from u^s, both simulated
     (with ``integrator``'s dynamics and adjoint, DynamicObjective(integrator=...); ``rtol``: the
-    implicit integrator's adaptive steps, in the objective and the simulations)."""
+    implicit integrator's adaptive steps, in the objective and the simulations, both with step
+    doubling, the map the objective differentiates; ``scheme``: the implicit step's)."""
     from warp_softarm.dynamics.integrator import simulate
     from warp_softarm.statics.reach import solve_reach
 
@@ -645,7 +647,7 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
     static_seconds = time.perf_counter() - t0
     obj = DynamicObjective(plist, tgt, T=T, dt=dt, tau=tau, control_dt=control_dt, weights=weights,
                            segment_intervals=segment_intervals, substeps=substeps, device=device,
-                           integrator=integrator, rtol=rtol)
+                           integrator=integrator, rtol=rtol, scheme=scheme)
     u_s = obj.constant_control(static.u)
     if substeps is None:
         obj = obj.with_converging_step(u_s)  # the implicit fixed-step map: smaller steps where Newton fails
@@ -654,5 +656,6 @@ def compare_static_dynamic(params, targets, *, T: float, dt: float, tau: float, 
     trajs = []
     for u in (u_s, res.u):
         trajs.append(simulate(plist, obj.tabulated(u), T=T, dt=dt, targets=obj.targets, substeps=obj.substeps,
-                              device=device, integrator=integrator, rtol=rtol))
+                              device=device, integrator=integrator, rtol=rtol, scheme=scheme,
+                              estimator=None if rtol is None else "doubling"))
     return Comparison(obj, static, static_seconds, res, u_s, res.u, trajs[0], trajs[1])

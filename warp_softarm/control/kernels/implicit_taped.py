@@ -40,7 +40,7 @@ import warp as wp
 from warp_softarm.errors import SimulationDiverged
 from warp_softarm.control.kernels.taped_step import taped_step
 from warp_softarm.dynamics.implicit import constraint_tolerance
-from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_step
+from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_kernels
 from warp_softarm.dynamics.kernels.rollout import rollout
 from warp_softarm.physics.contact import obstacle_struct
 from warp_softarm.physics.terms import physics, precision_factory
@@ -64,12 +64,18 @@ def taped_tolerances(types, nodes: int) -> tuple[float, float]:
 
 
 @precision_factory
-def implicit_taped(precision) -> _pytypes.SimpleNamespace:
-    """Build (once per precision) the per-node residual kernels and the solve's adjoint kernels."""
+def implicit_taped(precision, scheme: str = "midpoint") -> _pytypes.SimpleNamespace:
+    """Build (once per precision and scheme) the per-node residual kernels and the solve's adjoint
+    kernels. ``scheme`` (dynamics/kernels/implicit_step.SCHEMES): "energy" differentiates the
+    energy-consistent step: its forces (``discrete_gradient_rows``: physics/terms.joint_discrete_gradient
+    between the links of q and x, the gradients at their mean), its impulse on the mean links, and
+    v* = 2 (x - q)/h - v."""
     P = physics(precision)
     R, V = P.real, P.vec2
-    I = implicit_step(precision)
+    I = implicit_kernels(precision, 0, scheme)
+    CT = I.contact
     K = rollout(precision)
+    ENERGY = scheme == "energy"
 
     @wp.func
     def friction_rate_at(joint: P.JointRows, pa: int, vh: P.Vec2Rows, arm: int, k: int, n: int,
@@ -103,13 +109,64 @@ def implicit_taped(precision) -> _pytypes.SimpleNamespace:
         fric_out[arm, j] = f
 
     @wp.func
-    def impulse_at(joint: P.JointRows, pa: int, q: P.Vec2Rows, lam: P.RealRows, arm: int, j: int, n: int) -> V:
-        """w_j (Lambda_j r_j - Lambda_j+1 r_j+1), r = links of q (row j of W G(q)^T Lambda)."""
-        r = q[arm, j] - q[arm, j - 1]
-        out = lam[arm, j] * r
+    def impulse_link(q: P.Vec2Rows, x: P.Vec2Rows, arm: int, k: int) -> V:
+        """The impulse's link k: d_k(q) (midpoint), (d_k(q) + d_k(x))/2 (energy; implicit_step.impulse_link)."""
+        r = q[arm, k] - q[arm, k - 1]
+        if wp.static(ENERGY):
+            r = R(0.5) * (r + (x[arm, k] - x[arm, k - 1]))
+        return r
+
+    @wp.func
+    def impulse_at(joint: P.JointRows, pa: int, q: P.Vec2Rows, x: P.Vec2Rows, lam: P.RealRows, arm: int, j: int,
+                   n: int) -> V:
+        """w_j (Lambda_j r_j - Lambda_j+1 r_j+1), r = impulse_link (row j of W G^T Lambda)."""
+        out = lam[arm, j] * impulse_link(q, x, arm, j)
         if j < n:
-            out = out - lam[arm, j + 1] * (q[arm, j + 1] - q[arm, j])
+            out = out - lam[arm, j + 1] * impulse_link(q, x, arm, j + 1)
         return joint[pa, j].inv_mass * out
+
+    @wp.func
+    def joint_discrete_gradients(joint: P.JointRows, pa: int, q: P.Vec2Rows, x: P.Vec2Rows, arm: int, k: int,
+                                 link_length: R, u: P.Controls, ua: int, lo: int, hi: int, w: R):
+        """Joint k's (D_c grad c + D_p grad p) in (d_k, d_k+1) at the mean links, D from the links of q to x
+        (terms.joint_discrete_gradient; implicit_step.discrete_gradient_forces)."""
+        a0 = P.link_vector(q, arm, k, link_length)
+        b0 = P.link_vector(q, arm, k + 1, link_length)
+        a1 = P.link_vector(x, arm, k, link_length)
+        b1 = P.link_vector(x, arm, k + 1, link_length)
+        jp = joint[pa, k]
+        d_c, d_p, d_cc, d_pp = P.joint_discrete_gradient(P.cross2(a0, b0), P.cross2(a1, b1), wp.dot(a0, b0),
+                                                         wp.dot(a1, b1), jp,
+                                                         P.control_target_at(jp, u, ua, lo, hi, w, k), link_length)
+        am = R(0.5) * (a0 + a1)
+        bm = R(0.5) * (b0 + b1)
+        gax, gay, gbx, gby = P.joint_gradients_from(d_c, d_p, am[0], am[1], bm[0], bm[1])
+        return V(gax, gay), V(gbx, gby)
+
+    @wp.func
+    def link_discrete_gradient(joint: P.JointRows, pa: int, q: P.Vec2Rows, x: P.Vec2Rows, arm: int, i: int, n: int,
+                               link_length: R, u: P.Controls, ua: int, lo: int, hi: int, w: R) -> V:
+        """g_i = D_{i-1}/dd_i + D_i/dd_i (i = 1..N), taped_step.link_potential_gradient's discrete form."""
+        ga, gb = joint_discrete_gradients(joint, pa, q, x, arm, i - 1, link_length, u, ua, lo, hi, w)
+        g = gb
+        if i < n:
+            ga2, gb2 = joint_discrete_gradients(joint, pa, q, x, arm, i, link_length, u, ua, lo, hi, w)
+            g = gb + ga2
+        return g
+
+    @wp.kernel(module="unique")
+    def discrete_gradient_rows(joint: P.JointRows, link_length: R, nodes: int, u: P.Controls, lo: int, hi: int, w: R,
+                               q: P.Vec2Rows, x: P.Vec2Rows, force_out: P.Vec2Rows):
+        """F_j = g_j+1 - g_j with the discrete g (link_discrete_gradient; F_0 = 0): the energy-consistent force."""
+        arm, j = wp.tid()
+        pa = arm % joint.shape[0]
+        ua = arm % u.shape[0]
+        f = V(R(0.0), R(0.0))
+        if j >= 1:
+            f = -link_discrete_gradient(joint, pa, q, x, arm, j, nodes, link_length, u, ua, lo, hi, w)
+            if j < nodes:
+                f = f + link_discrete_gradient(joint, pa, q, x, arm, j + 1, nodes, link_length, u, ua, lo, hi, w)
+        force_out[arm, j] = f
 
     @wp.kernel(module="unique")
     def residual_rows(joint: P.JointRows, link_length: R, nodes: int, step: R, q: P.Vec2Rows, v: P.Vec2Rows,
@@ -124,7 +181,7 @@ def implicit_taped(precision) -> _pytypes.SimpleNamespace:
         if j >= 1:
             w_j = joint[pa, j].inv_mass
             r = (x[arm, j] - q[arm, j] - step * v[arm, j] - (R(0.5) * step * step * w_j) * (force[arm, j] + fric[arm, j])
-                 + impulse_at(joint, pa, q, lam, arm, j, nodes))
+                 + impulse_at(joint, pa, q, x, lam, arm, j, nodes))
             d = x[arm, j] - x[arm, j - 1]
             c = R(0.5) * (wp.dot(d, d) - link_length * link_length)
         res_out[arm, j] = r
@@ -133,12 +190,14 @@ def implicit_taped(precision) -> _pytypes.SimpleNamespace:
     @wp.kernel(module="unique")
     def velocity_rows(joint: P.JointRows, nodes: int, step: R, q: P.Vec2Rows, v: P.Vec2Rows, x: P.Vec2Rows,
                       lam: P.RealRows, vs_out: P.Vec2Rows):
-        """v* = 2 (x - q)/h - v + w G(q)^T Lambda / h (before the velocity projection)."""
+        """v* = 2 (x - q)/h - v + w G(q)^T Lambda / h (before the velocity projection; energy: v* = 2 (x - q)/h - v)."""
         arm, j = wp.tid()
         pa = arm % joint.shape[0]
         out = V(R(0.0), R(0.0))
         if j >= 1:
-            out = R(2.0) * (x[arm, j] - q[arm, j]) / step - v[arm, j] + impulse_at(joint, pa, q, lam, arm, j, nodes) / step
+            out = R(2.0) * (x[arm, j] - q[arm, j]) / step - v[arm, j]
+            if wp.static(not ENERGY):
+                out = out + impulse_at(joint, pa, q, x, lam, arm, j, nodes) / step
         vs_out[arm, j] = out
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -152,14 +211,14 @@ def implicit_taped(precision) -> _pytypes.SimpleNamespace:
 
     @wp.kernel(enable_backward=False, module="unique")
     def factor_step(joint: P.JointRows, link_length: R, nodes: int, u: P.Controls, u_times: wp.array(dtype=R),
-                    t_mid: R, step: R, q: P.Vec2Rows, x: P.Vec2Rows, y: P.Vec2Rows, vh: P.Vec2Rows,
+                    t_mid: R, step: R, q: P.Vec2Rows, x: P.Vec2Rows, lam: P.RealRows, y: P.Vec2Rows, vh: P.Vec2Rows,
                     target: P.RealRows, band: I.Band):
-        """J = dRes/d(x, Lambda) at the converged step, factored (implicit_step.assemble_jacobian)."""
+        """J = dRes/d(x, Lambda) at the converged step, factored (implicit_step.assemble_step_jacobian)."""
         arm = wp.tid()
         pa = arm % joint.shape[0]
         I.midpoint_state(arm, nodes, step, q, x, y, vh)
         K.eval_control_targets(joint, pa, u, u_times, arm % u.shape[0], t_mid, arm, nodes, target)
-        I.assemble_jacobian(joint, pa, arm, nodes, step, link_length, q, y, x, target, band)
+        I.assemble_step_jacobian(CT.Obstacle(), 1, joint, pa, arm, nodes, step, link_length, q, y, x, lam, target, band)
         I.band_factor(band, arm, 3 * nodes)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -191,6 +250,7 @@ def implicit_taped(precision) -> _pytypes.SimpleNamespace:
 
     return _pytypes.SimpleNamespace(
         midpoint_rows=midpoint_rows, friction_rows=friction_rows, residual_rows=residual_rows,
+        discrete_gradient_rows=discrete_gradient_rows, step_kernel=I.advance_arms_implicit, scheme=scheme,
         velocity_rows=velocity_rows, copy_state=copy_state, factor_step=factor_step,
         solve_transposed=solve_transposed,
     )
@@ -272,13 +332,14 @@ class ImplicitTapedRollout:
     """
 
     def __init__(self, model, control, q0, *, targets, dt, substeps, intervals, distance_weight=1.0,
-                 kinetic_weight=1.0, v0=None):
+                 kinetic_weight=1.0, v0=None, scheme: str = "midpoint"):
         from warp_softarm.model.precision import types_of
 
         self.model, self.T = model, types_of(model.precision)
-        self.k = implicit_taped(model.precision)
+        self.scheme = scheme
+        self.k = implicit_taped(model.precision, scheme)
         self.ts = taped_step(model.precision)
-        self.step_kernel = implicit_step(model.precision).advance_arms_implicit
+        self.step_kernel = self.k.step_kernel
         self.no_object = obstacle_struct(None, model.params, 1, tau=1.0, precision=model.precision,
                                          device=model.device)
         self.times = np.asarray(control.times, dtype=np.float64)
@@ -351,7 +412,8 @@ class ImplicitTapedRollout:
             self._arms[b] = ImplicitTapedRollout(model, control, self.q0[b:b + 1], v0=self.v0[b:b + 1],
                                                  targets=tg[b % tg.shape[0]:b % tg.shape[0] + 1], dt=self.dt,
                                                  substeps=self.substeps, intervals=self.intervals,
-                                                 distance_weight=self.a_q, kinetic_weight=self.a_v)
+                                                 distance_weight=self.a_q, kinetic_weight=self.a_v,
+                                                 scheme=self.scheme)
         return self._arms[b]
 
     def _run(self, values, plan, frame_steps, *, gradient, allow_divergence, frames, arm=0):
@@ -461,8 +523,8 @@ class ImplicitTapedRollout:
             target = self._rows(T.real)
             band = wp.zeros((B, 3 * n, BAND_WIDTH), dtype=T.real, device=dev)
             wp.launch(k.factor_step, dim=B,
-                      inputs=[m.joint, T.real(m.link_length), n, u, u_times, T.real(t_mid), T.real(h), q_i, x, y, vh,
-                              target, band], device=dev)
+                      inputs=[m.joint, T.real(m.link_length), n, u, u_times, T.real(t_mid), T.real(h), q_i, x, lam,
+                              y, vh, target, band], device=dev)
             xi_x, xi_c = self._rows(T.vec2), self._rows(T.real)
             wp.launch(k.solve_transposed, dim=B, inputs=[band, n, x.grad, lam.grad, self._rows(T.real, 3 * n)],
                       outputs=[xi_x, xi_c], device=dev)
@@ -473,8 +535,14 @@ class ImplicitTapedRollout:
             inner = wp.Tape()
             with inner:
                 wp.launch(k.midpoint_rows, dim=(B, n1), inputs=[q_i, x_c, T.real(h)], outputs=[y2, vh2], device=dev)
-                wp.launch(ts.eval_conservative_forces, dim=(B, n1),
-                          inputs=[m.joint, T.real(m.link_length), n, u, lo, hi, T.real(w), y2], outputs=[f2], device=dev)
+                if self.scheme == "energy":
+                    wp.launch(k.discrete_gradient_rows, dim=(B, n1),
+                              inputs=[m.joint, T.real(m.link_length), n, u, lo, hi, T.real(w), q_i, x_c], outputs=[f2],
+                              device=dev)
+                else:
+                    wp.launch(ts.eval_conservative_forces, dim=(B, n1),
+                              inputs=[m.joint, T.real(m.link_length), n, u, lo, hi, T.real(w), y2], outputs=[f2],
+                              device=dev)
                 wp.launch(k.friction_rows, dim=(B, n1), inputs=[m.joint, T.real(m.link_length), n, vh2],
                           outputs=[ff2], device=dev)
                 wp.launch(k.residual_rows, dim=(B, n1),
