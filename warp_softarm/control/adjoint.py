@@ -134,6 +134,9 @@ class DynamicObjective(TapedAdjoint, FusedAdjoint, ImplicitPaths):
             arm's accepted step sequence and differentiates the fixed-schedule map of that sequence
             (the step sizes constants; control/adjoint_implicit.py); ``hold_schedules`` keeps one
             sequence for later calls (central differences, a line search on one map).
+        scheme: the implicit step's scheme (dynamics/implicit.py SCHEMES; None: "midpoint"); "energy"
+            is differentiated on the tape only (the default adjoint then; "fused" and "lanes" are an
+            InputError).
         initial_state: (q, v), each (B, N+1, 2) or (N+1, 2), the state at t = 0 (default: rest at
             the straight shape). Every path (forward, lanes, fused, tape) starts from it; a
             receding-horizon plan starts from the plant's measured state (control/mpc.py).

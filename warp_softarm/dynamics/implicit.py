@@ -42,7 +42,8 @@ gradient (physics/terms.joint_discrete_gradient) instead of their gradient at y,
 impulse on the midpoint links, v* = 2 vh - v_n. Its force does exactly the work V(q_n) - V(q_n+1)
 and its impulse none, so without friction its energy never rises (the velocity projection only
 lowers it): the midpoint rule's growing Nyquist mode where the curvature penalty is active
-(docs/dynamics.md, issue 23) cannot appear. Second order; forward only (no adjoint yet).
+(docs/dynamics.md, issue 23) cannot appear. Second order; differentiated on the tape only
+(control/kernels/implicit_taped.py).
 
 Obstacles (issue 23, item 6): F_obs(y) (physics/contact.py) is part of F(y), its Hessian part of
 the Newton Jacobian (implicit_step.assemble_jacobian_contact); second order against the explicit
