@@ -43,7 +43,7 @@ def _bench():
 BENCH = _bench()
 
 
-def _check_suite(nodes, runs, arms=None):
+def _check_suite(nodes, runs, arms=None, scheme="midpoint"):
     """Draw the batch (seed 23000 + N, the benchmark's), run the explicit reference and the adaptive
     implicit step (``simulate``, one batched call: a failed arm raises SimulationDiverged naming it),
     and return the runs beyond their tolerance as (arm, family, deactivation, deviation, allowed)."""
@@ -55,7 +55,7 @@ def _check_suite(nodes, runs, arms=None):
     assert {lab[0] for lab in labels} == set(BENCH.FAMILIES) or arms is not None
     ref, factor = BENCH.explicit_reference(plist, tab, T=T)
     assert np.all(factor > 0), "the explicit reference diverged even at 4x its substeps"
-    traj = simulate(plist, tab, T=T, dt=1e-3, integrator="implicit", rtol=DEFAULT_RTOL)
+    traj = simulate(plist, tab, T=T, dt=1e-3, integrator="implicit", rtol=DEFAULT_RTOL, scheme=scheme)
     assert traj.t[-1] == pytest.approx(T)
     assert np.all(np.isfinite(traj.tip)) and np.max(traj.link_error) < LINK_TOL
     dev = BENCH.tip_deviation(traj.tip, ref)
@@ -71,6 +71,20 @@ def test_quick_sample_runs_and_follows_the_explicit():
     for nodes, runs in ((50, 12), (200, 4)):
         bad = _check_suite(nodes, runs)
         assert not bad, f"N = {nodes}, seed {23000 + nodes}: (arm, family, deactivation, dev, allowed) {bad}"
+
+
+def test_quick_sample_with_the_energy_consistent_step():
+    """The same sample with the energy-consistent step (scheme = "energy", its one-solve adaptive
+    estimate): no failure, tips within tolerance; and at the fixed step h = dt it runs every one of
+    N = 50's 12 runs, where the midpoint rule's fixed step stops on 5 (measured)."""
+    for nodes, runs in ((50, 12), (200, 4)):
+        bad = _check_suite(nodes, runs, scheme="energy")
+        assert not bad, f"N = {nodes}, seed {23000 + nodes}: (arm, family, deactivation, dev, allowed) {bad}"
+    plist, tab, _ = BENCH.draw_batch(23050, 50, 12, T)
+    _, stop_energy, _, _ = BENCH.batch_run(plist, tab, T=T, scheme="energy")
+    _, stop_midpoint, _, _ = BENCH.batch_run(plist, tab, T=T)
+    assert not np.isfinite(stop_energy).any(), stop_energy
+    assert np.isfinite(stop_midpoint).any(), stop_midpoint
 
 
 #: The slow suite: runs per N (the first runs of the benchmark's batches), sized to ~150 s on the
