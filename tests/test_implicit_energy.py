@@ -279,7 +279,8 @@ def test_runs_at_200_nodes_where_the_midpoint_rule_stops():
 
 def test_layouts_and_batch_give_every_arm_its_trajectory():
     """Three arms with different controls: vector lanes (one group) against one arm per thread agree to
-    round-off, and in lanes an arm alone is bit for bit the same arm in the batch; adaptive steps too."""
+    round-off, and in lanes an arm alone is bit for bit the same arm in the batch; adaptive steps (the
+    one-solve estimate) too."""
     from warp_softarm.dynamics.implicit import ImplicitRollout
     from warp_softarm.dynamics.state import as_tabulated, initial_positions
     from warp_softarm.physics.table import build_model
@@ -299,7 +300,9 @@ def test_layouts_and_batch_give_every_arm_its_trajectory():
         ro.check()
         return ro.state.numpy()[0]
 
-    for rtol, estimator in ((None, None), (1e-5, "local"), (1e-5, "doubling")):
+    # the fixed step and the one-solve estimate (step doubling's layouts: the midpoint rule's tests,
+    # the same kernel code)
+    for rtol, estimator in ((None, None), (1e-5, "local")):
         batch_lanes = run(values, 4, rtol, estimator)
         batch_one = run(values, 0, rtol, estimator)
         assert np.abs(batch_lanes - batch_one).max() < LANES_Q_TOL
