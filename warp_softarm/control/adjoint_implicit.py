@@ -116,7 +116,7 @@ class ImplicitPaths:
 
     def _allocate_implicit(self):
         """Device rows of the fused implicit adjoint (control/kernels/implicit_adjoint.py)."""
-        from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, rhs_columns
+        from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH
 
         S = self.segment_intervals * self.substeps
         n_seg = -(-self.n_intervals // self.segment_intervals)
@@ -133,7 +133,7 @@ class ImplicitPaths:
             pool[name] = L.vec_rows(G, n1, dev)
         for name in self._IMPLICIT_REAL_ROWS + ("cp", "dp", "sigma", "lambar", "glo", "ghi", "ulo", "uhi"):
             pool[name] = L.real_rows(G, n1, dev)
-        pool["rhs"] = L.real_rows(G, rhs_columns(n), dev)
+        pool["rhs"] = L.real_rows(G, 3 * n, dev)
         real = L.real
         pool["band"] = wp.zeros((G, 3 * n, BAND_WIDTH), dtype=real, device=dev)
         pool["work"] = pool["band"] if k.lanes == 0 else wp.zeros((G, 3 * n, BAND_WIDTH), dtype=real, device=dev)
@@ -268,7 +268,7 @@ class ImplicitPaths:
 
     def _scheduled_pool(self, S: int):
         """A one-arm pool (B = 1, one-arm kernels) for runs of up to S steps, one checkpoint slot."""
-        from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, rhs_columns
+        from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH
 
         pool = getattr(self, "_spool", None)
         if pool is not None and pool["S"] >= S:
@@ -283,7 +283,7 @@ class ImplicitPaths:
             pool[name] = L.vec_rows(1, n1, dev)
         for name in self._IMPLICIT_REAL_ROWS + ("cp", "dp", "sigma", "lambar", "glo", "ghi", "ulo", "uhi"):
             pool[name] = L.real_rows(1, n1, dev)
-        pool["rhs"] = L.real_rows(1, rhs_columns(n), dev)
+        pool["rhs"] = L.real_rows(1, 3 * n, dev)
         pool["band"] = pool["work"] = wp.zeros((1, 3 * n, BAND_WIDTH), dtype=T.real, device=dev)
         for name, dtype in (("jq", T.real), ("kinetic", T.real), ("status", int)):
             pool[name] = wp.zeros(1, dtype=dtype, device=dev)

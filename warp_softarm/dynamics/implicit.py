@@ -57,7 +57,7 @@ import numpy as np
 import warp as wp
 
 from warp_softarm.errors import InputError, SimulationDiverged
-from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, ESTIMATORS, SCHEMES, implicit_kernels, rhs_columns
+from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, ESTIMATORS, SCHEMES, implicit_kernels
 from warp_softarm.dynamics.kernels.rollout_groups import default_lanes, group_joint_array
 from warp_softarm.dynamics.explicit import Rollout
 from warp_softarm.physics.table import Model
@@ -169,7 +169,7 @@ class ImplicitRollout:
         self.lam = rows(real)
         self.q_old, self.v_old, self.y, self.vh = vec_rows(), vec_rows(), vec_rows(), vec_rows()
         self.band = wp.zeros((threads, 3 * n, BAND_WIDTH), dtype=real, device=dev)
-        self.rhs = rows(real, rhs_columns(n))
+        self.rhs = rows(real, 3 * n)
         if self.lanes != 0:
             # the group's state, sigma and targets; a second band for arms that keep their factors
             self.q, self.qd, self.force, self.fric = vec_rows(), vec_rows(), vec_rows(), vec_rows()

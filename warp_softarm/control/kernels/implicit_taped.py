@@ -40,7 +40,7 @@ import warp as wp
 from warp_softarm.errors import SimulationDiverged
 from warp_softarm.control.kernels.taped_step import taped_step
 from warp_softarm.dynamics.implicit import constraint_tolerance
-from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_kernels, rhs_columns
+from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_kernels
 from warp_softarm.dynamics.kernels.rollout import rollout
 from warp_softarm.physics.contact import obstacle_struct
 from warp_softarm.physics.terms import physics, precision_factory
@@ -436,7 +436,7 @@ class ImplicitTapedRollout:
         scratch = {name: self._rows(T.vec2) for name in ("q_old", "v_old", "y", "vh", "force", "fric", "v_tmp")}
         scratch.update({name: self._rows(T.real) for name in ("target", "cp", "dp", "sigma")})
         band = wp.zeros((B, 3 * n, BAND_WIDTH), dtype=T.real, device=dev)
-        rhs = self._rows(T.real, rhs_columns(n))
+        rhs = self._rows(T.real, 3 * n)
         status = wp.zeros(B, dtype=int, device=dev)
         cerr = wp.zeros(B, dtype=T.real, device=dev)
         counts = [wp.zeros(B, dtype=int, device=dev) for _ in range(3)]  # no halving: a fixed-step map

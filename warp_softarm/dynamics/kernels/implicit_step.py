@@ -80,16 +80,6 @@ ESTIMATORS = ("doubling", "local")
 GROW_ERR = wp.constant(0.0625)
 #: ... and a rejected step shrinks until the estimate, scaled by H^3, is below this fraction.
 SAFETY_CUBED = wp.constant(0.5)
-#: The Newton solve's line search (implicit_substep_contact): a trial point is kept where its merit
-#: |R|^2 fell by at least the fraction 2 ARMIJO alpha (Armijo's test); a fresh direction that fails it is
-#: halved, down to MIN_STEP_FRACTION of the full step (then the solve fails and the step is halved).
-ARMIJO = wp.constant(1.0e-4)
-MIN_STEP_FRACTION = wp.constant(1.0 / 64.0)
-
-
-def rhs_columns(nodes: int) -> int:
-    """Width of the Newton solve's rhs rows: the 3N right side (and solution), then the kept direction."""
-    return 6 * nodes
 
 
 @precision_factory
@@ -778,30 +768,6 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                 dst[i, r, c] = select(mask, src[i, r, c], dst[i, r, c])
 
     @wp.func
-    def residual_merit(i: int, rows: int, rhs: Any):
-        """|R|^2 over the step's 3N equations (rhs[0..3N) = -R): the line search's merit."""
-        m = times(rhs[i, 0], rhs[i, 0])
-        for r in range(1, rows):
-            m = m + times(rhs[i, r], rhs[i, r])
-        return m
-
-    @wp.func
-    def keep_direction(mask: Any, i: int, rows: int, rhs: Any):
-        """rhs[3N + r] = rhs[r] where mask: the Newton direction, kept for the line search's backtracking."""
-        for r in range(rows):
-            rhs[i, rows + r] = select(mask, rhs[i, r], rhs[i, rows + r])
-
-    @wp.func
-    def line_step(mask: Any, i: int, n: int, rows: int, fraction: Any, rhs: Any, x: Any, lam: Any):
-        """(x, Lambda) += fraction d where mask, d the kept Newton direction (rhs[3N..6N))."""
-        for j in range(1, n + 1):
-            r = rows + 3 * (j - 1)
-            xx, xy = get_xy(x, i, j)
-            set_xy(x, i, j, select(mask, xx + times(fraction, rhs[i, r]), xx),
-                   select(mask, xy + times(fraction, rhs[i, r + 1]), xy))
-            lam[i, j] = select(mask, lam[i, j] + times(fraction, rhs[i, r + 2]), lam[i, j])
-
-    @wp.func
     def implicit_substep_contact(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, u: P.Controls,
                          u_times: wp.array(dtype=R), t_mid: Any, step: Any, active: Any, link_length: R,
                          constraint_tol: R, newton_tol: R, max_newton: int, chord_rate: R,
@@ -839,71 +805,43 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         ok = zero
         refresh = one
         going = active
-        # the line search (module docstring): the merit |R|^2 at the last accepted iterate, the fraction
-        # alpha of the direction (in rhs[3N..6N)) the trial point took, whether an update awaits its
-        # merit test, and whether its direction came from a Jacobian factored at its start point
-        merit_prev = zero
-        alpha = one
-        trial = zero
-        fresh = zero
         while any_on(going) != 0:
-            cres_at = step_residual_at(ob, joint, pa, i, batch, n, step, link_length, q_old, v_old, q, lam, target,
-                                       y, vh, force, fric, rhs)
-            cres = select(going, cres_at, cres)
-            merit = residual_merit(i, rows, rhs)
+            cres = select(going, step_residual_at(ob, joint, pa, i, batch, n, step, link_length, q_old, v_old, q,
+                                                  lam, target, y, vh, force, fric, rhs), cres)
             converged = times(going, times(at_most(dx, newton_tol), at_most(cres, constraint_tol)))
             ok = ok + converged
             going = going - converged
-            # Armijo's test |R(x + alpha d)|^2 <= (1 - 2 c alpha) |R(x)|^2: a fresh direction that fails it
-            # is halved, a chord direction goes back to x and takes a fresh Jacobian
-            worse = times(times(going, trial), exceeds(merit, times(one - (R(2.0) * R(ARMIJO)) * alpha, merit_prev)))
-            back = times(worse, fresh)
-            retreat = worse - back
-            alpha_new = select(back, R(0.5) * alpha, alpha)
-            line_step(worse, i, n, rows, select(back, alpha_new - alpha, -alpha), rhs, q, lam)
-            alpha = select(retreat, one, alpha_new)
-            refresh = wp.max(refresh, retreat)
-            trial = trial - retreat
-            it = it + worse
-            # out of iterations, out of backtracking, or a residual that has left the basin
-            going = going - times(back, below(alpha, R(MIN_STEP_FRACTION)))
+            # out of iterations, or a residual that has left the basin
             going = going - times(going, wp.max(one - below(it, R(max_newton)), one - below(cres, R(1.0e3))))
             if any_on(going) == 0:
                 break
-            accepted = going - times(going, worse)
-            if any_on(accepted) != 0:
-                merit_prev = select(accepted, merit, merit_prev)
-                alpha = select(accepted, one, alpha)
-                need = times(accepted, refresh)
-                if any_on(need) != 0:
-                    piv = zero
-                    if any_on(going - need) == 0:
-                        # every arm still iterating refactors: in place
-                        assemble_step_jacobian(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, lam,
-                                               target, band)
-                        piv = band_factor(band, i, rows)
-                    else:
-                        # the others keep their factors
-                        assemble_step_jacobian(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, lam,
-                                               target, work)
-                        piv = band_factor(work, i, rows)
-                        keep_factors(need, i, rows, work, band)
-                    factors = factors + need
-                    refresh = refresh - need
-                    singular = times(need, one - exceeds(piv, zero))
-                    going = going - singular
-                    accepted = accepted - singular
-                fresh = select(accepted, need, fresh)
-                band_solve(band, i, rows, rhs)
-                keep_direction(accepted, i, rows, rhs)
-                dx_new = newton_update(accepted, i, n, link_length, rhs, q, lam)
-                goes_on = accepted - times(accepted, one - below(dx_new, R(1.0e3)))
-                # chord iteration while it contracts fast; a fresh Jacobian when it slows down
-                refresh = select(goes_on, wp.max(refresh, exceeds(dx_new, chord_rate * dx)), refresh)
-                dx = select(accepted, dx_new, dx)
-                it = it + goes_on
-                trial = select(goes_on, one, trial)
-                going = going - (accepted - goes_on)
+            need = times(going, refresh)
+            if any_on(need) != 0:
+                piv = zero
+                if any_on(going - need) == 0:
+                    # every arm still iterating refactors: in place
+                    assemble_step_jacobian(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, lam, target,
+                                           band)
+                    piv = band_factor(band, i, rows)
+                else:
+                    # the others keep their factors
+                    assemble_step_jacobian(ob, batch, joint, pa, i, n, step, link_length, q_old, y, q, lam, target,
+                                           work)
+                    piv = band_factor(work, i, rows)
+                    keep_factors(need, i, rows, work, band)
+                factors = factors + need
+                refresh = refresh - need
+                going = going - times(need, one - exceeds(piv, zero))
+                if any_on(going) == 0:
+                    break
+            band_solve(band, i, rows, rhs)
+            dx_new = newton_update(going, i, n, link_length, rhs, q, lam)
+            goes_on = going - times(going, one - below(dx_new, R(1.0e3)))
+            # chord iteration while it contracts fast; a fresh Jacobian when it slows down
+            refresh = select(goes_on, wp.max(refresh, exceeds(dx_new, chord_rate * dx)), refresh)
+            dx = select(going, dx_new, dx)
+            it = it + goes_on
+            going = goes_on
         failed = active - ok
         if any_on(failed) != 0:
             # a failed solve restarts from the step's first multipliers, not from its last iterate's
