@@ -48,7 +48,7 @@ import warp as wp
 
 from warp_softarm.control.kernels.fused_adjoint import adjoint_kernels, lane_layout, one_arm_layout
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
-from warp_softarm.dynamics.kernels.implicit_step import BAND, implicit_kernels, lane_masks
+from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_HALF, implicit_kernels, lane_masks
 from warp_softarm.dynamics.kernels.rollout_groups import rollout_groups
 from warp_softarm.physics.terms import physics, precision_factory
 
@@ -177,17 +177,21 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
 
     @wp.func
     def solve_transposed(band: Any, i: int, rows: int, rhs: Any):
-        """rhs <- J^-T rhs with J = L U from band_factor: U^T z = rhs (forward), L^T xi = z (backward)."""
+        """rhs <- J^-T rhs with J = L U from band_factor: U^T z = rhs (forward), L^T xi = z (backward); the
+        band's constant width unrolled, as band_solve's."""
         for r in range(rows):
             s = rhs[i, r]
-            for c in range(wp.max(0, r - BAND), r):
-                s = s - times(band[i, c, r - c + BAND], rhs[i, c])
+            for k in range(wp.static(BAND_HALF)):
+                dc = BAND - k
+                if r - dc >= 0:
+                    s = s - times(band[i, r - dc, BAND + dc], rhs[i, r - dc])
             rhs[i, r] = times(s, reciprocal(band[i, r, BAND]))
         for rr in range(rows):
             r = rows - 1 - rr
             s = rhs[i, r]
-            for c in range(r + 1, wp.min(r + BAND, rows - 1) + 1):
-                s = s - times(band[i, c, r - c + BAND], rhs[i, c])
+            for dc in range(1, wp.static(BAND_HALF + 1)):
+                if r + dc < rows:
+                    s = s - times(band[i, r + dc, BAND - dc], rhs[i, r + dc])
             rhs[i, r] = s
 
     @wp.func

@@ -58,7 +58,8 @@ from warp_softarm.physics.terms import physics, precision_factory
 
 #: Half bandwidth of the Jacobian in the ordering (x_j, y_j, Lambda_j): the joint term couples
 #: x_j-1 .. x_j+1 (3 * 2 + 1 = 7 rows apart), a link couples Lambda_k with x_k-1 (5 apart).
-BAND = wp.constant(7)
+BAND_HALF = 7
+BAND = wp.constant(BAND_HALF)
 BAND_WIDTH = 15
 #: The implicit schemes (implicit_kernels' ``scheme``; docs/dynamics.md): "midpoint", the forces at
 #: the midpoint y; "energy", the energy-consistent step. The energy-consistent step's force does
@@ -592,34 +593,42 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
     @wp.func
     def band_factor(band: Any, i: int, rows: int):
         """In-place LU without pivoting of the banded J (L below the diagonal, unit diagonal implied).
-        Returns the smallest |pivot| (a breakdown shows as 0 or NaN)."""
+        Returns the smallest |pivot| (a breakdown shows as 0 or NaN). The loops over the band run over
+        its constant width (Warp unrolls them: 2.3x faster than loops bounded at the matrix's end,
+        benchmarks/bench_implicit_speed.md); the updates past the last column touch only the band's
+        unused corner, which nothing reads."""
         smallest = splat(band[i, 0, BAND], R(1.0e300))
         for r0 in range(rows):
             piv = band[i, r0, BAND]
             smallest = wp.min(smallest, wp.abs(piv))
             inv = reciprocal(piv)
-            last = wp.min(r0 + BAND, rows - 1)
-            for r in range(r0 + 1, last + 1):
-                f = times(band[i, r, r0 - r + BAND], inv)
-                band[i, r, r0 - r + BAND] = f
-                if any_on(f) != 0:  # structural zeros of the band skip the row update
-                    for c in range(r0 + 1, last + 1):
-                        band[i, r, c - r + BAND] = band[i, r, c - r + BAND] - times(f, band[i, r0, c - r0 + BAND])
+            for dr in range(1, wp.static(BAND_HALF + 1)):
+                r = r0 + dr
+                if r < rows:
+                    f = times(band[i, r, BAND - dr], inv)
+                    band[i, r, BAND - dr] = f
+                    if any_on(f) != 0:  # structural zeros of the band skip the row update
+                        for dc in range(1, wp.static(BAND_HALF + 1)):
+                            band[i, r, BAND + dc - dr] = band[i, r, BAND + dc - dr] - times(f, band[i, r0, BAND + dc])
         return smallest
 
     @wp.func
     def band_solve(band: Any, i: int, rows: int, rhs: Any):
-        """rhs <- J^-1 rhs with the factors of band_factor (forward then back substitution)."""
+        """rhs <- J^-1 rhs with the factors of band_factor (forward then back substitution; the band's
+        constant width unrolled, as band_factor's)."""
         for r in range(rows):
             s = rhs[i, r]
-            for c in range(wp.max(0, r - BAND), r):
-                s = s - times(band[i, r, c - r + BAND], rhs[i, c])
+            for k in range(wp.static(BAND_HALF)):
+                dc = BAND - k
+                if r - dc >= 0:
+                    s = s - times(band[i, r, BAND - dc], rhs[i, r - dc])
             rhs[i, r] = s
         for rr in range(rows):
             r = rows - 1 - rr
             s = rhs[i, r]
-            for c in range(r + 1, wp.min(r + BAND, rows - 1) + 1):
-                s = s - times(band[i, r, c - r + BAND], rhs[i, c])
+            for dc in range(1, wp.static(BAND_HALF + 1)):
+                if r + dc < rows:
+                    s = s - times(band[i, r, BAND + dc], rhs[i, r + dc])
             rhs[i, r] = times(s, reciprocal(band[i, r, BAND]))
 
     @wp.func
