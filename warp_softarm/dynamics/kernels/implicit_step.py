@@ -594,9 +594,9 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
     def band_factor(band: Any, i: int, rows: int):
         """In-place LU without pivoting of the banded J (L below the diagonal, unit diagonal implied).
         Returns the smallest |pivot| (a breakdown shows as 0 or NaN). The loops over the band run over
-        its constant width (Warp unrolls them: 2.3x faster than loops bounded at the matrix's end,
-        benchmarks/bench_implicit_speed.md); the updates past the last column touch only the band's
-        unused corner, which nothing reads."""
+        its constant width, which Warp unrolls: 4.0-4.8x faster than loops bounded at the matrix's end,
+        the same arithmetic (benchmarks/bench_band_kernels.md); the updates past the last column touch
+        only the band's unused corner, which nothing reads."""
         smallest = splat(band[i, 0, BAND], R(1.0e300))
         for r0 in range(rows):
             piv = band[i, r0, BAND]
@@ -615,7 +615,7 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
     @wp.func
     def band_solve(band: Any, i: int, rows: int, rhs: Any):
         """rhs <- J^-1 rhs with the factors of band_factor (forward then back substitution; the band's
-        constant width unrolled, as band_factor's)."""
+        constant width unrolled, as band_factor's: 2.1-2.4x faster, benchmarks/bench_band_kernels.md)."""
         for r in range(rows):
             s = rhs[i, r]
             for k in range(wp.static(BAND_HALF)):
