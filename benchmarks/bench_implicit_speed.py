@@ -9,11 +9,12 @@ stability step (the reference: its own time error is ~1e-5, bench_implicit_adapt
 implicit settings of ``SETTINGS`` (scheme, rtol; the adaptive steps with each scheme's default
 estimate: step doubling for the midpoint rule, the one-solve local estimate for the
 energy-consistent step), each with whether it runs to T, its largest tip deviation from the
-reference over the frames and its CPU seconds (the process's, compile excluded). The summary
+reference over the frames and its CPU seconds (the process's, compile excluded; the median of
+``--repeats`` runs). The summary
 takes per N and case the cheapest implicit setting within TIP_ACCURACY and gives the explicit's
 CPU time over its, and fits each one's cost ~ N^p over the N given.
 
-    .venv/bin/python benchmarks/bench_implicit_speed.py [--nodes 50 100 200 400] [--T 2] [--record-every 10]
+    .venv/bin/python benchmarks/bench_implicit_speed.py [--nodes 50 100 200 400] [--T 2] [--record-every 10] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -36,8 +37,19 @@ SETTINGS = (
     ("midpoint, rtol 1e-5", dict(scheme="midpoint", rtol=1e-5)),
     ("energy, fixed h = dt", dict(scheme="energy")),
     ("energy, rtol 1e-4", dict(scheme="energy", rtol=1e-4)),
+    ("energy, rtol 5e-5", dict(scheme="energy", rtol=5e-5)),
+    ("energy, rtol 3e-5", dict(scheme="energy", rtol=3e-5)),
     ("energy, rtol 1e-5", dict(scheme="energy", rtol=1e-5)),
 )
+
+
+def _median_run(setup, T, repeats, **kwargs):
+    """_run ``repeats`` times: (the first run's trajectory, the median CPU seconds, its error)."""
+    traj, t, err = _run(setup, T, **kwargs)
+    times = [t]
+    for _ in range(repeats - 1):
+        times.append(_run(setup, T, **kwargs)[1])
+    return traj, float(np.median(times)), err
 
 
 def main(argv=None) -> None:
@@ -45,6 +57,7 @@ def main(argv=None) -> None:
     ap.add_argument("--nodes", type=int, nargs="+", default=[50, 100, 200, 400])
     ap.add_argument("--T", type=float, default=2.0)
     ap.add_argument("--record-every", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=3, help="runs per setting (the median CPU time is quoted)")
     args = ap.parse_args(argv)
 
     from warp_softarm.runtime import quiet_warp
@@ -53,14 +66,14 @@ def main(argv=None) -> None:
     from warp_softarm.config import setup_from_config
 
     cases = [c for c in CASES if "Test 2" not in c[0]]
-    print(f"T = {args.T}, dt = 1e-3, float64, B = 1, frames every {args.record_every} dt (CPU s, compile excluded)\n")
+    print(f"T = {args.T}, dt = 1e-3, float64, B = 1, frames every {args.record_every} dt (CPU s, compile excluded, median of {args.repeats})\n")
     print("| N | case | integrator | result | max tip dev vs explicit | steps (rejected) | CPU s | explicit / this |")
     print("|---|---|---|---|---|---|---|---|")
     best = {}
     for N in args.nodes:
         for name, cfg in cases:
             setup = setup_from_config({"nodes": N, "T": args.T, "dt": 1e-3, **cfg})
-            ex, t_ex, err = _run(setup, args.T, record_every=args.record_every)
+            ex, t_ex, err = _median_run(setup, args.T, args.repeats, record_every=args.record_every)
             if err is not None:
                 print(f"| {N} | {name} | explicit | stops | | | {t_ex:.2f} | |")
                 continue
@@ -68,7 +81,8 @@ def main(argv=None) -> None:
                   flush=True)
             best[N, name] = (t_ex, None, None)
             for label, kw in SETTINGS:
-                traj, t_im, err = _run(setup, args.T, integrator="implicit", record_every=args.record_every, **kw)
+                traj, t_im, err = _median_run(setup, args.T, args.repeats, integrator="implicit",
+                                              record_every=args.record_every, **kw)
                 if err is not None:
                     print(f"| {N} | {name} | {label} | stops | | | {t_im:.2f} | |", flush=True)
                     continue
