@@ -911,7 +911,6 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         halving are each arm's own (per lane), so a batch integrates every arm as it would alone.
         """
         zero = zero_like(joint[pa, 0].inv_mass)
-        one = splat(zero, R(1.0))
         alive = zero
         worst = zero
         for lane in range(wp.static(KL)):
@@ -993,6 +992,48 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
             dst[i, k] = select(mask, src[i, k], dst[i, k])
 
     @wp.func
+    def load_adaptive_lanes(zero: Any, i: int, batch: int, status_out: wp.array(dtype=int),
+                            constraint_error_out: wp.array(dtype=R), level_io: wp.array(dtype=int),
+                            hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R)):
+        """Both estimators' per-arm state at a launch's start, one lane per arm: (alive, worst
+        constraint error, level, smallest and largest accepted step)."""
+        alive = zero
+        worst = zero
+        level = zero
+        hmin = zero
+        hmax = zero
+        for lane in range(wp.static(KL)):
+            arm = L.arm_of(i, lane, batch)
+            if status_out[arm] == 0:
+                alive = with_lane(alive, lane, R(1.0))
+            worst = with_lane(worst, lane, constraint_error_out[arm])
+            level = with_lane(level, lane, R(level_io[arm]))
+            hmin = with_lane(hmin, lane, hmin_out[arm])
+            hmax = with_lane(hmax, lane, hmax_out[arm])
+        return alive, worst, level, hmin, hmax
+
+    @wp.func
+    def store_adaptive_lanes(i: int, batch: int, alive: Any, worst: Any, level: Any, newton: Any, factors: Any,
+                             accepted: Any, rejected: Any, hmin: Any, hmax: Any,
+                             constraint_error_out: wp.array(dtype=R), level_io: wp.array(dtype=int),
+                             newton_out: wp.array(dtype=int), factor_out: wp.array(dtype=int),
+                             accepted_out: wp.array(dtype=int), rejected_out: wp.array(dtype=int),
+                             hmin_out: wp.array(dtype=R), hmax_out: wp.array(dtype=R)):
+        """load_adaptive_lanes' state and the launch's counts back to the arms each thread owns."""
+        for lane in range(wp.static(KL)):
+            if L.owns(i, lane, batch) != 0:
+                arm = L.arm_of(i, lane, batch)
+                if lane_value(alive, lane) != R(0.0):
+                    constraint_error_out[arm] = lane_value(worst, lane)
+                level_io[arm] = int(lane_value(level, lane))
+                newton_out[arm] = newton_out[arm] + int(lane_value(newton, lane))
+                factor_out[arm] = factor_out[arm] + int(lane_value(factors, lane))
+                accepted_out[arm] = accepted_out[arm] + int(lane_value(accepted, lane))
+                rejected_out[arm] = rejected_out[arm] + int(lane_value(rejected, lane))
+                hmin_out[arm] = lane_value(hmin, lane)
+                hmax_out[arm] = lane_value(hmax, lane)
+
+    @wp.func
     def advance_local(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
                       u_times: wp.array(dtype=R),
                       t_start: R, step: R, steps: int, step_offset: int, constraint_tol: R, newton_tol: R,
@@ -1013,19 +1054,8 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         before t = 0 is 0); b_q is scratch. An accepted level is one step of H (not two halves), down
         to the floor H = step / 2^max_level."""
         zero = zero_like(joint[pa, 0].inv_mass)
-        alive = zero
-        worst = zero
-        level = zero
-        hmin = zero
-        hmax = zero
-        for lane in range(wp.static(KL)):
-            arm = L.arm_of(i, lane, batch)
-            if status_out[arm] == 0:
-                alive = with_lane(alive, lane, R(1.0))
-            worst = with_lane(worst, lane, constraint_error_out[arm])
-            level = with_lane(level, lane, R(level_io[arm]))
-            hmin = with_lane(hmin, lane, hmin_out[arm])
-            hmax = with_lane(hmax, lane, hmax_out[arm])
+        alive, worst, level, hmin, hmax = load_adaptive_lanes(zero, i, batch, status_out, constraint_error_out,
+                                                              level_io, hmin_out, hmax_out)
         newton = zero
         factors = zero
         accepted = zero
@@ -1142,18 +1172,9 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                     active = times(alive, below(ticks, R(tps)))
                 if any_on(alive) == 0:
                     break
-        for lane in range(wp.static(KL)):
-            if L.owns(i, lane, batch) != 0:
-                arm = L.arm_of(i, lane, batch)
-                if lane_value(alive, lane) != R(0.0):
-                    constraint_error_out[arm] = lane_value(worst, lane)
-                level_io[arm] = int(lane_value(level, lane))
-                newton_out[arm] = newton_out[arm] + int(lane_value(newton, lane))
-                factor_out[arm] = factor_out[arm] + int(lane_value(factors, lane))
-                accepted_out[arm] = accepted_out[arm] + int(lane_value(accepted, lane))
-                rejected_out[arm] = rejected_out[arm] + int(lane_value(rejected, lane))
-                hmin_out[arm] = lane_value(hmin, lane)
-                hmax_out[arm] = lane_value(hmax, lane)
+        store_adaptive_lanes(i, batch, alive, worst, level, newton, factors, accepted, rejected, hmin, hmax,
+                             constraint_error_out, level_io, newton_out, factor_out, accepted_out, rejected_out,
+                             hmin_out, hmax_out)
 
     @wp.func
     def advance_doubling(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
@@ -1187,20 +1208,8 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         recorded); the differentiated map replays that sequence (control/kernels/implicit_taped.py).
         """
         zero = zero_like(joint[pa, 0].inv_mass)
-        one = splat(zero, R(1.0))
-        alive = zero
-        worst = zero
-        level = zero
-        hmin = zero
-        hmax = zero
-        for lane in range(wp.static(KL)):
-            arm = L.arm_of(i, lane, batch)
-            if status_out[arm] == 0:
-                alive = with_lane(alive, lane, R(1.0))
-            worst = with_lane(worst, lane, constraint_error_out[arm])
-            level = with_lane(level, lane, R(level_io[arm]))
-            hmin = with_lane(hmin, lane, hmin_out[arm])
-            hmax = with_lane(hmax, lane, hmax_out[arm])
+        alive, worst, level, hmin, hmax = load_adaptive_lanes(zero, i, batch, status_out, constraint_error_out,
+                                                              level_io, hmin_out, hmax_out)
         newton = zero
         factors = zero
         accepted = zero
@@ -1351,18 +1360,9 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                     active = times(alive, below(ticks, R(tps)))
                 if any_on(alive) == 0:
                     break
-        for lane in range(wp.static(KL)):
-            if L.owns(i, lane, batch) != 0:
-                arm = L.arm_of(i, lane, batch)
-                if lane_value(alive, lane) != R(0.0):
-                    constraint_error_out[arm] = lane_value(worst, lane)
-                level_io[arm] = int(lane_value(level, lane))
-                newton_out[arm] = newton_out[arm] + int(lane_value(newton, lane))
-                factor_out[arm] = factor_out[arm] + int(lane_value(factors, lane))
-                accepted_out[arm] = accepted_out[arm] + int(lane_value(accepted, lane))
-                rejected_out[arm] = rejected_out[arm] + int(lane_value(rejected, lane))
-                hmin_out[arm] = lane_value(hmin, lane)
-                hmax_out[arm] = lane_value(hmax, lane)
+        store_adaptive_lanes(i, batch, alive, worst, level, newton, factors, accepted, rejected, hmin, hmax,
+                             constraint_error_out, level_io, newton_out, factor_out, accepted_out, rejected_out,
+                             hmin_out, hmax_out)
 
     @wp.func
     def advance_adaptive(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
