@@ -48,7 +48,7 @@ import warp as wp
 
 from warp_softarm.control.kernels.fused_adjoint import adjoint_kernels, lane_layout, one_arm_layout
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
-from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_HALF, implicit_kernels, lane_masks
+from warp_softarm.dynamics.kernels.implicit_step import BAND, implicit_kernels, lane_masks
 from warp_softarm.dynamics.kernels.rollout_groups import rollout_groups
 from warp_softarm.physics.terms import physics, precision_factory
 
@@ -181,7 +181,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         band's constant width unrolled, as band_solve's."""
         for r in range(rows):
             s = rhs[i, r]
-            for k in range(wp.static(BAND_HALF)):
+            for k in range(wp.static(BAND)):
                 dc = BAND - k
                 if r - dc >= 0:
                     s = s - times(band[i, r - dc, BAND + dc], rhs[i, r - dc])
@@ -189,7 +189,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
         for rr in range(rows):
             r = rows - 1 - rr
             s = rhs[i, r]
-            for dc in range(1, wp.static(BAND_HALF + 1)):
+            for dc in range(1, wp.static(BAND + 1)):
                 if r + dc < rows:
                     s = s - times(band[i, r + dc, BAND - dc], rhs[i, r + dc])
             rhs[i, r] = s

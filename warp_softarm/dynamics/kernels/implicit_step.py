@@ -58,8 +58,7 @@ from warp_softarm.physics.terms import physics, precision_factory
 
 #: Half bandwidth of the Jacobian in the ordering (x_j, y_j, Lambda_j): the joint term couples
 #: x_j-1 .. x_j+1 (3 * 2 + 1 = 7 rows apart), a link couples Lambda_k with x_k-1 (5 apart).
-BAND_HALF = 7
-BAND = wp.constant(BAND_HALF)
+BAND = wp.constant(7)
 BAND_WIDTH = 15
 #: The implicit schemes (implicit_kernels' ``scheme``; docs/dynamics.md): "midpoint", the forces at
 #: the midpoint y; "energy", the energy-consistent step. The energy-consistent step's force does
@@ -602,13 +601,13 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
             piv = band[i, r0, BAND]
             smallest = wp.min(smallest, wp.abs(piv))
             inv = reciprocal(piv)
-            for dr in range(1, wp.static(BAND_HALF + 1)):
+            for dr in range(1, wp.static(BAND + 1)):
                 r = r0 + dr
                 if r < rows:
                     f = times(band[i, r, BAND - dr], inv)
                     band[i, r, BAND - dr] = f
                     if any_on(f) != 0:  # structural zeros of the band skip the row update
-                        for dc in range(1, wp.static(BAND_HALF + 1)):
+                        for dc in range(1, wp.static(BAND + 1)):
                             band[i, r, BAND + dc - dr] = band[i, r, BAND + dc - dr] - times(f, band[i, r0, BAND + dc])
         return smallest
 
@@ -618,7 +617,7 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         constant width unrolled, as band_factor's: 2.1-2.4x faster, benchmarks/bench_band_kernels.md)."""
         for r in range(rows):
             s = rhs[i, r]
-            for k in range(wp.static(BAND_HALF)):
+            for k in range(wp.static(BAND)):
                 dc = BAND - k
                 if r - dc >= 0:
                     s = s - times(band[i, r, BAND - dc], rhs[i, r - dc])
@@ -626,7 +625,7 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         for rr in range(rows):
             r = rows - 1 - rr
             s = rhs[i, r]
-            for dc in range(1, wp.static(BAND_HALF + 1)):
+            for dc in range(1, wp.static(BAND + 1)):
                 if r + dc < rows:
                     s = s - times(band[i, r, BAND + dc], rhs[i, r + dc])
             rhs[i, r] = times(s, reciprocal(band[i, r, BAND]))
