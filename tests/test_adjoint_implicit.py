@@ -287,7 +287,7 @@ def test_per_arm_parameters():
 ADAPTIVE_RTOL = 1e-6     # _problem's arms at this rtol: each arm has rejections, arm 1 shrinks and regrows
 ADAPTIVE_FD_EPS = 1e-4   # 4x more and smaller solves than the fixed step: their round-off in J (~1e-13 of J)
                          # gives 1e-6 relative noise at eps = 1e-6 (measured 1.1e-6), 5e-9 at 1e-4 (eps^2 ~1e-8)
-REPLAY_TIP = 1e-10       # the replay's final tip against the adaptive rollout's (both solve to <= 1e-10 l)
+REPLAY_TIP = 1e-9        # the replay's final tip against the adaptive rollout's (each step solved to <= 1e-10 l: measured 1.1e-10 over the steps)
 
 
 def test_adaptive_schedule_has_rejections_and_is_replayed():

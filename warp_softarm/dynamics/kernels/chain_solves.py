@@ -368,7 +368,7 @@ def chain_solves(precision) -> _pytypes.SimpleNamespace:
         thomas_row=thomas_row, back_substitute=back_substitute, jacobian_row_xy=jacobian_row_xy,
         sweep_row_xy=sweep_row_xy, constraint_impulse=constraint_impulse, get_xy=get_xy, set_xy=set_xy,
         link_xy=link_xy, weighted_difference=weighted_difference, link_residual=link_residual,
-        position_newton_sweep=position_newton_sweep, project_positions=project_positions,
+        constraint_sweep=constraint_sweep, apply_impulses=apply_impulses, position_newton_sweep=position_newton_sweep, project_positions=project_positions,
         project_positions_adjoint=project_positions_adjoint, project_velocities=project_velocities,
         project_velocities_adjoint=project_velocities_adjoint,
     )

@@ -78,6 +78,14 @@ ESTIMATORS = ("doubling", "local")
 #: Adaptive steps (advance_adaptive): a step doubles where its error estimate is at most this
 #: fraction of the tolerance (doubling multiplies a local error ~H^3 by 8: 0.5 of it next) ...
 GROW_ERR = wp.constant(0.0625)
+#: Newton iterations of the position projection after a step's solve (project_step_positions: from the
+#: solve's newton_tol to round-off, one or two)
+PROJECTION_ITERATIONS = wp.constant(4)
+#: advance_local with the energy-consistent step: a step accepted at the same size in at most this
+#: many Newton solves and one factorization makes the next one extrapolate its predictor
+#: (implicit_substep_contact's ``extrapolate``; N = 200, issue 23's controls at rtol 3e-5: 4.1 -> 3.3
+#: and 5.2 -> 4.7 solves a step, the step sequence unchanged or 0.6% longer; docs/dynamics.md)
+SMOOTH_SOLVES = wp.constant(5)
 #: ... and a rejected step shrinks until the estimate, scaled by H^3, is below this fraction.
 SAFETY_CUBED = wp.constant(0.5)
 
@@ -761,6 +769,27 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         return divide_by(worst, link_length)
 
     @wp.func
+    def project_step_positions(mask: Any, joint: Any, pa: int, i: int, n: int, link_length: R, tol: R, q_old: Any,
+                               x: Any, lam: Any, cp: Any, dp: Any, mult: Any):
+        """x += W G(q_n)^T mu with |d_k(x)|^2 = l^2 to ``tol`` (Newton on the links, tridiagonal, at most
+        PROJECTION_ITERATIONS) and Lambda -= mu, where ``mask``: Newton stops at newton_tol, this puts the
+        constraints at round-off, and the step's position rows keep their residual (x + W G^T Lambda is
+        unchanged). A lane outside ``mask`` gets exactly 0 (the masked sweep); returns max |C|/l^2 at x."""
+        zero = zero_like(mask)
+        one = splat(zero, R(1.0))
+        worst = C.link_residual(x, i, n, link_length, zero)
+        for it in range(PROJECTION_ITERATIONS):
+            act = times(mask, one - at_most(worst, tol))
+            if any_on(act) == 0:
+                break
+            C.constraint_sweep(joint, pa, i, n, x, q_old, R(2.0), 1, link_length, q_old, R(0.0), 0, act, cp, dp)
+            C.apply_impulses(joint, pa, i, n, q_old, cp, dp, R(1.0), 1, x, x, R(1.0), 0, mult)
+            for k in range(1, n + 1):
+                lam[i, k] = select(act, lam[i, k] - mult[i, k], lam[i, k])
+            worst = C.link_residual(x, i, n, link_length, zero)
+        return worst
+
+    @wp.func
     def keep_rows(mask: Any, i: int, n: int, src: Any, dst: Any):
         """dst = src where mask (a row of vec2)."""
         for k in range(n + 1):
@@ -777,11 +806,13 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
 
     @wp.func
     def implicit_substep_contact(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, u: P.Controls,
-                         u_times: wp.array(dtype=R), t_mid: Any, step: Any, active: Any, link_length: R,
+                         u_times: wp.array(dtype=R), t_mid: Any, step: Any, active: Any, extrapolate: Any,
+                         link_length: R,
                          constraint_tol: R, newton_tol: R, max_newton: int, chord_rate: R,
                          q: Any, qd: Any, lam: Any, target: Any, q_old: Any, v_old: Any, y: Any, vh: Any,
                          force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any, sigma_out: Any):
-        """One step of size h from (q, qd) in place where ``active``; returns (converged, max |C|/l^2,
+        """One step of size h from (q, qd) in place where ``active`` (Newton from q_n + h vh_n-1/2, or where
+        ``extrapolate`` from q_n + h (2 v_n - vh_n-1/2)); returns (converged, max |C|/l^2,
         last update / l, Newton iterations, factorizations). On failure q_old, v_old hold the start
         of the step (q_n, v_n); an inactive arm keeps every row but the scratch. With an object
         (ob.active) F(y) gains F_obs(y) and the Jacobian its Hessian (no contact damping here)."""
@@ -803,12 +834,19 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
             hx, hy = get_xy(v_old, i, k)
             qx, qy = get_xy(q, i, k)
             set_xy(q_old, i, k, qx, qy)
-            set_xy(q, i, k, select(active, qx + times(step, hx), qx), select(active, qy + times(step, hy), qy))
+            px = qx + times(step, hx)
+            py = qy + times(step, hy)
+            # where ``extrapolate``: 2 (q_n + h v_n) - P0 = q_n + h (2 v_n - vh_n-1/2)
+            ex = R(2.0) * (qx + times(step, vx)) - px
+            ey = R(2.0) * (qy + times(step, vy)) - py
+            set_xy(q, i, k, select(active, select(extrapolate, ex, px), qx),
+                   select(active, select(extrapolate, ey, py), qy))
             set_xy(v_old, i, k, select(active, vx, hx), select(active, vy, hy))
             dp[i, k] = lam[i, k]
         it = zero
         factors = zero
         dx = splat(zero, R(1.0e30))
+        est = dx
         cres = zero
         ok = zero
         refresh = one
@@ -816,9 +854,6 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         while any_on(going) != 0:
             cres = select(going, step_residual_at(ob, joint, pa, i, batch, n, step, link_length, q_old, v_old, q,
                                                   lam, target, y, vh, force, fric, rhs), cres)
-            converged = times(going, times(at_most(dx, newton_tol), at_most(cres, constraint_tol)))
-            ok = ok + converged
-            going = going - converged
             # out of iterations, or a residual that has left the basin
             going = going - times(going, wp.max(one - below(it, R(max_newton)), one - below(cres, R(1.0e3))))
             if any_on(going) == 0:
@@ -847,15 +882,24 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
             goes_on = going - times(going, one - below(dx_new, R(1.0e3)))
             # chord iteration while it contracts fast; a fresh Jacobian when it slows down
             refresh = select(goes_on, wp.max(refresh, exceeds(dx_new, chord_rate * dx)), refresh)
+            rate = wp.min(times(dx_new, reciprocal(dx)), splat(zero, R(0.5)))
+            tail = select(below(dx, R(1.0e29)), times(times(rate, reciprocal(one - rate)), dx_new), dx_new)
+            est = select(going, tail, est)
             dx = select(going, dx_new, dx)
             it = it + goes_on
-            going = goes_on
+            converged = times(goes_on, at_most(est, newton_tol))
+            ok = ok + converged
+            going = goes_on - converged
         failed = active - ok
         if any_on(failed) != 0:
             # a failed solve restarts from the step's first multipliers, not from its last iterate's
             for k in range(n + 1):
                 lam[i, k] = select(failed, dp[i, k], lam[i, k])
         if any_on(ok) != 0:
+            # the constraints to round-off (Newton stopped at its update tolerance), vh and y at the projected x
+            cres = select(ok, project_step_positions(ok, joint, pa, i, n, link_length, constraint_tol, q_old, q, lam,
+                                                     cp, dp, rhs), cres)
+            midpoint_state(i, n, step, q_old, q, y, vh)
             # v* = 2 vh - v_n + w G(q_n)^T Lambda / h (into force, free now), then G(q_n+1) v_n+1 = 0. The
             # energy-consistent step keeps v* = 2 vh - v_n: its kinetic energy balances the step's work exactly,
             # and the projection can only lower it
@@ -885,8 +929,9 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                          force: Any, fric: Any, band: Any, work: Any, rhs: Any, cp: Any, dp: Any, sigma_out: Any):
         """implicit_substep_contact without an object (the adjoints' step: they refuse obstacles)."""
         return implicit_substep_contact(CT.Obstacle(), joint, pa, i, batch, n, u, u_times, t_mid, step, active,
-                                        link_length, constraint_tol, newton_tol, max_newton, chord_rate, q, qd, lam,
-                                        target, q_old, v_old, y, vh, force, fric, band, work, rhs, cp, dp, sigma_out)
+                                        zero_like(active), link_length, constraint_tol, newton_tol, max_newton,
+                                        chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work,
+                                        rhs, cp, dp, sigma_out)
 
     @wp.func
     def advance_implicit(ob: CT.Obstacle, joint: Any, pa: int, i: int, batch: int, n: int, link_length: R, u: P.Controls,
@@ -902,8 +947,10 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
 
         Newton: the Jacobian is assembled and factored at the first iteration of a step and reused
         (a chord iteration) while each update is below ``chord_rate`` times the previous one, refreshed
-        at the iterate where the contraction was slower; converged when the last update is below
-        newton_tol l and max |C_k|/l^2 <= constraint_tol. A step whose Newton solve fails (max_newton
+        at the iterate where the contraction was slower; converged when the iterate's estimated error
+        rho/(1 - rho) |dx| (rho = |dx_k|/|dx_k-1|, at most 0.5; |dx| after the first update) is below
+        newton_tol l, then projected onto the constraints to max |C_k|/l^2 <= constraint_tol
+        (project_step_positions). A step whose Newton solve fails (max_newton
         iterations, a zero/NaN pivot) is redone from its start as two of half the size, down to
         h / 2^max_halvings (halvings_out counts the redone steps), coarsening again where aligned;
         below that the arm stops: status = its global step + 1. Iterations, factorizations and the
@@ -939,9 +986,9 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                         t_mid = with_lane(t_mid, lane, t_i + step * (lane_value(ticks, lane) + R(0.5) * R(span))
                                           / R(ticks_per_step))
                     ok, cres, dx, it, nf = implicit_substep_contact(
-                        ob, joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
-                        max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs,
-                        cp, dp, sigma_out)
+                        ob, joint, pa, i, batch, n, u, u_times, t_mid, h, active, zero, link_length, constraint_tol,
+                        newton_tol, max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band,
+                        work, rhs, cp, dp, sigma_out)
                     newton = newton + it
                     factors = factors + nf
                     failed = active - ok
@@ -1064,6 +1111,7 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
             if u.shape[1] == 1:
                 L.control_targets(joint, pa, i, batch, u, u_times, splat(zero, t_start), alive, n, target)
             tps = int(1) << max_level
+            smooth = zero
             for s in range(steps):
                 t_i = t_start + R(s) * step
                 ticks = zero
@@ -1081,9 +1129,9 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                     keep_rows(active, i, n, v_old, s_vh)
                     keep_reals(active, i, n, lam, s_lam)
                     ok, cres, dx, it, nf = implicit_substep_contact(
-                        ob, joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
-                        max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs,
-                        cp, dp, sigma_out)
+                        ob, joint, pa, i, batch, n, u, u_times, t_mid, h, active, smooth, link_length, constraint_tol,
+                        newton_tol, max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band,
+                        work, rhs, cp, dp, sigma_out)
                     newton = newton + it
                     factors = factors + nf
                     failed = active - ok
@@ -1161,6 +1209,13 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                                             constraint_error_out[arm] = e
                                     new_lv = max_level
                             level = with_lane(level, lane, R(new_lv))
+                            if wp.static(ENERGY):
+                                # the next step extrapolates its predictor after an easy step of the same size
+                                calm = R(0.0)
+                                if why == 0 and new_lv == lv and lane_value(it, lane) <= R(SMOOTH_SOLVES) \
+                                        and lane_value(nf, lane) <= R(1.0):
+                                    calm = R(1.0)
+                                smooth = with_lane(smooth, lane, calm)
                     if any_on(took) != 0:
                         keep_rows(took, i, n, b_q, b_v)
                     if any_on(back) != 0:
@@ -1250,9 +1305,9 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                         keep_rows(start, i, n, v_old, s_vh)
                         keep_reals(start, i, n, lam, s_lam)
                     ok, cres, dx, it, nf = implicit_substep_contact(
-                        ob, joint, pa, i, batch, n, u, u_times, t_mid, h, active, link_length, constraint_tol, newton_tol,
-                        max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band, work, rhs,
-                        cp, dp, sigma_out)
+                        ob, joint, pa, i, batch, n, u, u_times, t_mid, h, active, zero, link_length, constraint_tol,
+                        newton_tol, max_newton, chord_rate, q, qd, lam, target, q_old, v_old, y, vh, force, fric, band,
+                        work, rhs, cp, dp, sigma_out)
                     newton = newton + it
                     factors = factors + nf
                     failed = active - ok
