@@ -73,8 +73,9 @@ MAX_HALVINGS = 4
 #: this times l (float64 / float32) ...
 NEWTON_TOL = {"float64": 1e-10, "float32": 1e-4}
 #: ... then the position projection (implicit_step.project_step_positions) puts max |d_k|^2/l^2 - 1
-#: below the precision's constraint_tol, or the round-off floor of positions of size 1 on links of l = 1/N, ROUNDOFF eps N, where that is larger (measured floor
-#: 1.8e-13 at N = 800, 3.4e-13 at N = 1600 in float64).
+#: below the precision's constraint_tol, or the round-off floor of positions of size 1 on links of
+#: l = 1/N, ROUNDOFF eps N, where that is larger (measured floor 1.8e-13 at N = 800, 3.4e-13 at
+#: N = 1600 in float64).
 ROUNDOFF = 4.0
 #: Adaptive steps: the recommended rtol (``softarm simulate --rtol`` alone), measured on issue 23's
 #: N = 200 cases (benchmarks/bench_implicit_adaptive.md; paper profiles, T = 2, dt = 1e-3, where the
