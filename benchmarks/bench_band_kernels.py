@@ -1,11 +1,12 @@
 """The implicit step's banded LU factor and solve (dynamics/kernels/implicit_step.py band_factor,
-band_solve) against the same loops bounded at the matrix's end (their form before 3161b47); prints a
-table.
+band_solve) against two earlier forms of the same loops: bounded at the matrix's end (before
+3161b47) and over the band's constant width, unrolled, reloading the pivot row and the solved
+entries from memory (3161b47 to 4a423e9; now they are held in locals); prints a table.
 
 One arm per thread, float64, a random diagonally dominant band of half width 7 (3N rows, 15
 columns), N = 50 ... 400; microseconds per call, the median of 7 launches of 500 calls each, on one
-thread (Warp's CPU backend). The unrolled loops and the bounded ones do the same arithmetic in the
-same order (results bit for bit equal: checked here).
+thread (Warp's CPU backend). The three forms do the same arithmetic in the same order (results bit
+for bit equal: checked here).
 
     .venv/bin/python benchmarks/bench_band_kernels.py [--nodes 50 100 200 400]
 """
@@ -56,15 +57,47 @@ def main(argv=None) -> None:
                 s = s - band[i, r, c - r + BAND] * rhs[i, c]
             rhs[i, r] = s * (F64(1.0) / band[i, r, BAND])
 
+    @wp.func
+    def width_factor(band: wp.array3d(dtype=F64), i: int, rows: int):
+        for r0 in range(rows):
+            inv = F64(1.0) / band[i, r0, BAND]
+            for dr in range(1, wp.static(BAND + 1)):
+                r = r0 + dr
+                if r < rows:
+                    f = band[i, r, BAND - dr] * inv
+                    band[i, r, BAND - dr] = f
+                    if f != F64(0.0):
+                        for dc in range(1, wp.static(BAND + 1)):
+                            band[i, r, BAND + dc - dr] = band[i, r, BAND + dc - dr] - f * band[i, r0, BAND + dc]
+
+    @wp.func
+    def width_solve(band: wp.array3d(dtype=F64), i: int, rows: int, rhs: wp.array2d(dtype=F64)):
+        for r in range(rows):
+            s = rhs[i, r]
+            for k in range(wp.static(BAND)):
+                dc = BAND - k
+                if r - dc >= 0:
+                    s = s - band[i, r, BAND - dc] * rhs[i, r - dc]
+            rhs[i, r] = s
+        for rr in range(rows):
+            r = rows - 1 - rr
+            s = rhs[i, r]
+            for dc in range(1, wp.static(BAND + 1)):
+                if r + dc < rows:
+                    s = s - band[i, r, BAND + dc] * rhs[i, r + dc]
+            rhs[i, r] = s * (F64(1.0) / band[i, r, BAND])
+
     @wp.kernel
-    def factors(band: wp.array3d(dtype=F64), src: wp.array3d(dtype=F64), calls: int, rows: int, unrolled: int):
+    def factors(band: wp.array3d(dtype=F64), src: wp.array3d(dtype=F64), calls: int, rows: int, form: int):
         i = wp.tid()
         for k in range(calls):
             for r in range(rows):
                 for c in range(BAND_WIDTH):
                     band[i, r, c] = src[i, r, c]
-            if unrolled != 0:
+            if form == 2:
                 K.band_factor(band, i, rows)
+            elif form == 1:
+                width_factor(band, i, rows)
             else:
                 bounded_factor(band, i, rows)
 
@@ -77,11 +110,13 @@ def main(argv=None) -> None:
                     band[i, r, c] = src[i, r, c]
 
     @wp.kernel
-    def solves(band: wp.array3d(dtype=F64), rhs: wp.array2d(dtype=F64), calls: int, rows: int, unrolled: int):
+    def solves(band: wp.array3d(dtype=F64), rhs: wp.array2d(dtype=F64), calls: int, rows: int, form: int):
         i = wp.tid()
         for k in range(calls):
-            if unrolled != 0:
+            if form == 2:
                 K.band_solve(band, i, rows, rhs)
+            elif form == 1:
+                width_solve(band, i, rows, rhs)
             else:
                 bounded_solve(band, i, rows, rhs)
 
@@ -97,9 +132,9 @@ def main(argv=None) -> None:
         return np.median(ts) / args.calls * 1e6
 
     print(f"one arm, float64, {args.calls} calls a launch, median of 7 launches (us per call)\n")
-    print("| N | rows | factor, bounded loops | factor, unrolled | speed-up | solve, bounded | solve, unrolled | "
-          "speed-up | equal |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| N | rows | factor: bounded | width loop | locals | locals / width loop | solve: bounded | width loop | "
+          "locals | locals / width loop | equal |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     rng = np.random.default_rng(0)
     for n in args.nodes:
         rows = 3 * n
@@ -112,20 +147,21 @@ def main(argv=None) -> None:
         src = wp.array(A, dtype=F64)
         band = wp.zeros_like(src)
         copy = per_call(copies, [band, src, args.calls, rows])
-        fb = per_call(factors, [band, src, args.calls, rows, 0]) - copy
-        lu_bounded = band.numpy().copy()
-        fu = per_call(factors, [band, src, args.calls, rows, 1]) - copy
-        equal = np.array_equal(band.numpy(), lu_bounded)
+        f, lu = [], []
+        for form in range(3):
+            f.append(per_call(factors, [band, src, args.calls, rows, form]) - copy)
+            lu.append(band.numpy().copy())
+        equal = all(np.array_equal(lu[0], x) for x in lu[1:])
         b0 = rng.normal(size=(1, rows))
-        rhs_b, rhs_u = wp.array(b0, dtype=F64), wp.array(b0, dtype=F64)
-        wp.launch(solves, 1, [band, rhs_b, 1, rows, 0])
-        wp.launch(solves, 1, [band, rhs_u, 1, rows, 1])
-        equal = equal and np.array_equal(rhs_b.numpy(), rhs_u.numpy())
-        sb = per_call(solves, [band, rhs_b, args.calls, rows, 0])
-        su = per_call(solves, [band, rhs_u, args.calls, rows, 1])
-        print(f"| {n} | {rows} | {fb:.1f} | {fu:.1f} | {fb / fu:.1f}x | {sb:.1f} | {su:.1f} | {sb / su:.1f}x | "
-              f"{'yes' if equal else 'NO'} |", flush=True)
-
+        sv, xs = [], []
+        for form in range(3):
+            rhs = wp.array(b0, dtype=F64)
+            wp.launch(solves, 1, [band, rhs, 1, rows, form])
+            xs.append(rhs.numpy().copy())
+            sv.append(per_call(solves, [band, rhs, args.calls, rows, form]))
+        equal = equal and all(np.array_equal(xs[0], x) for x in xs[1:])
+        print(f"| {n} | {rows} | {f[0]:.1f} | {f[1]:.1f} | {f[2]:.1f} | {f[1] / f[2]:.2f}x | {sv[0]:.1f} | {sv[1]:.1f} | "
+              f"{sv[2]:.1f} | {sv[1] / sv[2]:.2f}x | {'yes' if equal else 'NO'} |", flush=True)
 
 if __name__ == "__main__":
     main()

@@ -59,6 +59,7 @@ from warp_softarm.physics.terms import physics, precision_factory
 #: Half bandwidth of the Jacobian in the ordering (x_j, y_j, Lambda_j): the joint term couples
 #: x_j-1 .. x_j+1 (3 * 2 + 1 = 7 rows apart), a link couples Lambda_k with x_k-1 (5 apart).
 BAND = wp.constant(7)
+assert BAND == 7, "band_factor and band_solve hold the band's seven off-diagonals in named locals"
 BAND_WIDTH = 15
 #: The implicit schemes (implicit_kernels' ``scheme``; docs/dynamics.md): "midpoint", the forces at
 #: the midpoint y; "energy", the energy-consistent step. The energy-consistent step's force does
@@ -603,40 +604,98 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         Returns the smallest |pivot| (a breakdown shows as 0 or NaN). The loops over the band run over
         its constant width, which Warp unrolls: 4.0-4.8x faster than loops bounded at the matrix's end,
         the same arithmetic (benchmarks/bench_band_kernels.md); the updates past the last column touch
-        only the band's unused corner, which nothing reads."""
+        only the band's unused corner, which nothing reads. The pivot row's seven entries are held in
+        locals (the row updates' stores would otherwise reload them: 1.3x, bench_band_kernels.md)."""
         smallest = splat(band[i, 0, BAND], R(1.0e300))
         for r0 in range(rows):
             piv = band[i, r0, BAND]
             smallest = wp.min(smallest, wp.abs(piv))
             inv = reciprocal(piv)
+            u1 = band[i, r0, BAND + 1]
+            u2 = band[i, r0, BAND + 2]
+            u3 = band[i, r0, BAND + 3]
+            u4 = band[i, r0, BAND + 4]
+            u5 = band[i, r0, BAND + 5]
+            u6 = band[i, r0, BAND + 6]
+            u7 = band[i, r0, BAND + 7]
             for dr in range(1, wp.static(BAND + 1)):
                 r = r0 + dr
                 if r < rows:
                     f = times(band[i, r, BAND - dr], inv)
                     band[i, r, BAND - dr] = f
                     if any_on(f) != 0:  # structural zeros of the band skip the row update
-                        for dc in range(1, wp.static(BAND + 1)):
-                            band[i, r, BAND + dc - dr] = band[i, r, BAND + dc - dr] - times(f, band[i, r0, BAND + dc])
+                        band[i, r, BAND + 1 - dr] = band[i, r, BAND + 1 - dr] - times(f, u1)
+                        band[i, r, BAND + 2 - dr] = band[i, r, BAND + 2 - dr] - times(f, u2)
+                        band[i, r, BAND + 3 - dr] = band[i, r, BAND + 3 - dr] - times(f, u3)
+                        band[i, r, BAND + 4 - dr] = band[i, r, BAND + 4 - dr] - times(f, u4)
+                        band[i, r, BAND + 5 - dr] = band[i, r, BAND + 5 - dr] - times(f, u5)
+                        band[i, r, BAND + 6 - dr] = band[i, r, BAND + 6 - dr] - times(f, u6)
+                        band[i, r, BAND + 7 - dr] = band[i, r, BAND + 7 - dr] - times(f, u7)
         return smallest
 
     @wp.func
     def band_solve(band: Any, i: int, rows: int, rhs: Any):
-        """rhs <- J^-1 rhs with the factors of band_factor (forward then back substitution; the band's
-        constant width unrolled, as band_factor's: 2.1-2.4x faster, benchmarks/bench_band_kernels.md)."""
+        """rhs <- J^-1 rhs with the factors of band_factor (forward then back substitution), the last
+        seven solved entries held in locals w1..w7 (w_k the entry k rows back/ahead) instead of reloaded
+        from rhs (1.6x, and 2.1-2.4x before from the unrolled width: bench_band_kernels.md); the same
+        arithmetic in the same order as the loop over the width."""
+        w1 = zero_like(rhs[i, 0])
+        w2 = w1
+        w3 = w1
+        w4 = w1
+        w5 = w1
+        w6 = w1
+        w7 = w1
         for r in range(rows):
             s = rhs[i, r]
-            for k in range(wp.static(BAND)):
-                dc = BAND - k
-                if r - dc >= 0:
-                    s = s - times(band[i, r, BAND - dc], rhs[i, r - dc])
+            if r >= 7:
+                s = s - times(band[i, r, BAND - 7], w7)
+            if r >= 6:
+                s = s - times(band[i, r, BAND - 6], w6)
+            if r >= 5:
+                s = s - times(band[i, r, BAND - 5], w5)
+            if r >= 4:
+                s = s - times(band[i, r, BAND - 4], w4)
+            if r >= 3:
+                s = s - times(band[i, r, BAND - 3], w3)
+            if r >= 2:
+                s = s - times(band[i, r, BAND - 2], w2)
+            if r >= 1:
+                s = s - times(band[i, r, BAND - 1], w1)
             rhs[i, r] = s
+            w7 = w6
+            w6 = w5
+            w5 = w4
+            w4 = w3
+            w3 = w2
+            w2 = w1
+            w1 = s
         for rr in range(rows):
             r = rows - 1 - rr
             s = rhs[i, r]
-            for dc in range(1, wp.static(BAND + 1)):
-                if r + dc < rows:
-                    s = s - times(band[i, r, BAND + dc], rhs[i, r + dc])
-            rhs[i, r] = times(s, reciprocal(band[i, r, BAND]))
+            if rr >= 1:
+                s = s - times(band[i, r, BAND + 1], w1)
+            if rr >= 2:
+                s = s - times(band[i, r, BAND + 2], w2)
+            if rr >= 3:
+                s = s - times(band[i, r, BAND + 3], w3)
+            if rr >= 4:
+                s = s - times(band[i, r, BAND + 4], w4)
+            if rr >= 5:
+                s = s - times(band[i, r, BAND + 5], w5)
+            if rr >= 6:
+                s = s - times(band[i, r, BAND + 6], w6)
+            if rr >= 7:
+                s = s - times(band[i, r, BAND + 7], w7)
+            s = times(s, reciprocal(band[i, r, BAND]))
+            rhs[i, r] = s
+            w7 = w6
+            w6 = w5
+            w5 = w4
+            w4 = w3
+            w3 = w2
+            w2 = w1
+            w1 = s
 
     @wp.func
     def midpoint_state(i: int, n: int, step: Any, q_old: Any, x: Any, y_out: Any, vh_out: Any):
