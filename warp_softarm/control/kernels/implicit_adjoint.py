@@ -48,7 +48,7 @@ import warp as wp
 
 from warp_softarm.control.kernels.fused_adjoint import adjoint_kernels, lane_layout, one_arm_layout
 from warp_softarm.dynamics.kernels.chain_solves import chain_solves
-from warp_softarm.dynamics.kernels.implicit_step import BAND, implicit_kernels, lane_masks
+from warp_softarm.dynamics.kernels.implicit_step import implicit_kernels, lane_masks
 from warp_softarm.dynamics.kernels.rollout_groups import rollout_groups
 from warp_softarm.physics.terms import physics, precision_factory
 
@@ -78,7 +78,6 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
     KL = IL.lanes
     get_xy, set_xy, link_xy, times, dot_xy, zero_like, splat = (C.get_xy, C.set_xy, C.link_xy, P.times, P.dot_xy,
                                                                   P.zero_like, P.splat)
-    reciprocal = P.reciprocal
     zero_row, tip_distance2 = FA.zero_row, FA.tip_distance2
 
     @wp.func
@@ -174,25 +173,6 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
             if k >= 2:
                 x, y = get_xy(qbar, i, k - 1)
                 set_xy(qbar, i, k - 1, x - bx, y - by)
-
-    @wp.func
-    def solve_transposed(band: Any, i: int, rows: int, rhs: Any):
-        """rhs <- J^-T rhs with J = L U from band_factor: U^T z = rhs (forward), L^T xi = z (backward); the
-        band's constant width unrolled, as band_solve's."""
-        for r in range(rows):
-            s = rhs[i, r]
-            for k in range(wp.static(BAND)):
-                dc = BAND - k
-                if r - dc >= 0:
-                    s = s - times(band[i, r - dc, BAND + dc], rhs[i, r - dc])
-            rhs[i, r] = times(s, reciprocal(band[i, r, BAND]))
-        for rr in range(rows):
-            r = rows - 1 - rr
-            s = rhs[i, r]
-            for dc in range(1, wp.static(BAND + 1)):
-                if r + dc < rows:
-                    s = s - times(band[i, r + dc, BAND - dc], rhs[i, r + dc])
-            rhs[i, r] = s
 
     @wp.func
     def control_interval(u_times: wp.array(dtype=R), t: R):
@@ -379,7 +359,7 @@ def implicit_adjoint_kernels(precision, lanes: int) -> _pytypes.SimpleNamespace:
                 rhs[i, 3 * (j - 1)] = bx
                 rhs[i, 3 * (j - 1) + 1] = by
                 rhs[i, 3 * (j - 1) + 2] = lambar[i, j]
-            solve_transposed(band, i, rows, rhs)
+            IK.band_solve_transposed(band, i, rows, rhs)
             # eta = -xi: qbar_n += -eta + ..., vbar_n += -h eta, g = -h^2/2 W eta (in gbar)
             set_xy(gbar, i, 0, zero, zero)
             set_xy(vsbar, i, 0, zero, zero)

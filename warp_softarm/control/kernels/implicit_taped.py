@@ -40,7 +40,7 @@ import warp as wp
 from warp_softarm.errors import SimulationDiverged
 from warp_softarm.control.kernels.taped_step import taped_step
 from warp_softarm.dynamics.implicit import constraint_tolerance
-from warp_softarm.dynamics.kernels.implicit_step import BAND, BAND_WIDTH, implicit_kernels
+from warp_softarm.dynamics.kernels.implicit_step import BAND_WIDTH, implicit_kernels
 from warp_softarm.dynamics.kernels.rollout import rollout
 from warp_softarm.physics.contact import obstacle_struct
 from warp_softarm.physics.terms import physics, precision_factory
@@ -231,17 +231,7 @@ def implicit_taped(precision, scheme: str = "midpoint") -> _pytypes.SimpleNamesp
             work[arm, 3 * (j - 1)] = adj_x[arm, j][0]
             work[arm, 3 * (j - 1) + 1] = adj_x[arm, j][1]
             work[arm, 3 * (j - 1) + 2] = adj_lam[arm, j]
-        for i in range(rows):
-            s = work[arm, i]
-            for c in range(wp.max(0, i - BAND), i):
-                s = s - band[arm, c, i - c + BAND] * work[arm, c]
-            work[arm, i] = s / band[arm, i, BAND]
-        for ii in range(rows):
-            i = rows - 1 - ii
-            s = work[arm, i]
-            for r in range(i + 1, wp.min(i + BAND, rows - 1) + 1):
-                s = s - band[arm, r, i - r + BAND] * work[arm, r]
-            work[arm, i] = s
+        I.band_solve_transposed(band, arm, rows, work)
         xi_x_out[arm, 0] = V(R(0.0), R(0.0))
         xi_c_out[arm, 0] = R(0.0)
         for j in range(1, nodes + 1):

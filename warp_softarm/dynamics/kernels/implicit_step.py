@@ -698,6 +698,76 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
             w1 = s
 
     @wp.func
+    def band_solve_transposed(band: Any, i: int, rows: int, rhs: Any):
+        """rhs <- J^-T rhs with J = L U from band_factor: U^T z = rhs (forward), L^T xi = z (backward); the
+        adjoints' solve (control/kernels/implicit_adjoint.py, implicit_taped.py), the last seven solved
+        entries in locals as band_solve's."""
+        w1 = zero_like(rhs[i, 0])
+        w2 = w1
+        w3 = w1
+        w4 = w1
+        w5 = w1
+        w6 = w1
+        w7 = w1
+        for r in range(rows):
+            s = rhs[i, r]
+            if r >= 7:
+                s = s - times(band[i, r - 7, BAND + 7], w7)
+            if r >= 6:
+                s = s - times(band[i, r - 6, BAND + 6], w6)
+            if r >= 5:
+                s = s - times(band[i, r - 5, BAND + 5], w5)
+            if r >= 4:
+                s = s - times(band[i, r - 4, BAND + 4], w4)
+            if r >= 3:
+                s = s - times(band[i, r - 3, BAND + 3], w3)
+            if r >= 2:
+                s = s - times(band[i, r - 2, BAND + 2], w2)
+            if r >= 1:
+                s = s - times(band[i, r - 1, BAND + 1], w1)
+            s = times(s, reciprocal(band[i, r, BAND]))
+            rhs[i, r] = s
+            w7 = w6
+            w6 = w5
+            w5 = w4
+            w4 = w3
+            w3 = w2
+            w2 = w1
+            w1 = s
+        w1 = zero_like(rhs[i, 0])
+        w2 = w1
+        w3 = w1
+        w4 = w1
+        w5 = w1
+        w6 = w1
+        w7 = w1
+        for rr in range(rows):
+            r = rows - 1 - rr
+            s = rhs[i, r]
+            if rr >= 1:
+                s = s - times(band[i, r + 1, BAND - 1], w1)
+            if rr >= 2:
+                s = s - times(band[i, r + 2, BAND - 2], w2)
+            if rr >= 3:
+                s = s - times(band[i, r + 3, BAND - 3], w3)
+            if rr >= 4:
+                s = s - times(band[i, r + 4, BAND - 4], w4)
+            if rr >= 5:
+                s = s - times(band[i, r + 5, BAND - 5], w5)
+            if rr >= 6:
+                s = s - times(band[i, r + 6, BAND - 6], w6)
+            if rr >= 7:
+                s = s - times(band[i, r + 7, BAND - 7], w7)
+            rhs[i, r] = s
+            w7 = w6
+            w6 = w5
+            w5 = w4
+            w4 = w3
+            w3 = w2
+            w2 = w1
+            w1 = s
+
+    @wp.func
     def midpoint_state(i: int, n: int, step: Any, q_old: Any, x: Any, y_out: Any, vh_out: Any):
         """y = (q_n + x)/2 and vh = (x - q_n)/h."""
         inv_step = reciprocal(step)
@@ -1508,7 +1578,7 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
 
     names = dict(physics=P, layout=L, Band=L.Band, joint_hessian_blocks=joint_hessian_blocks,
                  assemble_jacobian=assemble_jacobian, assemble_jacobian_contact=assemble_jacobian_contact,
-                 band_factor=band_factor, band_solve=band_solve,
+                 band_factor=band_factor, band_solve=band_solve, band_solve_transposed=band_solve_transposed,
                  midpoint_state=midpoint_state, step_residual=step_residual, step_residual_at=step_residual_at,
                  assemble_step_jacobian=assemble_step_jacobian, discrete_gradient_forces=discrete_gradient_forces,
                  scheme=scheme, implicit_substep=implicit_substep,
