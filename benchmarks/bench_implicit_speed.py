@@ -14,12 +14,18 @@ reference over the frames and its CPU seconds (the process's, compile excluded; 
 takes per N and case the cheapest implicit setting within TIP_ACCURACY and gives the explicit's
 CPU time over its, and fits each one's cost ~ N^p over the N given.
 
-    .venv/bin/python benchmarks/bench_implicit_speed.py [--nodes 50 100 200 400] [--T 2] [--record-every 10] [--repeats 3]
+``--batch B`` runs B copies of each arm in one batch (4 float64 arms per thread in vector lanes,
+Warp's CPU backend running the threads in turn: B = 64 costs per arm what B = 1024 does,
+bench_dynamics.md) and gives CPU seconds per arm; the copies take the same steps, so the lanes never
+wait for one another (arms that differ would: each group runs its slowest lane's Newton iterations).
+
+    .venv/bin/python benchmarks/bench_implicit_speed.py [--nodes 50 100 200 400] [--T 2] [--record-every 10] [--repeats 3] [--batch 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -44,12 +50,12 @@ SETTINGS = (
 
 
 def _median_run(setup, T, repeats, **kwargs):
-    """_run ``repeats`` times: (the first run's trajectory, the median CPU seconds, its error)."""
+    """_run ``repeats`` times: (the first run's trajectory, the median CPU seconds per arm, its error)."""
     traj, t, err = _run(setup, T, **kwargs)
     times = [t]
     for _ in range(repeats - 1):
         times.append(_run(setup, T, **kwargs)[1])
-    return traj, float(np.median(times)), err
+    return traj, float(np.median(times)) / setup.batch, err
 
 
 def main(argv=None) -> None:
@@ -58,6 +64,7 @@ def main(argv=None) -> None:
     ap.add_argument("--T", type=float, default=2.0)
     ap.add_argument("--record-every", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=3, help="runs per setting (the median CPU time is quoted)")
+    ap.add_argument("--batch", type=int, default=1, help="copies of each arm in the batch (CPU s per arm are quoted)")
     args = ap.parse_args(argv)
 
     from warp_softarm.runtime import quiet_warp
@@ -66,13 +73,17 @@ def main(argv=None) -> None:
     from warp_softarm.config import setup_from_config
 
     cases = [c for c in CASES if "Test 2" not in c[0]]
-    print(f"T = {args.T}, dt = 1e-3, float64, B = 1, frames every {args.record_every} dt (CPU s, compile excluded, median of {args.repeats})\n")
+    per_arm = " per arm" if args.batch > 1 else ""
+    print(f"T = {args.T}, dt = 1e-3, float64, B = {args.batch}, frames every {args.record_every} dt "
+          f"(CPU s{per_arm}, compile excluded, median of {args.repeats})\n")
     print("| N | case | integrator | result | max tip dev vs explicit | steps (rejected) | CPU s | explicit / this |")
     print("|---|---|---|---|---|---|---|---|")
     best = {}
     for N in args.nodes:
         for name, cfg in cases:
             setup = setup_from_config({"nodes": N, "T": args.T, "dt": 1e-3, **cfg})
+            if args.batch > 1:
+                setup = dataclasses.replace(setup, params=list(setup.params) * args.batch, batch=args.batch)
             ex, t_ex, err = _median_run(setup, args.T, args.repeats, record_every=args.record_every)
             if err is not None:
                 print(f"| {N} | {name} | explicit | stops | | | {t_ex:.2f} | |")
@@ -88,8 +99,9 @@ def main(argv=None) -> None:
                     continue
                 dev = np.linalg.norm(traj.tip[:, 0] - ex.tip[:, 0], axis=1).max()
                 s = traj.stable_step
-                steps = (f"{s['accepted_steps']} ({s['rejected_steps']})" if "accepted_steps" in s
-                         else f"{args.T / traj.internal_dt:.0f}")
+                # stable_step sums the counts over the arms: per arm here (the copies take the same steps)
+                steps = (f"{s['accepted_steps'] // args.batch} ({s['rejected_steps'] // args.batch})"
+                         if "accepted_steps" in s else f"{args.T / traj.internal_dt:.0f}")
                 print(f"| {N} | {name} | {label} | runs | {dev:.2e} | {steps} | {t_im:.2f} | {t_ex / t_im:.1f} |",
                       flush=True)
                 if dev <= TIP_ACCURACY and (best[N, name][1] is None or t_im < best[N, name][1]):

@@ -83,7 +83,7 @@ ROUNDOFF = 4.0
 #: Test 2 run over T = 2 with the tip within 4.0e-3, 3.5e-3, 1.2e-3 of the explicit integrator
 #: (whose own time error is ~1e-5), 2920 / 7227 / 2327 steps (50 / 293 / 14 rejected, the smallest
 #: 1.25e-4 / 3.1e-5 / 3.1e-5, the explicit's 4.2e-6) at 0.22 / 0.97 / 0.46 of the explicit's CPU
-#: time (before the unrolled band kernels, which made these steps 1.7-1.9x faster: 0.17 / 0.51 on the
+#: time (as first measured; with the later band kernels and Newton stopping rule 0.12 / 0.35 on the
 #: first two, bench_implicit_speed.md). 1e-4 costs about the same for up to 6.7e-3; 1e-6 gives 1.2e-3 /
 #: 8.2e-4 / 4.1e-4 for 1.0-1.5x the CPU time (every rtol from 1e-3 to 1e-6 ran all three). At N = 400
 #: 1e-5 runs them too: within 3.2e-3 / 2.7e-3 / 1.1e-3 at 0.05 / 0.19 of the explicit's CPU time on the
