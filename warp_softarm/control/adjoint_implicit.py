@@ -300,8 +300,8 @@ class ImplicitPaths:
         last run's steps still in the storage). The same map as the tape's (implicit_taped.py).
 
         Why a Python loop over arms: each arm has its own step sequence, so arms cannot share a
-        launch or a lane group. A gradient costs 3.0-3.2x its arm's adaptive forward at N = 50 and
-        200 (the tape 10-32x: benchmarks/bench_adjoint_adaptive.md), and a batch costs B of them."""
+        launch or a lane group. A gradient costs 3.0-3.5x its arm's adaptive forward at N = 50 and
+        200 (the tape 13-39x: benchmarks/bench_adjoint_adaptive.md), and a batch costs B of them."""
         from warp_softarm.control.kernels.implicit_taped import schedule_runs
         from warp_softarm.errors import SimulationDiverged
 
