@@ -634,18 +634,23 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
         return smallest
 
     @wp.func
+    def empty_window(like: Any):
+        """The seven solved entries a band substitution holds in locals (band_solve), all 0."""
+        z = zero_like(like)
+        return z, z, z, z, z, z, z
+
+    @wp.func
+    def slide_window(s: Any, w1: Any, w2: Any, w3: Any, w4: Any, w5: Any, w6: Any):
+        """The window after solving s: s is one row back/ahead, w1..w6 one further."""
+        return s, w1, w2, w3, w4, w5, w6
+
+    @wp.func
     def band_solve(band: Any, i: int, rows: int, rhs: Any):
         """rhs <- J^-1 rhs with the factors of band_factor (forward then back substitution), the last
         seven solved entries held in locals w1..w7 (w_k the entry k rows back/ahead) instead of reloaded
         from rhs (1.6x, and 2.1-2.4x before from the unrolled width: bench_band_kernels.md); the same
         arithmetic in the same order as the loop over the width."""
-        w1 = zero_like(rhs[i, 0])
-        w2 = w1
-        w3 = w1
-        w4 = w1
-        w5 = w1
-        w6 = w1
-        w7 = w1
+        w1, w2, w3, w4, w5, w6, w7 = empty_window(rhs[i, 0])
         for r in range(rows):
             s = rhs[i, r]
             if r >= 7:
@@ -663,13 +668,7 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
             if r >= 1:
                 s = s - times(band[i, r, BAND - 1], w1)
             rhs[i, r] = s
-            w7 = w6
-            w6 = w5
-            w5 = w4
-            w4 = w3
-            w3 = w2
-            w2 = w1
-            w1 = s
+            w1, w2, w3, w4, w5, w6, w7 = slide_window(s, w1, w2, w3, w4, w5, w6)
         for rr in range(rows):
             r = rows - 1 - rr
             s = rhs[i, r]
@@ -689,26 +688,14 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                 s = s - times(band[i, r, BAND + 7], w7)
             s = times(s, reciprocal(band[i, r, BAND]))
             rhs[i, r] = s
-            w7 = w6
-            w6 = w5
-            w5 = w4
-            w4 = w3
-            w3 = w2
-            w2 = w1
-            w1 = s
+            w1, w2, w3, w4, w5, w6, w7 = slide_window(s, w1, w2, w3, w4, w5, w6)
 
     @wp.func
     def band_solve_transposed(band: Any, i: int, rows: int, rhs: Any):
         """rhs <- J^-T rhs with J = L U from band_factor: U^T z = rhs (forward), L^T xi = z (backward); the
         adjoints' solve (control/kernels/implicit_adjoint.py, implicit_taped.py), the last seven solved
         entries in locals as band_solve's."""
-        w1 = zero_like(rhs[i, 0])
-        w2 = w1
-        w3 = w1
-        w4 = w1
-        w5 = w1
-        w6 = w1
-        w7 = w1
+        w1, w2, w3, w4, w5, w6, w7 = empty_window(rhs[i, 0])
         for r in range(rows):
             s = rhs[i, r]
             if r >= 7:
@@ -727,20 +714,8 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
                 s = s - times(band[i, r - 1, BAND + 1], w1)
             s = times(s, reciprocal(band[i, r, BAND]))
             rhs[i, r] = s
-            w7 = w6
-            w6 = w5
-            w5 = w4
-            w4 = w3
-            w3 = w2
-            w2 = w1
-            w1 = s
-        w1 = zero_like(rhs[i, 0])
-        w2 = w1
-        w3 = w1
-        w4 = w1
-        w5 = w1
-        w6 = w1
-        w7 = w1
+            w1, w2, w3, w4, w5, w6, w7 = slide_window(s, w1, w2, w3, w4, w5, w6)
+        w1, w2, w3, w4, w5, w6, w7 = empty_window(rhs[i, 0])
         for rr in range(rows):
             r = rows - 1 - rr
             s = rhs[i, r]
@@ -759,13 +734,7 @@ def implicit_kernels(precision, lanes: int, scheme: str = "midpoint",
             if rr >= 7:
                 s = s - times(band[i, r + 7, BAND - 7], w7)
             rhs[i, r] = s
-            w7 = w6
-            w6 = w5
-            w5 = w4
-            w4 = w3
-            w3 = w2
-            w2 = w1
-            w1 = s
+            w1, w2, w3, w4, w5, w6, w7 = slide_window(s, w1, w2, w3, w4, w5, w6)
 
     @wp.func
     def midpoint_state(i: int, n: int, step: Any, q_old: Any, x: Any, y_out: Any, vh_out: Any):
